@@ -252,6 +252,7 @@ class Database:
         self._name_to_clip = {n: i for i, n in enumerate(self.clip_names)}
         self._trees: dict[Any, tuple[cKDTree, NDArray[np.int64] | None]] = {}
         self._pca: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
         # Frames left in the clip after each frame (0 at a clip's last frame).
         self.frames_to_end = self.clip_stops[self.clip_ids] - 1 - np.arange(self.num_frames)
 
@@ -351,7 +352,9 @@ class Database:
             # The tree lives in the PCA basis of the features: a rotation, so distances are
             # unchanged, but the splits follow the directions the poses actually vary along,
             # which prunes far better than the raw hand/foot/head axes.
-            hit = (cKDTree(self._to_pca(data), leafsize=8, balanced_tree=False), ids)
+            # Leaves of 32: below that, 15-d queries spend their time walking nodes rather
+            # than scanning points (measured 124 µs at 8 vs 88 µs at 32, k=64, dataset 2).
+            hit = (cKDTree(self._to_pca(data), leafsize=32, balanced_tree=False), ids)
             self._trees[key] = hit
         return hit
 
@@ -393,30 +396,73 @@ class Database:
             raise ValueError("query contains NaN or Inf")
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}")
+        if allowed is not None:
+            allowed = np.asarray(allowed)
+            if allowed.shape != (self.num_frames,) or allowed.dtype != np.bool_:
+                raise ValueError(
+                    f"allowed must be a bool mask of shape ({self.num_frames},), "
+                    f"got {allowed.dtype} {allowed.shape}"
+                )
         tree, ids = self._tree(labels)
         n = tree.n
-        batch = q.reshape(-1, feat.FEATURE_DIM)
-        ok = None
-        if min_remaining > 0:
-            ok = self.frames_to_end >= min_remaining
-        elif min_remaining < 0:
-            ok = (np.arange(self.num_frames) - self.clip_starts[self.clip_ids]) >= -min_remaining
+        batch = self._to_pca(q.reshape(-1, feat.FEATURE_DIM))
+        ok = self._remaining_mask(min_remaining)
         if allowed is not None:
             ok = allowed if ok is None else ok & allowed
+        if ok is None:  # every frame qualifies: one query, no filtering
+            fetch = min(n, k)
+            d, i = tree.query(batch, k=fetch)
+            d = d.reshape(-1, fetch)
+            i = i.reshape(-1, fetch)
+            frames = i if ids is None else ids[i]
+            out_f = np.full((batch.shape[0], k), -1, dtype=np.int64)
+            out_d = np.full((batch.shape[0], k), np.inf, dtype=np.float32)
+            out_f[:, :fetch] = frames
+            out_d[:, :fetch] = d
+        else:
+            out_f, out_d = self._filtered_query(tree, ids, batch, k, ok)
+        shape = q.shape[:-1] + (k,)
+        return out_f.reshape(shape), out_d.reshape(shape)
+
+    def _remaining_mask(self, min_remaining: int) -> NDArray[np.bool_] | None:
+        """Frames with at least ``min_remaining`` frames after them (before them if negative),
+        cached: the search asks for the same few values on every query."""
+        if min_remaining == 0:
+            return None
+        hit = self._remaining_masks.get(min_remaining)
+        if hit is None:
+            if min_remaining > 0:
+                hit = self.frames_to_end >= min_remaining
+            else:
+                since = np.arange(self.num_frames) - self.clip_starts[self.clip_ids]
+                hit = since >= -min_remaining
+            self._remaining_masks[min_remaining] = hit
+        return hit
+
+    @staticmethod
+    def _filtered_query(
+        tree: cKDTree,
+        ids: NDArray[np.int64] | None,
+        batch: NDArray[np.float64],
+        k: int,
+        ok: NDArray[np.bool_],
+    ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+        """k nearest frames passing ``ok``: fetch a few more than k, and fetch again (4x
+        deeper) for the rows whose neighbourhood was mostly excluded."""
+        n = tree.n
         out_f = np.full((batch.shape[0], k), -1, dtype=np.int64)
         out_d = np.full((batch.shape[0], k), np.inf, dtype=np.float32)
         todo = np.arange(batch.shape[0])
-        fetch = min(n, k if ok is None else 2 * k + 8)
+        fetch = min(n, 2 * k + 8)
         while todo.size:
-            d, i = tree.query(self._to_pca(batch[todo]), k=fetch)
+            d, i = tree.query(batch[todo], k=fetch)
             d = d.reshape(todo.size, fetch)
             i = i.reshape(todo.size, fetch)
             valid = i < n
             frames = np.where(valid, i, 0)
             if ids is not None:
                 frames = ids[frames]
-            if ok is not None:
-                valid &= ok[frames]
+            valid &= ok[frames]
             enough = (valid.sum(axis=1) >= k) | (fetch >= n)
             for row in np.flatnonzero(enough):  # loops over query rows, not frames
                 sel = np.flatnonzero(valid[row])[:k]
@@ -424,8 +470,7 @@ class Database:
                 out_d[todo[row], : sel.size] = d[row, sel]
             todo = todo[~enough]
             fetch = min(n, fetch * 4)
-        shape = q.shape[:-1] + (k,)
-        return out_f.reshape(shape), out_d.reshape(shape)
+        return out_f, out_d
 
     # ---- build -----------------------------------------------------------------------------
     @classmethod
@@ -638,23 +683,43 @@ class Database:
         """Open an index file written by :meth:`save` (memory-mapped, read-only, by default)."""
         path = Path(path)
         try:
+            size = path.stat().st_size
             with open(path, "rb") as f:
                 magic = f.read(len(INDEX_MAGIC))
                 if magic != INDEX_MAGIC:
                     raise DatabaseError(f"{path}: not a dmg index file (bad magic {magic!r})")
-                n = int.from_bytes(f.read(8), "little")
+                raw_n = f.read(8)
+                n = int.from_bytes(raw_n, "little")
+                if len(raw_n) < 8 or len(INDEX_MAGIC) + 8 + n > size:
+                    raise DatabaseError(
+                        f"{path}: corrupt index header (length {n} but the file is {size} bytes)"
+                    )
                 header = json.loads(f.read(n))
         except OSError as e:
             raise DatabaseError(f"{path}: cannot read index: {e.strerror}") from None
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatabaseError(f"{path}: corrupt index header ({e})") from None
+        try:
+            base = (len(INDEX_MAGIC) + 8 + n + _ALIGN - 1) // _ALIGN * _ALIGN
+            return cls._from_header(path, header, base, size, mmap)
+        except DatabaseError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            # Valid JSON of the wrong structure: the file is not one we wrote.
+            raise DatabaseError(
+                f"{path}: corrupt index header ({type(e).__name__}: {e})"
+            ) from None
+
+    @classmethod
+    def _from_header(
+        cls, path: Path, header: dict[str, Any], base: int, size: int, mmap: bool
+    ) -> Database:
+        """The database described by a parsed ``header`` whose arrays start at ``base``."""
         meta = header["meta"]
         if meta.get("version") != INDEX_VERSION:
             raise DatabaseError(
                 f"{path}: index version {meta.get('version')}, expected {INDEX_VERSION}"
             )
-        base = (len(INDEX_MAGIC) + 8 + n + _ALIGN - 1) // _ALIGN * _ALIGN
-        size = path.stat().st_size
         arrays = {}
         for e in header["arrays"]:
             dt = np.dtype(e["dtype"])
@@ -670,6 +735,9 @@ class Database:
                 with open(path, "rb") as f:
                     f.seek(base + e["offset"])
                     arrays[e["name"]] = np.frombuffer(f.read(nbytes), dtype=dt).reshape(shape)
+        missing = [a for a in cls._ARRAYS if a not in arrays]
+        if missing:
+            raise DatabaseError(f"{path}: corrupt index (missing arrays {', '.join(missing)})")
         meta["skeleton"]["end_sites"] = [
             [np.nan if x is None else x for x in row] for row in meta["skeleton"]["end_sites"]
         ]

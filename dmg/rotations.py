@@ -278,8 +278,10 @@ def to_euler(q: ArrayLike, order: str) -> Array:
     """Euler angles ``[..., 3]`` in radians for the intrinsic ``order`` of :func:`from_euler`."""
     q = _as_float(q)
     _check_last(q, 4, "quaternions")
-    # Normalize: float32 storage leaves |q| - 1 ~ 3e-8, which near gimbal lock costs 3e-5 rad.
-    q = normalize(q)
+    dtype = q.dtype
+    # float64 and normalized: float32 storage leaves |q| - 1 ~ 3e-8, which near gimbal lock
+    # costs 3e-5 rad.
+    q = normalize(q.astype(np.float64, copy=False))
     order = order.lower()
     if len(order) != 3 or len(set(order)) != 3 or any(c not in _AXES for c in order):
         raise ValueError(f"Euler order must be a permutation of xyz, got {order!r}")
@@ -290,13 +292,14 @@ def to_euler(q: ArrayLike, order: str) -> Array:
     b = np.arcsin(np.clip(sign * m[..., i, k], -1.0, 1.0))
     a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
     c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
-    # Gimbal lock: put all of the remaining rotation into the first angle.
-    locked = np.abs(sign * m[..., i, k]) > 1.0 - 1e-9
+    # Gimbal lock only where cos(b) is lost in rounding: a wider band (|sin b| > 1 - 1e-9 is
+    # still 2.6e-3 degrees from the lock) drops a third angle that real clips do use.
+    locked = np.hypot(m[..., i, i], m[..., i, j]) < 1e-12
     if np.any(locked):
         a_locked = np.arctan2(sign * m[..., k, j], m[..., j, j])
         a = np.where(locked, a_locked, a)
         c = np.where(locked, 0.0, c)
-    return np.stack([a, b, c], axis=-1).astype(q.dtype, copy=False)
+    return np.stack([a, b, c], axis=-1).astype(dtype, copy=False)
 
 
 def yaw(q: ArrayLike, up: int = 1) -> Array:

@@ -527,15 +527,8 @@ def bandai2_unpacked(shared_data, tmp_path_factory) -> Path:
     return hits[0].parent
 
 
-_TO_EULER_LOCK_BUG = (
-    "dmg/rotations.py to_euler treats |sin(middle)| > 1 - 1e-9 as gimbal lock and drops the "
-    "third angle: dataset-2_walk-turn-right_feminine_021 (Hips X = -89.9983 deg at frame 148) "
-    "moves joints by 2.6e-5 m even in float64; the other 2600 files are within 1e-5 m"
-)
-
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=_TO_EULER_LOCK_BUG)
 def test_round_trip_every_bandai2_file(bandai2_unpacked, tmp_path):
     files = sorted(bandai2_unpacked.glob("*.bvh"))
     assert len(files) > 2000
@@ -543,6 +536,5 @@ def test_round_trip_every_bandai2_file(bandai2_unpacked, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=_TO_EULER_LOCK_BUG)
 def test_round_trip_every_bandai2_file_float32(bandai2_unpacked, tmp_path):
     _round_trip_all(sorted(bandai2_unpacked.glob("*.bvh")), tmp_path, np.float32)

@@ -252,12 +252,7 @@ def _header_len(raw: bytes) -> int:
         (lambda b: b"", "bad magic"),
         (lambda b: b"NOTANIDX" + b[8:], "bad magic"),
         (lambda b: b[:16] + b"}" + b[17:], "corrupt"),
-        pytest.param(
-            lambda b: b[:8] + (10**12).to_bytes(8, "little") + b[16:], "corrupt",
-            marks=pytest.mark.xfail(strict=True, raises=MemoryError, reason=(
-                "dmg/database.py Database.load: a corrupt header length (1e12) is passed to "
-                "f.read(n) unchecked against the file size: MemoryError, not DatabaseError")),
-        ),
+        (lambda b: b[:8] + (10**12).to_bytes(8, "little") + b[16:], "corrupt"),
         (lambda b: b.replace(b'"version": 1', b'"version": 9', 1), "version"),
     ],
     ids=["half", "last-byte", "header-cut", "empty", "magic", "json", "header-length",
@@ -270,19 +265,12 @@ def test_corrupt_index_raises_database_error(db1_saved, tmp_path, mutate, words)
     assert str(bad) in str(ei.value)
 
 
-_HEADER_BUG = (
-    "dmg/database.py Database.load: a header that is valid JSON of the wrong structure "
-    "(missing 'meta' / 'arrays' keys, bad dtype) escapes as KeyError/TypeError, not DatabaseError"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=_HEADER_BUG, raises=(KeyError, TypeError))
 @pytest.mark.parametrize("header", [b"{}", b'{"arrays": [], "meta": {"version": 1}}'],
                          ids=["empty", "no-skeleton"])
 def test_wrong_structure_header_raises_database_error(tmp_path, header):
     bad = tmp_path / "bad.dmgidx"
     bad.write_bytes(INDEX_MAGIC + len(header).to_bytes(8, "little") + header)
-    with pytest.raises(DatabaseError):
+    with pytest.raises(DatabaseError, match="corrupt index"):
         Database.load(bad)
 
 
@@ -427,9 +415,6 @@ def test_knn_bad_queries(db1, kwargs, exc, words):
         db1.knn(**kwargs)
 
 
-@pytest.mark.xfail(strict=True, raises=(ValueError, IndexError, AssertionError),
-                   reason="dmg/database.py Database.knn: a wrong-sized `allowed` mask is not "
-                   "checked (no error naming its shape)")
 def test_knn_bad_allowed_mask_shape(db1):
     with pytest.raises(ValueError, match=r"\(10,\)"):
         db1.knn(np.zeros(15), 4, allowed=np.ones(10, dtype=bool))

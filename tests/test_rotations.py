@@ -140,13 +140,6 @@ def test_to_euler_slightly_non_unit_near_gimbal_lock(order):
     assert err < 1e-9
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="dmg/rotations.py to_euler: the gimbal-lock branch triggers when |sin(middle)| > "
-    "1 - 1e-9, i.e. up to 0.0026 degrees away from the lock, and drops the third angle: the "
-    "rotation comes back up to ~6e-5 rad off (Bandai-2 walk-turn-right_feminine_021 Hips, "
-    "frame 148, X = -89.9983 degrees)",
-)
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("sign", [1, -1])
 def test_to_euler_just_outside_gimbal_lock(order, sign):
