@@ -51,6 +51,15 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArr
     return off[nearest] * w[:, None]
 
 
+def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``(F,)`` 0 at each key rising linearly to 1 over ``RAMP_FRAMES``: nothing may move at a
+    key, so corrections ramp in around it."""
+    if not keys.size:
+        return np.ones(num_frames)
+    dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
+    return np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0)
+
+
 def two_bone_ik(
     lrot: NDArray[np.float64],
     grot_parent: NDArray[np.float64],
@@ -120,11 +129,7 @@ def clean_foot_skate(
     lrot = np.array(lrot, dtype=np.float64, copy=True)
     root = np.array(root, dtype=np.float64, copy=True)
     key_lrot, key_root = lrot[keys].copy(), root[keys].copy()
-    # Nothing may move at a key; ramp the correction in around each one.
-    key_w = np.ones(F)
-    if keys.size:
-        dist = np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1)
-        key_w = np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0)
+    key_w = _key_weights(F, keys)
     grot, gpos = rot.fk(lrot, local_positions(skel, root), skel.parents)
     legs = (
         (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe, 0, 1),
@@ -138,7 +143,10 @@ def clean_foot_skate(
         off_t, _ = _pin_offsets(gpos[:, toe], toe_only, keys)
         mask = heel_down | toe_only
         off = np.where(heel_down[:, None], off_a, off_t)
-        off = _fade(off, mask, RAMP_FRAMES) * key_w[:, None]
+        # A key inside a contact run is that run's pin, so its offset is zero already and
+        # the foot stays planted right up to the key. Only keys outside the runs need the
+        # correction ramped out (else a fade reaching them would move them).
+        off = _fade(off, mask, RAMP_FRAMES) * _key_weights(F, keys[~mask[keys]])[:, None]
         targets.append(gpos[:, ankle] + off)
     # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
     drop = np.zeros(F)

@@ -314,9 +314,13 @@ def _cat(
     )
 
 
-def _key_piece(k: _Key, db: Database) -> Piece:
-    c = np.asarray(db.contacts[k.frame])[None] if k.frame >= 0 else np.zeros((1, 4), bool)
-    return Piece(lrot=k.lrot[None], root=k.root[None], contacts=c, frames=np.array([k.frame]))
+def _key_contacts(k: _Key, db: Database, beside: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``(1, 4)`` contacts at a key: the database's for a frame reference; for an explicit
+    pose, those of the path frame ``beside`` it (the key's nearest database pose), so that a
+    planted foot stays planted into the key instead of sliding free around it."""
+    if k.frame >= 0:
+        return np.asarray(db.contacts[k.frame])[None]
+    return np.asarray(beside if len(beside) else np.zeros((1, 4), bool)).reshape(1, 4)
 
 
 def _assemble(
@@ -339,10 +343,16 @@ def _assemble(
         b_lrot, b_root = blend_window(o_lrot[-w:], o_root[-w:], i_lrot[:w], i_root[:w])
         lrot = np.concatenate([ka.lrot[None], o_lrot[:-w], b_lrot, i_lrot[w:], kb.lrot[None]])
         root = np.concatenate([ka.root[None], o_root[:-w], b_root, i_root[w:], kb.root[None]])
-        kc = _key_piece(ka, db).contacts, _key_piece(kb, db).contacts
         half = w // 2
         con = np.concatenate(
-            [kc[0], o_con[:-w], o_con[-w:][:half], i_con[:w][half:], i_con[w:], kc[1]]
+            [
+                _key_contacts(ka, db, o_con[:1]),
+                o_con[:-w],
+                o_con[-w:][:half],
+                i_con[:w][half:],
+                i_con[w:],
+                _key_contacts(kb, db, i_con[-1:]),
+            ]
         )
         frames = np.concatenate(
             [[ka.frame], o_fr[:-w], o_fr[-w:][:half], i_fr[:w][half:], i_fr[w:], [kb.frame]]
@@ -375,7 +385,9 @@ def _assemble(
     tail_lrot, tail_root = apply_offset(tail_lrot, tail_root, drot, droot, wts)
     lrot = np.concatenate([lrot, tail_lrot])
     root = np.concatenate([root, tail_root])
-    con = np.concatenate([_key_piece(ka, db).contacts, o_con, i_con, _key_piece(kb, db).contacts])
+    con = np.concatenate(
+        [_key_contacts(ka, db, o_con[:1]), o_con, i_con, _key_contacts(kb, db, i_con[-1:])]
+    )
     frames = np.concatenate([[ka.frame], o_fr, i_fr, [kb.frame]])
     info["blend_distance_m"] = round(float(d[io, ii]), 4)
     return lrot, root, con, frames, info
