@@ -37,6 +37,7 @@ class SearchParams:
     window: blend window in frames. connect_distance_m: largest mean world-space distance of
     the five feature points over a window for a connection. duration_weight: metres-equivalent
     cost of a 100% deviation from the requested duration. max_warp: accepted duration ratio.
+    fallback_warp: the ratio accepted by one last pass when the budget ends unconnected.
     extra_iterations: iterations run after the first connection (better paths are cheap
     then). strict_iterations / loosen_per_iteration: after that many iterations without a
     connection, the distance threshold grows by this fraction per iteration.
@@ -51,6 +52,7 @@ class SearchParams:
     connect_distance_m: float = 0.12
     duration_weight: float = 0.6
     max_warp: float = 1.45
+    fallback_warp: float = 2.0
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
@@ -237,6 +239,21 @@ def search_pair(
             stop_after = it + params.extra_iterations
         if stop_after is not None and it >= stop_after:
             break
+    if best is None and not (stop_event is not None and stop_event.is_set()) and segs[0].parts:
+        # Budget spent without a connection: the trees usually do meet in space, but at a
+        # duration the warp limit rejects (database walks faster than the keys ask for).
+        # One pass over everything grown, accepting a slower (or faster) warp, still beats
+        # the best-effort long blend.
+        o_pts, o_node, o_frame, o_time, o_left = (
+            np.concatenate(x) for x in zip(*segs[0].parts, strict=True)
+        )
+        late = max(0, iterations - 1 - params.strict_iterations)
+        loosen = 1.0 + params.loosen_per_iteration * late
+        best, n_found = _connect(
+            trees, segs, 0, o_pts, o_node, o_frame, o_time, o_left, T, params,
+            params.connect_distance_m * loosen, max_warp=params.fallback_warp,
+        )
+        found += n_found
     return SearchResult(trees[0], trees[1], best, best is not None, iterations, found)
 
 
@@ -357,6 +374,7 @@ def _connect(
     target: int,
     params: SearchParams,
     connect_distance_m: float,
+    max_warp: float | None = None,
 ) -> tuple[Connection | None, int]:
     """Best connection between the new segment frames of tree ``side`` and the other tree.
 
@@ -378,7 +396,8 @@ def _connect(
         return None, 0
     j = near[i, jj]
     dur = times[i] + o_time[j]
-    ok = (dur >= target / params.max_warp) & (dur <= target * params.max_warp)
+    warp = params.max_warp if max_warp is None else max_warp
+    ok = (dur >= target / warp) & (dur <= target * warp)
     i, j, dur = i[ok], j[ok], dur[ok]
     if i.size == 0:
         return None, 0
