@@ -61,10 +61,16 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         opts.b = args.b
     if args.iterations is not None:
         opts.max_iterations = args.iterations
+    if args.previews_count < 0:
+        print("dmg eval: error: --previews-count must be >= 0", file=sys.stderr)
+        return 2
     db.prepare(opts.labels or None)
+    drawn: list[ev.ClipResult] = []  # results that kept their motions for --previews
     try:
         report = ev.evaluate(db, files, gaps, opts, select=_pairs("--labels", args.labels),
-                             limit=args.limit, progress=not args.quiet)
+                             limit=args.limit, progress=not args.quiet,
+                             previews=args.previews_count if args.previews else 0,
+                             on_result=lambda r: drawn.append(r) if r.motions else None)
     except RequestError as e:
         print(f"dmg eval: error: {e}", file=sys.stderr)
         return 2
@@ -83,6 +89,17 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"{len(report['errors'])} clip/gap run(s) crashed in synthesis (not in the table)")
     for s in report["skipped"][:5]:
         print(f"skipped: {s['clip']}: {s['reason']}", file=sys.stderr)
+    if args.previews:
+        report["previews"] = []
+        for r in drawn:
+            try:
+                path = ev.preview_clip(r, ev.preview_path(args.previews, r, args.previews_format))
+            except (ValueError, OSError) as e:
+                print(f"dmg eval: error: preview of {r.clip}: {e}", file=sys.stderr)
+                continue
+            r.motions = None
+            report["previews"].append(str(path))
+            print(f"wrote preview {path}")
     if args.json:
         with atomic_write(args.json) as f:
             json.dump(_jsonable(report), f, indent=1)
@@ -104,6 +121,14 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
                    help="key spacing in seconds (repeatable; default 2.0)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report")
     p.add_argument("--plot", metavar="OUT.png", help="plot the metrics against the gap")
+    p.add_argument("--previews", metavar="DIR",
+                   help="draw stick figures of ground truth, dmg and interpolation for a few "
+                   "clips into DIR (CLIP_gapGs.png or .gif, one per gap)")
+    p.add_argument("--previews-count", type=int, default=3, metavar="N",
+                   help="clips to draw: the first clip of each content label in turn "
+                   "(default 3)")
+    p.add_argument("--previews-format", choices=("png", "gif"), default="png",
+                   help="png: one row per method; gif: one column per method (default png)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate at most N clips")
     p.add_argument("--labels", action="append", metavar="KEY=VALUE",
                    help="evaluate only held-out clips with these labels, e.g. content=walk")

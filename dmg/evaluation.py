@@ -150,6 +150,16 @@ def score(
 
 
 @dataclass
+class ClipMotions:
+    """What a :class:`ClipResult` was measured on, kept for pictures: the key frame indices
+    ``(K,)`` and every motion over frames ``[0, keys[-1]]`` on the held-out clip's skeleton,
+    by name (``"ground truth"`` and each of :data:`METHODS`)."""
+
+    keys: NDArray[np.int64]
+    motions: dict[str, Motion]
+
+
+@dataclass
 class ClipResult:
     """Results of one held-out clip at one gap: ``metrics[method]`` plus the synthesis'
     per-pair facts (``connected``, ``pair_ms`` from diagnostics ``ms``, ``search_ms``) and
@@ -166,9 +176,11 @@ class ClipResult:
     pair_ms: list[float] = field(default_factory=list)
     search_ms: list[float] = field(default_factory=list)
     first_segment_ms: float = float("nan")
+    # Only when asked for (evaluate_clip(keep_motions=True)); never in the JSON.
+    motions: ClipMotions | None = field(default=None, repr=False, compare=False)
 
     def to_json(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items()}
+        return {k: v for k, v in self.__dict__.items() if k != "motions"}
 
 
 def check_clip(db: Database, motion: Motion) -> None:
@@ -185,9 +197,10 @@ def check_clip(db: Database, motion: Motion) -> None:
 
 def evaluate_clip(
     db: Database, motion: Motion, gap_s: float, options: SynthesisOptions | None = None,
-    label: str = "",
+    label: str = "", keep_motions: bool = False,
 ) -> ClipResult:
-    """Run the protocol on one held-out clip at one gap (see module doc).
+    """Run the protocol on one held-out clip at one gap (see module doc). With
+    ``keep_motions`` the result also carries the motions it measured (``.motions``).
 
     Raises :class:`EvaluationError` if the clip does not fit the index or is shorter than
     two keys.
@@ -224,16 +237,29 @@ def evaluate_clip(
         "dmg": score(skel, gt_lrot, gt_root, np.asarray(out.local_rotations, np.float64),
                      np.asarray(out.root_positions, np.float64), keys, db.fps, foot),
     }
+    kept: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {
+        "ground truth": (gt_lrot, gt_root),
+        "dmg": (np.asarray(out.local_rotations, np.float64),
+                np.asarray(out.root_positions, np.float64)),
+    }
     for name, fn in (("interpolation", interpolate_keys), ("zero-velocity", zero_velocity_keys)):
         lr, rr = fn(gt_lrot, gt_root, keys)
+        kept[name] = (lr, rr)
         results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, db.fps, foot)
+    clip_motions = None
+    if keep_motions:
+        clip_motions = ClipMotions(keys=keys, motions={
+            name: Motion(skeleton=skel, local_rotations=lr, root_positions=rr, fps=db.fps,
+                         name=f"{motion.name} ({name})", labels=dict(motion.labels))
+            for name, (lr, rr) in kept.items()
+        })
     return ClipResult(
         clip=motion.name, label=label, gap_s=float(gap_s), frames=span, keys=int(keys.size),
         excluded_from_index=excluded, metrics=results,
         connected=[bool(s.connected) for s in segs],
         pair_ms=[float(s.diagnostics["ms"]) for s in segs],
         search_ms=[float(s.diagnostics["search_ms"]) for s in segs],
-        first_segment_ms=first_ms,
+        first_segment_ms=first_ms, motions=clip_motions,
     )
 
 
@@ -256,14 +282,35 @@ def _matches(labels: dict[str, str], select: dict[str, list[str]]) -> bool:
     return all(labels.get(k) in v for k, v in select.items())
 
 
+def preview_selection(
+    chosen: Sequence[tuple[Path, dict[str, str]]], count: int
+) -> list[Path]:
+    """Up to ``count`` clips to draw, deterministically: the first clip (in the given order)
+    of each content label, labels in alphabetical order, then the second of each, and so on
+    (so a few previews cover as many kinds of motion as they can)."""
+    by_label: dict[str, list[Path]] = {}
+    for path, labels in chosen:
+        by_label.setdefault(labels.get("content", "?"), []).append(Path(path))
+    queues = [list(by_label[k]) for k in sorted(by_label)]
+    picked: list[Path] = []
+    while len(picked) < count and any(queues):
+        for q in queues:
+            if q and len(picked) < count:
+                picked.append(q.pop(0))
+    return picked
+
+
 def evaluate(
     db: Database, files: Sequence[Path], gaps: Sequence[float],
     options: SynthesisOptions | None = None, *, select: dict[str, list[str]] | None = None,
     limit: int | None = None, progress: bool = True,
-    on_result: Callable[[ClipResult], None] | None = None,
+    on_result: Callable[[ClipResult], None] | None = None, previews: int = 0,
 ) -> dict[str, Any]:
     """Evaluate every clip of ``files`` at every gap; returns the JSON-ready report
-    (``results`` per clip and gap, ``table`` rows by label/gap/method, skipped clips)."""
+    (``results`` per clip and gap, ``table`` rows by label/gap/method, skipped clips).
+
+    previews: keep the motions (:attr:`ClipResult.motions`) of this many clips, chosen by
+    :func:`preview_selection`, for ``on_result`` to draw (see :func:`preview_clip`)."""
     from dmg.io import load_motion
 
     options = options or SynthesisOptions()
@@ -279,6 +326,7 @@ def evaluate(
         chosen.append((Path(f), labels))
     if limit is not None:
         chosen = chosen[:limit]
+    keep = set(preview_selection(chosen, previews)) if previews > 0 else set()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -300,7 +348,8 @@ def evaluate(
                 excluded.append(motion.name)
             for gap in gaps:
                 try:
-                    r = evaluate_clip(db, motion, gap, options, labels.get("content", "?"))
+                    r = evaluate_clip(db, motion, gap, options, labels.get("content", "?"),
+                                      keep_motions=path in keep)
                 except EvaluationError as e:
                     skipped.append({"clip": motion.name, "gap_s": str(gap), "reason": str(e)})
                     continue
@@ -438,3 +487,44 @@ def plot(rows: Sequence[dict[str, Any]], path: str | Path, label: str = "all") -
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
+
+
+PREVIEW_METHODS = ("ground truth", "dmg", "interpolation")
+
+
+def preview_path(folder: str | Path, result: ClipResult, fmt: str = "png") -> Path:
+    """``FOLDER/<clip>_gap<gap>s.<fmt>``."""
+    return Path(folder) / f"{result.clip}_gap{result.gap_s:g}s.{fmt}"
+
+
+def preview_clip(
+    result: ClipResult, path: str | Path, *, max_intervals: int = 3,
+    methods: Sequence[str] = PREVIEW_METHODS,
+) -> Path:
+    """Draw ``result`` (evaluated with ``keep_motions=True``) as stick figures, ground truth
+    beside each method: a ``.png`` with one row per motion (keys and two in-betweens per key
+    interval) or a ``.gif`` with one column per motion. Shows the first ``max_intervals``
+    key intervals; keyframes in gold; each row/column titled with its method and MPJPE over
+    the whole clip. Written atomically; returns the path."""
+    from dmg.preview import render_comparison
+
+    if result.motions is None:
+        raise ValueError(f"{result.clip}: evaluated without keep_motions, nothing to draw")
+    keys = np.asarray(result.motions.keys, np.int64)
+    m = int(min(max(max_intervals, 1), len(keys) - 1))
+    end = int(keys[m]) + 1
+    motions, labels = [], []
+    for name in methods:
+        motions.append(result.motions.motions[name].slice(0, end))
+        mp = result.metrics.get(name, {}).get("mpjpe_cm")
+        labels.append(name if mp is None or not np.isfinite(mp) else f"{name}  MPJPE {mp:.1f} cm")
+    gap_s = result.gap_s
+    span_s = (result.frames - 1) / motions[0].fps
+    shown = f"{span_s:.1f} s" if m == len(keys) - 1 else f"first {m * gap_s:g} of {span_s:.1f} s"
+    title = f"{result.clip}  ({result.label})  keys every {gap_s:g} s, {shown}"
+    path = Path(path)
+    gif = path.suffix.lower() == ".gif"
+    render_comparison(motions, path, labels=labels, keyframes=keys[: m + 1].tolist(),
+                      title=title, poses=3 * m + 1, size=(360, 400) if gif else None)
+    return path
+

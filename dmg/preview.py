@@ -9,6 +9,10 @@ gold on a keyframe; feet are green while in ground contact.
 
 GIFs are subsampled to at most 15 fps (keyframes are always among the frames shown) and each
 GIF frame lasts exactly as long as the motion time it covers.
+
+:func:`render_preview` draws one motion; :func:`render_comparison` draws several of the same
+length in one picture (GIF columns or PNG rows, framed by the first), e.g. ground truth beside
+in-betweening results for ``dmg eval --previews``.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from dmg.skeleton import Motion, Skeleton
 
 log = logging.getLogger(__name__)
 
-__all__ = ["guess_foot_joints", "render_preview"]
+__all__ = ["guess_foot_joints", "render_comparison", "render_preview"]
 
 MAX_GIF_FPS = 15.0
 AZIMUTH_DEG = 35.0  # camera yaw about +Y, from +Z towards +X
@@ -254,10 +258,11 @@ class _Scene:
         motion: Motion,
         foot_joints: Sequence[int] | None,
         contacts: NDArray[np.bool_] | None,
+        layout: tuple[float, float] | None = None,
     ) -> None:
         self.motion = motion
         self.gpos = np.asarray(motion.global_positions(), dtype=np.float64)
-        self.floor, self.height = _frame_layout(self.gpos)
+        self.floor, self.height = layout or _frame_layout(self.gpos)
         self.parents, self.children, sides = _bones(motion.skeleton)
         self.colours = [_COLOURS[s] for s in sides]
         self.feet = tuple(guess_foot_joints(motion.skeleton) if foot_joints is None
@@ -309,74 +314,95 @@ def _gif_frames(
 
 
 def _render_gif(
-    scene: _Scene, out: Path, keyframes: list[int], out_fps: float, size_px: tuple[int, int]
+    scenes: list[_Scene], labels: list[str], out: Path, keyframes: list[int], out_fps: float,
+    size_px: tuple[int, int], title: str | None = None,
 ) -> int:
+    """Animate ``scenes`` side by side, one ``size_px`` column each. The camera of every
+    column follows the first scene's ground track, so differences in travel stay visible."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
     from matplotlib.figure import Figure
     from PIL import Image, ImageDraw
 
-    motion = scene.motion
+    ref = scenes[0]
+    motion = ref.motion
+    n_cols = len(scenes)
     frames = _gif_frames(motion.num_frames, motion.fps, out_fps, keyframes)
-    root = scene.gpos[:, motion.skeleton.root]
-    ground = np.column_stack([root[:, 0], np.full(len(root), scene.floor), root[:, 2]])
-    centres = _smooth(ground, max(int(round(motion.fps)), 1))
-    centres[:, 1] = scene.floor + 0.45 * scene.height
+    grounds = []
+    for sc in scenes:
+        root = sc.gpos[:, sc.motion.skeleton.root]
+        grounds.append(np.column_stack([root[:, 0], np.full(len(root), sc.floor), root[:, 2]]))
+    centres = _smooth(grounds[0], max(int(round(motion.fps)), 1))
+    centres[:, 1] = ref.floor + 0.45 * ref.height
 
     dpi = 100
-    fig = Figure(figsize=(size_px[0] / dpi, size_px[1] / dpi), dpi=dpi, facecolor="white")
+    w, h = size_px
+    fig = Figure(figsize=(w * n_cols / dpi, h / dpi), dpi=dpi, facecolor="white")
     canvas = FigureCanvasAgg(fig)  # the Agg canvas, without touching pyplot's backend
-    ax = fig.add_axes((0, 0, 1, 1))
-    half_h = 0.62 * scene.height
-    half_w = half_h * size_px[0] / size_px[1]
-    _setup_axes(ax, (-half_w, half_w), (-half_h, half_h))
+    half_h = 0.62 * ref.height
+    half_w = half_h * w / h
 
-    grid = LineCollection([], colors=_COLOURS["grid"], linewidths=0.8, zorder=1)
-    trail = LineCollection([], colors=_COLOURS["trail"], linewidths=1.5, zorder=2)
-    shadow = LineCollection([], colors=_COLOURS["shadow"], linewidths=3.0, zorder=3,
-                            capstyle="round")
-    for c in (grid, trail, shadow):
-        ax.add_collection(c)
-    ghosts = [
-        LineCollection(list(scene.shadow(k, centres[0])), colors=_COLOURS["ghost"], linewidths=1.6,
-                       alpha=0.3, zorder=4)
-        for k in keyframes
-    ]
-    for g in ghosts:
-        ax.add_collection(g)
-    figure = _Figure(ax, len(scene.parents), len(scene.feet), width=3.2, zorder=10)
+    cols = []
+    for i, sc in enumerate(scenes):
+        ax = fig.add_axes((i / n_cols, 0, 1 / n_cols, 1))
+        _setup_axes(ax, (-half_w, half_w), (-half_h, half_h))
+        grid = LineCollection([], colors=_COLOURS["grid"], linewidths=0.8, zorder=1)
+        trail = LineCollection([], colors=_COLOURS["trail"], linewidths=1.5, zorder=2)
+        shadow = LineCollection([], colors=_COLOURS["shadow"], linewidths=3.0, zorder=3,
+                                capstyle="round")
+        for c in (grid, trail, shadow):
+            ax.add_collection(c)
+        ghosts = [
+            LineCollection(list(sc.shadow(k, centres[0])), colors=_COLOURS["ghost"],
+                           linewidths=1.6, alpha=0.3, zorder=4)
+            for k in keyframes
+        ]
+        for g in ghosts:
+            ax.add_collection(g)
+        figure = _Figure(ax, len(sc.parents), len(sc.feet), width=3.2, zorder=10)
+        cols.append((grid, trail, shadow, ghosts, figure))
     # Text is stamped with PIL: matplotlib's glyph rendering would be half the frame time.
     font, bold = _fonts()
-    title = (motion.name or "motion")[:48]
     keyset = set(keyframes)
 
     images = []
     for f in frames:
         c = centres[f]
-        grid.set_segments(
-            list(project(_grid_segments(c, scene.floor, 1.6 * half_w, 0.5), c, scene.basis)[0])
-        )
-        path_xy, _ = project(ground[: f + 1], c, scene.basis)
-        trail.set_segments([path_xy] if len(path_xy) > 1 else [])
-        shadow.set_segments(list(scene.shadow(f, c)))
-        for g, k in zip(ghosts, keyframes, strict=True):
-            seg, *_ = scene.pose(k, c)
-            g.set_segments(seg)
+        grid_xy = list(project(_grid_segments(c, ref.floor, 1.6 * half_w, 0.5), c, ref.basis)[0])
         is_key = int(f) in keyset
-        seg, depth, colours, jxy, fxy, fcol = scene.pose(
-            f, c, [_COLOURS["key"]] * len(scene.parents) if is_key else None
-        )
-        figure.update(seg, depth, colours, jxy, fxy, fcol)
+        for sc, ground, (grid, trail, shadow, ghosts, figure) in zip(
+            scenes, grounds, cols, strict=True
+        ):
+            grid.set_segments(grid_xy)
+            path_xy, _ = project(ground[: f + 1], c, sc.basis)
+            trail.set_segments([path_xy] if len(path_xy) > 1 else [])
+            shadow.set_segments(list(sc.shadow(f, c)))
+            for g, k in zip(ghosts, keyframes, strict=True):
+                seg, *_ = sc.pose(k, c)
+                g.set_segments(seg)
+            seg, depth, colours, jxy, fxy, fcol = sc.pose(
+                f, c, [_COLOURS["key"]] * len(sc.parents) if is_key else None
+            )
+            figure.update(seg, depth, colours, jxy, fxy, fcol)
         canvas.draw()
-        im = Image.frombuffer("RGBA", size_px, canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
+        im = Image.frombuffer("RGBA", (w * n_cols, h), canvas.buffer_rgba(), "raw", "RGBA", 0, 1)
         im = im.convert("RGB")
         draw = ImageDraw.Draw(im)
-        draw.multiline_text((8, 6), f"{title}\nframe {f:>5d}  {f / motion.fps:6.2f} s",
-                            font=font, fill="#30343a", spacing=2)
-        if is_key:
-            draw.text((size_px[0] - 8, 6), "KEYFRAME", font=bold, fill=_COLOURS["key"],
-                      anchor="ra")
+        for i, label in enumerate(labels):
+            x0 = i * w
+            if i:
+                draw.line((x0, 0, x0, h), fill="#c9ced4", width=1)
+            draw.multiline_text((x0 + 8, 6),
+                                f"{label[:48]}\nframe {f:>5d}  {f / motion.fps:6.2f} s",
+                                font=font, fill="#30343a", spacing=2)
+            if is_key:
+                draw.text((x0 + w - 8, 6), "KEYFRAME", font=bold, fill=_COLOURS["key"],
+                          anchor="ra")
         _legend(draw, font, size_px, bool(keyframes))
+        if title:  # on white, as it may run across a column separator
+            xy = (w * n_cols - 8, h - 18)
+            draw.rectangle(draw.textbbox(xy, title[:80], font=font, anchor="ra"), fill="white")
+            draw.text(xy, title[:80], font=font, fill="#30343a", anchor="ra")
         images.append(im)
 
     # Each GIF frame lasts the motion time until the next shown frame (GIF: 10 ms units).
@@ -456,50 +482,104 @@ def _strip_frames(n_frames: int, keyframes: Sequence[int], n: int) -> NDArray[np
 
 
 def _render_png(
-    scene: _Scene, out: Path, keyframes: list[int], n_poses: int, panel_px: tuple[int, int]
+    scenes: list[_Scene], labels: list[str], out: Path, keyframes: list[int], n_poses: int,
+    panel_px: tuple[int, int], title: str | None = None,
 ) -> int:
+    """A strip of poses over time, one row per scene (stacked), every panel centred on the
+    first scene's root at that frame (so a row that drifts away shows it)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
-    motion = scene.motion
+    ref = scenes[0]
+    motion = ref.motion
     frames = _strip_frames(motion.num_frames, keyframes, n_poses)
+    n_rows, n_cols = len(scenes), len(frames)
     dpi = 100
     w, h = panel_px
-    fig = Figure(figsize=(w * len(frames) / dpi, h / dpi), dpi=dpi, facecolor="white")
+    head = 24 if title else 0
+    total_h = n_rows * h + head
+    fig = Figure(figsize=(w * n_cols / dpi, total_h / dpi), dpi=dpi, facecolor="white")
     FigureCanvasAgg(fig)
-    half_h = 0.6 * scene.height
+    half_h = 0.6 * ref.height
     half_w = half_h * w / h
     keyset = set(keyframes)
-    root = scene.gpos[:, motion.skeleton.root]
-    for i, f in enumerate(frames):
-        ax = fig.add_axes((i / len(frames), 0.0, 1.0 / len(frames), 1.0))
-        _setup_axes(ax, (-half_w, half_w), (-half_h * 0.92, half_h * 1.08))
-        c = np.array([root[f, 0], scene.floor + 0.45 * scene.height, root[f, 2]])
-        ground_c = np.array([root[f, 0], scene.floor, root[f, 2]])
-        ax.add_collection(LineCollection(
-            list(project(_grid_segments(ground_c, scene.floor, 0.75, 0.25), c, scene.basis)[0]),
-            colors=_COLOURS["grid"], linewidths=0.7, zorder=1,
-        ))
-        ax.add_collection(LineCollection(list(scene.shadow(f, c)), colors=_COLOURS["shadow"],
-                                         linewidths=2.5, capstyle="round", zorder=2))
-        is_key = int(f) in keyset
-        figure = _Figure(ax, len(scene.parents), len(scene.feet), width=2.6, zorder=10)
-        figure.update(*scene.pose(
-            f, c, [_COLOURS["key"]] * len(scene.parents) if is_key else None
-        ))
-        ax.text(0.5, 0.02, f"{f / motion.fps:.2f} s", transform=ax.transAxes, ha="center",
-                va="bottom", fontsize=9, family="monospace", color="#30343a")
-        if is_key:
-            ax.text(0.5, 0.97, "key", transform=ax.transAxes, ha="center", va="top",
-                    fontsize=9, weight="bold", color=_COLOURS["key"])
-        if i:  # thin separators between panels
-            ax.axvline(-half_w, color="#e4e7eb", linewidth=1.0)
+    root = ref.gpos[:, motion.skeleton.root]
+    for r, (sc, label) in enumerate(zip(scenes, labels, strict=True)):
+        y0 = (n_rows - 1 - r) * h / total_h
+        for i, f in enumerate(frames):
+            ax = fig.add_axes((i / n_cols, y0, 1.0 / n_cols, h / total_h))
+            _setup_axes(ax, (-half_w, half_w), (-half_h * 0.92, half_h * 1.08))
+            c = np.array([root[f, 0], ref.floor + 0.45 * ref.height, root[f, 2]])
+            ground_c = np.array([root[f, 0], ref.floor, root[f, 2]])
+            ax.add_collection(LineCollection(
+                list(project(_grid_segments(ground_c, ref.floor, 0.75, 0.25), c, ref.basis)[0]),
+                colors=_COLOURS["grid"], linewidths=0.7, zorder=1,
+            ))
+            ax.add_collection(LineCollection(list(sc.shadow(f, c)), colors=_COLOURS["shadow"],
+                                             linewidths=2.5, capstyle="round", zorder=2))
+            is_key = int(f) in keyset
+            figure = _Figure(ax, len(sc.parents), len(sc.feet), width=2.6, zorder=10)
+            figure.update(*sc.pose(
+                f, c, [_COLOURS["key"]] * len(sc.parents) if is_key else None
+            ))
+            if r == n_rows - 1:  # times under the bottom row only
+                ax.text(0.5, 0.02, f"{f / motion.fps:.2f} s", transform=ax.transAxes,
+                        ha="center", va="bottom", fontsize=9, family="monospace",
+                        color="#30343a")
+            if is_key and r == 0:  # (top right when rows carry labels at the top left)
+                x, ha = (0.96, "right") if any(labels) else (0.5, "center")
+                ax.text(x, 0.97, "key", transform=ax.transAxes, ha=ha, va="top",
+                        fontsize=9, weight="bold", color=_COLOURS["key"])
+            if i == 0 and label:
+                ax.text(0.04, 0.97, label, transform=ax.transAxes,
+                        ha="left", va="top", fontsize=9, weight="bold", color="#30343a")
+            if i:  # thin separators between panels
+                ax.axvline(-half_w, color="#e4e7eb", linewidth=1.0)
+        if r:  # and between rows
+            y = (n_rows - r) * h / total_h
+            fig.add_artist(Line2D([0, 1], [y, y], transform=fig.transFigure,
+                                  color="#c9ced4", linewidth=1.0))
+    if title:
+        fig.text(6 / (w * n_cols), 1 - head / 2 / total_h, title, ha="left", va="center",
+                 fontsize=10, family="monospace", color="#30343a")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
     with atomic_path(out) as tmp:
         tmp.write_bytes(buf.getvalue())
     return len(frames)
+
+
+def _check_out(out_path: str | os.PathLike[str]) -> Path:
+    out = Path(out_path)
+    if out.suffix.lower() not in (".gif", ".png"):
+        raise ValueError(f"preview must be a .gif or .png file, got {out.name!r}")
+    return out
+
+
+def _check_keys(keyframes: Sequence[int], num_frames: int) -> list[int]:
+    if num_frames == 0:
+        raise ValueError("cannot preview a motion with no frames")
+    keys = sorted({int(k) for k in keyframes})
+    if any(not 0 <= k < num_frames for k in keys):
+        raise ValueError(f"keyframes must be frame indices in [0, {num_frames}), got {keys}")
+    return keys
+
+
+def _render(
+    scenes: list[_Scene], labels: list[str], out: Path, keys: list[int], fps: float | None,
+    size: tuple[int, int] | None, poses: int, title: str | None,
+) -> int:
+    if out.suffix.lower() == ".gif":
+        out_fps = min(float(fps or MAX_GIF_FPS), MAX_GIF_FPS, float(scenes[0].motion.fps))
+        if out_fps <= 0:
+            raise ValueError(f"fps must be positive, got {fps}")
+        n = _render_gif(scenes, labels, out, keys, out_fps, size or (480, 400), title)
+    else:
+        n = _render_png(scenes, labels, out, keys, poses, size or (200, 340), title)
+    log.debug("wrote %s (%d %s)", out, n, "frames" if out.suffix.lower() == ".gif" else "poses")
+    return n
 
 
 def render_preview(
@@ -522,23 +602,51 @@ def render_preview(
     poses: number of poses in a PNG strip (at least one per keyframe).
     Returns the number of frames (GIF) or poses (PNG) drawn.
     """
-    out = Path(out_path)
-    suffix = out.suffix.lower()
-    if suffix not in (".gif", ".png"):
-        raise ValueError(f"preview must be a .gif or .png file, got {out.name!r}")
-    if motion.num_frames == 0:
-        raise ValueError("cannot preview a motion with no frames")
-    keys = sorted({int(k) for k in keyframes})
-    if any(not 0 <= k < motion.num_frames for k in keys):
-        raise ValueError(f"keyframes must be frame indices in [0, {motion.num_frames}), "
-                         f"got {keys}")
+    out = _check_out(out_path)
+    keys = _check_keys(keyframes, motion.num_frames)
     scene = _Scene(motion, foot_joints, contacts)
-    if suffix == ".gif":
-        out_fps = min(float(fps or MAX_GIF_FPS), MAX_GIF_FPS, float(motion.fps))
-        if out_fps <= 0:
-            raise ValueError(f"fps must be positive, got {fps}")
-        n = _render_gif(scene, out, keys, out_fps, size or (480, 400))
-    else:
-        n = _render_png(scene, out, keys, poses, size or (200, 340))
-    log.debug("wrote %s (%d %s)", out, n, "frames" if suffix == ".gif" else "poses")
-    return n
+    # The GIF is captioned with the clip's name; a single PNG strip has no row label.
+    label = (motion.name or "motion") if out.suffix.lower() == ".gif" else ""
+    return _render([scene], [label], out, keys, fps, size, poses, None)
+
+
+def render_comparison(
+    motions: Sequence[Motion],
+    out_path: str | os.PathLike[str],
+    *,
+    labels: Sequence[str],
+    keyframes: Sequence[int] = (),
+    title: str | None = None,
+    fps: float | None = None,
+    foot_joints: Sequence[int] | None = None,
+    size: tuple[int, int] | None = None,
+    poses: int = 8,
+) -> int:
+    """Draw several motions of the same length in one picture, e.g. ground truth beside
+    in-betweening results: a ``.gif`` with one column per motion, or a ``.png`` strip with
+    one row per motion (the same frames in every row). Written atomically.
+
+    The first motion is the reference: every column/panel's camera follows its ground
+    track, and its floor level and height set the grid and the framing, so a motion that
+    drifts, floats or sinks relative to it shows it. Feet are coloured by each motion's own
+    contacts (detected). labels: one per motion (column/row titles). title: a caption (the
+    PNG's header line, the GIF's bottom-right corner). keyframes, fps, foot_joints, size
+    (one column's or one panel's size) and poses: as in :func:`render_preview`.
+    Returns the number of GIF frames or PNG poses per motion.
+    """
+    out = _check_out(out_path)
+    motions = list(motions)
+    if not motions:
+        raise ValueError("render_comparison needs at least one motion")
+    if len(labels) != len(motions):
+        raise ValueError(f"need one label per motion, got {len(labels)} for {len(motions)}")
+    n, rate = motions[0].num_frames, motions[0].fps
+    for m in motions[1:]:
+        if m.num_frames != n or abs(m.fps - rate) > 1e-6 * rate:
+            raise ValueError(f"motions differ in length or frame rate: {m.num_frames} frames at "
+                             f"{m.fps:g} fps vs {n} at {rate:g}")
+    keys = _check_keys(keyframes, n)
+    ref = _Scene(motions[0], foot_joints, None)
+    scenes = [ref] + [_Scene(m, foot_joints, None, layout=(ref.floor, ref.height))
+                      for m in motions[1:]]
+    return _render(scenes, [str(x) for x in labels], out, keys, fps, size, poses, title)

@@ -115,3 +115,83 @@ def test_wrong_topology_is_rejected(index: Path, shared_data: Path) -> None:
     m = load_motion(amc[0])
     with pytest.raises(ev.EvaluationError, match="topology"):
         ev.evaluate_clip(db, m, 2.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Pictures: ground truth, dmg and interpolation as stick figures
+
+
+GOLD = np.array([0xE8, 0xA3, 0x17])  # dmg.preview's keyframe colour
+
+
+def _count(img: np.ndarray, colour: np.ndarray, tol: int = 12) -> int:
+    return int(np.count_nonzero(np.all(np.abs(img.astype(np.int16) - colour) <= tol, axis=-1)))
+
+
+def test_preview_selection() -> None:
+    chosen = [(Path(f"{c}{i}.bvh"), {"content": c}) for c in ("walk", "run", "dance")
+              for i in range(3)]
+    chosen.append((Path("nolabel.bvh"), {}))
+    names = [p.name for p in ev.preview_selection(chosen, 5)]
+    # Unlabelled clips count as content "?", which sorts first.
+    assert names == ["nolabel.bvh", "dance0.bvh", "run0.bvh", "walk0.bvh", "dance1.bvh"]
+    assert ev.preview_selection(chosen, 0) == []
+    assert len(ev.preview_selection(chosen, 50)) == len(chosen)
+
+
+def test_dmg_eval_previews(index: Path, holdout: Path, folder: Path, tmp_path: Path,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    from PIL import Image
+
+    out, js = tmp_path / "previews", tmp_path / "ev.json"
+    rc = main(["eval", "--index", str(index), "--holdout", str(holdout), "--gap", "2",
+               "--previews", str(out), "--previews-count", "1", "--json", str(js), "-q"])
+    assert rc == 0
+    # Both held-out clips are walks: the first one (by path) is drawn.
+    want = out / f"{HELD[1]}_gap2s.png"
+    assert f"wrote preview {want}" in capsys.readouterr().out
+    assert sorted(out.iterdir()) == [want]  # nothing else, no temporary files left
+    assert json.loads(js.read_text())["previews"] == [str(want)]
+    assert "motions" not in json.loads(js.read_text())["results"][0]
+    # 195 frames, keys every 60: 0, 60, 120, 180 -> three intervals, each key and two
+    # in-betweens per interval (10 poses of 200x340), rows ground truth / dmg / interpolation
+    # under a 24 px caption.
+    n = load_motion(folder / f"{HELD[1]}.bvh").num_frames
+    assert n == 195
+    img = np.asarray(Image.open(want).convert("RGB"))
+    assert img.shape == (24 + 3 * 340, 10 * 200, 3)
+    rows = [img[24 + r * 340: 24 + (r + 1) * 340] for r in range(3)]
+    for row in rows:
+        panels = [row[:, i * 200:(i + 1) * 200] for i in range(10)]
+        assert all(np.count_nonzero(np.any(p < 200, axis=-1)) > 500 for p in panels)  # a figure
+        gold = [_count(p, GOLD) for p in panels]
+        # The four keys (panels 0, 3, 6, 9) are gold in every row; in-betweens are not.
+        assert [i for i, g in enumerate(gold) if g > 300] == [0, 3, 6, 9], gold
+    # Keys are the same pose in every row; in-betweens differ between methods.
+    assert np.count_nonzero(np.any(rows[0][:, 1000:1200] != rows[2][:, 1000:1200], -1)) > 500
+
+
+def test_preview_clip_gif(index: Path, folder: Path, tmp_path: Path) -> None:
+    from PIL import Image
+
+    db = Database.load(index)
+    m = load_motion(folder / f"{HELD[0]}.bvh")
+    m.name = HELD[0]
+    r = ev.evaluate_clip(db, m, 1.0, label="walk", keep_motions=True)
+    assert r.motions is not None and r.motions.keys.tolist() == list(range(0, 241, 30))
+    kept = r.motions.motions
+    assert set(kept) == {"ground truth", *ev.METHODS}
+    assert all(x.num_frames == r.frames == 241 for x in kept.values())
+    assert np.array_equal(kept["ground truth"].root_positions, m.root_positions[:241])
+    assert "motions" not in r.to_json()
+    assert ev.evaluate_clip(db, m, 1.0).motions is None
+
+    path = ev.preview_clip(r, tmp_path / "walk.gif", max_intervals=1)
+    im = Image.open(path)
+    # Frames 0..30 at 30 fps shown at 15 fps: 16 frames; three 360x400 columns.
+    assert im.size == (3 * 360, 400) and im.n_frames == 16
+    im.seek(15)  # the second key: gold in every column
+    last = np.asarray(im.convert("RGB"))
+    assert all(_count(last[:, c * 360:(c + 1) * 360], GOLD) > 300 for c in range(3))
+    with pytest.raises(ValueError, match="keep_motions"):
+        ev.preview_clip(ev.evaluate_clip(db, m, 2.0), tmp_path / "x.png")

@@ -14,7 +14,13 @@ from PIL import Image
 
 from dmg import cli_media
 from dmg.io import load_motion, read_bvh
-from dmg.preview import MAX_GIF_FPS, guess_foot_joints, joint_side, render_preview
+from dmg.preview import (
+    MAX_GIF_FPS,
+    guess_foot_joints,
+    joint_side,
+    render_comparison,
+    render_preview,
+)
 from dmg.skeleton import Motion
 
 DATA = Path(
@@ -115,6 +121,39 @@ def test_png_strip(walk: Motion, tmp_path: Path):
     # Poses differ from panel to panel.
     assert all(np.count_nonzero(np.any(a != b, axis=-1)) > 500
                for a, b in zip(panels[:-1], panels[1:], strict=True))
+
+
+def test_comparison(walk: Motion, tmp_path: Path):
+    """Several motions in one picture: rows of a PNG strip, columns of a GIF, all framed by
+    the first motion (a copy moved 30 cm sideways is drawn off-centre, not re-centred)."""
+    from dataclasses import replace
+
+    clip = walk.slice(0, 61)
+    moved = replace(clip, root_positions=clip.root_positions + np.array([0.3, 0.0, 0.0]))
+    out = tmp_path / "cmp.png"
+    n = render_comparison([clip, clip, moved], out, labels=["a", "b", "c"], keyframes=[0, 60],
+                          poses=5, title="three rows")
+    assert n == 5
+    img = np.asarray(Image.open(out).convert("RGB"), dtype=np.int16)
+    assert img.shape == (24 + 3 * 340, 5 * 200, 3)
+    rows = [img[24 + r * 340 + 30: 24 + (r + 1) * 340 - 2] for r in range(3)]  # below labels
+    assert np.array_equal(rows[0], rows[1])  # the same motion draws the same
+    assert np.count_nonzero(np.any(rows[0] != rows[2], axis=-1)) > 2000
+    assert all(_count(rows[r][:, :200], GOLD) > 300 for r in range(3))  # keys gold in each row
+
+    gif = tmp_path / "cmp.gif"
+    assert render_comparison([clip.slice(0, 21), moved.slice(0, 21)], gif,
+                             labels=["clip", "moved"], size=(300, 320)) == 11
+    frames, _ = _gif_frames(gif)
+    assert len(frames) == 11 and frames[0].shape == (320, 600, 3)
+
+    with pytest.raises(ValueError, match="differ in length"):
+        render_comparison([clip, walk], tmp_path / "x.png", labels=["a", "b"])
+    with pytest.raises(ValueError, match="one label per motion"):
+        render_comparison([clip, clip], tmp_path / "x.gif", labels=["a"])
+    with pytest.raises(ValueError, match="gif or .png"):
+        render_comparison([clip], tmp_path / "x.jpg", labels=["a"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp.gif", "cmp.png"]
 
 
 def test_long_gif_is_fast(tmp_path: Path):
