@@ -10,12 +10,29 @@ every requested frame (a USD time code) each bone's head in Blender world space
 (``armature.matrix_world @ pose_bone.head``, Blender units). With ``--export`` Blender also
 writes the imported scene back out with its own USD exporter (a third-party stage for
 ``dmg.usd.read_usd``).
+
+Blender's USD importer sets the scene's frame range from the stage but not its frame rate
+(``timeCodesPerSecond`` and ``framesPerSecond`` are ignored; Blender 5.0): ``fps_imported``
+is the rate the import left, ``fps`` the rate after the README's workaround
+(:func:`set_scene_fps`).
 """
 
 from __future__ import annotations
 
 import json
 import sys
+
+
+def set_scene_fps(scene, usd_path: str) -> float:
+    """The README's workaround: the scene's frame rate from the stage's timeCodesPerSecond
+    (read with OpenUSD's own ``pxr``, which Blender's importer does not expose)."""
+    from pxr import Usd
+
+    rate = float(Usd.Stage.Open(usd_path).GetTimeCodesPerSecond())
+    fps = max(round(rate), 1)
+    scene.render.fps = fps
+    scene.render.fps_base = fps / rate
+    return rate
 
 
 def main(argv: list[str]) -> int:
@@ -32,12 +49,14 @@ def main(argv: list[str]) -> int:
         "objects": sorted(f"{o.type}:{o.name}" for o in scene.objects),
         "frame_start": scene.frame_start,
         "frame_end": scene.frame_end,
-        "fps": scene.render.fps / scene.render.fps_base,
+        "fps_imported": scene.render.fps / scene.render.fps_base,
         "scale_length": scene.unit_settings.scale_length,
         "armatures": [a.name for a in arms],
         "bones": [],
         "heads": {},
     }
+    set_scene_fps(scene, src)
+    report["fps"] = scene.render.fps / scene.render.fps_base
     if arms:
         arm = arms[0]
         report["bones"] = [b.name for b in arm.data.bones]

@@ -3,7 +3,8 @@
 Blender runs in a subprocess (``tests/blender_check.py``) so its global state and import
 time stay out of this process. Blender's world is Z-up metres: a Y-up stage is rotated on
 import and a centimetre stage is scaled by ``metersPerUnit``, so either way the expected bone
-heads are our FK positions mapped ``(x, y, z) -> (x, -z, y)``.
+heads are our FK positions mapped ``(x, y, z) -> (x, -z, y)``. The importer does not set
+the scene's frame rate (see README, "USD and Blender"); the check applies the workaround.
 """
 
 from __future__ import annotations
@@ -66,6 +67,10 @@ def _check(report: dict, motion: Motion, frames: list[int]) -> float:
     assert sorted(report["bones"]) == sorted(names)
     assert any(o.startswith("MESH:") for o in report["objects"]), "the bone mesh is missing"
     assert report["frame_start"] == 0 and report["frame_end"] == motion.num_frames - 1
+    # Blender's importer ignores the stage's rate and keeps its default 24 fps (5.0); a
+    # Blender that reads it is fine too. The README's workaround sets the right rate.
+    assert report["fps_imported"] in (24.0, pytest.approx(motion.fps))
+    assert report["fps"] == pytest.approx(motion.fps)
     order = [report["pose_bone_order"].index(n) for n in names]
     g = motion.global_positions()
     worst = 0.0
