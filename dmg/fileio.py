@@ -10,6 +10,30 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def _umask() -> int:
+    try:  # Linux: read it without changing it (os.umask is process-wide, threads race)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def _publish(tmp: str | Path, path: Path) -> None:
+    """Give the temporary file the mode a plain ``open`` would have (mkstemp makes it 0600,
+    which other users and tools then cannot read): the existing file's, else 0666 & ~umask;
+    then rename it over ``path``."""
+    try:
+        mode = path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
+    os.chmod(tmp, mode)
+    os.replace(tmp, path)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "w", **kwargs: Any) -> Iterator[IO[Any]]:
     """Open a temporary file next to ``path``; on success rename it over ``path``.
@@ -24,7 +48,7 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "w", **kwargs: Any) -
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -45,7 +69,7 @@ def atomic_path(path: str | os.PathLike[str]) -> contextlib.AbstractContextManag
         os.close(fd)
         try:
             yield Path(tmp)
-            os.replace(tmp, target)
+            _publish(tmp, target)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)

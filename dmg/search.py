@@ -108,7 +108,9 @@ class _Segments:
     def index(self) -> cKDTree | None:
         if self._tree is None and self.parts:
             self.cat = tuple(np.concatenate(x) for x in zip(*self.parts, strict=True))
-            self._tree = cKDTree(self.cat[0])
+            self._tree = cKDTree(
+                self.cat[0], leafsize=32, balanced_tree=False, compact_nodes=False
+            )
         return self._tree
 
 
@@ -389,7 +391,10 @@ def _connect(
     o_pts, o_node, o_frame, o_time, o_left = other.cat
     radius = connect_distance_m * np.sqrt(5)
     kq = min(4, len(o_pts))
-    _, near = kd.query(pts, k=kq, distance_upper_bound=radius)
+    # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
+    # and exact 15-d queries against a tree the query points are far from cost seconds on
+    # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
+    _, near = kd.query(pts, k=kq, distance_upper_bound=radius, eps=1.0)
     near = np.asarray(near).reshape(len(pts), kq)
     i, jj = np.nonzero(near < len(o_pts))
     if i.size == 0:
