@@ -38,6 +38,8 @@ class SearchParams:
     the five feature points over a window for a connection. duration_weight: metres-equivalent
     cost of a 100% deviation from the requested duration. max_warp: accepted duration ratio.
     fallback_warp: the ratio accepted by one last pass when the budget ends unconnected.
+    speed_weight: metres-equivalent cost per m/s of root-speed difference between a node and
+    a neighbour (F_E^15 is a pose, blind to speed: without it a walk's key matches runs).
     extra_iterations: iterations run after the first connection (better paths are cheap
     then). strict_iterations / loosen_per_iteration: after that many iterations without a
     connection, the distance threshold grows by this fraction per iteration.
@@ -56,6 +58,7 @@ class SearchParams:
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
+    speed_weight: float = 0.05
 
 
 @dataclass
@@ -140,6 +143,23 @@ def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.
     return tables
 
 
+def _root_speeds(db: Database) -> NDArray[np.float64]:
+    """Horizontal root speed (m/s) per db frame, forward difference within each clip (the
+    backward one at a clip's last frame). Cached on the database object."""
+    cached = getattr(db, "_root_speed", None)
+    if cached is not None:
+        return cached
+    r = np.asarray(db.root_positions, np.float64)[:, [0, 2]]
+    v = np.zeros(db.num_frames)
+    if db.num_frames > 1:
+        step = np.linalg.norm(np.diff(r, axis=0), axis=1) * db.fps
+        v[:-1] = step
+        last = np.asarray(db.clip_stops) - 1
+        v[last] = np.where(last > np.asarray(db.clip_starts), v[np.maximum(last - 1, 0)], 0.0)
+    db._root_speed = v  # type: ignore[attr-defined]
+    return v
+
+
 def alignment(
     db_gpos: NDArray[np.floating],
     target_origin: NDArray[np.floating],
@@ -181,6 +201,9 @@ def search_pair(
     T = max(int(target_frames), 1)
     max_time = int(np.ceil(T * params.max_warp))
     unit = float(np.mean(db.leg_lengths)) / np.sqrt(5)  # feature distance -> mean metres
+    # The keys' own speed is unknown (single poses): the pace between them stands in for it.
+    ra, rb = key_a.gpos[db.skeleton.root], key_b.gpos[db.skeleton.root]
+    pace = float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -222,7 +245,9 @@ def search_pair(
                 continue
             dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
             leaves = cand[np.argsort(dn)[: params.b]]
-            new = _grow(db, tree, keys[side], leaves, params, labels, allowed, nxt, prv, unit)
+            new = _grow(
+                db, tree, keys[side], leaves, params, labels, allowed, nxt, prv, unit, pace
+            )
             if new is None:
                 continue
             nodes, seg_pts, seg_node, seg_frame, seg_time, seg_left = new
@@ -270,6 +295,7 @@ def _grow(
     nxt: NDArray[np.int64],
     prv: NDArray[np.int64],
     unit: float,
+    pace: float,
 ) -> tuple[Any, ...] | None:
     """Expand ``leaves`` by their k nearest database poses; returns the new segments' frames."""
     roles = db.roles
@@ -282,7 +308,17 @@ def _grow(
     nb_f, nb_d = db.knn(
         queries, params.k * 3, labels=labels, min_remaining=min_rem, allowed=allowed
     )
-    # Keep k per leaf, skipping neighbours a few frames from one already taken (same motion).
+    # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
+    # leaf, skipping neighbours a few frames from one already taken (same motion).
+    speed = _root_speeds(db)
+    leaf_v = np.array([pace if n == 0 else speed[tree.frame[n]] for n in leaves])
+    score = nb_d * unit + params.speed_weight * np.abs(
+        speed[np.maximum(nb_f, 0)] - leaf_v[:, None]
+    )
+    score = np.where(nb_f >= 0, score, np.inf)
+    rank = np.argsort(score, axis=1, kind="stable")
+    nb_f = np.take_along_axis(nb_f, rank, axis=1)
+    score = np.take_along_axis(score, rank, axis=1)
     leaf_of, nbr, dist = [], [], []
     gap = params.min_segment // 2 + 1
     for li, leaf in enumerate(leaves):
@@ -290,7 +326,7 @@ def _grow(
         row = nb_f[li]
         ok = row >= 0
         taken: list[int] = []
-        for f, d in zip(row[ok], nb_d[li][ok], strict=True):
+        for f, d in zip(row[ok], score[li][ok], strict=True):
             if len(taken) >= params.k:
                 break
             if any(abs(int(f) - t) < gap for t in taken):
@@ -350,7 +386,7 @@ def _grow(
             shift=shift[s],
             time=tree.time[leaf] + int(length[s]),
             parent=leaf,
-            cost=tree.cost[leaf] + float(dist_arr[s]) * unit,
+            cost=tree.cost[leaf] + float(dist_arr[s]),
             points=pts[node_row].reshape(5, 3),
             seg_start=int(first[s]),
             seg_stop=int(first[s] + length[s]),

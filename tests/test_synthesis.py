@@ -133,6 +133,32 @@ def test_search_falls_back_to_a_slower_warp_before_best_effort(db: Database, hol
     assert len(r1.out_tree) == len(r0.out_tree) and len(r1.in_tree) == len(r0.in_tree)
 
 
+@pytest.mark.parametrize("frame", [30, 45])
+def test_neighbours_follow_the_pace_between_keys(db: Database, holdout, frame: int) -> None:  # type: ignore[no-untyped-def]
+    # The same key pose, with key b placed 0.6 m or 6 m ahead (0.3 or 3 m/s over 2 s): pose
+    # alone cannot tell them apart; the speed term picks slower or faster database motion.
+    from dmg.search import _root_speeds
+
+    s, _ = holdout
+    a = _key_pose(db, s + frame)
+    root = db.skeleton.root
+    ahead = np.asarray(db.global_positions[s + frame + 60, root] - a.gpos[root], np.float64)
+    ahead[1] = 0.0
+    ahead /= np.linalg.norm(ahead)
+
+    def children_speed(pace: float, weight: float) -> float:
+        b = _key_pose(db, s + frame)
+        shift = ahead * pace * 2.0
+        b = KeyPose(points=b.points + shift, feature=b.feature, gpos=b.gpos + shift, frame=-1)
+        r = search_pair(db, a, b, 60, SearchParams(max_iterations=1, speed_weight=weight),
+                        allowed=_allowed(db), rng=np.random.default_rng(0))
+        anchors = np.asarray(r.out_tree.anchor[1:])
+        return float(np.mean(_root_speeds(db)[anchors]))
+
+    assert children_speed(0.3, 0.0) == children_speed(3.0, 0.0)  # blind without the term
+    assert children_speed(0.3, 0.05) < children_speed(3.0, 0.05)
+
+
 def test_graph_chains_are_topological_with_nondecreasing_cost(walk_result) -> None:  # type: ignore[no-untyped-def]
     for tree in (walk_result.out_tree, walk_result.in_tree):
         assert tree.parent[0] == -1 and tree.cost[0] == 0.0 and tree.time[0] == 0
