@@ -253,6 +253,7 @@ class Database:
         self._trees: dict[Any, tuple[cKDTree, NDArray[np.int64] | None]] = {}
         self._pca: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
+        self._label_values: dict[str, list[str]] | None = None
         # Frames left in the clip after each frame (0 at a clip's last frame).
         self.frames_to_end = self.clip_stops[self.clip_ids] - 1 - np.arange(self.num_frames)
 
@@ -275,11 +276,13 @@ class Database:
 
     def label_values(self) -> dict[str, list[str]]:
         """Every label key with its sorted distinct values."""
-        out: dict[str, set[str]] = {}
-        for lab in self.clip_labels:
-            for k, v in lab.items():
-                out.setdefault(k, set()).add(v)
-        return {k: sorted(v) for k, v in sorted(out.items())}
+        if self._label_values is None:  # every request validates against it: compute once
+            out: dict[str, set[str]] = {}
+            for lab in self.clip_labels:
+                for k, v in lab.items():
+                    out.setdefault(k, set()).add(v)
+            self._label_values = {k: sorted(v) for k, v in sorted(out.items())}
+        return {k: list(v) for k, v in self._label_values.items()}
 
     def clip_index(self, name: str) -> int:
         """Clip index by name (file stem); ``KeyError`` naming the clip if unknown."""

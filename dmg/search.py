@@ -325,16 +325,18 @@ def _grow(
         tree.expanded[int(leaf)] = True
         row = nb_f[li]
         ok = row >= 0
-        taken: list[int] = []
-        for f, d in zip(row[ok], score[li][ok], strict=True):
-            if len(taken) >= params.k:
+        taken = 0
+        blocked: set[int] = set()  # frames within `gap` of one already taken
+        for f, d in zip(row[ok].tolist(), score[li][ok].tolist(), strict=True):
+            if taken >= params.k:
                 break
-            if any(abs(int(f) - t) < gap for t in taken):
+            if f in blocked:
                 continue
-            taken.append(int(f))
+            taken += 1
+            blocked.update(range(f - gap + 1, f + gap))
             leaf_of.append(int(leaf))
-            nbr.append(int(f))
-            dist.append(float(d))
+            nbr.append(f)
+            dist.append(d)
     if not nbr:
         return None
     f = np.asarray(nbr, dtype=np.int64)
