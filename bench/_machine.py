@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import platform
 import sys
+import time
 from typing import Any
 
 BLAS_ENV = (
@@ -56,6 +57,19 @@ def _blas() -> str:
         return "unknown"
 
 
+def speed_probe_ms() -> float:
+    """Best of 3 of a fixed pure-Python loop (ms): one core's speed right now. Shared VMs
+    drift by 2x within an hour (CPU steal); print it beside absolute timings."""
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        s = 0
+        for i in range(2_000_000):
+            s += i * i
+        best = min(best, time.perf_counter() - t0)
+    return best * 1000.0
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, logical cores (and those this process may use), RAM, versions, BLAS env."""
     import numpy as np
@@ -92,6 +106,8 @@ def print_machine(file=None) -> None:  # type: ignore[no-untyped-def]
           f"blas: {info['blas']}", file=out)
     env = " ".join(f"{k}={v}" for k, v in info["blas_env"].items()) or "(none set)"
     print(f"  blas env: {env}", file=out)
+    print(f"  speed:   {speed_probe_ms():.0f} ms for a fixed pure-Python loop "
+          "(~80 on this machine unloaded; larger = slower right now)", file=out)
 
 
 if __name__ == "__main__":

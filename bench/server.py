@@ -340,6 +340,10 @@ def main(argv: list[str] | None = None) -> int:
     from server.main import index_path_of, open_database
 
     print(machine())
+    from bench._machine import speed_probe_ms
+
+    print(f"speed: {speed_probe_ms():.0f} ms for a fixed pure-Python loop "
+          "(~80 on this machine unloaded; larger = slower right now)")
     if args.workers > 1:
         print(f"machine parallelism: {args.workers} processes of pure-Python work run "
               f"{machine_parallelism(args.workers):.2f}x as fast as one")
