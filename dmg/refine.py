@@ -61,7 +61,6 @@ def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64
 
 
 def two_bone_ik(
-    lrot: NDArray[np.float64],
     grot_parent: NDArray[np.float64],
     hip: NDArray[np.float64],
     knee: NDArray[np.float64],
@@ -75,7 +74,6 @@ def two_bone_ik(
     Analytic (law of cosines), after Holden's two-joint IK: bend the knee to the needed
     angle in the current bend plane, then swing the hip so the chain points at the target.
     """
-    del lrot
     eps = 1e-6
     a, b, c, t = hip, knee, ankle, target
     lab = np.linalg.norm(b - a, axis=-1)
@@ -165,7 +163,6 @@ def clean_foot_skate(
         parent = skel.parents[hip]
         ankle_g = grot[:, ankle].copy()
         hip_l, knee_l = two_bone_ik(
-            lrot,
             grot[:, parent],
             gpos[:, hip],
             gpos[:, knee],

@@ -119,30 +119,19 @@ def _finite(values: NDArray[np.floating]) -> bool:
 def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
     """``repeated Keyframe`` to a list of :class:`dmg.synthesis.Keyframe`.
 
-    Checks what the wire form can get wrong: pose oneof unset, NaN/Inf, array lengths, unit
-    quaternions, clip names and frame ranges (NOT_FOUND), increasing times.
+    Checks what only the wire form can get wrong: pose oneof unset, flat array lengths,
+    NaN/Inf and unit quaternions per joint (named), placement values, the request's span.
+    Counts, times, clip names and frame ranges are :func:`dmg.synthesis.validate`'s.
     """
     from dmg.synthesis import ExplicitPose, Keyframe, Placement
 
-    if len(keys) < 2:
-        raise _invalid("keyframes", f"at least two keyframes are needed, got {len(keys)}")
-    if len(keys) > MAX_KEYFRAMES:
+    if len(keys) > MAX_KEYFRAMES:  # before converting a huge request
         raise _invalid("keyframes", f"at most {MAX_KEYFRAMES} keyframes, got {len(keys)}")
     j = db.skeleton.num_joints
     out = []
-    prev_t = -math.inf
     for i, key in enumerate(keys):
         f = f"keyframes[{i}]"
         t = key.time_s
-        if not math.isfinite(t):
-            raise _invalid(f"{f}.time_s", f"must be a finite number of seconds, got {t!r}")
-        if t <= prev_t:
-            raise _invalid(
-                f"{f}.time_s",
-                f"times must strictly increase: {t!r} s is not after "
-                f"keyframes[{i - 1}] ({prev_t!r} s)",
-            )
-        prev_t = t
         kind = key.WhichOneof("pose")
         clip = frame = pose = placement = None
         if kind is None:
@@ -150,17 +139,6 @@ def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
         if kind == "frame_ref":
             clip = key.frame_ref.clip
             frame = int(key.frame_ref.frame)
-            try:
-                c = db.clip_index(clip)
-            except KeyError:
-                raise _not_found(
-                    f"{f}.frame_ref.clip", f"no clip named {clip!r} in the database"
-                ) from None
-            n = int(db.clip_stops[c] - db.clip_starts[c])
-            if not 0 <= frame < n:
-                raise _not_found(
-                    f"{f}.frame_ref.frame", f"clip {clip!r} has frames 0..{n - 1}, got {frame}"
-                )
         else:
             ep = key.explicit_pose
             root = np.asarray(ep.root_position, dtype=np.float64)
@@ -203,7 +181,7 @@ def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
                     raise _invalid(f"{f}.placement.{name}", f"must be finite, got {v!r}")
             placement = Placement(x_m=p.x_m, z_m=p.z_m, heading_rad=p.heading_rad)
         out.append(Keyframe(time_s=t, clip=clip, frame=frame, pose=pose, placement=placement))
-    if out[-1].time_s - out[0].time_s > MAX_DURATION_S:
+    if len(out) > 1 and out[-1].time_s - out[0].time_s > MAX_DURATION_S:
         raise _invalid(
             f"keyframes[{len(out) - 1}].time_s",
             f"the keyframes span {out[-1].time_s - out[0].time_s:.1f} s, "

@@ -265,8 +265,8 @@ def test_two_bone_ik_reaches_reachable_target(db: Database, offset: tuple[float,
     hip, knee, ankle = r.left_upleg, r.left_knee, r.left_foot
     target = gpos[:, ankle] + np.array(offset)
     parent = skel.parents[hip]
-    hip_l, knee_l = two_bone_ik(lrot, grot[:, parent], gpos[:, hip], gpos[:, knee],
-                                gpos[:, ankle], target, lrot[:, hip], lrot[:, knee])
+    hip_l, knee_l = two_bone_ik(grot[:, parent], gpos[:, hip], gpos[:, knee], gpos[:, ankle],
+                                target, lrot[:, hip], lrot[:, knee])
     out = lrot.copy()
     out[:, hip], out[:, knee] = hip_l, knee_l
     _, g2 = rot.fk(out, lpos, skel.parents)

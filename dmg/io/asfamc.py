@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg import rotations as rot
-from dmg.io.errors import MotionFormatError
+from dmg.io.errors import MotionFormatError, parse_float, read_text
 from dmg.skeleton import Motion, Skeleton, SourceUnits
 
 log = logging.getLogger(__name__)
@@ -91,20 +91,12 @@ class AsfModel:
 # ---- small helpers -----------------------------------------------------------------------
 
 
-def _float(path: str, tok: str, line: int, what: str) -> float:
-    try:
-        v = float(tok)
-    except ValueError:
-        raise MotionFormatError(path, line, f"{what}: expected a number, got {tok!r}") from None
-    if not np.isfinite(v):
-        raise MotionFormatError(path, line, f"{what}: value {tok!r} is not finite")
-    return v
 
 
 def _floats(path: str, toks: list[str], n: int, line: int, what: str) -> list[float]:
     if len(toks) < n:
         raise MotionFormatError(path, line, f"{what} needs {n} numbers, got {len(toks)}")
-    return [_float(path, t, line, what) for t in toks[:n]]
+    return [parse_float(path, t, line, what) for t in toks[:n]]
 
 
 def _euler_fixed(angles_rad: NDArray[np.float64], order: str) -> NDArray[np.float64]:
@@ -126,14 +118,7 @@ def _rotation_order(dofs: tuple[str, ...]) -> str:
 
 def _lines(path: str) -> list[tuple[int, list[str]]]:
     """Non-empty lines as (1-based line number, tokens), comments and ``(),`` removed."""
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
+    text = read_text(path)
     out = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         toks = line.split("#", 1)[0].translate(_WS).split()
@@ -505,7 +490,7 @@ def _parse_slow(
             raise MotionFormatError(
                 path, lineno, f"bone {head!r} has {len(toks) - 1} values, its dofs need {n}"
             )
-        vals = [_float(path, t, lineno, f"bone {head!r}") for t in toks[1:]]
+        vals = [parse_float(path, t, lineno, f"bone {head!r}") for t in toks[1:]]
         in_frame.add(head)
         rows[head][0].append(len(frames) - 1)
         rows[head][1].append(vals)
@@ -561,14 +546,7 @@ def read_amc(
     if not (np.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number, got {fps}")
     skel = model.skeleton
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
+    text = read_text(path)
     n_header, body, angle_scale = _split_header(path, text, model.angle_scale)
     ndof = {n: len(d) for n, d in zip(skel.names, model.dofs, strict=True)}
     parsed = _parse_fast(body, ndof)

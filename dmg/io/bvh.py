@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from dmg import rotations as rot
 from dmg.fileio import atomic_write
-from dmg.io.errors import MotionFormatError
+from dmg.io.errors import MotionFormatError, parse_float
 from dmg.skeleton import Motion, Skeleton, SourceUnits
 
 log = logging.getLogger(__name__)
@@ -40,14 +40,6 @@ def _tokens(header: str) -> list[tuple[str, int]]:
     return out
 
 
-def _float(path: str, tok: str, line: int, what: str) -> float:
-    try:
-        v = float(tok)
-    except ValueError:
-        raise MotionFormatError(path, line, f"{what}: expected a number, got {tok!r}") from None
-    if not np.isfinite(v):
-        raise MotionFormatError(path, line, f"{what}: value {tok!r} is not finite")
-    return v
 
 
 def _nice_rate(fps: float) -> float:
@@ -149,7 +141,7 @@ def read_bvh(
                 raise MotionFormatError(path, line, "OFFSET outside of a joint")
             if i + 3 >= len(toks):
                 raise MotionFormatError(path, line, "OFFSET needs three numbers")
-            vals = [_float(path, toks[i + k][0], toks[i + k][1], "OFFSET") for k in (1, 2, 3)]
+            vals = [parse_float(path, toks[i + k][0], toks[i + k][1], "OFFSET") for k in (1, 2, 3)]
             if stack[-1] == -2:
                 # The End Site's owner is the innermost joint below it on the stack.
                 owner = next(s for s in reversed(stack) if s >= 0)
@@ -212,7 +204,7 @@ def read_bvh(
         raise MotionFormatError(
             path, motion_line + 2, f"expected 'Frame Time: T', got {time_line!r}"
         )
-    frame_time = _float(path, tm.group(1), motion_line + 2, "Frame Time")
+    frame_time = parse_float(path, tm.group(1), motion_line + 2, "Frame Time")
     if frame_time <= 0:
         raise MotionFormatError(
             path, motion_line + 2, f"Frame Time must be positive, got {frame_time}"

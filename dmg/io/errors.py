@@ -1,8 +1,11 @@
-"""The one error type the readers raise for malformed input."""
+"""The one error type the readers raise for malformed input, and the small parsing helpers
+that raise it the same way in every reader."""
 
 from __future__ import annotations
 
+import math
 import os
+from pathlib import Path
 
 
 class MotionFormatError(ValueError):
@@ -17,3 +20,28 @@ class MotionFormatError(ValueError):
         self.problem = problem
         where = f"{self.path}:{line}" if line else self.path
         super().__init__(f"{where}: {problem}")
+
+
+def parse_float(path: str, tok: str, line: int, what: str) -> float:
+    """``float(tok)``, or :class:`MotionFormatError` naming ``what`` if it is not a finite
+    number."""
+    try:
+        v = float(tok)
+    except ValueError:
+        raise MotionFormatError(path, line, f"{what}: expected a number, got {tok!r}") from None
+    if not math.isfinite(v):
+        raise MotionFormatError(path, line, f"{what}: value {tok!r} is not finite")
+    return v
+
+
+def read_text(path: str) -> str:
+    """The file as text: UTF-8, else Latin-1 (old exporters); unreadable files raise
+    :class:`MotionFormatError`."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
