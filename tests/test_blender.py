@@ -105,6 +105,15 @@ def test_cmu_in_blender(blender_python: str, tmp_path: Path):
     assert _check(report, motion, frames) < 0.01
 
 
+def test_synthesized_inbetween_in_blender(blender_python: str, tmp_path: Path,
+                                         synthesized_inbetween):  # type: ignore[no-untyped-def]
+    usdc, bvh = synthesized_inbetween
+    motion = read_bvh(bvh)
+    frames = [0, 17, 30, motion.num_frames // 2, motion.num_frames - 1]
+    report = _run_blender(blender_python, usdc, frames, tmp_path)
+    assert _check(report, motion, frames) < 0.01  # 1 cm
+
+
 def test_blender_sees_the_motion_move(blender_python: str, tmp_path: Path):
     """Guards the position check against a Blender that ignores the animation: between two
     frames of a run the bones must move by much more than the 1 cm tolerance."""

@@ -333,3 +333,21 @@ def test_read_errors(tmp_path: Path):
     stage.Save()
     with pytest.raises(MotionFormatError, match="animationSource"):
         dusd.read_usd(empty)
+
+
+def test_synthesized_inbetween_exports_a_valid_stage(synthesized_inbetween):  # type: ignore[no-untyped-def]
+    # The product's path: keys -> dmg synth -> .usdc. UsdSkel must see exactly the motion the
+    # same synthesis wrote to BVH, and the stage must pass OpenUSD's validators.
+    usdc, bvh = synthesized_inbetween
+    motion = read_bvh(bvh)
+    assert motion.num_frames > 60
+    stage = Usd.Stage.Open(str(usdc))
+    assert stage.GetTimeCodesPerSecond() == pytest.approx(motion.fps)
+    assert stage.GetEndTimeCode() == motion.num_frames - 1
+    ok, why = _skel_query(stage).GetTopology().Validate()
+    assert ok, why
+    frames = [0, 15, 30, motion.num_frames // 2, motion.num_frames - 1]
+    got = _usd_world_positions(stage, frames)
+    want = _to_stage(motion.global_positions()[frames], "Y", "m")
+    assert np.abs(got - want).max() < 1e-4
+    assert _validation_errors(stage) == []
