@@ -142,7 +142,7 @@ class _Progress:
                     obj["start_frame"] = ev.start_frame
                 self._emit(obj)
                 return
-            total = self.pair_count or getattr(ev, "pair_count", "?")
+            total: object = self.pair_count or getattr(ev, "pair_count", "?")
             d = ev.diagnostics
             mark = "ok " if ev.connected else "BEST-EFFORT"
             extra = ""

@@ -10,6 +10,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, TextIO
 
 log = logging.getLogger(__name__)
 
@@ -20,7 +21,7 @@ def _fmt_duration(seconds: float) -> str:
     return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
 
 
-def _print_summary(info: dict, out=sys.stdout) -> None:  # type: ignore[no-untyped-def]
+def _print_summary(info: dict[str, Any], out: TextIO = sys.stdout) -> None:
     labels = info.get("labels", {})
     print(f"clips:             {info['clips']}", file=out)
     print(f"frames:            {info['frames']}", file=out)

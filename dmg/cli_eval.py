@@ -83,8 +83,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if n_ex:
         print(f"note: {n_ex} held-out clip(s) are also in the index; excluded from the search "
               f"with exclude_clips ({', '.join(report['excluded_from_index'][:3])}...)")
-    for e in report["errors"]:
-        print(f"error: {e['clip']} at {e['gap_s']:g} s: {e['error']}", file=sys.stderr)
+    for err in report["errors"]:
+        print(f"error: {err['clip']} at {err['gap_s']:g} s: {err['error']}", file=sys.stderr)
     if report["errors"]:
         print(f"{len(report['errors'])} clip/gap run(s) crashed in synthesis (not in the table)")
     for s in report["skipped"][:5]:
@@ -109,7 +109,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0 if report["clips_evaluated"] else 1
 
 
-def register_cli(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "eval", help="evaluate in-betweening on held-out clips against baselines",
         description="Keys every --gap seconds of each held-out clip, synthesis through them, "

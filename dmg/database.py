@@ -24,7 +24,7 @@ import logging
 import os
 import re
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -323,7 +323,7 @@ class Database:
         }
 
     # ---- kNN -------------------------------------------------------------------------------
-    def label_mask(self, labels: dict[str, Sequence[str]] | None) -> NDArray[np.bool_] | None:
+    def label_mask(self, labels: Mapping[str, Sequence[str]] | None) -> NDArray[np.bool_] | None:
         """Frames whose clip matches every ``{key: [allowed values]}``; None if no filter."""
         if not labels:
             return None
@@ -340,7 +340,7 @@ class Database:
         return ok[self.clip_ids]
 
     def _tree(
-        self, labels: dict[str, Sequence[str]] | None
+        self, labels: Mapping[str, Sequence[str]] | None
     ) -> tuple[cKDTree, NDArray[np.int64] | None]:
         key = (
             None if not labels else tuple(sorted((k, tuple(sorted(v))) for k, v in labels.items()))
@@ -376,7 +376,7 @@ class Database:
         mean, vecs = self._pca
         return (np.asarray(x, np.float64) - mean) @ vecs
 
-    def prepare(self, labels: dict[str, Sequence[str]] | None = None) -> None:
+    def prepare(self, labels: Mapping[str, Sequence[str]] | None = None) -> None:
         """Build the kd-tree for ``labels`` now rather than on the first query."""
         self._tree(labels)
 
@@ -385,7 +385,7 @@ class Database:
         query: NDArray[np.floating],
         k: int,
         *,
-        labels: dict[str, Sequence[str]] | None = None,
+        labels: Mapping[str, Sequence[str]] | None = None,
         min_remaining: int = 0,
         allowed: NDArray[np.bool_] | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
@@ -615,6 +615,8 @@ class Database:
             "leg_lengths": legs,
         }
         units = clips[0].units
+        ref_ends = ref.end_sites
+        assert ref_ends is not None  # Skeleton.__post_init__ fills None with NaN
         meta = {
             "version": INDEX_VERSION,
             "fps": fps,
@@ -625,7 +627,7 @@ class Database:
                 "names": list(ref.names),
                 "parents": [int(p) for p in ref.parents],
                 "root": ref.root,
-                "end_sites": np.nan_to_num(ref.end_sites, nan=np.nan).tolist(),
+                "end_sites": np.nan_to_num(ref_ends, nan=np.nan).tolist(),
                 "rotation_orders": list(ref.rotation_orders) if ref.rotation_orders else None,
             },
             "roles": roles.as_dict(),
@@ -670,8 +672,10 @@ class Database:
             offset += a.nbytes
         meta = dict(self.meta)
         meta["skeleton"] = dict(meta["skeleton"])
+        ends = self.skeleton.end_sites
+        assert ends is not None  # Skeleton.__post_init__ fills None with NaN
         meta["skeleton"]["end_sites"] = [
-            [None if np.isnan(x) else x for x in row] for row in self.skeleton.end_sites.tolist()
+            [None if np.isnan(x) else x for x in row] for row in ends.tolist()
         ]
         header = json.dumps({"arrays": entries, "meta": meta}).encode()
         base = len(INDEX_MAGIC) + 8 + len(header)
@@ -684,7 +688,9 @@ class Database:
             pos = 0
             for off, a in arrays:
                 f.write(b"\0" * (off - pos))
-                f.write(memoryview(a).cast("B"))
+                # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
+                # Python 3.12, so memoryview(a) itself does not type-check.
+                f.write(a.data.cast("B"))
                 pos = off + a.nbytes
 
     @classmethod
@@ -729,7 +735,7 @@ class Database:
             raise DatabaseError(
                 f"{path}: index version {meta.get('version')}, expected {INDEX_VERSION}"
             )
-        arrays = {}
+        arrays: dict[str, NDArray[Any]] = {}  # np.memmap, or in-memory arrays without mmap
         for e in header["arrays"]:
             dt = np.dtype(e["dtype"])
             shape = tuple(e["shape"])

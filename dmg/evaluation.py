@@ -26,7 +26,14 @@ from dmg import metrics
 from dmg import rotations as rot
 from dmg.database import Database, clip_labels
 from dmg.skeleton import Motion, Skeleton
-from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis import (
+    ExplicitPose,
+    Keyframe,
+    Segment,
+    SynthesisOptions,
+    concatenate,
+    synthesize,
+)
 
 log = logging.getLogger(__name__)
 
@@ -222,7 +229,8 @@ def evaluate_clip(
                    pose=ExplicitPose(root_position=gt_root[k], local_rotations=gt_lrot[k]))
           for k in keys]
     t0 = time.perf_counter()
-    segs, first_ms = [], float("nan")
+    segs: list[Segment] = []
+    first_ms = float("nan")
     for s in synthesize(db, kf, options):
         if not segs:
             first_ms = (time.perf_counter() - t0) * 1000.0

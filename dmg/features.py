@@ -12,6 +12,8 @@ along +X, CMU's along their own axes) while "left is left" holds for all of them
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -19,6 +21,8 @@ from dmg import rotations as rot
 from dmg.roles import JointRoles
 
 FEATURE_DIM = 15
+
+_Float = TypeVar("_Float", bound=np.floating)
 
 
 def heading_angles(gpos: NDArray[np.floating], roles: JointRoles) -> NDArray[np.floating]:
@@ -60,6 +64,6 @@ def features(
     return local.reshape((*gpos.shape[:-2], FEATURE_DIM)).astype(np.float32)
 
 
-def world_feature_points(gpos: NDArray[np.floating], roles: JointRoles) -> NDArray[np.floating]:
+def world_feature_points(gpos: NDArray[_Float], roles: JointRoles) -> NDArray[_Float]:
     """Hands, feet and head in world space ``[..., 5, 3]`` metres (what D_node compares)."""
     return np.asarray(gpos)[..., list(roles.feature_joints), :]

@@ -8,10 +8,17 @@ The dtype of the input is kept (float32 stays float32).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-Array = NDArray[np.floating]
+# A float array whose dtype follows the input (float32 stays float32, anything else becomes
+# float64). Not NDArray[np.floating]: since numpy 2.2 the stubs make float64 a subclass of
+# floating[_64Bit] rather than an alias of it, so NDArray[np.floating] is no longer assignable
+# to the NDArray[np.float64] the callers hold; "the input's dtype" would take overloads on
+# every function (the inputs are ArrayLike).
+Array = NDArray[Any]
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -42,7 +49,7 @@ def _check_last(a: Array, n: int, what: str) -> None:
 
 def identity(shape: tuple[int, ...] = (), dtype: type = np.float64) -> Array:
     """Identity quaternions of shape ``shape + (4,)``."""
-    q = np.zeros((*shape, 4), dtype=dtype)
+    q: Array = np.zeros((*shape, 4), dtype=dtype)
     q[..., 0] = 1.0
     return q
 

@@ -85,6 +85,12 @@ class SearchResult:
     connections_found: int
 
 
+# One _Segments.add: (points, node, frame, time, left) arrays over the same frames.
+_SegmentPart = tuple[
+    NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]
+]
+
+
 class _Segments:
     """All frames of one tree's segments in world space, for connection queries.
 
@@ -93,7 +99,7 @@ class _Segments:
     """
 
     def __init__(self) -> None:
-        self.parts: list[tuple[NDArray[np.float64], ...]] = []
+        self.parts: list[_SegmentPart] = []
         self._tree: cKDTree | None = None
         self.cat: tuple[NDArray[Any], ...] | None = None
 

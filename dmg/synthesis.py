@@ -129,12 +129,14 @@ def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOpti
             raise RequestError(
                 f"options.labels[{key}]", f"unknown label; labels: {', '.join(known)}"
             )
-        for v in values:
-            if v not in known[key]:
-                raise RequestError(f"options.labels[{key}]", f"unknown value {v!r}")
-    for i, c in enumerate(options.exclude_clips):
-        if c not in db.clip_names:
-            raise RequestError(f"options.exclude_clips[{i}]", f"unknown clip {c!r}", not_found=True)
+        for value in values:
+            if value not in known[key]:
+                raise RequestError(f"options.labels[{key}]", f"unknown value {value!r}")
+    for i, clip in enumerate(options.exclude_clips):
+        if clip not in db.clip_names:
+            raise RequestError(
+                f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
+            )
     J = db.num_joints
     prev = -np.inf
     for i, k in enumerate(keyframes):
@@ -486,7 +488,7 @@ def synthesize(
             name=f"pair{i}",
         )
         _, g = rot.fk(lrot_w, local_positions(out_skel, root_w), out_skel.parents)
-        c = res.connection
+        conn = res.connection
         used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
         diag: dict[str, Any] = {
             "pair_index": i,
@@ -496,7 +498,7 @@ def synthesize(
             "out_tree_nodes": len(res.out_tree),
             "in_tree_nodes": len(res.in_tree),
             "connections_found": res.connections_found,
-            "path_cost": round(float(c.cost), 4) if c is not None else float("nan"),
+            "path_cost": round(float(conn.cost), 4) if conn is not None else float("nan"),
             "path_frames": int(m + 1),
             "frames": int(n + 1),
             "time_warp": round(m / n, 4) if n else 1.0,

@@ -34,7 +34,7 @@ _Z_TO_Y = rot.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.array(-np.pi / 2))
 
 
 def _tokens(header: str) -> list[tuple[str, int]]:
-    out = []
+    out: list[tuple[str, int]] = []
     for lineno, line in enumerate(header.splitlines(), start=1):
         out.extend((tok, lineno) for tok in line.split())
     return out
@@ -262,24 +262,24 @@ def read_bvh(
     rot_cols: dict[str, tuple[list[int], list[list[int]]]] = {}  # order -> (joints, columns)
     for j, chans in enumerate(channels):
         order = ""
-        cols = []
+        joint_cols = []
         for c in chans:
             if c.endswith("position"):
                 ltrans[:, j, _AXIS[c[0]]] = data[:, col]
                 has_pos[j] = True
             else:
                 order += c[0].lower()
-                cols.append(col)
+                joint_cols.append(col)
             col += 1
         if len(order) < 3:
             # Fewer than three rotation channels: pad with zero angles on the missing axes.
             missing = [a for a in "zyx" if a not in order]
-            cols += [-1] * len(missing)
+            joint_cols += [-1] * len(missing)
             order += "".join(missing)
         orders.append(order)
         group = rot_cols.setdefault(order, ([], []))
         group[0].append(j)
-        group[1].append(cols)
+        group[1].append(joint_cols)
     # One Euler conversion per rotation order, over all joints that use it at once.
     padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1)
     for order, (joints, cols) in rot_cols.items():
@@ -321,8 +321,8 @@ def read_bvh(
     root_pos = ltrans[:, root] * s
     static_offsets = static_offsets * s
     ends = np.full((J, 3), np.nan)
-    for j, e in end_sites.items():
-        ends[j] = np.array(e) * s
+    for j, end in end_sites.items():
+        ends[j] = np.array(end) * s
 
     if up.upper() == "Z":
         # Change of basis on every joint: q' = c q c^-1, v' = c v.
