@@ -3,7 +3,10 @@ time goes, and how latency grows with the database size.
 
     python bench/synthesis.py                           # defaults below
     python bench/synthesis.py --clips 10 --no-large     # quicker
-    python bench/synthesis.py --d2 /tmp/d2_train.dmgidx --holdout /tmp/d2_holdout
+    python bench/synthesis.py --d2 train.dmgidx --holdout DIR --d1 d1.dmgidx
+
+Without --d1/--d2/--holdout it uses (and first builds) bench/holdout.py's split: every tenth
+dataset-2 clip held out, the rest indexed, from ``$DMG_DATA``.
 
 Keys come from held-out clips (explicit poses every gap seconds, clip excluded from the
 search if the index holds it). Prints:
@@ -203,14 +206,23 @@ def enlarge(db: Database, stretches: tuple[float, ...] = (1.25,)) -> Database:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--d1", default="/tmp/d1.dmgidx", help="dataset-1 index")
-    ap.add_argument("--d2", default="/tmp/d2_train.dmgidx", help="dataset-2 index")
-    ap.add_argument("--holdout", default="/tmp/d2_holdout", help="held-out dataset-2 clips")
+    ap.add_argument("--split", type=Path, default=Path(os.environ.get(
+        "DMG_BENCH_CACHE", Path.home() / ".cache" / "dmg" / "bench")) / "split",
+        help="folder of bench/holdout.py's split, built there if missing "
+             "(default $DMG_BENCH_CACHE/split or ~/.cache/dmg/bench/split)")
+    ap.add_argument("--d1", help="dataset-1 index (default: the split's)")
+    ap.add_argument("--d2", help="dataset-2 index without the held-out clips (the split's)")
+    ap.add_argument("--holdout", help="held-out dataset-2 clips (default: the split's)")
     ap.add_argument("--clips", type=int, default=30, help="held-out clips to key from")
     ap.add_argument("--no-large", action="store_true", help="skip the ~1.4 M-frame database")
     ap.add_argument("--no-profile", action="store_true")
     args = ap.parse_args()
     print_machine()
+    if not (args.d1 and args.d2 and args.holdout):
+        from bench.holdout import make_split
+
+        d2, holdout, d1 = make_split(args.split)
+        args.d2, args.holdout, args.d1 = args.d2 or d2, args.holdout or holdout, args.d1 or d1
     files = sorted(glob.glob(os.path.join(args.holdout, "*.bvh")))
     # Spread the chosen clips over the content labels (files are sorted by content).
     pick = np.linspace(0, len(files) - 1, min(args.clips, len(files))).round().astype(int)
