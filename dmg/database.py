@@ -45,7 +45,7 @@ from dmg.skeleton import Motion, Skeleton
 log = logging.getLogger(__name__)
 
 INDEX_MAGIC = b"DMGIDX01"
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 _ALIGN = 64
 SOURCE_SUFFIXES = (".bvh", ".amc")
 
@@ -234,6 +234,8 @@ class Database:
         self.skeleton_ids: NDArray[np.int16] = arrays["skeleton_ids"]
         self.offsets: NDArray[np.float64] = arrays["offsets"]
         self.leg_lengths: NDArray[np.float64] = arrays["leg_lengths"]
+        # Frames in the leaf order of the unfiltered kd-tree (computed on first use or save).
+        self.kd_order: NDArray[np.int64] | None = arrays.get("kd_order")
         self.meta = meta
         self.fps: float = float(meta["fps"])
         self.clip_names: list[str] = list(meta["clip_names"])
@@ -358,10 +360,15 @@ class Database:
             # Leaves of 32: below that, 15-d queries spend their time walking nodes rather
             # than scanning points (measured 124 µs at 8 vs 88 µs at 32, k=64, dataset 2).
             pts = self._to_pca(data)
-            order = cKDTree(pts, leafsize=32, balanced_tree=False).indices
-            # Rebuilt over the points in the first tree's leaf order: the same splits, but
-            # each leaf's points now lie side by side in memory, so a query scans contiguous
-            # rows instead of gathering from all over 40 MB (35-45% faster at k=64).
+            # Built over the points in a kd-tree's own leaf order: the same splits, but each
+            # leaf's points lie side by side in memory, so a query scans contiguous rows
+            # instead of gathering from all over 40 MB (35-45% faster at k=64). The order of
+            # the unfiltered tree is saved in the index, so a warm start builds one tree.
+            order = self.kd_order if ids is None else None
+            if order is None or order.shape != (pts.shape[0],):
+                order = cKDTree(pts, leafsize=32, balanced_tree=False).indices.astype(np.int64)
+                if ids is None:
+                    self.kd_order = order
             tree = cKDTree(pts[order], leafsize=32, balanced_tree=False)
             hit = (tree, order if ids is None else ids[order])
             self._trees[key] = hit
@@ -655,10 +662,13 @@ class Database:
         "skeleton_ids",
         "offsets",
         "leg_lengths",
+        "kd_order",
     )
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the index file atomically: magic, header length, JSON header, aligned arrays."""
+        if self.kd_order is None:
+            self.prepare()  # computes kd_order, and the tree is ready for queries too
         entries = []
         offset = 0
         arrays = []

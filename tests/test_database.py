@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg.database import INDEX_MAGIC, Database, DatabaseError, find_sources
+from dmg.database import INDEX_MAGIC, INDEX_VERSION, Database, DatabaseError, find_sources
 from dmg.io.bvh import read_bvh
 
 BANDAI1_FRAMES = 31_914
@@ -253,7 +253,7 @@ def _header_len(raw: bytes) -> int:
         (lambda b: b"NOTANIDX" + b[8:], "bad magic"),
         (lambda b: b[:16] + b"}" + b[17:], "corrupt"),
         (lambda b: b[:8] + (10**12).to_bytes(8, "little") + b[16:], "corrupt"),
-        (lambda b: b.replace(b'"version": 1', b'"version": 9', 1), "version"),
+        (lambda b: b.replace(b'"version": %d' % INDEX_VERSION, b'"version": 9', 1), "version"),
     ],
     ids=["half", "last-byte", "header-cut", "empty", "magic", "json", "header-length",
          "version"],
@@ -265,7 +265,8 @@ def test_corrupt_index_raises_database_error(db1_saved, tmp_path, mutate, words)
     assert str(bad) in str(ei.value)
 
 
-@pytest.mark.parametrize("header", [b"{}", b'{"arrays": [], "meta": {"version": 1}}'],
+@pytest.mark.parametrize("header", [b"{}",
+                                    b'{"arrays": [], "meta": {"version": %d}}' % INDEX_VERSION],
                          ids=["empty", "no-skeleton"])
 def test_wrong_structure_header_raises_database_error(tmp_path, header):
     bad = tmp_path / "bad.dmgidx"
@@ -336,8 +337,12 @@ def test_knn_single_query_and_batch_shapes(db1, queries):
 
 def test_knn_works_on_a_loaded_index(db1_saved, queries):
     db = Database.load(db1_saved)
+    # The kd-tree's leaf order was saved: a permutation of the frames, used as it is.
+    saved = np.asarray(db.kd_order)
+    assert np.array_equal(np.sort(saved), np.arange(db.num_frames))
     frames, dists = db.knn(queries, 16)
     _assert_matches_brute(db, queries, 16, frames, dists)
+    assert db.kd_order is not None and np.array_equal(db.kd_order, saved)
 
 
 @pytest.mark.parametrize("labels", [
