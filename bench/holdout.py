@@ -34,18 +34,18 @@ def make_split(out: Path, every: int = EVERY) -> tuple[Path, Path, Path]:
         clips = sorted(d2.rglob("*.bvh"))
         held = clips[::every]
         kept = [c for i, c in enumerate(clips) if i % every]
-        tmp = holdout.with_name(holdout.name + ".tmp")
-        tmp.mkdir(exist_ok=True)
-        for c in held:
-            for f in (c, c.with_suffix(".json")):
-                link = tmp / f.name
-                if f.exists() and not link.exists():
-                    link.symlink_to(f.resolve())
-        print(f"indexing {len(kept)} dataset-2 clips, holding out {len(held)} (every {every}th)")
-        Database.build(kept).save(train)
-        if holdout.exists():
-            raise SystemExit(f"{holdout} exists but {train} did not: remove one and rerun")
-        os.replace(tmp, holdout)
+        if not holdout.is_dir():
+            tmp = holdout.with_name(holdout.name + ".tmp")
+            tmp.mkdir(exist_ok=True)
+            for c in held:
+                for f in (c, c.with_suffix(".json")):
+                    link = tmp / f.name
+                    if f.exists() and not link.exists():
+                        link.symlink_to(f.resolve())
+            os.replace(tmp, holdout)
+        if not train.exists():
+            print(f"indexing {len(kept)} dataset-2 clips, {len(held)} held out (every {every}th)")
+            Database.build(kept).save(train)
     if not d1.exists():
         print("indexing dataset 1")
         Database.build([datasets.fetch("bandai-namco-1")]).save(d1)
