@@ -37,7 +37,8 @@ class SearchParams:
     window: blend window in frames. connect_distance_m: largest mean world-space distance of
     the five feature points over a window for a connection. duration_weight: metres-equivalent
     cost of a 100% deviation from the requested duration. max_warp: accepted duration ratio.
-    fallback_warp: the ratio accepted by one last pass when the budget ends unconnected.
+    fallback_warp / fallback_loosen: the duration ratio accepted, and the factor on the last
+    distance threshold, by one last pass when the budget ends unconnected.
     speed_weight: metres-equivalent cost per m/s of root-speed difference between a node and
     a neighbour (F_E^15 is a pose, blind to speed: without it a walk's key matches runs).
     extra_iterations: iterations run after the first connection (better paths are cheap
@@ -55,6 +56,7 @@ class SearchParams:
     duration_weight: float = 0.6
     max_warp: float = 1.45
     fallback_warp: float = 2.0
+    fallback_loosen: float = 1.5
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
@@ -273,15 +275,15 @@ def search_pair(
         if stop_after is not None and it >= stop_after:
             break
     if best is None and not (stop_event is not None and stop_event.is_set()) and segs[0].parts:
-        # Budget spent without a connection: the trees usually do meet in space, but at a
-        # duration the warp limit rejects (database walks faster than the keys ask for).
-        # One pass over everything grown, accepting a slower (or faster) warp, still beats
-        # the best-effort long blend.
+        # Budget spent without a connection: the trees usually do meet, but at a duration
+        # the warp limit rejects (the database moves faster than the keys ask for) or just
+        # beyond the last distance threshold. One pass over everything grown, accepting a
+        # larger warp and a wider distance, still beats the best-effort long blend.
         o_pts, o_node, o_frame, o_time, o_left = (
             np.concatenate(x) for x in zip(*segs[0].parts, strict=True)
         )
         late = max(0, iterations - 1 - params.strict_iterations)
-        loosen = 1.0 + params.loosen_per_iteration * late
+        loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
         best, n_found = _connect(
             trees, segs, 0, o_pts, o_node, o_frame, o_time, o_left, T, params,
             params.connect_distance_m * loosen, max_warp=params.fallback_warp,
