@@ -171,9 +171,12 @@ def leg_length(offsets: NDArray[np.float64], roles: JointRoles) -> float:
     )
 
 
-def _analyse(c: _Clip, role_overrides: dict[str, str] | None) -> _Clip:
-    """Features and contacts of one clip (in the worker, so the parent only concatenates)."""
-    roles = JointRoles.from_skeleton(c.skeleton, role_overrides)
+def _analyse(
+    c: _Clip, role_overrides: dict[str, str] | None, roles: JointRoles | None = None
+) -> _Clip:
+    """Features and contacts of one clip (in the worker, so the parent only concatenates).
+    ``roles``: the clip's joint roles if already found for its topology."""
+    roles = roles or JointRoles.from_skeleton(c.skeleton, role_overrides)
     leg = leg_length(c.skeleton.offsets, roles)
     c.features = feat.features(c.gpos, roles, leg)
     c.contacts = detect_contacts(c.gpos, c.fps, roles.contact_joints, leg_length_m=leg)
@@ -196,6 +199,12 @@ def _read_clips(paths: list[str], role_overrides: dict[str, str] | None = None) 
         for i, gi in zip(idx, np.split(g.astype(np.float32), cuts), strict=True):
             gpos_of[i] = gi
     cfg_cache: dict[Path, Any] = {}
+    # Roles by name matching cost more than a clip's features: once per topology.
+    roles_of: dict[Any, JointRoles] = {}
+    for idx in by_topo.values():
+        r = JointRoles.from_skeleton(motions[idx[0]].skeleton, role_overrides)
+        for i in idx:
+            roles_of[i] = r
     return [
         _analyse(
             _Clip(
@@ -210,6 +219,7 @@ def _read_clips(paths: list[str], role_overrides: dict[str, str] | None = None) 
                 units=m.units,
             ),
             role_overrides,
+            roles_of[i],
         )
         for i, (p, m) in enumerate(zip(paths, motions, strict=True))
     ]
