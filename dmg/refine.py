@@ -27,19 +27,51 @@ def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
 
 
 def _pin_offsets(
-    pos: NDArray[np.float64], contact: NDArray[np.bool_], keys: NDArray[np.int64]
-) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Horizontal offsets ``(F, 3)`` pinning ``pos`` during each contact run, and the mask.
+    ankle: NDArray[np.float64],
+    toe: NDArray[np.float64],
+    heel_down: NDArray[np.bool_],
+    toe_only: NDArray[np.bool_],
+    keys: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """Horizontal offsets ``(F, 3)`` moving the ankle so that the foot stays planted during
+    each contact run: the ankle's position held while the heel is down, the toe's while only
+    the toe is (the ankle keeps its world rotation, so the toe's offset is the ankle's).
 
-    The pin is the joint's position at a keyframe inside the run (so the key is untouched),
-    otherwise at the run's middle frame (half of the drift goes each way).
+    A run's phases chain without a jump: where the heel lifts, the toe is pinned where the
+    pinned foot put it, and the other way round. One phase of each run is the anchor, pinned
+    at a keyframe inside it (so the key is untouched; between two keys the pin moves
+    linearly from one to the other), otherwise at the run's middle frame (half of the drift
+    goes each way); the others follow from it, forwards and backwards.
     """
-    off = np.zeros_like(pos)
-    for a, b in _intervals(contact):
+    off = np.zeros_like(ankle)
+    phase = np.where(heel_down, 1, np.where(toe_only, 2, 0))
+    for a, b in _intervals(phase > 0):
+        cuts = [a, *(a + 1 + np.flatnonzero(np.diff(phase[a:b]))).tolist(), b]
+        subs = list(zip(cuts[:-1], cuts[1:], strict=True))
         inside = keys[(keys >= a) & (keys < b)]
-        ref = int(inside[0]) if inside.size else (a + b - 1) // 2
-        off[a:b, [0, 2]] = pos[ref, [0, 2]] - pos[a:b, [0, 2]]
-    return off, contact
+        anchor_frame = int(inside[0]) if inside.size else (a + b - 1) // 2
+        first = next(i for i, (s, e) in enumerate(subs) if s <= anchor_frame < e)
+
+        def pos(s: int) -> NDArray[np.float64]:
+            return ankle if phase[s] == 1 else toe
+
+        s0, e0 = subs[first]
+        p = pos(s0)
+        ks = inside[(inside >= s0) & (inside < e0)]
+        if ks.size >= 2:  # pinned at both keys, moving linearly between them
+            k0, k1 = int(ks[0]), int(ks[-1])
+            w = np.clip((np.arange(s0, e0) - k0) / max(k1 - k0, 1), 0.0, 1.0)[:, None]
+            pin = (1.0 - w) * p[k0] + w * p[k1]
+        else:
+            pin = np.broadcast_to(p[anchor_frame], (e0 - s0, 3))
+        off[s0:e0, [0, 2]] = pin[:, [0, 2]] - p[s0:e0, [0, 2]]
+        for s, e in subs[first + 1 :]:  # forwards: continue the previous frame's offset
+            p = pos(s)
+            off[s:e, [0, 2]] = p[s, [0, 2]] + off[s - 1, [0, 2]] - p[s:e, [0, 2]]
+        for s, e in reversed(subs[:first]):  # backwards: lead into the next frame's offset
+            p = pos(s)
+            off[s:e, [0, 2]] = p[e - 1, [0, 2]] + off[e, [0, 2]] - p[s:e, [0, 2]]
+    return off
 
 
 def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArray[np.float64]:
@@ -48,6 +80,7 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArr
         return off
     dist, (nearest,) = ndimage.distance_transform_edt(~mask, return_indices=True)
     w = np.clip(1.0 - dist / (ramp + 1.0), 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)  # smoothstep: a linear fade kinks the foot path at both ends
     return off[nearest] * w[:, None]
 
 
@@ -137,10 +170,8 @@ def clean_foot_skate(
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = contacts[:, ca]
         toe_only = contacts[:, ct] & ~heel_down
-        off_a, _ = _pin_offsets(gpos[:, ankle], heel_down, keys)
-        off_t, _ = _pin_offsets(gpos[:, toe], toe_only, keys)
+        off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
         mask = heel_down | toe_only
-        off = np.where(heel_down[:, None], off_a, off_t)
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).

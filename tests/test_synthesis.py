@@ -275,6 +275,33 @@ def test_two_bone_ik_reaches_reachable_target(db: Database, offset: tuple[float,
     assert np.allclose(g2[:, hip], gpos[:, hip])
 
 
+@pytest.mark.parametrize("keys", [[], [15], [3, 7]])
+def test_pin_offsets_chain_heel_and_toe_phases(keys: list[int]) -> None:
+    # A foot sliding 1 cm/frame in x: heel down for frames 0-9, then toe only for 10-19.
+    from dmg.refine import _pin_offsets
+
+    t = np.arange(24, dtype=np.float64)
+    ankle = np.stack([0.01 * t, np.full(24, 0.08), np.zeros(24)], axis=1)
+    toe = ankle + np.array([0.0, -0.05, 0.15])
+    heel = np.zeros(24, bool)
+    heel[:10] = True
+    toe_only = np.zeros(24, bool)
+    toe_only[10:20] = True
+    k = np.asarray(keys, dtype=np.int64)
+    off = _pin_offsets(ankle, toe, heel, toe_only, k)
+    held_ankle = (ankle + off)[:10]
+    held_toe = (toe + off)[10:20]
+    assert np.ptp(held_ankle[:, 0]) < 1e-12 or len(keys) == 2  # planted (or key to key)
+    assert np.ptp(held_toe[:, 0]) < 1e-12 or len(keys) == 2
+    assert np.all(off[:, 1] == 0.0) and np.all(off[20:] == 0.0)  # horizontal, runs only
+    # No jump where the heel lifts: the offset steps by the slide of one frame, no more.
+    assert abs(off[10, 0] - off[9, 0]) <= 0.01 + 1e-12
+    for key in keys:
+        assert np.all(off[key] == 0.0)  # keys stay where they are
+    if len(keys) == 2:  # pinned at both keys, the pin moving linearly between them
+        assert np.allclose(np.diff(held_ankle[3:8, 0]), 0.01)
+
+
 def test_clean_foot_skate_reduces_skate_and_keeps_keys(db: Database, walk_segments) -> None:  # type: ignore[no-untyped-def]
     frames, segs, _ = walk_segments
     m = concatenate(segs)
