@@ -13,7 +13,8 @@ Prints:
    "machine parallelism" line: what N processes of pure Python get from this machine),
    request latency p50/p99 and errors by status code with 1, 2, 4, 16 concurrent clients
    against a ``dmg-server`` subprocess (``--duration`` seconds for 16 clients, ``--short``
-   for the others; a client that gets RESOURCE_EXHAUSTED backs off 50 ms and retries,
+   for the others; a client that gets RESOURCE_EXHAUSTED backs off (50 ms doubling to 0.8 s,
+   jittered, reset on success) and retries,
    counted apart from errors);
 5. the server's peak memory (VmHWM of the parent and each worker, and their summed PSS, since
    the memory-mapped index is shared).
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import random
 import re
 import statistics
 import subprocess
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+BACKOFF_S, BACKOFF_MAX_S = 0.05, 0.8  # RESOURCE_EXHAUSTED retry delay: first, largest
 sys.path.insert(0, str(REPO))
 
 
@@ -268,6 +271,8 @@ def bench_concurrency(db, index: Path, args) -> None:
 
             def worker(i: int, lock=lock, latencies=latencies, pairs=pairs, errors=errors,
                        refused=refused, t_stop=t_stop) -> None:
+                rng = random.Random(i)
+                backoff = BACKOFF_S
                 with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
                     stub = pb_grpc.DmgServiceStub(ch)
                     j = i
@@ -282,11 +287,16 @@ def bench_concurrency(db, index: Path, args) -> None:
                             if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
                                 with lock:
                                     refused[0] += 1
-                                time.sleep(0.05)
+                                # Exponential backoff with jitter, as gRPC's retry policy
+                                # does: a fixed 50 ms retry loop on 2 cores spends the CPU
+                                # the workers need on refusals.
+                                time.sleep(backoff * rng.uniform(0.5, 1.0))
+                                backoff = min(backoff * 2.0, BACKOFF_MAX_S)
                             else:
                                 with lock:
                                     errors[e.code().name] += 1
                             continue
+                        backoff = BACKOFF_S
                         with lock:
                             latencies.append(time.perf_counter() - t0)
                             pairs[0] += n
