@@ -115,13 +115,19 @@ class _Segments:
     ) -> None:
         self.parts.append((pts, node, frame, time, left))
         self._tree = None
+        self.cat = None
+
+    def arrays(self) -> tuple[NDArray[Any], ...] | None:
+        """``(points, node, frame, time, left)`` over all segments so far (None if none)."""
+        if self.cat is None and self.parts:
+            self.cat = tuple(np.concatenate(x) for x in zip(*self.parts, strict=True))
+        return self.cat
 
     def index(self) -> cKDTree | None:
-        if self._tree is None and self.parts:
-            self.cat = tuple(np.concatenate(x) for x in zip(*self.parts, strict=True))
-            self._tree = cKDTree(
-                self.cat[0], leafsize=32, balanced_tree=False, compact_nodes=False
-            )
+        """kd-tree over the points of :meth:`arrays`, rebuilt only after :meth:`add`."""
+        cat = self.arrays()
+        if self._tree is None and cat is not None:
+            self._tree = cKDTree(cat[0], leafsize=32, balanced_tree=False, compact_nodes=False)
         return self._tree
 
 
@@ -279,9 +285,9 @@ def search_pair(
         # the warp limit rejects (the database moves faster than the keys ask for) or just
         # beyond the last distance threshold. One pass over everything grown, accepting a
         # larger warp and a wider distance, still beats the best-effort long blend.
-        o_pts, o_node, o_frame, o_time, o_left = (
-            np.concatenate(x) for x in zip(*segs[0].parts, strict=True)
-        )
+        cat = segs[0].arrays()
+        assert cat is not None
+        o_pts, o_node, o_frame, o_time, o_left = cat
         late = max(0, iterations - 1 - params.strict_iterations)
         loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
         best, n_found = _connect(
@@ -431,23 +437,33 @@ def _connect(
     is below ``connect_distance_m`` and the path's duration is within the warp limits.
     """
     other = segs[1 - side]
-    kd = other.index()
-    if kd is None or other.cat is None:
+    cat = other.arrays()
+    if cat is None:
         return None, 0
-    o_pts, o_node, o_frame, o_time, o_left = other.cat
+    o_pts, o_node, o_frame, o_time, o_left = cat
+    warp = params.max_warp if max_warp is None else max_warp
+    # Only frames that some frame of the other tree could complete to an allowed duration
+    # (early on, when both trees are shallow, that is none of them).
+    live = np.flatnonzero(
+        (times + o_time.max() >= target / warp) & (times + o_time.min() <= target * warp)
+    )
+    if live.size == 0:
+        return None, 0
+    kd = other.index()
+    assert kd is not None
     radius = connect_distance_m * np.sqrt(5)
     kq = min(4, len(o_pts))
     # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
     # and exact 15-d queries against a tree the query points are far from cost seconds on
     # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
-    _, near = kd.query(pts, k=kq, distance_upper_bound=radius, eps=1.0)
-    near = np.asarray(near).reshape(len(pts), kq)
+    _, near = kd.query(pts[live], k=kq, distance_upper_bound=radius, eps=1.0)
+    near = np.asarray(near).reshape(live.size, kq)
     i, jj = np.nonzero(near < len(o_pts))
     if i.size == 0:
         return None, 0
     j = near[i, jj]
+    i = live[i]
     dur = times[i] + o_time[j]
-    warp = params.max_warp if max_warp is None else max_warp
     ok = (dur >= target / warp) & (dur <= target * warp)
     i, j, dur = i[ok], j[ok], dur[ok]
     if i.size == 0:
