@@ -8,6 +8,8 @@ The dtype of the input is kept (float32 stays float32).
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Any
 
 import numpy as np
@@ -347,14 +349,47 @@ def fk(
     gpos = np.empty((*shape, 3), dtype=grot.dtype)
     lrot = np.broadcast_to(lrot, (*shape, 4))
     lpos = np.broadcast_to(lpos, (*shape, 3))
-    for j, p in enumerate(parents):
-        if p < 0:
-            grot[..., j, :] = lrot[..., j, :]
-            gpos[..., j, :] = lpos[..., j, :]
+    # Small batches (a synthesized pair) are bound by numpy's per-call overhead: one step per
+    # depth of the hierarchy, all joints of that depth at once (a 22-joint body is ~9 deep,
+    # 35% faster at 61 frames). Large ones (index builds) are bound by memory, where the
+    # copies that gathering a level makes cost more than they save: one joint per step.
+    grouped = math.prod(shape[:-1]) <= 4096
+    for idx, par in _steps(tuple(int(p) for p in parents), grouped):
+        if par is None:
+            grot[..., idx, :] = lrot[..., idx, :]
+            gpos[..., idx, :] = lpos[..., idx, :]
         else:
-            gpos[..., j, :] = rotate(grot[..., p, :], lpos[..., j, :]) + gpos[..., p, :]
-            grot[..., j, :] = mul(grot[..., p, :], lrot[..., j, :])
+            gp = grot[..., par, :]
+            gpos[..., idx, :] = rotate(gp, lpos[..., idx, :]) + gpos[..., par, :]
+            grot[..., idx, :] = mul(gp, lrot[..., idx, :])
     return grot, gpos
+
+
+@functools.lru_cache(maxsize=64)
+def _steps(parents: tuple[int, ...], grouped: bool) -> list[tuple[Any, Any]]:
+    """FK steps, parents before children: ``[(joint(s), their parent(s) or None)]``; one
+    joint (int) per step, or with ``grouped`` all joints of one depth (index arrays).
+    Checks the topological order ``fk`` relies on."""
+    depth: list[int] = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    if not grouped:
+        return [(j, None if p < 0 else p) for j, p in enumerate(parents)]
+    d = np.asarray(depth)
+    par = np.asarray(parents)
+    out: list[tuple[Any, Any]] = []
+    for level in range(int(d.max()) + 1 if d.size else 0):
+        idx = np.flatnonzero(d == level)
+        roots = par[idx] < 0
+        if roots.any():  # a forest: roots sit at level 0 only
+            out.append((idx[roots], None))
+            idx = idx[~roots]
+            if not idx.size:
+                continue
+        out.append((idx, par[idx]))
+    return out
 
 
 def ik_local(global_rotations: ArrayLike, parents: ArrayLike) -> Array:
