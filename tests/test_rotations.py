@@ -255,6 +255,24 @@ def test_fk_three_joint_chain_hand_computed():
     np.testing.assert_allclose(rot.ik_local(grot, parents), lrot, atol=1e-12)
 
 
+def test_fk_same_for_small_and_large_batches_and_forests():
+    # fk steps a depth at a time for small batches and a joint at a time for large ones:
+    # both must give the same answer, on a branching forest (two roots) in any joint order
+    # that keeps parents first.
+    rng = np.random.default_rng(3)
+    parents = np.array([-1, 0, 1, 1, 0, -1, 5, 3, 6, 2])
+    frames = 5000
+    lrot = _random_quats(rng, (frames, parents.size), np.float64)
+    lpos = rng.normal(size=(frames, parents.size, 3))
+    g_rot, g_pos = rot.fk(lrot, lpos, parents)  # 5,000 frames: one joint per step
+    for chunk in np.array_split(np.arange(frames), 20):  # 250 frames: grouped by depth
+        c_rot, c_pos = rot.fk(lrot[chunk], lpos[chunk], parents)
+        np.testing.assert_allclose(c_pos, g_pos[chunk], atol=1e-12)
+        _same_rotation(c_rot, g_rot[chunk], 1e-12)
+    with pytest.raises(ValueError, match="joint 1 has parent 2"):
+        rot.fk(lrot[:2, :3], lpos[:2, :3], np.array([-1, 2, 0]))
+
+
 # ---- dtype ---------------------------------------------------------------------------------
 
 
