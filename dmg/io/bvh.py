@@ -53,34 +53,15 @@ def _guess_metres_per_unit(rest_extent: float) -> float:
     return 0.01 if rest_extent > 10.0 else 1.0
 
 
-def read_bvh(
-    path: str | os.PathLike[str],
-    *,
-    metres_per_unit: float | None = None,
-    up: str = "Y",
-    dtype: type = np.float32,
-) -> Motion:
-    """Read a BVH file into a :class:`Motion` in metres, Y-up.
+_Hierarchy = tuple[
+    list[str], list[int], list[list[float]], dict[int, list[float]], list[list[str]]
+]
+_HIERARCHIES: dict[str, _Hierarchy] = {}
 
-    metres_per_unit: the file's length unit in metres (``None``: 0.01 when the rest skeleton
-    spans more than 10 units, else 1). up: the file's up axis, ``"Y"`` or ``"Z"``.
-    Raises :class:`MotionFormatError` naming the file, line and problem.
-    """
-    path = os.fspath(path)
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
-    m = re.search(rb"^[ \t]*MOTION[ \t]*\r?$", raw, flags=re.MULTILINE)
-    if m is None:
-        raise MotionFormatError(path, 0, "no MOTION section")
-    try:
-        header = raw[: m.start()].decode("utf-8")
-    except UnicodeDecodeError:
-        header = raw[: m.start()].decode("latin-1")
-    header_lines = header.count("\n")
 
-    # ---- hierarchy -------------------------------------------------------------------------
+def _parse_hierarchy(path: str, header: str, header_lines: int) -> _Hierarchy:
+    """``(names, parents, offsets, end_sites, channels)`` of a BVH header (source units);
+    treat the result as read-only, it is shared between files with the same header."""
     toks = _tokens(header)
     if not toks or toks[0][0] != "HIERARCHY":
         raise MotionFormatError(path, toks[0][1] if toks else 1, "file must start with HIERARCHY")
@@ -181,6 +162,47 @@ def read_bvh(
     for j, off in enumerate(offsets):
         if np.isnan(off[0]):
             raise MotionFormatError(path, 0, f"joint {names[j]!r} has no OFFSET")
+    return names, parents, offsets, end_sites, channels
+
+
+def read_bvh(
+    path: str | os.PathLike[str],
+    *,
+    metres_per_unit: float | None = None,
+    up: str = "Y",
+    dtype: type = np.float32,
+) -> Motion:
+    """Read a BVH file into a :class:`Motion` in metres, Y-up.
+
+    metres_per_unit: the file's length unit in metres (``None``: 0.01 when the rest skeleton
+    spans more than 10 units, else 1). up: the file's up axis, ``"Y"`` or ``"Z"``.
+    Raises :class:`MotionFormatError` naming the file, line and problem.
+    """
+    path = os.fspath(path)
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
+    m = re.search(rb"^[ \t]*MOTION[ \t]*\r?$", raw, flags=re.MULTILINE)
+    if m is None:
+        raise MotionFormatError(path, 0, "no MOTION section")
+    try:
+        header = raw[: m.start()].decode("utf-8")
+    except UnicodeDecodeError:
+        header = raw[: m.start()].decode("latin-1")
+    header_lines = header.count("\n")
+
+    # ---- hierarchy -------------------------------------------------------------------------
+    # A dataset's files share a few headers (3 distinct among dataset 2's 2,601): parse each
+    # once per process. Errors are not cached; they name the file being read.
+    key = header
+    hit = _HIERARCHIES.get(key)
+    if hit is None:
+        hit = _parse_hierarchy(path, header, header_lines)
+        if len(_HIERARCHIES) >= 32:
+            _HIERARCHIES.pop(next(iter(_HIERARCHIES)))
+        _HIERARCHIES[key] = hit
+    names, parents, offsets, end_sites, channels = hit
 
     # ---- motion header ---------------------------------------------------------------------
     rest = raw[m.end() :]
