@@ -3,9 +3,9 @@
     python bench/index.py            # dataset 1 and dataset 2
     python bench/index.py --quick    # dataset 1 only
 
-Datasets: ``../shared/data/bandai-namco-1`` beside the clone (or ``$DMG_SHARED_DATA``) and dataset 2,
-unpacked from ``bandai-namco-2.tar.xz`` into a temporary cache (timed on its own), or reused
-from ``$DMG_BENCH_CACHE`` when it already holds ``bandai-namco-2/data``.
+Datasets: ``../shared/data/bandai-namco-1`` beside the clone (or ``$DMG_SHARED_DATA``) and
+dataset 2, unpacked from ``bandai-namco-2.tar.xz`` into a temporary cache (timed on its own),
+or reused from ``$DMG_BENCH_CACHE`` when it already holds ``bandai-namco-2/data``.
 
 Every phase runs in a fresh subprocess, so its peak RSS (``getrusage`` high-water mark) is
 its own: ``build`` (parse + FK + features + contacts over worker processes, then save),
