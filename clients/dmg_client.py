@@ -19,7 +19,7 @@ Calls raise :class:`DmgRpcError` (``code``, ``field``, ``details``) instead of b
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -210,26 +210,33 @@ class SynthesisStream:
     def __iter__(self) -> Iterator[StreamEvent]:
         try:
             for msg in self._call:
-                now = time.time()
-                which = msg.WhichOneof("message")
-                if which == "header":
-                    h = msg.header
-                    self.header = StreamHeader(
-                        convert.skeleton_from_proto(h.skeleton), h.fps, h.pair_count,
-                        h.keyframe_count, now,
-                    )
-                    yield self.header
-                elif which == "pair":
-                    p = msg.pair
-                    lrot, rpos = convert.pair_arrays(p)
-                    yield PairEvent(
-                        p.pair_index, p.start_frame, lrot, rpos, p.connected,
-                        convert.diagnostics_from_proto(p.diagnostics), p.compute_time_s, now,
-                    )
-                elif which == "summary":
-                    yield _summary(msg.summary, now)
+                event = _event(msg, time.time())
+                if isinstance(event, StreamHeader):
+                    self.header = event
+                if event is not None:
+                    yield event
         except grpc.RpcError as e:
             raise DmgRpcError.from_rpc_error(e) from None
+
+
+def _event(msg: Any, now: float) -> StreamEvent | None:
+    """One ``SynthesizeResponse`` as a client event (None for a kind this client ignores)."""
+    which = msg.WhichOneof("message")
+    if which == "header":
+        h = msg.header
+        return StreamHeader(
+            convert.skeleton_from_proto(h.skeleton), h.fps, h.pair_count, h.keyframe_count, now
+        )
+    if which == "pair":
+        p = msg.pair
+        lrot, rpos = convert.pair_arrays(p)
+        return PairEvent(
+            p.pair_index, p.start_frame, lrot, rpos, p.connected,
+            convert.diagnostics_from_proto(p.diagnostics), p.compute_time_s, now,
+        )
+    if which == "summary":
+        return _summary(msg.summary, now)
+    return None
 
 
 def _summary(s: Any, now: float) -> StreamSummary:
@@ -239,6 +246,73 @@ def _summary(s: Any, now: float) -> StreamSummary:
     )
 
 
+def _database_info(r: Any) -> DatabaseInfo:
+    """A ``DescribeDatabaseResponse`` as a :class:`DatabaseInfo`."""
+    skeleton = convert.skeleton_from_proto(r.skeleton)
+    j = skeleton.num_joints
+    variants = np.array(
+        [np.asarray(v.rest_offsets, np.float64).reshape(j, 3) for v in r.bone_length_variants]
+    ).reshape(-1, j, 3)
+    return DatabaseInfo(
+        skeleton=skeleton,
+        fps=r.fps,
+        frame_count=r.frame_count,
+        clip_count=r.clip_count,
+        clips=[
+            ClipInfo(c.name, c.global_start_frame, c.frame_count, dict(c.labels),
+                     c.bone_length_variant)
+            for c in r.clips
+        ],
+        label_values={k: list(v.values) for k, v in r.label_values.items()},
+        bone_length_offsets=variants,
+    )
+
+
+def _request(
+    keyframes: Sequence[Any], options: Any | None, skeleton: Skeleton | None
+) -> pb.SynthesizeRequest:
+    req = pb.SynthesizeRequest(
+        keyframes=[keyframe_to_proto(k) for k in keyframes], options=options_to_proto(options)
+    )
+    if skeleton is not None:
+        req.pose_skeleton.CopyFrom(convert.skeleton_to_proto(skeleton))
+    return req
+
+
+class _Collector:
+    """The events of one stream, gathered into a :class:`SynthesisResult`."""
+
+    def __init__(self, on_event: Callable[[StreamEvent], None] | None) -> None:
+        self.on_event = on_event
+        self.header: StreamHeader | None = None
+        self.pairs: list[PairEvent] = []
+        self.summary: StreamSummary | None = None
+
+    def add(self, ev: StreamEvent) -> None:
+        if self.on_event is not None:
+            self.on_event(ev)
+        if isinstance(ev, StreamHeader):
+            self.header = ev
+        elif isinstance(ev, PairEvent):
+            self.pairs.append(ev)
+        elif isinstance(ev, StreamSummary):
+            self.summary = ev
+
+    def result(self) -> SynthesisResult:
+        if self.header is None or not self.pairs:
+            raise DmgRpcError(grpc.StatusCode.UNKNOWN, "the stream ended without frames")
+        return SynthesisResult(
+            assemble_motion(self.header, self.pairs), self.pairs, self.header, self.summary
+        )
+
+
+def _channel_options() -> list[tuple[str, int]]:
+    return [
+        ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+    ]
+
+
 class DmgClient:
     """Connection to a ``dmg-server``. Use as a context manager (closes the channel)."""
 
@@ -246,13 +320,7 @@ class DmgClient:
         """``target``: ``host:port``. ``timeout``: default deadline of every call, seconds."""
         self.target = target
         self.timeout = timeout
-        self.channel = grpc.insecure_channel(
-            target,
-            options=[
-                ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-                ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-            ],
-        )
+        self.channel = grpc.insecure_channel(target, options=_channel_options())
         self.stub = pb_grpc.DmgServiceStub(self.channel)
 
     def __enter__(self) -> DmgClient:
@@ -292,24 +360,7 @@ class DmgClient:
             )
         except grpc.RpcError as e:
             raise DmgRpcError.from_rpc_error(e) from None
-        skeleton = convert.skeleton_from_proto(r.skeleton)
-        j = skeleton.num_joints
-        variants = np.array(
-            [np.asarray(v.rest_offsets, np.float64).reshape(j, 3) for v in r.bone_length_variants]
-        ).reshape(-1, j, 3)
-        return DatabaseInfo(
-            skeleton=skeleton,
-            fps=r.fps,
-            frame_count=r.frame_count,
-            clip_count=r.clip_count,
-            clips=[
-                ClipInfo(c.name, c.global_start_frame, c.frame_count, dict(c.labels),
-                         c.bone_length_variant)
-                for c in r.clips
-            ],
-            label_values={k: list(v.values) for k, v in r.label_values.items()},
-            bone_length_offsets=variants,
-        )
+        return _database_info(r)
 
     def synthesize(
         self,
@@ -321,18 +372,14 @@ class DmgClient:
         """Start a ``Synthesize`` call; iterate the result for events as they arrive.
 
         ``skeleton``: bone lengths of explicit-pose keys (same joints as the database's)."""
-        req = pb.SynthesizeRequest(
-            keyframes=[keyframe_to_proto(k) for k in keyframes], options=options_to_proto(options)
-        )
-        if skeleton is not None:
-            req.pose_skeleton.CopyFrom(convert.skeleton_to_proto(skeleton))
-        return self.synthesize_request(req, timeout)
+        return self.synthesize_request(_request(keyframes, options, skeleton), timeout)
 
     def synthesize_request(
         self, request: pb.SynthesizeRequest, timeout: float | None = None
     ) -> SynthesisStream:
         """``Synthesize`` with a request message built by hand (tests, other front ends)."""
         return SynthesisStream(self.stub.Synthesize(request, timeout=self._timeout(timeout)))
+
 
     def synthesize_motion(
         self,
@@ -343,21 +390,10 @@ class DmgClient:
         skeleton: Skeleton | None = None,
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
-        header: StreamHeader | None = None
-        pairs: list[PairEvent] = []
-        summary = None
+        events = _Collector(on_event)
         for ev in self.synthesize(keyframes, options, timeout, skeleton):
-            if on_event is not None:
-                on_event(ev)
-            if isinstance(ev, StreamHeader):
-                header = ev
-            elif isinstance(ev, PairEvent):
-                pairs.append(ev)
-            else:
-                summary = ev
-        if header is None or not pairs:
-            raise DmgRpcError(grpc.StatusCode.UNKNOWN, "the stream ended without frames")
-        return SynthesisResult(assemble_motion(header, pairs), pairs, header, summary)
+            events.add(ev)
+        return events.result()
 
     def export_usd(
         self,
@@ -414,3 +450,77 @@ __all__ = [
     "StreamEvent", "StreamHeader", "StreamSummary", "SynthesisResult", "SynthesisStream",
     "assemble_motion", "keyframe_to_proto", "options_to_proto",
 ]
+
+
+class AsyncDmgClient:
+    """The same connection for asyncio (``grpc.aio``); use ``async with`` to close it.
+
+    ``await describe()``; ``async for event in synthesize(...)`` yields the events of
+    :class:`DmgClient.synthesize` as pairs resolve (leaving the loop early cancels the call,
+    and the server stops its work); ``await synthesize_motion(...)`` runs one to the end.
+    """
+
+    def __init__(self, target: str, *, timeout: float | None = None) -> None:
+        """``target``: ``host:port``. ``timeout``: default deadline of every call, seconds."""
+        self.target = target
+        self.timeout = timeout
+        self.channel = grpc.aio.insecure_channel(target, options=_channel_options())
+        self.stub = pb_grpc.DmgServiceStub(self.channel)
+
+    async def __aenter__(self) -> AsyncDmgClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+    def _timeout(self, timeout: float | None) -> float | None:
+        return self.timeout if timeout is None else timeout
+
+    async def describe(
+        self, omit_clips: bool = False, timeout: float | None = None
+    ) -> DatabaseInfo:
+        try:
+            r = await self.stub.DescribeDatabase(
+                pb.DescribeDatabaseRequest(omit_clips=omit_clips), timeout=self._timeout(timeout)
+            )
+        except grpc.RpcError as e:
+            raise DmgRpcError.from_rpc_error(e) from None
+        return _database_info(r)
+
+    async def synthesize(
+        self,
+        keyframes: Sequence[Any],
+        options: Any | None = None,
+        timeout: float | None = None,
+        skeleton: Skeleton | None = None,
+    ) -> AsyncIterator[StreamEvent]:
+        """Events of one ``Synthesize`` call as they arrive (see :meth:`DmgClient.synthesize`)."""
+        call = self.stub.Synthesize(
+            _request(keyframes, options, skeleton), timeout=self._timeout(timeout)
+        )
+        try:
+            async for msg in call:
+                event = _event(msg, time.time())
+                if event is not None:
+                    yield event
+        except grpc.RpcError as e:
+            raise DmgRpcError.from_rpc_error(e) from None
+        finally:
+            call.cancel()  # a no-op once the stream has ended
+
+    async def synthesize_motion(
+        self,
+        keyframes: Sequence[Any],
+        options: Any | None = None,
+        timeout: float | None = None,
+        on_event: Callable[[StreamEvent], None] | None = None,
+        skeleton: Skeleton | None = None,
+    ) -> SynthesisResult:
+        """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
+        events = _Collector(on_event)
+        async for ev in self.synthesize(keyframes, options, timeout, skeleton):
+            events.add(ev)
+        return events.result()

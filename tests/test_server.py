@@ -558,3 +558,58 @@ def test_sigterm_drains_in_flight_streams_then_exits_0(small_index: Path, db: Da
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# ---- asyncio client ----------------------------------------------------------------------------
+
+
+def test_async_client_streams_the_same_frames(client, db, server) -> None:
+    import asyncio
+
+    from clients.dmg_client import AsyncDmgClient
+
+    keys, opts = _keys(db, 3), synthesis.SynthesisOptions(max_iterations=4, seed=7)
+    want = client.synthesize_motion(keys, opts)
+
+    async def run():  # type: ignore[no-untyped-def]
+        async with AsyncDmgClient(f"127.0.0.1:{server.port}") as ac:
+            info = await ac.describe(omit_clips=True)
+            events = [ev async for ev in ac.synthesize(keys, opts)]
+            result = await ac.synthesize_motion(keys, opts)
+            with pytest.raises(DmgRpcError) as e:
+                await ac.synthesize_motion(keys[:1], opts)
+            return info, events, result, e.value
+
+    info, events, got, err = asyncio.run(run())
+    assert info.frame_count == db.num_frames and info.fps == pytest.approx(db.fps)
+    kinds = [type(ev) for ev in events]
+    assert kinds == [StreamHeader, PairEvent, PairEvent, StreamSummary]
+    assert [ev.pair_index for ev in events if isinstance(ev, PairEvent)] == [0, 1]
+    # Same request, same seed: the frames the sync client got, bit for bit.
+    np.testing.assert_array_equal(got.motion.local_rotations, want.motion.local_rotations)
+    np.testing.assert_array_equal(got.motion.root_positions, want.motion.root_positions)
+    assert err.code == grpc.StatusCode.INVALID_ARGUMENT and err.field == "keyframes"
+
+
+def test_async_client_leaving_the_loop_cancels_the_work(client, db, server) -> None:
+    import asyncio
+
+    from clients.dmg_client import AsyncDmgClient
+
+    before = len(server.pool.stats()["stop_latencies_s"])
+
+    async def run() -> None:
+        async with AsyncDmgClient(f"127.0.0.1:{server.port}") as ac:
+            stream = ac.synthesize(_keys(db, **LONG), synthesis.SynthesisOptions(max_iterations=12))
+            async for ev in stream:
+                if isinstance(ev, PairEvent):
+                    break  # an editor that got what it needed
+            await stream.aclose()
+
+    asyncio.run(run())
+    assert _wait(lambda: len(server.pool.stats()["stop_latencies_s"]) > before, 2.0), (
+        "the worker never reported the job stopped"
+    )
+    assert server.pool.stats()["stop_latencies_s"][-1] < 0.1
+    assert _wait(lambda: _idle(server), 1.0)
+    test_server_is_fine_after_bad_requests(client, db)
