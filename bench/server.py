@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import random
 import re
 import statistics
@@ -40,25 +39,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 BACKOFF_S, BACKOFF_MAX_S = 0.05, 0.8  # RESOURCE_EXHAUSTED retry delay: first, largest
 sys.path.insert(0, str(REPO))
-
-
-def machine() -> str:
-    import grpc
-
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        cpu = platform.processor() or "unknown"
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return (
-        f"CPU: {cpu}; cores available: {cores} (os.cpu_count {os.cpu_count()})\n"
-        f"Python {platform.python_version()} ({platform.platform()}); numpy {np.__version__}; "
-        f"grpcio {grpc.__version__}"
-    )
 
 
 def _spin(n: int) -> float:
@@ -346,14 +326,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     args.clients = [int(x) for x in args.clients.split(",") if x.strip()]
 
+    import grpc
+
+    from bench._machine import print_machine
     from dmg.database import Database
     from server.main import index_path_of, open_database
 
-    print(machine())
-    from bench._machine import speed_probe_ms
-
-    print(f"speed: {speed_probe_ms():.0f} ms for a fixed pure-Python loop "
-          "(~80 on this machine unloaded; larger = slower right now)")
+    print_machine()
+    print(f"  grpcio:  {grpc.__version__}")
     if args.workers > 1:
         print(f"machine parallelism: {args.workers} processes of pure-Python work run "
               f"{machine_parallelism(args.workers):.2f}x as fast as one")

@@ -29,7 +29,6 @@ import cProfile
 import glob
 import io
 import os
-import platform
 import pstats
 import sys
 import time
@@ -40,34 +39,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench._machine import print_machine  # noqa: E402
 from dmg import features as feat  # noqa: E402
 from dmg import rotations as rot  # noqa: E402
 from dmg.database import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.skeleton import Motion  # noqa: E402
 from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, synthesize  # noqa: E402
-
-
-def print_machine() -> None:
-    try:
-        from bench._machine import print_machine as pm  # type: ignore[import-not-found]
-
-        pm()
-        return
-    except ImportError:
-        pass
-    cpu = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import scipy
-
-    print(f"machine: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"numpy {np.__version__}, scipy {scipy.__version__}, {platform.platform()}")
 
 
 def _keys(m: Motion, db: Database, gap_s: float) -> list[Keyframe]:
