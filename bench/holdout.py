@@ -19,8 +19,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from dmg import datasets  # noqa: E402
-from dmg.database import Database  # noqa: E402
+from dmg.index.database import Database  # noqa: E402
+from dmg.io import datasets  # noqa: E402
 
 EVERY = 10
 

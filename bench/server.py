@@ -6,7 +6,7 @@
 
 Prints:
 1. the machine (CPU model, cores, Python, numpy, grpc versions);
-2. time to first pair and per-pair latency, in-process (``dmg.synthesis.synthesize`` in this
+2. time to first pair and per-pair latency, in-process (``dmg.synthesis.stream.synthesize`` in this
    process) vs over gRPC (a loopback server started here), and their ratio (target <= 1.10);
 3. cancellation: time from the server noticing the cancel to the worker's job ending;
 4. throughput (requests/s, pairs/s; ``x1`` is the ratio to one client, to compare with the
@@ -71,7 +71,7 @@ def _pct(values: list[float], q: float) -> float:
 
 def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
     """``n_keys`` keys ``gap_s`` apart, hopping between walk clips (a realistic request)."""
-    from dmg.synthesis import Keyframe
+    from dmg.synthesis.stream import Keyframe
 
     rng = np.random.default_rng(seed)
     clips = [i for i, lab in enumerate(db.clip_labels) if lab.get("content") == "walk"] or list(
@@ -89,7 +89,7 @@ def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
 def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
     """``n`` random requests that the library synthesizes without raising (a request that
     crashes the engine would show up as INTERNAL over gRPC and say nothing about the server)."""
-    from dmg.synthesis import SynthesisOptions, synthesize
+    from dmg.synthesis.stream import SynthesisOptions, synthesize
 
     out, seed, failures = [], first_seed, Counter()
     while len(out) < n and seed < first_seed + 20 * n:
@@ -107,7 +107,7 @@ def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
 
 
 def inprocess_run(db, keys, options) -> tuple[float, list[float]]:
-    from dmg.synthesis import synthesize
+    from dmg.synthesis.stream import synthesize
 
     t0 = time.perf_counter()
     t_last, first, per_pair = t0, None, []
@@ -120,7 +120,7 @@ def inprocess_run(db, keys, options) -> tuple[float, list[float]]:
 
 
 def grpc_run(client, keys, options) -> tuple[float, list[float]]:
-    from clients.dmg_client import PairEvent
+    from dmg_clients.client import PairEvent
 
     t0 = time.perf_counter()
     t_last, first, per_pair = t0, None, []
@@ -134,9 +134,10 @@ def grpc_run(client, keys, options) -> tuple[float, list[float]]:
 
 
 def bench_overhead(db, index: Path, args) -> None:
-    from clients.dmg_client import DmgClient
-    from dmg.synthesis import SynthesisOptions
-    from server.service import _running_server
+    from dmg_clients.client import DmgClient
+    from dmg_server.service import _running_server
+
+    from dmg.synthesis.stream import SynthesisOptions
 
     print(f"\n== gRPC overhead ({args.repeats} requests of {args.keys - 1} pairs, "
           f"{args.gap} s gaps, 1 worker, one request at a time)")
@@ -208,13 +209,13 @@ def _server_memory(pid: int) -> tuple[dict[int, int], int]:
 
 def bench_concurrency(db, index: Path, args) -> None:
     import grpc
+    from dmg_clients.client import keyframe_to_proto, options_to_proto
 
-    from clients.dmg_client import keyframe_to_proto, options_to_proto
-    from dmg.synthesis import SynthesisOptions
-    from server.gen.dmg.v1 import dmg_pb2 as pb
-    from server.gen.dmg.v1 import dmg_pb2_grpc as pb_grpc
+    from dmg.synthesis.stream import SynthesisOptions
+    from dmg.v1 import dmg_pb2 as pb
+    from dmg.v1 import dmg_pb2_grpc as pb_grpc
 
-    cmd = [sys.executable, "-m", "server.main", "--index", str(index), "--port", "0",
+    cmd = [sys.executable, "-m", "dmg_server.main", "--index", str(index), "--port", "0",
            "--host", "127.0.0.1", "--workers", str(args.workers), "--log-level", "INFO"]
     if args.max_concurrent:
         cmd += ["--max-concurrent", str(args.max_concurrent)]
@@ -327,10 +328,10 @@ def main(argv: list[str] | None = None) -> int:
     args.clients = [int(x) for x in args.clients.split(",") if x.strip()]
 
     import grpc
+    from dmg_server.main import index_path_of, open_database
 
     from bench._machine import print_machine
-    from dmg.database import Database
-    from server.main import index_path_of, open_database
+    from dmg.index.database import Database
 
     print_machine()
     print(f"  grpcio:  {grpc.__version__}")

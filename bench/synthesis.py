@@ -40,12 +40,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench._machine import print_machine  # noqa: E402
-from dmg import features as feat  # noqa: E402
-from dmg import rotations as rot  # noqa: E402
-from dmg.database import Database  # noqa: E402
+from dmg.index.database import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
-from dmg.skeleton import Motion  # noqa: E402
-from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, synthesize  # noqa: E402
+from dmg.motion import features as feat  # noqa: E402
+from dmg.motion import rotations as rot  # noqa: E402
+from dmg.motion.skeleton import Motion  # noqa: E402
+from dmg.synthesis.stream import ExplicitPose, Keyframe, SynthesisOptions, synthesize  # noqa: E402
 
 
 def _keys(m: Motion, db: Database, gap_s: float) -> list[Keyframe]:

@@ -9,7 +9,7 @@ Writes JSON: the armature's bone names, the scene's frame range, fps and unit sc
 every requested frame (a USD time code) each bone's head in Blender world space
 (``armature.matrix_world @ pose_bone.head``, Blender units). With ``--export`` Blender also
 writes the imported scene back out with its own USD exporter (a third-party stage for
-``dmg.usd.read_usd``).
+``dmg.io.usd.read_usd``).
 
 Blender's USD importer sets the scene's frame range from the stage but not its frame rate
 (``timeCodesPerSecond`` and ``framesPerSecond`` are ignored; Blender 5.0): ``fps_imported``

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg import rotations as rot
 from dmg.io import load_motion
 from dmg.io.asfamc import find_asf, read_amc, read_asf
 from dmg.io.bvh import read_bvh, write_bvh
 from dmg.io.errors import MotionFormatError
+from dmg.motion import rotations as rot
 
 CMU_MPU = 0.0254 / 0.45  # metres per CMU ASF unit (CMU FAQ: value / 0.45 * 2.54 / 100)
 

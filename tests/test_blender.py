@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from dmg.io import load_motion, read_bvh
-from dmg.skeleton import Motion
-from dmg.usd import read_usd, write_usd
+from dmg.io.usd import read_usd, write_usd
+from dmg.motion.skeleton import Motion
 
 pytestmark = pytest.mark.blender
 

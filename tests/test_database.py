@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg.database import INDEX_MAGIC, INDEX_VERSION, Database, DatabaseError, find_sources
+from dmg.index.database import INDEX_MAGIC, INDEX_VERSION, Database, DatabaseError, find_sources
 from dmg.io.bvh import read_bvh
 
 BANDAI1_FRAMES = 31_914

@@ -21,7 +21,7 @@ from pathlib import Path
 import platformdirs
 import pytest
 
-from dmg import datasets as ds
+from dmg.io import datasets as ds
 from dmg.io.bvh import read_bvh
 
 TINY_BVH = """HIERARCHY

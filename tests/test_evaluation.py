@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg import evaluation as ev
-from dmg import rotations as rot
 from dmg.cli import main
-from dmg.database import Database
+from dmg.evaluation import protocol as ev
+from dmg.index.database import Database
 from dmg.io import load_motion
+from dmg.motion import rotations as rot
 
 TRAIN = [f"dataset-1_walk_{s}_00{t}" for s in ("normal", "angry", "happy", "proud") for t in (1, 2)]
 HELD = ["dataset-1_walk_tired_001", "dataset-1_walk_normal_001"]  # the second is in the index
@@ -121,7 +121,7 @@ def test_wrong_topology_is_rejected(index: Path, shared_data: Path) -> None:
 # Pictures: ground truth, dmg and interpolation as stick figures
 
 
-GOLD = np.array([0xE8, 0xA3, 0x17])  # dmg.preview's keyframe colour
+GOLD = np.array([0xE8, 0xA3, 0x17])  # dmg.evaluation.preview's keyframe colour
 
 
 def _count(img: np.ndarray, colour: np.ndarray, tol: int = 12) -> int:

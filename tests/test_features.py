@@ -19,13 +19,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dmg import features as feat
-from dmg import rotations as rot
-from dmg.contacts import detect_contacts
-from dmg.database import leg_length
+from dmg.index.database import leg_length
 from dmg.io.bvh import read_bvh
-from dmg.roles import ROLE_NAMES, JointRoles
-from dmg.skeleton import Motion, Skeleton
+from dmg.motion import features as feat
+from dmg.motion import rotations as rot
+from dmg.motion.contacts import detect_contacts
+from dmg.motion.roles import ROLE_NAMES, JointRoles
+from dmg.motion.skeleton import Motion, Skeleton
 
 
 def _data_root() -> Path:

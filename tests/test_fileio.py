@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from dmg.fileio import atomic_path, atomic_write
+from dmg.io.atomic import atomic_path, atomic_write
 
 
 @pytest.fixture

@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dmg import cli_media
-from dmg.io import load_motion, read_bvh
-from dmg.preview import (
+from dmg.cli import media as cli_media
+from dmg.evaluation.preview import (
     MAX_GIF_FPS,
     guess_foot_joints,
     joint_side,
     render_comparison,
     render_preview,
 )
-from dmg.skeleton import Motion
+from dmg.io import load_motion, read_bvh
+from dmg.motion.skeleton import Motion
 
 DATA = Path(
     os.environ.get("DMG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
@@ -250,7 +250,7 @@ def test_cli_convert_cmu_to_usd(tmp_path: Path):
     pytest.importorskip("dmg.io.asfamc", reason="ASF/AMC reader not written yet")
     out = tmp_path / "cmu.usda"
     assert _run(["convert", str(_need(CMU_AMC)), str(out)]) == 0
-    from dmg.usd import read_usd
+    from dmg.io.usd import read_usd
 
     back = read_usd(out)
     want = load_motion(CMU_AMC)

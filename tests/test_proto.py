@@ -7,9 +7,8 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import generate as protogen
 import pytest
-
-from server import protogen
 
 pytest.importorskip("grpc_tools")
 
@@ -22,18 +21,20 @@ def test_committed_stubs_match_the_contract(tmp_path: Path) -> None:
         committed = protogen.GEN_ROOT / path.relative_to(tmp_path)
         if not committed.exists() or committed.read_text() != path.read_text():
             stale.append(str(committed.relative_to(protogen.REPO)))
-    assert not stale, f"stubs out of date, run `python -m server.protogen`: {stale}"
+    assert not stale, f"stubs out of date, run `python proto/generate.py`: {stale}"
 
 
-def test_generated_imports_do_not_touch_the_dmg_library() -> None:
-    # protoc's `from dmg.v1 import ...` would resolve to the dmg library package.
-    for path in protogen.GEN_ROOT.rglob("*.py"):
-        text = path.read_text()
-        assert "from dmg." not in text and "import dmg." not in text, path
+def test_generated_imports_resolve_as_protoc_wrote_them() -> None:
+    # protoc writes `from dmg.v1 import dmg_pb2`; the stubs live in dmg/v1/ so that import
+    # needs no rewriting and yields the very module the wire layer uses.
+    from dmg.v1 import dmg_pb2, dmg_pb2_grpc
+
+    assert "from dmg.v1 import dmg_pb2" in Path(dmg_pb2_grpc.__file__).read_text()
+    assert dmg_pb2_grpc.dmg_dot_v1_dot_dmg__pb2 is dmg_pb2
 
 
 def test_stubs_import_and_describe_the_service() -> None:
-    from server.gen.dmg.v1 import dmg_pb2, dmg_pb2_grpc
+    from dmg.v1 import dmg_pb2, dmg_pb2_grpc
 
     service = dmg_pb2.DESCRIPTOR.services_by_name["DmgService"]
     assert service.full_name == "dmg.v1.DmgService"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
 
-from dmg import rotations as rot
+from dmg.motion import rotations as rot
 
 SHAPES = [(), (5,), (3, 4)]
 DTYPES = [np.float32, np.float64]

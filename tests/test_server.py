@@ -1,8 +1,8 @@
 """The gRPC service against a real server on a loopback port, over a real small index.
 
 The index is built once per session from a few Bandai dataset-1 walk/run clips; servers run
-in-process (``server.service._running_server``) with real worker processes, except the
-SIGTERM test, which runs ``python -m server.main`` as a subprocess.
+in-process (``dmg_server.service._running_server``) with real worker processes, except the
+SIGTERM test, which runs ``python -m dmg_server.main`` as a subprocess.
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+from dmg_clients.client import DmgClient, DmgRpcError, PairEvent, StreamHeader, StreamSummary
+from dmg_server.service import SERVICE_NAME, _running_server, start_server
 
-from clients.dmg_client import DmgClient, DmgRpcError, PairEvent, StreamHeader, StreamSummary
-from server.gen.dmg.v1 import dmg_pb2 as pb
-from server.service import SERVICE_NAME, _running_server, start_server
+from dmg.v1 import dmg_pb2 as pb
 
-synthesis = pytest.importorskip("dmg.synthesis")
-from dmg.database import Database  # noqa: E402
+synthesis = pytest.importorskip("dmg.synthesis.stream")
+from dmg.index.database import Database  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -90,7 +90,7 @@ def _keys(db: Database, n: int, gap_s: float = 1.0) -> list:
 
 
 def _request(db: Database, n: int = 3, **opts) -> pb.SynthesizeRequest:
-    from clients.dmg_client import keyframe_to_proto
+    from dmg_clients.client import keyframe_to_proto
 
     return pb.SynthesizeRequest(
         keyframes=[keyframe_to_proto(k) for k in _keys(db, n)],
@@ -464,7 +464,7 @@ def _cli_args(server, **kw):
 def test_remote_synth_cli_writes_bvh_and_jsonl(server, db, tmp_path, capsys) -> None:
     import json
 
-    from clients.cli import run_remote_synth
+    from dmg.cli.remote import run_remote_synth
     from dmg.io import read_bvh
 
     name, _ = _walk_clip(db)
@@ -489,8 +489,8 @@ def test_remote_synth_cli_keys_file_to_usd_and_motion_file_keys(
 ) -> None:
     import json
 
-    from clients.cli import run_remote_synth
-    from dmg.keys import keyframes_to_json
+    from dmg.cli.remote import run_remote_synth
+    from dmg.synthesis.keys import keyframes_to_json
 
     keys_path = tmp_path / "keys.json"
     keys_path.write_text(json.dumps(keyframes_to_json(
@@ -520,7 +520,7 @@ def test_remote_synth_cli_keys_file_to_usd_and_motion_file_keys(
 
 def test_sigterm_drains_in_flight_streams_then_exits_0(small_index: Path, db: Database) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.main", "--index", str(small_index), "--port", "0",
+        [sys.executable, "-m", "dmg_server.main", "--index", str(small_index), "--port", "0",
          "--host", "127.0.0.1", "--workers", "1", "--grace", "30"],
         cwd=REPO, stderr=subprocess.PIPE, text=True,
     )
@@ -566,7 +566,7 @@ def test_sigterm_drains_in_flight_streams_then_exits_0(small_index: Path, db: Da
 def test_async_client_streams_the_same_frames(client, db, server) -> None:
     import asyncio
 
-    from clients.dmg_client import AsyncDmgClient
+    from dmg_clients.client import AsyncDmgClient
 
     keys, opts = _keys(db, 3), synthesis.SynthesisOptions(max_iterations=4, seed=7)
     want = client.synthesize_motion(keys, opts)
@@ -594,7 +594,7 @@ def test_async_client_streams_the_same_frames(client, db, server) -> None:
 def test_async_client_leaving_the_loop_cancels_the_work(client, db, server) -> None:
     import asyncio
 
-    from clients.dmg_client import AsyncDmgClient
+    from dmg_clients.client import AsyncDmgClient
 
     before = len(server.pool.stats()["stop_latencies_s"])
 

@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg import features as feat
-from dmg import metrics
-from dmg import rotations as rot
-from dmg.blend import Piece, blend_window, splice_forward, time_warp
-from dmg.contacts import detect_contacts
-from dmg.database import Database
-from dmg.graph import path_cost
-from dmg.refine import clean_foot_skate, two_bone_ik
-from dmg.search import KeyPose, SearchParams, search_pair
-from dmg.synthesis import (
+from dmg.evaluation import metrics
+from dmg.index.database import Database
+from dmg.motion import features as feat
+from dmg.motion import rotations as rot
+from dmg.motion.contacts import detect_contacts
+from dmg.synthesis.blend import Piece, blend_window, splice_forward, time_warp
+from dmg.synthesis.graph import path_cost
+from dmg.synthesis.refine import clean_foot_skate, two_bone_ik
+from dmg.synthesis.search import KeyPose, SearchParams, search_pair
+from dmg.synthesis.stream import (
     ExplicitPose,
     Keyframe,
     Placement,
@@ -137,7 +137,7 @@ def test_search_falls_back_to_a_slower_warp_before_best_effort(db: Database, hol
 def test_neighbours_follow_the_pace_between_keys(db: Database, holdout, frame: int) -> None:  # type: ignore[no-untyped-def]
     # The same key pose, with key b placed 0.6 m or 6 m ahead (0.3 or 3 m/s over 2 s): pose
     # alone cannot tell them apart; the speed term picks slower or faster database motion.
-    from dmg.search import _root_speeds
+    from dmg.synthesis.search import _root_speeds
 
     s, _ = holdout
     a = _key_pose(db, s + frame)
@@ -278,7 +278,7 @@ def test_two_bone_ik_reaches_reachable_target(db: Database, offset: tuple[float,
 @pytest.mark.parametrize("keys", [[], [15], [3, 7]])
 def test_pin_offsets_chain_heel_and_toe_phases(keys: list[int]) -> None:
     # A foot sliding 1 cm/frame in x: heel down for frames 0-9, then toe only for 10-19.
-    from dmg.refine import _pin_offsets
+    from dmg.synthesis.refine import _pin_offsets
 
     t = np.arange(24, dtype=np.float64)
     ankle = np.stack([0.01 * t, np.full(24, 0.08), np.zeros(24)], axis=1)

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg import rotations as rot
-from dmg import usd as dusd
 from dmg.io import MotionFormatError, load_motion, read_bvh
-from dmg.skeleton import Motion
+from dmg.io import usd as dusd
+from dmg.motion import rotations as rot
+from dmg.motion.skeleton import Motion
 
 pxr = pytest.importorskip("pxr")
 from pxr import Gf, Usd, UsdGeom, UsdSkel, UsdValidation  # noqa: E402

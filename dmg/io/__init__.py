@@ -7,7 +7,7 @@ from pathlib import Path
 
 from dmg.io.bvh import read_bvh, write_bvh
 from dmg.io.errors import MotionFormatError
-from dmg.skeleton import Motion
+from dmg.motion.skeleton import Motion
 
 __all__ = ["MotionFormatError", "load_motion", "read_bvh", "save_motion", "write_bvh"]
 
@@ -28,7 +28,7 @@ def load_motion(path: str | os.PathLike[str], **kwargs: object) -> Motion:
 
         return read_amc(path, **kwargs)  # type: ignore[arg-type]
     if suffix in (".usd", ".usda", ".usdc"):
-        from dmg.usd import read_usd
+        from dmg.io.usd import read_usd
 
         return read_usd(path, **kwargs)  # type: ignore[arg-type]
     raise MotionFormatError(path, 0, f"unsupported motion file type {suffix!r}")
@@ -40,7 +40,7 @@ def save_motion(path: str | os.PathLike[str], motion: Motion, **kwargs: object) 
     if suffix == ".bvh":
         write_bvh(path, motion, **kwargs)  # type: ignore[arg-type]
     elif suffix in (".usd", ".usda", ".usdc"):
-        from dmg.usd import write_usd
+        from dmg.io.usd import write_usd
 
         write_usd(path, motion, **kwargs)  # type: ignore[arg-type]
     else:

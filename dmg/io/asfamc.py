@@ -54,9 +54,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg import rotations as rot
 from dmg.io.errors import MotionFormatError, parse_float, read_text
-from dmg.skeleton import Motion, Skeleton, SourceUnits
+from dmg.motion import rotations as rot
+from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
 log = logging.getLogger(__name__)
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg import rotations as rot
-from dmg.fileio import atomic_write
+from dmg.io.atomic import atomic_write
 from dmg.io.errors import MotionFormatError, parse_float
-from dmg.skeleton import Motion, Skeleton, SourceUnits
+from dmg.motion import rotations as rot
+from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
 log = logging.getLogger(__name__)
 

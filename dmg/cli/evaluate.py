@@ -1,0 +1,142 @@
+"""``dmg eval``: the evaluation protocol on a folder of held-out clips (see
+:mod:`dmg.evaluation.protocol`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _pairs(flag: str, pairs: list[str] | None) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for p in pairs or []:
+        for item in p.split(","):
+            if "=" not in item:
+                raise SystemExit(f"dmg eval: {flag} wants KEY=VALUE, got {item!r}")
+            k, v = item.split("=", 1)
+            out.setdefault(k.strip(), []).append(v.strip())
+    return out
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, float) and x != x:
+        return None  # NaN is not JSON
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from dmg.evaluation import protocol as ev
+    from dmg.index.database import Database, DatabaseError
+    from dmg.io.atomic import atomic_write
+    from dmg.synthesis.stream import RequestError, SynthesisOptions
+
+    try:
+        db = Database.load(args.index)
+    except (DatabaseError, OSError) as e:
+        print(f"dmg eval: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        files = ev.holdout_files(args.holdout)
+    except FileNotFoundError as e:
+        print(f"dmg eval: error: {e}", file=sys.stderr)
+        return 2
+    if not files:
+        print(f"dmg eval: error: no motion files in {args.holdout}", file=sys.stderr)
+        return 2
+    gaps = args.gap or [2.0]
+    if any(g * db.fps < 1 for g in gaps):
+        print("dmg eval: error: every --gap must be at least one frame", file=sys.stderr)
+        return 2
+    opts = SynthesisOptions(labels=_pairs("--search-label", args.search_label), seed=args.seed)
+    if args.k is not None:
+        opts.k = args.k
+    if args.b is not None:
+        opts.b = args.b
+    if args.iterations is not None:
+        opts.max_iterations = args.iterations
+    if args.previews_count < 0:
+        print("dmg eval: error: --previews-count must be >= 0", file=sys.stderr)
+        return 2
+    db.prepare(opts.labels or None)
+    drawn: list[ev.ClipResult] = []  # results that kept their motions for --previews
+    try:
+        report = ev.evaluate(db, files, gaps, opts, select=_pairs("--labels", args.labels),
+                             limit=args.limit, progress=not args.quiet,
+                             previews=args.previews_count if args.previews else 0,
+                             on_result=lambda r: drawn.append(r) if r.motions else None)
+    except RequestError as e:
+        print(f"dmg eval: error: {e}", file=sys.stderr)
+        return 2
+    report["index"] = str(Path(args.index).resolve())
+    report["holdout"] = str(Path(args.holdout).resolve())
+    print(ev.format_table(report["table"]))
+    n_ex = len(report["excluded_from_index"])
+    print(f"\n{report['clips_evaluated']} clip(s) evaluated, {len(report['skipped'])} skipped, "
+          f"{report['wall_s']:.1f} s")
+    if n_ex:
+        print(f"note: {n_ex} held-out clip(s) are also in the index; excluded from the search "
+              f"with exclude_clips ({', '.join(report['excluded_from_index'][:3])}...)")
+    for err in report["errors"]:
+        print(f"error: {err['clip']} at {err['gap_s']:g} s: {err['error']}", file=sys.stderr)
+    if report["errors"]:
+        print(f"{len(report['errors'])} clip/gap run(s) crashed in synthesis (not in the table)")
+    for s in report["skipped"][:5]:
+        print(f"skipped: {s['clip']}: {s['reason']}", file=sys.stderr)
+    if args.previews:
+        report["previews"] = []
+        for r in drawn:
+            try:
+                path = ev.preview_clip(r, ev.preview_path(args.previews, r, args.previews_format))
+            except (ValueError, OSError) as e:
+                print(f"dmg eval: error: preview of {r.clip}: {e}", file=sys.stderr)
+                continue
+            r.motions = None
+            report["previews"].append(str(path))
+            print(f"wrote preview {path}")
+    if args.json:
+        with atomic_write(args.json) as f:
+            json.dump(_jsonable(report), f, indent=1)
+            f.write("\n")
+    if args.plot:
+        ev.plot(report["table"], args.plot)
+    return 0 if report["clips_evaluated"] else 1
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "eval", help="evaluate in-betweening on held-out clips against baselines",
+        description="Keys every --gap seconds of each held-out clip, synthesis through them, "
+        "and L2P/L2Q/NPSS/foot skate/key error/smoothness/success/latency against ground "
+        "truth, beside interpolation and zero-velocity baselines, split by content label.")
+    p.add_argument("--index", required=True, metavar="INDEX", help="index from 'dmg index build'")
+    p.add_argument("--holdout", required=True, metavar="DIR", help="folder of held-out clips")
+    p.add_argument("--gap", type=float, action="append", metavar="SECONDS",
+                   help="key spacing in seconds (repeatable; default 2.0)")
+    p.add_argument("--json", metavar="OUT.json", help="write the full report")
+    p.add_argument("--plot", metavar="OUT.png", help="plot the metrics against the gap")
+    p.add_argument("--previews", metavar="DIR",
+                   help="draw stick figures of ground truth, dmg and interpolation for a few "
+                   "clips into DIR (CLIP_gapGs.png or .gif, one per gap)")
+    p.add_argument("--previews-count", type=int, default=3, metavar="N",
+                   help="clips to draw: the first clip of each content label in turn "
+                   "(default 3)")
+    p.add_argument("--previews-format", choices=("png", "gif"), default="png",
+                   help="png: one row per method; gif: one column per method (default png)")
+    p.add_argument("--limit", type=int, metavar="N", help="evaluate at most N clips")
+    p.add_argument("--labels", action="append", metavar="KEY=VALUE",
+                   help="evaluate only held-out clips with these labels, e.g. content=walk")
+    p.add_argument("--search-label", action="append", metavar="KEY=VALUE",
+                   help="restrict the search to index clips with these labels")
+    p.add_argument("--k", type=int, help="neighbours per expanded node")
+    p.add_argument("--b", type=int, help="nodes expanded per tree and iteration")
+    p.add_argument("--iterations", type=int, help="search iterations per pair")
+    p.add_argument("--seed", type=int, default=0, help="seed")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_eval)

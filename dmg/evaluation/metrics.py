@@ -1,0 +1,103 @@
+"""Motion quality metrics of the evaluation protocol (DESIGN.md, "Evaluation protocol").
+
+All take global positions ``(F, J, 3)`` metres and/or global rotations ``(F, J, 4)`` w-first.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.motion import rotations as rot
+
+SKATE_H_M = 0.02
+
+
+def floor_heights(
+    gpos: NDArray[np.floating], joints: list[int] | tuple[int, ...]
+) -> NDArray[np.floating]:
+    """Per-joint floor level ``(C,)``: the 1st percentile of each joint's height."""
+    return np.percentile(np.asarray(gpos)[:, list(joints), 1], 1.0, axis=0)
+
+
+def foot_skate_cm_s(
+    gpos: NDArray[np.floating],
+    fps: float,
+    joints: list[int] | tuple[int, ...],
+    floor_m: NDArray[np.floating] | None = None,
+) -> float:
+    """Mean height-weighted horizontal foot speed in cm/s.
+
+    Weight ``clamp(2 - 2**(h/H), 0, 1)`` with ``h`` the height above the joint's floor level
+    (``floor_m``, by default the motion's own 1st percentile) and ``H`` = 2 cm.
+    """
+    p = np.asarray(gpos, np.float64)[:, list(joints)]
+    if p.shape[0] < 2:
+        return 0.0
+    floor = floor_heights(gpos, joints) if floor_m is None else np.asarray(floor_m)
+    h = 0.5 * (p[1:, :, 1] + p[:-1, :, 1]) - floor
+    w = np.clip(2.0 - np.power(2.0, h / SKATE_H_M), 0.0, 1.0)
+    v = np.linalg.norm(p[1:, :, [0, 2]] - p[:-1, :, [0, 2]], axis=-1) * fps
+    return float(np.mean(w * v) * 100.0)
+
+
+def l2p_cm(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    """Mean over frames of the L2 norm of the global position difference (all joints), cm."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    return float(np.mean(np.linalg.norm(d.reshape(d.shape[0], -1), axis=-1)) * 100.0)
+
+
+def mpjpe_cm(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    """Mean per-joint position error, cm."""
+    return float(np.mean(np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1)) * 100.0)
+
+
+def l2q(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
+    """Mean over frames of the L2 norm of sign-aligned global quaternion differences."""
+    a = rot.abs_w(np.asarray(a, np.float64))
+    b = rot.abs_w(np.asarray(b, np.float64))
+    sign = np.where(np.sum(a * b, axis=-1, keepdims=True) < 0.0, -1.0, 1.0)
+    d = a - sign * b
+    return float(np.mean(np.linalg.norm(d.reshape(d.shape[0], -1), axis=-1)))
+
+
+def npss(gt_q: NDArray[np.floating], pred_q: NDArray[np.floating]) -> float:
+    """Normalized power spectrum similarity (Gopalakrishnan et al. 2019, as in LaFAN1).
+
+    Inputs ``(F, J, 4)`` global quaternions of one sequence (or ``(B, F, J, 4)``). The power
+    spectrum of every quaternion channel over time is normalized to a distribution; NPSS is
+    the earth mover's distance between them, averaged weighted by the ground truth's power.
+    """
+    gt = np.asarray(gt_q, np.float64)
+    pr = np.asarray(pred_q, np.float64)
+    if gt.ndim == 3:
+        gt, pr = gt[None], pr[None]
+    gt = rot.unroll(gt.reshape(gt.shape[0], gt.shape[1], -1, 4), axis=1).reshape(
+        gt.shape[0], gt.shape[1], -1
+    )
+    pr = rot.unroll(pr.reshape(pr.shape[0], pr.shape[1], -1, 4), axis=1).reshape(
+        pr.shape[0], pr.shape[1], -1
+    )
+    gt_f = np.abs(np.fft.fft(gt, axis=1)) ** 2
+    pr_f = np.abs(np.fft.fft(pr, axis=1)) ** 2
+    gt_tot = gt_f.sum(axis=1, keepdims=True)
+    pr_tot = pr_f.sum(axis=1, keepdims=True)
+    gt_n = gt_f / np.maximum(gt_tot, 1e-12)
+    pr_n = pr_f / np.maximum(pr_tot, 1e-12)
+    emd = np.linalg.norm(np.cumsum(gt_n, axis=1) - np.cumsum(pr_n, axis=1), ord=1, axis=1)
+    w = gt_tot[:, 0, :]
+    return float(np.sum(emd * w) / max(np.sum(w), 1e-12))
+
+
+def acceleration_p99(gpos: NDArray[np.floating], fps: float) -> float:
+    """99th percentile of joint acceleration magnitude, m/s^2."""
+    p = np.asarray(gpos, np.float64)
+    if p.shape[0] < 3:
+        return 0.0
+    acc = (p[2:] - 2 * p[1:-1] + p[:-2]) * fps * fps
+    return float(np.percentile(np.linalg.norm(acc, axis=-1), 99.0))
+
+
+def max_key_error_m(gpos: NDArray[np.floating], key_gpos: NDArray[np.floating]) -> float:
+    """Largest joint position error over keyframes, metres: ``(K, J, 3)`` both."""
+    return float(np.max(np.linalg.norm(np.asarray(gpos) - np.asarray(key_gpos), axis=-1)))

@@ -1,0 +1,538 @@
+"""The evaluation protocol (DESIGN.md, "Evaluation protocol"): held-out clips, keys every
+``gap`` seconds, synthesis through them, metrics on the in-between frames against ground
+truth, beside two baselines computed in the same run (interpolation and zero-velocity).
+
+Per clip and gap: keys at frames ``0, n, 2n, ...`` (``n = round(gap * fps)``), given to the
+synthesis as explicit poses (root position + local rotations of the held-out clip), so the
+clip's own frames never enter the search even if a clip of the same name is in the index
+(that clip is also excluded with ``SynthesisOptions.exclude_clips``). Every method's output
+is expressed on the held-out clip's skeleton before measuring, so the metrics compare the
+same character.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.evaluation import metrics
+from dmg.index.database import Database, clip_labels
+from dmg.motion import rotations as rot
+from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis.stream import (
+    ExplicitPose,
+    Keyframe,
+    Segment,
+    SynthesisOptions,
+    concatenate,
+    synthesize,
+)
+
+log = logging.getLogger(__name__)
+
+METHODS = ("dmg", "interpolation", "zero-velocity")
+# Metrics averaged over clips (success and latency are pooled over pairs instead).
+MEAN_METRICS = ("l2p_cm", "mpjpe_cm", "l2q", "npss", "foot_skate_cm_s", "gt_foot_skate_cm_s",
+                "key_error_mm", "smoothness")
+
+
+class EvaluationError(ValueError):
+    """A held-out clip cannot be evaluated against this index (topology, fps, length)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Keys and baselines
+
+
+def key_frames(num_frames: int, step: int) -> NDArray[np.int64]:
+    """Key frame indices ``0, step, 2 step, ...`` inside ``[0, num_frames)``, shape (K,)."""
+    if step < 1:
+        raise ValueError(f"step must be >= 1 frame, got {step}")
+    return np.arange(0, num_frames, step, dtype=np.int64)
+
+
+def interpolate_keys(
+    lrot: NDArray[np.floating], root: NDArray[np.floating], keys: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Interpolation baseline over frames ``[0, keys[-1]]``: root positions lerped, every
+    local rotation slerped between consecutive keys.
+
+    lrot: (F, J, 4) w-first, root: (F, 3) m (only the key frames are read); keys: (K,)
+    increasing frame indices starting at 0. Returns ``(keys[-1] + 1, J, 4)`` and ``(..., 3)``.
+    """
+    keys = np.asarray(keys, np.int64)
+    lk = rot.unroll(np.asarray(lrot, np.float64)[keys], axis=0)
+    rk = np.asarray(root, np.float64)[keys]
+    t = np.arange(int(keys[-1]) + 1)
+    # Segment of every frame: the key at or before it (the last key belongs to the last pair).
+    seg = np.clip(np.searchsorted(keys, t, side="right") - 1, 0, max(len(keys) - 2, 0))
+    if len(keys) == 1:
+        return lk[[0]], rk[[0]]
+    a = (t - keys[seg]) / (keys[seg + 1] - keys[seg])
+    out_rot = rot.slerp(lk[seg], lk[seg + 1], np.broadcast_to(a[:, None], (t.size, lk.shape[1])))
+    out_root = rk[seg] + a[:, None] * (rk[seg + 1] - rk[seg])
+    # Exact keys (slerp renormalizes).
+    out_rot[keys], out_root[keys] = lk, rk
+    return out_rot, out_root
+
+
+def zero_velocity_keys(
+    lrot: NDArray[np.floating], root: NDArray[np.floating], keys: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Zero-velocity baseline over ``[0, keys[-1]]``: every frame holds the previous key."""
+    keys = np.asarray(keys, np.int64)
+    t = np.arange(int(keys[-1]) + 1)
+    held = keys[np.searchsorted(keys, t, side="right") - 1]
+    return np.asarray(lrot, np.float64)[held], np.asarray(root, np.float64)[held]
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics of one result
+
+
+def _fk(skel: Skeleton, lrot: NDArray[np.floating], root: NDArray[np.floating]
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    lpos = np.repeat(np.asarray(skel.offsets, np.float64)[None], lrot.shape[0], axis=0)
+    lpos[:, skel.root] = root
+    return rot.fk(np.asarray(lrot, np.float64), lpos, skel.parents)
+
+
+def score(
+    skel: Skeleton, gt_lrot: NDArray[np.floating], gt_root: NDArray[np.floating],
+    lrot: NDArray[np.floating], root: NDArray[np.floating], keys: NDArray[np.int64],
+    fps: float, foot_joints: Sequence[int],
+) -> dict[str, float]:
+    """Protocol metrics of one motion against ground truth, both ``(keys[-1] + 1, ...)``.
+
+    Position/rotation metrics use only in-between frames (keys excluded); foot skate and
+    smoothness the whole span (the floor level of every foot joint from ground truth);
+    NPSS is the spectrum of each in-between window (the frames strictly between two keys).
+    """
+    keys = np.asarray(keys, np.int64)
+    F = int(keys[-1]) + 1
+    if lrot.shape[0] != F or gt_lrot.shape[0] != F:
+        raise ValueError(f"expected {F} frames, got {lrot.shape[0]} and {gt_lrot.shape[0]}")
+    g_rot, g_pos = _fk(skel, gt_lrot, gt_root)
+    p_rot, p_pos = _fk(skel, lrot, root)
+    between = np.ones(F, bool)
+    between[keys] = False
+    foot = list(foot_joints)
+    floor = metrics.floor_heights(g_pos, foot)
+    out: dict[str, float] = {}
+    if between.any():
+        out["l2p_cm"] = metrics.l2p_cm(p_pos[between], g_pos[between])
+        out["mpjpe_cm"] = metrics.mpjpe_cm(p_pos[between], g_pos[between])
+        out["l2q"] = metrics.l2q(p_rot[between], g_rot[between])
+        # Windows between consecutive keys; all the same length when keys are evenly spaced.
+        lens = np.diff(keys) - 1
+        if lens.size and lens.min() > 1:
+            n = int(lens.min())
+            win = np.stack([np.arange(k + 1, k + 1 + n) for k in keys[:-1]])
+            out["npss"] = metrics.npss(g_rot[win], p_rot[win])
+        else:
+            out["npss"] = float("nan")
+    else:
+        out.update(l2p_cm=float("nan"), mpjpe_cm=float("nan"), l2q=float("nan"),
+                   npss=float("nan"))
+    out["foot_skate_cm_s"] = metrics.foot_skate_cm_s(p_pos, fps, foot, floor)
+    out["gt_foot_skate_cm_s"] = metrics.foot_skate_cm_s(g_pos, fps, foot, floor)
+    out["key_error_mm"] = metrics.max_key_error_m(p_pos[keys], g_pos[keys]) * 1000.0
+    acc_gt = metrics.acceleration_p99(g_pos, fps)
+    acc = metrics.acceleration_p99(p_pos, fps)
+    out["accel_p99"] = acc
+    out["gt_accel_p99"] = acc_gt
+    out["smoothness"] = acc / acc_gt if acc_gt > 0 else float("nan")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# One clip
+
+
+@dataclass
+class ClipMotions:
+    """What a :class:`ClipResult` was measured on, kept for pictures: the key frame indices
+    ``(K,)`` and every motion over frames ``[0, keys[-1]]`` on the held-out clip's skeleton,
+    by name (``"ground truth"`` and each of :data:`METHODS`)."""
+
+    keys: NDArray[np.int64]
+    motions: dict[str, Motion]
+
+
+@dataclass
+class ClipResult:
+    """Results of one held-out clip at one gap: ``metrics[method]`` plus the synthesis'
+    per-pair facts (``connected``, ``pair_ms`` from diagnostics ``ms``, ``search_ms``) and
+    ``first_segment_ms`` (wall time from the call to the first yielded segment)."""
+
+    clip: str
+    label: str
+    gap_s: float
+    frames: int
+    keys: int
+    excluded_from_index: bool
+    metrics: dict[str, dict[str, float]]
+    connected: list[bool] = field(default_factory=list)
+    pair_ms: list[float] = field(default_factory=list)
+    search_ms: list[float] = field(default_factory=list)
+    first_segment_ms: float = float("nan")
+    # Only when asked for (evaluate_clip(keep_motions=True)); never in the JSON.
+    motions: ClipMotions | None = field(default=None, repr=False, compare=False)
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "motions"}
+
+
+def check_clip(db: Database, motion: Motion) -> None:
+    """Raise :class:`EvaluationError` if ``motion`` cannot be keyed for this index."""
+    if motion.skeleton.topology_key() != db.skeleton.topology_key():
+        raise EvaluationError(
+            f"{motion.name}: skeleton ({motion.skeleton.num_joints} joints) does not have the "
+            f"index topology ({db.num_joints} joints)")
+    if motion.skeleton.root != db.skeleton.root:
+        raise EvaluationError(f"{motion.name}: motion root differs from the index's")
+    if abs(motion.fps - db.fps) > 1e-3 * db.fps:
+        raise EvaluationError(f"{motion.name}: {motion.fps:.4g} fps, index is {db.fps:.4g} fps")
+
+
+def evaluate_clip(
+    db: Database, motion: Motion, gap_s: float, options: SynthesisOptions | None = None,
+    label: str = "", keep_motions: bool = False,
+) -> ClipResult:
+    """Run the protocol on one held-out clip at one gap (see module doc). With
+    ``keep_motions`` the result also carries the motions it measured (``.motions``).
+
+    Raises :class:`EvaluationError` if the clip does not fit the index or is shorter than
+    two keys.
+    """
+    check_clip(db, motion)
+    options = options or SynthesisOptions()
+    step = int(round(gap_s * db.fps))
+    keys = key_frames(motion.num_frames, step)
+    if keys.size < 2:
+        raise EvaluationError(
+            f"{motion.name}: {motion.num_frames} frames is too short for a {gap_s:g} s gap")
+    excluded = motion.name in db._name_to_clip
+    if excluded and motion.name not in options.exclude_clips:
+        options = replace(options, exclude_clips=[*options.exclude_clips, motion.name])
+    span = int(keys[-1]) + 1
+    gt_lrot = rot.normalize(np.asarray(motion.local_rotations[:span], np.float64))
+    gt_root = np.asarray(motion.root_positions[:span], np.float64)
+    kf = [Keyframe(time_s=float(k) / db.fps,
+                   pose=ExplicitPose(root_position=gt_root[k], local_rotations=gt_lrot[k]))
+          for k in keys]
+    t0 = time.perf_counter()
+    segs: list[Segment] = []
+    first_ms = float("nan")
+    for s in synthesize(db, kf, options):
+        if not segs:
+            first_ms = (time.perf_counter() - t0) * 1000.0
+        segs.append(s)
+    out = concatenate(segs)
+    if out.num_frames != span:
+        raise RuntimeError(
+            f"{motion.name}: synthesis gave {out.num_frames} frames, expected {span}")
+    foot = db.roles.contact_joints
+    skel = motion.skeleton
+    results = {
+        "dmg": score(skel, gt_lrot, gt_root, np.asarray(out.local_rotations, np.float64),
+                     np.asarray(out.root_positions, np.float64), keys, db.fps, foot),
+    }
+    kept: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {
+        "ground truth": (gt_lrot, gt_root),
+        "dmg": (np.asarray(out.local_rotations, np.float64),
+                np.asarray(out.root_positions, np.float64)),
+    }
+    for name, fn in (("interpolation", interpolate_keys), ("zero-velocity", zero_velocity_keys)):
+        lr, rr = fn(gt_lrot, gt_root, keys)
+        kept[name] = (lr, rr)
+        results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, db.fps, foot)
+    clip_motions = None
+    if keep_motions:
+        clip_motions = ClipMotions(keys=keys, motions={
+            name: Motion(skeleton=skel, local_rotations=lr, root_positions=rr, fps=db.fps,
+                         name=f"{motion.name} ({name})", labels=dict(motion.labels))
+            for name, (lr, rr) in kept.items()
+        })
+    return ClipResult(
+        clip=motion.name, label=label, gap_s=float(gap_s), frames=span, keys=int(keys.size),
+        excluded_from_index=excluded, metrics=results,
+        connected=[bool(s.connected) for s in segs],
+        pair_ms=[float(s.diagnostics["ms"]) for s in segs],
+        search_ms=[float(s.diagnostics["search_ms"]) for s in segs],
+        first_segment_ms=first_ms, motions=clip_motions,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# A whole held-out folder
+
+
+def holdout_files(folder: str | Path) -> list[Path]:
+    """Motion clips in ``folder`` (recursively), sorted by path."""
+    from dmg.io import MOTION_SUFFIXES
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder")
+    return sorted(p for p in folder.rglob("*") if p.suffix.lower() in MOTION_SUFFIXES
+                  and p.is_file())
+
+
+def _matches(labels: dict[str, str], select: dict[str, list[str]]) -> bool:
+    return all(labels.get(k) in v for k, v in select.items())
+
+
+def preview_selection(
+    chosen: Sequence[tuple[Path, dict[str, str]]], count: int
+) -> list[Path]:
+    """Up to ``count`` clips to draw, deterministically: the first clip (in the given order)
+    of each content label, labels in alphabetical order, then the second of each, and so on
+    (so a few previews cover as many kinds of motion as they can)."""
+    by_label: dict[str, list[Path]] = {}
+    for path, labels in chosen:
+        by_label.setdefault(labels.get("content", "?"), []).append(Path(path))
+    queues = [list(by_label[k]) for k in sorted(by_label)]
+    picked: list[Path] = []
+    while len(picked) < count and any(queues):
+        for q in queues:
+            if q and len(picked) < count:
+                picked.append(q.pop(0))
+    return picked
+
+
+def evaluate(
+    db: Database, files: Sequence[Path], gaps: Sequence[float],
+    options: SynthesisOptions | None = None, *, select: dict[str, list[str]] | None = None,
+    limit: int | None = None, progress: bool = True,
+    on_result: Callable[[ClipResult], None] | None = None, previews: int = 0,
+) -> dict[str, Any]:
+    """Evaluate every clip of ``files`` at every gap; returns the JSON-ready report
+    (``results`` per clip and gap, ``table`` rows by label/gap/method, skipped clips).
+
+    previews: keep the motions (:attr:`ClipResult.motions`) of this many clips, chosen by
+    :func:`preview_selection`, for ``on_result`` to draw (see :func:`preview_clip`)."""
+    from dmg.io import load_motion
+
+    options = options or SynthesisOptions()
+    results: list[ClipResult] = []
+    skipped: list[dict[str, str]] = []
+    excluded: list[str] = []
+    errors: list[dict[str, Any]] = []
+    chosen = []
+    for f in files:
+        labels = clip_labels(Path(f).resolve())
+        if select and not _matches(labels, select):
+            continue
+        chosen.append((Path(f), labels))
+    if limit is not None:
+        chosen = chosen[:limit]
+    keep = set(preview_selection(chosen, previews)) if previews > 0 else set()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(chosen), unit="clip", desc="evaluating", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    try:
+        for path, labels in chosen:
+            try:
+                motion = load_motion(path)
+            except Exception as e:  # a broken file is reported, not fatal
+                skipped.append({"clip": str(path), "reason": f"{type(e).__name__}: {e}"})
+                log.warning("%s: skipped (%s)", path, e)
+                if bar is not None:
+                    bar.update(1)
+                continue
+            motion.name = path.stem
+            if motion.name in db._name_to_clip:
+                excluded.append(motion.name)
+            for gap in gaps:
+                try:
+                    r = evaluate_clip(db, motion, gap, options, labels.get("content", "?"),
+                                      keep_motions=path in keep)
+                except EvaluationError as e:
+                    skipped.append({"clip": motion.name, "gap_s": str(gap), "reason": str(e)})
+                    continue
+                except Exception as e:  # a synthesis crash is a result to report, not fatal
+                    log.exception("%s at %g s: synthesis failed", motion.name, gap)
+                    errors.append({"clip": motion.name, "gap_s": float(gap),
+                                   "error": f"{type(e).__name__}: {e}"})
+                    continue
+                results.append(r)
+                if on_result is not None:
+                    on_result(r)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    if excluded:
+        log.warning("%d held-out clip(s) are in the index and were excluded from the search: %s",
+                    len(excluded), ", ".join(excluded[:5]) + (" ..." if len(excluded) > 5 else ""))
+    return {
+        "clips_evaluated": len({r.clip for r in results}),
+        "clips_selected": len(chosen),
+        "gaps_s": [float(g) for g in gaps],
+        "excluded_from_index": excluded,
+        "skipped": skipped,
+        "errors": errors,
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "options": dict(options.__dict__),
+        "table": summarize(results),
+        "results": [r.to_json() for r in results],
+    }
+
+
+def _pct(x: Iterable[float], q: float) -> float:
+    a = np.asarray(list(x), np.float64)
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def summarize(results: Sequence[ClipResult]) -> list[dict[str, Any]]:
+    """Rows ``{label, gap_s, method, clips, pairs, <metric means>, success, latency}``:
+    one per label (plus ``all``), gap and method, sorted by label, gap, method."""
+    rows = []
+    labels = sorted({r.label for r in results})
+    for label in ["all", *labels]:
+        for gap in sorted({r.gap_s for r in results}):
+            rs = [r for r in results if r.gap_s == gap and (label == "all" or r.label == label)]
+            if not rs:
+                continue
+            for method in METHODS:
+                row: dict[str, Any] = {"label": label, "gap_s": gap, "method": method,
+                                       "clips": len(rs), "pairs": sum(r.keys - 1 for r in rs)}
+                for m in MEAN_METRICS:
+                    row[m] = float(np.nanmean([r.metrics[method][m] for r in rs]))
+                row["key_error_mm_max"] = float(max(r.metrics[method]["key_error_mm"] for r in rs))
+                if method == "dmg":
+                    con = [c for r in rs for c in r.connected]
+                    ms = [x for r in rs for x in r.pair_ms]
+                    row["success"] = float(np.mean(con))
+                    row["pair_ms_median"] = _pct(ms, 50)
+                    row["pair_ms_p95"] = _pct(ms, 95)
+                    row["search_ms_median"] = _pct((x for r in rs for x in r.search_ms), 50)
+                    row["first_segment_ms_median"] = _pct((r.first_segment_ms for r in rs), 50)
+                rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Presentation
+
+
+_COLUMNS = (("label", "{:<20}", 20), ("gap_s", "{:>4.1f}", 4), ("method", "{:<13}", 13),
+            ("clips", "{:>5d}", 5), ("l2p_cm", "{:>7.2f}", 7), ("mpjpe_cm", "{:>7.2f}", 7),
+            ("l2q", "{:>6.3f}", 6), ("npss", "{:>7.4f}", 7), ("foot_skate_cm_s", "{:>6.2f}", 6),
+            ("gt_foot_skate_cm_s", "{:>6.2f}", 6), ("key_error_mm_max", "{:>7.3f}", 7),
+            ("smoothness", "{:>6.2f}", 6), ("success", "{:>6.1%}", 6),
+            ("pair_ms_median", "{:>6.1f}", 6), ("pair_ms_p95", "{:>6.1f}", 6))
+_HEAD = {"label": "label", "gap_s": "gap", "method": "method", "clips": "clips",
+         "l2p_cm": "L2P cm", "mpjpe_cm": "MPJPE", "l2q": "L2Q", "npss": "NPSS",
+         "foot_skate_cm_s": "skate", "gt_foot_skate_cm_s": "gt sk", "key_error_mm_max": "key mm",
+         "smoothness": "acc x", "success": "succ", "pair_ms_median": "ms p50",
+         "pair_ms_p95": "ms p95"}
+
+
+def format_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Compact fixed-width text table of :func:`summarize` rows."""
+    lines = [" ".join(f"{_HEAD[k]:>{w}}" if k not in ("label", "method") else f"{_HEAD[k]:<{w}}"
+                      for k, _, w in _COLUMNS)]
+    prev = None
+    for r in rows:
+        if prev is not None and (r["label"], r["gap_s"]) != prev:
+            lines.append("")
+        prev = (r["label"], r["gap_s"])
+        cells = []
+        for k, fmt, w in _COLUMNS:
+            v = r.get(k)
+            if v is None or (isinstance(v, float) and not np.isfinite(v)):
+                cells.append(" " * (w - 1) + "-")
+            else:
+                cells.append(fmt.format(v[:w] if isinstance(v, str) else v))
+        lines.append(" ".join(cells))
+    return "\n".join(lines)
+
+
+def plot(rows: Sequence[dict[str, Any]], path: str | Path, label: str = "all") -> None:
+    """Metrics against the gap, one line per method (rows of ``label``), PNG written
+    atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dmg.io.atomic import atomic_path
+
+    panels = (("l2p_cm", "L2P (cm)"), ("l2q", "L2Q"), ("npss", "NPSS"),
+              ("foot_skate_cm_s", "foot skate (cm/s)"), ("smoothness", "accel p99 / GT"),
+              ("mpjpe_cm", "MPJPE (cm)"))
+    sel = [r for r in rows if r["label"] == label]
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7), constrained_layout=True)
+    for ax, (key, title) in zip(axes.flat, panels, strict=True):
+        for method in METHODS:
+            rs = sorted((r for r in sel if r["method"] == method), key=lambda r: r["gap_s"])
+            if rs:
+                ax.plot([r["gap_s"] for r in rs], [r[key] for r in rs], "o-", label=method)
+        if key == "foot_skate_cm_s":
+            rs = sorted((r for r in sel if r["method"] == "dmg"), key=lambda r: r["gap_s"])
+            ax.plot([r["gap_s"] for r in rs], [r["gt_foot_skate_cm_s"] for r in rs], "k--",
+                    label="ground truth")
+        if key == "smoothness":
+            ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        ax.set_title(title)
+        ax.set_xlabel("gap (s)")
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend()
+    fig.suptitle(f"DMG in-betweening vs baselines ({label})")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+PREVIEW_METHODS = ("ground truth", "dmg", "interpolation")
+
+
+def preview_path(folder: str | Path, result: ClipResult, fmt: str = "png") -> Path:
+    """``FOLDER/<clip>_gap<gap>s.<fmt>``."""
+    return Path(folder) / f"{result.clip}_gap{result.gap_s:g}s.{fmt}"
+
+
+def preview_clip(
+    result: ClipResult, path: str | Path, *, max_intervals: int = 3,
+    methods: Sequence[str] = PREVIEW_METHODS,
+) -> Path:
+    """Draw ``result`` (evaluated with ``keep_motions=True``) as stick figures, ground truth
+    beside each method: a ``.png`` with one row per motion (keys and two in-betweens per key
+    interval) or a ``.gif`` with one column per motion. Shows the first ``max_intervals``
+    key intervals; keyframes in gold; each row/column titled with its method and MPJPE over
+    the whole clip. Written atomically; returns the path."""
+    from dmg.evaluation.preview import render_comparison
+
+    if result.motions is None:
+        raise ValueError(f"{result.clip}: evaluated without keep_motions, nothing to draw")
+    keys = np.asarray(result.motions.keys, np.int64)
+    m = int(min(max(max_intervals, 1), len(keys) - 1))
+    end = int(keys[m]) + 1
+    motions, labels = [], []
+    for name in methods:
+        motions.append(result.motions.motions[name].slice(0, end))
+        mp = result.metrics.get(name, {}).get("mpjpe_cm")
+        labels.append(name if mp is None or not np.isfinite(mp) else f"{name}  MPJPE {mp:.1f} cm")
+    gap_s = result.gap_s
+    span_s = (result.frames - 1) / motions[0].fps
+    shown = f"{span_s:.1f} s" if m == len(keys) - 1 else f"first {m * gap_s:g} of {span_s:.1f} s"
+    title = f"{result.clip}  ({result.label})  keys every {gap_s:g} s, {shown}"
+    path = Path(path)
+    gif = path.suffix.lower() == ".gif"
+    render_comparison(motions, path, labels=labels, keyframes=keys[: m + 1].tolist(),
+                      title=title, poses=3 * m + 1, size=(360, 400) if gif else None)
+    return path
+

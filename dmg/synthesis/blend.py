@@ -1,0 +1,134 @@
+"""Turning a chosen graph path into frames: aligned pieces, splice offsets, the connection
+blend, and the time warp.
+
+Poses here are ``(lrot (n, J, 4), root (n, 3))`` with the root rotation and position in the
+world (the search places every piece). At every splice the next piece starts from a database
+frame that only resembles the previous one; the difference is spread over the following
+frames as a decaying offset (a displacement map), forwards on the T_out side and backwards
+on the T_in side, so the keys at both ends stay exact and nothing pops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.motion import rotations as rot
+
+SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
+
+
+@dataclass
+class Piece:
+    """Frames of one aligned piece plus the pose it was matched against (``anchor``)."""
+
+    lrot: NDArray[np.float64]  # (n, J, 4)
+    root: NDArray[np.float64]  # (n, 3)
+    contacts: NDArray[np.bool_]  # (n, 4)
+    frames: NDArray[np.int64]  # (n,) db frames, -1 for keys
+    anchor_lrot: NDArray[np.float64] | None = None  # (J, 4)
+    anchor_root: NDArray[np.float64] | None = None  # (3,)
+
+    def __len__(self) -> int:
+        return int(self.lrot.shape[0])
+
+
+def decay(n: int, length: int = SPLICE_FRAMES) -> NDArray[np.float64]:
+    """Weights ``(n,)`` from ~1 down to 0 over ``length`` frames, smooth at both ends."""
+    t = np.clip((np.arange(1, n + 1)) / (length + 1), 0.0, 1.0)
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
+
+def pose_offset(
+    to_lrot: NDArray[np.float64],
+    to_root: NDArray[np.float64],
+    from_lrot: NDArray[np.float64],
+    from_root: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Offset taking pose ``from`` onto pose ``to``: rotation vectors (J, 3), root (3,) m."""
+    dq = rot.abs_w(rot.mul(to_lrot, rot.conj(from_lrot)))
+    return rot.to_scaled_angle_axis(dq), np.asarray(to_root) - np.asarray(from_root)
+
+
+def apply_offset(
+    piece_lrot: NDArray[np.float64],
+    piece_root: NDArray[np.float64],
+    drot: NDArray[np.float64],
+    droot: NDArray[np.float64],
+    weights: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Add ``weights[t]`` of an offset to every frame (left-multiplied rotations)."""
+    w = weights[:, None, None]
+    q = rot.from_scaled_angle_axis(w * drot[None])
+    return rot.mul(q, piece_lrot), piece_root + weights[:, None] * droot[None]
+
+
+def splice_forward(
+    pieces: list[Piece], first_lrot: NDArray[np.float64], first_root: NDArray[np.float64]
+) -> None:
+    """Fix each piece's start to continue the (already fixed) frame before it, in place."""
+    prev_lrot, prev_root = first_lrot, first_root
+    for p in pieces:
+        if len(p) == 0:
+            continue
+        assert p.anchor_lrot is not None and p.anchor_root is not None
+        drot, droot = pose_offset(prev_lrot, prev_root, p.anchor_lrot, p.anchor_root)
+        p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p)))
+        prev_lrot, prev_root = p.lrot[-1], p.root[-1]
+
+
+def splice_backward(
+    pieces: list[Piece], last_lrot: NDArray[np.float64], last_root: NDArray[np.float64]
+) -> None:
+    """Mirror of :func:`splice_forward`: pieces are in time order, fixed from the end."""
+    next_lrot, next_root = last_lrot, last_root
+    for p in reversed(pieces):
+        if len(p) == 0:
+            continue
+        assert p.anchor_lrot is not None and p.anchor_root is not None
+        drot, droot = pose_offset(next_lrot, next_root, p.anchor_lrot, p.anchor_root)
+        p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p))[::-1].copy())
+        next_lrot, next_root = p.lrot[0], p.root[0]
+
+
+def blend_window(
+    a_lrot: NDArray[np.float64],
+    a_root: NDArray[np.float64],
+    b_lrot: NDArray[np.float64],
+    b_root: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Cross-fade two aligned windows of equal length: root linearly, rotations by slerp."""
+    n = a_lrot.shape[0]
+    t = (np.arange(n) + 1.0) / (n + 1.0)
+    alpha = t * t * (3.0 - 2.0 * t)
+    lrot = rot.slerp(a_lrot, b_lrot, alpha[:, None])
+    root = a_root + alpha[:, None] * (b_root - a_root)
+    return lrot, root
+
+
+def time_warp(
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    n_out: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Resample ``(M, ...)`` frames to ``n_out`` frames, first and last exactly kept.
+
+    Uniform warp (the path's duration scaled to the requested one), so speed changes by one
+    constant factor and no acceleration is introduced. Returns also the source positions
+    ``(n_out,)`` (fractional frame indices).
+    """
+    m = lrot.shape[0]
+    if m == n_out:
+        return lrot, root, np.arange(m, dtype=np.float64)
+    src = np.linspace(0.0, m - 1.0, n_out)
+    i0 = np.floor(src).astype(np.int64)
+    i1 = np.minimum(i0 + 1, m - 1)
+    t = src - i0
+    lrot_w = rot.slerp(lrot[i0], lrot[i1], np.broadcast_to(t[:, None], (n_out, lrot.shape[1])))
+    root_w = root[i0] + t[:, None] * (root[i1] - root[i0])
+    # Exact ends (slerp renormalizes; keep the keys bit-identical).
+    lrot_w[0], lrot_w[-1] = lrot[0], lrot[-1]
+    root_w[0], root_w[-1] = root[0], root[-1]
+    return lrot_w, root_w, src

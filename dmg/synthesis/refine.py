@@ -1,0 +1,212 @@
+"""Refinement of the intermediate motion: foot-skate cleanup with analytic two-bone IK.
+
+Contacts come from the database's labels carried along the path. While a foot is in
+contact its pinned joint (the ankle while the heel is down, else the toe) keeps one
+horizontal position; the leg is solved analytically (hip and knee rotations, the ankle's
+world rotation kept) and the root is lowered smoothly wherever a target is out of reach.
+Offsets fade in and out around contacts and vanish at keyframes, which stay exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from dmg.motion import rotations as rot
+from dmg.motion.roles import JointRoles
+from dmg.motion.skeleton import Skeleton
+
+RAMP_FRAMES = 5
+
+
+def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """[start, stop) runs of True."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def _pin_offsets(
+    ankle: NDArray[np.float64],
+    toe: NDArray[np.float64],
+    heel_down: NDArray[np.bool_],
+    toe_only: NDArray[np.bool_],
+    keys: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """Horizontal offsets ``(F, 3)`` moving the ankle so that the foot stays planted during
+    each contact run: the ankle's position held while the heel is down, the toe's while only
+    the toe is (the ankle keeps its world rotation, so the toe's offset is the ankle's).
+
+    A run's phases chain without a jump: where the heel lifts, the toe is pinned where the
+    pinned foot put it, and the other way round. One phase of each run is the anchor, pinned
+    at a keyframe inside it (so the key is untouched; between two keys the pin moves
+    linearly from one to the other), otherwise at the run's middle frame (half of the drift
+    goes each way); the others follow from it, forwards and backwards.
+    """
+    off = np.zeros_like(ankle)
+    phase = np.where(heel_down, 1, np.where(toe_only, 2, 0))
+    for a, b in _intervals(phase > 0):
+        cuts = [a, *(a + 1 + np.flatnonzero(np.diff(phase[a:b]))).tolist(), b]
+        subs = list(zip(cuts[:-1], cuts[1:], strict=True))
+        inside = keys[(keys >= a) & (keys < b)]
+        anchor_frame = int(inside[0]) if inside.size else (a + b - 1) // 2
+        first = next(i for i, (s, e) in enumerate(subs) if s <= anchor_frame < e)
+
+        def pos(s: int) -> NDArray[np.float64]:
+            return ankle if phase[s] == 1 else toe
+
+        s0, e0 = subs[first]
+        p = pos(s0)
+        ks = inside[(inside >= s0) & (inside < e0)]
+        if ks.size >= 2:  # pinned at both keys, moving linearly between them
+            k0, k1 = int(ks[0]), int(ks[-1])
+            w = np.clip((np.arange(s0, e0) - k0) / max(k1 - k0, 1), 0.0, 1.0)[:, None]
+            pin = (1.0 - w) * p[k0] + w * p[k1]
+        else:
+            pin = np.broadcast_to(p[anchor_frame], (e0 - s0, 3))
+        off[s0:e0, [0, 2]] = pin[:, [0, 2]] - p[s0:e0, [0, 2]]
+        for s, e in subs[first + 1 :]:  # forwards: continue the previous frame's offset
+            p = pos(s)
+            off[s:e, [0, 2]] = p[s, [0, 2]] + off[s - 1, [0, 2]] - p[s:e, [0, 2]]
+        for s, e in reversed(subs[:first]):  # backwards: lead into the next frame's offset
+            p = pos(s)
+            off[s:e, [0, 2]] = p[e - 1, [0, 2]] + off[e, [0, 2]] - p[s:e, [0, 2]]
+    return off
+
+
+def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArray[np.float64]:
+    """Extend offsets beyond their runs with a linear fade over ``ramp`` frames."""
+    if not mask.any():
+        return off
+    dist, (nearest,) = ndimage.distance_transform_edt(~mask, return_indices=True)
+    w = np.clip(1.0 - dist / (ramp + 1.0), 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)  # smoothstep: a linear fade kinks the foot path at both ends
+    return off[nearest] * w[:, None]
+
+
+def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``(F,)`` 0 at each key rising linearly to 1 over ``RAMP_FRAMES``: nothing may move at a
+    key, so corrections ramp in around it."""
+    if not keys.size:
+        return np.ones(num_frames)
+    dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
+    return np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0)
+
+
+def two_bone_ik(
+    grot_parent: NDArray[np.float64],
+    hip: NDArray[np.float64],
+    knee: NDArray[np.float64],
+    ankle: NDArray[np.float64],
+    target: NDArray[np.float64],
+    hip_lrot: NDArray[np.float64],
+    knee_lrot: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """New local rotations ``(F, 4)`` of hip and knee putting the ankle on ``target (F, 3)``.
+
+    Analytic (law of cosines), after Holden's two-joint IK: bend the knee to the needed
+    angle in the current bend plane, then swing the hip so the chain points at the target.
+    """
+    eps = 1e-6
+    a, b, c, t = hip, knee, ankle, target
+    lab = np.linalg.norm(b - a, axis=-1)
+    lcb = np.linalg.norm(b - c, axis=-1)
+    lat = np.clip(np.linalg.norm(t - a, axis=-1), np.abs(lab - lcb) + eps, lab + lcb - eps)
+
+    def nrm(v: NDArray[np.float64]) -> NDArray[np.float64]:
+        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+    def angle(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.arccos(np.clip(np.sum(nrm(u) * nrm(v), axis=-1), -1.0, 1.0))
+
+    ac_ab_0 = angle(c - a, b - a)
+    ba_bc_0 = angle(a - b, c - b)
+    ac_at_0 = angle(c - a, t - a)
+    ac_ab_1 = np.arccos(np.clip((lcb**2 - lab**2 - lat**2) / (-2 * lab * lat), -1.0, 1.0))
+    ba_bc_1 = np.arccos(np.clip((lat**2 - lab**2 - lcb**2) / (-2 * lab * lcb), -1.0, 1.0))
+    axis0 = nrm(np.cross(c - a, b - a))
+    axis1 = nrm(np.cross(c - a, t - a))
+    a_gr = rot.mul(grot_parent, hip_lrot)
+    b_gr = rot.mul(a_gr, knee_lrot)
+    r0 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis0), ac_ab_1 - ac_ab_0)
+    r1 = rot.from_axis_angle(rot.inv_rotate(b_gr, axis0), ba_bc_1 - ba_bc_0)
+    r2 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis1), ac_at_0)
+    # Bend first (r0, r1 were measured on the current chain), then swing onto the target:
+    # in the hip's local frame the swing r2 must be the outer factor.
+    return rot.mul(hip_lrot, rot.mul(r2, r0)), rot.mul(knee_lrot, r1)
+
+
+def local_positions(skel: Skeleton, root: NDArray[np.float64]) -> NDArray[np.float64]:
+    lpos = np.repeat(skel.offsets[None], root.shape[0], axis=0)
+    lpos[:, skel.root] = root
+    return lpos
+
+
+def clean_foot_skate(
+    skel: Skeleton,
+    roles: JointRoles,
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    contacts: NDArray[np.bool_],
+    keys: NDArray[np.int64] | list[int],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Pin feet during contacts; returns new ``(lrot (F, J, 4), root (F, 3))``.
+
+    contacts: ``(F, 4)`` left ankle, left toe, right ankle, right toe. keys: frame indices
+    that must not change.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    F = lrot.shape[0]
+    lrot = np.array(lrot, dtype=np.float64, copy=True)
+    root = np.array(root, dtype=np.float64, copy=True)
+    key_lrot, key_root = lrot[keys].copy(), root[keys].copy()
+    key_w = _key_weights(F, keys)
+    grot, gpos = rot.fk(lrot, local_positions(skel, root), skel.parents)
+    legs = (
+        (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe, 0, 1),
+        (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
+    )
+    targets = []
+    for _hip, _knee, ankle, toe, ca, ct in legs:
+        heel_down = contacts[:, ca]
+        toe_only = contacts[:, ct] & ~heel_down
+        off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        mask = heel_down | toe_only
+        # A key inside a contact run is that run's pin, so its offset is zero already and
+        # the foot stays planted right up to the key. Only keys outside the runs need the
+        # correction ramped out (else a fade reaching them would move them).
+        off = _fade(off, mask, RAMP_FRAMES) * _key_weights(F, keys[~mask[keys]])[:, None]
+        targets.append(gpos[:, ankle] + off)
+    # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
+    drop = np.zeros(F)
+    for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
+        reach = 0.995 * (np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle]))
+        d = tgt - gpos[:, hip]
+        horiz2 = d[:, 0] ** 2 + d[:, 2] ** 2
+        need = np.sqrt(np.maximum(reach**2 - horiz2, 0.0))  # largest allowed vertical span
+        drop = np.maximum(drop, np.maximum(-d[:, 1] - need, 0.0))
+    if drop.any():
+        drop = ndimage.maximum_filter1d(drop, size=2 * RAMP_FRAMES + 1)
+        drop = ndimage.gaussian_filter1d(drop, sigma=RAMP_FRAMES / 2.0) * key_w
+        root[:, 1] -= drop
+        grot, gpos = rot.fk(lrot, local_positions(skel, root), skel.parents)
+    for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
+        parent = skel.parents[hip]
+        ankle_g = grot[:, ankle].copy()
+        hip_l, knee_l = two_bone_ik(
+            grot[:, parent],
+            gpos[:, hip],
+            gpos[:, knee],
+            gpos[:, ankle],
+            tgt,
+            lrot[:, hip],
+            lrot[:, knee],
+        )
+        lrot[:, hip] = hip_l
+        lrot[:, knee] = knee_l
+        # Keep the ankle's world orientation, so the foot stays flat on the floor.
+        knee_g = rot.mul(rot.mul(grot[:, parent], hip_l), knee_l)
+        lrot[:, ankle] = rot.inv_mul(knee_g, ankle_g)
+    # Offsets are zero at keys, but the IK's clamps leave ~1e-7 rad; keys must be bit-exact.
+    lrot[keys], root[keys] = key_lrot, key_root
+    return lrot, root

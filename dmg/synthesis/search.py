@@ -1,0 +1,509 @@
+"""Bidirectional search for one keyframe pair (Krueger, Zinke, Weber 2012, section 2).
+
+``T_out`` grows forward in time from key ``a``, ``T_in`` backward from key ``b``. Each
+iteration takes the ``b`` best unexpanded nodes of each tree by ``D_node`` (world-space
+distance of hands, feet and head to the closest node of the other tree), asks the database
+for the ``k`` nearest poses of each (F_E^15 is alignment-free, so a node's query is just its
+database frame's feature), and appends the segments that follow (T_out) or precede (T_in)
+them up to the next ground-contact change, rigidly aligned (yaw + horizontal shift) to the
+node. New segments are checked for a window of frames close, in world space, to a segment of
+the other tree; the best connection over the whole graph is kept.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from dmg.index.database import Database
+from dmg.motion import features as feat
+from dmg.motion import rotations as rot
+from dmg.motion.contacts import contact_changes
+from dmg.synthesis.graph import Connection, Tree, path_cost
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SearchParams:
+    """k: neighbours per expanded node. b: nodes expanded per tree and iteration.
+    max_iterations: budget. min_segment/max_segment: segment length bounds in frames.
+    window: blend window in frames. connect_distance_m: largest mean world-space distance of
+    the five feature points over a window for a connection. duration_weight: metres-equivalent
+    cost of a 100% deviation from the requested duration. max_warp: accepted duration ratio.
+    fallback_warp / fallback_loosen: the duration ratio accepted, and the factor on the last
+    distance threshold, by one last pass when the budget ends unconnected.
+    speed_weight: metres-equivalent cost per m/s of root-speed difference between a node and
+    a neighbour (F_E^15 is a pose, blind to speed: without it a walk's key matches runs).
+    extra_iterations: iterations run after the first connection (better paths are cheap
+    then). strict_iterations / loosen_per_iteration: after that many iterations without a
+    connection, the distance threshold grows by this fraction per iteration.
+    """
+
+    k: int = 16
+    b: int = 4
+    max_iterations: int = 12
+    min_segment: int = 6
+    max_segment: int = 30
+    window: int = 6
+    connect_distance_m: float = 0.12
+    duration_weight: float = 0.6
+    max_warp: float = 1.45
+    fallback_warp: float = 2.0
+    fallback_loosen: float = 1.5
+    extra_iterations: int = 1
+    strict_iterations: int = 4
+    loosen_per_iteration: float = 0.2
+    speed_weight: float = 0.05
+
+
+@dataclass
+class KeyPose:
+    """A key in the world: db-frame-free description used by the search.
+
+    points: (5, 3) world hands/feet/head (m). feature: (15,) F_E^15. gpos: (J, 3) world joint
+    positions (m). frame: db frame if the key is one (else -1).
+    """
+
+    points: NDArray[np.float64]
+    feature: NDArray[np.float32]
+    gpos: NDArray[np.float64]
+    frame: int = -1
+
+
+@dataclass
+class SearchResult:
+    out_tree: Tree
+    in_tree: Tree
+    connection: Connection | None
+    connected: bool
+    iterations: int
+    connections_found: int
+
+
+# One _Segments.add: (points, node, frame, time, left) arrays over the same frames.
+_SegmentPart = tuple[
+    NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]
+]
+
+
+class _Segments:
+    """All frames of one tree's segments in world space, for connection queries.
+
+    Per frame: world feature points (15,), owning node, db frame, time from/to the tree's
+    key (frames), and frames left in its segment after it (for the blend window).
+    """
+
+    def __init__(self) -> None:
+        self.parts: list[_SegmentPart] = []
+        self._tree: cKDTree | None = None
+        self.cat: tuple[NDArray[Any], ...] | None = None
+
+    def add(
+        self,
+        pts: NDArray[np.float64],
+        node: NDArray[np.int64],
+        frame: NDArray[np.int64],
+        time: NDArray[np.int64],
+        left: NDArray[np.int64],
+    ) -> None:
+        self.parts.append((pts, node, frame, time, left))
+        self._tree = None
+        self.cat = None
+
+    def arrays(self) -> tuple[NDArray[Any], ...] | None:
+        """``(points, node, frame, time, left)`` over all segments so far (None if none)."""
+        if self.cat is None and self.parts:
+            self.cat = tuple(np.concatenate(x) for x in zip(*self.parts, strict=True))
+        return self.cat
+
+    def index(self) -> cKDTree | None:
+        """kd-tree over the points of :meth:`arrays`, rebuilt only after :meth:`add`."""
+        cat = self.arrays()
+        if self._tree is None and cat is not None:
+            self._tree = cKDTree(cat[0], leafsize=32, balanced_tree=False, compact_nodes=False)
+        return self._tree
+
+
+def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per db frame: the next frame (> f) and previous frame (< f) where contacts change,
+    clamped to the clip. Cached on the database object."""
+    cached = getattr(db, "_change_tables", None)
+    if cached is not None:
+        return cached
+    F = db.num_frames
+    change = contact_changes(np.asarray(db.contacts))
+    change[np.asarray(db.clip_starts)] = True  # never cross clips
+    idx = np.arange(F)
+    # next change strictly after f: reverse cumulative minimum of change positions
+    pos = np.where(change, idx, F)
+    nxt = np.minimum.accumulate(pos[::-1])[::-1]
+    nxt = np.concatenate([nxt[1:], [F]])
+    stops = np.asarray(db.clip_stops)[np.asarray(db.clip_ids)] - 1
+    nxt = np.minimum(nxt, stops)
+    prv_pos = np.where(change, idx, -1)
+    prv = np.maximum.accumulate(prv_pos)
+    prv = np.concatenate([[-1], prv[:-1]])
+    starts = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)]
+    prv = np.maximum(prv, starts)
+    tables = (nxt.astype(np.int64), prv.astype(np.int64))
+    db._change_tables = tables  # type: ignore[attr-defined]
+    return tables
+
+
+def _root_speeds(db: Database) -> NDArray[np.float64]:
+    """Horizontal root speed (m/s) per db frame, forward difference within each clip (the
+    backward one at a clip's last frame). Cached on the database object."""
+    cached = getattr(db, "_root_speed", None)
+    if cached is not None:
+        return cached
+    r = np.asarray(db.root_positions, np.float64)[:, [0, 2]]
+    v = np.zeros(db.num_frames)
+    if db.num_frames > 1:
+        step = np.linalg.norm(np.diff(r, axis=0), axis=1) * db.fps
+        v[:-1] = step
+        last = np.asarray(db.clip_stops) - 1
+        v[last] = np.where(last > np.asarray(db.clip_starts), v[np.maximum(last - 1, 0)], 0.0)
+    db._root_speed = v  # type: ignore[attr-defined]
+    return v
+
+
+def alignment(
+    db_gpos: NDArray[np.floating],
+    target_origin: NDArray[np.floating],
+    target_yaw: float,
+    roles: object,
+) -> tuple[float, NDArray[np.float64]]:
+    """Yaw ``theta`` and ``shift`` placing a db pose's root frame onto a target root frame."""
+    origin, yaw = feat.root_frames(np.asarray(db_gpos, np.float64), roles)  # type: ignore[arg-type]
+    theta = float(target_yaw - yaw)
+    q = rot.from_yaw(np.array(theta))
+    shift = np.asarray(target_origin, np.float64) - rot.rotate(q, origin)
+    shift[1] = 0.0
+    return theta, shift
+
+
+def place(
+    points: NDArray[np.floating], theta: float, shift: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Apply an alignment to db-space points ``[..., 3]``."""
+    q = rot.from_yaw(np.array(theta))
+    return rot.rotate(q, np.asarray(points, np.float64)) + shift
+
+
+def search_pair(
+    db: Database,
+    key_a: KeyPose,
+    key_b: KeyPose,
+    target_frames: int,
+    params: SearchParams,
+    *,
+    labels: dict[str, list[str]] | None = None,
+    allowed: NDArray[np.bool_] | None = None,
+    stop_event: threading.Event | None = None,
+    rng: np.random.Generator | None = None,
+) -> SearchResult:
+    """Grow T_out from ``key_a`` and T_in from ``key_b`` until they connect (see module doc)."""
+    nxt, prv = _contact_change_tables(db)
+    rng = rng or np.random.default_rng(0)
+    T = max(int(target_frames), 1)
+    max_time = int(np.ceil(T * params.max_warp))
+    unit = float(np.mean(db.leg_lengths)) / np.sqrt(5)  # feature distance -> mean metres
+    # The keys' own speed is unknown (single poses): the pace between them stands in for it.
+    ra, rb = key_a.gpos[db.skeleton.root], key_b.gpos[db.skeleton.root]
+    pace = float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T
+
+    trees = (Tree(forward=True), Tree(forward=False))
+    keys = (key_a, key_b)
+    for tree, key in zip(trees, keys, strict=True):
+        tree.add(
+            frame=key.frame,
+            theta=0.0,
+            shift=np.zeros(3),
+            time=0,
+            parent=-1,
+            cost=0.0,
+            points=key.points,
+        )
+    segs = (_Segments(), _Segments())
+    best: Connection | None = None
+    found = 0
+    iterations = 0
+    stop_after: int | None = None
+    for it in range(params.max_iterations):
+        if stop_event is not None and stop_event.is_set():
+            break
+        iterations = it + 1
+        # D_node: world-space distance of every node to the closest node of the other tree.
+        pts = [t.points_array() for t in trees]
+        for side in (0, 1):
+            d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
+            trees[side].d_node = list(d)
+        for side in (0, 1):
+            tree = trees[side]
+            cand = np.array(
+                [
+                    n
+                    for n in range(len(tree))
+                    if not tree.expanded[n] and tree.time[n] < max_time - params.min_segment
+                ],
+                dtype=np.int64,
+            )
+            if cand.size == 0:
+                continue
+            dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
+            leaves = cand[np.argsort(dn)[: params.b]]
+            new = _grow(
+                db, tree, keys[side], leaves, params, labels, allowed, nxt, prv, unit, pace
+            )
+            if new is None:
+                continue
+            nodes, seg_pts, seg_node, seg_frame, seg_time, seg_left = new
+            segs[side].add(seg_pts, seg_node, seg_frame, seg_time, seg_left)
+            # Fast motions (runs) move the feature points far between frames; when the
+            # strict threshold has found nothing for a while, accept looser windows.
+            loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
+            c, n_found = _connect(
+                trees, segs, side, seg_pts, seg_node, seg_frame, seg_time, seg_left, T, params,
+                params.connect_distance_m * loosen,
+            )
+            found += n_found
+            if c is not None and (best is None or c.cost < best.cost):
+                best = c
+        if best is not None and stop_after is None:
+            stop_after = it + params.extra_iterations
+        if stop_after is not None and it >= stop_after:
+            break
+    if best is None and not (stop_event is not None and stop_event.is_set()) and segs[0].parts:
+        # Budget spent without a connection: the trees usually do meet, but at a duration
+        # the warp limit rejects (the database moves faster than the keys ask for) or just
+        # beyond the last distance threshold. One pass over everything grown, accepting a
+        # larger warp and a wider distance, still beats the best-effort long blend.
+        cat = segs[0].arrays()
+        assert cat is not None
+        o_pts, o_node, o_frame, o_time, o_left = cat
+        late = max(0, iterations - 1 - params.strict_iterations)
+        loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
+        best, n_found = _connect(
+            trees, segs, 0, o_pts, o_node, o_frame, o_time, o_left, T, params,
+            params.connect_distance_m * loosen, max_warp=params.fallback_warp,
+        )
+        found += n_found
+    return SearchResult(trees[0], trees[1], best, best is not None, iterations, found)
+
+
+def _grow(
+    db: Database,
+    tree: Tree,
+    key: KeyPose,
+    leaves: NDArray[np.int64],
+    params: SearchParams,
+    labels: dict[str, list[str]] | None,
+    allowed: NDArray[np.bool_] | None,
+    nxt: NDArray[np.int64],
+    prv: NDArray[np.int64],
+    unit: float,
+    pace: float,
+) -> tuple[Any, ...] | None:
+    """Expand ``leaves`` by their k nearest database poses; returns the new segments' frames."""
+    roles = db.roles
+    fj = list(roles.feature_joints)
+    gpos = db.global_positions
+    queries = np.stack(
+        [key.feature if n == 0 else np.asarray(db.features[tree.frame[n]]) for n in leaves]
+    )
+    min_rem = params.min_segment if tree.forward else -params.min_segment
+    nb_f, nb_d = db.knn(
+        queries, params.k * 3, labels=labels, min_remaining=min_rem, allowed=allowed
+    )
+    # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
+    # leaf, skipping neighbours a few frames from one already taken (same motion).
+    speed = _root_speeds(db)
+    leaf_v = np.array([pace if n == 0 else speed[tree.frame[n]] for n in leaves])
+    score = nb_d * unit + params.speed_weight * np.abs(
+        speed[np.maximum(nb_f, 0)] - leaf_v[:, None]
+    )
+    score = np.where(nb_f >= 0, score, np.inf)
+    rank = np.argsort(score, axis=1, kind="stable")
+    nb_f = np.take_along_axis(nb_f, rank, axis=1)
+    score = np.take_along_axis(score, rank, axis=1)
+    leaf_of, nbr, dist = [], [], []
+    gap = params.min_segment // 2 + 1
+    for li, leaf in enumerate(leaves):
+        tree.expanded[int(leaf)] = True
+        row = nb_f[li]
+        ok = row >= 0
+        taken = 0
+        blocked: set[int] = set()  # frames within `gap` of one already taken
+        for f, d in zip(row[ok].tolist(), score[li][ok].tolist(), strict=True):
+            if taken >= params.k:
+                break
+            if f in blocked:
+                continue
+            taken += 1
+            blocked.update(range(f - gap + 1, f + gap))
+            leaf_of.append(int(leaf))
+            nbr.append(f)
+            dist.append(d)
+    if not nbr:
+        return None
+    f = np.asarray(nbr, dtype=np.int64)
+    leaf_arr = np.asarray(leaf_of, dtype=np.int64)
+    clip_start = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
+    if tree.forward:
+        end = np.maximum(nxt[f], f + params.min_segment)
+        end = np.minimum(np.minimum(end, f + params.max_segment), f + db.frames_to_end[f])
+        first, length = f + 1, end - f
+    else:
+        start = np.minimum(prv[f], f - params.min_segment)
+        start = np.maximum(np.maximum(start, f - params.max_segment), clip_start)
+        first, length = start, f - start
+    keep = length > 0
+    f, leaf_arr, first, length = f[keep], leaf_arr[keep], first[keep], length[keep]
+    dist_arr = np.asarray(dist)[keep]
+    if f.size == 0:
+        return None
+    # Alignment of each neighbour onto its leaf's root frame (yaw + horizontal shift).
+    leaf_g = np.stack(
+        [
+            key.gpos if n == 0 else place(gpos[tree.frame[n]], tree.theta[n], tree.shift[n])
+            for n in np.unique(leaf_arr)
+        ]
+    )
+    uniq = np.unique(leaf_arr)
+    l_origin, l_yaw = feat.root_frames(leaf_g, roles)
+    li = np.searchsorted(uniq, leaf_arr)
+    n_origin, n_yaw = feat.root_frames(np.asarray(gpos[f], np.float64), roles)
+    theta = l_yaw[li] - n_yaw
+    q = rot.from_yaw(theta)
+    shift = l_origin[li] - rot.rotate(q, n_origin)
+    shift[:, 1] = 0.0
+    # All segment frames at once.
+    seg_id = np.repeat(np.arange(f.size), length)
+    offs = np.arange(seg_id.size) - np.repeat(np.cumsum(length) - length, length)
+    frames = first[seg_id] + offs
+    pts = rot.rotate(q[seg_id][:, None, :], np.asarray(gpos[frames][:, fj], np.float64))
+    pts = (pts + shift[seg_id][:, None, :]).reshape(-1, 15)
+    left = length[seg_id] - 1 - offs  # frames after this one in its segment
+    nodes = np.empty(f.size, dtype=np.int64)
+    ends = np.cumsum(length) - 1
+    for s in range(f.size):
+        leaf = int(leaf_arr[s])
+        node_row = ends[s] if tree.forward else ends[s] - length[s] + 1
+        nodes[s] = tree.add(
+            frame=int(frames[node_row]),
+            theta=float(theta[s]),
+            shift=shift[s],
+            time=tree.time[leaf] + int(length[s]),
+            parent=leaf,
+            cost=tree.cost[leaf] + float(dist_arr[s]),
+            points=pts[node_row].reshape(5, 3),
+            seg_start=int(first[s]),
+            seg_stop=int(first[s] + length[s]),
+            anchor=int(f[s]),
+        )
+    leaf_time = np.asarray(tree.time)[leaf_arr][seg_id]
+    if tree.forward:
+        times = leaf_time + 1 + offs  # frames after key a
+    else:
+        times = leaf_time + length[seg_id] - offs  # frames before key b
+    return nodes, pts, nodes[seg_id], frames, times, left
+
+
+def _connect(
+    trees: tuple[Tree, Tree],
+    segs: tuple[_Segments, _Segments],
+    side: int,
+    pts: NDArray[np.float64],
+    node: NDArray[np.int64],
+    frame: NDArray[np.int64],
+    times: NDArray[np.int64],
+    left: NDArray[np.int64],
+    target: int,
+    params: SearchParams,
+    connect_distance_m: float,
+    max_warp: float | None = None,
+) -> tuple[Connection | None, int]:
+    """Best connection between the new segment frames of tree ``side`` and the other tree.
+
+    A pair of frames (one per tree) starts a blend window of up to ``window`` frames forward
+    in both segments; it connects when the mean world-space point distance over the window
+    is below ``connect_distance_m`` and the path's duration is within the warp limits.
+    """
+    other = segs[1 - side]
+    cat = other.arrays()
+    if cat is None:
+        return None, 0
+    o_pts, o_node, o_frame, o_time, o_left = cat
+    warp = params.max_warp if max_warp is None else max_warp
+    # Only frames that some frame of the other tree could complete to an allowed duration
+    # (early on, when both trees are shallow, that is none of them).
+    live = np.flatnonzero(
+        (times + o_time.max() >= target / warp) & (times + o_time.min() <= target * warp)
+    )
+    if live.size == 0:
+        return None, 0
+    kd = other.index()
+    assert kd is not None
+    radius = connect_distance_m * np.sqrt(5)
+    kq = min(4, len(o_pts))
+    # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
+    # and exact 15-d queries against a tree the query points are far from cost seconds on
+    # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
+    _, near = kd.query(pts[live], k=kq, distance_upper_bound=radius, eps=1.0)
+    near = np.asarray(near).reshape(live.size, kq)
+    i, jj = np.nonzero(near < len(o_pts))
+    if i.size == 0:
+        return None, 0
+    j = near[i, jj]
+    i = live[i]
+    dur = times[i] + o_time[j]
+    ok = (dur >= target / warp) & (dur <= target * warp)
+    i, j, dur = i[ok], j[ok], dur[ok]
+    if i.size == 0:
+        return None, 0
+    w = params.window
+    win = np.minimum(np.minimum(left[i], o_left[j]) + 1, w)
+    steps = np.arange(w)
+    valid = steps[None, :] < win[:, None]
+    ii = np.where(valid, i[:, None] + steps, i[:, None])
+    jw = np.where(valid, j[:, None] + steps, j[:, None])
+    if side == 0:
+        ia, ib = pts[ii], o_pts[jw]
+    else:
+        ia, ib = o_pts[jw], pts[ii]
+    d = np.linalg.norm(ia - ib, axis=-1) / np.sqrt(5)
+    dist = (d * valid).sum(axis=1) / win
+    good = dist <= connect_distance_m
+    if not good.any():
+        return None, 0
+    i, j, dur, win, dist = i[good], j[good], dur[good], win[good], dist[good]
+    if side == 0:
+        n_out, n_in = node[i], o_node[j]
+        f_out, f_in, t_out, t_in = frame[i], o_frame[j], times[i], o_time[j]
+    else:
+        n_out, n_in = o_node[j], node[i]
+        f_out, f_in, t_out, t_in = o_frame[j], frame[i], o_time[j], times[i]
+    cost_out = np.asarray(trees[0].cost)[n_out]
+    cost_in = np.asarray(trees[1].cost)[n_in]
+    # Shorter windows blend more abruptly: charge for it.
+    blend = dist * (1.0 + 0.5 * (w - win) / w)
+    cost = path_cost(cost_out, cost_in, blend, dur, target, params.duration_weight)
+    b = int(np.argmin(cost))
+    return Connection(
+        out_node=int(n_out[b]),
+        in_node=int(n_in[b]),
+        out_frame=int(f_out[b]),
+        in_frame=int(f_in[b]),
+        window=int(win[b]),
+        time_out=int(t_out[b]),
+        time_in=int(t_in[b]),
+        distance=float(dist[b]),
+        cost=float(cost[b]),
+    ), int(i.size)

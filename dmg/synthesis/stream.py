@@ -1,0 +1,532 @@
+"""In-betweening with Dynamic Motion Graphs: the streaming per-pair generator.
+
+``synthesize(db, keyframes, options)`` yields one finished :class:`Segment` per keyframe
+pair as soon as it resolves. Each pair starts exactly at its first key and ends exactly at
+its second, so the frames of a yielded segment are final: later pairs never rewrite them.
+
+Per pair: bidirectional search (:mod:`dmg.synthesis.search`) → best connection in the DAG
+(:mod:`dmg.synthesis.graph`) → pieces placed in the world and spliced with decaying offsets, the
+connection cross-faded (:mod:`dmg.synthesis.blend`) → a uniform time warp to the requested gap → foot
+skate cleanup (:mod:`dmg.synthesis.refine`) → expressed on the keyframes' skeleton.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.evaluation import metrics
+from dmg.index.database import Database, leg_length
+from dmg.motion import features as feat
+from dmg.motion import rotations as rot
+from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis.blend import Piece, blend_window, splice_backward, splice_forward, time_warp
+from dmg.synthesis.refine import clean_foot_skate, local_positions
+from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
+
+log = logging.getLogger(__name__)
+
+MAX_KEYS = 10_000
+MAX_GAP_S = 60.0
+
+
+@dataclass
+class Placement:
+    """Where a key stands: ground-plane position (m, Y-up world) and heading (rad about +Y,
+    0 = facing +Z)."""
+
+    x_m: float
+    z_m: float
+    heading_rad: float
+
+
+@dataclass
+class ExplicitPose:
+    """A pose on the database's skeleton: root position (3,) m, local rotations (J, 4) w-first
+    unit quaternions (root rotation in the world)."""
+
+    root_position: NDArray[np.floating]
+    local_rotations: NDArray[np.floating]
+
+
+@dataclass
+class Keyframe:
+    """A key: time in seconds and a pose, either a database frame (``clip`` name + ``frame``
+    index within the clip) or an explicit ``pose``; ``placement`` optionally moves it."""
+
+    time_s: float
+    clip: str | None = None
+    frame: int | None = None
+    pose: ExplicitPose | None = None
+    placement: Placement | None = None
+
+
+@dataclass
+class SynthesisOptions:
+    """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
+    (1-64). max_iterations: search budget per pair (1-200). labels: restrict the search to
+    clips with these label values, e.g. ``{"content": ["walk"]}``. seed: tie-breaking; the
+    same request and seed give identical frames. exclude_clips: clips not to use."""
+
+    k: int = 16
+    b: int = 4
+    max_iterations: int = 12
+    labels: dict[str, list[str]] = field(default_factory=dict)
+    seed: int = 0
+    exclude_clips: list[str] = field(default_factory=list)
+
+
+class RequestError(ValueError):
+    """A request is invalid; ``field`` names the offending field (e.g. ``keyframes[2].time_s``)."""
+
+    def __init__(self, field: str, problem: str, *, not_found: bool = False) -> None:
+        self.field = field
+        self.problem = problem
+        self.not_found = not_found
+        super().__init__(f"{field}: {problem}")
+
+
+@dataclass
+class Segment:
+    """One resolved pair. ``motion`` holds its frames on the output skeleton: pair 0 includes
+    key 0, every pair includes its end key. ``start_frame`` is the index of the first frame
+    in the whole output timeline."""
+
+    pair_index: int
+    start_frame: int
+    motion: Motion
+    connected: bool
+    diagnostics: dict[str, Any]
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+
+
+def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOptions) -> None:
+    """Raise :class:`RequestError` naming the first invalid field."""
+    if len(keyframes) < 2:
+        raise RequestError("keyframes", f"need at least 2 keyframes, got {len(keyframes)}")
+    if len(keyframes) > MAX_KEYS:
+        raise RequestError("keyframes", f"at most {MAX_KEYS} keyframes, got {len(keyframes)}")
+    for name, v, lo, hi in (
+        ("k", options.k, 1, 256),
+        ("b", options.b, 1, 64),
+        ("max_iterations", options.max_iterations, 1, 200),
+    ):
+        if not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+            raise RequestError(f"options.{name}", f"must be an integer in [{lo}, {hi}], got {v}")
+    known = db.label_values()
+    for key, values in options.labels.items():
+        if key not in known:
+            raise RequestError(
+                f"options.labels[{key}]", f"unknown label; labels: {', '.join(known)}"
+            )
+        for value in values:
+            if value not in known[key]:
+                raise RequestError(f"options.labels[{key}]", f"unknown value {value!r}")
+    for i, clip in enumerate(options.exclude_clips):
+        if clip not in db.clip_names:
+            raise RequestError(
+                f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
+            )
+    J = db.num_joints
+    prev = -np.inf
+    for i, k in enumerate(keyframes):
+        f = f"keyframes[{i}]"
+        t = k.time_s
+        if not np.isfinite(t):
+            raise RequestError(f"{f}.time_s", f"must be finite, got {t}")
+        if t <= prev:
+            raise RequestError(f"{f}.time_s", f"times must increase: {t} after {prev}")
+        if i and round((t - prev) * db.fps) < 1:
+            raise RequestError(
+                f"{f}.time_s", f"less than one frame ({1 / db.fps:.4f} s) after the previous key"
+            )
+        if i and t - prev > MAX_GAP_S:
+            raise RequestError(f"{f}.time_s", f"gap of {t - prev:.1f} s exceeds {MAX_GAP_S:.0f} s")
+        prev = t
+        if (k.clip is None) == (k.pose is None):
+            raise RequestError(f, "give either a database frame (clip + frame) or a pose")
+        if k.clip is not None:
+            if k.clip not in db.clip_names:
+                raise RequestError(f"{f}.clip", f"unknown clip {k.clip!r}", not_found=True)
+            c = db.clip_index(k.clip)
+            n = int(db.clip_stops[c] - db.clip_starts[c])
+            if k.frame is None or not 0 <= int(k.frame) < n:
+                raise RequestError(
+                    f"{f}.frame",
+                    f"frame {k.frame} out of range [0, {n}) for clip {k.clip!r}",
+                    not_found=True,
+                )
+        else:
+            assert k.pose is not None
+            r = np.asarray(k.pose.local_rotations, dtype=np.float64)
+            p = np.asarray(k.pose.root_position, dtype=np.float64)
+            if r.shape != (J, 4):
+                raise RequestError(
+                    f"{f}.pose.local_rotations", f"expected shape ({J}, 4), got {r.shape}"
+                )
+            if p.shape != (3,):
+                raise RequestError(f"{f}.pose.root_position", f"expected shape (3,), got {p.shape}")
+            if not (np.all(np.isfinite(r)) and np.all(np.isfinite(p))):
+                raise RequestError(f"{f}.pose", "contains NaN or Inf")
+            bad = np.flatnonzero(np.abs(np.linalg.norm(r, axis=-1) - 1.0) > 1e-3)
+            if bad.size:
+                raise RequestError(
+                    f"{f}.pose.local_rotations[{int(bad[0])}]", "not a unit quaternion"
+                )
+        if k.placement is not None:
+            pl = k.placement
+            if not all(np.isfinite([pl.x_m, pl.z_m, pl.heading_rad])):
+                raise RequestError(f"{f}.placement", "contains NaN or Inf")
+            if max(abs(pl.x_m), abs(pl.z_m)) > 1e4:
+                raise RequestError(f"{f}.placement", "farther than 10 km from the origin")
+
+
+# --------------------------------------------------------------------------------------------
+# Keys in the world
+
+
+@dataclass
+class _Key:
+    lrot: NDArray[np.float64]  # (J, 4), root rotation in the world
+    root: NDArray[np.float64]  # (3,)
+    gpos: NDArray[np.float64]  # (J, 3)
+    skeleton: Skeleton
+    frame: int  # db frame or -1
+    pose: KeyPose
+
+
+def _resolve_key(db: Database, k: Keyframe, key_skeleton: Skeleton | None = None) -> _Key:
+    if k.clip is not None:
+        f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
+        skel = db.skeleton_of(f)
+        lrot = np.asarray(db.local_rotations[f], np.float64).copy()
+        root = np.asarray(db.root_positions[f], np.float64).copy()
+    else:
+        assert k.pose is not None
+        f = -1
+        skel = key_skeleton or db.skeleton
+        lrot = rot.normalize(np.asarray(k.pose.local_rotations, np.float64))
+        root = np.asarray(k.pose.root_position, np.float64).copy()
+    sr = skel.root
+    lpos = skel.offsets.copy()
+    lpos[sr] = root
+    _, gpos = rot.fk(lrot, lpos, skel.parents)
+    if k.placement is not None:
+        theta, shift = alignment(
+            gpos,
+            np.array([k.placement.x_m, 0.0, k.placement.z_m]),
+            k.placement.heading_rad,
+            db.roles,
+        )
+        lrot[sr] = rot.mul(rot.from_yaw(np.array(theta)), lrot[sr])
+        root = place(root, theta, shift)
+        # FK again rather than moving gpos: joints above the motion root stay put.
+        lpos[sr] = root
+        _, gpos = rot.fk(lrot, lpos, skel.parents)
+    leg = leg_length(skel.offsets, db.roles)
+    fe = feat.features(gpos, db.roles, leg)
+    pts = feat.world_feature_points(gpos, db.roles)
+    return _Key(lrot, root, gpos, skel, f, KeyPose(points=pts, feature=fe, gpos=gpos, frame=f))
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces
+
+
+def _piece(
+    db: Database,
+    frames: NDArray[np.int64],
+    theta: float,
+    shift: NDArray[np.float64],
+    anchor: int,
+    leg_out: float,
+) -> Piece:
+    """Database frames placed in the world and scaled to the output skeleton's leg length."""
+    sr = db.skeleton.root
+    q = rot.from_yaw(np.array(theta))
+    allf = np.concatenate([[anchor], frames])
+    lrot = np.asarray(db.local_rotations[allf], np.float64).copy()
+    lrot[:, sr] = rot.mul(q, lrot[:, sr])
+    root = np.asarray(db.root_positions[allf], np.float64)
+    ratio = leg_out / float(db.leg_lengths[int(db.skeleton_ids[anchor])])
+    if abs(ratio - 1.0) > 1e-6:
+        # Root motion scales with the legs: heights absolutely, travel relative to the anchor.
+        base = root[0].copy()
+        base[1] = 0.0
+        root = base + ratio * (root - base)
+    root = place(root, theta, shift)
+    return Piece(
+        lrot=lrot[1:],
+        root=root[1:],
+        contacts=np.asarray(db.contacts[frames]),
+        frames=frames,
+        anchor_lrot=lrot[0],
+        anchor_root=root[0],
+    )
+
+
+def _chain_pieces(
+    db: Database,
+    res: SearchResult,
+    leg_out: float,
+    out_node: int,
+    in_node: int,
+    out_until: int | None,
+    in_from: int | None,
+) -> tuple[list[Piece], list[Piece]]:
+    """Pieces along T_out from the key to ``out_node`` (its segment cut after ``out_until``)
+    and along T_in from ``in_node`` (its segment starting at ``in_from``) to the key."""
+    ot, it = res.out_tree, res.in_tree
+    outs = []
+    for n in reversed(ot.chain(out_node)):
+        stop = ot.seg_stop[n] if (n != out_node or out_until is None) else out_until + 1
+        frames = np.arange(ot.seg_start[n], stop)
+        outs.append(_piece(db, frames, ot.theta[n], ot.shift[n], ot.anchor[n], leg_out))
+    ins = []
+    for n in it.chain(in_node):
+        start = it.seg_start[n] if (n != in_node or in_from is None) else in_from
+        frames = np.arange(start, it.seg_stop[n])
+        ins.append(_piece(db, frames, it.theta[n], it.shift[n], it.anchor[n], leg_out))
+    return outs, ins
+
+
+def _cat(
+    pieces: list[Piece], J: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int64]]:
+    """Concatenate pieces (an empty chain, when a key itself is the closest node, gives
+    zero frames of ``J`` joints)."""
+    if not pieces:
+        return (np.zeros((0, J, 4)), np.zeros((0, 3)), np.zeros((0, 4), bool),
+                np.zeros(0, np.int64))
+    return (
+        np.concatenate([p.lrot for p in pieces]),
+        np.concatenate([p.root for p in pieces]),
+        np.concatenate([p.contacts for p in pieces]),
+        np.concatenate([p.frames for p in pieces]),
+    )
+
+
+def _key_contacts(k: _Key, db: Database, beside: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``(1, 4)`` contacts at a key: the database's for a frame reference; for an explicit
+    pose, those of the path frame ``beside`` it (the key's nearest database pose), so that a
+    planted foot stays planted into the key instead of sliding free around it."""
+    if k.frame >= 0:
+        return np.asarray(db.contacts[k.frame])[None]
+    return np.asarray(beside if len(beside) else np.zeros((1, 4), bool)).reshape(1, 4)
+
+
+def _assemble(
+    db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: float
+) -> tuple[
+    NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int64], dict[str, Any]
+]:
+    """Frames from key a to key b (both included) along the chosen path."""
+    c = res.connection
+    info: dict[str, Any] = {}
+    if c is not None:
+        outs, ins = _chain_pieces(
+            db, res, leg_out, c.out_node, c.in_node, c.out_frame + c.window - 1, c.in_frame
+        )
+        splice_forward(outs, ka.lrot, ka.root)
+        splice_backward(ins, kb.lrot, kb.root)
+        o_lrot, o_root, o_con, o_fr = _cat(outs, db.num_joints)
+        i_lrot, i_root, i_con, i_fr = _cat(ins, db.num_joints)
+        w = c.window
+        b_lrot, b_root = blend_window(o_lrot[-w:], o_root[-w:], i_lrot[:w], i_root[:w])
+        lrot = np.concatenate([ka.lrot[None], o_lrot[:-w], b_lrot, i_lrot[w:], kb.lrot[None]])
+        root = np.concatenate([ka.root[None], o_root[:-w], b_root, i_root[w:], kb.root[None]])
+        half = w // 2
+        con = np.concatenate(
+            [
+                _key_contacts(ka, db, o_con[:1]),
+                o_con[:-w],
+                o_con[-w:][:half],
+                i_con[:w][half:],
+                i_con[w:],
+                _key_contacts(kb, db, i_con[-1:]),
+            ]
+        )
+        frames = np.concatenate(
+            [[ka.frame], o_fr[:-w], o_fr[-w:][:half], i_fr[:w][half:], i_fr[w:], [kb.frame]]
+        )
+        info["blend_distance_m"] = round(c.distance, 4)
+        return lrot, root, con, frames, info
+    # Best effort: the closest pair of nodes, joined by a blend over the whole in-side.
+    ot, it = res.out_tree, res.in_tree
+    po = ot.points_array()
+    pi = it.points_array()
+    d = np.linalg.norm(po[:, None] - pi[None], axis=-1) / np.sqrt(5)
+    io, ii = np.unravel_index(np.argmin(d), d.shape)
+    outs, ins = _chain_pieces(db, res, leg_out, int(io), int(ii), None, None)
+    splice_forward(outs, ka.lrot, ka.root)
+    splice_backward(ins, kb.lrot, kb.root)
+    o_lrot, o_root, o_con, o_fr = _cat(outs, db.num_joints)
+    i_lrot, i_root, i_con, i_fr = _cat(ins, db.num_joints)
+    lrot = np.concatenate([ka.lrot[None], o_lrot])
+    root = np.concatenate([ka.root[None], o_root])
+    tail_lrot = np.concatenate([i_lrot, kb.lrot[None]])
+    tail_root = np.concatenate([i_root, kb.root[None]])
+    # Long blend: the in-side is offset to continue the out-side, fading to zero at key b.
+    from dmg.synthesis.blend import apply_offset, pose_offset
+
+    drot, droot = pose_offset(lrot[-1], root[-1], tail_lrot[0], tail_root[0])
+    n = tail_lrot.shape[0]
+    s = np.linspace(0.0, 1.0, n + 1)[1:]
+    wts = 1.0 - s * s * (3 - 2 * s)
+    wts[-1] = 0.0
+    tail_lrot, tail_root = apply_offset(tail_lrot, tail_root, drot, droot, wts)
+    lrot = np.concatenate([lrot, tail_lrot])
+    root = np.concatenate([root, tail_root])
+    con = np.concatenate(
+        [_key_contacts(ka, db, o_con[:1]), o_con, i_con, _key_contacts(kb, db, i_con[-1:])]
+    )
+    frames = np.concatenate([[ka.frame], o_fr, i_fr, [kb.frame]])
+    info["blend_distance_m"] = round(float(d[io, ii]), 4)
+    return lrot, root, con, frames, info
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def synthesize(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions | None = None,
+    stop_event: threading.Event | None = None,
+    params: SearchParams | None = None,
+    skeleton: Skeleton | None = None,
+) -> Iterator[Segment]:
+    """Yield one :class:`Segment` per keyframe pair, as each resolves (see module doc).
+
+    Never raises for a pair that cannot be connected: that pair is joined best-effort and
+    marked ``connected=False``. Returns early, without yielding more, once ``stop_event`` is
+    set. Raises :class:`RequestError` for invalid input before any work.
+
+    skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
+    lengths; default the database's). The output is on the first key's skeleton.
+    """
+    options = options or SynthesisOptions()
+    validate(db, keyframes, options)
+    if skeleton is not None and skeleton.topology_key() != db.skeleton.topology_key():
+        raise RequestError(
+            "skeleton",
+            f"joint topology differs from the database's "
+            f"({skeleton.num_joints} vs {db.num_joints} joints)",
+        )
+    p = params or SearchParams()
+    p = SearchParams(
+        **{**p.__dict__, "k": options.k, "b": options.b, "max_iterations": options.max_iterations}
+    )
+    labels = {k: list(v) for k, v in options.labels.items()} or None
+    allowed = None
+    if options.exclude_clips:
+        allowed = np.ones(db.num_frames, dtype=bool)
+        for name in options.exclude_clips:
+            c = db.clip_index(name)
+            allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
+    keys = [_resolve_key(db, k, skeleton) for k in keyframes]
+    out_skel = keys[0].skeleton
+    leg_out = leg_length(out_skel.offsets, db.roles)
+    fps = db.fps
+    times = np.array([k.time_s for k in keyframes])
+    key_frames = np.round((times - times[0]) * fps).astype(np.int64)
+    foot = list(db.roles.contact_joints)
+    for i in range(len(keys) - 1):
+        if stop_event is not None and stop_event.is_set():
+            return
+        t0 = time.perf_counter()
+        ka, kb = keys[i], keys[i + 1]
+        n = int(key_frames[i + 1] - key_frames[i])
+        rng = np.random.default_rng([options.seed, i])
+        res = search_pair(
+            db,
+            ka.pose,
+            kb.pose,
+            n,
+            p,
+            labels=labels,
+            allowed=allowed,
+            stop_event=stop_event,
+            rng=rng,
+        )
+        if stop_event is not None and stop_event.is_set():
+            return
+        t_search = time.perf_counter()
+        if len(res.out_tree) + len(res.in_tree) > 2:
+            lrot, root, con, frames, info = _assemble(db, res, ka, kb, leg_out)
+        else:
+            lrot = np.stack([ka.lrot, kb.lrot])
+            root = np.stack([ka.root, kb.root])
+            con = np.zeros((2, 4), bool)
+            frames = np.array([ka.frame, kb.frame])
+            info = {"blend_distance_m": float("nan")}
+        m = lrot.shape[0] - 1
+        lrot_w, root_w, src = time_warp(rot.unroll(lrot, axis=0), root, n + 1)
+        near = np.clip(np.round(src).astype(np.int64), 0, m)
+        con_w = con[near]
+        lrot_w, root_w = clean_foot_skate(out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
+        lrot_w = rot.normalize(lrot_w)
+        # Keys are exact: restore them bit for bit (normalization may touch the last digit).
+        lrot_w[0], root_w[0] = ka.lrot, ka.root
+        lrot_w[-1], root_w[-1] = kb.lrot, kb.root
+        first = 0 if i == 0 else 1
+        motion = Motion(
+            skeleton=out_skel,
+            local_rotations=lrot_w[first:].astype(np.float32),
+            root_positions=root_w[first:].astype(np.float32),
+            fps=fps,
+            name=f"pair{i}",
+        )
+        _, g = rot.fk(lrot_w, local_positions(out_skel, root_w), out_skel.parents)
+        conn = res.connection
+        used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+        diag: dict[str, Any] = {
+            "pair_index": i,
+            "connected": res.connected,
+            "best_effort": not res.connected,
+            "iterations": res.iterations,
+            "out_tree_nodes": len(res.out_tree),
+            "in_tree_nodes": len(res.in_tree),
+            "connections_found": res.connections_found,
+            "path_cost": round(float(conn.cost), 4) if conn is not None else float("nan"),
+            "path_frames": int(m + 1),
+            "frames": int(n + 1),
+            "time_warp": round(m / n, 4) if n else 1.0,
+            "foot_skate_cm_s": round(metrics.foot_skate_cm_s(g, fps, foot), 3),
+            "key_error_m": float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
+            "clips_used": [db.clip_names[u] for u in used][:16],
+            "search_ms": round((t_search - t0) * 1000, 2),
+            "ms": round((time.perf_counter() - t0) * 1000, 2),
+            **info,
+        }
+        yield Segment(
+            pair_index=i,
+            start_frame=int(key_frames[i]) + first,
+            motion=motion,
+            connected=res.connected,
+            diagnostics=diag,
+        )
+
+
+def concatenate(segments: Sequence[Segment], name: str = "synthesized") -> Motion:
+    """The whole motion of a finished synthesis (segments in pair order)."""
+    if not segments:
+        raise ValueError("no segments")
+    s0 = segments[0].motion
+    return Motion(
+        skeleton=s0.skeleton,
+        local_rotations=np.concatenate([s.motion.local_rotations for s in segments]),
+        root_positions=np.concatenate([s.motion.root_positions for s in segments]),
+        fps=s0.fps,
+        name=name,
+    )

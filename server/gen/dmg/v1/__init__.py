@@ -1,1 +1,0 @@
-"""Generated gRPC stubs (see server/protogen.py)."""
