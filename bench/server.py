@@ -71,7 +71,7 @@ def _pct(values: list[float], q: float) -> float:
 
 def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
     """``n_keys`` keys ``gap_s`` apart, hopping between walk clips (a realistic request)."""
-    from dmg.synthesis.stream import Keyframe
+    from dmg.synthesis import Keyframe
 
     rng = np.random.default_rng(seed)
     clips = [i for i, lab in enumerate(db.clip_labels) if lab.get("content") == "walk"] or list(
@@ -89,7 +89,7 @@ def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
 def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
     """``n`` random requests that the library synthesizes without raising (a request that
     crashes the engine would show up as INTERNAL over gRPC and say nothing about the server)."""
-    from dmg.synthesis.stream import SynthesisOptions, synthesize
+    from dmg.synthesis import SynthesisOptions, synthesize
 
     out, seed, failures = [], first_seed, Counter()
     while len(out) < n and seed < first_seed + 20 * n:
@@ -107,7 +107,7 @@ def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
 
 
 def inprocess_run(db, keys, options) -> tuple[float, list[float]]:
-    from dmg.synthesis.stream import synthesize
+    from dmg.synthesis import synthesize
 
     t0 = time.perf_counter()
     t_last, first, per_pair = t0, None, []
@@ -134,10 +134,9 @@ def grpc_run(client, keys, options) -> tuple[float, list[float]]:
 
 
 def bench_overhead(db, index: Path, args) -> None:
+    from dmg.synthesis import SynthesisOptions
     from dmg_clients.client import DmgClient
     from dmg_server.service import _running_server
-
-    from dmg.synthesis.stream import SynthesisOptions
 
     print(f"\n== gRPC overhead ({args.repeats} requests of {args.keys - 1} pairs, "
           f"{args.gap} s gaps, 1 worker, one request at a time)")
@@ -209,11 +208,11 @@ def _server_memory(pid: int) -> tuple[dict[int, int], int]:
 
 def bench_concurrency(db, index: Path, args) -> None:
     import grpc
-    from dmg_clients.client import keyframe_to_proto, options_to_proto
 
-    from dmg.synthesis.stream import SynthesisOptions
+    from dmg.synthesis import SynthesisOptions
     from dmg.v1 import dmg_pb2 as pb
     from dmg.v1 import dmg_pb2_grpc as pb_grpc
+    from dmg_clients.client import keyframe_to_proto, options_to_proto
 
     cmd = [sys.executable, "-m", "dmg_server.main", "--index", str(index), "--port", "0",
            "--host", "127.0.0.1", "--workers", str(args.workers), "--log-level", "INFO"]
@@ -328,10 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     args.clients = [int(x) for x in args.clients.split(",") if x.strip()]
 
     import grpc
-    from dmg_server.main import index_path_of, open_database
 
     from bench._machine import print_machine
     from dmg.index.database import Database
+    from dmg_server.main import index_path_of, open_database
 
     print_machine()
     print(f"  grpcio:  {grpc.__version__}")

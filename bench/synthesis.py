@@ -45,7 +45,7 @@ from dmg.io import load_motion  # noqa: E402
 from dmg.motion import features as feat  # noqa: E402
 from dmg.motion import rotations as rot  # noqa: E402
 from dmg.motion.skeleton import Motion  # noqa: E402
-from dmg.synthesis.stream import ExplicitPose, Keyframe, SynthesisOptions, synthesize  # noqa: E402
+from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, synthesize  # noqa: E402
 
 
 def _keys(m: Motion, db: Database, gap_s: float) -> list[Keyframe]:

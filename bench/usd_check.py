@@ -30,7 +30,7 @@ from dmg.index.database import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.io.usd import write_usd  # noqa: E402
 from dmg.motion import rotations as rot  # noqa: E402
-from dmg.synthesis.stream import ExplicitPose, Keyframe, SynthesisOptions, concatenate, synthesize  # noqa: E402
+from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, concatenate, synthesize  # noqa: E402
 
 
 def _data() -> Path:

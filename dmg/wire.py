@@ -123,7 +123,7 @@ def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
     NaN/Inf and unit quaternions per joint (named), placement values, the request's span.
     Counts, times, clip names and frame ranges are :func:`dmg.synthesis.stream.validate`'s.
     """
-    from dmg.synthesis.stream import ExplicitPose, Keyframe, Placement
+    from dmg.synthesis import ExplicitPose, Keyframe, Placement
 
     if len(keys) > MAX_KEYFRAMES:  # before converting a huge request
         raise _invalid("keyframes", f"at most {MAX_KEYFRAMES} keyframes, got {len(keys)}")
@@ -191,8 +191,8 @@ def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
 
 
 def options_from_proto(db: Any, opts: Any) -> Any:
-    """``SynthesisOptions`` to :class:`dmg.synthesis.stream.SynthesisOptions` (defaults for unset)."""
-    from dmg.synthesis.stream import SynthesisOptions
+    """``SynthesisOptions`` to :class:`dmg.synthesis.SynthesisOptions` (defaults for unset)."""
+    from dmg.synthesis import SynthesisOptions
 
     kwargs: dict[str, Any] = {}
     for name, (lo, hi) in OPTION_RANGES.items():

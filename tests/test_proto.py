@@ -7,8 +7,9 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import generate as protogen
 import pytest
+
+import generate as protogen
 
 pytest.importorskip("grpc_tools")
 

@@ -20,13 +20,12 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
+
+from dmg import synthesis  # noqa: E402
+from dmg.index.database import Database  # noqa: E402
+from dmg.v1 import dmg_pb2 as pb
 from dmg_clients.client import DmgClient, DmgRpcError, PairEvent, StreamHeader, StreamSummary
 from dmg_server.service import SERVICE_NAME, _running_server, start_server
-
-from dmg.v1 import dmg_pb2 as pb
-
-synthesis = pytest.importorskip("dmg.synthesis.stream")
-from dmg.index.database import Database  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -18,11 +18,7 @@ from dmg.index.database import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
-from dmg.synthesis.blend import Piece, blend_window, splice_forward, time_warp
-from dmg.synthesis.graph import path_cost
-from dmg.synthesis.refine import clean_foot_skate, two_bone_ik
-from dmg.synthesis.search import KeyPose, SearchParams, search_pair
-from dmg.synthesis.stream import (
+from dmg.synthesis import (
     ExplicitPose,
     Keyframe,
     Placement,
@@ -31,6 +27,10 @@ from dmg.synthesis.stream import (
     concatenate,
     synthesize,
 )
+from dmg.synthesis.blend import Piece, blend_window, splice_forward, time_warp
+from dmg.synthesis.graph import path_cost
+from dmg.synthesis.refine import clean_foot_skate, two_bone_ik
+from dmg.synthesis.search import KeyPose, SearchParams, search_pair
 
 HOLDOUT = "dataset-1_walk_normal_001"
 STYLES = ("normal", "angry", "masculinity", "happy", "proud", "tired")

@@ -1,7 +1,7 @@
 """Typed Python client of ``dmg.v1.DmgService``.
 
     from dmg_clients.client import DmgClient
-    from dmg.synthesis.stream import Keyframe, SynthesisOptions
+    from dmg.synthesis import Keyframe, SynthesisOptions
 
     with DmgClient("localhost:50051") as client:
         info = client.describe()

@@ -35,7 +35,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from dmg.evaluation import protocol as ev
     from dmg.index.database import Database, DatabaseError
     from dmg.io.atomic import atomic_write
-    from dmg.synthesis.stream import RequestError, SynthesisOptions
+    from dmg.synthesis import RequestError, SynthesisOptions
 
     try:
         db = Database.load(args.index)

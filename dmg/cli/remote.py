@@ -4,7 +4,8 @@
 namespace; :func:`add_remote_arguments` adds the same options to any parser, and
 ``python -m dmg.cli.remote`` runs it standalone. It behaves like local ``dmg synth``:
 
-- keys from a keys JSON file (``--keys``, format and options of :mod:`dmg.synthesis.keys`; command-line
+- keys from a keys JSON file (``--keys``, format and options of :mod:`dmg.synthesis.keys`;
+  command-line
   ``--k/--b/--iterations/--seed/--label`` override the file's options), or every ``--every``
   seconds of ``--keys-from``: a motion file (explicit poses, sent with that file's skeleton)
   or the name of a clip of the served database (frame references). A key clip that is in the
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import grpc
+
 from dmg_clients.client import (
     DatabaseInfo,
     DmgClient,
@@ -75,7 +77,7 @@ def keys_every(
 
     A clip of the served database gives frame references (``skeleton`` None); a motion file
     gives explicit poses (:func:`dmg.synthesis.keys.keyframes_from_clip`) on the file's skeleton."""
-    from dmg.synthesis.stream import Keyframe
+    from dmg.synthesis import Keyframe
 
     if not (math.isfinite(every_s) and every_s > 0):
         raise ValueError(f"--every must be a positive number of seconds, got {every_s}")
@@ -97,7 +99,7 @@ def options_from_args(args: argparse.Namespace, base: Any = None) -> Any:
     """``base`` options (e.g. a keys file's) with the command line's overrides."""
     from dataclasses import replace
 
-    from dmg.synthesis.stream import SynthesisOptions
+    from dmg.synthesis import SynthesisOptions
 
     over: dict[str, Any] = {}
     for name, attr in (("k", "k"), ("b", "b"), ("max_iterations", "iterations"), ("seed", "seed")):
@@ -171,7 +173,7 @@ def _fail(message: str, code: int = 2) -> int:
 
 def run_remote_synth(args: argparse.Namespace) -> int:
     """Run ``dmg synth --server ...`` (see the module docstring for fields and exit codes)."""
-    from dmg.synthesis.stream import RequestError
+    from dmg.synthesis import RequestError
 
     out = Path(args.output)
     suffix = out.suffix.lower()

@@ -37,8 +37,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         return 2
     from dmg.index.database import Database, DatabaseError
     from dmg.io import MotionFormatError, load_motion, save_motion
+    from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
     from dmg.synthesis.keys import keyframes_from_clip, load_keys
-    from dmg.synthesis.stream import RequestError, SynthesisOptions, concatenate, synthesize
 
     t0 = time.perf_counter()
     try:

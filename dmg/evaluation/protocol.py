@@ -26,7 +26,7 @@ from dmg.evaluation import metrics
 from dmg.index.database import Database, clip_labels
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton
-from dmg.synthesis.stream import (
+from dmg.synthesis import (
     ExplicitPose,
     Keyframe,
     Segment,

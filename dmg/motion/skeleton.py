@@ -105,6 +105,16 @@ class Skeleton:
         _, gpos = rot.fk(rot.identity((self.num_joints,)), self.offsets, self.parents)
         return gpos
 
+    def local_positions(self, root_positions: NDArray[np.floating]) -> NDArray[np.float64]:
+        """``(..., J, 3)`` metres: the rest offsets with ``root_positions (..., 3)`` written
+        in as the root's translation (the one place a pose's local positions are made)."""
+        root = np.asarray(root_positions, dtype=np.float64)
+        if root.shape[-1:] != (3,):
+            raise ValueError(f"root_positions must have shape (..., 3), got {root.shape}")
+        lpos = np.broadcast_to(self.offsets, (*root.shape[:-1], self.num_joints, 3)).copy()
+        lpos[..., self.root, :] = root
+        return lpos
+
     def leg_length(self, hip: int, knee: int, ankle: int) -> float:
         """Length of one leg chain in metres (upper + lower leg), used to normalize features."""
         return (
@@ -158,9 +168,7 @@ class Motion:
 
     def local_positions(self) -> NDArray[np.floating]:
         """``(F, J, 3)`` metres: rest offsets with the root translation written in."""
-        lpos = np.repeat(self.skeleton.offsets[None], self.num_frames, axis=0)
-        lpos[:, self.skeleton.root] = self.root_positions
-        return lpos
+        return self.skeleton.local_positions(self.root_positions)
 
     def fk(self) -> tuple[NDArray[np.floating], NDArray[np.floating]]:
         """Global rotations ``(F, J, 4)`` and global positions ``(F, J, 3)`` metres."""

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from dmg.motion.skeleton import Motion
-from dmg.synthesis.stream import ExplicitPose, Keyframe, Placement, RequestError, SynthesisOptions
+from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestError, SynthesisOptions
 
 
 def _placement(d: dict[str, Any], where: str) -> Placement:

@@ -5,9 +5,9 @@ pair as soon as it resolves. Each pair starts exactly at its first key and ends 
 its second, so the frames of a yielded segment are final: later pairs never rewrite them.
 
 Per pair: bidirectional search (:mod:`dmg.synthesis.search`) → best connection in the DAG
-(:mod:`dmg.synthesis.graph`) → pieces placed in the world and spliced with decaying offsets, the
-connection cross-faded (:mod:`dmg.synthesis.blend`) → a uniform time warp to the requested gap → foot
-skate cleanup (:mod:`dmg.synthesis.refine`) → expressed on the keyframes' skeleton.
+(:mod:`dmg.synthesis.graph`) → pieces placed in the world and spliced with decaying offsets,
+the connection cross-faded (:mod:`dmg.synthesis.blend`) → a uniform time warp to the requested
+gap → foot skate cleanup (:mod:`dmg.synthesis.refine`) → expressed on the keyframes' skeleton.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,69 +29,15 @@ from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.blend import Piece, blend_window, splice_backward, splice_forward, time_warp
 from dmg.synthesis.refine import clean_foot_skate, local_positions
+from dmg.synthesis.request import (
+    Keyframe,
+    RequestError,
+    SynthesisOptions,
+    validate,
+)
 from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
 
 log = logging.getLogger(__name__)
-
-MAX_KEYS = 10_000
-MAX_GAP_S = 60.0
-
-
-@dataclass
-class Placement:
-    """Where a key stands: ground-plane position (m, Y-up world) and heading (rad about +Y,
-    0 = facing +Z)."""
-
-    x_m: float
-    z_m: float
-    heading_rad: float
-
-
-@dataclass
-class ExplicitPose:
-    """A pose on the database's skeleton: root position (3,) m, local rotations (J, 4) w-first
-    unit quaternions (root rotation in the world)."""
-
-    root_position: NDArray[np.floating]
-    local_rotations: NDArray[np.floating]
-
-
-@dataclass
-class Keyframe:
-    """A key: time in seconds and a pose, either a database frame (``clip`` name + ``frame``
-    index within the clip) or an explicit ``pose``; ``placement`` optionally moves it."""
-
-    time_s: float
-    clip: str | None = None
-    frame: int | None = None
-    pose: ExplicitPose | None = None
-    placement: Placement | None = None
-
-
-@dataclass
-class SynthesisOptions:
-    """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
-    (1-64). max_iterations: search budget per pair (1-200). labels: restrict the search to
-    clips with these label values, e.g. ``{"content": ["walk"]}``. seed: tie-breaking; the
-    same request and seed give identical frames. exclude_clips: clips not to use."""
-
-    k: int = 16
-    b: int = 4
-    max_iterations: int = 12
-    labels: dict[str, list[str]] = field(default_factory=dict)
-    seed: int = 0
-    exclude_clips: list[str] = field(default_factory=list)
-
-
-class RequestError(ValueError):
-    """A request is invalid; ``field`` names the offending field (e.g. ``keyframes[2].time_s``)."""
-
-    def __init__(self, field: str, problem: str, *, not_found: bool = False) -> None:
-        self.field = field
-        self.problem = problem
-        self.not_found = not_found
-        super().__init__(f"{field}: {problem}")
-
 
 @dataclass
 class Segment:
@@ -104,91 +50,6 @@ class Segment:
     motion: Motion
     connected: bool
     diagnostics: dict[str, Any]
-
-
-# --------------------------------------------------------------------------------------------
-# Validation
-
-
-def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOptions) -> None:
-    """Raise :class:`RequestError` naming the first invalid field."""
-    if len(keyframes) < 2:
-        raise RequestError("keyframes", f"need at least 2 keyframes, got {len(keyframes)}")
-    if len(keyframes) > MAX_KEYS:
-        raise RequestError("keyframes", f"at most {MAX_KEYS} keyframes, got {len(keyframes)}")
-    for name, v, lo, hi in (
-        ("k", options.k, 1, 256),
-        ("b", options.b, 1, 64),
-        ("max_iterations", options.max_iterations, 1, 200),
-    ):
-        if not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-            raise RequestError(f"options.{name}", f"must be an integer in [{lo}, {hi}], got {v}")
-    known = db.label_values()
-    for key, values in options.labels.items():
-        if key not in known:
-            raise RequestError(
-                f"options.labels[{key}]", f"unknown label; labels: {', '.join(known)}"
-            )
-        for value in values:
-            if value not in known[key]:
-                raise RequestError(f"options.labels[{key}]", f"unknown value {value!r}")
-    for i, clip in enumerate(options.exclude_clips):
-        if clip not in db.clip_names:
-            raise RequestError(
-                f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
-            )
-    J = db.num_joints
-    prev = -np.inf
-    for i, k in enumerate(keyframes):
-        f = f"keyframes[{i}]"
-        t = k.time_s
-        if not np.isfinite(t):
-            raise RequestError(f"{f}.time_s", f"must be finite, got {t}")
-        if t <= prev:
-            raise RequestError(f"{f}.time_s", f"times must increase: {t} after {prev}")
-        if i and round((t - prev) * db.fps) < 1:
-            raise RequestError(
-                f"{f}.time_s", f"less than one frame ({1 / db.fps:.4f} s) after the previous key"
-            )
-        if i and t - prev > MAX_GAP_S:
-            raise RequestError(f"{f}.time_s", f"gap of {t - prev:.1f} s exceeds {MAX_GAP_S:.0f} s")
-        prev = t
-        if (k.clip is None) == (k.pose is None):
-            raise RequestError(f, "give either a database frame (clip + frame) or a pose")
-        if k.clip is not None:
-            if k.clip not in db.clip_names:
-                raise RequestError(f"{f}.clip", f"unknown clip {k.clip!r}", not_found=True)
-            c = db.clip_index(k.clip)
-            n = int(db.clip_stops[c] - db.clip_starts[c])
-            if k.frame is None or not 0 <= int(k.frame) < n:
-                raise RequestError(
-                    f"{f}.frame",
-                    f"frame {k.frame} out of range [0, {n}) for clip {k.clip!r}",
-                    not_found=True,
-                )
-        else:
-            assert k.pose is not None
-            r = np.asarray(k.pose.local_rotations, dtype=np.float64)
-            p = np.asarray(k.pose.root_position, dtype=np.float64)
-            if r.shape != (J, 4):
-                raise RequestError(
-                    f"{f}.pose.local_rotations", f"expected shape ({J}, 4), got {r.shape}"
-                )
-            if p.shape != (3,):
-                raise RequestError(f"{f}.pose.root_position", f"expected shape (3,), got {p.shape}")
-            if not (np.all(np.isfinite(r)) and np.all(np.isfinite(p))):
-                raise RequestError(f"{f}.pose", "contains NaN or Inf")
-            bad = np.flatnonzero(np.abs(np.linalg.norm(r, axis=-1) - 1.0) > 1e-3)
-            if bad.size:
-                raise RequestError(
-                    f"{f}.pose.local_rotations[{int(bad[0])}]", "not a unit quaternion"
-                )
-        if k.placement is not None:
-            pl = k.placement
-            if not all(np.isfinite([pl.x_m, pl.z_m, pl.heading_rad])):
-                raise RequestError(f"{f}.placement", "contains NaN or Inf")
-            if max(abs(pl.x_m), abs(pl.z_m)) > 1e4:
-                raise RequestError(f"{f}.placement", "farther than 10 km from the origin")
 
 
 # --------------------------------------------------------------------------------------------

@@ -94,7 +94,7 @@ class DmgServicer:
 
     # ---- streaming -------------------------------------------------------------------------
     def _parse(self, request: Any) -> tuple[list[Any], Any, Any]:
-        from dmg.synthesis.stream import RequestError, validate
+        from dmg.synthesis import RequestError, validate
 
         keyframes = convert.keyframes_from_proto(self.db, request.keyframes)
         options = convert.options_from_proto(self.db, request.options)

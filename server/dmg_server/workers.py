@@ -119,7 +119,7 @@ def _run_job(
     import numpy as np
 
     from dmg import wire as convert
-    from dmg.synthesis.stream import RequestError, synthesize
+    from dmg.synthesis import RequestError, synthesize
     from dmg.v1 import dmg_pb2 as pb
 
     t0 = t_last = time.perf_counter()
