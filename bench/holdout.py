@@ -19,7 +19,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from dmg.index.database import Database  # noqa: E402
+from dmg.index import Database  # noqa: E402
 from dmg.io import datasets  # noqa: E402
 
 EVERY = 10

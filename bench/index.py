@@ -61,7 +61,7 @@ def _peak_rss() -> dict[str, int]:
 
 
 def phase_build(paths: list[str], index: str, workers: int | None) -> dict:
-    from dmg.index.database import Database
+    from dmg.index import Database
 
     t0 = time.perf_counter()
     db = Database.build(paths, progress=False, workers=workers)
@@ -109,7 +109,7 @@ def _naive_knn(feats, q, k):  # type: ignore[no-untyped-def]
 def phase_warm(index: str, n_single: int) -> dict:
     import numpy as np
 
-    from dmg.index.database import Database
+    from dmg.index import Database
 
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()

@@ -329,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     import grpc
 
     from bench._machine import print_machine
-    from dmg.index.database import Database
+    from dmg.index import Database
     from dmg_server.main import index_path_of, open_database
 
     print_machine()

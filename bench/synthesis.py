@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench._machine import print_machine  # noqa: E402
-from dmg.index.database import Database  # noqa: E402
+from dmg.index import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.motion import features as feat  # noqa: E402
 from dmg.motion import rotations as rot  # noqa: E402

@@ -26,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from dmg.index.database import Database  # noqa: E402
+from dmg.index import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.io.usd import write_usd  # noqa: E402
 from dmg.motion import rotations as rot  # noqa: E402

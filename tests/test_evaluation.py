@@ -11,7 +11,7 @@ import pytest
 
 from dmg.cli import main
 from dmg.evaluation import protocol as ev
-from dmg.index.database import Database
+from dmg.index import Database
 from dmg.io import load_motion
 from dmg.motion import rotations as rot
 

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dmg.index.database import leg_length
+from dmg.index import leg_length
 from dmg.io.bvh import read_bvh
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from dmg import synthesis  # noqa: E402
-from dmg.index.database import Database  # noqa: E402
+from dmg.index import Database  # noqa: E402
 from dmg.v1 import dmg_pb2 as pb
 from dmg_clients.client import DmgClient, DmgRpcError, PairEvent, StreamHeader, StreamSummary
 from dmg_server.service import SERVICE_NAME, _running_server, start_server

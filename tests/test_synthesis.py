@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dmg.evaluation import metrics
-from dmg.index.database import Database
+from dmg.index import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts

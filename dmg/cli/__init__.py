@@ -42,7 +42,7 @@ def _print_summary(info: dict[str, Any], out: TextIO = sys.stdout) -> None:
 
 
 def _cmd_index_build(args: argparse.Namespace) -> int:
-    from dmg.index.database import Database, DatabaseError
+    from dmg.index import Database, DatabaseError
     from dmg.io.errors import MotionFormatError
 
     t0 = time.perf_counter()
@@ -60,7 +60,7 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_index_info(args: argparse.Namespace) -> int:
-    from dmg.index.database import Database, DatabaseError
+    from dmg.index import Database, DatabaseError
 
     try:
         db = Database.load(args.index)

@@ -33,7 +33,7 @@ def _jsonable(x: Any) -> Any:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from dmg.evaluation import protocol as ev
-    from dmg.index.database import Database, DatabaseError
+    from dmg.index import Database, DatabaseError
     from dmg.io.atomic import atomic_write
     from dmg.synthesis import RequestError, SynthesisOptions
 

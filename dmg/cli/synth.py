@@ -35,7 +35,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     if not args.index:
         print("dmg synth: give --index INDEX (or --server HOST:PORT)", file=sys.stderr)
         return 2
-    from dmg.index.database import Database, DatabaseError
+    from dmg.index import Database, DatabaseError
     from dmg.io import MotionFormatError, load_motion, save_motion
     from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
     from dmg.synthesis.keys import keyframes_from_clip, load_keys

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.evaluation import metrics
-from dmg.index.database import Database, clip_labels
+from dmg.index import Database, clip_labels
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import (

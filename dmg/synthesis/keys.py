@@ -136,6 +136,20 @@ def keyframes_to_json(
     return res
 
 
+def frames_every(num_frames: int, fps: float, every_s: float) -> list[int]:
+    """Key frame indices every ``every_s`` seconds of a ``num_frames`` clip at ``fps``: frames
+    ``round(i * every_s * fps)`` for i = 0, 1, ..., and always the last frame, so the keys span
+    the whole clip (the one definition of "keys every N seconds").
+
+    Raises :class:`RequestError` (field ``every``) unless ``every_s`` is a positive number."""
+    if not (np.isfinite(every_s) and every_s > 0):
+        raise RequestError("every", f"must be a positive number of seconds, got {every_s}")
+    if num_frames < 1:
+        return []
+    steps = np.round(np.arange(0.0, (num_frames - 1) / fps + 1e-9, every_s) * fps).astype(int)
+    return sorted({*steps.tolist(), num_frames - 1})
+
+
 def keyframes_from_clip(motion: Motion, every_s: float) -> tuple[list[Keyframe], list[int]]:
     """Keys at the clip's frames 0, n, 2n, ... (n = round(every_s * fps)) up to its last frame,
     as explicit poses. Returns the keys and their frame indices."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg.index.database import Database
+from dmg.index import Database
 
 # Limits of a request, refused before any work is done.
 MAX_KEYS = 10_000

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from dmg.index.database import Database
+from dmg.index import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import contact_changes

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.evaluation import metrics
-from dmg.index.database import Database, leg_length
+from dmg.index import Database, leg_length
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton

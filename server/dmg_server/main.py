@@ -43,7 +43,7 @@ def index_path_of(db: Any) -> str:
 
 def open_database(index: str | None, data: str | None) -> tuple[Any, str]:
     """``(database, index file path)`` for the command-line choice."""
-    from dmg.index.database import Database
+    from dmg.index import Database
 
     if index:
         return Database.load(index), str(index)

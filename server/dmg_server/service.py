@@ -236,7 +236,7 @@ class RunningServer:
 
     def load(self, index_path: str | Path, db: Any = None) -> None:
         """Open the index (in this process and in every worker), then report SERVING."""
-        from dmg.index.database import Database
+        from dmg.index import Database
 
         t0 = time.perf_counter()
         db = db if db is not None else Database.load(index_path)

@@ -50,7 +50,7 @@ def _worker_main(index_path: str, slot: int, conn: Connection, ctrl: Connection)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s worker{slot} %(message)s")
-    from dmg.index.database import Database
+    from dmg.index import Database
 
     db = Database.load(index_path)
     try:
