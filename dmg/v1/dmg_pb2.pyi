@@ -184,6 +184,42 @@ class SynthesizeRequest(_message.Message):
     pose_skeleton: Skeleton
     def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
+class PairDiagnostics(_message.Message):
+    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used")
+    PAIR_INDEX_FIELD_NUMBER: _ClassVar[int]
+    CONNECTED_FIELD_NUMBER: _ClassVar[int]
+    ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    OUT_TREE_NODES_FIELD_NUMBER: _ClassVar[int]
+    IN_TREE_NODES_FIELD_NUMBER: _ClassVar[int]
+    CONNECTIONS_FOUND_FIELD_NUMBER: _ClassVar[int]
+    PATH_COST_FIELD_NUMBER: _ClassVar[int]
+    PATH_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    TIME_WARP_FIELD_NUMBER: _ClassVar[int]
+    FOOT_SKATE_CM_S_FIELD_NUMBER: _ClassVar[int]
+    KEY_ERROR_M_FIELD_NUMBER: _ClassVar[int]
+    SEARCH_MS_FIELD_NUMBER: _ClassVar[int]
+    MS_FIELD_NUMBER: _ClassVar[int]
+    BLEND_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
+    CLIPS_USED_FIELD_NUMBER: _ClassVar[int]
+    pair_index: int
+    connected: bool
+    iterations: int
+    out_tree_nodes: int
+    in_tree_nodes: int
+    connections_found: int
+    path_cost: float
+    path_frames: int
+    frames: int
+    time_warp: float
+    foot_skate_cm_s: float
+    key_error_m: float
+    search_ms: float
+    ms: float
+    blend_distance_m: float
+    clips_used: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ...) -> None: ...
+
 class DiagnosticValue(_message.Message):
     __slots__ = ("number_value", "int_value", "bool_value", "string_value")
     NUMBER_VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -209,7 +245,7 @@ class SynthesisHeader(_message.Message):
     def __init__(self, skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., fps: _Optional[float] = ..., pair_count: _Optional[int] = ..., keyframe_count: _Optional[int] = ...) -> None: ...
 
 class PairResult(_message.Message):
-    __slots__ = ("pair_index", "start_frame", "frame_count", "joint_count", "local_rotations", "root_positions", "connected", "diagnostics", "compute_time_s")
+    __slots__ = ("pair_index", "start_frame", "frame_count", "joint_count", "local_rotations", "root_positions", "connected", "diagnostics", "compute_time_s", "pair_diagnostics")
     class DiagnosticsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -226,6 +262,7 @@ class PairResult(_message.Message):
     CONNECTED_FIELD_NUMBER: _ClassVar[int]
     DIAGNOSTICS_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_TIME_S_FIELD_NUMBER: _ClassVar[int]
+    PAIR_DIAGNOSTICS_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     start_frame: int
     frame_count: int
@@ -235,7 +272,8 @@ class PairResult(_message.Message):
     connected: bool
     diagnostics: _containers.MessageMap[str, DiagnosticValue]
     compute_time_s: float
-    def __init__(self, pair_index: _Optional[int] = ..., start_frame: _Optional[int] = ..., frame_count: _Optional[int] = ..., joint_count: _Optional[int] = ..., local_rotations: _Optional[_Iterable[float]] = ..., root_positions: _Optional[_Iterable[float]] = ..., connected: _Optional[bool] = ..., diagnostics: _Optional[_Mapping[str, DiagnosticValue]] = ..., compute_time_s: _Optional[float] = ...) -> None: ...
+    pair_diagnostics: PairDiagnostics
+    def __init__(self, pair_index: _Optional[int] = ..., start_frame: _Optional[int] = ..., frame_count: _Optional[int] = ..., joint_count: _Optional[int] = ..., local_rotations: _Optional[_Iterable[float]] = ..., root_positions: _Optional[_Iterable[float]] = ..., connected: _Optional[bool] = ..., diagnostics: _Optional[_Mapping[str, DiagnosticValue]] = ..., compute_time_s: _Optional[float] = ..., pair_diagnostics: _Optional[_Union[PairDiagnostics, _Mapping]] = ...) -> None: ...
 
 class SynthesisSummary(_message.Message):
     __slots__ = ("pair_count", "connected_pair_count", "unconnected_pair_indices", "frame_count", "compute_time_s", "queue_time_s")
@@ -276,7 +314,7 @@ class ExportUsdRequest(_message.Message):
     def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., format: _Optional[_Union[UsdFormat, str]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
 class ExportProgress(_message.Message):
-    __slots__ = ("pair_index", "pair_count", "connected", "frame_count", "diagnostics", "compute_time_s")
+    __slots__ = ("pair_index", "pair_count", "connected", "frame_count", "diagnostics", "compute_time_s", "pair_diagnostics")
     class DiagnosticsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -290,13 +328,15 @@ class ExportProgress(_message.Message):
     FRAME_COUNT_FIELD_NUMBER: _ClassVar[int]
     DIAGNOSTICS_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_TIME_S_FIELD_NUMBER: _ClassVar[int]
+    PAIR_DIAGNOSTICS_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     pair_count: int
     connected: bool
     frame_count: int
     diagnostics: _containers.MessageMap[str, DiagnosticValue]
     compute_time_s: float
-    def __init__(self, pair_index: _Optional[int] = ..., pair_count: _Optional[int] = ..., connected: _Optional[bool] = ..., frame_count: _Optional[int] = ..., diagnostics: _Optional[_Mapping[str, DiagnosticValue]] = ..., compute_time_s: _Optional[float] = ...) -> None: ...
+    pair_diagnostics: PairDiagnostics
+    def __init__(self, pair_index: _Optional[int] = ..., pair_count: _Optional[int] = ..., connected: _Optional[bool] = ..., frame_count: _Optional[int] = ..., diagnostics: _Optional[_Mapping[str, DiagnosticValue]] = ..., compute_time_s: _Optional[float] = ..., pair_diagnostics: _Optional[_Union[PairDiagnostics, _Mapping]] = ...) -> None: ...
 
 class ExportSummary(_message.Message):
     __slots__ = ("synthesis", "byte_count", "format")

@@ -28,9 +28,11 @@ if _version_not_supported:
 class DmgServiceStub:
     """The in-betweening service. One server holds one indexed motion-capture database.
 
-    Errors: INVALID_ARGUMENT (the offending request field is named in the status details and in
-    the `dmg-field` trailing metadata entry, e.g. `keyframes[2].time_s`), NOT_FOUND (a clip or a
-    frame that the database does not hold), FAILED_PRECONDITION (the label filters leave no
+    Errors: INVALID_ARGUMENT (the offending request field is named, in the keys-file spelling,
+    e.g. `keyframes[2].time_s` or `keyframes[1].pose.local_rotations_wxyz`, by a
+    `google.rpc.BadRequest` field violation in the status details and by the `dmg-field`
+    trailing metadata entry), NOT_FOUND (a clip or a frame that the database does not hold,
+    named the same way), FAILED_PRECONDITION (the label filters leave no
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
@@ -62,9 +64,11 @@ class DmgServiceStub:
 class DmgServiceServicer:
     """The in-betweening service. One server holds one indexed motion-capture database.
 
-    Errors: INVALID_ARGUMENT (the offending request field is named in the status details and in
-    the `dmg-field` trailing metadata entry, e.g. `keyframes[2].time_s`), NOT_FOUND (a clip or a
-    frame that the database does not hold), FAILED_PRECONDITION (the label filters leave no
+    Errors: INVALID_ARGUMENT (the offending request field is named, in the keys-file spelling,
+    e.g. `keyframes[2].time_s` or `keyframes[1].pose.local_rotations_wxyz`, by a
+    `google.rpc.BadRequest` field violation in the status details and by the `dmg-field`
+    trailing metadata entry), NOT_FOUND (a clip or a frame that the database does not hold,
+    named the same way), FAILED_PRECONDITION (the label filters leave no
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
@@ -123,9 +127,11 @@ def add_DmgServiceServicer_to_server(servicer, server):
 class DmgService:
     """The in-betweening service. One server holds one indexed motion-capture database.
 
-    Errors: INVALID_ARGUMENT (the offending request field is named in the status details and in
-    the `dmg-field` trailing metadata entry, e.g. `keyframes[2].time_s`), NOT_FOUND (a clip or a
-    frame that the database does not hold), FAILED_PRECONDITION (the label filters leave no
+    Errors: INVALID_ARGUMENT (the offending request field is named, in the keys-file spelling,
+    e.g. `keyframes[2].time_s` or `keyframes[1].pose.local_rotations_wxyz`, by a
+    `google.rpc.BadRequest` field violation in the status details and by the `dmg-field`
+    trailing metadata entry), NOT_FOUND (a clip or a frame that the database does not hold,
+    named the same way), FAILED_PRECONDITION (the label filters leave no
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
