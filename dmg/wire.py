@@ -1,38 +1,46 @@
 """Conversions between the wire messages (``dmg.v1``) and the library's types.
 
-The edge of the service: everything here is about shapes, ranges and field names of the wire
-contract; the library (:mod:`dmg.synthesis.stream`) does the semantic validation. A problem with a
-request raises :class:`RequestProblem` carrying the gRPC status code and the offending field
-named the way the *wire* spells it (``keyframes[2].frame_ref.clip``), so a client can point at
-it.
+The edge of the service: protobuf in, :mod:`dmg.synthesis.request` types out (and back for
+results). Only what the wire form alone can get wrong is checked here (pose oneof unset, flat
+array lengths, NaN/Inf before reshaping, oversize before converting, a pose skeleton that does
+not fit the database); every semantic check is :func:`dmg.synthesis.request.validate`'s. A
+refused request raises :class:`RequestProblem` with the gRPC status code and the field in the
+*keys-file spelling* (``keyframes[2].clip``, ``keyframes[1].pose.local_rotations_wxyz``,
+``options.k``, ``skeleton``), the same name a local run reports.
 """
 
 from __future__ import annotations
 
-import math
-import re
-from collections.abc import Mapping
+from collections.abc import Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import grpc
 import numpy as np
 from numpy.typing import NDArray
 
+from dmg.index import Database
 from dmg.motion.skeleton import Skeleton
+from dmg.synthesis import Segment
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.request import (
+    MAX_KEYS,
+    OPTION_RANGES,
+    ExplicitPose,
+    Keyframe,
+    Placement,
+    RequestError,
+    SynthesisOptions,
+    validate,
+)
 from dmg.v1 import dmg_pb2 as pb
 
-# Limits of a request; beyond them the request is refused before any work is done.
-MAX_KEYFRAMES = 10_000
-MAX_DURATION_S = 3_600.0
-UNIT_TOLERANCE = 1e-3  # |1 - |q|| above this is not a unit quaternion
-OPTION_RANGES = {"k": (1, 256), "b": (1, 64), "max_iterations": (1, 200)}
+DiagnosticScalar = float | int | bool | str
 
 
-@dataclass
+@dataclass(frozen=True)
 class RequestProblem(Exception):
-    """A request the server refuses: ``code`` (a ``grpc.StatusCode``), ``field`` in wire
-    spelling, ``problem`` in words."""
+    """A request the server refuses: ``code`` (a ``grpc.StatusCode``), ``field`` in keys-file
+    spelling (empty when no single field is at fault), ``problem`` in words."""
 
     code: grpc.StatusCode
     field: str
@@ -42,12 +50,16 @@ class RequestProblem(Exception):
         return f"{self.field}: {self.problem}" if self.field else self.problem
 
 
-def _invalid(field: str, problem: str) -> RequestProblem:
+def invalid(field: str, problem: str) -> RequestProblem:
+    """An INVALID_ARGUMENT problem with ``field``."""
     return RequestProblem(grpc.StatusCode.INVALID_ARGUMENT, field, problem)
 
 
-def _not_found(field: str, problem: str) -> RequestProblem:
-    return RequestProblem(grpc.StatusCode.NOT_FOUND, field, problem)
+def problem_from_request_error(err: RequestError) -> RequestProblem:
+    """A library :class:`RequestError` as a problem: NOT_FOUND when the referenced clip or
+    frame does not exist, else INVALID_ARGUMENT; the field name is the library's as it is."""
+    code = grpc.StatusCode.NOT_FOUND if err.not_found else grpc.StatusCode.INVALID_ARGUMENT
+    return RequestProblem(code, err.field, err.problem)
 
 
 # --------------------------------------------------------------------------------------------
@@ -79,8 +91,8 @@ def skeleton_from_proto(msg: pb.Skeleton) -> Skeleton:
     )
 
 
-def describe_database(db: Any, omit_clips: bool = False) -> pb.DescribeDatabaseResponse:
-    """The ``DescribeDatabase`` answer for a :class:`dmg.index.database.Database`."""
+def describe_database(db: Database, omit_clips: bool = False) -> pb.DescribeDatabaseResponse:
+    """The ``DescribeDatabase`` answer for ``db``."""
     resp = pb.DescribeDatabaseResponse(
         skeleton=skeleton_to_proto(db.skeleton),
         fps=float(db.fps),
@@ -112,124 +124,107 @@ def describe_database(db: Any, omit_clips: bool = False) -> pb.DescribeDatabaseR
 # Requests
 
 
-def _finite(values: NDArray[np.floating]) -> bool:
-    return bool(np.all(np.isfinite(values)))
+@dataclass(frozen=True)
+class ParsedRequest:
+    """A ``SynthesizeRequest`` / ``ExportUsdRequest`` as library types, validated."""
+
+    keyframes: list[Keyframe]
+    options: SynthesisOptions
+    skeleton: Skeleton | None  # of the explicit poses; None: the database's
 
 
-def keyframes_from_proto(db: Any, keys: Any) -> list[Any]:
-    """``repeated Keyframe`` to a list of :class:`dmg.synthesis.stream.Keyframe`.
+def _flat(values: Sequence[float], n: int, field: str, what: str) -> NDArray[np.float64]:
+    """``values`` as float64 after checking the flat length and, before any reshape, that
+    every value is finite."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.shape != (n,):
+        raise invalid(field, f"expected {what} = {n} values, got {a.shape[0]}")
+    if not np.all(np.isfinite(a)):
+        bad = int(np.flatnonzero(~np.isfinite(a))[0])
+        raise invalid(field, f"contains NaN or Inf (flat value {bad})")
+    return a
 
-    Checks what only the wire form can get wrong: pose oneof unset, flat array lengths,
-    NaN/Inf and unit quaternions per joint (named), placement values, the request's span.
-    Counts, times, clip names and frame ranges are :func:`dmg.synthesis.stream.validate`'s.
-    """
-    from dmg.synthesis import ExplicitPose, Keyframe, Placement
 
-    if len(keys) > MAX_KEYFRAMES:  # before converting a huge request
-        raise _invalid("keyframes", f"at most {MAX_KEYFRAMES} keyframes, got {len(keys)}")
-    j = db.skeleton.num_joints
-    out = []
-    for i, key in enumerate(keys):
-        f = f"keyframes[{i}]"
-        t = key.time_s
-        kind = key.WhichOneof("pose")
-        clip = frame = pose = placement = None
-        if kind is None:
-            raise _invalid(f"{f}.pose", "set either frame_ref or explicit_pose")
-        if kind == "frame_ref":
-            clip = key.frame_ref.clip
-            frame = int(key.frame_ref.frame)
-        else:
-            ep = key.explicit_pose
-            root = np.asarray(ep.root_position, dtype=np.float64)
-            if root.shape != (3,):
-                raise _invalid(
-                    f"{f}.explicit_pose.root_position",
-                    f"expected 3 values (x, y, z metres), got {root.shape[0]}",
-                )
-            if not _finite(root):
-                raise _invalid(f"{f}.explicit_pose.root_position", f"contains NaN or Inf: {root}")
-            lrot = np.asarray(ep.local_rotations, dtype=np.float32)
-            if lrot.shape != (j * 4,):
-                raise _invalid(
-                    f"{f}.explicit_pose.local_rotations",
-                    f"expected {j} joints x 4 = {j * 4} values (w, x, y, z per joint), "
-                    f"got {lrot.shape[0]} values",
-                )
-            lrot = lrot.reshape(j, 4)
-            if not _finite(lrot):
-                bad = int(np.flatnonzero(~np.all(np.isfinite(lrot), axis=1))[0])
-                raise _invalid(
-                    f"{f}.explicit_pose.local_rotations",
-                    f"joint {bad} ({db.skeleton.names[bad]}) contains NaN or Inf",
-                )
-            norms = np.linalg.norm(lrot.astype(np.float64), axis=1)
-            off = np.abs(norms - 1.0) > UNIT_TOLERANCE
-            if np.any(off):
-                bad = int(np.flatnonzero(off)[0])
-                raise _invalid(
-                    f"{f}.explicit_pose.local_rotations",
-                    f"joint {bad} ({db.skeleton.names[bad]}) is not a unit quaternion "
-                    f"(norm {norms[bad]:.6g}); {int(off.sum())} of {j} joints are off",
-                )
-            pose = ExplicitPose(root_position=root, local_rotations=lrot / norms[:, None])
-        if key.HasField("placement"):
-            p = key.placement
-            for name in ("x_m", "z_m", "heading_rad"):
-                v = getattr(p, name)
-                if not math.isfinite(v):
-                    raise _invalid(f"{f}.placement.{name}", f"must be finite, got {v!r}")
-            placement = Placement(x_m=p.x_m, z_m=p.z_m, heading_rad=p.heading_rad)
-        out.append(Keyframe(time_s=t, clip=clip, frame=frame, pose=pose, placement=placement))
-    if len(out) > 1 and out[-1].time_s - out[0].time_s > MAX_DURATION_S:
-        raise _invalid(
-            f"keyframes[{len(out) - 1}].time_s",
-            f"the keyframes span {out[-1].time_s - out[0].time_s:.1f} s, "
-            f"at most {MAX_DURATION_S:.0f} s per request",
+def keyframe_from_proto(key: pb.Keyframe, i: int, num_joints: int) -> Keyframe:
+    """One wire keyframe (index ``i`` of the request) as a :class:`Keyframe`."""
+    f = f"keyframes[{i}]"
+    placement = None
+    if key.HasField("placement"):
+        p = key.placement
+        placement = Placement(x_m=p.x_m, z_m=p.z_m, heading_rad=p.heading_rad)
+    kind = key.WhichOneof("pose")
+    if kind is None:
+        raise invalid(f, "give either a database frame (frame_ref) or an explicit_pose")
+    if kind == "frame_ref":
+        return Keyframe(
+            time_s=key.time_s,
+            clip=key.frame_ref.clip,
+            frame=int(key.frame_ref.frame),
+            placement=placement,
         )
+    ep = key.explicit_pose
+    root = _flat(ep.root_position, 3, f"{f}.pose.root_position_m", "x, y, z metres")
+    lrot = _flat(
+        ep.local_rotations,
+        num_joints * 4,
+        f"{f}.pose.local_rotations_wxyz",
+        f"{num_joints} joints x 4 (w, x, y, z per joint)",
+    )
+    pose = ExplicitPose(root_position=root, local_rotations=lrot.reshape(num_joints, 4))
+    return Keyframe(time_s=key.time_s, pose=pose, placement=placement)
+
+
+def keyframes_from_proto(db: Database, keys: Sequence[pb.Keyframe]) -> list[Keyframe]:
+    """``repeated Keyframe`` as :class:`Keyframe` s (see the module doc for what is checked)."""
+    if len(keys) > MAX_KEYS:  # before converting a huge request
+        raise invalid("keyframes", f"at most {MAX_KEYS} keyframes, got {len(keys)}")
+    return [keyframe_from_proto(key, i, db.num_joints) for i, key in enumerate(keys)]
+
+
+def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
+    """``SynthesisOptions`` as :class:`dmg.synthesis.SynthesisOptions`; unset fields keep the
+    library's defaults."""
+    out = SynthesisOptions()
+    for name in OPTION_RANGES:  # the integer search options
+        if opts.HasField(name):
+            setattr(out, name, int(getattr(opts, name)))
+    if opts.HasField("seed"):
+        out.seed = int(opts.seed)
+    for key in sorted(opts.labels):
+        values = list(opts.labels[key].values)
+        if not values:
+            raise invalid(f"options.labels[{key}]", "list at least one allowed value")
+        out.labels[key] = values
+    out.exclude_clips = list(opts.exclude_clips)
     return out
 
 
-def options_from_proto(db: Any, opts: Any) -> Any:
-    """``SynthesisOptions`` to :class:`dmg.synthesis.SynthesisOptions` (defaults for unset)."""
-    from dmg.synthesis import SynthesisOptions
+def pose_skeleton_from_proto(db: Database, msg: pb.Skeleton) -> Skeleton:
+    """The request's pose skeleton, which must have the database's joints, parents and root."""
+    try:
+        skel = skeleton_from_proto(msg)
+    except ValueError as e:
+        raise invalid("skeleton", str(e)) from None
+    if skel.topology_key() != db.skeleton.topology_key():
+        raise invalid(
+            "skeleton",
+            f"joints and parents must equal the database's ({skel.num_joints} joints given, "
+            f"{db.skeleton.num_joints} in the database)",
+        )
+    if skel.root != db.skeleton.root:
+        raise invalid(
+            "skeleton", f"the motion root must be the database's joint {db.skeleton.root}, "
+            f"got {skel.root}"
+        )
+    return skel
 
-    kwargs: dict[str, Any] = {}
-    for name, (lo, hi) in OPTION_RANGES.items():
-        if opts.HasField(name):
-            v = getattr(opts, name)
-            if not lo <= v <= hi:
-                raise _invalid(f"options.{name}", f"must be in {lo}..{hi}, got {v}")
-            kwargs[name] = int(v)
-    if opts.HasField("seed"):
-        kwargs["seed"] = int(opts.seed)
-    known = db.label_values()
-    labels: dict[str, list[str]] = {}
-    for key in sorted(opts.labels):
-        values = list(opts.labels[key].values)
-        if key not in known:
-            raise _invalid(
-                f"options.labels[{key}]",
-                f"unknown label {key!r}; the database has {', '.join(known) or 'no labels'}",
-            )
-        if not values:
-            raise _invalid(f"options.labels[{key}].values", "list at least one allowed value")
-        for v in values:
-            if v not in known[key]:
-                raise _invalid(
-                    f"options.labels[{key}].values",
-                    f"unknown {key} {v!r}; known: {', '.join(known[key])}",
-                )
-        labels[key] = values
-    excluded = []
-    for i, name in enumerate(opts.exclude_clips):
-        try:
-            excluded.append(db.clip_index(name))
-        except KeyError:
-            raise _not_found(f"options.exclude_clips[{i}]", f"no clip named {name!r}") from None
+
+def _check_usable(db: Database, options: SynthesisOptions) -> None:
+    """FAILED_PRECONDITION when the label filters and excluded clips leave no clip (after
+    :func:`validate`, so every name is known)."""
     usable = np.ones(db.num_clips, dtype=bool)
-    usable[excluded] = False
-    for key, values in labels.items():
+    usable[[db.clip_index(name) for name in options.exclude_clips]] = False
+    for key, values in options.labels.items():
         allowed = set(values)
         usable &= np.array([lab.get(key) in allowed for lab in db.clip_labels], dtype=bool)
     if not usable.any():
@@ -238,67 +233,30 @@ def options_from_proto(db: Any, opts: Any) -> Any:
             "options",
             "the label filters and excluded clips leave no motion to synthesize from",
         )
-    if labels:
-        kwargs["labels"] = labels
-    if excluded:
-        kwargs["exclude_clips"] = list(opts.exclude_clips)
-    return SynthesisOptions(**kwargs)
 
 
-# The library names fields after its dataclasses; the wire nests poses differently.
-_LIB_TO_WIRE = (
-    (re.compile(r"^(keyframes\[\d+\])\.clip\b"), r"\1.frame_ref.clip"),
-    (re.compile(r"^(keyframes\[\d+\])\.frame\b"), r"\1.frame_ref.frame"),
-    (re.compile(r"^(keyframes\[\d+\])\.pose\.(\w+)"), r"\1.explicit_pose.\2"),
-    (re.compile(r"^(keyframes\[\d+\])\.pose\b"), r"\1.explicit_pose"),
-    (re.compile(r"^skeleton\b"), "pose_skeleton"),
-)
-
-
-def wire_field(lib_field: str) -> str:
-    """A :class:`dmg.synthesis.stream.RequestError` field name spelt as on the wire."""
-    for pattern, repl in _LIB_TO_WIRE:
-        lib_field, n = pattern.subn(repl, lib_field)
-        if n:
-            break
-    return lib_field
-
-
-def problem_from_request_error(err: Any) -> RequestProblem:
-    """Map a library :class:`~dmg.synthesis.stream.RequestError` to a status code and wire field:
-    NOT_FOUND when the library says the referenced clip or frame does not exist."""
-    field = wire_field(str(getattr(err, "field", "") or ""))
-    problem = str(getattr(err, "problem", "") or err)
-    if getattr(err, "not_found", False):
-        return _not_found(field, problem)
-    return _invalid(field, problem)
-
-
-def pose_skeleton_from_proto(db: Any, request: Any) -> Skeleton | None:
-    """The request's ``pose_skeleton`` (None if unset), checked against the database's
-    joint topology."""
-    if not request.HasField("pose_skeleton"):
-        return None
+def parse_request(
+    db: Database, request: pb.SynthesizeRequest | pb.ExportUsdRequest
+) -> ParsedRequest:
+    """A request as library types, checked by the wire rules and then by :func:`validate`;
+    raises :class:`RequestProblem`."""
+    keyframes = keyframes_from_proto(db, request.keyframes)
+    options = options_from_proto(request.options)
+    skeleton = (
+        pose_skeleton_from_proto(db, request.pose_skeleton)
+        if request.HasField("pose_skeleton")
+        else None
+    )
     try:
-        skel = skeleton_from_proto(request.pose_skeleton)
-    except ValueError as e:
-        raise _invalid("pose_skeleton", str(e)) from None
-    if skel.topology_key() != db.skeleton.topology_key():
-        raise _invalid(
-            "pose_skeleton",
-            f"joints and parents must equal the database's ({skel.num_joints} joints given, "
-            f"{db.skeleton.num_joints} in the database)",
-        )
-    if not 0 <= skel.root < skel.num_joints or skel.root != db.skeleton.root:
-        raise _invalid(
-            "pose_skeleton.root_joint_index",
-            f"must be the database's motion root {db.skeleton.root}, got {skel.root}",
-        )
-    return skel
+        validate(db, keyframes, options)
+    except RequestError as e:
+        raise problem_from_request_error(e) from None
+    _check_usable(db, options)
+    return ParsedRequest(keyframes, options, skeleton)
 
 
 def stream_skeleton(
-    db: Any, keyframes: list[Any], pose_skeleton: Skeleton | None = None
+    db: Database, keyframes: Sequence[Keyframe], pose_skeleton: Skeleton | None = None
 ) -> Skeleton:
     """Skeleton of the streamed frames: the first keyframe's (its bone-length variant for a
     database frame, the pose skeleton for an explicit pose)."""
@@ -309,37 +267,131 @@ def stream_skeleton(
     return pose_skeleton if pose_skeleton is not None else db.skeleton
 
 
+def keyframe_to_proto(key: Keyframe) -> pb.Keyframe:
+    """A :class:`Keyframe` on the wire (rotations as float32, the wire's precision)."""
+    msg = pb.Keyframe(time_s=float(key.time_s))
+    if key.pose is not None:
+        msg.explicit_pose.root_position.extend(
+            np.asarray(key.pose.root_position, np.float64).ravel().tolist()
+        )
+        msg.explicit_pose.local_rotations.extend(
+            np.asarray(key.pose.local_rotations, np.float32).ravel().tolist()
+        )
+    elif key.clip is not None:
+        msg.frame_ref.clip = str(key.clip)
+        msg.frame_ref.frame = int(key.frame or 0)
+    if key.placement is not None:
+        msg.placement.x_m = float(key.placement.x_m)
+        msg.placement.z_m = float(key.placement.z_m)
+        msg.placement.heading_rad = float(key.placement.heading_rad)
+    return msg
+
+
+def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
+    """:class:`SynthesisOptions` on the wire (None: the server's defaults)."""
+    msg = pb.SynthesisOptions()
+    if options is None:
+        return msg
+    msg.k, msg.b, msg.max_iterations = int(options.k), int(options.b), int(options.max_iterations)
+    msg.seed = int(options.seed)
+    for key, values in options.labels.items():
+        msg.labels[key].values.extend(values)
+    msg.exclude_clips.extend(options.exclude_clips)
+    return msg
+
+
 # --------------------------------------------------------------------------------------------
 # Results
 
 
-def diagnostics_to_proto(diagnostics: Mapping[str, Any], target: Any) -> None:
-    """Fill a ``map<string, DiagnosticValue>`` from a dict of numbers, flags and strings."""
-    for key, v in diagnostics.items():
-        dv = target[str(key)]
-        if isinstance(v, bool | np.bool_):
-            dv.bool_value = bool(v)
-        elif isinstance(v, int | np.integer):
-            dv.int_value = int(v)
-        elif isinstance(v, float | np.floating):
-            dv.number_value = float(v)
+def segment_diagnostics(segment: Segment) -> PairDiagnostics:
+    """The segment's :class:`PairDiagnostics` (the one place that reads ``seg.diagnostics``)."""
+    d = segment.diagnostics
+    if isinstance(d, PairDiagnostics):
+        return d
+    # TEMP until h1 merges: the stream still yields dicts; remove this adapter then.
+    fields = {k: v for k, v in d.items() if k != "best_effort"}
+    fields["clips_used"] = tuple(fields.get("clips_used", ()))
+    return PairDiagnostics(**fields)
+
+
+def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
+    return pb.PairDiagnostics(
+        pair_index=int(d.pair_index),
+        connected=bool(d.connected),
+        iterations=int(d.iterations),
+        out_tree_nodes=int(d.out_tree_nodes),
+        in_tree_nodes=int(d.in_tree_nodes),
+        connections_found=int(d.connections_found),
+        path_cost=float(d.path_cost),
+        path_frames=int(d.path_frames),
+        frames=int(d.frames),
+        time_warp=float(d.time_warp),
+        foot_skate_cm_s=float(d.foot_skate_cm_s),
+        key_error_m=float(d.key_error_m),
+        search_ms=float(d.search_ms),
+        ms=float(d.ms),
+        blend_distance_m=float(d.blend_distance_m),
+        clips_used=list(d.clips_used),
+    )
+
+
+def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
+    return PairDiagnostics(
+        pair_index=msg.pair_index,
+        connected=msg.connected,
+        iterations=msg.iterations,
+        out_tree_nodes=msg.out_tree_nodes,
+        in_tree_nodes=msg.in_tree_nodes,
+        connections_found=msg.connections_found,
+        path_cost=msg.path_cost,
+        path_frames=msg.path_frames,
+        frames=msg.frames,
+        time_warp=msg.time_warp,
+        foot_skate_cm_s=msg.foot_skate_cm_s,
+        key_error_m=msg.key_error_m,
+        search_ms=msg.search_ms,
+        ms=msg.ms,
+        blend_distance_m=msg.blend_distance_m,
+        clips_used=tuple(msg.clips_used),
+    )
+
+
+def _legacy_diagnostics(
+    d: PairDiagnostics, target: MutableMapping[str, pb.DiagnosticValue]
+) -> None:
+    """Fill the deprecated ``map<string, DiagnosticValue>`` with the scalar fields (and
+    ``best_effort``), as old clients read them."""
+    for key, v in d.as_dict().items():
+        if isinstance(v, list):  # clips_used: only in the typed message
+            continue
+        dv = target[key]
+        if isinstance(v, bool):
+            dv.bool_value = v
+        elif isinstance(v, int):
+            dv.int_value = v
+        elif isinstance(v, float):
+            dv.number_value = v
         else:
             dv.string_value = str(v)
 
 
-def diagnostics_from_proto(diagnostics: Any) -> dict[str, float | int | bool | str]:
-    out: dict[str, float | int | bool | str] = {}
+def legacy_diagnostics_from_proto(
+    diagnostics: Mapping[str, pb.DiagnosticValue],
+) -> dict[str, DiagnosticScalar]:
+    """The deprecated map as a dict (for tests of what old clients see)."""
+    out: dict[str, DiagnosticScalar] = {}
     for key, dv in diagnostics.items():
         kind = dv.WhichOneof("kind")
         out[key] = getattr(dv, kind) if kind else ""
     return out
 
 
-def pair_to_proto(segment: Any, compute_time_s: float) -> pb.PairResult:
-    """A :class:`dmg.synthesis.stream.Segment` as a ``PairResult`` (frames flattened row-major)."""
-    motion = segment.motion
-    lrot = np.ascontiguousarray(motion.local_rotations, dtype=np.float32)
-    rpos = np.ascontiguousarray(motion.root_positions, dtype=np.float32)
+def pair_to_proto(segment: Segment, compute_time_s: float) -> pb.PairResult:
+    """A :class:`Segment` as a ``PairResult`` (frames flattened row-major, float32)."""
+    d = segment_diagnostics(segment)
+    lrot = np.ascontiguousarray(segment.motion.local_rotations, dtype=np.float32)
+    rpos = np.ascontiguousarray(segment.motion.root_positions, dtype=np.float32)
     msg = pb.PairResult(
         pair_index=int(segment.pair_index),
         start_frame=int(segment.start_frame),
@@ -349,8 +401,26 @@ def pair_to_proto(segment: Any, compute_time_s: float) -> pb.PairResult:
         root_positions=rpos.ravel().tolist(),
         connected=bool(segment.connected),
         compute_time_s=float(compute_time_s),
+        pair_diagnostics=pair_diagnostics_to_proto(d),
     )
-    diagnostics_to_proto(segment.diagnostics or {}, msg.diagnostics)
+    _legacy_diagnostics(d, msg.diagnostics)
+    return msg
+
+
+def export_progress_to_proto(
+    segment: Segment, pair_count: int, compute_time_s: float
+) -> pb.ExportProgress:
+    """A resolved pair of an export as an ``ExportProgress`` (no frames)."""
+    d = segment_diagnostics(segment)
+    msg = pb.ExportProgress(
+        pair_index=int(segment.pair_index),
+        pair_count=int(pair_count),
+        connected=bool(segment.connected),
+        frame_count=int(segment.motion.num_frames),
+        compute_time_s=float(compute_time_s),
+        pair_diagnostics=pair_diagnostics_to_proto(d),
+    )
+    _legacy_diagnostics(d, msg.diagnostics)
     return msg
 
 

@@ -13,7 +13,9 @@
         usd = client.export_usd(keys, fmt="usda")         # file bytes
 
 Calls raise :class:`DmgRpcError` (``code``, ``field``, ``details``) instead of bare
-``grpc.RpcError``. Arrays follow the library's conventions: metres, Y-up, quaternions w-first.
+``grpc.RpcError``; ``field`` comes from the status's ``google.rpc.BadRequest`` (or, from older
+servers, the ``dmg-field`` trailer) and is spelt as in a keys file (``keyframes[2].clip``).
+Arrays follow the library's conventions: metres, Y-up, quaternions w-first.
 """
 
 from __future__ import annotations
@@ -21,16 +23,22 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 import grpc
 import numpy as np
+from google.rpc import error_details_pb2
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_status import rpc_status
 from numpy.typing import NDArray
 
-from dmg import wire as convert
+from dmg import wire
 from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis import Keyframe, Segment, SynthesisOptions, concatenate
+from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.v1 import dmg_pb2 as pb
 from dmg.v1 import dmg_pb2_grpc as pb_grpc
+from dmg.wire import keyframe_to_proto, options_to_proto
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 FIELD_METADATA_KEY = "dmg-field"
@@ -51,15 +59,32 @@ class DmgRpcError(RuntimeError):
     def from_rpc_error(cls, err: grpc.RpcError) -> DmgRpcError:
         code = err.code() if hasattr(err, "code") else grpc.StatusCode.UNKNOWN
         details = (err.details() if hasattr(err, "details") else "") or ""
-        field = ""
-        trailing = err.trailing_metadata() if hasattr(err, "trailing_metadata") else None
-        for key, value in trailing or ():
-            if key == FIELD_METADATA_KEY:
-                field = value
-        return cls(code, details, field)
+        return cls(code, details, _error_field(err))
 
 
-@dataclass
+def _error_field(err: grpc.RpcError) -> str:
+    """The offending field of a failed call: the first ``google.rpc.BadRequest`` field
+    violation in the status details, else the ``dmg-field`` trailer (servers before
+    BadRequest), else empty."""
+    if not hasattr(err, "trailing_metadata"):
+        return ""
+    try:
+        status = rpc_status.from_call(err)  # sync and grpc.aio errors alike
+    except ValueError:  # details inconsistent with the status: ignore them
+        status = None
+    for detail in status.details if status is not None else ():
+        if detail.Is(error_details_pb2.BadRequest.DESCRIPTOR):
+            bad = error_details_pb2.BadRequest()
+            detail.Unpack(bad)
+            if bad.field_violations:
+                return str(bad.field_violations[0].field)
+    for key, value in err.trailing_metadata() or ():
+        if key == FIELD_METADATA_KEY:
+            return str(value)
+    return ""
+
+
+@dataclass(frozen=True)
 class ClipInfo:
     name: str
     global_start_frame: int
@@ -106,13 +131,30 @@ class PairEvent:
     local_rotations: NDArray[np.float32]
     root_positions: NDArray[np.float32]
     connected: bool
-    diagnostics: dict[str, float | int | bool | str]
+    diagnostics: PairDiagnostics
     compute_time_s: float
     received_at: float  # time.time() on arrival, seconds
 
     @property
     def num_frames(self) -> int:
         return int(self.local_rotations.shape[0])
+
+    def segment(self, skeleton: Skeleton, fps: float) -> Segment:
+        """The pair as a library :class:`Segment` (frames on ``skeleton`` at ``fps``)."""
+        motion = Motion(
+            skeleton=skeleton,
+            local_rotations=self.local_rotations,
+            root_positions=self.root_positions,
+            fps=fps,
+            name=f"pair{self.pair_index}",
+        )
+        return Segment(
+            pair_index=self.pair_index,
+            start_frame=self.start_frame,
+            motion=motion,
+            connected=self.connected,
+            diagnostics=self.diagnostics,  # type: ignore[arg-type]  # TEMP until h1 merges
+        )
 
 
 @dataclass
@@ -132,7 +174,7 @@ class ExportProgress:
     pair_count: int
     connected: bool
     frame_count: int
-    diagnostics: dict[str, float | int | bool | str]
+    diagnostics: PairDiagnostics
     compute_time_s: float
     received_at: float
 
@@ -153,54 +195,21 @@ StreamEvent = StreamHeader | PairEvent | StreamSummary
 
 
 # --------------------------------------------------------------------------------------------
-# Request building
-
-
-def keyframe_to_proto(key: Any) -> pb.Keyframe:
-    """A :class:`dmg.synthesis.stream.Keyframe` (or anything with its attributes) on the wire."""
-    msg = pb.Keyframe(time_s=float(key.time_s))
-    pose = getattr(key, "pose", None)
-    if pose is not None:
-        msg.explicit_pose.root_position.extend(
-            np.asarray(pose.root_position, np.float64).ravel().tolist()
-        )
-        msg.explicit_pose.local_rotations.extend(
-            np.asarray(pose.local_rotations, np.float32).ravel().tolist()
-        )
-    elif getattr(key, "clip", None) is not None:
-        msg.frame_ref.clip = str(key.clip)
-        msg.frame_ref.frame = int(key.frame or 0)
-    placement = getattr(key, "placement", None)
-    if placement is not None:
-        msg.placement.x_m = float(placement.x_m)
-        msg.placement.z_m = float(placement.z_m)
-        msg.placement.heading_rad = float(placement.heading_rad)
-    return msg
-
-
-def options_to_proto(options: Any | None) -> pb.SynthesisOptions:
-    """A :class:`dmg.synthesis.stream.SynthesisOptions` (None: server defaults) on the wire."""
-    msg = pb.SynthesisOptions()
-    if options is None:
-        return msg
-    for name in ("k", "b", "max_iterations", "seed"):
-        v = getattr(options, name, None)
-        if v is not None:
-            setattr(msg, name, int(v))
-    for key, values in (getattr(options, "labels", None) or {}).items():
-        msg.labels[key].values.extend([values] if isinstance(values, str) else list(values))
-    msg.exclude_clips.extend(getattr(options, "exclude_clips", None) or [])
-    return msg
-
-
-# --------------------------------------------------------------------------------------------
 # Client
+
+
+class _StreamingCall(Protocol):
+    """What a server-streaming call of ``grpc`` offers (grpc ships no type stubs)."""
+
+    def cancel(self) -> bool: ...
+
+    def __iter__(self) -> Iterator[pb.SynthesizeResponse]: ...
 
 
 class SynthesisStream:
     """Iterator over the events of one ``Synthesize`` call; :meth:`cancel` ends it early."""
 
-    def __init__(self, call: Any) -> None:
+    def __init__(self, call: _StreamingCall) -> None:
         self._call = call
         self.header: StreamHeader | None = None
 
@@ -219,36 +228,36 @@ class SynthesisStream:
             raise DmgRpcError.from_rpc_error(e) from None
 
 
-def _event(msg: Any, now: float) -> StreamEvent | None:
+def _event(msg: pb.SynthesizeResponse, now: float) -> StreamEvent | None:
     """One ``SynthesizeResponse`` as a client event (None for a kind this client ignores)."""
     which = msg.WhichOneof("message")
     if which == "header":
         h = msg.header
         return StreamHeader(
-            convert.skeleton_from_proto(h.skeleton), h.fps, h.pair_count, h.keyframe_count, now
+            wire.skeleton_from_proto(h.skeleton), h.fps, h.pair_count, h.keyframe_count, now
         )
     if which == "pair":
         p = msg.pair
-        lrot, rpos = convert.pair_arrays(p)
+        lrot, rpos = wire.pair_arrays(p)
         return PairEvent(
             p.pair_index, p.start_frame, lrot, rpos, p.connected,
-            convert.diagnostics_from_proto(p.diagnostics), p.compute_time_s, now,
+            wire.pair_diagnostics_from_proto(p.pair_diagnostics), p.compute_time_s, now,
         )
     if which == "summary":
         return _summary(msg.summary, now)
     return None
 
 
-def _summary(s: Any, now: float) -> StreamSummary:
+def _summary(s: pb.SynthesisSummary, now: float) -> StreamSummary:
     return StreamSummary(
         s.pair_count, s.connected_pair_count, list(s.unconnected_pair_indices), s.frame_count,
         s.compute_time_s, s.queue_time_s, now,
     )
 
 
-def _database_info(r: Any) -> DatabaseInfo:
+def _database_info(r: pb.DescribeDatabaseResponse) -> DatabaseInfo:
     """A ``DescribeDatabaseResponse`` as a :class:`DatabaseInfo`."""
-    skeleton = convert.skeleton_from_proto(r.skeleton)
+    skeleton = wire.skeleton_from_proto(r.skeleton)
     j = skeleton.num_joints
     variants = np.array(
         [np.asarray(v.rest_offsets, np.float64).reshape(j, 3) for v in r.bone_length_variants]
@@ -269,13 +278,13 @@ def _database_info(r: Any) -> DatabaseInfo:
 
 
 def _request(
-    keyframes: Sequence[Any], options: Any | None, skeleton: Skeleton | None
+    keyframes: Sequence[Keyframe], options: SynthesisOptions | None, skeleton: Skeleton | None
 ) -> pb.SynthesizeRequest:
     req = pb.SynthesizeRequest(
         keyframes=[keyframe_to_proto(k) for k in keyframes], options=options_to_proto(options)
     )
     if skeleton is not None:
-        req.pose_skeleton.CopyFrom(convert.skeleton_to_proto(skeleton))
+        req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
     return req
 
 
@@ -337,8 +346,6 @@ class DmgClient:
 
     def wait_until_serving(self, timeout: float = 60.0) -> None:
         """Block until the server's health says SERVING (it is loading before that)."""
-        from grpc_health.v1 import health_pb2, health_pb2_grpc
-
         stub = health_pb2_grpc.HealthStub(self.channel)
         deadline = time.monotonic() + timeout
         while True:
@@ -364,8 +371,8 @@ class DmgClient:
 
     def synthesize(
         self,
-        keyframes: Sequence[Any],
-        options: Any | None = None,
+        keyframes: Sequence[Keyframe],
+        options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
     ) -> SynthesisStream:
@@ -380,11 +387,10 @@ class DmgClient:
         """``Synthesize`` with a request message built by hand (tests, other front ends)."""
         return SynthesisStream(self.stub.Synthesize(request, timeout=self._timeout(timeout)))
 
-
     def synthesize_motion(
         self,
-        keyframes: Sequence[Any],
-        options: Any | None = None,
+        keyframes: Sequence[Keyframe],
+        options: SynthesisOptions | None = None,
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,
@@ -397,8 +403,8 @@ class DmgClient:
 
     def export_usd(
         self,
-        keyframes: Sequence[Any],
-        options: Any | None = None,
+        keyframes: Sequence[Keyframe],
+        options: SynthesisOptions | None = None,
         fmt: str = "usdc",
         timeout: float | None = None,
         on_progress: Callable[[ExportProgress], None] | None = None,
@@ -413,7 +419,7 @@ class DmgClient:
             format=_USD_FORMATS[fmt],
         )
         if skeleton is not None:
-            req.pose_skeleton.CopyFrom(convert.skeleton_to_proto(skeleton))
+            req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
         chunks: list[bytes] = []
         try:
             for msg in self.stub.ExportUsd(req, timeout=self._timeout(timeout)):
@@ -424,7 +430,7 @@ class DmgClient:
                     p = msg.progress
                     on_progress(ExportProgress(
                         p.pair_index, p.pair_count, p.connected, p.frame_count,
-                        convert.diagnostics_from_proto(p.diagnostics), p.compute_time_s,
+                        wire.pair_diagnostics_from_proto(p.pair_diagnostics), p.compute_time_s,
                         time.time(),
                     ))
         except grpc.RpcError as e:
@@ -433,16 +439,9 @@ class DmgClient:
 
 
 def assemble_motion(header: StreamHeader, pairs: Sequence[PairEvent]) -> Motion:
-    """Concatenate streamed pairs (in pair order) into one :class:`Motion` on the header's
-    skeleton."""
+    """The streamed pairs (any order) as one :class:`Motion` on the header's skeleton."""
     ordered = sorted(pairs, key=lambda p: p.pair_index)
-    return Motion(
-        skeleton=header.skeleton,
-        local_rotations=np.concatenate([p.local_rotations for p in ordered]),
-        root_positions=np.concatenate([p.root_positions for p in ordered]),
-        fps=header.fps,
-        name="synthesized",
-    )
+    return concatenate([p.segment(header.skeleton, header.fps) for p in ordered])
 
 
 __all__ = [
@@ -492,8 +491,8 @@ class AsyncDmgClient:
 
     async def synthesize(
         self,
-        keyframes: Sequence[Any],
-        options: Any | None = None,
+        keyframes: Sequence[Keyframe],
+        options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
     ) -> AsyncIterator[StreamEvent]:
@@ -513,8 +512,8 @@ class AsyncDmgClient:
 
     async def synthesize_motion(
         self,
-        keyframes: Sequence[Any],
-        options: Any | None = None,
+        keyframes: Sequence[Keyframe],
+        options: SynthesisOptions | None = None,
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,

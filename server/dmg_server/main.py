@@ -22,14 +22,18 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
-from typing import Any
+from types import FrameType
+
+from dmg.index import Database
+from dmg.io import datasets
+from dmg_server.service import start_server
 
 log = logging.getLogger("dmg.server")
 
 DEFAULT_DATASET = "bandai-namco-1"
 
 
-def index_path_of(db: Any) -> str:
+def index_path_of(db: Database) -> str:
     """The index file behind a memory-mapped database, so workers can map the same file;
     a database held in memory is saved to a temporary index first."""
     name = getattr(db.features, "filename", None)
@@ -41,17 +45,13 @@ def index_path_of(db: Any) -> str:
     return tmp
 
 
-def open_database(index: str | None, data: str | None) -> tuple[Any, str]:
+def open_database(index: str | None, data: str | None) -> tuple[Database, str]:
     """``(database, index file path)`` for the command-line choice."""
-    from dmg.index import Database
-
     if index:
         return Database.load(index), str(index)
     name = data or DEFAULT_DATASET
     folder = Path(name)
     if not folder.is_dir():
-        from dmg.io import datasets
-
         log.info("locating dataset %s", name)
         folder = datasets.fetch(name)
     log.info("opening %s (indexed once, then cached)", folder)
@@ -93,11 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    from dmg_server.service import start_server
-
     stop = threading.Event()
 
-    def on_signal(signum: int, _frame: Any) -> None:
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
         log.info("received %s: draining", signal.Signals(signum).name)
         stop.set()
 

@@ -2,9 +2,11 @@
 server factory that tests, benchmarks and :mod:`dmg_server.main` share.
 
 Request flow of ``Synthesize``: admission (``max_concurrent`` in-flight synthesis calls, else
-RESOURCE_EXHAUSTED) -> wire checks + :func:`dmg.synthesis.stream.validate` in this process (bad
-requests never take a worker) -> header sent at once -> the job runs on a worker process
-(:mod:`dmg_server.workers`) whose serialized messages are forwarded as they arrive -> summary.
+RESOURCE_EXHAUSTED) -> :func:`dmg.wire.parse_request` (wire checks, then
+:func:`dmg.synthesis.request.validate`) in this process (bad requests never take a worker; their
+status carries a ``google.rpc.BadRequest`` naming the field) -> header sent at once -> the job
+runs on a worker process (:mod:`dmg_server.workers`) whose serialized messages are forwarded as
+they arrive -> summary.
 ``context.add_callback`` cancels the job when the call ends early (client cancel, deadline,
 shutdown), so the worker stops within one search iteration.
 
@@ -15,6 +17,7 @@ of 10 s at 30 fps on 21 joints is ~0.1 MiB, USD chunks are 1 MiB.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import logging
 import threading
 import time
@@ -22,30 +25,75 @@ from collections.abc import Iterator
 from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import NoReturn
 
 import grpc
+from google.protobuf import any_pb2
+from google.rpc import error_details_pb2, status_pb2
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+from grpc_status import rpc_status
 
-from dmg import wire as convert
+from dmg import wire
+from dmg.index import Database
 from dmg.v1 import dmg_pb2 as pb
-from dmg.wire import RequestProblem
-from dmg_server.workers import WorkerCrashed, WorkerPool
+from dmg.wire import ParsedRequest, RequestProblem
+from dmg_server.workers import (
+    Done,
+    ExportJob,
+    Failed,
+    JobSpec,
+    JobSummary,
+    Streamed,
+    SynthesizeJob,
+    WorkerCrashed,
+    WorkerPool,
+)
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["DmgService"].full_name  # "dmg.v1.DmgService"
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-FIELD_METADATA_KEY = "dmg-field"
+FIELD_METADATA_KEY = "dmg-field"  # the field in trailing metadata, for clients before BadRequest
 _USD_FORMATS = {pb.USD_FORMAT_UNSPECIFIED: "usdc", pb.USD_FORMAT_USDC: "usdc",
                 pb.USD_FORMAT_USDA: "usda"}
 
+Response = pb.SynthesizeResponse | pb.ExportUsdResponse | bytes
 
-def _abort(context: grpc.ServicerContext, p: RequestProblem) -> None:
+
+def rich_status(p: RequestProblem) -> status_pb2.Status:
+    """``p`` as a ``google.rpc.Status``; a problem with a field carries a
+    ``google.rpc.BadRequest`` naming it (the standard way clients find the field)."""
+    status = status_pb2.Status(code=p.code.value[0], message=str(p))
     if p.field:
-        context.set_trailing_metadata(((FIELD_METADATA_KEY, p.field),))
-    context.abort(p.code, str(p))
+        detail = any_pb2.Any()
+        detail.Pack(
+            error_details_pb2.BadRequest(
+                field_violations=[
+                    error_details_pb2.BadRequest.FieldViolation(
+                        field=p.field, description=p.problem
+                    )
+                ]
+            )
+        )
+        status.details.append(detail)
+    return status
+
+
+def _abort(context: grpc.ServicerContext, p: RequestProblem) -> NoReturn:
+    status = rpc_status.to_status(rich_status(p))
+    trailing = tuple(status.trailing_metadata)
+    if p.field:
+        trailing += ((FIELD_METADATA_KEY, p.field),)
+    # Not abort_with_status: it would replace the trailing metadata and drop `dmg-field`.
+    context.set_trailing_metadata(trailing)
+    context.abort(status.code, status.details)
+    raise AssertionError("context.abort returned")  # grpc raises; keeps the type checker honest
+
+
+def _abort_code(context: grpc.ServicerContext, code: grpc.StatusCode, message: str) -> NoReturn:
+    context.abort(code, message)
+    raise AssertionError("context.abort returned")
 
 
 class DmgServicer:
@@ -56,143 +104,138 @@ class DmgServicer:
     """
 
     def __init__(self, max_concurrent: int) -> None:
-        self.db: Any = None
+        self.db: Database | None = None
         self.pool: WorkerPool | None = None
         self.max_concurrent = max(1, int(max_concurrent))
         self._slots = threading.BoundedSemaphore(self.max_concurrent)
         self._describe: dict[bool, pb.DescribeDatabaseResponse] = {}
         self.rejected = 0
 
-    def attach(self, db: Any, pool: WorkerPool) -> None:
+    def attach(self, db: Database, pool: WorkerPool) -> None:
         self._describe = {
-            omit: convert.describe_database(db, omit_clips=omit) for omit in (False, True)
+            omit: wire.describe_database(db, omit_clips=omit) for omit in (False, True)
         }
         self.db, self.pool = db, pool
 
-    def _require_ready(self, context: grpc.ServicerContext) -> None:
+    def _ready(self, context: grpc.ServicerContext) -> tuple[Database, WorkerPool]:
         if self.db is None or self.pool is None:
-            context.abort(grpc.StatusCode.UNAVAILABLE, "the database is still loading")
+            _abort_code(context, grpc.StatusCode.UNAVAILABLE, "the database is still loading")
+        return self.db, self.pool
 
     # ---- RPCs ------------------------------------------------------------------------------
-    def DescribeDatabase(self, request: Any, context: grpc.ServicerContext) -> Any:
-        self._require_ready(context)
+    def DescribeDatabase(
+        self, request: pb.DescribeDatabaseRequest, context: grpc.ServicerContext
+    ) -> pb.DescribeDatabaseResponse:
+        self._ready(context)
         return self._describe[bool(request.omit_clips)]
 
-    def Synthesize(self, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
-        yield from self._stream(request, context, "synthesize", "")
+    def Synthesize(
+        self, request: pb.SynthesizeRequest, context: grpc.ServicerContext
+    ) -> Iterator[Response]:
+        yield from self._stream(request, context, "")
 
-    def ExportUsd(self, request: Any, context: grpc.ServicerContext) -> Iterator[Any]:
-        self._require_ready(context)
-        try:
-            from dmg.io.usd import export_usd_bytes  # noqa: F401 - availability check
-        except ImportError as e:
-            context.abort(grpc.StatusCode.UNIMPLEMENTED, f"USD export is not available: {e}")
+    def ExportUsd(
+        self, request: pb.ExportUsdRequest, context: grpc.ServicerContext
+    ) -> Iterator[Response]:
+        self._ready(context)
+        if importlib.util.find_spec("pxr") is None:
+            _abort_code(context, grpc.StatusCode.UNIMPLEMENTED,
+                        "USD export is not available: the usd-core package (pxr) is missing")
         fmt = _USD_FORMATS.get(request.format)
         if fmt is None:
-            _abort(context, convert._invalid("format", f"unknown UsdFormat {request.format}"))
-        yield from self._stream(request, context, "export", fmt)
+            _abort(context, wire.invalid("format", f"unknown UsdFormat {request.format}"))
+        yield from self._stream(request, context, fmt)
 
     # ---- streaming -------------------------------------------------------------------------
-    def _parse(self, request: Any) -> tuple[list[Any], Any, Any]:
-        from dmg.synthesis import RequestError, validate
-
-        keyframes = convert.keyframes_from_proto(self.db, request.keyframes)
-        options = convert.options_from_proto(self.db, request.options)
-        skeleton = convert.pose_skeleton_from_proto(self.db, request)
-        try:
-            validate(self.db, keyframes, options)
-        except RequestError as e:
-            raise convert.problem_from_request_error(e) from None
-        return keyframes, options, skeleton
-
     def _stream(
-        self, request: Any, context: grpc.ServicerContext, kind: str, fmt: str
-    ) -> Iterator[Any]:
+        self,
+        request: pb.SynthesizeRequest | pb.ExportUsdRequest,
+        context: grpc.ServicerContext,
+        fmt: str,
+    ) -> Iterator[Response]:
         # A generator, so that everything it takes is given back in its `finally`: grpc runs it
-        # on first `next()` and closes it when the call ends.
-        self._require_ready(context)
+        # on first `next()` and closes it when the call ends. `fmt` is set for ExportUsd only.
+        db, pool = self._ready(context)
         if not self._slots.acquire(blocking=False):
             self.rejected += 1
-            context.abort(
+            _abort_code(
+                context,
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
                 f"the server runs at most {self.max_concurrent} synthesis calls at once; "
                 "retry later",
             )
         try:
             try:
-                keyframes, options, skeleton = self._parse(request)
+                parsed = wire.parse_request(db, request)
             except RequestProblem as p:
                 _abort(context, p)
-            yield from self._run(context, kind, fmt, keyframes, options, skeleton)
+            spec: JobSpec
+            if isinstance(request, pb.ExportUsdRequest):
+                spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt)
+            else:
+                spec = SynthesizeJob(parsed.keyframes, parsed.options, parsed.skeleton)
+                yield pb.SynthesizeResponse(header=self._header(db, parsed))
+            yield from self._run(context, pool, spec)
         finally:
             self._slots.release()
 
+    @staticmethod
+    def _header(db: Database, parsed: ParsedRequest) -> pb.SynthesisHeader:
+        skeleton = wire.stream_skeleton(db, parsed.keyframes, parsed.skeleton)
+        return pb.SynthesisHeader(
+            skeleton=wire.skeleton_to_proto(skeleton),
+            fps=float(db.fps),
+            pair_count=len(parsed.keyframes) - 1,
+            keyframe_count=len(parsed.keyframes),
+        )
+
     def _run(
-        self,
-        context: grpc.ServicerContext,
-        kind: str,
-        fmt: str,
-        keyframes: list[Any],
-        options: Any,
-        skeleton: Any,
-    ) -> Iterator[Any]:
-        assert self.pool is not None
+        self, context: grpc.ServicerContext, pool: WorkerPool, spec: JobSpec
+    ) -> Iterator[Response]:
         job = None
         try:
-            pair_count = len(keyframes) - 1
-            if kind == "synthesize":
-                header = pb.SynthesisHeader(
-                    skeleton=convert.skeleton_to_proto(
-                        convert.stream_skeleton(self.db, keyframes, skeleton)
-                    ),
-                    fps=float(self.db.fps),
-                    pair_count=pair_count,
-                    keyframe_count=len(keyframes),
-                )
-                yield pb.SynthesizeResponse(header=header)
-            job = self.pool.submit(
-                kind, keyframes, options, fmt, skeleton, is_active=context.is_active
-            )
+            job = pool.submit(spec, is_active=context.is_active)
             if job is None:
                 return  # the caller went away while queued
             context.add_callback(job.cancel)
             for ev in job.events():
-                if ev[0] == "msg":
-                    yield ev[1]  # already serialized by the worker
-                elif ev[0] == "error":
-                    _, code, field, problem = ev
-                    _abort(context, RequestProblem(grpc.StatusCode[code], field, problem))
-                elif ev[0] == "end":
-                    info = ev[1]
-                    if info.get("stopped"):
+                if isinstance(ev, Streamed):
+                    yield ev.data  # already serialized by the worker
+                elif isinstance(ev, Failed):
+                    _abort(context, RequestProblem(grpc.StatusCode[ev.code], ev.field, ev.problem))
+                elif isinstance(ev, Done):
+                    if ev.summary.stopped:
                         return
-                    summary = pb.SynthesisSummary(
-                        pair_count=info["pair_count"],
-                        connected_pair_count=info["pair_count"] - len(info["unconnected"]),
-                        unconnected_pair_indices=info["unconnected"],
-                        frame_count=info["frame_count"],
-                        compute_time_s=info["compute_time_s"],
-                        queue_time_s=job.queue_time_s,
-                    )
-                    if kind == "synthesize":
-                        yield pb.SynthesizeResponse(summary=summary)
-                    else:
-                        yield pb.ExportUsdResponse(
-                            summary=pb.ExportSummary(
-                                synthesis=summary,
-                                byte_count=info.get("byte_count", 0),
-                                format=pb.USD_FORMAT_USDA if fmt == "usda" else pb.USD_FORMAT_USDC,
-                            )
-                        )
+                    yield _summary(spec, ev.summary, job.queue_time_s)
         except WorkerCrashed as e:
             log.error("%s", e)
-            context.abort(grpc.StatusCode.INTERNAL, f"synthesis failed: {e}")
+            _abort_code(context, grpc.StatusCode.INTERNAL, f"synthesis failed: {e}")
         finally:
             if job is not None:
                 job.cancel()  # no-op if it ended; stops the worker if the stream was abandoned
 
 
-def _serialize_response(msg: Any) -> bytes:
+def _summary(spec: JobSpec, s: JobSummary, queue_time_s: float) -> Response:
+    summary = pb.SynthesisSummary(
+        pair_count=s.pair_count,
+        connected_pair_count=s.pair_count - len(s.unconnected),
+        unconnected_pair_indices=list(s.unconnected),
+        frame_count=s.frame_count,
+        compute_time_s=s.compute_time_s,
+        queue_time_s=queue_time_s,
+    )
+    if isinstance(spec, SynthesizeJob):
+        return pb.SynthesizeResponse(summary=summary)
+    return pb.ExportUsdResponse(
+        summary=pb.ExportSummary(
+            synthesis=summary,
+            byte_count=s.byte_count,
+            format=pb.USD_FORMAT_USDA if spec.fmt == "usda" else pb.USD_FORMAT_USDC,
+        )
+    )
+
+
+def _serialize_response(msg: Response) -> bytes:
     # Workers send pre-serialized messages; the servicer's own messages are protobufs.
     return msg if isinstance(msg, bytes) else msg.SerializeToString()
 
@@ -234,10 +277,8 @@ class RunningServer:
     workers: int
     pool: WorkerPool | None = None
 
-    def load(self, index_path: str | Path, db: Any = None) -> None:
+    def load(self, index_path: str | Path, db: Database | None = None) -> None:
         """Open the index (in this process and in every worker), then report SERVING."""
-        from dmg.index import Database
-
         t0 = time.perf_counter()
         db = db if db is not None else Database.load(index_path)
         self.pool = WorkerPool(str(index_path), self.workers)
@@ -302,10 +343,14 @@ def start_server(
 
 @contextlib.contextmanager
 def _running_server(
-    index_path: str | Path, port: int = 0, **kwargs: Any
+    index_path: str | Path,
+    port: int = 0,
+    *,
+    workers: int = 2,
+    max_concurrent: int | None = None,
 ) -> Iterator[RunningServer]:
     """A loaded server on ``127.0.0.1:port`` for the duration of the block (tests, benches)."""
-    rs = start_server(port, host="127.0.0.1", **kwargs)
+    rs = start_server(port, host="127.0.0.1", workers=workers, max_concurrent=max_concurrent)
     try:
         rs.load(index_path)
         yield rs

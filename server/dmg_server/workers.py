@@ -4,11 +4,11 @@ Synthesis is CPU-bound Python/numpy and holds the GIL, so the gRPC process only 
 admits and forwards; each worker process (started with ``spawn``) memory-maps the index file
 once and then runs one job at a time. Per worker there are two pipes:
 
-- the *job* pipe: the parent sends ``("job", id, kind, keyframes, options, fmt, skeleton)``;
-  the worker answers ``("msg", id, bytes)`` per streamed message (already serialized, so the
-  parent does not spend its GIL re-encoding frames), ``("error", id, code, field, problem)``
-  and finally ``("end", id, info)``;
-- the *control* pipe: the parent sends ``("cancel", id)``. A thread in the worker blocks on it
+- the *job* pipe: the parent sends :class:`StartJob` (a :class:`SynthesizeJob` or an
+  :class:`ExportJob`); the worker answers :class:`Streamed` per response message (already
+  serialized, so the parent does not spend its GIL re-encoding frames), :class:`Failed` if the
+  job fails, and finally :class:`Done` with the job's :class:`JobSummary`;
+- the *control* pipe: the parent sends :class:`Cancel`. A thread in the worker blocks on it
   and sets the ``threading.Event`` that :func:`dmg.synthesis.stream.synthesize` watches, so a
   cancelled or expired call stops within one search iteration; EOF on it (the parent died)
   exits the worker.
@@ -25,13 +25,21 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import TypedDict
+
+from dmg import wire
+from dmg.index import Database
+from dmg.io.usd import export_usd_bytes
+from dmg.motion.skeleton import Skeleton
+from dmg.synthesis import Keyframe, RequestError, Segment, SynthesisOptions, concatenate, synthesize
+from dmg.v1 import dmg_pb2 as pb
 
 log = logging.getLogger(__name__)
 
@@ -40,18 +48,119 @@ _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 # --------------------------------------------------------------------------------------------
+# Messages (pickled over the pipes)
+
+
+@dataclass(frozen=True)
+class SynthesizeJob:
+    """Stream the frames of every pair (``SynthesizeResponse.pair``)."""
+
+    keyframes: list[Keyframe]
+    options: SynthesisOptions
+    skeleton: Skeleton | None
+
+
+@dataclass(frozen=True)
+class ExportJob:
+    """Stream progress per pair, then the UsdSkel file (``fmt`` "usda" or "usdc") in chunks."""
+
+    keyframes: list[Keyframe]
+    options: SynthesisOptions
+    skeleton: Skeleton | None
+    fmt: str
+
+
+JobSpec = SynthesizeJob | ExportJob
+
+
+@dataclass(frozen=True)
+class StartJob:
+    """Parent -> worker (job pipe): run ``spec`` as job ``job_id``."""
+
+    job_id: int
+    spec: JobSpec
+
+
+@dataclass(frozen=True)
+class Exit:
+    """Parent -> worker (job pipe): stop after the current job."""
+
+
+@dataclass(frozen=True)
+class Cancel:
+    """Parent -> worker (control pipe): stop job ``job_id`` within one search iteration."""
+
+    job_id: int
+
+
+@dataclass(frozen=True)
+class Ready:
+    """Worker -> parent: the index is mapped, jobs may come."""
+
+    pid: int
+
+
+@dataclass(frozen=True)
+class Streamed:
+    """Worker -> parent: one response message of the job, already serialized (so the parent
+    does not spend its GIL re-encoding frames)."""
+
+    job_id: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class Failed:
+    """Worker -> parent: the job failed; ``code`` a ``grpc.StatusCode`` name, ``field`` in
+    keys-file spelling (may be empty)."""
+
+    job_id: int
+    code: str
+    field: str
+    problem: str
+
+
+@dataclass(frozen=True)
+class JobSummary:
+    """What the summary of a finished job reports. Times in seconds, sizes in bytes."""
+
+    pair_count: int
+    unconnected: tuple[int, ...]
+    frame_count: int
+    compute_time_s: float
+    stopped: bool  # cancelled: no summary is sent
+    byte_count: int = 0
+
+
+@dataclass(frozen=True)
+class Done:
+    """Worker -> parent: the job ended (after any :class:`Failed`)."""
+
+    job_id: int
+    summary: JobSummary
+
+
+@dataclass(frozen=True)
+class Crashed:
+    """Reader thread -> job queue: the worker process died while running the job."""
+
+    reason: str
+
+
+JobEvent = Streamed | Failed | Done
+ToWorker = StartJob | Exit
+FromWorker = Ready | Streamed | Failed | Done
+
+
+# --------------------------------------------------------------------------------------------
 # Worker side
 
 
 def _worker_main(index_path: str, slot: int, conn: Connection, ctrl: Connection) -> None:
-    import signal
-
     # The parent decides when workers stop (after draining), not the terminal's signals.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s worker{slot} %(message)s")
-    from dmg.index import Database
-
     db = Database.load(index_path)
     try:
         db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
@@ -59,28 +168,27 @@ def _worker_main(index_path: str, slot: int, conn: Connection, ctrl: Connection)
         log.exception("prewarming the kd-tree failed")
     state = _WorkerState()
     threading.Thread(target=_control_loop, args=(ctrl, state), daemon=True).start()
-    conn.send(("ready", os.getpid()))
+    conn.send(Ready(os.getpid()))
     while True:
         try:
-            msg = conn.recv()
+            msg: ToWorker = conn.recv()
         except (EOFError, OSError):
             return
-        if msg[0] == "exit":
+        if isinstance(msg, Exit):
             return
-        _, job_id, kind, keyframes, options, fmt, skeleton = msg
         stop = threading.Event()
         with state.lock:
-            state.job_id, state.stop = job_id, stop
-            if job_id in state.cancelled:
+            state.job_id, state.stop = msg.job_id, stop
+            if msg.job_id in state.cancelled:
                 stop.set()
         try:
-            _run_job(db, conn, job_id, kind, keyframes, options, fmt, skeleton, stop)
+            conn.send(Done(msg.job_id, _run_job(db, conn, msg, stop)))
         except (BrokenPipeError, EOFError, OSError):
             return
         finally:
             with state.lock:
                 state.job_id, state.stop = None, None
-                state.cancelled.discard(job_id)
+                state.cancelled.discard(msg.job_id)
 
 
 @dataclass
@@ -94,91 +202,67 @@ class _WorkerState:
 def _control_loop(ctrl: Connection, state: _WorkerState) -> None:
     while True:
         try:
-            kind, job_id = ctrl.recv()
+            msg: Cancel = ctrl.recv()
         except (EOFError, OSError):
             os._exit(0)  # parent is gone: nobody will read our results
-        if kind == "cancel":
-            with state.lock:
-                if state.job_id == job_id and state.stop is not None:
-                    state.stop.set()
-                else:  # cancel raced ahead of the job message
-                    state.cancelled.add(job_id)
+        with state.lock:
+            if state.job_id == msg.job_id and state.stop is not None:
+                state.stop.set()
+            else:  # cancel raced ahead of the job message
+                state.cancelled.add(msg.job_id)
 
 
-def _run_job(
-    db: Any,
-    conn: Connection,
-    job_id: int,
-    kind: str,
-    keyframes: list[Any],
-    options: Any,
-    fmt: str,
-    skeleton: Any,
-    stop: threading.Event,
-) -> None:
-    import numpy as np
+def _pair_message(spec: JobSpec, seg: Segment, dt_s: float) -> bytes:
+    if isinstance(spec, SynthesizeJob):
+        out: pb.SynthesizeResponse | pb.ExportUsdResponse = pb.SynthesizeResponse(
+            pair=wire.pair_to_proto(seg, dt_s)
+        )
+    else:
+        out = pb.ExportUsdResponse(
+            progress=wire.export_progress_to_proto(seg, len(spec.keyframes) - 1, dt_s)
+        )
+    return out.SerializeToString()
 
-    from dmg import wire as convert
-    from dmg.synthesis import RequestError, synthesize
-    from dmg.v1 import dmg_pb2 as pb
 
+def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Event) -> JobSummary:
+    """Run one job, sending :class:`Streamed` / :class:`Failed` messages; its summary."""
+    spec = job.spec
     t0 = t_last = time.perf_counter()
-    info: dict[str, Any] = {"pair_count": 0, "unconnected": [], "frame_count": 0}
-    segments = []
+    segments: list[Segment] = []
+    byte_count = 0
     try:
-        for seg in synthesize(db, keyframes, options, stop_event=stop, skeleton=skeleton):
+        for seg in synthesize(db, spec.keyframes, spec.options, stop_event=stop,
+                              skeleton=spec.skeleton):
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             if stop.is_set():
                 break
-            info["pair_count"] += 1
-            info["frame_count"] += int(seg.motion.num_frames)
-            if not seg.connected:
-                info["unconnected"].append(int(seg.pair_index))
-            if kind == "synthesize":
-                out = pb.SynthesizeResponse(pair=convert.pair_to_proto(seg, dt))
-            else:
-                segments.append(seg)
-                out = pb.ExportUsdResponse(
-                    progress=pb.ExportProgress(
-                        pair_index=int(seg.pair_index),
-                        pair_count=len(keyframes) - 1,
-                        connected=bool(seg.connected),
-                        frame_count=int(seg.motion.num_frames),
-                        compute_time_s=dt,
-                    )
-                )
-                convert.diagnostics_to_proto(seg.diagnostics or {}, out.progress.diagnostics)
-            conn.send(("msg", job_id, out.SerializeToString()))
-        if kind == "export" and not stop.is_set():
-            from dmg.io.usd import export_usd_bytes
-            from dmg.motion.skeleton import Motion
-
-            motion = Motion(
-                skeleton=segments[0].motion.skeleton,
-                local_rotations=np.concatenate([s.motion.local_rotations for s in segments]),
-                root_positions=np.concatenate([s.motion.root_positions for s in segments]),
-                fps=float(db.fps),
-                name="synthesized",
-            )
-            data = export_usd_bytes(motion, fmt=fmt)
+            segments.append(seg)
+            conn.send(Streamed(job.job_id, _pair_message(spec, seg, dt)))
+        if isinstance(spec, ExportJob) and not stop.is_set():
+            data = export_usd_bytes(concatenate(segments), fmt=spec.fmt)
             for i in range(0, len(data), CHUNK_BYTES):
                 if stop.is_set():
                     break
                 chunk = pb.ExportUsdResponse(chunk=data[i : i + CHUNK_BYTES])
-                conn.send(("msg", job_id, chunk.SerializeToString()))
-            info["byte_count"] = len(data)
+                conn.send(Streamed(job.job_id, chunk.SerializeToString()))
+            byte_count = len(data)
     except RequestError as e:
-        p = convert.problem_from_request_error(e)
-        conn.send(("error", job_id, p.code.name, p.field, p.problem))
+        p = wire.problem_from_request_error(e)
+        conn.send(Failed(job.job_id, p.code.name, p.field, p.problem))
     except (BrokenPipeError, EOFError):
         raise
     except Exception as e:  # noqa: BLE001 - one failing request must not take the worker down
-        log.exception("job %d failed", job_id)
-        conn.send(("error", job_id, "INTERNAL", "", f"{type(e).__name__}: {e}"))
-    info["stopped"] = stop.is_set()
-    info["compute_time_s"] = time.perf_counter() - t0
-    conn.send(("end", job_id, info))
+        log.exception("job %d failed", job.job_id)
+        conn.send(Failed(job.job_id, "INTERNAL", "", f"{type(e).__name__}: {e}"))
+    return JobSummary(
+        pair_count=len(segments),
+        unconnected=tuple(int(s.pair_index) for s in segments if not s.connected),
+        frame_count=sum(int(s.motion.num_frames) for s in segments),
+        compute_time_s=time.perf_counter() - t0,
+        stopped=stop.is_set(),
+        byte_count=byte_count,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,7 +280,7 @@ class Job:
     id: int
     worker: _Worker
     queue_time_s: float
-    events_q: queue.Queue[tuple[Any, ...]] = field(default_factory=queue.Queue)
+    events_q: queue.Queue[JobEvent | Crashed] = field(default_factory=queue.Queue)
     cancel_time: float | None = None
     end_time: float | None = None
     done: threading.Event = field(default_factory=threading.Event)
@@ -206,20 +290,20 @@ class Job:
         if self.done.is_set() or self.cancel_time is not None:
             return
         self.cancel_time = time.perf_counter()
-        self.worker.send_control(("cancel", self.id))
+        self.worker.send_control(Cancel(self.id))
 
-    def events(self, poll_s: float = 0.05) -> Iterator[tuple[Any, ...]]:
-        """Yield ``("msg", bytes)``, ``("error", code, field, problem)``, ``("end", info)``;
-        raises :class:`WorkerCrashed` if the worker died. Stops after ``end``."""
+    def events(self, poll_s: float = 0.05) -> Iterator[JobEvent]:
+        """Yield the job's :class:`Streamed`, :class:`Failed` and, last, :class:`Done`
+        messages; raises :class:`WorkerCrashed` if the worker died."""
         while True:
             try:
                 ev = self.events_q.get(timeout=poll_s)
             except queue.Empty:
                 continue
-            if ev[0] == "crashed":
-                raise WorkerCrashed(ev[1])
+            if isinstance(ev, Crashed):
+                raise WorkerCrashed(ev.reason)
             yield ev
-            if ev[0] == "end":
+            if isinstance(ev, Done):
                 return
 
 
@@ -251,56 +335,51 @@ class _Worker:
     def pid(self) -> int | None:
         return self.proc.pid
 
-    def send_control(self, msg: tuple[Any, ...]) -> None:
+    def send_control(self, msg: Cancel) -> None:
         try:
             with self._send_lock:
                 self.ctrl.send(msg)
         except (BrokenPipeError, OSError):
             pass  # the worker is gone; the reader reports the crash
 
-    def start_job(
-        self, job: Job, kind: str, keyframes: Any, options: Any, fmt: str, skeleton: Any
-    ) -> None:
+    def start_job(self, job: Job, spec: JobSpec) -> None:
         self.job = job
-        self.conn.send(("job", job.id, kind, keyframes, options, fmt, skeleton))
+        self.conn.send(StartJob(job.id, spec))
 
     def _read_loop(self) -> None:
         while True:
             try:
-                msg = self.conn.recv()
+                msg: FromWorker = self.conn.recv()
             except (EOFError, OSError):
                 break
-            kind = msg[0]
-            if kind == "ready":
-                log.info("worker %d ready (pid %d)", self.slot, msg[1])
+            if isinstance(msg, Ready):
+                log.info("worker %d ready (pid %d)", self.slot, msg.pid)
                 self.ready.set()
                 self.pool._release(self)
                 continue
             job = self.job
-            if job is None or msg[1] != job.id:
+            if job is None or msg.job_id != job.id:
                 continue
-            if kind == "end":
+            job.events_q.put(msg)
+            if isinstance(msg, Done):
                 job.end_time = time.perf_counter()
-                job.events_q.put(("end", msg[2]))
                 job.done.set()
                 self.job = None
-                self.pool._job_finished(job, msg[2])
+                self.pool._job_finished(job)
                 self.pool._release(self)
-            else:
-                job.events_q.put((kind, *msg[2:]))
         # The pipe closed: an orderly exit, or the process died.
         job, self.job = self.job, None
         self.proc.join(timeout=1.0)
         code = self.proc.exitcode
         if job is not None:
-            job.events_q.put(("crashed", f"worker process {self.pid} died (exit code {code})"))
+            job.events_q.put(Crashed(f"worker process {self.pid} died (exit code {code})"))
             job.done.set()
         self.pool._worker_died(self, code)
 
     def close(self, timeout: float) -> None:
         try:
             with self._send_lock:
-                self.conn.send(("exit",))
+                self.conn.send(Exit())
         except (BrokenPipeError, OSError):
             pass
         self.proc.join(timeout)
@@ -309,6 +388,18 @@ class _Worker:
             self.proc.join(1.0)
         self.conn.close()
         self.ctrl.close()
+
+
+class PoolStats(TypedDict):
+    """A snapshot of the pool: ``stop_latencies_s`` are the seconds from cancel to the end of
+    each recent cancelled job; ``pids`` the worker process ids."""
+
+    workers: int
+    busy: int
+    restarts: int
+    jobs_done: int
+    stop_latencies_s: list[float]
+    pids: list[int | None]
 
 
 class WorkerPool:
@@ -356,13 +447,7 @@ class WorkerPool:
         return True
 
     def submit(
-        self,
-        kind: str,
-        keyframes: Any,
-        options: Any,
-        fmt: str = "",
-        skeleton: Any = None,
-        is_active: Callable[[], bool] = lambda: True,
+        self, spec: JobSpec, is_active: Callable[[], bool] = lambda: True
     ) -> Job | None:
         """Start a job on the next idle worker; None if ``is_active()`` turned false first."""
         t0 = time.perf_counter()
@@ -380,7 +465,7 @@ class WorkerPool:
             break
         job = Job(id=next(self._ids), worker=w, queue_time_s=time.perf_counter() - t0)
         try:
-            w.start_job(job, kind, keyframes, options, fmt, skeleton)
+            w.start_job(job, spec)
         except (BrokenPipeError, OSError) as e:
             raise WorkerCrashed(f"worker {w.slot} is gone: {e}") from None
         return job
@@ -389,7 +474,7 @@ class WorkerPool:
         if not self._closing:
             self._idle.put(w)
 
-    def _job_finished(self, job: Job, info: dict[str, Any]) -> None:
+    def _job_finished(self, job: Job) -> None:
         with self._lock:
             self.jobs_done += 1
             if job.cancel_time is not None and job.end_time is not None:
@@ -406,7 +491,7 @@ class WorkerPool:
             nw = _Worker(self, w.slot)
             self.workers[w.slot] = nw
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> PoolStats:
         with self._lock:
             return {
                 "workers": self.n,
