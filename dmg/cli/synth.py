@@ -1,175 +1,416 @@
-"""``dmg synth``: in-between keyframes locally (or on a server with ``--server``)."""
+"""``dmg synth``: in-between keyframes locally (``--index``) or on a server (``--server``).
+
+One command, one set of options, one code path; only the source of the segments differs (the
+library's :func:`~dmg.synthesis.synthesize` in this process, or the stream of a ``dmg-server``,
+:mod:`dmg.cli.remote`):
+
+- keys from a keys JSON file (``--keys``, format and options of :mod:`dmg.synthesis.keys`), or
+  every ``--every`` seconds of ``--keys-from`` (frames :func:`dmg.synthesis.keys.frames_every`):
+  a motion file (explicit poses on that file's skeleton) or the name of a database clip (frame
+  references). A key clip that is in the database is excluded from the search;
+- ``--k/--b/--iterations/--seed/--label`` override the keys file's options only when given
+  (defaults: :class:`dmg.synthesis.SynthesisOptions`); ``--label KEY=VALUE[,VALUE...]``,
+  repeated flags merge;
+- output by extension; with ``--server`` a ``.usda``/``.usdc`` is written by the server
+  (``ExportUsd``) unless ``--preview`` needs the frames here;
+- a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per message
+  (``{"type": "header"|"pair"|"summary", ..., "received_at": unix seconds}``).
+
+Exit codes: 0 done (also when some pairs were not connected: they are reported), 2 bad input or
+the server refused the request, 1 anything else (server unreachable, I/O), 130 interrupted.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-import threading
 import time
-from dataclasses import replace
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from dmg import wire
+from dmg.cli.remote import refusal, remote_export, remote_segments
+from dmg.evaluation.preview import render_preview
+from dmg.index import Database, DatabaseError
+from dmg.io import MotionFormatError, load_motion, save_motion
+from dmg.io.atomic import atomic_write
+from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
+from dmg.synthesis import (
+    ExplicitPose,
+    Keyframe,
+    RequestError,
+    Segment,
+    SynthesisOptions,
+    concatenate,
+    synthesize,
+)
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.keys import frames_every, load_keys
+from dmg_clients.client import (
+    DmgClient,
+    DmgRpcError,
+    ExportProgress,
+    PairEvent,
+    StreamEvent,
+    StreamHeader,
+    StreamSummary,
+)
 
-def _labels(pairs: list[str] | None) -> dict[str, list[str]]:
+REMOTE_SUFFIXES = (".bvh", ".usda", ".usdc", ".usd")
+
+
+class UsageError(Exception):
+    """The command line is incomplete (printed as ``dmg synth: <message>``, exit 2)."""
+
+
+# --------------------------------------------------------------------------------------------
+# The request from the command line
+
+
+def parse_labels(items: Iterable[str] | None) -> dict[str, list[str]]:
+    """``["content=walk,run", "style=happy"]`` -> ``{"content": ["walk", "run"], "style":
+    ["happy"]}``: values split on commas, a key given twice accumulates values."""
     out: dict[str, list[str]] = {}
-    for p in pairs or []:
-        if "=" not in p:
-            raise SystemExit(f"dmg synth: --label wants KEY=VALUE, got {p!r}")
-        k, v = p.split("=", 1)
-        out.setdefault(k, []).append(v)
+    for item in items or []:
+        key, sep, values = item.partition("=")
+        if not sep or not key.strip() or not values.strip():
+            raise RequestError("--label", f"expects KEY=VALUE[,VALUE...], got {item!r}")
+        bucket = out.setdefault(key.strip(), [])
+        for v in (v.strip() for v in values.split(",")):
+            if v and v not in bucket:
+                bucket.append(v)
     return out
 
 
-def _cmd_synth(args: argparse.Namespace) -> int:
-    if args.server:
-        try:
-            from dmg.cli.remote import run_remote_synth
-        except ImportError as e:
-            print(f"dmg synth: the gRPC client is not installed ({e})", file=sys.stderr)
-            return 2
-        return int(run_remote_synth(args))
-    if not args.index:
-        print("dmg synth: give --index INDEX (or --server HOST:PORT)", file=sys.stderr)
-        return 2
-    from dmg.index import Database, DatabaseError
-    from dmg.io import MotionFormatError, load_motion, save_motion
-    from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
-    from dmg.synthesis.keys import keyframes_from_clip, load_keys
+def options_from_args(args: argparse.Namespace, base: SynthesisOptions) -> SynthesisOptions:
+    """``base`` (a keys file's options, or the defaults) with the flags actually given."""
+    return replace(
+        base,
+        k=base.k if args.k is None else int(args.k),
+        b=base.b if args.b is None else int(args.b),
+        max_iterations=base.max_iterations if args.iterations is None else int(args.iterations),
+        seed=base.seed if args.seed is None else int(args.seed),
+        labels=parse_labels(args.label) or base.labels,
+    )
 
-    t0 = time.perf_counter()
+
+@dataclass
+class KeyRequest:
+    """What the command asks for: keys, options, the explicit poses' skeleton and the source
+    file's units (both None for a keys file or database frames)."""
+
+    keyframes: list[Keyframe]
+    options: SynthesisOptions
+    skeleton: Skeleton | None = None
+    units: SourceUnits | None = None
+
+
+def _explicit_keys(motion: Motion, frames: list[int]) -> list[Keyframe]:
+    return [
+        Keyframe(
+            time_s=f / motion.fps,
+            pose=ExplicitPose(
+                root_position=np.asarray(motion.root_positions[f], np.float64),
+                local_rotations=np.asarray(motion.local_rotations[f], np.float64),
+            ),
+        )
+        for f in frames
+    ]
+
+
+def request_from_args(
+    args: argparse.Namespace, clip_frames: Mapping[str, int], fps: float
+) -> KeyRequest:
+    """Keys and options of the command line; ``clip_frames`` maps the database's clip names to
+    their frame counts, ``fps`` its frame rate."""
+    key_clip = None
+    if args.keys:
+        keys, base = load_keys(args.keys)
+        req = KeyRequest(keys, base)
+    elif args.keys_from:
+        if args.every is None:
+            raise UsageError("--keys-from needs --every SECONDS")
+        source = str(args.keys_from)
+        if source in clip_frames and not Path(source).is_file():
+            frames = frames_every(clip_frames[source], fps, args.every)
+            keys = [Keyframe(time_s=f / fps, clip=source, frame=f) for f in frames]
+            req, key_clip = KeyRequest(keys, SynthesisOptions()), source
+            duration = (clip_frames[source] - 1) / fps
+        else:
+            motion = load_motion(source)
+            keys = _explicit_keys(motion, frames_every(motion.num_frames, motion.fps, args.every))
+            req = KeyRequest(keys, SynthesisOptions(), motion.skeleton, motion.units)
+            key_clip, duration = motion.name, motion.duration_s
+        if len(keys) < 2:
+            raise RequestError(
+                "every", f"{args.every} s gives fewer than 2 keys in a {duration:.2f} s clip"
+            )
+    else:
+        raise UsageError("give --keys KEYS.json or --keys-from CLIP --every SECONDS")
+    req.options = options_from_args(args, req.options)
+    if key_clip is not None and key_clip in clip_frames:
+        req.options.exclude_clips = [*req.options.exclude_clips, key_clip]
+        print(f"excluding {key_clip} (the key clip) from the search", file=sys.stderr)
+    return req
+
+
+# --------------------------------------------------------------------------------------------
+# Progress
+
+
+@dataclass
+class Progress:
+    """Prints one line (or JSON object) per resolved pair and collects the diagnostics."""
+
+    jsonl: bool
+    pair_count: int
+    diagnostics: list[PairDiagnostics] = field(default_factory=list)
+
+    def _emit(self, obj: Mapping[str, object]) -> None:
+        sys.stdout.write(json.dumps(obj, default=float) + "\n")
+        sys.stdout.flush()
+
+    def pair(
+        self,
+        d: PairDiagnostics,
+        frames: int,
+        compute_time_s: float,
+        received_at: float,
+        start_frame: int | None = None,
+    ) -> None:
+        """``frames``: frames of the pair in the output (pair 0 holds key 0, every pair its
+        end key); ``d.frames`` counts both keys."""
+        self.diagnostics.append(d)
+        if self.jsonl:
+            obj: dict[str, object] = {
+                "type": "pair", "pair_index": d.pair_index, "frames": frames,
+                "connected": d.connected, "compute_time_s": compute_time_s,
+                "diagnostics": d.as_dict(), "received_at": received_at,
+            }
+            if start_frame is not None:
+                obj["start_frame"] = start_frame
+            self._emit(obj)
+            return
+        mark = "ok " if d.connected else "BEST-EFFORT"
+        print(
+            f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {d.frames:4d} "
+            f"warp {d.time_warp:.3f} iter {d.iterations:2d} "
+            f"nodes {d.out_tree_nodes}+{d.in_tree_nodes} "
+            f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms",
+            flush=True,
+        )
+
+    def local(self, seg: Segment) -> None:
+        """A segment synthesized in this process."""
+        d = wire.segment_diagnostics(seg)
+        self.pair(d, seg.motion.num_frames, d.ms / 1e3, time.time(), seg.start_frame)
+
+    def event(self, ev: StreamEvent | ExportProgress) -> None:
+        """A message of the server's stream."""
+        if isinstance(ev, PairEvent):
+            self.pair(ev.diagnostics, ev.num_frames, ev.compute_time_s, ev.received_at,
+                      ev.start_frame)
+        elif isinstance(ev, ExportProgress):
+            self.pair(ev.diagnostics, ev.frame_count, ev.compute_time_s, ev.received_at)
+        elif not self.jsonl:
+            return
+        elif isinstance(ev, StreamHeader):
+            self._emit({"type": "header", "pair_count": ev.pair_count, "fps": ev.fps,
+                        "joints": ev.skeleton.num_joints, "received_at": ev.received_at})
+        elif isinstance(ev, StreamSummary):
+            self._emit({"type": "summary", "pair_count": ev.pair_count,
+                        "connected_pair_count": ev.connected_pair_count,
+                        "unconnected_pair_indices": ev.unconnected_pair_indices,
+                        "frame_count": ev.frame_count, "compute_time_s": ev.compute_time_s,
+                        "queue_time_s": ev.queue_time_s, "received_at": ev.received_at})
+
+
+# --------------------------------------------------------------------------------------------
+# Command
+
+
+@dataclass
+class Outcome:
+    """A finished synthesis: the request, the motion (None when the server wrote the file),
+    its frame count and frame rate, the pairs' diagnostics and what the source adds to the
+    summary line."""
+
+    request: KeyRequest
+    motion: Motion | None
+    frames: int
+    fps: float
+    diagnostics: list[PairDiagnostics]
+    where: str
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"dmg synth: {message}", file=sys.stderr)
+    return code
+
+
+def _save(segments: list[Segment], out: Path, units: SourceUnits | None) -> Motion:
+    """Concatenate the segments and write them to ``out`` (format by extension)."""
+    motion = concatenate(segments, name=out.stem)
+    if units is not None:
+        motion.units = units
+    save_motion(out, motion)
+    return motion
+
+
+def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome | int:
     try:
         db = Database.load(args.index)
     except DatabaseError as e:
-        print(f"dmg synth: {e}", file=sys.stderr)
-        return 2
-    skeleton = None
-    units = None
+        return _fail(str(e))
+    clip_frames = {
+        name: int(db.clip_stops[c] - db.clip_starts[c]) for c, name in enumerate(db.clip_names)
+    }
+    req = request_from_args(args, clip_frames, db.fps)
+    db.prepare(req.options.labels or None)
+    t_ready = time.perf_counter()
+    progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
+    segments = []
+    for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton):
+        segments.append(seg)
+        progress.local(seg)
     try:
-        if args.keys:
-            keys, options = load_keys(args.keys)
-        elif args.keys_from:
-            if args.every is None:
-                print("dmg synth: --keys-from needs --every SECONDS", file=sys.stderr)
-                return 2
-            clip = load_motion(args.keys_from)
-            keys, _ = keyframes_from_clip(clip, args.every)
-            skeleton, units = clip.skeleton, clip.units
-            options = SynthesisOptions()
-            if clip.name in db.clip_names:
-                options.exclude_clips = [clip.name]
-                print(f"excluding {clip.name} (the key clip) from the search", file=sys.stderr)
-        else:
-            print(
-                "dmg synth: give --keys KEYS.json or --keys-from CLIP --every SECONDS",
-                file=sys.stderr,
-            )
-            return 2
-        over: dict[str, Any] = {}
-        if args.k is not None:
-            over["k"] = args.k
-        if args.b is not None:
-            over["b"] = args.b
-        if args.iterations is not None:
-            over["max_iterations"] = args.iterations
-        if args.seed is not None:
-            over["seed"] = args.seed
-        if args.label:
-            over["labels"] = _labels(args.label)
-        options = replace(options, **over)
-        db.prepare(options.labels or None)
-        t_ready = time.perf_counter()
-        segments = []
-        diags = []
-        stop = threading.Event()
-        for seg in synthesize(db, keys, options, stop_event=stop, skeleton=skeleton):
-            d = seg.diagnostics
-            segments.append(seg)
-            diags.append(d)
-            mark = "ok " if seg.connected else "BEST-EFFORT"
-            print(
-                f"pair {seg.pair_index + 1}/{len(keys) - 1} {mark} frames {d['frames']:4d} "
-                f"warp {d['time_warp']:.3f} iter {d['iterations']:2d} "
-                f"nodes {d['out_tree_nodes']}+{d['in_tree_nodes']} "
-                f"skate {d['foot_skate_cm_s']:.1f} cm/s  {d['ms']:.0f} ms",
-                flush=True,
-            )
-    except (RequestError, MotionFormatError, KeyError) as e:
-        print(f"dmg synth: error: {e}", file=sys.stderr)
-        return 2
+        motion = _save(segments, out, req.units)
+    except (ValueError, OSError) as e:
+        return _fail(f"cannot write {out}: {e}")
+    where = f"{t_ready - t0:.2f} s loading"
+    return Outcome(req, motion, motion.num_frames, db.fps, progress.diagnostics, where)
+
+
+def _run_remote(args: argparse.Namespace, out: Path) -> Outcome | int:
+    suffix = out.suffix.lower()
+    if suffix not in REMOTE_SUFFIXES:
+        return _fail(f"output must be .bvh, .usda or .usdc, got {out.name!r}")
+    where = f"server {args.server}"
+    with DmgClient(args.server) as client:
+        info = client.describe()
+        req = request_from_args(args, {c.name: c.frame_count for c in info.clips}, info.fps)
+        progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
+        if suffix == ".bvh" or args.preview:
+            segments = list(remote_segments(
+                client, req.keyframes, req.options, req.skeleton, progress.event
+            ))
+            motion = _save(segments, out, req.units)
+            return Outcome(req, motion, motion.num_frames, info.fps, progress.diagnostics, where)
+        pairs: list[ExportProgress] = []
+
+        def on_progress(p: ExportProgress) -> None:
+            pairs.append(p)
+            progress.event(p)
+
+        fmt = "usda" if suffix == ".usda" else "usdc"
+        data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress)
+        with atomic_write(out, "wb") as f:
+            f.write(data)
+        frames = sum(p.frame_count for p in pairs)
+        return Outcome(req, None, frames, info.fps, progress.diagnostics, where)
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    if not args.server and not args.index:
+        return _fail("give --index INDEX (or --server HOST:PORT)")
+    out = Path(args.output)
+    jsonl = args.progress == "jsonl"
+    t0 = time.perf_counter()
+    try:
+        result = _run_remote(args, out) if args.server else _run_local(args, out, t0)
+    except UsageError as e:
+        return _fail(str(e))
+    except DmgRpcError as e:
+        message, code = refusal(args.server, e)
+        return _fail(message, code)
+    except (RequestError, MotionFormatError, KeyError, ValueError) as e:
+        return _fail(f"error: {e}")
+    except OSError as e:
+        return _fail(f"error: {e}", 1)
     except KeyboardInterrupt:
         print("interrupted; nothing written", file=sys.stderr)
         return 130
-    motion = concatenate(segments, name=Path(args.output).stem)
-    if units is not None:
-        motion.units = units
-    try:
-        save_motion(args.output, motion)
-    except (ValueError, OSError) as e:
-        print(f"dmg synth: cannot write {args.output}: {e}", file=sys.stderr)
-        return 2
-    total = time.perf_counter() - t0
-    ms = np.array([d["ms"] for d in diags])
-    print(
-        f"wrote {args.output}: {motion.num_frames} frames at {motion.fps:g} fps, "
-        f"{sum(s.connected for s in segments)}/{len(segments)} pairs connected, "
-        f"median {np.median(ms):.0f} ms/pair, {total:.2f} s total "
-        f"({t_ready - t0:.2f} s loading)"
-    )
+    if isinstance(result, int):
+        return result
+    diags, req = result.diagnostics, result.request
     if args.diagnostics:
-        from dmg.io.atomic import atomic_write
-
         with atomic_write(args.diagnostics, "w") as f:
             json.dump(
-                {"pairs": diags, "frames": motion.num_frames, "fps": motion.fps},
+                {"pairs": [d.as_dict() for d in diags], "frames": result.frames,
+                 "fps": result.fps},
                 f,
                 indent=2,
                 default=float,
             )
-    if args.preview:
-        from dmg.evaluation.preview import render_preview
-
-        key_frames = [int(round((k.time_s - keys[0].time_s) * db.fps)) for k in keys]
-        render_preview(motion, args.preview, keyframes=key_frames)
-        print(f"wrote {args.preview}")
+    if not jsonl:
+        connected = sum(d.connected for d in diags)
+        ms = np.median([d.ms for d in diags]) if diags else float("nan")
+        print(
+            f"wrote {out}: {result.frames} frames at {result.fps:g} fps, "
+            f"{connected}/{len(diags)} pairs connected, median {ms:.0f} ms/pair, "
+            f"{time.perf_counter() - t0:.2f} s total ({result.where})"
+        )
+    if args.preview and result.motion is not None:
+        t_first = req.keyframes[0].time_s
+        key_frames = [int(round((k.time_s - t_first) * result.fps)) for k in req.keyframes]
+        render_preview(result.motion, args.preview, keyframes=key_frames)
+        print(f"wrote {args.preview}", file=sys.stderr if jsonl else sys.stdout)
     return 0
 
 
-def register_cli(sub: Any) -> None:
-    p = sub.add_parser(
-        "synth",
-        help="synthesize motion through keyframes",
-        description="In-between keyframes with Dynamic Motion Graphs. Keys from a JSON file "
-        "(format in the README and dmg/keys.py) or every SECONDS of a clip.",
-    )
+def add_synth_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``dmg synth`` (local and remote alike)."""
+    defaults = SynthesisOptions()
     p.add_argument("--index", metavar="INDEX", help="index file from 'dmg index build'")
     p.add_argument("--server", metavar="HOST:PORT", help="synthesize on a dmg-server instead")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keys", metavar="KEYS.json", help="keyframes file")
-    src.add_argument("--keys-from", metavar="CLIP", help="take keys from this motion file")
+    src.add_argument(
+        "--keys-from", metavar="CLIP",
+        help="take keys from this motion file (or a clip of the database, by name)",
+    )
     p.add_argument("--every", type=float, metavar="SECONDS", help="key spacing for --keys-from")
     p.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="output motion (.bvh, .usda, .usdc)"
     )
     p.add_argument("--diagnostics", metavar="FILE.json", help="write per-pair diagnostics")
     p.add_argument("--preview", metavar="OUT.gif", help="render a stick-figure preview")
-    p.add_argument("--k", type=int, help="neighbours per expanded node (default 16)")
-    p.add_argument("--b", type=int, help="nodes expanded per tree and iteration (default 4)")
-    p.add_argument("--iterations", type=int, help="search iterations per pair (default 12)")
-    p.add_argument("--seed", type=int, help="seed (same seed, same frames)")
+    # Default None = "not given": a keys file's options are overridden only by flags passed.
+    p.add_argument("--k", type=int, help=f"neighbours per expanded node (default {defaults.k})")
+    p.add_argument(
+        "--b", type=int, help=f"nodes expanded per tree and iteration (default {defaults.b})"
+    )
+    p.add_argument(
+        "--iterations", type=int,
+        help=f"search iterations per pair (default {defaults.max_iterations})",
+    )
+    p.add_argument(
+        "--seed", type=int, help=f"seed (same seed, same frames; default {defaults.seed})"
+    )
     p.add_argument(
         "--label",
         action="append",
-        metavar="KEY=VALUE",
-        help="restrict the search, e.g. --label content=walk (repeatable)",
+        metavar="KEY=VALUE[,VALUE]",
+        help="restrict the search, e.g. --label content=walk,run (repeatable; values merge)",
     )
     p.add_argument(
         "--progress",
         choices=["text", "jsonl"],
         default="text",
-        help="with --server: jsonl writes one JSON object per streamed message",
+        help="jsonl writes one JSON object per pair (and, with --server, per streamed message)",
     )
+
+
+def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="synthesize motion through keyframes",
+        description="In-between keyframes with Dynamic Motion Graphs. Keys from a JSON file "
+        "(format in the README and dmg/synthesis/keys.py) or every SECONDS of a clip.",
+    )
+    add_synth_arguments(p)
     p.set_defaults(func=_cmd_synth)
