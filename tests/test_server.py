@@ -7,25 +7,54 @@ SIGTERM test, which runs ``python -m dmg_server.main`` as a subprocess.
 
 from __future__ import annotations
 
+import asyncio
+import json
 import math
 import os
 import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
+from google.rpc import error_details_pb2
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
+    ProtoReflectionDescriptorDatabase,
+)
+from grpc_status import rpc_status
 
-from dmg import synthesis  # noqa: E402
-from dmg.index import Database  # noqa: E402
+from dmg import synthesis, wire
+from dmg.cli import main as dmg_main
+from dmg.index import Database
+from dmg.io import read_bvh
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.keys import keyframes_to_json
 from dmg.v1 import dmg_pb2 as pb
-from dmg_clients.client import DmgClient, DmgRpcError, PairEvent, StreamHeader, StreamSummary
-from dmg_server.service import SERVICE_NAME, _running_server, start_server
+from dmg.v1 import dmg_pb2_grpc as pb_grpc
+from dmg_clients.client import (
+    AsyncDmgClient,
+    DmgClient,
+    DmgRpcError,
+    PairEvent,
+    StreamHeader,
+    StreamSummary,
+    keyframe_to_proto,
+)
+from dmg_server.service import (
+    FIELD_METADATA_KEY,
+    SERVICE_NAME,
+    _running_server,
+    rich_status,
+    start_server,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,8 +118,6 @@ def _keys(db: Database, n: int, gap_s: float = 1.0) -> list:
 
 
 def _request(db: Database, n: int = 3, **opts) -> pb.SynthesizeRequest:
-    from dmg_clients.client import keyframe_to_proto
-
     return pb.SynthesizeRequest(
         keyframes=[keyframe_to_proto(k) for k in _keys(db, n)],
         options=pb.SynthesisOptions(**opts),
@@ -159,7 +186,33 @@ def test_stream_order_and_frames_match_in_process_synthesis(
         np.testing.assert_array_equal(
             np.asarray(seg.motion.root_positions, np.float32), p.root_positions
         )
-        assert set(seg.diagnostics) == set(p.diagnostics)
+        # Typed diagnostics, field for field; only the timings differ between the two runs.
+        assert isinstance(p.diagnostics, PairDiagnostics)
+        assert _timeless(p.diagnostics) == _timeless(wire.segment_diagnostics(seg))
+
+
+def _timeless(d: PairDiagnostics) -> str:
+    # JSON so that NaN (path_cost of an unconnected pair) compares equal to itself.
+    return json.dumps(replace(d, search_ms=0.0, ms=0.0).as_dict(), sort_keys=True)
+
+
+def test_pair_results_carry_typed_and_legacy_diagnostics(server, db) -> None:
+    # What any client sees on the wire: the typed message and, for old clients, the map with
+    # the scalar fields by name.
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
+        stub = pb_grpc.DmgServiceStub(ch)
+        msgs = list(stub.Synthesize(_request(db, 3, max_iterations=4), timeout=60))
+    pairs = [m.pair for m in msgs if m.WhichOneof("message") == "pair"]
+    assert len(pairs) == 2
+    for p in pairs:
+        assert p.HasField("pair_diagnostics")
+        typed = wire.pair_diagnostics_from_proto(p.pair_diagnostics)
+        assert typed.pair_index == p.pair_index and typed.connected == p.connected
+        assert typed.clips_used, "a pair's frames come from at least one clip"
+        legacy = wire.legacy_diagnostics_from_proto(p.diagnostics)
+        want = {k: v for k, v in typed.as_dict().items() if k != "clips_used"}
+        assert legacy.keys() == want.keys()
+        assert json.dumps(legacy, sort_keys=True) == json.dumps(want, sort_keys=True)
 
 
 def test_pairs_stream_as_they_resolve(client: DmgClient, db: Database) -> None:
@@ -201,8 +254,12 @@ def test_explicit_pose_keyframes(client: DmgClient, db: Database) -> None:
 # Bad input
 
 
-def _bad(req_edit, code: grpc.StatusCode, field: str):
-    return pytest.param(req_edit, code, field, id=field or code.name)
+def _bad(req_edit, code: grpc.StatusCode, field: str, marks=()):
+    return pytest.param(req_edit, code, field, id=field or code.name, marks=marks)
+
+
+# The field comes from `dmg.synthesis.request.validate`, which names it so once h1 lands.
+FROM_H1 = pytest.mark.xfail(strict=True, reason="field names land with h1")
 
 
 def _set_pose(req: pb.SynthesizeRequest, i: int, root, lrot) -> None:
@@ -223,32 +280,37 @@ BAD_REQUESTS = [
          "keyframes[1].time_s"),
     _bad(lambda r, j: setattr(r.keyframes[0], "time_s", math.nan), INVALID, "keyframes[0].time_s"),
     _bad(lambda r, j: setattr(r.keyframes[2], "time_s", math.inf), INVALID, "keyframes[2].time_s"),
-    _bad(lambda r, j: r.keyframes[1].ClearField("frame_ref"), INVALID, "keyframes[1].pose"),
+    _bad(lambda r, j: r.keyframes[1].ClearField("frame_ref"), INVALID, "keyframes[1]"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], _good_rotations(j - 1)), INVALID,
-         "keyframes[1].explicit_pose.local_rotations"),
+         "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [2.0, 0, 0, 0] * j), INVALID,
-         "keyframes[1].explicit_pose.local_rotations"),
+         "keyframes[1].pose.local_rotations_wxyz", FROM_H1),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [math.nan, 0, 0, 0] * j), INVALID,
-         "keyframes[1].explicit_pose.local_rotations"),
+         "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, math.inf, 0], _good_rotations(j)), INVALID,
-         "keyframes[1].explicit_pose.root_position"),
+         "keyframes[1].pose.root_position_m"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1], _good_rotations(j)), INVALID,
-         "keyframes[1].explicit_pose.root_position"),
+         "keyframes[1].pose.root_position_m"),
     _bad(lambda r, j: setattr(r.keyframes[0].placement, "heading_rad", math.nan), INVALID,
-         "keyframes[0].placement.heading_rad"),
+         "keyframes[0].placement.heading_rad", FROM_H1),
     _bad(lambda r, j: setattr(r.keyframes[0].frame_ref, "clip", "no-such-clip"), NOT_FOUND,
-         "keyframes[0].frame_ref.clip"),
+         "keyframes[0].clip"),
     _bad(lambda r, j: setattr(r.keyframes[1].frame_ref, "frame", 10**6), NOT_FOUND,
-         "keyframes[1].frame_ref.frame"),
+         "keyframes[1].frame"),
     _bad(lambda r, j: setattr(r.keyframes[1].frame_ref, "frame", -1), NOT_FOUND,
-         "keyframes[1].frame_ref.frame"),
+         "keyframes[1].frame"),
     _bad(lambda r, j: setattr(r.options, "k", 0), INVALID, "options.k"),
     _bad(lambda r, j: setattr(r.options, "b", 1000), INVALID, "options.b"),
     _bad(lambda r, j: setattr(r.options, "max_iterations", -3), INVALID, "options.max_iterations"),
     _bad(lambda r, j: r.options.labels["mood"].values.append("calm"), INVALID,
          "options.labels[mood]"),
     _bad(lambda r, j: r.options.labels["style"].values.append("no-such-style"), INVALID,
-         "options.labels[style].values"),
+         "options.labels[style]"),
+    _bad(lambda r, j: r.options.labels["style"].ClearField("values"), INVALID,
+         "options.labels[style]"),
+    _bad(lambda r, j: r.pose_skeleton.CopyFrom(pb.Skeleton(
+        joint_names=["a", "b"], parent_indices=[-1, 0], rest_offsets=[0.0] * 6)), INVALID,
+         "skeleton"),
     _bad(lambda r, j: r.options.exclude_clips.append("no-such-clip"), NOT_FOUND,
          "options.exclude_clips[0]"),
 ]
@@ -264,6 +326,50 @@ def test_bad_requests_name_the_field(client, db, server, edit, code, field) -> N
     assert e.value.field == field, e.value
     assert field in e.value.details
     assert _idle(server), "a refused request must not occupy a worker"
+
+
+def test_bad_request_details_are_a_standard_bad_request(server, db) -> None:
+    # Any gRPC client (not only ours) finds the field in google.rpc.BadRequest; old clients
+    # still find it in the `dmg-field` trailer.
+    req = _request(db, 3)
+    req.keyframes[0].frame_ref.clip = "no-such-clip"
+    with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
+        stub = pb_grpc.DmgServiceStub(ch)
+        with pytest.raises(grpc.RpcError) as e:
+            list(stub.Synthesize(req, timeout=30))
+    assert e.value.code() == NOT_FOUND
+    status = rpc_status.from_call(e.value)
+    assert status is not None and status.code == NOT_FOUND.value[0]
+    bad = error_details_pb2.BadRequest()
+    assert len(status.details) == 1 and status.details[0].Unpack(bad)
+    assert [(v.field, "no-such-clip" in v.description) for v in bad.field_violations] == [
+        ("keyframes[0].clip", True)
+    ]
+    assert (FIELD_METADATA_KEY, "keyframes[0].clip") in tuple(e.value.trailing_metadata())
+
+
+def test_client_reads_the_field_from_bad_request_first() -> None:
+    # A BadRequest and a contradicting legacy trailer: the client believes the BadRequest.
+    status = rpc_status.to_status(rich_status(wire.invalid("options.k", "bad")))
+
+    class _Err(grpc.RpcError):
+        def code(self):  # type: ignore[no-untyped-def]
+            return status.code
+
+        def details(self):  # type: ignore[no-untyped-def]
+            return status.details
+
+        def trailing_metadata(self):  # type: ignore[no-untyped-def]
+            return (*status.trailing_metadata, (FIELD_METADATA_KEY, "legacy"))
+
+    assert DmgRpcError.from_rpc_error(_Err()).field == "options.k"
+
+    class _Old(_Err):
+        def trailing_metadata(self):  # type: ignore[no-untyped-def]
+            return ((FIELD_METADATA_KEY, "legacy"),)
+
+    assert DmgRpcError.from_rpc_error(_Old()).field == "legacy"
+
 
 
 def test_filters_that_leave_nothing_fail_precondition(client, db) -> None:
@@ -326,12 +432,18 @@ def test_cancel_stops_work_promptly(client, db, server) -> None:
 
 def test_deadline_stops_work(client, db, server) -> None:
     before = len(server.pool.stats()["stop_latencies_s"])
-    t0 = time.perf_counter()
+    keys = _keys(db, **LONG)
+    pairs = []
     with pytest.raises(DmgRpcError) as e:
-        list(client.synthesize(_keys(db, **LONG), synthesis.SynthesisOptions(max_iterations=12),
-                               timeout=0.5))
+        for ev in client.synthesize(keys, synthesis.SynthesisOptions(max_iterations=12),
+                                    timeout=0.5):
+            if isinstance(ev, PairEvent):
+                pairs.append(ev)
+    # What the user sees: the call ends DEADLINE_EXCEEDED part-way (the request did not run to
+    # its end), the worker stops its job and is free for the next call. How long that takes
+    # is a figure of bench/server.py ("deadline"), not an assertion here.
     assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert time.perf_counter() - t0 < 1.5
+    assert len(pairs) < len(keys) - 1
     assert _wait(lambda: len(server.pool.stats()["stop_latencies_s"]) > before, 2.0)
     assert server.pool.stats()["stop_latencies_s"][-1] < 0.1
     assert _wait(lambda: _idle(server), 1.0)
@@ -392,8 +504,6 @@ def test_a_crashed_worker_fails_only_its_request(client, db, server) -> None:
 
 
 def test_health_goes_serving_after_load(small_index: Path) -> None:
-    from grpc_health.v1 import health_pb2, health_pb2_grpc
-
     rs = start_server(0, host="127.0.0.1", workers=1)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{rs.port}") as ch:
@@ -412,10 +522,6 @@ def test_health_goes_serving_after_load(small_index: Path) -> None:
 
 
 def test_reflection_lists_the_service(server) -> None:
-    from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
-        ProtoReflectionDescriptorDatabase,
-    )
-
     with grpc.insecure_channel(f"127.0.0.1:{server.port}") as ch:
         services = ProtoReflectionDescriptorDatabase(ch).get_services()
         assert SERVICE_NAME in services
@@ -429,14 +535,12 @@ def test_export_usd(client, db, fmt) -> None:
                              fmt=fmt, on_progress=progress.append)
     assert [p.pair_index for p in progress] == [0, 1]
     assert data.startswith(b"#usda 1.0" if fmt == "usda" else b"PXR-USDC")
-    from pxr import Sdf, Usd, UsdSkel
+    from pxr import Sdf, Usd, UsdSkel  # heavy optional dependency
 
     layer = Sdf.Layer.CreateAnonymous(f"x.{fmt}")
     if fmt == "usda":
         assert layer.ImportFromString(data.decode())
     else:
-        import tempfile
-
         with tempfile.NamedTemporaryFile(suffix=".usdc", delete=False) as f:
             f.write(data)
         layer = Sdf.Layer.FindOrOpen(f.name)
@@ -451,26 +555,17 @@ def test_export_usd(client, db, fmt) -> None:
 # Client CLI
 
 
-def _cli_args(server, **kw):
-    import argparse
-
-    base = dict(server=f"127.0.0.1:{server.port}", keys=None, keys_from=None, every=None,
-                output=None, progress="text", k=8, b=2, iterations=4, seed=1, label=[],
-                diagnostics=None, preview=None)
-    return argparse.Namespace(**{**base, **kw})
+def _synth(server, *argv: str) -> int:
+    """``dmg synth --server ... ARGV`` (search budget small, seed fixed)."""
+    return dmg_main(["synth", "--server", f"127.0.0.1:{server.port}", "--k", "8", "--b", "2",
+                     "--iterations", "4", "--seed", "1", *argv])
 
 
 def test_remote_synth_cli_writes_bvh_and_jsonl(server, db, tmp_path, capsys) -> None:
-    import json
-
-    from dmg.cli.remote import run_remote_synth
-    from dmg.io import read_bvh
-
     name, _ = _walk_clip(db)
     out = tmp_path / "out.bvh"
-    args = _cli_args(server, keys_from=name, every=1.0, output=str(out), progress="jsonl",
-                     label=["content=walk"])
-    assert run_remote_synth(args) == 0
+    argv = ("--keys-from", name, "--every", "1.0", "-o", str(out), "--progress", "jsonl")
+    assert _synth(server, *argv, "--label", "content=walk") == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert lines[0]["type"] == "header" and lines[-1]["type"] == "summary"
     pairs = [x for x in lines if x["type"] == "pair"]
@@ -478,26 +573,20 @@ def test_remote_synth_cli_writes_bvh_and_jsonl(server, db, tmp_path, capsys) -> 
     assert all({"pair_index", "frames", "diagnostics", "received_at"} <= set(p) for p in pairs)
     motion = read_bvh(out)
     assert motion.num_frames == sum(p["frames"] for p in pairs) == lines[-1]["frame_count"]
-    args.label = ["mood=calm"]
-    assert run_remote_synth(args) == 2
+    assert _synth(server, *argv, "--label", "mood=calm") == 2
     assert "options.labels[mood]" in capsys.readouterr().err
 
 
 def test_remote_synth_cli_keys_file_to_usd_and_motion_file_keys(
     server, db, tmp_path, capsys
 ) -> None:
-    import json
-
-    from dmg.cli.remote import run_remote_synth
-    from dmg.synthesis.keys import keyframes_to_json
-
     keys_path = tmp_path / "keys.json"
     keys_path.write_text(json.dumps(keyframes_to_json(
         _keys(db, 3), synthesis.SynthesisOptions(max_iterations=4))))
     out = tmp_path / "out.usda"
     diag = tmp_path / "diag.json"
-    args = _cli_args(server, keys=str(keys_path), output=str(out), diagnostics=str(diag))
-    assert run_remote_synth(args) == 0
+    assert _synth(server, "--keys", str(keys_path), "-o", str(out),
+                  "--diagnostics", str(diag)) == 0
     text = capsys.readouterr().out
     assert text.count("pair ") == 2 and "wrote" in text
     assert out.read_bytes().startswith(b"#usda 1.0")
@@ -506,9 +595,8 @@ def test_remote_synth_cli_keys_file_to_usd_and_motion_file_keys(
     name, _ = _walk_clip(db)
     src = Path(db.clip_sources[db.clip_index(name)])
     out = tmp_path / "fromfile.bvh"
-    args = _cli_args(server, keys_from=str(src), every=1.0, output=str(out), k=None, b=None,
-                     iterations=None, seed=None)
-    assert run_remote_synth(args) == 0
+    assert dmg_main(["synth", "--server", f"127.0.0.1:{server.port}", "--keys-from", str(src),
+                     "--every", "1.0", "-o", str(out)]) == 0
     captured = capsys.readouterr()
     assert f"excluding {name}" in captured.err and out.is_file()
 
@@ -563,10 +651,6 @@ def test_sigterm_drains_in_flight_streams_then_exits_0(small_index: Path, db: Da
 
 
 def test_async_client_streams_the_same_frames(client, db, server) -> None:
-    import asyncio
-
-    from dmg_clients.client import AsyncDmgClient
-
     keys, opts = _keys(db, 3), synthesis.SynthesisOptions(max_iterations=4, seed=7)
     want = client.synthesize_motion(keys, opts)
 
@@ -591,10 +675,6 @@ def test_async_client_streams_the_same_frames(client, db, server) -> None:
 
 
 def test_async_client_leaving_the_loop_cancels_the_work(client, db, server) -> None:
-    import asyncio
-
-    from dmg_clients.client import AsyncDmgClient
-
     before = len(server.pool.stats()["stop_latencies_s"])
 
     async def run() -> None:
