@@ -8,7 +8,9 @@ Prints:
 1. the machine (CPU model, cores, Python, numpy, grpc versions);
 2. time to first pair and per-pair latency, in-process (``dmg.synthesis.stream.synthesize`` in this
    process) vs over gRPC (a loopback server started here), and their ratio (target <= 1.10);
-3. cancellation: time from the server noticing the cancel to the worker's job ending;
+3. cancellation: time from the server noticing the cancel to the worker's job ending; and
+   deadlines: time from the start of a call with a 0.5 s deadline to the client seeing
+   DEADLINE_EXCEEDED, and the worker's stop latency;
 4. throughput (requests/s, pairs/s; ``x1`` is the ratio to one client, to compare with the
    "machine parallelism" line: what N processes of pure Python get from this machine),
    request latency p50/p99 and errors by status code with 1, 2, 4, 16 concurrent clients
@@ -23,6 +25,7 @@ Prints:
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import random
 import re
@@ -34,11 +37,29 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import grpc
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # `bench._machine` when run as `python bench/server.py`
+
+from bench._machine import print_machine  # noqa: E402
+from dmg.index import Database  # noqa: E402
+from dmg.synthesis import Keyframe, SynthesisOptions, synthesize  # noqa: E402
+from dmg.v1 import dmg_pb2 as pb  # noqa: E402
+from dmg.v1 import dmg_pb2_grpc as pb_grpc  # noqa: E402
+from dmg_clients.client import (  # noqa: E402
+    DmgClient,
+    DmgRpcError,
+    PairEvent,
+    keyframe_to_proto,
+    options_to_proto,
+)
+from dmg_server.main import index_path_of, open_database  # noqa: E402
+from dmg_server.service import _running_server  # noqa: E402
+
 BACKOFF_S, BACKOFF_MAX_S = 0.05, 0.8  # RESOURCE_EXHAUSTED retry delay: first, largest
-sys.path.insert(0, str(REPO))
+DEADLINE_S = 0.5  # deadline of the "deadline" phase, seconds
 
 
 def _spin(n: int) -> float:
@@ -53,8 +74,6 @@ def machine_parallelism(procs: int) -> float:
     """Speed-up of ``procs`` processes running pure-Python work at once over one process: what
     the machine really gives (a VM's vCPUs may share a core). Throughput ratios of the
     concurrency table cannot exceed it."""
-    import multiprocessing as mp
-
     n = 5_000_000
     one = _spin(n)
     with mp.get_context("spawn").Pool(procs) as pool:
@@ -71,8 +90,6 @@ def _pct(values: list[float], q: float) -> float:
 
 def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
     """``n_keys`` keys ``gap_s`` apart, hopping between walk clips (a realistic request)."""
-    from dmg.synthesis import Keyframe
-
     rng = np.random.default_rng(seed)
     clips = [i for i, lab in enumerate(db.clip_labels) if lab.get("content") == "walk"] or list(
         range(db.num_clips)
@@ -89,8 +106,6 @@ def make_keys(db, n_keys: int, gap_s: float, seed: int = 0) -> list:
 def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
     """``n`` random requests that the library synthesizes without raising (a request that
     crashes the engine would show up as INTERNAL over gRPC and say nothing about the server)."""
-    from dmg.synthesis import SynthesisOptions, synthesize
-
     out, seed, failures = [], first_seed, Counter()
     while len(out) < n and seed < first_seed + 20 * n:
         keys = make_keys(db, args.keys, args.gap, seed=seed)
@@ -107,8 +122,6 @@ def screened_requests(db, n: int, args, first_seed: int = 0) -> list[list]:
 
 
 def inprocess_run(db, keys, options) -> tuple[float, list[float]]:
-    from dmg.synthesis import synthesize
-
     t0 = time.perf_counter()
     t_last, first, per_pair = t0, None, []
     for _seg in synthesize(db, keys, options):
@@ -120,8 +133,6 @@ def inprocess_run(db, keys, options) -> tuple[float, list[float]]:
 
 
 def grpc_run(client, keys, options) -> tuple[float, list[float]]:
-    from dmg_clients.client import PairEvent
-
     t0 = time.perf_counter()
     t_last, first, per_pair = t0, None, []
     for ev in client.synthesize(keys, options):
@@ -134,10 +145,6 @@ def grpc_run(client, keys, options) -> tuple[float, list[float]]:
 
 
 def bench_overhead(db, index: Path, args) -> None:
-    from dmg.synthesis import SynthesisOptions
-    from dmg_clients.client import DmgClient
-    from dmg_server.service import _running_server
-
     print(f"\n== gRPC overhead ({args.repeats} requests of {args.keys - 1} pairs, "
           f"{args.gap} s gaps, 1 worker, one request at a time)")
     requests = screened_requests(db, args.repeats, args)
@@ -185,6 +192,28 @@ def bench_overhead(db, index: Path, args) -> None:
         print(f"stop latency ms: mean {statistics.mean(lat):.1f}, max {max(lat):.1f} "
               f"(n={len(lat)}; target < 100)")
 
+        print(f"\n== deadline ({args.cancels} calls of a long request with a "
+              f"{DEADLINE_S:.1f} s deadline)")
+        ends, stops = [], []
+        for _ in range(args.cancels):
+            n = len(rs.pool.stats()["stop_latencies_s"])
+            t0 = time.perf_counter()
+            try:
+                for _ev in client.synthesize(long_keys, SynthesisOptions(seed=0),
+                                             timeout=DEADLINE_S):
+                    pass
+            except DmgRpcError as e:
+                if e.code != grpc.StatusCode.DEADLINE_EXCEEDED:
+                    raise
+            ends.append(time.perf_counter() - t0)
+            t_end = time.monotonic() + 5
+            while len(rs.pool.stats()["stop_latencies_s"]) < n + 1 and time.monotonic() < t_end:
+                time.sleep(0.005)
+            stops.append(rs.pool.stats()["stop_latencies_s"][-1])
+        print(f"call start to DEADLINE_EXCEEDED s: mean {statistics.mean(ends):.3f}, "
+              f"max {max(ends):.3f} (deadline {DEADLINE_S:.1f}); worker stop latency ms: "
+              f"mean {statistics.mean(stops) * 1e3:.1f}, max {max(stops) * 1e3:.1f}")
+
 
 def _server_memory(pid: int) -> tuple[dict[int, int], int]:
     """VmHWM (peak RSS, kB) per process of the server tree and their summed PSS (kB)."""
@@ -207,13 +236,6 @@ def _server_memory(pid: int) -> tuple[dict[int, int], int]:
 
 
 def bench_concurrency(db, index: Path, args) -> None:
-    import grpc
-
-    from dmg.synthesis import SynthesisOptions
-    from dmg.v1 import dmg_pb2 as pb
-    from dmg.v1 import dmg_pb2_grpc as pb_grpc
-    from dmg_clients.client import keyframe_to_proto, options_to_proto
-
     cmd = [sys.executable, "-m", "dmg_server.main", "--index", str(index), "--port", "0",
            "--host", "127.0.0.1", "--workers", str(args.workers), "--log-level", "INFO"]
     if args.max_concurrent:
@@ -325,12 +347,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-overhead", action="store_true")
     args = p.parse_args(argv)
     args.clients = [int(x) for x in args.clients.split(",") if x.strip()]
-
-    import grpc
-
-    from bench._machine import print_machine
-    from dmg.index import Database
-    from dmg_server.main import index_path_of, open_database
 
     print_machine()
     print(f"  grpcio:  {grpc.__version__}")
