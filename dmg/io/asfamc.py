@@ -91,8 +91,6 @@ class AsfModel:
 # ---- small helpers -----------------------------------------------------------------------
 
 
-
-
 def _floats(path: str, toks: list[str], n: int, line: int, what: str) -> list[float]:
     if len(toks) < n:
         raise MotionFormatError(path, line, f"{what} needs {n} numbers, got {len(toks)}")
@@ -101,12 +99,9 @@ def _floats(path: str, toks: list[str], n: int, line: int, what: str) -> list[fl
 
 def _euler_fixed(angles_rad: NDArray[np.float64], order: str) -> NDArray[np.float64]:
     """Quaternion for Acclaim Euler angles: ``angles_rad [..., 3]`` about x, y, z (in that
-    slot order), applied about fixed axes in ``order`` (``"xyz"``: x first, so R = Rz Ry Rx).
-
-    A fixed-axis sequence equals the reversed intrinsic one: ``from_euler(a[::-1], "zyx")``.
-    """
+    slot order), applied about fixed axes in ``order`` (``"xyz"``: x first, so R = Rz Ry Rx)."""
     idx = [_AXIS[c] for c in order]
-    return rot.from_euler(angles_rad[..., idx[::-1]], order[::-1])
+    return rot.from_euler(angles_rad[..., idx], order, extrinsic=True)
 
 
 def _rotation_order(dofs: tuple[str, ...]) -> str:
@@ -513,14 +508,15 @@ def _dof_rotation(values: NDArray[np.float64], dofs: tuple[str, ...], scale: flo
                   ) -> NDArray[np.float64]:
     """``M`` for one bone over all frames: ``values (F, len(dofs))`` in AMC angle units,
     rotations applied about fixed axes in the listed order (``rx ry rz`` -> Rz Ry Rx)."""
-    q = rot.identity((values.shape[0],))
-    for k, d in enumerate(dofs):
-        if d[0] != "r":
-            continue
-        axis = np.zeros(3)
-        axis[_AXIS[d[1]]] = 1.0
-        q = rot.mul(rot.from_axis_angle(axis, values[:, k] * scale), q)
-    return q
+    cols = [k for k, d in enumerate(dofs) if d[0] == "r"]
+    if not cols:
+        return rot.identity((values.shape[0],))
+    order = "".join(dofs[k][1] for k in cols)
+    # Fewer than three rotation dofs: the missing axes get zero angles (identity), last.
+    missing = "".join(a for a in "xyz" if a not in order)
+    angles = np.zeros((values.shape[0], 3))
+    angles[:, : len(cols)] = values[:, cols] * scale
+    return rot.from_euler(angles, order + missing, extrinsic=True)
 
 
 def read_amc(

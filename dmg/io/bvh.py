@@ -40,8 +40,6 @@ def _tokens(header: str) -> list[tuple[str, int]]:
     return out
 
 
-
-
 def _nice_rate(fps: float) -> float:
     # "Frame Time: 0.0333333" means 30 fps; keep 30.00003 from leaking into every output.
     nice = round(fps)
@@ -305,8 +303,8 @@ def read_bvh(
     # One Euler conversion per rotation order, over all joints that use it at once.
     padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1)
     for order, (joints, cols) in rot_cols.items():
-        angles = np.radians(padded[:, np.array(cols)])  # (F, joints, 3); -1 picks the zero column
-        lrot[:, joints] = rot.from_euler(angles, order)
+        angles_deg = padded[:, np.array(cols)]  # (F, joints, 3); -1 picks the zero column
+        lrot[:, joints] = rot.from_euler(angles_deg, order, degrees=True)
 
     # The motion root: the first joint whose translation changes over the clip.
     spread = np.ptp(ltrans, axis=0).max(axis=-1)  # (J,) source units
@@ -486,11 +484,18 @@ def write_bvh(
     lines.append(f"Frames: {F}")
     lines.append(f"Frame Time: {1.0 / motion.fps:.8f}")
 
+    # One Euler conversion per rotation order, over all joints that use it at once.
+    by_order: dict[str, list[int]] = {}
+    for j, (_, order) in enumerate(layout):
+        by_order.setdefault(order, []).append(j)
+    angles_deg = np.empty((F, skel.num_joints, 3))
+    for order, joints in by_order.items():
+        angles_deg[:, joints] = rot.to_euler(lrot[:, joints], order, degrees=True)
     cols: list[NDArray[np.float64]] = []
-    for j, (has_pos, order) in enumerate(layout):
+    for j, (has_pos, _) in enumerate(layout):
         if has_pos:
             cols.append(root_pos if j == skel.root else np.broadcast_to(offsets[j], (F, 3)))
-        cols.append(np.degrees(rot.to_euler(lrot[:, j], order)))
+        cols.append(angles_deg[:, j])
     data = np.concatenate(cols, axis=1)
     with atomic_write(path, "w", newline="\n") as f:
         f.write("\n".join(lines))

@@ -2,18 +2,24 @@
 
 Small pure functions in the style of Holden's ``quat.py``: every function takes and returns
 arrays whose last axis is the quaternion (or vector) axis and broadcasts over the rest, so
-callers loop over joints, never over frames. Angles are radians unless a name says ``_deg``.
-The dtype of the input is kept (float32 stays float32).
+callers loop over joints, never over frames. Angles are radians unless a name says ``_deg``
+(or ``degrees=True`` is passed). The dtype of the input is kept (float32 stays float32).
+
+Euler angles and matrices are converted by scipy's ``Rotation`` (``from_euler``, ``as_euler``,
+``from_matrix``, ``as_matrix``); it stores quaternions x-y-z-w, so ``scalar_first=True`` is
+used on the way in and out and nothing scalar-last escapes this module.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
 
 # A float array whose dtype follows the input (float32 stays float32, anything else becomes
 # float64). Not NDArray[np.floating]: since numpy 2.2 the stubs make float64 a subclass of
@@ -21,9 +27,6 @@ from numpy.typing import ArrayLike, NDArray
 # to the NDArray[np.float64] the callers hold; "the input's dtype" would take overloads on
 # every function (the inputs are ArrayLike).
 Array = NDArray[Any]
-
-_AXES = {"x": 0, "y": 1, "z": 2}
-
 
 def _as_float(a: ArrayLike) -> Array:
     arr = np.asarray(a)
@@ -219,98 +222,85 @@ def between(a: ArrayLike, b: ArrayLike) -> Array:
     return normalize(q)
 
 
-def from_euler(angles: ArrayLike, order: str) -> Array:
-    """Quaternions from Euler angles ``[..., 3]`` in radians.
+def _check_order(order: str) -> str:
+    low = order.lower()
+    if len(low) != 3 or sorted(low) != ["x", "y", "z"]:
+        raise ValueError(f"Euler order must be a permutation of xyz, got {order!r}")
+    return low
 
-    ``order`` names the axes in the order the angles are given and the rotations are
-    composed as in BVH/ASF: intrinsic, so ``"zxy"`` means ``R = Rz @ Rx @ Ry`` (rotate about z
-    first in the parent frame, then about the new x, then the new y). Upper case is accepted.
+
+def _scipy_order(order: str, extrinsic: bool) -> str:
+    # scipy spells intrinsic sequences in upper case, extrinsic (fixed axes) in lower case.
+    low = _check_order(order)
+    return low if extrinsic else low.upper()
+
+
+def _from_wxyz(q: Array) -> Rotation:
+    """w-first quaternions ``[..., 4]`` -> a flat scipy ``Rotation`` (normalized in float64 by
+    scipy). Flat: ``as_euler`` and ``as_matrix`` are faster on (N, 4) than on N-D batches."""
+    return Rotation.from_quat(q.reshape(-1, 4).astype(np.float64, copy=False), scalar_first=True)
+
+
+def from_euler(
+    angles: ArrayLike, order: str, *, extrinsic: bool = False, degrees: bool = False
+) -> Array:
+    """Quaternions from Euler angles ``[..., 3]`` (radians, or degrees with ``degrees``).
+
+    ``order`` names the axes in the order the angles are given. Intrinsic by default, as in
+    BVH: ``"zxy"`` means ``R = Rz @ Rx @ Ry`` (rotate about z first in the parent frame, then
+    about the new x, then the new y); upper case is accepted and means the same. With
+    ``extrinsic`` the rotations are about fixed axes in the listed order (Acclaim's ``axis
+    XYZ`` and ``dof rx ry rz``: ``R = Rz @ Ry @ Rx``). scipy's ``Rotation.from_euler`` does
+    the work; the result keeps the input's dtype.
     """
     angles = _as_float(angles)
     _check_last(angles, 3, "angles")
-    order = order.lower()
-    if len(order) != 3 or any(c not in _AXES for c in order):
-        raise ValueError(f"Euler order must be three of x/y/z, got {order!r}")
-    q = None
-    for i, c in enumerate(order):
-        axis = np.zeros(3, dtype=angles.dtype)
-        axis[_AXES[c]] = 1.0
-        qi = from_axis_angle(axis, angles[..., i])
-        q = qi if q is None else mul(q, qi)
-    assert q is not None
-    return q
+    # The batch shape is passed as is: scipy 1.17 takes N-D batches, and its from_euler is 4x
+    # slower on the same angles flattened to (N, 3) (a per-rotation path), so no reshape here.
+    r = Rotation.from_euler(
+        _scipy_order(order, extrinsic), angles.astype(np.float64, copy=False), degrees=degrees
+    )
+    return r.as_quat(scalar_first=True).astype(angles.dtype, copy=False)
+
+
+def to_euler(q: ArrayLike, order: str, *, degrees: bool = False) -> Array:
+    """Euler angles ``[..., 3]`` (radians, or degrees with ``degrees``) for the intrinsic
+    ``order`` of :func:`from_euler`; the middle angle is in ``[-90, 90]`` degrees.
+
+    scipy's ``as_euler`` works on the quaternion directly (no matrix), so it stays exact near
+    gimbal lock and for slightly non-unit float32 input (normalized in float64 first). At the
+    lock itself the third angle is set to zero and the first carries the whole rotation; that
+    is what a BVH writer wants, so scipy's warning about it is silenced here.
+    """
+    q = _as_float(q)
+    _check_last(q, 4, "quaternions")
+    seq = _scipy_order(order, extrinsic=False)
+    # catch_warnings swaps the process-wide filters (until Python 3.14): a thread warning
+    # meanwhile might be hidden, an acceptable cost for not flooding logs from every writer.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected", category=UserWarning)
+        angles = _from_wxyz(q).as_euler(seq, degrees=degrees)
+    return angles.reshape((*q.shape[:-1], 3)).astype(q.dtype, copy=False)
 
 
 def to_matrix(q: ArrayLike) -> Array:
-    """Rotation matrices ``[..., 3, 3]`` (acting on column vectors)."""
+    """Rotation matrices ``[..., 3, 3]`` (acting on column vectors) of unit quaternions."""
     q = _as_float(q)
     _check_last(q, 4, "quaternions")
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    ).reshape((*q.shape[:-1], 3, 3)).astype(q.dtype, copy=False)
+    m = _from_wxyz(q).as_matrix()
+    return m.reshape((*q.shape[:-1], 3, 3)).astype(q.dtype, copy=False)
 
 
 def from_matrix(m: ArrayLike) -> Array:
-    """Unit quaternions from rotation matrices ``[..., 3, 3]`` (Shepperd's method, vectorized)."""
+    """Unit quaternions with ``w >= 0`` from rotation matrices ``[..., 3, 3]`` (scipy's
+    ``Rotation.from_matrix``, which also takes the nearest rotation of a slightly
+    non-orthogonal matrix)."""
     m = _as_float(m)
     if m.shape[-2:] != (3, 3):
         raise ValueError(f"matrices must have shape [..., 3, 3], got {m.shape}")
-    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    cands = np.stack(
-        [
-            np.stack([1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01], -1),
-            np.stack([m21 - m12, 1 + m00 - m11 - m22, m01 + m10, m02 + m20], -1),
-            np.stack([m02 - m20, m01 + m10, 1 - m00 + m11 - m22, m12 + m21], -1),
-            np.stack([m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22], -1),
-        ],
-        axis=-2,
-    )
-    diag = np.stack([m00 + m11 + m22, m00, m11, m22], -1)
-    best = np.argmax(diag, axis=-1)
-    q = np.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
-    return abs_w(normalize(q)).astype(m.dtype, copy=False)
-
-
-def to_euler(q: ArrayLike, order: str) -> Array:
-    """Euler angles ``[..., 3]`` in radians for the intrinsic ``order`` of :func:`from_euler`."""
-    q = _as_float(q)
-    _check_last(q, 4, "quaternions")
-    dtype = q.dtype
-    # float64 and normalized: float32 storage leaves |q| - 1 ~ 3e-8, which near gimbal lock
-    # costs 3e-5 rad.
-    q = normalize(q.astype(np.float64, copy=False))
-    order = order.lower()
-    if len(order) != 3 or len(set(order)) != 3 or any(c not in _AXES for c in order):
-        raise ValueError(f"Euler order must be a permutation of xyz, got {order!r}")
-    i, j, k = (_AXES[c] for c in order)
-    m = to_matrix(q)
-    # Intrinsic R = Ri(a) Rj(b) Rk(c); parity of the permutation fixes the signs.
-    sign = 1.0 if (j - i) % 3 == 1 else -1.0
-    b = np.arcsin(np.clip(sign * m[..., i, k], -1.0, 1.0))
-    a = np.arctan2(-sign * m[..., j, k], m[..., k, k])
-    c = np.arctan2(-sign * m[..., i, j], m[..., i, i])
-    # Gimbal lock only where cos(b) is lost in rounding: a wider band (|sin b| > 1 - 1e-9 is
-    # still 2.6e-3 degrees from the lock) drops a third angle that real clips do use.
-    locked = np.hypot(m[..., i, i], m[..., i, j]) < 1e-12
-    if np.any(locked):
-        a_locked = np.arctan2(sign * m[..., k, j], m[..., j, j])
-        a = np.where(locked, a_locked, a)
-        c = np.where(locked, 0.0, c)
-    return np.stack([a, b, c], axis=-1).astype(dtype, copy=False)
+    r = Rotation.from_matrix(m.reshape(-1, 3, 3).astype(np.float64, copy=False))
+    q = r.as_quat(scalar_first=True).reshape((*m.shape[:-2], 4))
+    return abs_w(q).astype(m.dtype, copy=False)
 
 
 def yaw(q: ArrayLike, up: int = 1) -> Array:
