@@ -21,6 +21,7 @@ from pathlib import Path
 import platformdirs
 import pytest
 
+from dmg.cli import datasets as cli_ds
 from dmg.io import datasets as ds
 from dmg.io.bvh import read_bvh
 
@@ -160,7 +161,7 @@ def _tree(root: Path) -> list[str]:
 
 def _cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="dmg")
-    ds.register_cli(parser.add_subparsers(dest="command"))
+    cli_ds.register_cli(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     return int(args.func(args))
 
@@ -274,7 +275,7 @@ def test_hdm05_is_manual_and_found_once_placed(dirs, capsys) -> None:
         ds.fetch("hdm05")
     msg = str(info.value)
     assert "resources.mpi-inf.mpg.de/HDM05" in msg and str(data / "hdm05") in msg
-    assert _cli(["datasets", "fetch", "hdm05"]) == ds.EXIT_MANUAL
+    assert _cli(["datasets", "fetch", "hdm05"]) == cli_ds.EXIT_MANUAL
     err = capsys.readouterr().err
     assert "manual download required" in err and "register" in err.lower()
     assert _tree(data) == []  # nothing pretended
@@ -402,7 +403,7 @@ def test_locate_real_shared_layout_without_unpacking(shared_data, tmp_path, monk
     assert not (tmp_path / "cache").exists()
 
     # list: every registry entry, present where expected, without unpacking anything.
-    rows = {r["name"]: r for r in ds._list_rows(sorted(ds.REGISTRY))}
+    rows = {r["name"]: r for r in cli_ds.list_rows(sorted(ds.REGISTRY))}
     assert set(rows) == {"bandai-namco-1", "bandai-namco-2", "cmu-asfamc", "hdm05"}
     assert rows["bandai-namco-1"]["present"] and rows["cmu-asfamc"]["present"]
     assert rows["hdm05"]["manual_download"] and not rows["hdm05"]["present"]
@@ -413,16 +414,32 @@ def test_locate_real_shared_layout_without_unpacking(shared_data, tmp_path, monk
 def test_locate_unpacks_real_bandai2_once(shared_data, tmp_path, monkeypatch) -> None:
     monkeypatch.setenv(ds.ENV_DATA, str(shared_data))
     monkeypatch.setenv(ds.ENV_CACHE, str(tmp_path / "cache"))
-    t0 = time.perf_counter()
+    calls: list[Path] = []
+    real_extract = ds.extract_archive
+
+    def counting_extract(*args, **kwargs):
+        calls.append(args[0])
+        return real_extract(*args, **kwargs)
+
+    hashed: list[Path] = []
+    real_sha256 = ds.sha256_file
+
+    def counting_sha256(p):
+        hashed.append(p)
+        return real_sha256(p)
+
+    monkeypatch.setattr(ds, "extract_archive", counting_extract)
+    monkeypatch.setattr(ds, "sha256_file", counting_sha256)
     path = ds.locate("bandai-namco-2")  # verifies the pinned sha256, unpacks (~10 s)
-    first = time.perf_counter() - t0
     assert path == tmp_path / "cache" / "unpacked" / "bandai-namco-2"
+    assert calls == hashed == [shared_data / "bandai-namco-2.tar.xz"]
     assert len(list(path.glob("data/*.bvh"))) == 2601
     assert (path / "cfg" / "style_label.txt").is_file()
-    t0 = time.perf_counter()
+    marker_mtime = (path / ds.MARKER).stat().st_mtime_ns
+    # The second call reuses the unpack: no hashing, no extraction, the marker is untouched.
     assert ds.locate("bandai-namco-2") == path
-    second = time.perf_counter() - t0
-    assert second < 0.5 < first, (first, second)
+    assert len(calls) == len(hashed) == 1
+    assert (path / ds.MARKER).stat().st_mtime_ns == marker_mtime
     motion = read_bvh(next(iter(sorted(path.glob("data/*.bvh")))))
     assert motion.fps == pytest.approx(30.0, rel=1e-3)
     # "same joint names as dataset 1" (shared/data/README.md)

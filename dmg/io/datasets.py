@@ -1,4 +1,5 @@
-"""Registry of the public mocap datasets, and finding / fetching them (`dmg datasets list|fetch`).
+"""Registry of the public mocap datasets, and finding / fetching them (the command line over
+it, ``dmg datasets list|fetch``, is :mod:`dmg.cli.datasets`).
 
 Where data lives:
 
@@ -26,7 +27,6 @@ under the real name.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import http.client
@@ -43,10 +43,10 @@ import urllib.error
 import urllib.parse
 import urllib.request
 import zipfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import IO, Any, Literal
+from typing import Any, Literal
 
 import platformdirs
 from tqdm import tqdm
@@ -62,9 +62,6 @@ ENV_BASE_URL = "DMG_DATASETS_BASE_URL"
 #: Written last into a finished folder (fetched dataset or unpacked archive); a folder without it
 #: was never completed. Holds JSON describing what produced the folder.
 MARKER = ".dmg-complete"
-
-#: Exit code of ``dmg datasets fetch`` for a dataset that must be downloaded by hand.
-EXIT_MANUAL = 3
 
 ArchiveFormat = Literal["file", "zip", "tar", "tar.gz", "tar.bz2", "tar.xz"]
 
@@ -533,7 +530,9 @@ def _remove_stale_temps(parent: Path, prefix: str) -> None:
 
 def _safe_member_path(name: str, strip_components: int) -> PurePosixPath | None:
     """The relative path an archive member may be written to, ``None`` to skip it (stripped
-    away entirely); ``DatasetError`` for absolute paths and ``..`` (path traversal)."""
+    away entirely); ``DatasetError`` for absolute paths and ``..`` (path traversal). zipfile's
+    ``extract`` and tarfile's ``"data"`` filter would silently rewrite absolute names; an
+    archive holding them is refused instead."""
     posix = name.replace("\\", "/")
     p = PurePosixPath(posix)
     if posix.startswith("/") or (len(posix) > 1 and posix[1] == ":") or ".." in p.parts:
@@ -543,14 +542,49 @@ def _safe_member_path(name: str, strip_components: int) -> PurePosixPath | None:
     return PurePosixPath(*parts) if parts else None
 
 
-def _write_member(src: IO[bytes], dest_root: Path, rel: PurePosixPath) -> None:
-    out = dest_root.joinpath(*rel.parts)
-    # Defence in depth: the checks above already exclude anything escaping dest_root.
-    if not out.resolve().is_relative_to(dest_root.resolve()):
-        raise DatasetError(f"unsafe archive member {str(rel)!r}; refusing")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out, "wb") as f:
-        shutil.copyfileobj(src, f, _CHUNK)
+def _extract_zip(archive: Path, dest: Path, strip_components: int) -> int:
+    count = 0
+    with zipfile.ZipFile(archive) as zf:
+        for info in zf.infolist():
+            rel = _safe_member_path(info.filename, strip_components)
+            if info.is_dir() or rel is None:
+                continue
+            if stat.S_ISLNK(info.external_attr >> 16):
+                raise DatasetError(f"archive member {info.filename!r} is a symlink")
+            out = dest.joinpath(*rel.parts)
+            # Defence in depth: _safe_member_path already excludes anything escaping dest.
+            if not out.resolve().is_relative_to(dest.resolve()):
+                raise DatasetError(f"unsafe archive member {info.filename!r}; refusing")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with zf.open(info) as src, open(out, "wb") as f:
+                shutil.copyfileobj(src, f, _CHUNK)
+            count += 1
+    return count
+
+
+def _extract_tar(archive: Path, dest: Path, strip_components: int) -> int:
+    """tarfile's ``"data"`` filter does the safety checks (no path leaving ``dest``, no
+    absolute or device members, sane modes); on top of it links are refused outright (a
+    dataset never needs one) and ``strip_components`` leading folders are removed."""
+    count = 0
+
+    def keep(member: tarfile.TarInfo, path: str) -> tarfile.TarInfo | None:
+        nonlocal count
+        if not (member.isfile() or member.isdir()):
+            raise DatasetError(f"archive member {member.name!r} is a link or device; refusing")
+        rel = _safe_member_path(member.name, strip_components)
+        if rel is None:
+            return None  # a stripped top folder
+        try:
+            safe = tarfile.data_filter(member.replace(name=str(rel), deep=False), path)
+        except tarfile.FilterError as exc:
+            raise DatasetError(f"unsafe archive member {member.name!r} ({exc}); refusing") from exc
+        count += safe.isfile()
+        return safe
+
+    with tarfile.open(archive, "r:*") as tf:
+        tf.extractall(dest, filter=keep)
+    return count
 
 
 def extract_archive(
@@ -558,45 +592,21 @@ def extract_archive(
 ) -> int:
     """Extract regular files of a zip or tar.* ``archive`` into ``dest``; returns their count.
 
-    Rejects (``DatasetError``) members with absolute paths or ``..``, and tar links / devices;
-    symlinks are never created. Directories are created as needed.
+    Rejects (``DatasetError``) members with absolute paths or ``..`` that would leave
+    ``dest``, and links / devices; symlinks are never created. Directories are created as
+    needed.
     """
     dest.mkdir(parents=True, exist_ok=True)
-    count = 0
     try:
         if fmt == "zip":
-            with zipfile.ZipFile(archive) as zf:
-                for info in zf.infolist():
-                    rel = _safe_member_path(info.filename, strip_components)
-                    if info.is_dir() or rel is None:
-                        continue
-                    if stat.S_ISLNK(info.external_attr >> 16):
-                        raise DatasetError(f"archive member {info.filename!r} is a symlink")
-                    with zf.open(info) as src:
-                        _write_member(src, dest, rel)
-                    count += 1
-        elif fmt.startswith("tar"):
-            with tarfile.open(archive, "r:*") as tf:
-                for member in tf:
-                    rel = _safe_member_path(member.name, strip_components)
-                    if member.isdir() or rel is None:
-                        continue
-                    if not member.isfile():
-                        raise DatasetError(
-                            f"archive member {member.name!r} is a link or device; refusing"
-                        )
-                    fobj = tf.extractfile(member)
-                    assert fobj is not None  # regular file
-                    with fobj:
-                        _write_member(fobj, dest, rel)
-                    count += 1
-        else:
-            raise DatasetError(f"{archive}: unsupported archive format {fmt!r}")
+            return _extract_zip(archive, dest, strip_components)
+        if fmt.startswith("tar"):
+            return _extract_tar(archive, dest, strip_components)
+    except DatasetError:
+        raise
     except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as exc:
-        if isinstance(exc, DatasetError):
-            raise
         raise DatasetError(f"cannot unpack {archive} ({fmt}): {exc}") from exc
-    return count
+    raise DatasetError(f"{archive}: unsupported archive format {fmt!r}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -605,12 +615,9 @@ def extract_archive(
 
 
 def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
+    """Hex sha256 of a file."""
     with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(_CHUNK), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 @dataclass(frozen=True)
@@ -789,137 +796,16 @@ def fetch(
 
 
 # --------------------------------------------------------------------------------------------
-# CLI
+# Transitional
 # --------------------------------------------------------------------------------------------
 
 
-def _human(n: int | None) -> str:
-    if n is None:
-        return "?"
-    size = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if size < 1024 or unit == "GiB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024
-    return f"{n} B"
+def register_cli(subparsers: Any) -> Any:
+    """TRANSITIONAL, delete at merge: ``dmg.cli``'s ``_PLUGINS`` still names
+    ``("dmg.io.datasets", "register_cli")``. Once it names ``("dmg.cli.datasets",
+    "register_cli")`` this function goes, and with it the only upward import of ``dmg.io``."""
+    # Function-local on purpose: dmg.cli.datasets imports this module (a cycle at top level),
+    # and io must not depend on the CLI beyond this forwarding stub.
+    from dmg.cli.datasets import register_cli as register
 
-
-def _list_rows(names: Iterable[str]) -> Iterator[dict[str, Any]]:
-    for name in names:
-        entry = REGISTRY[name]
-        st = status(name, entry=entry)
-        yield {
-            "name": name,
-            "present": st.present,
-            "state": st.state,
-            "path": str(st.path) if st.path else None,
-            "size_bytes": st.size,
-            "download_size_bytes": entry.download_size,
-            "license": entry.license,
-            "source": entry.homepage,
-            "urls": [s.url for s in entry.sources],
-            "formats": list(entry.archive_formats),
-            "fps": entry.fps,
-            "file_format": entry.file_format,
-            "manual_download": entry.manual is not None,
-            "citation": entry.citation,
-            "description": entry.description,
-            "problems": list(st.problems),
-        }
-
-
-def _cmd_list(args: argparse.Namespace) -> int:
-    rows = list(_list_rows(sorted(REGISTRY)))
-    if args.json:
-        print(json.dumps(rows, indent=1))
-        return 0
-    print(f"data folder: {data_dir()}   (cache: {cache_dir()})")
-    headers = ("NAME", "PRESENT", "SIZE", "LICENSE", "WHERE / SOURCE")
-    table = []
-    for r in rows:
-        state = {
-            "folder": "yes",
-            "unpacked": "yes (unpacked)",
-            "archive": "yes (archive)",
-            "incomplete": "INCOMPLETE",
-            "missing": "manual" if r["manual_download"] else "no",
-        }[r["state"]]
-        if r["present"] or r["state"] == "incomplete":
-            size, where = _human(r["size_bytes"]), r["path"]
-        else:
-            dl = r["download_size_bytes"]
-            size = f"~{_human(dl)} dl" if dl else "-"
-            where = r["source"]
-        table.append((r["name"], state, size, r["license"], where))
-    widths = [max(len(str(x)) for x in col) for col in zip(headers, *table, strict=False)]
-    for line in (headers, *table):
-        print("  ".join(str(x).ljust(w) for x, w in zip(line, widths, strict=True)).rstrip())
-    for r in rows:
-        if r["problems"]:
-            print(f"{r['name']}: " + "; ".join(r["problems"]))
-    if any(r["state"] == "archive" for r in rows):
-        print("(archives are unpacked once into the cache on first use)")
-    return 0
-
-
-def _cmd_fetch(args: argparse.Namespace) -> int:
-    err = sys.stderr
-    try:
-        result = fetch_report(args.name, progress=not args.no_progress, base_url=args.base_url)
-    except ManualDownloadRequired as exc:
-        print(f"{args.name}: manual download required, nothing was downloaded.\n{exc}", file=err)
-        return EXIT_MANUAL
-    except DatasetError as exc:
-        print(f"error: {exc}", file=err)
-        return 1
-    if not result.downloaded:
-        print(f"{args.name}: already present, nothing downloaded", file=err)
-    for d in result.downloads:
-        if d.pinned:
-            print(f"verified  {d.path}  sha256 {d.sha256}  ({_human(d.size)})", file=err)
-        else:
-            print(
-                f"UNPINNED  {d.path}  sha256 {d.sha256}  ({_human(d.size)}): no checksum is "
-                f"known for this file offline; the dataset was accepted by its layout (file "
-                f"counts). Pin this value in dmg/datasets.py to verify future downloads.",
-                file=err,
-            )
-    print(result.path)
-    return 0
-
-
-def _cmd_datasets(args: argparse.Namespace) -> int:
-    handler: Callable[[argparse.Namespace], int] | None = {
-        "list": _cmd_list,
-        "fetch": _cmd_fetch,
-    }.get(args.datasets_command or "")
-    if handler is None:
-        args.datasets_parser.print_help(sys.stderr)
-        return 2
-    return handler(args)
-
-
-def register_cli(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``datasets list [--json]`` and ``datasets fetch NAME [--base-url URL]`` to an
-    argparse ``subparsers`` object. The handler is stored as ``args.func``; it returns the
-    exit code (0 ok, 1 error, 2 usage, 3 manual download required)."""
-    p = subparsers.add_parser(
-        "datasets",
-        help="list / fetch the public mocap datasets",
-        description=f"Public mocap datasets. Data folder: ${ENV_DATA} (default <cache>/data); "
-        f"cache: ${ENV_CACHE} (default {platformdirs.user_cache_dir('dmg')}).",
-    )
-    sub = p.add_subparsers(dest="datasets_command", metavar="{list,fetch}")
-    pl = sub.add_parser("list", help="known datasets, whether present, where, size, license")
-    pl.add_argument("--json", action="store_true", help="machine-readable output")
-    pf = sub.add_parser("fetch", help="download a dataset into the data folder if absent")
-    pf.add_argument("name", help="dataset name (see `datasets list`)")
-    pf.add_argument(
-        "--base-url",
-        default=None,
-        help=f"mirror serving {{base}}/<name>/<file> instead of the upstream hosts "
-        f"(default ${ENV_BASE_URL})",
-    )
-    pf.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_datasets, datasets_parser=p)
-    return p
+    return register(subparsers)
