@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+from dmg.io import datasets
 
 
 @pytest.fixture(scope="session")
@@ -20,13 +24,31 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
+def bandai2_data(shared_data: Path) -> Path:
+    """The ``data/`` folder of Bandai Namco dataset 2 (2,601 BVH clips), found the way the
+    app finds it: ``dmg.io.datasets.locate`` in ``$DMG_DATA`` (a ``bandai-namco-2/`` folder,
+    or the archive unpacked once into ``<$DMG_CACHE>/unpacked/``). When ``$DMG_DATA`` does not
+    hold it, the shared data folder is tried the same way. Only slow tests should ask for it:
+    the first use unpacks 455 MB (~10 s). Skips only when the archive is nowhere."""
+    entry = datasets.get_entry("bandai-namco-2")
+    folder = datasets.locate(entry.name)
+    if folder is None:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv(datasets.ENV_DATA, str(shared_data))
+            folder = datasets.locate(entry.name)
+    if folder is None:
+        pytest.skip(
+            f"dataset 2 not found: no {entry.name}/ folder nor {entry.packed[0].path} in "
+            f"${datasets.ENV_DATA} ({datasets.data_dir()}) or in {shared_data}"
+        )
+    return folder / "data"
+
+
+@pytest.fixture(scope="session")
 def synthesized_inbetween(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     """An in-between synthesized as a user would: ``dmg index build`` over a few dataset-1
     walks, then ``dmg synth --keys-from`` a held-out walk every 1 s, once to ``.usdc`` and
     once (same seed, so the same frames) to ``.bvh``. Returns ``(usdc, bvh)`` paths."""
-    import subprocess
-    import sys
-
     data = shared_data / "bandai-namco-1" / "data"
     clips = [data / f"dataset-1_walk_{s}_001.bvh" for s in ("normal", "angry", "happy", "proud")]
     held_out = data / "dataset-1_walk_tired_001.bvh"

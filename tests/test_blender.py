@@ -10,7 +10,6 @@ the scene's frame rate (see README, "USD and Blender"); the check applies the wo
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,9 +24,8 @@ from dmg.motion.skeleton import Motion
 pytestmark = pytest.mark.blender
 
 HERE = Path(__file__).resolve().parent
-DATA = Path(os.environ.get("DMG_SHARED_DATA", HERE.parents[1] / "shared" / "data"))
-BANDAI = DATA / "bandai-namco-1" / "data" / "dataset-1_run_normal_001.bvh"
-CMU_AMC = DATA / "cmu-asfamc" / "02" / "02_05.amc"
+BANDAI = "bandai-namco-1/data/dataset-1_run_normal_001.bvh"  # in the shared data folder
+CMU_AMC = "cmu-asfamc/02/02_05.amc"
 VENV_PYTHON = Path("/work/venv/bin/python")
 
 
@@ -46,6 +44,11 @@ def _blender_python() -> str:
 @pytest.fixture(scope="module")
 def blender_python() -> str:
     return _blender_python()
+
+
+@pytest.fixture(scope="module")
+def bandai_run(shared_data: Path) -> Path:
+    return shared_data / BANDAI
 
 
 def _run_blender(
@@ -82,10 +85,9 @@ def _check(report: dict, motion: Motion, frames: list[int]) -> float:
 
 
 @pytest.mark.parametrize(("up", "units", "fmt"), [("Y", "m", "usda"), ("Z", "cm", "usdc")])
-def test_bandai_in_blender(blender_python: str, tmp_path: Path, up: str, units: str, fmt: str):
-    if not BANDAI.exists():
-        pytest.skip(f"Bandai data not found at {BANDAI}")
-    motion = read_bvh(BANDAI)
+def test_bandai_in_blender(blender_python: str, bandai_run: Path, tmp_path: Path, up: str,
+                           units: str, fmt: str):
+    motion = read_bvh(bandai_run)
     path = tmp_path / f"run.{fmt}"
     write_usd(path, motion, up=up, units=units)
     frames = [0, 1, motion.num_frames // 3, motion.num_frames // 2, motion.num_frames - 1]
@@ -93,11 +95,8 @@ def test_bandai_in_blender(blender_python: str, tmp_path: Path, up: str, units: 
     assert _check(report, motion, frames) < 0.01  # 1 cm
 
 
-def test_cmu_in_blender(blender_python: str, tmp_path: Path):
-    pytest.importorskip("dmg.io.asfamc", reason="ASF/AMC reader not written yet")
-    if not CMU_AMC.exists():
-        pytest.skip(f"CMU data not found at {CMU_AMC}")
-    motion = load_motion(CMU_AMC).slice(0, 300)
+def test_cmu_in_blender(blender_python: str, shared_data: Path, tmp_path: Path):
+    motion = load_motion(shared_data / CMU_AMC).slice(0, 300)
     path = tmp_path / "cmu.usdc"
     write_usd(path, motion, up="Z", units="m")
     frames = [0, 100, 299]
@@ -114,12 +113,10 @@ def test_synthesized_inbetween_in_blender(blender_python: str, tmp_path: Path,
     assert _check(report, motion, frames) < 0.01  # 1 cm
 
 
-def test_blender_sees_the_motion_move(blender_python: str, tmp_path: Path):
+def test_blender_sees_the_motion_move(blender_python: str, bandai_run: Path, tmp_path: Path):
     """Guards the position check against a Blender that ignores the animation: between two
     frames of a run the bones must move by much more than the 1 cm tolerance."""
-    if not BANDAI.exists():
-        pytest.skip(f"Bandai data not found at {BANDAI}")
-    motion = read_bvh(BANDAI).slice(0, 40)
+    motion = read_bvh(bandai_run).slice(0, 40)
     path = tmp_path / "run.usdc"
     write_usd(path, motion)
     report = _run_blender(blender_python, path, [0, 39], tmp_path)
@@ -127,13 +124,11 @@ def test_blender_sees_the_motion_move(blender_python: str, tmp_path: Path):
     assert moved > 0.5
 
 
-def test_blender_export_reads_back(blender_python: str, tmp_path: Path):
+def test_blender_export_reads_back(blender_python: str, bandai_run: Path, tmp_path: Path):
     """dmg -> USD -> Blender -> Blender's own USD export -> read_usd: a stage authored by
     another tool (a rotated SkelRoot under an extra Xform, Blender's bone rest orientations,
     Z-up) must come back as the same motion."""
-    if not BANDAI.exists():
-        pytest.skip(f"Bandai data not found at {BANDAI}")
-    motion = read_bvh(BANDAI)
+    motion = read_bvh(bandai_run)
     src, back = tmp_path / "run.usdc", tmp_path / "from_blender.usda"
     write_usd(src, motion, up="Y", units="cm")
     report = _run_blender(blender_python, src, [0], tmp_path, f"--export={back}")

@@ -3,9 +3,7 @@ units, FK against a naive per-frame 4x4 matrix FK, and read -> write -> read on 
 
 from __future__ import annotations
 
-import os
 import re
-import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,9 @@ from dmg.io import load_motion
 from dmg.io.bvh import read_bvh, write_bvh
 from dmg.io.errors import MotionFormatError
 
-DATASET2_CACHE = Path("/tmp/dmgcache/bandai-namco-2/data")
+BANDAI1_CLIPS = 174  # shared/data/README.md: dataset 1 without its dance-long clip
+BANDAI2_CLIPS = 2601  # shared/data/README.md
+CMU_CLIPS = 14  # subjects 02 (10 trials) and 03 (4)
 
 # ---- a hand-written chain ------------------------------------------------------------------
 # Hips (6 channels, rotation order ZXY) -> Knee (3 channels, order YXZ) -> Foot (6 channels in
@@ -445,8 +445,12 @@ def _round_trip(src: Path, tmp_path: Path, motion=None, dtype: type = np.float32
     return float(np.abs(g1 - g0).max())
 
 
-def _round_trip_all(files: list[Path], tmp_path: Path, dtype: type) -> None:
+def _round_trip_all(files: list[Path], tmp_path: Path, dtype: type, expected: int) -> None:
+    """Round-trip every file; ``expected`` is the dataset's known file count, so a folder that
+    lost files (or a glob that matched nothing) fails instead of checking nothing."""
+    assert len(files) == expected, f"{len(files)} files found, the dataset has {expected}"
     errs = {f.name: _round_trip(f, tmp_path, dtype=dtype) for f in files}
+    assert len(errs) == expected  # distinct names: nothing checked twice, nothing skipped
     bad = {k: f"{v * 1e3:.4f} mm" for k, v in errs.items() if v > 1e-5}
     assert not bad, f"{len(bad)}/{len(errs)} files move joints by more than 1e-5 m: {bad}"
 
@@ -478,63 +482,35 @@ def test_round_trip_float64_near_gimbal_lock(bandai1, tmp_path):
     assert _round_trip(src, tmp_path, dtype=np.float64) <= 1e-5
 
 
-def test_round_trip_bandai2_sample(tmp_path):
-    src = DATASET2_CACHE / "dataset-2_walk_normal_001.bvh"
-    if not src.is_file():
-        pytest.skip(f"{src} not present (dataset 2 is not unpacked here)")
-    assert _round_trip(src, tmp_path) <= 1e-5
+@pytest.mark.slow  # bandai2_data unpacks the dataset-2 archive on first use
+def test_round_trip_bandai2_sample(bandai2_data, tmp_path):
+    assert _round_trip(bandai2_data / "dataset-2_walk_normal_001.bvh", tmp_path) <= 1e-5
 
 
 @pytest.mark.slow
 def test_round_trip_every_bandai1_file(bandai1, tmp_path):
-    files = sorted(bandai1.glob("*.bvh"))
-    assert len(files) == 174
-    _round_trip_all(files, tmp_path, np.float64)
+    _round_trip_all(sorted(bandai1.glob("*.bvh")), tmp_path, np.float64, BANDAI1_CLIPS)
 
 
 @pytest.mark.slow
 def test_round_trip_every_bandai1_file_float32(bandai1, tmp_path):
-    _round_trip_all(sorted(bandai1.glob("*.bvh")), tmp_path, np.float32)
+    _round_trip_all(sorted(bandai1.glob("*.bvh")), tmp_path, np.float32, BANDAI1_CLIPS)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("dtype", [np.float64, np.float32], ids=["float64", "float32"])
 def test_round_trip_every_cmu_file(shared_data, tmp_path, dtype):
-    pytest.importorskip("dmg.io.asfamc")
     files = sorted((shared_data / "cmu-asfamc").rglob("*.amc"))
-    if not files:
-        pytest.skip("no CMU .amc files")
-    _round_trip_all(files, tmp_path, dtype)
-
-
-@pytest.fixture(scope="session")
-def bandai2_unpacked(shared_data, tmp_path_factory) -> Path:
-    """Dataset 2 unpacked from the shared tar.xz into a session temp folder (or
-    ``$DMG_BENCH_CACHE`` if it already holds it)."""
-    archive = shared_data / "bandai-namco-2.tar.xz"
-    if not archive.is_file():
-        pytest.skip(f"{archive} not found")
-    cached = os.environ.get("DMG_BENCH_CACHE")
-    if cached:
-        hits = sorted(Path(cached).glob("**/dataset-2_*.bvh"))
-        if hits:
-            return hits[0].parent
-    dest = tmp_path_factory.mktemp("bandai-namco-2")
-    with tarfile.open(archive, "r:xz") as tf:
-        tf.extractall(dest, filter="data")
-    hits = sorted(dest.glob("**/dataset-2_*.bvh"))
-    assert hits, f"no dataset-2 BVH in {archive}"
-    return hits[0].parent
-
+    _round_trip_all(files, tmp_path, dtype, CMU_CLIPS)
 
 
 @pytest.mark.slow
-def test_round_trip_every_bandai2_file(bandai2_unpacked, tmp_path):
-    files = sorted(bandai2_unpacked.glob("*.bvh"))
-    assert len(files) > 2000
-    _round_trip_all(files, tmp_path, np.float64)
+def test_round_trip_every_bandai2_file(bandai2_data, tmp_path):
+    files = sorted(bandai2_data.glob("*.bvh"))
+    _round_trip_all(files, tmp_path, np.float64, BANDAI2_CLIPS)
 
 
 @pytest.mark.slow
-def test_round_trip_every_bandai2_file_float32(bandai2_unpacked, tmp_path):
-    _round_trip_all(sorted(bandai2_unpacked.glob("*.bvh")), tmp_path, np.float32)
+def test_round_trip_every_bandai2_file_float32(bandai2_data, tmp_path):
+    files = sorted(bandai2_data.glob("*.bvh"))
+    _round_trip_all(files, tmp_path, np.float32, BANDAI2_CLIPS)

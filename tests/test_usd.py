@@ -3,43 +3,32 @@ validators, and the round trip back into a Motion, on real Bandai and CMU clips.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from pxr import Gf, Usd, UsdGeom, UsdSkel, UsdValidation  # usd-core: a dependency, not optional
 
-from dmg.io import MotionFormatError, load_motion, read_bvh
+from dmg.io import MotionFormatError, load_motion, read_bvh, save_motion
 from dmg.io import usd as dusd
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion
 
-pxr = pytest.importorskip("pxr")
-from pxr import Gf, Usd, UsdGeom, UsdSkel, UsdValidation  # noqa: E402
-
-DATA = Path(
-    os.environ.get("DMG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-)
-BANDAI = DATA / "bandai-namco-1" / "data" / "dataset-1_walk_active_001.bvh"
-CMU_AMC = DATA / "cmu-asfamc" / "02" / "02_01.amc"
+BANDAI = "bandai-namco-1/data/dataset-1_walk_active_001.bvh"  # in the shared data folder
+CMU_AMC = "cmu-asfamc/02/02_01.amc"
 
 Z_UP = rot.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.array(np.pi / 2))
 
 
 @pytest.fixture(scope="module")
-def bandai() -> Motion:
-    if not BANDAI.exists():
-        pytest.skip(f"Bandai data not found at {BANDAI}")
-    return read_bvh(BANDAI)
+def bandai(shared_data: Path) -> Motion:
+    return read_bvh(shared_data / BANDAI)
 
 
 @pytest.fixture(scope="module")
-def cmu() -> Motion:
-    pytest.importorskip("dmg.io.asfamc", reason="ASF/AMC reader not written yet")
-    if not CMU_AMC.exists():
-        pytest.skip(f"CMU data not found at {CMU_AMC}")
+def cmu(shared_data: Path) -> Motion:
     # 240 frames at 120 fps are plenty and keep the test quick.
-    return load_motion(CMU_AMC).slice(0, 240)
+    return load_motion(shared_data / CMU_AMC).slice(0, 240)
 
 
 def _to_stage(p: np.ndarray, up: str, units: str) -> np.ndarray:
@@ -204,8 +193,6 @@ def test_bandai_round_trip(bandai: Motion, tmp_path: Path, up: str, units: str, 
 
 
 def test_usd_to_bvh_keeps_the_motion(bandai: Motion, tmp_path: Path):
-    from dmg.io import save_motion
-
     dusd.write_usd(tmp_path / "walk.usdc", bandai, up="Z", units="cm")
     back = dusd.read_usd(tmp_path / "walk.usdc")
     assert (back.units.up, back.units.metres_per_unit) == ("Z", 0.01)

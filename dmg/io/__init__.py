@@ -5,8 +5,12 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+# usd imports only its siblings (atomic, errors), never this package, so there is no cycle;
+# it loads pxr (usd-core) lazily on first use, so importing it here costs nothing.
+from dmg.io.asfamc import read_amc
 from dmg.io.bvh import read_bvh, write_bvh
 from dmg.io.errors import MotionFormatError
+from dmg.io.usd import read_usd, write_usd
 from dmg.motion.skeleton import Motion
 
 __all__ = ["MotionFormatError", "load_motion", "read_bvh", "save_motion", "write_bvh"]
@@ -24,12 +28,8 @@ def load_motion(path: str | os.PathLike[str], **kwargs: object) -> Motion:
     if suffix == ".bvh":
         return read_bvh(path, **kwargs)  # type: ignore[arg-type]
     if suffix == ".amc":
-        from dmg.io.asfamc import read_amc
-
         return read_amc(path, **kwargs)  # type: ignore[arg-type]
     if suffix in (".usd", ".usda", ".usdc"):
-        from dmg.io.usd import read_usd
-
         return read_usd(path, **kwargs)  # type: ignore[arg-type]
     raise MotionFormatError(path, 0, f"unsupported motion file type {suffix!r}")
 
@@ -40,8 +40,6 @@ def save_motion(path: str | os.PathLike[str], motion: Motion, **kwargs: object) 
     if suffix == ".bvh":
         write_bvh(path, motion, **kwargs)  # type: ignore[arg-type]
     elif suffix in (".usd", ".usda", ".usdc"):
-        from dmg.io.usd import write_usd
-
         write_usd(path, motion, **kwargs)  # type: ignore[arg-type]
     else:
         raise ValueError(f"cannot write motion files of type {suffix!r} (use .bvh, .usda, .usdc)")

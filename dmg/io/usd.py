@@ -49,7 +49,8 @@ _USER = "userProperties:dmg:"
 
 
 def _pxr():
-    # Imported lazily: pxr takes a moment to load and most of dmg never needs it.
+    # Imported lazily, the one function-local import here: usd-core's pxr takes 0.2-0.4 s to
+    # load and most uses of dmg (index builds, BVH, the server) never touch USD.
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
     return Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
