@@ -8,6 +8,7 @@ tests), and checks that the dtype of the input is kept.
 from __future__ import annotations
 
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -121,12 +122,36 @@ def test_to_euler_matches_scipy_and_round_trips(rng, shape, dtype, order):
     _same_rotation(rot.from_euler(got, order), q, TOL[dtype])
 
 
+@parametrize_batch
+@pytest.mark.parametrize("order", ORDERS)
+def test_from_euler_extrinsic_matches_scipy_fixed_axes(rng, shape, dtype, order):
+    # Extrinsic "xyz" (Acclaim's fixed axes) is Rz @ Ry @ Rx: scipy's lower-case order, and
+    # the intrinsic sequence reversed.
+    angles = rng.uniform(-np.pi, np.pi, size=(*shape, 3)).astype(dtype)
+    got = rot.from_euler(angles, order, extrinsic=True)
+    assert got.shape == (*shape, 4) and got.dtype == dtype
+    want = _from_scipy(R.from_euler(order, angles.reshape(-1, 3)), shape)
+    _same_rotation(got, want, TOL[dtype])
+    _same_rotation(got, rot.from_euler(angles[..., ::-1], order[::-1]), TOL[dtype])
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_euler_degrees(rng, order):
+    deg = rng.uniform(-180.0, 180.0, size=(6, 3))
+    q = rot.from_euler(deg, order, degrees=True)
+    _same_rotation(q, rot.from_euler(np.radians(deg), order), 1e-12)
+    np.testing.assert_allclose(rot.to_euler(q, order, degrees=True), np.degrees(
+        rot.to_euler(q, order)), atol=1e-9)
+
+
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("middle", [np.pi / 2, -np.pi / 2])
 def test_to_euler_gimbal_lock_still_reproduces_rotation(order, middle):
     angles = np.array([[0.3, middle, -0.7], [1.1, middle, 0.2]])
     q = rot.from_euler(angles, order)
-    back = rot.to_euler(q, order)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the lock is expected here: no warning per call
+        back = rot.to_euler(q, order)
     assert np.all(np.isfinite(back))
     _same_rotation(rot.from_euler(back, order), q, 1e-7)
 

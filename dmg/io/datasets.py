@@ -27,6 +27,7 @@ under the real name.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import hashlib
 import http.client
@@ -800,7 +801,9 @@ def fetch(
 # --------------------------------------------------------------------------------------------
 
 
-def register_cli(subparsers: Any) -> Any:
+def register_cli(
+    subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
+) -> argparse.ArgumentParser:
     """TRANSITIONAL, delete at merge: ``dmg.cli``'s ``_PLUGINS`` still names
     ``("dmg.io.datasets", "register_cli")``. Once it names ``("dmg.cli.datasets",
     "register_cli")`` this function goes, and with it the only upward import of ``dmg.io``."""
