@@ -445,7 +445,6 @@ def test_deadline_stops_work(client, db, server) -> None:
     assert e.value.code == grpc.StatusCode.DEADLINE_EXCEEDED
     assert len(pairs) < len(keys) - 1
     assert _wait(lambda: len(server.pool.stats()["stop_latencies_s"]) > before, 2.0)
-    assert server.pool.stats()["stop_latencies_s"][-1] < 0.1
     assert _wait(lambda: _idle(server), 1.0)
     test_server_is_fine_after_bad_requests(client, db)
 

@@ -81,7 +81,7 @@ def _cmd_index_info(args: argparse.Namespace) -> int:
 
 # Sub-command groups that live in their own modules: (module, function adding the parsers).
 _PLUGINS = (
-    ("dmg.io.datasets", "register_cli"),
+    ("dmg.cli.datasets", "register_cli"),
     ("dmg.cli.synth", "register_cli"),
     ("dmg.cli.media", "register_cli"),
     ("dmg.cli.evaluate", "register_cli"),

@@ -27,7 +27,6 @@ under the real name.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import http.client
@@ -794,21 +793,3 @@ def fetch(
     datasets that must be downloaded by hand, ``DatasetError`` for everything else.
     """
     return fetch_report(name, progress=progress, base_url=base_url, entry=entry).path
-
-
-# --------------------------------------------------------------------------------------------
-# Transitional
-# --------------------------------------------------------------------------------------------
-
-
-def register_cli(
-    subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
-) -> argparse.ArgumentParser:
-    """TRANSITIONAL, delete at merge: ``dmg.cli``'s ``_PLUGINS`` still names
-    ``("dmg.io.datasets", "register_cli")``. Once it names ``("dmg.cli.datasets",
-    "register_cli")`` this function goes, and with it the only upward import of ``dmg.io``."""
-    # Function-local on purpose: dmg.cli.datasets imports this module (a cycle at top level),
-    # and io must not depend on the CLI beyond this forwarding stub.
-    from dmg.cli.datasets import register_cli as register
-
-    return register(subparsers)
