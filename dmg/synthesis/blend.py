@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion.curves import smoothstep
 
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
 
@@ -35,10 +36,27 @@ class Piece:
         return int(self.lrot.shape[0])
 
 
+def join_pieces(pieces: list[Piece], num_joints: int) -> Piece:
+    """The pieces' frames end to end, as one piece without an anchor (an empty chain, when a
+    key itself is the closest node, gives zero frames of ``num_joints`` joints)."""
+    if not pieces:
+        return Piece(
+            lrot=np.zeros((0, num_joints, 4)),
+            root=np.zeros((0, 3)),
+            contacts=np.zeros((0, 4), bool),
+            frames=np.zeros(0, np.int64),
+        )
+    return Piece(
+        lrot=np.concatenate([p.lrot for p in pieces]),
+        root=np.concatenate([p.root for p in pieces]),
+        contacts=np.concatenate([p.contacts for p in pieces]),
+        frames=np.concatenate([p.frames for p in pieces]),
+    )
+
+
 def decay(n: int, length: int = SPLICE_FRAMES) -> NDArray[np.float64]:
     """Weights ``(n,)`` from ~1 down to 0 over ``length`` frames, smooth at both ends."""
-    t = np.clip((np.arange(1, n + 1)) / (length + 1), 0.0, 1.0)
-    return 1.0 - t * t * (3.0 - 2.0 * t)
+    return 1.0 - smoothstep(np.arange(1, n + 1) / (length + 1))
 
 
 def pose_offset(
@@ -102,7 +120,7 @@ def blend_window(
     """Cross-fade two aligned windows of equal length: root linearly, rotations by slerp."""
     n = a_lrot.shape[0]
     t = (np.arange(n) + 1.0) / (n + 1.0)
-    alpha = t * t * (3.0 - 2.0 * t)
+    alpha = smoothstep(t)
     lrot = rot.slerp(a_lrot, b_lrot, alpha[:, None])
     root = a_root + alpha[:, None] * (b_root - a_root)
     return lrot, root

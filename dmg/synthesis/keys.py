@@ -2,8 +2,8 @@
 
 ```json
 {
-  "options": {"k": 16, "b": 4, "max_iterations": 12, "seed": 0,
-              "labels": {"content": ["walk"]}},
+  "options": {"k": 8, "b": 2, "max_iterations": 20, "seed": 0,
+              "labels": {"content": ["walk"]}, "exclude_clips": []},
   "keyframes": [
     {"time_s": 0.0, "clip": "dataset-1_walk_normal_001", "frame": 0},
     {"time_s": 2.0, "clip": "dataset-1_walk_normal_001", "frame": 60,
@@ -18,13 +18,21 @@ Times in seconds, increasing. A key is a database frame (``clip`` name as listed
 ``dmg index info``, ``frame`` index within that clip) or an explicit ``pose`` on the
 database skeleton (metres, Y-up, w-first unit quaternions, root rotation in the world).
 ``placement`` (optional) puts the key's root on the ground plane at ``x_m, z_m`` facing
-``heading_deg`` (0 = +Z, 90 = +X) or ``heading_rad``.
+``heading_deg`` (0 = +Z, 90 = +X) or ``heading_rad``. Options left out take the defaults of
+:class:`~dmg.synthesis.request.SynthesisOptions`.
+
+Parsing checks the file's shape (types, required keys, no unknown keys: a typo such as
+``max_iteration`` would otherwise be silently ignored); what the values mean (ranges, clip
+names, times) is checked once, by :func:`dmg.synthesis.request.validate`. Errors name the
+field as written here, e.g. ``keyframes[2].placement.x_m``.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
 import os
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -33,62 +41,121 @@ import numpy as np
 from dmg.motion.skeleton import Motion
 from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestError, SynthesisOptions
 
+# The keys each level of a keys file may hold.
+TOP_KEYS = ("keyframes", "options")
+OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips")
+KEYFRAME_KEYS = ("time_s", "clip", "frame", "pose", "placement")
+PLACEMENT_KEYS = ("x_m", "z_m", "heading_deg", "heading_rad")
+POSE_KEYS = ("root_position_m", "local_rotations_wxyz")
+
+
+def _check_keys(d: dict[str, Any], valid: Collection[str], where: str) -> None:
+    """Refuse a key not in ``valid``, suggesting the nearest valid one."""
+    for key in d:
+        if key in valid:
+            continue
+        near = difflib.get_close_matches(str(key), list(valid), n=1)
+        hint = f"did you mean {near[0]!r}?" if near else f"valid keys: {', '.join(valid)}"
+        field = f"{where}.{key}" if where else str(key)
+        raise RequestError(field, f"unknown key {key!r} ({hint})")
+
+
+def _object(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise RequestError(where, f"must be an object, got {type(value).__name__}")
+    return value
+
+
+def _number(d: dict[str, Any], key: str, where: str) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise RequestError(f"{where}.{key}", "missing or not a number")
+    return float(v)
+
+
+def _integer(d: dict[str, Any], key: str, where: str, default: int) -> int:
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise RequestError(f"{where}.{key}", f"must be an integer, got {v!r}")
+    return v
+
 
 def _placement(d: dict[str, Any], where: str) -> Placement:
-    try:
-        if "heading_deg" in d:
-            heading = np.radians(float(d["heading_deg"]))
-        else:
-            heading = float(d.get("heading_rad", 0.0))
-        return Placement(x_m=float(d["x_m"]), z_m=float(d["z_m"]), heading_rad=float(heading))
-    except (KeyError, TypeError, ValueError) as e:
-        raise RequestError(where, f"placement needs numbers x_m, z_m, heading_deg ({e})") from None
+    _check_keys(d, PLACEMENT_KEYS, where)
+    if "heading_deg" in d and "heading_rad" in d:
+        raise RequestError(f"{where}.heading_rad", "give heading_deg or heading_rad, not both")
+    if "heading_deg" in d:
+        heading = float(np.radians(_number(d, "heading_deg", where)))
+    elif "heading_rad" in d:
+        heading = _number(d, "heading_rad", where)
+    else:
+        heading = 0.0
+    return Placement(
+        x_m=_number(d, "x_m", where), z_m=_number(d, "z_m", where), heading_rad=heading
+    )
 
 
-def keyframes_from_json(data: dict[str, Any]) -> tuple[list[Keyframe], SynthesisOptions]:
+def _pose(d: dict[str, Any], where: str) -> ExplicitPose:
+    _check_keys(d, POSE_KEYS, where)
+    arrays = []
+    for key in POSE_KEYS:
+        try:
+            arrays.append(np.asarray(d[key], dtype=np.float64))
+        except KeyError:
+            raise RequestError(f"{where}.{key}", "missing") from None
+        except (TypeError, ValueError) as e:
+            raise RequestError(f"{where}.{key}", f"not an array of numbers ({e})") from None
+    return ExplicitPose(root_position=arrays[0], local_rotations=arrays[1])
+
+
+def _keyframe(k: Any, where: str) -> Keyframe:
+    k = _object(k, where)
+    _check_keys(k, KEYFRAME_KEYS, where)
+    t = _number(k, "time_s", where)
+    pl = _placement(_object(k["placement"], f"{where}.placement"), f"{where}.placement") if (
+        "placement" in k
+    ) else None
+    pose = _pose(_object(k["pose"], f"{where}.pose"), f"{where}.pose") if "pose" in k else None
+    clip = frame = None
+    if "clip" in k or "frame" in k:
+        clip, frame = k.get("clip"), k.get("frame")
+        if not isinstance(clip, str):
+            raise RequestError(f"{where}.clip", "give 'clip' (string) and 'frame', or 'pose'")
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise RequestError(f"{where}.frame", "give 'clip' and 'frame' (integer), or 'pose'")
+    elif pose is None:
+        raise RequestError(where, "give 'clip' (string) and 'frame' (integer), or 'pose'")
+    # A key with both a frame and a pose is refused by validate (one request model).
+    return Keyframe(time_s=t, clip=clip, frame=frame, pose=pose, placement=pl)
+
+
+def _options(o: dict[str, Any]) -> SynthesisOptions:
+    _check_keys(o, OPTION_KEYS, "options")
+    defaults = SynthesisOptions()
+    labels = _object(o.get("labels") or {}, "options.labels")
+    for name, values in labels.items():
+        if not isinstance(values, list):
+            raise RequestError(f"options.labels[{name}]", "must be a list of label values")
+    exclude = o.get("exclude_clips", [])
+    if not isinstance(exclude, list):
+        raise RequestError("options.exclude_clips", "must be a list of clip names")
+    return SynthesisOptions(
+        k=_integer(o, "k", "options", defaults.k),
+        b=_integer(o, "b", "options", defaults.b),
+        max_iterations=_integer(o, "max_iterations", "options", defaults.max_iterations),
+        seed=_integer(o, "seed", "options", defaults.seed),
+        labels={str(a): [str(v) for v in vs] for a, vs in labels.items()},
+        exclude_clips=[str(c) for c in exclude],
+    )
+
+
+def keyframes_from_json(data: Any) -> tuple[list[Keyframe], SynthesisOptions]:
     """Keyframes and options from the parsed keys JSON (see module doc)."""
     if not isinstance(data, dict) or not isinstance(data.get("keyframes"), list):
         raise RequestError("keyframes", "the keys file must be an object with a 'keyframes' list")
-    keys = []
-    for i, k in enumerate(data["keyframes"]):
-        where = f"keyframes[{i}]"
-        if not isinstance(k, dict):
-            raise RequestError(where, "must be an object")
-        try:
-            t = float(k["time_s"])
-        except (KeyError, TypeError, ValueError):
-            raise RequestError(f"{where}.time_s", "missing or not a number") from None
-        pl = _placement(k["placement"], f"{where}.placement") if "placement" in k else None
-        if "pose" in k:
-            p = k["pose"]
-            try:
-                pose = ExplicitPose(
-                    root_position=np.asarray(p["root_position_m"], dtype=np.float64),
-                    local_rotations=np.asarray(p["local_rotations_wxyz"], dtype=np.float64),
-                )
-            except (KeyError, TypeError, ValueError) as e:
-                raise RequestError(
-                    f"{where}.pose", f"needs root_position_m and local_rotations_wxyz arrays ({e})"
-                ) from None
-            keys.append(Keyframe(time_s=t, pose=pose, placement=pl))
-        else:
-            clip = k.get("clip")
-            frame = k.get("frame")
-            if not isinstance(clip, str) or not isinstance(frame, int):
-                raise RequestError(where, "give 'clip' (string) and 'frame' (integer), or 'pose'")
-            keys.append(Keyframe(time_s=t, clip=clip, frame=frame, placement=pl))
-    o = data.get("options", {}) or {}
-    try:
-        options = SynthesisOptions(
-            k=int(o.get("k", 16)),
-            b=int(o.get("b", 4)),
-            max_iterations=int(o.get("max_iterations", 12)),
-            seed=int(o.get("seed", 0)),
-            labels={str(a): [str(v) for v in vs] for a, vs in (o.get("labels") or {}).items()},
-            exclude_clips=[str(c) for c in o.get("exclude_clips", [])],
-        )
-    except (TypeError, ValueError, AttributeError) as e:
-        raise RequestError("options", f"invalid options ({e})") from None
+    _check_keys(data, TOP_KEYS, "")
+    keys = [_keyframe(k, f"keyframes[{i}]") for i, k in enumerate(data["keyframes"])]
+    options = _options(_object(data.get("options") or {}, "options"))
     return keys, options
 
 
@@ -151,12 +218,9 @@ def frames_every(num_frames: int, fps: float, every_s: float) -> list[int]:
 
 
 def keyframes_from_clip(motion: Motion, every_s: float) -> tuple[list[Keyframe], list[int]]:
-    """Keys at the clip's frames 0, n, 2n, ... (n = round(every_s * fps)) up to its last frame,
-    as explicit poses. Returns the keys and their frame indices."""
-    if not (np.isfinite(every_s) and every_s > 0):
-        raise RequestError("every", f"must be a positive number of seconds, got {every_s}")
-    n = max(1, int(round(every_s * motion.fps)))
-    frames = list(range(0, motion.num_frames, n))
+    """Keys every ``every_s`` seconds of the clip, its last frame included
+    (:func:`frames_every`), as explicit poses. Returns the keys and their frame indices."""
+    frames = frames_every(motion.num_frames, motion.fps, every_s)
     if len(frames) < 2:
         raise RequestError(
             "every", f"{every_s} s gives fewer than 2 keys in a {motion.duration_s:.2f} s clip"

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from dmg.motion import rotations as rot
+from dmg.motion.curves import smoothstep
 from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Skeleton
 
@@ -80,7 +81,7 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArr
         return off
     dist, (nearest,) = ndimage.distance_transform_edt(~mask, return_indices=True)
     w = np.clip(1.0 - dist / (ramp + 1.0), 0.0, 1.0)
-    w = w * w * (3.0 - 2.0 * w)  # smoothstep: a linear fade kinks the foot path at both ends
+    w = smoothstep(w)  # a linear fade would kink the foot path at both ends
     return off[nearest] * w[:, None]
 
 
@@ -136,12 +137,6 @@ def two_bone_ik(
     return rot.mul(hip_lrot, rot.mul(r2, r0)), rot.mul(knee_lrot, r1)
 
 
-def local_positions(skel: Skeleton, root: NDArray[np.float64]) -> NDArray[np.float64]:
-    lpos = np.repeat(skel.offsets[None], root.shape[0], axis=0)
-    lpos[:, skel.root] = root
-    return lpos
-
-
 def clean_foot_skate(
     skel: Skeleton,
     roles: JointRoles,
@@ -161,7 +156,7 @@ def clean_foot_skate(
     root = np.array(root, dtype=np.float64, copy=True)
     key_lrot, key_root = lrot[keys].copy(), root[keys].copy()
     key_w = _key_weights(F, keys)
-    grot, gpos = rot.fk(lrot, local_positions(skel, root), skel.parents)
+    grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
     legs = (
         (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe, 0, 1),
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
@@ -189,7 +184,7 @@ def clean_foot_skate(
         drop = ndimage.maximum_filter1d(drop, size=2 * RAMP_FRAMES + 1)
         drop = ndimage.gaussian_filter1d(drop, sigma=RAMP_FRAMES / 2.0) * key_w
         root[:, 1] -= drop
-        grot, gpos = rot.fk(lrot, local_positions(skel, root), skel.parents)
+        grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
     for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
         parent = skel.parents[hip]
         ankle_g = grot[:, ankle].copy()

@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.motion.skeleton import Skeleton
 
 # Limits of a request, refused before any work is done.
 MAX_KEYS = 10_000
@@ -61,9 +62,11 @@ class Keyframe:
 @dataclass
 class SynthesisOptions:
     """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
-    (1-64). max_iterations: search budget per pair (1-200). labels: restrict the search to
-    clips with these label values, e.g. ``{"content": ["walk"]}``. seed: tie-breaking; the
-    same request and seed give identical frames. exclude_clips: clips not to use."""
+    (1-64). max_iterations: search budget per pair (1-200); ranges in ``OPTION_RANGES``, and
+    these defaults are the only ones (keys files, wire and CLI take theirs from here).
+    labels: restrict the search to clips with these label values, e.g.
+    ``{"content": ["walk"]}``. seed: tie-breaking; the same request and seed give identical
+    frames. exclude_clips: clips not to use."""
 
     k: int = 16
     b: int = 4
@@ -87,8 +90,18 @@ class RequestError(ValueError):
 # Validation
 
 
-def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOptions) -> None:
-    """Raise :class:`RequestError` naming the first invalid field."""
+def validate(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions,
+    *,
+    skeleton: Skeleton | None = None,
+) -> None:
+    """Raise :class:`RequestError` naming the first invalid field (keys-file spelling).
+
+    skeleton: the skeleton of explicit-pose keys, if not the database's: it must have the
+    database's joint topology.
+    """
     if len(keyframes) < 2:
         raise RequestError("keyframes", f"need at least 2 keyframes, got {len(keyframes)}")
     if len(keyframes) > MAX_KEYS:
@@ -111,6 +124,12 @@ def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOpti
             raise RequestError(
                 f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
             )
+    if skeleton is not None and skeleton.topology_key() != db.skeleton.topology_key():
+        raise RequestError(
+            "skeleton",
+            f"joint topology differs from the database's "
+            f"({skeleton.num_joints} vs {db.num_joints} joints)",
+        )
     J = db.num_joints
     prev = -np.inf
     for i, k in enumerate(keyframes):
@@ -144,24 +163,28 @@ def validate(db: Database, keyframes: Sequence[Keyframe], options: SynthesisOpti
             assert k.pose is not None
             r = np.asarray(k.pose.local_rotations, dtype=np.float64)
             p = np.asarray(k.pose.root_position, dtype=np.float64)
+            rf, pf = f"{f}.pose.local_rotations_wxyz", f"{f}.pose.root_position_m"
             if r.shape != (J, 4):
-                raise RequestError(
-                    f"{f}.pose.local_rotations", f"expected shape ({J}, 4), got {r.shape}"
-                )
+                raise RequestError(rf, f"expected shape ({J}, 4), got {r.shape}")
             if p.shape != (3,):
-                raise RequestError(f"{f}.pose.root_position", f"expected shape (3,), got {p.shape}")
-            if not (np.all(np.isfinite(r)) and np.all(np.isfinite(p))):
-                raise RequestError(f"{f}.pose", "contains NaN or Inf")
+                raise RequestError(pf, f"expected shape (3,), got {p.shape}")
+            if not np.all(np.isfinite(p)):
+                raise RequestError(pf, "contains NaN or Inf")
+            if not np.all(np.isfinite(r)):
+                raise RequestError(rf, "contains NaN or Inf")
             bad = np.flatnonzero(np.abs(np.linalg.norm(r, axis=-1) - 1.0) > 1e-3)
             if bad.size:
-                raise RequestError(
-                    f"{f}.pose.local_rotations[{int(bad[0])}]", "not a unit quaternion"
-                )
+                raise RequestError(f"{rf}[{int(bad[0])}]", "not a unit quaternion")
         if k.placement is not None:
             pl = k.placement
-            if not all(np.isfinite([pl.x_m, pl.z_m, pl.heading_rad])):
-                raise RequestError(f"{f}.placement", "contains NaN or Inf")
-            if max(abs(pl.x_m), abs(pl.z_m)) > 1e4:
-                raise RequestError(f"{f}.placement", "farther than 10 km from the origin")
+            for name in ("x_m", "z_m", "heading_rad"):
+                v = getattr(pl, name)
+                if not np.isfinite(v):
+                    raise RequestError(f"{f}.placement.{name}", f"must be finite, got {v}")
+            for name in ("x_m", "z_m"):
+                if abs(getattr(pl, name)) > 1e4:
+                    raise RequestError(
+                        f"{f}.placement.{name}", "farther than 10 km from the origin"
+                    )
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,8 +25,11 @@ from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import contact_changes
 from dmg.synthesis.graph import Connection, Tree, path_cost
+from dmg.synthesis.request import SynthesisOptions
 
 log = logging.getLogger(__name__)
+
+_DEFAULTS = SynthesisOptions()  # k, b and max_iterations default to the request's
 
 
 @dataclass(frozen=True)
@@ -46,9 +48,9 @@ class SearchParams:
     connection, the distance threshold grows by this fraction per iteration.
     """
 
-    k: int = 16
-    b: int = 4
-    max_iterations: int = 12
+    k: int = _DEFAULTS.k
+    b: int = _DEFAULTS.b
+    max_iterations: int = _DEFAULTS.max_iterations
     min_segment: int = 6
     max_segment: int = 30
     window: int = 6
@@ -87,48 +89,86 @@ class SearchResult:
     connections_found: int
 
 
-# One _Segments.add: (points, node, frame, time, left) arrays over the same frames.
-_SegmentPart = tuple[
-    NDArray[np.float64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]
-]
+@dataclass(frozen=True)
+class _SegmentFrames:
+    """Frames of some of one tree's segments, in world space, one row per frame.
+
+    points: (n, 15) world feature points (m). node: (n,) owning node. frame: (n,) db frame.
+    time: (n,) frames from (T_out) or to (T_in) the tree's key. left: (n,) frames after this
+    one in its segment (room for the blend window).
+    """
+
+    points: NDArray[np.float64]
+    node: NDArray[np.int64]
+    frame: NDArray[np.int64]
+    time: NDArray[np.int64]
+    left: NDArray[np.int64]
+
+    @staticmethod
+    def concat(parts: list[_SegmentFrames]) -> _SegmentFrames:
+        return _SegmentFrames(
+            points=np.concatenate([p.points for p in parts]),
+            node=np.concatenate([p.node for p in parts]),
+            frame=np.concatenate([p.frame for p in parts]),
+            time=np.concatenate([p.time for p in parts]),
+            left=np.concatenate([p.left for p in parts]),
+        )
 
 
 class _Segments:
-    """All frames of one tree's segments in world space, for connection queries.
-
-    Per frame: world feature points (15,), owning node, db frame, time from/to the tree's
-    key (frames), and frames left in its segment after it (for the blend window).
-    """
+    """All frames of one tree's segments in world space, for connection queries."""
 
     def __init__(self) -> None:
-        self.parts: list[_SegmentPart] = []
+        self.parts: list[_SegmentFrames] = []
         self._tree: cKDTree | None = None
-        self.cat: tuple[NDArray[Any], ...] | None = None
+        self._cat: _SegmentFrames | None = None
 
-    def add(
-        self,
-        pts: NDArray[np.float64],
-        node: NDArray[np.int64],
-        frame: NDArray[np.int64],
-        time: NDArray[np.int64],
-        left: NDArray[np.int64],
-    ) -> None:
-        self.parts.append((pts, node, frame, time, left))
+    def add(self, part: _SegmentFrames) -> None:
+        self.parts.append(part)
         self._tree = None
-        self.cat = None
+        self._cat = None
 
-    def arrays(self) -> tuple[NDArray[Any], ...] | None:
-        """``(points, node, frame, time, left)`` over all segments so far (None if none)."""
-        if self.cat is None and self.parts:
-            self.cat = tuple(np.concatenate(x) for x in zip(*self.parts, strict=True))
-        return self.cat
+    def arrays(self) -> _SegmentFrames | None:
+        """All segment frames so far (None if none)."""
+        if self._cat is None and self.parts:
+            self._cat = _SegmentFrames.concat(self.parts)
+        return self._cat
 
     def index(self) -> cKDTree | None:
         """kd-tree over the points of :meth:`arrays`, rebuilt only after :meth:`add`."""
         cat = self.arrays()
         if self._tree is None and cat is not None:
-            self._tree = cKDTree(cat[0], leafsize=32, balanced_tree=False, compact_nodes=False)
+            self._tree = cKDTree(cat.points, leafsize=32, balanced_tree=False, compact_nodes=False)
         return self._tree
+
+
+@dataclass(frozen=True)
+class _GrowContext:
+    """What growing a tree needs beyond the tree itself, fixed for one pair.
+
+    next_change/prev_change: per db frame, the next/previous contact change within its clip
+    (segment ends). unit: feature distance -> mean metres. pace: m/s between the keys,
+    standing in for the keys' own (unknown) speed.
+    """
+
+    db: Database
+    params: SearchParams
+    labels: dict[str, list[str]] | None
+    allowed: NDArray[np.bool_] | None
+    next_change: NDArray[np.int64]
+    prev_change: NDArray[np.int64]
+    unit: float
+    pace: float
+
+
+@dataclass(frozen=True)
+class _ConnectLimits:
+    """When two windows connect: requested duration ``target`` (frames), largest mean
+    point distance ``distance_m`` over the window, accepted duration ratio ``max_warp``."""
+
+    target: int
+    distance_m: float
+    max_warp: float
 
 
 def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -214,10 +254,18 @@ def search_pair(
     rng = rng or np.random.default_rng(0)
     T = max(int(target_frames), 1)
     max_time = int(np.ceil(T * params.max_warp))
-    unit = float(np.mean(db.leg_lengths)) / np.sqrt(5)  # feature distance -> mean metres
     # The keys' own speed is unknown (single poses): the pace between them stands in for it.
     ra, rb = key_a.gpos[db.skeleton.root], key_b.gpos[db.skeleton.root]
-    pace = float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T
+    ctx = _GrowContext(
+        db=db,
+        params=params,
+        labels=labels,
+        allowed=allowed,
+        next_change=nxt,
+        prev_change=prv,
+        unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
+        pace=float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T,
+    )
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -259,20 +307,15 @@ def search_pair(
                 continue
             dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
             leaves = cand[np.argsort(dn)[: params.b]]
-            new = _grow(
-                db, tree, keys[side], leaves, params, labels, allowed, nxt, prv, unit, pace
-            )
+            new = _grow(ctx, tree, keys[side], leaves)
             if new is None:
                 continue
-            nodes, seg_pts, seg_node, seg_frame, seg_time, seg_left = new
-            segs[side].add(seg_pts, seg_node, seg_frame, seg_time, seg_left)
+            segs[side].add(new)
             # Fast motions (runs) move the feature points far between frames; when the
             # strict threshold has found nothing for a while, accept looser windows.
             loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
-            c, n_found = _connect(
-                trees, segs, side, seg_pts, seg_node, seg_frame, seg_time, seg_left, T, params,
-                params.connect_distance_m * loosen,
-            )
+            limits = _ConnectLimits(T, params.connect_distance_m * loosen, params.max_warp)
+            c, n_found = _connect(trees, segs, side, new, limits, params)
             found += n_found
             if c is not None and (best is None or c.cost < best.cost):
                 best = c
@@ -285,33 +328,22 @@ def search_pair(
         # the warp limit rejects (the database moves faster than the keys ask for) or just
         # beyond the last distance threshold. One pass over everything grown, accepting a
         # larger warp and a wider distance, still beats the best-effort long blend.
-        cat = segs[0].arrays()
-        assert cat is not None
-        o_pts, o_node, o_frame, o_time, o_left = cat
+        everything = segs[0].arrays()
+        assert everything is not None
         late = max(0, iterations - 1 - params.strict_iterations)
         loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
-        best, n_found = _connect(
-            trees, segs, 0, o_pts, o_node, o_frame, o_time, o_left, T, params,
-            params.connect_distance_m * loosen, max_warp=params.fallback_warp,
-        )
+        limits = _ConnectLimits(T, params.connect_distance_m * loosen, params.fallback_warp)
+        best, n_found = _connect(trees, segs, 0, everything, limits, params)
         found += n_found
     return SearchResult(trees[0], trees[1], best, best is not None, iterations, found)
 
 
 def _grow(
-    db: Database,
-    tree: Tree,
-    key: KeyPose,
-    leaves: NDArray[np.int64],
-    params: SearchParams,
-    labels: dict[str, list[str]] | None,
-    allowed: NDArray[np.bool_] | None,
-    nxt: NDArray[np.int64],
-    prv: NDArray[np.int64],
-    unit: float,
-    pace: float,
-) -> tuple[Any, ...] | None:
-    """Expand ``leaves`` by their k nearest database poses; returns the new segments' frames."""
+    ctx: _GrowContext, tree: Tree, key: KeyPose, leaves: NDArray[np.int64]
+) -> _SegmentFrames | None:
+    """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``;
+    returns the new segments' frames (None if no neighbour gave a segment)."""
+    db, params, nxt, prv = ctx.db, ctx.params, ctx.next_change, ctx.prev_change
     roles = db.roles
     fj = list(roles.feature_joints)
     gpos = db.global_positions
@@ -320,13 +352,13 @@ def _grow(
     )
     min_rem = params.min_segment if tree.forward else -params.min_segment
     nb_f, nb_d = db.knn(
-        queries, params.k * 3, labels=labels, min_remaining=min_rem, allowed=allowed
+        queries, params.k * 3, labels=ctx.labels, min_remaining=min_rem, allowed=ctx.allowed
     )
     # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
     # leaf, skipping neighbours a few frames from one already taken (same motion).
     speed = _root_speeds(db)
-    leaf_v = np.array([pace if n == 0 else speed[tree.frame[n]] for n in leaves])
-    score = nb_d * unit + params.speed_weight * np.abs(
+    leaf_v = np.array([ctx.pace if n == 0 else speed[tree.frame[n]] for n in leaves])
+    score = nb_d * ctx.unit + params.speed_weight * np.abs(
         speed[np.maximum(nb_f, 0)] - leaf_v[:, None]
     )
     score = np.where(nb_f >= 0, score, np.inf)
@@ -413,35 +445,31 @@ def _grow(
         times = leaf_time + 1 + offs  # frames after key a
     else:
         times = leaf_time + length[seg_id] - offs  # frames before key b
-    return nodes, pts, nodes[seg_id], frames, times, left
+    return _SegmentFrames(points=pts, node=nodes[seg_id], frame=frames, time=times, left=left)
 
 
 def _connect(
     trees: tuple[Tree, Tree],
     segs: tuple[_Segments, _Segments],
     side: int,
-    pts: NDArray[np.float64],
-    node: NDArray[np.int64],
-    frame: NDArray[np.int64],
-    times: NDArray[np.int64],
-    left: NDArray[np.int64],
-    target: int,
+    new: _SegmentFrames,
+    limits: _ConnectLimits,
     params: SearchParams,
-    connect_distance_m: float,
-    max_warp: float | None = None,
 ) -> tuple[Connection | None, int]:
-    """Best connection between the new segment frames of tree ``side`` and the other tree.
+    """Best connection between the segment frames ``new`` of tree ``side`` and the other
+    tree, and how many frame pairs connected.
 
     A pair of frames (one per tree) starts a blend window of up to ``window`` frames forward
     in both segments; it connects when the mean world-space point distance over the window
-    is below ``connect_distance_m`` and the path's duration is within the warp limits.
+    is below ``limits.distance_m`` and the path's duration is within ``limits.max_warp``.
     """
     other = segs[1 - side]
     cat = other.arrays()
     if cat is None:
         return None, 0
-    o_pts, o_node, o_frame, o_time, o_left = cat
-    warp = params.max_warp if max_warp is None else max_warp
+    pts, node, frame, times, left = new.points, new.node, new.frame, new.time, new.left
+    o_pts, o_node, o_frame, o_time, o_left = cat.points, cat.node, cat.frame, cat.time, cat.left
+    target, warp, connect_distance_m = limits.target, limits.max_warp, limits.distance_m
     # Only frames that some frame of the other tree could complete to an allowed duration
     # (early on, when both trees are shallow, that is none of them).
     live = np.flatnonzero(

@@ -16,8 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,20 +25,27 @@ from dmg.evaluation import metrics
 from dmg.index import Database, leg_length
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion.curves import smoothstep
 from dmg.motion.skeleton import Motion, Skeleton
-from dmg.synthesis.blend import Piece, blend_window, splice_backward, splice_forward, time_warp
-from dmg.synthesis.refine import clean_foot_skate, local_positions
-from dmg.synthesis.request import (
-    Keyframe,
-    RequestError,
-    SynthesisOptions,
-    validate,
+from dmg.synthesis.blend import (
+    Piece,
+    apply_offset,
+    blend_window,
+    join_pieces,
+    pose_offset,
+    splice_backward,
+    splice_forward,
+    time_warp,
 )
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.refine import clean_foot_skate
+from dmg.synthesis.request import Keyframe, SynthesisOptions, validate
 from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
 
 log = logging.getLogger(__name__)
 
-@dataclass
+
+@dataclass(frozen=True)
 class Segment:
     """One resolved pair. ``motion`` holds its frames on the output skeleton: pair 0 includes
     key 0, every pair includes its end key. ``start_frame`` is the index of the first frame
@@ -49,14 +55,14 @@ class Segment:
     start_frame: int
     motion: Motion
     connected: bool
-    diagnostics: dict[str, Any]
+    diagnostics: PairDiagnostics
 
 
 # --------------------------------------------------------------------------------------------
 # Keys in the world
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Key:
     lrot: NDArray[np.float64]  # (J, 4), root rotation in the world
     root: NDArray[np.float64]  # (3,)
@@ -161,22 +167,6 @@ def _chain_pieces(
     return outs, ins
 
 
-def _cat(
-    pieces: list[Piece], J: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int64]]:
-    """Concatenate pieces (an empty chain, when a key itself is the closest node, gives
-    zero frames of ``J`` joints)."""
-    if not pieces:
-        return (np.zeros((0, J, 4)), np.zeros((0, 3)), np.zeros((0, 4), bool),
-                np.zeros(0, np.int64))
-    return (
-        np.concatenate([p.lrot for p in pieces]),
-        np.concatenate([p.root for p in pieces]),
-        np.concatenate([p.contacts for p in pieces]),
-        np.concatenate([p.frames for p in pieces]),
-    )
-
-
 def _key_contacts(k: _Key, db: Database, beside: NDArray[np.bool_]) -> NDArray[np.bool_]:
     """``(1, 4)`` contacts at a key: the database's for a frame reference; for an explicit
     pose, those of the path frame ``beside`` it (the key's nearest database pose), so that a
@@ -186,42 +176,51 @@ def _key_contacts(k: _Key, db: Database, beside: NDArray[np.bool_]) -> NDArray[n
     return np.asarray(beside if len(beside) else np.zeros((1, 4), bool)).reshape(1, 4)
 
 
-def _assemble(
-    db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: float
-) -> tuple[
-    NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int64], dict[str, Any]
-]:
+@dataclass(frozen=True)
+class _Path:
+    """The chosen path's frames from key a to key b, both included, before the time warp:
+    ``lrot (m, J, 4)``, ``root (m, 3)`` m in the world, ``contacts (m, 4)``, source db
+    ``frames (m,)`` (-1 for explicit-pose keys) and the distance (m) of the blend that joins
+    the two trees (NaN when there is none)."""
+
+    lrot: NDArray[np.float64]
+    root: NDArray[np.float64]
+    contacts: NDArray[np.bool_]
+    frames: NDArray[np.int64]
+    blend_distance_m: float
+
+
+def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: float) -> _Path:
     """Frames from key a to key b (both included) along the chosen path."""
     c = res.connection
-    info: dict[str, Any] = {}
     if c is not None:
         outs, ins = _chain_pieces(
             db, res, leg_out, c.out_node, c.in_node, c.out_frame + c.window - 1, c.in_frame
         )
         splice_forward(outs, ka.lrot, ka.root)
         splice_backward(ins, kb.lrot, kb.root)
-        o_lrot, o_root, o_con, o_fr = _cat(outs, db.num_joints)
-        i_lrot, i_root, i_con, i_fr = _cat(ins, db.num_joints)
+        o = join_pieces(outs, db.num_joints)
+        i = join_pieces(ins, db.num_joints)
         w = c.window
-        b_lrot, b_root = blend_window(o_lrot[-w:], o_root[-w:], i_lrot[:w], i_root[:w])
-        lrot = np.concatenate([ka.lrot[None], o_lrot[:-w], b_lrot, i_lrot[w:], kb.lrot[None]])
-        root = np.concatenate([ka.root[None], o_root[:-w], b_root, i_root[w:], kb.root[None]])
+        b_lrot, b_root = blend_window(o.lrot[-w:], o.root[-w:], i.lrot[:w], i.root[:w])
+        lrot = np.concatenate([ka.lrot[None], o.lrot[:-w], b_lrot, i.lrot[w:], kb.lrot[None]])
+        root = np.concatenate([ka.root[None], o.root[:-w], b_root, i.root[w:], kb.root[None]])
         half = w // 2
         con = np.concatenate(
             [
-                _key_contacts(ka, db, o_con[:1]),
-                o_con[:-w],
-                o_con[-w:][:half],
-                i_con[:w][half:],
-                i_con[w:],
-                _key_contacts(kb, db, i_con[-1:]),
+                _key_contacts(ka, db, o.contacts[:1]),
+                o.contacts[:-w],
+                o.contacts[-w:][:half],
+                i.contacts[:w][half:],
+                i.contacts[w:],
+                _key_contacts(kb, db, i.contacts[-1:]),
             ]
         )
         frames = np.concatenate(
-            [[ka.frame], o_fr[:-w], o_fr[-w:][:half], i_fr[:w][half:], i_fr[w:], [kb.frame]]
+            [[ka.frame], o.frames[:-w], o.frames[-w:][:half], i.frames[:w][half:],
+             i.frames[w:], [kb.frame]]
         )
-        info["blend_distance_m"] = round(c.distance, 4)
-        return lrot, root, con, frames, info
+        return _Path(lrot, root, con, frames, round(c.distance, 4))
     # Best effort: the closest pair of nodes, joined by a blend over the whole in-side.
     ot, it = res.out_tree, res.in_tree
     po = ot.points_array()
@@ -231,32 +230,183 @@ def _assemble(
     outs, ins = _chain_pieces(db, res, leg_out, int(io), int(ii), None, None)
     splice_forward(outs, ka.lrot, ka.root)
     splice_backward(ins, kb.lrot, kb.root)
-    o_lrot, o_root, o_con, o_fr = _cat(outs, db.num_joints)
-    i_lrot, i_root, i_con, i_fr = _cat(ins, db.num_joints)
-    lrot = np.concatenate([ka.lrot[None], o_lrot])
-    root = np.concatenate([ka.root[None], o_root])
-    tail_lrot = np.concatenate([i_lrot, kb.lrot[None]])
-    tail_root = np.concatenate([i_root, kb.root[None]])
+    o = join_pieces(outs, db.num_joints)
+    i = join_pieces(ins, db.num_joints)
+    lrot = np.concatenate([ka.lrot[None], o.lrot])
+    root = np.concatenate([ka.root[None], o.root])
+    tail_lrot = np.concatenate([i.lrot, kb.lrot[None]])
+    tail_root = np.concatenate([i.root, kb.root[None]])
     # Long blend: the in-side is offset to continue the out-side, fading to zero at key b.
-    from dmg.synthesis.blend import apply_offset, pose_offset
-
     drot, droot = pose_offset(lrot[-1], root[-1], tail_lrot[0], tail_root[0])
     n = tail_lrot.shape[0]
-    s = np.linspace(0.0, 1.0, n + 1)[1:]
-    wts = 1.0 - s * s * (3 - 2 * s)
+    wts = 1.0 - smoothstep(np.linspace(0.0, 1.0, n + 1)[1:])
     wts[-1] = 0.0
     tail_lrot, tail_root = apply_offset(tail_lrot, tail_root, drot, droot, wts)
     lrot = np.concatenate([lrot, tail_lrot])
     root = np.concatenate([root, tail_root])
     con = np.concatenate(
-        [_key_contacts(ka, db, o_con[:1]), o_con, i_con, _key_contacts(kb, db, i_con[-1:])]
+        [_key_contacts(ka, db, o.contacts[:1]), o.contacts, i.contacts,
+         _key_contacts(kb, db, i.contacts[-1:])]
     )
-    frames = np.concatenate([[ka.frame], o_fr, i_fr, [kb.frame]])
-    info["blend_distance_m"] = round(float(d[io, ii]), 4)
-    return lrot, root, con, frames, info
+    frames = np.concatenate([[ka.frame], o.frames, i.frames, [kb.frame]])
+    return _Path(lrot, root, con, frames, round(float(d[io, ii]), 4))
+
+
+def _direct_path(ka: _Key, kb: _Key) -> _Path:
+    """The two keys alone: the search grew nothing to join them with."""
+    return _Path(
+        lrot=np.stack([ka.lrot, kb.lrot]),
+        root=np.stack([ka.root, kb.root]),
+        contacts=np.zeros((2, 4), bool),
+        frames=np.array([ka.frame, kb.frame]),
+        blend_distance_m=float("nan"),
+    )
 
 
 # --------------------------------------------------------------------------------------------
+# The steps of one request: resolve keys, then per pair solve (search), finish, diagnose.
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """A validated request resolved against the database, shared by all its pairs.
+
+    keys: the keys in the world. key_frames: each key's frame on the output timeline.
+    out_skel / leg_out (m): the output skeleton (the first key's) and its leg length.
+    labels / allowed: the search's label filter and allowed db frames (None: all).
+    """
+
+    keys: list[_Key]
+    key_frames: NDArray[np.int64]
+    out_skel: Skeleton
+    leg_out: float
+    params: SearchParams
+    labels: dict[str, list[str]] | None
+    allowed: NDArray[np.bool_] | None
+    seed: int
+
+
+@dataclass(frozen=True)
+class _Finished:
+    """One pair's final frames on the output skeleton, key a to key b both included."""
+
+    lrot: NDArray[np.float64]  # (n + 1, J, 4)
+    root: NDArray[np.float64]  # (n + 1, 3) m
+    path: _Path  # what was warped onto them
+
+
+def _resolve(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions,
+    params: SearchParams | None,
+    skeleton: Skeleton | None,
+) -> _Plan:
+    """Keys placed in the world, the output timeline and the search settings."""
+    p = params or SearchParams()
+    p = replace(p, k=options.k, b=options.b, max_iterations=options.max_iterations)
+    allowed = None
+    if options.exclude_clips:
+        allowed = np.ones(db.num_frames, dtype=bool)
+        for name in options.exclude_clips:
+            c = db.clip_index(name)
+            allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
+    keys = [_resolve_key(db, k, skeleton) for k in keyframes]
+    times = np.array([k.time_s for k in keyframes])
+    out_skel = keys[0].skeleton
+    return _Plan(
+        keys=keys,
+        key_frames=np.round((times - times[0]) * db.fps).astype(np.int64),
+        out_skel=out_skel,
+        leg_out=leg_length(out_skel.offsets, db.roles),
+        params=p,
+        labels={k: list(v) for k, v in options.labels.items()} or None,
+        allowed=allowed,
+        seed=options.seed,
+    )
+
+
+def _pair_frames(plan: _Plan, i: int) -> int:
+    """Output frames from key ``i`` to key ``i + 1`` (the gap; the pair spans one more)."""
+    return int(plan.key_frames[i + 1] - plan.key_frames[i])
+
+
+def _solve_pair(
+    db: Database, plan: _Plan, i: int, stop_event: threading.Event | None
+) -> SearchResult:
+    """The bidirectional search of pair ``i``, seeded by the request seed and the pair."""
+    return search_pair(
+        db,
+        plan.keys[i].pose,
+        plan.keys[i + 1].pose,
+        _pair_frames(plan, i),
+        plan.params,
+        labels=plan.labels,
+        allowed=plan.allowed,
+        stop_event=stop_event,
+        rng=np.random.default_rng([plan.seed, i]),
+    )
+
+
+def _finish_pair(db: Database, plan: _Plan, i: int, res: SearchResult) -> _Finished:
+    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys."""
+    ka, kb = plan.keys[i], plan.keys[i + 1]
+    n = _pair_frames(plan, i)
+    if len(res.out_tree) + len(res.in_tree) > 2:
+        path = _assemble(db, res, ka, kb, plan.leg_out)
+    else:
+        path = _direct_path(ka, kb)
+    m = path.lrot.shape[0] - 1
+    lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
+    con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
+    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
+    lrot_w = rot.normalize(lrot_w)
+    # Keys are exact: restore them bit for bit (normalization may touch the last digit).
+    lrot_w[0], root_w[0] = ka.lrot, ka.root
+    lrot_w[-1], root_w[-1] = kb.lrot, kb.root
+    return _Finished(lrot_w, root_w, path)
+
+
+def _diagnose(
+    db: Database,
+    plan: _Plan,
+    i: int,
+    res: SearchResult,
+    done: _Finished,
+    t0: float,
+    t_search: float,
+) -> PairDiagnostics:
+    """The pair's typed record; ``t0`` and ``t_search`` (perf_counter s) are when its work
+    and its search started and ended."""
+    ka, kb = plan.keys[i], plan.keys[i + 1]
+    n = _pair_frames(plan, i)
+    m = done.path.lrot.shape[0] - 1
+    skel = plan.out_skel
+    _, g = rot.fk(done.lrot, skel.local_positions(done.root), skel.parents)
+    frames = done.path.frames
+    used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+    conn = res.connection
+    foot = list(db.roles.contact_joints)
+    skate = round(metrics.foot_skate_cm_s(g, db.fps, foot), 3)
+    key_error = float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max()))
+    return PairDiagnostics(
+        pair_index=i,
+        connected=res.connected,
+        iterations=res.iterations,
+        out_tree_nodes=len(res.out_tree),
+        in_tree_nodes=len(res.in_tree),
+        connections_found=res.connections_found,
+        path_cost=round(float(conn.cost), 4) if conn is not None else float("nan"),
+        path_frames=int(m + 1),
+        frames=int(n + 1),
+        time_warp=round(m / n, 4) if n else 1.0,
+        foot_skate_cm_s=skate,
+        key_error_m=key_error,
+        search_ms=round((t_search - t0) * 1000, 2),
+        ms=round((time.perf_counter() - t0) * 1000, 2),
+        blend_distance_m=done.path.blend_distance_m,
+        clips_used=tuple(db.clip_names[u] for u in used)[:16],
+    )
 
 
 def synthesize(
@@ -271,108 +421,36 @@ def synthesize(
 
     Never raises for a pair that cannot be connected: that pair is joined best-effort and
     marked ``connected=False``. Returns early, without yielding more, once ``stop_event`` is
-    set. Raises :class:`RequestError` for invalid input before any work.
+    set (checked before each pair, by the search every iteration, and after it). Raises
+    :class:`RequestError` for invalid input before any work.
 
     skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
     lengths; default the database's). The output is on the first key's skeleton.
     """
     options = options or SynthesisOptions()
-    validate(db, keyframes, options)
-    if skeleton is not None and skeleton.topology_key() != db.skeleton.topology_key():
-        raise RequestError(
-            "skeleton",
-            f"joint topology differs from the database's "
-            f"({skeleton.num_joints} vs {db.num_joints} joints)",
-        )
-    p = params or SearchParams()
-    p = SearchParams(
-        **{**p.__dict__, "k": options.k, "b": options.b, "max_iterations": options.max_iterations}
-    )
-    labels = {k: list(v) for k, v in options.labels.items()} or None
-    allowed = None
-    if options.exclude_clips:
-        allowed = np.ones(db.num_frames, dtype=bool)
-        for name in options.exclude_clips:
-            c = db.clip_index(name)
-            allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
-    keys = [_resolve_key(db, k, skeleton) for k in keyframes]
-    out_skel = keys[0].skeleton
-    leg_out = leg_length(out_skel.offsets, db.roles)
-    fps = db.fps
-    times = np.array([k.time_s for k in keyframes])
-    key_frames = np.round((times - times[0]) * fps).astype(np.int64)
-    foot = list(db.roles.contact_joints)
-    for i in range(len(keys) - 1):
+    validate(db, keyframes, options, skeleton=skeleton)
+    plan = _resolve(db, keyframes, options, params, skeleton)
+    for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
         t0 = time.perf_counter()
-        ka, kb = keys[i], keys[i + 1]
-        n = int(key_frames[i + 1] - key_frames[i])
-        rng = np.random.default_rng([options.seed, i])
-        res = search_pair(
-            db,
-            ka.pose,
-            kb.pose,
-            n,
-            p,
-            labels=labels,
-            allowed=allowed,
-            stop_event=stop_event,
-            rng=rng,
-        )
+        res = _solve_pair(db, plan, i, stop_event)
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
-        if len(res.out_tree) + len(res.in_tree) > 2:
-            lrot, root, con, frames, info = _assemble(db, res, ka, kb, leg_out)
-        else:
-            lrot = np.stack([ka.lrot, kb.lrot])
-            root = np.stack([ka.root, kb.root])
-            con = np.zeros((2, 4), bool)
-            frames = np.array([ka.frame, kb.frame])
-            info = {"blend_distance_m": float("nan")}
-        m = lrot.shape[0] - 1
-        lrot_w, root_w, src = time_warp(rot.unroll(lrot, axis=0), root, n + 1)
-        near = np.clip(np.round(src).astype(np.int64), 0, m)
-        con_w = con[near]
-        lrot_w, root_w = clean_foot_skate(out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
-        lrot_w = rot.normalize(lrot_w)
-        # Keys are exact: restore them bit for bit (normalization may touch the last digit).
-        lrot_w[0], root_w[0] = ka.lrot, ka.root
-        lrot_w[-1], root_w[-1] = kb.lrot, kb.root
+        done = _finish_pair(db, plan, i, res)
+        diag = _diagnose(db, plan, i, res, done, t0, t_search)
         first = 0 if i == 0 else 1
         motion = Motion(
-            skeleton=out_skel,
-            local_rotations=lrot_w[first:].astype(np.float32),
-            root_positions=root_w[first:].astype(np.float32),
-            fps=fps,
+            skeleton=plan.out_skel,
+            local_rotations=done.lrot[first:].astype(np.float32),
+            root_positions=done.root[first:].astype(np.float32),
+            fps=db.fps,
             name=f"pair{i}",
         )
-        _, g = rot.fk(lrot_w, local_positions(out_skel, root_w), out_skel.parents)
-        conn = res.connection
-        used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
-        diag: dict[str, Any] = {
-            "pair_index": i,
-            "connected": res.connected,
-            "best_effort": not res.connected,
-            "iterations": res.iterations,
-            "out_tree_nodes": len(res.out_tree),
-            "in_tree_nodes": len(res.in_tree),
-            "connections_found": res.connections_found,
-            "path_cost": round(float(conn.cost), 4) if conn is not None else float("nan"),
-            "path_frames": int(m + 1),
-            "frames": int(n + 1),
-            "time_warp": round(m / n, 4) if n else 1.0,
-            "foot_skate_cm_s": round(metrics.foot_skate_cm_s(g, fps, foot), 3),
-            "key_error_m": float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
-            "clips_used": [db.clip_names[u] for u in used][:16],
-            "search_ms": round((t_search - t0) * 1000, 2),
-            "ms": round((time.perf_counter() - t0) * 1000, 2),
-            **info,
-        }
         yield Segment(
             pair_index=i,
-            start_frame=int(key_frames[i]) + first,
+            start_frame=int(plan.key_frames[i]) + first,
             motion=motion,
             connected=res.connected,
             diagnostics=diag,
