@@ -7,7 +7,6 @@ A small index of Bandai dataset-1 walks and runs (a few styles) is built once pe
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from dmg.index import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
+from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import (
     ExplicitPose,
     Keyframe,
@@ -25,12 +25,13 @@ from dmg.synthesis import (
     RequestError,
     SynthesisOptions,
     concatenate,
+    stream,
     synthesize,
 )
 from dmg.synthesis.blend import Piece, blend_window, splice_forward, time_warp
 from dmg.synthesis.graph import path_cost
-from dmg.synthesis.refine import clean_foot_skate, two_bone_ik
-from dmg.synthesis.search import KeyPose, SearchParams, search_pair
+from dmg.synthesis.refine import _pin_offsets, clean_foot_skate, two_bone_ik
+from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, _root_speeds, search_pair
 
 HOLDOUT = "dataset-1_walk_normal_001"
 STYLES = ("normal", "angry", "masculinity", "happy", "proud", "tired")
@@ -89,15 +90,48 @@ def walk_result(db: Database, holdout: tuple[int, int]):  # type: ignore[no-unty
 
 @pytest.fixture(scope="session")
 def walk_segments(db: Database, holdout: tuple[int, int]):  # type: ignore[no-untyped-def]
-    """Keys every 2 s over the held-out walk, synthesized with arrival time stamps."""
+    """Keys every 2 s over the held-out walk, synthesized; with each segment, how many pair
+    searches had run when it arrived (streaming: one per segment so far, never more)."""
     _, n = holdout
     frames = list(range(0, n, 60))
-    t0 = time.perf_counter()
-    segs, stamps = [], []
-    for seg in synthesize(db, _keys(db, frames), _opts()):
-        stamps.append(time.perf_counter() - t0)
-        segs.append(seg)
-    return frames, segs, stamps
+    searches: list[int] = []
+    real_search = stream.search_pair
+
+    def counting_search(*args, **kwargs) -> SearchResult:  # type: ignore[no-untyped-def]
+        searches.append(1)
+        return real_search(*args, **kwargs)
+
+    segs, searched = [], []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(stream, "search_pair", counting_search)
+        for seg in synthesize(db, _keys(db, frames), _opts()):
+            searched.append(len(searches))
+            segs.append(seg)
+    return frames, segs, searched
+
+
+class CountingEvent(threading.Event):
+    """A stop event that counts how often it is checked and, once armed with ``arm(n)``, sets
+    itself at the (n+1)-th check after that: a cancellation at a known point of the work,
+    independent of the machine's speed."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.checks = 0
+        self.checks_after_set = 0
+        self._set_at: int | None = None
+
+    def arm(self, n: int) -> None:
+        self._set_at = self.checks + n + 1
+
+    def is_set(self) -> bool:
+        self.checks += 1
+        if self._set_at is not None and self.checks >= self._set_at and not super().is_set():
+            self.set()
+        if super().is_set():
+            self.checks_after_set += 1
+            return True
+        return False
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,8 +171,6 @@ def test_search_falls_back_to_a_slower_warp_before_best_effort(db: Database, hol
 def test_neighbours_follow_the_pace_between_keys(db: Database, holdout, frame: int) -> None:  # type: ignore[no-untyped-def]
     # The same key pose, with key b placed 0.6 m or 6 m ahead (0.3 or 3 m/s over 2 s): pose
     # alone cannot tell them apart; the speed term picks slower or faster database motion.
-    from dmg.synthesis.search import _root_speeds
-
     s, _ = holdout
     a = _key_pose(db, s + frame)
     root = db.skeleton.root
@@ -278,8 +310,6 @@ def test_two_bone_ik_reaches_reachable_target(db: Database, offset: tuple[float,
 @pytest.mark.parametrize("keys", [[], [15], [3, 7]])
 def test_pin_offsets_chain_heel_and_toe_phases(keys: list[int]) -> None:
     # A foot sliding 1 cm/frame in x: heel down for frames 0-9, then toe only for 10-19.
-    from dmg.synthesis.refine import _pin_offsets
-
     t = np.arange(24, dtype=np.float64)
     ankle = np.stack([0.01 * t, np.full(24, 0.08), np.zeros(24)], axis=1)
     toe = ankle + np.array([0.0, -0.05, 0.15])
@@ -334,14 +364,13 @@ def test_clean_foot_skate_reduces_skate_and_keeps_keys(db: Database, walk_segmen
 
 
 def test_generator_yields_pairs_in_order_and_streams(walk_segments) -> None:  # type: ignore[no-untyped-def]
-    frames, segs, stamps = walk_segments
+    frames, segs, searched = walk_segments
     assert len(frames) >= 4
     assert [s.pair_index for s in segs] == list(range(len(frames) - 1))
-    # The first segment arrives after its own work, long before the others are done.
-    work = [s.diagnostics["ms"] / 1000.0 for s in segs]
-    assert stamps[0] < stamps[-1]
-    assert stamps[-1] - stamps[0] >= 0.8 * sum(work[1:])
-    assert stamps[0] <= work[0] + 0.5 * sum(work[1:])
+    # Each segment arrives as soon as its own pair is solved, before the next pair's search
+    # starts (the timing figure is bench/cancel.py's).
+    assert searched == list(range(1, len(frames)))
+    assert all(s.diagnostics.search_ms <= s.diagnostics.ms for s in segs)
 
 
 def test_generator_frames_contiguous_and_keys_exact(db: Database, holdout, walk_segments) -> None:  # type: ignore[no-untyped-def]
@@ -358,7 +387,7 @@ def test_generator_frames_contiguous_and_keys_exact(db: Database, holdout, walk_
     gt = np.asarray(db.global_positions[[start + f for f in frames]])
     assert metrics.max_key_error_m(g[frames], gt) <= 1e-3
     assert all(s.connected for s in segs)
-    assert all(s.diagnostics["key_error_m"] <= 1e-3 for s in segs)
+    assert all(s.diagnostics.key_error_m <= 1e-3 for s in segs)
 
 
 def test_same_seed_same_frames(db: Database) -> None:
@@ -369,32 +398,67 @@ def test_same_seed_same_frames(db: Database) -> None:
     assert np.array_equal(a.root_positions, b.root_positions)
 
 
-def test_stop_event_stops_promptly(db: Database, holdout) -> None:  # type: ignore[no-untyped-def]
+def _counting_searches(mp: pytest.MonkeyPatch) -> list[SearchResult]:
+    """Record every pair search the generator runs (its result, iterations included)."""
+    results: list[SearchResult] = []
+    real_search = stream.search_pair
+
+    def counting_search(*args, **kwargs) -> SearchResult:  # type: ignore[no-untyped-def]
+        results.append(real_search(*args, **kwargs))
+        return results[-1]
+
+    mp.setattr(stream, "search_pair", counting_search)
+    return results
+
+
+def test_stop_event_between_pairs_stops_before_any_more_work(
+    db: Database, holdout, monkeypatch: pytest.MonkeyPatch  # type: ignore[no-untyped-def]
+) -> None:
     _, n = holdout
-    stop = threading.Event()
+    searches = _counting_searches(monkeypatch)
+    stop = CountingEvent()
     gen = synthesize(db, _keys(db, list(range(0, n, 30))), _opts(), stop_event=stop)
     first = next(gen)
-    assert first.pair_index == 0
+    assert first.pair_index == 0 and len(searches) == 1
     stop.set()
-    t0 = time.perf_counter()
-    rest = list(gen)
-    assert rest == []
-    assert time.perf_counter() - t0 < 0.2
+    checks = stop.checks
+    assert list(gen) == []
+    # One look at the event, and no second search was started.
+    assert stop.checks == checks + 1 and len(searches) == 1
 
 
-def test_stop_event_during_search_stops(db: Database, holdout) -> None:  # type: ignore[no-untyped-def]
-    _, n = holdout
-    stop = threading.Event()
-    timer = threading.Timer(0.02, stop.set)
-    gen = synthesize(db, _keys(db, list(range(0, n, 30))), _opts(max_iterations=200),
-                     stop_event=stop)
-    timer.start()
-    t0 = time.perf_counter()
-    got = list(gen)
-    elapsed = time.perf_counter() - t0
-    timer.join()
-    assert len(got) < len(range(0, n, 30)) - 1
-    assert elapsed < 0.02 + 0.2 + 0.2 * max(len(got), 1)
+def test_stop_event_during_search_stops_the_search(
+    db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Pair 1 cannot connect (key 2 is 50 m away), so without the event its search would run
+    # all 30 iterations; the event is set at the search's third iteration.
+    searches = _counting_searches(monkeypatch)
+    keys = [Keyframe(0.0, clip=HOLDOUT, frame=0), Keyframe(2.0, clip=HOLDOUT, frame=60),
+            Keyframe(4.0, clip=HOLDOUT, frame=120, placement=Placement(50.0, 0.0, 0.0))]
+    stop = CountingEvent()
+    gen = synthesize(db, keys, _opts(max_iterations=30), stop_event=stop)
+    assert next(gen).pair_index == 0
+    stop.arm(3)  # checks: before pair 1, then search iterations 1 and 2; set at iteration 3
+    assert list(gen) == []  # nothing more after the stop
+    assert len(searches) == 2
+    assert searches[1].iterations == 2 and not searches[1].connected
+    # After the event was set: the search's loop, its fallback pass and the generator each
+    # looked once, and stopped (the fallback pass did not run).
+    assert stop.checks_after_set == 3
+
+
+def test_closest_nodes_in_blocks_equal_the_whole_matrix(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(1)
+    po, pi = rng.random((50, 15)), rng.random((40, 15))
+    pi[7] = po[33] + 1e-3  # one clear winner, late in the out nodes
+    pi[9] = pi[7]  # tied with a later in node: the first one counts
+    whole = np.linalg.norm(po[:, None] - pi[None], axis=-1) / np.sqrt(5)
+    io, ii = np.unravel_index(np.argmin(whole), whole.shape)
+    expected = (int(io), int(ii), float(whole[io, ii]))
+    assert expected[:2] == (33, 7)
+    for chunk in (15, 15 * 40 * 3, 1 << 22):  # one row, three rows, everything per block
+        monkeypatch.setattr(stream, "_CLOSEST_CHUNK", chunk)
+        assert stream._closest_nodes(po, pi) == expected
 
 
 def test_unconnectable_pair_is_best_effort(db: Database) -> None:
@@ -403,7 +467,7 @@ def test_unconnectable_pair_is_best_effort(db: Database) -> None:
     segs = list(synthesize(db, keys, _opts(max_iterations=1)))
     assert len(segs) == 1
     s = segs[0]
-    assert s.connected is False and s.diagnostics["best_effort"] is True
+    assert s.connected is False and s.diagnostics.best_effort is True
     assert s.motion.num_frames == 61
     assert np.all(np.isfinite(s.motion.local_rotations)) and np.all(
         np.isfinite(s.motion.root_positions))
@@ -420,7 +484,7 @@ def test_key_error_diagnostic_with_placement(db: Database) -> None:
     keys = [Keyframe(0.0, clip=HOLDOUT, frame=0, placement=Placement(0.0, 0.0, 0.0)),
             Keyframe(2.0, clip=HOLDOUT, frame=60, placement=Placement(5.0, 0.0, 0.0))]
     s = next(synthesize(db, keys, _opts(max_iterations=1)))
-    assert s.diagnostics["key_error_m"] <= 1e-3
+    assert s.diagnostics.key_error_m <= 1e-3
 
 
 def test_best_effort_when_closest_node_is_a_key(db: Database) -> None:
@@ -473,7 +537,16 @@ def test_explicit_pose_keys(db: Database, holdout) -> None:  # type: ignore[no-u
          "keyframes[0].frame"),
         (lambda k, o: ([Keyframe(0.0), k[1]], o), "keyframes[0]"),
         (lambda k, o: ([Keyframe(0.0, pose=ExplicitPose(np.zeros(3), np.ones((3, 4)))), k[1]],
-                       o), "keyframes[0].pose.local_rotations"),
+                       o), "keyframes[0].pose.local_rotations_wxyz"),
+        (lambda k, o: ([Keyframe(0.0, pose=ExplicitPose(np.full(3, np.nan),
+                                                        k[0].pose.local_rotations)), k[1]], o),
+         "keyframes[0].pose.root_position_m"),
+        (lambda k, o: ([k[0], Keyframe(2.0, clip=HOLDOUT, frame=60,
+                                       placement=Placement(0.0, float("inf"), 0.0))], o),
+         "keyframes[1].placement.z_m"),
+        (lambda k, o: ([k[0], Keyframe(2.0, clip=HOLDOUT, frame=60,
+                                       placement=Placement(2e4, 0.0, 0.0))], o),
+         "keyframes[1].placement.x_m"),
         (lambda k, o: (k, SynthesisOptions(k=0)), "options.k"),
         (lambda k, o: (k, SynthesisOptions(max_iterations=1000)), "options.max_iterations"),
         (lambda k, o: (k, SynthesisOptions(labels={"content": ["fly"]})),
@@ -482,8 +555,20 @@ def test_explicit_pose_keys(db: Database, holdout) -> None:  # type: ignore[no-u
     ],
 )
 def test_validation_errors_name_the_field(db: Database, change, field: str) -> None:  # type: ignore[no-untyped-def]
-    keys, opts = change(_keys(db, [0, 60]), _opts())
+    start = int(db.clip_starts[db.clip_index(HOLDOUT)])
+    pose_key = Keyframe(0.0, pose=ExplicitPose(np.asarray(db.root_positions[start], np.float64),
+                                               np.asarray(db.local_rotations[start], np.float64)))
+    keys, opts = change([pose_key, _keys(db, [60])[0]], _opts())
     with pytest.raises(RequestError) as e:
         next(synthesize(db, keys, opts))
     assert e.value.field == field
     assert field in str(e.value)
+
+
+def test_skeleton_of_another_topology_is_refused(db: Database) -> None:
+    skel = db.skeleton
+    other = Skeleton(names=skel.names[:-1], parents=skel.parents[:-1],
+                     offsets=skel.offsets[:-1], root=skel.root)
+    with pytest.raises(RequestError) as e:
+        next(synthesize(db, _keys(db, [0, 60]), _opts(), skeleton=other))
+    assert e.value.field == "skeleton"

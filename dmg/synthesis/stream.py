@@ -190,6 +190,29 @@ class _Path:
     blend_distance_m: float
 
 
+_CLOSEST_CHUNK = 1 << 22  # float64 values per block of the node-distance matrix (32 MiB)
+
+
+def _closest_nodes(
+    out_points: NDArray[np.float64], in_points: NDArray[np.float64]
+) -> tuple[int, int, float]:
+    """The (out node, in node) pair with the smallest mean distance (m) of their five feature
+    points, and that distance; the first such pair in row-major order on ties.
+
+    In blocks of out nodes: the whole ``(N_out, N_in, 15)`` difference of two large
+    unconnected trees (thousands of nodes each after 200 iterations) would need gigabytes.
+    Each block computes the same values, so the result is that of the whole matrix."""
+    rows = max(1, _CLOSEST_CHUNK // max(1, in_points.shape[0] * in_points.shape[1]))
+    best = (0, 0, np.inf)
+    for start in range(0, out_points.shape[0], rows):
+        block = out_points[start : start + rows]
+        d = np.linalg.norm(block[:, None] - in_points[None], axis=-1) / np.sqrt(5)
+        io, ii = np.unravel_index(np.argmin(d), d.shape)
+        if d[io, ii] < best[2]:  # strictly: an earlier block keeps a tie
+            best = (start + int(io), int(ii), float(d[io, ii]))
+    return best
+
+
 def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: float) -> _Path:
     """Frames from key a to key b (both included) along the chosen path."""
     c = res.connection
@@ -222,12 +245,8 @@ def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: floa
         )
         return _Path(lrot, root, con, frames, round(c.distance, 4))
     # Best effort: the closest pair of nodes, joined by a blend over the whole in-side.
-    ot, it = res.out_tree, res.in_tree
-    po = ot.points_array()
-    pi = it.points_array()
-    d = np.linalg.norm(po[:, None] - pi[None], axis=-1) / np.sqrt(5)
-    io, ii = np.unravel_index(np.argmin(d), d.shape)
-    outs, ins = _chain_pieces(db, res, leg_out, int(io), int(ii), None, None)
+    io, ii, dist = _closest_nodes(res.out_tree.points_array(), res.in_tree.points_array())
+    outs, ins = _chain_pieces(db, res, leg_out, io, ii, None, None)
     splice_forward(outs, ka.lrot, ka.root)
     splice_backward(ins, kb.lrot, kb.root)
     o = join_pieces(outs, db.num_joints)
@@ -249,7 +268,7 @@ def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: floa
          _key_contacts(kb, db, i.contacts[-1:])]
     )
     frames = np.concatenate([[ka.frame], o.frames, i.frames, [kb.frame]])
-    return _Path(lrot, root, con, frames, round(float(d[io, ii]), 4))
+    return _Path(lrot, root, con, frames, round(dist, 4))
 
 
 def _direct_path(ka: _Key, kb: _Key) -> _Path:
