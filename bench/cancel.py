@@ -50,8 +50,11 @@ def _database(data: Path) -> Database:
     return db
 
 
-def _options(**kw: int) -> SynthesisOptions:
-    return SynthesisOptions(exclude_clips=[HOLDOUT], **kw)
+def _options(max_iterations: int | None = None) -> SynthesisOptions:
+    options = SynthesisOptions(exclude_clips=[HOLDOUT])
+    if max_iterations is not None:
+        options.max_iterations = max_iterations
+    return options
 
 
 def between_pairs_s(db: Database) -> float:

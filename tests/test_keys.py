@@ -54,7 +54,9 @@ def test_a_full_keys_file_loads(tmp_path: Path) -> None:
     assert options == SynthesisOptions(k=8, b=2, max_iterations=20, seed=5,
                                        labels={"content": ["walk"]}, exclude_clips=["run"])
     assert keys[0].clip == "walk" and keys[0].frame == 3 and keys[0].pose is None
-    assert keys[0].placement == Placement(1.0, 2.0, pytest.approx(np.pi / 2))
+    assert keys[0].placement is not None
+    assert (keys[0].placement.x_m, keys[0].placement.z_m) == (1.0, 2.0)
+    assert keys[0].placement.heading_rad == pytest.approx(np.pi / 2)
     assert keys[1].clip is None and keys[1].pose is not None
     assert keys[1].pose.local_rotations.shape == (2, 4)
     assert keys[1].placement is not None and keys[1].placement.heading_rad == 0.5

@@ -112,10 +112,11 @@ def _keyframe(k: Any, where: str) -> Keyframe:
     k = _object(k, where)
     _check_keys(k, KEYFRAME_KEYS, where)
     t = _number(k, "time_s", where)
-    pl = _placement(_object(k["placement"], f"{where}.placement"), f"{where}.placement") if (
-        "placement" in k
-    ) else None
-    pose = _pose(_object(k["pose"], f"{where}.pose"), f"{where}.pose") if "pose" in k else None
+    pl = pose = None
+    if "placement" in k:
+        pl = _placement(_object(k["placement"], f"{where}.placement"), f"{where}.placement")
+    if "pose" in k:
+        pose = _pose(_object(k["pose"], f"{where}.pose"), f"{where}.pose")
     clip = frame = None
     if "clip" in k or "frame" in k:
         clip, frame = k.get("clip"), k.get("frame")

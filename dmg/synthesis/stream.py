@@ -44,6 +44,8 @@ from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment,
 
 log = logging.getLogger(__name__)
 
+CLIPS_REPORTED = 16  # at most this many names in PairDiagnostics.clips_used
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -295,7 +297,7 @@ class _Plan:
     labels / allowed: the search's label filter and allowed db frames (None: all).
     """
 
-    keys: list[_Key]
+    keys: tuple[_Key, ...]
     key_frames: NDArray[np.int64]
     out_skel: Skeleton
     leg_out: float
@@ -330,7 +332,7 @@ def _resolve(
         for name in options.exclude_clips:
             c = db.clip_index(name)
             allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
-    keys = [_resolve_key(db, k, skeleton) for k in keyframes]
+    keys = tuple(_resolve_key(db, k, skeleton) for k in keyframes)
     times = np.array([k.time_s for k in keyframes])
     out_skel = keys[0].skeleton
     return _Plan(
@@ -424,7 +426,7 @@ def _diagnose(
         search_ms=round((t_search - t0) * 1000, 2),
         ms=round((time.perf_counter() - t0) * 1000, 2),
         blend_distance_m=done.path.blend_distance_m,
-        clips_used=tuple(db.clip_names[u] for u in used)[:16],
+        clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
     )
 
 
