@@ -304,17 +304,6 @@ def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
 # Results
 
 
-def segment_diagnostics(segment: Segment) -> PairDiagnostics:
-    """The segment's :class:`PairDiagnostics` (the one place that reads ``seg.diagnostics``)."""
-    d = segment.diagnostics
-    if isinstance(d, PairDiagnostics):
-        return d
-    # TEMP until h1 merges: the stream still yields dicts; remove this adapter then.
-    fields = {k: v for k, v in d.items() if k != "best_effort"}
-    fields["clips_used"] = tuple(fields.get("clips_used", ()))
-    return PairDiagnostics(**fields)
-
-
 def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
     return pb.PairDiagnostics(
         pair_index=int(d.pair_index),
@@ -389,7 +378,7 @@ def legacy_diagnostics_from_proto(
 
 def pair_to_proto(segment: Segment, compute_time_s: float) -> pb.PairResult:
     """A :class:`Segment` as a ``PairResult`` (frames flattened row-major, float32)."""
-    d = segment_diagnostics(segment)
+    d = segment.diagnostics
     lrot = np.ascontiguousarray(segment.motion.local_rotations, dtype=np.float32)
     rpos = np.ascontiguousarray(segment.motion.root_positions, dtype=np.float32)
     msg = pb.PairResult(
@@ -411,7 +400,7 @@ def export_progress_to_proto(
     segment: Segment, pair_count: int, compute_time_s: float
 ) -> pb.ExportProgress:
     """A resolved pair of an export as an ``ExportProgress`` (no frames)."""
-    d = segment_diagnostics(segment)
+    d = segment.diagnostics
     msg = pb.ExportProgress(
         pair_index=int(segment.pair_index),
         pair_count=int(pair_count),

@@ -188,7 +188,7 @@ def test_stream_order_and_frames_match_in_process_synthesis(
         )
         # Typed diagnostics, field for field; only the timings differ between the two runs.
         assert isinstance(p.diagnostics, PairDiagnostics)
-        assert _timeless(p.diagnostics) == _timeless(wire.segment_diagnostics(seg))
+        assert _timeless(p.diagnostics) == _timeless(seg.diagnostics)
 
 
 def _timeless(d: PairDiagnostics) -> str:
@@ -259,7 +259,6 @@ def _bad(req_edit, code: grpc.StatusCode, field: str, marks=()):
 
 
 # The field comes from `dmg.synthesis.request.validate`, which names it so once h1 lands.
-FROM_H1 = pytest.mark.xfail(strict=True, reason="field names land with h1")
 
 
 def _set_pose(req: pb.SynthesizeRequest, i: int, root, lrot) -> None:
@@ -284,7 +283,7 @@ BAD_REQUESTS = [
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], _good_rotations(j - 1)), INVALID,
          "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [2.0, 0, 0, 0] * j), INVALID,
-         "keyframes[1].pose.local_rotations_wxyz", FROM_H1),
+         "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [math.nan, 0, 0, 0] * j), INVALID,
          "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, math.inf, 0], _good_rotations(j)), INVALID,
@@ -292,7 +291,7 @@ BAD_REQUESTS = [
     _bad(lambda r, j: _set_pose(r, 1, [0, 1], _good_rotations(j)), INVALID,
          "keyframes[1].pose.root_position_m"),
     _bad(lambda r, j: setattr(r.keyframes[0].placement, "heading_rad", math.nan), INVALID,
-         "keyframes[0].placement.heading_rad", FROM_H1),
+         "keyframes[0].placement.heading_rad"),
     _bad(lambda r, j: setattr(r.keyframes[0].frame_ref, "clip", "no-such-clip"), NOT_FOUND,
          "keyframes[0].clip"),
     _bad(lambda r, j: setattr(r.keyframes[1].frame_ref, "frame", 10**6), NOT_FOUND,

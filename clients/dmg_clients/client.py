@@ -153,7 +153,7 @@ class PairEvent:
             start_frame=self.start_frame,
             motion=motion,
             connected=self.connected,
-            diagnostics=self.diagnostics,  # type: ignore[arg-type]  # TEMP until h1 merges
+            diagnostics=self.diagnostics,
         )
 
 

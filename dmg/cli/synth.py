@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-from dmg import wire
 from dmg.cli.remote import refusal, remote_export, remote_segments
 from dmg.evaluation.preview import render_preview
 from dmg.index import Database, DatabaseError
@@ -206,7 +205,7 @@ class Progress:
 
     def local(self, seg: Segment) -> None:
         """A segment synthesized in this process."""
-        d = wire.segment_diagnostics(seg)
+        d = seg.diagnostics
         self.pair(d, seg.motion.num_frames, d.ms / 1e3, time.time(), seg.start_frame)
 
     def event(self, ev: StreamEvent | ExportProgress) -> None:
