@@ -11,6 +11,9 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import NDArray
+
 from dmg.motion.skeleton import Skeleton
 
 SIDED = {
@@ -127,3 +130,24 @@ class JointRoles:
 
     def as_dict(self) -> dict[str, int]:
         return {r: getattr(self, r) for r in ROLE_NAMES}
+
+
+def leg_length(offsets: NDArray[np.floating], roles: JointRoles) -> float:
+    """Leg length in metres: the mean over both legs of upper leg (hip to knee) plus lower leg
+    (knee to ankle), i.e. of the knee's and the ankle's rest offsets ``offsets (J, 3)`` metres.
+
+    The unit of the pose features and of the contact thresholds. Both legs are averaged so a
+    skeleton with slightly uneven legs still gets one scale for the whole character.
+    """
+    # Four scalar norms summed left to right, exactly as the stored indexes were computed:
+    # a vectorized norm can differ in the last bit, and leg lengths scale every feature.
+    off = np.asarray(offsets, dtype=np.float64)
+    return float(
+        0.5
+        * (
+            np.linalg.norm(off[roles.left_knee])
+            + np.linalg.norm(off[roles.left_foot])
+            + np.linalg.norm(off[roles.right_knee])
+            + np.linalg.norm(off[roles.right_foot])
+        )
+    )

@@ -115,12 +115,6 @@ class Skeleton:
         lpos[..., self.root, :] = root
         return lpos
 
-    def leg_length(self, hip: int, knee: int, ankle: int) -> float:
-        """Length of one leg chain in metres (upper + lower leg), used to normalize features."""
-        return (
-            float(np.linalg.norm(self.offsets[knee]) + np.linalg.norm(self.offsets[ankle])) or 1.0
-        )
-
 
 @dataclass(eq=False)
 class Motion:

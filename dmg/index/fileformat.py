@@ -1,0 +1,180 @@
+"""The index file and the cache policy.
+
+File: ``INDEX_MAGIC``, the header length (8 bytes, little-endian), a JSON header ``{"arrays":
+[{name, dtype, shape, offset}], "meta": {...}}``, then the raw arrays, each aligned to 64
+bytes from the first 64-byte boundary after the header. Raw aligned arrays can be
+memory-mapped: a server restart reads no text and copies nothing until a page is touched.
+``meta["version"]`` must equal ``INDEX_VERSION``; bump it whenever what the arrays mean
+changes (features, contacts, leg lengths), so stale caches are rebuilt rather than misread.
+
+Cache: an index built from source files is cached as ``<cache>/index/<key[:24]>.dmgidx``
+where the key (:func:`source_key`) hashes the sources' names, sizes, heads and tails, and
+the index version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import platformdirs
+from numpy.typing import NDArray
+
+from dmg.index.errors import DatabaseError
+from dmg.io.atomic import atomic_write
+
+INDEX_MAGIC = b"DMGIDX01"
+INDEX_VERSION = 2
+_ALIGN = 64
+ENV_CACHE = "DMG_CACHE"
+
+
+def _aligned(n: int) -> int:
+    return (n + _ALIGN - 1) // _ALIGN * _ALIGN
+
+
+def write_index(
+    path: str | os.PathLike[str], arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]
+) -> None:
+    """Write ``arrays`` (in the given order) and ``meta`` atomically.
+
+    JSON has no NaN: the skeleton's ``end_sites`` NaNs (joints without an end site) are
+    written as null and read back as NaN by :func:`read_index`.
+    """
+    entries = []
+    offset = 0
+    placed = []
+    for name, arr in arrays.items():
+        a = np.ascontiguousarray(arr)
+        offset = _aligned(offset)
+        entries.append(
+            {"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset}
+        )
+        placed.append((offset, a))
+        offset += a.nbytes
+    out_meta = dict(meta)
+    out_meta["skeleton"] = dict(out_meta["skeleton"])
+    out_meta["skeleton"]["end_sites"] = [
+        [None if x is None or np.isnan(x) else x for x in row]
+        for row in np.asarray(meta["skeleton"]["end_sites"], dtype=np.float64).tolist()
+    ]
+    header = json.dumps({"arrays": entries, "meta": out_meta}).encode()
+    base = _aligned(len(INDEX_MAGIC) + 8 + len(header))
+    with atomic_write(path, "wb") as f:
+        f.write(INDEX_MAGIC)
+        f.write(len(header).to_bytes(8, "little"))
+        f.write(header)
+        f.write(b"\0" * (base - len(INDEX_MAGIC) - 8 - len(header)))
+        pos = 0
+        for off, a in placed:
+            f.write(b"\0" * (off - pos))
+            # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
+            # Python 3.12, so memoryview(a) itself does not type-check.
+            f.write(a.data.cast("B"))
+            pos = off + a.nbytes
+
+
+def read_index(
+    path: str | os.PathLike[str], required: Sequence[str], *, mmap: bool = True
+) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """``(arrays, meta)`` of an index file (arrays memory-mapped read-only by default).
+
+    Raises :class:`DatabaseError` for anything that is not an intact index of this version,
+    including a header of valid JSON but the wrong structure, or a missing ``required`` array.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            magic = f.read(len(INDEX_MAGIC))
+            if magic != INDEX_MAGIC:
+                raise DatabaseError(f"{path}: not a dmg index file (bad magic {magic!r})")
+            raw_n = f.read(8)
+            n = int.from_bytes(raw_n, "little")
+            if len(raw_n) < 8 or len(INDEX_MAGIC) + 8 + n > size:
+                raise DatabaseError(
+                    f"{path}: corrupt index header (length {n} but the file is {size} bytes)"
+                )
+            header = json.loads(f.read(n))
+    except OSError as e:
+        raise DatabaseError(f"{path}: cannot read index: {e.strerror}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatabaseError(f"{path}: corrupt index header ({e})") from None
+    try:
+        return _from_header(path, header, _aligned(len(INDEX_MAGIC) + 8 + n), size, required,
+                            mmap)
+    except DatabaseError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        # Valid JSON of the wrong structure: the file is not one we wrote.
+        raise DatabaseError(f"{path}: corrupt index header ({type(e).__name__}: {e})") from None
+
+
+def _from_header(
+    path: Path, header: dict[str, Any], base: int, size: int, required: Sequence[str], mmap: bool
+) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """The arrays and meta described by a parsed ``header`` whose arrays start at ``base``."""
+    meta = header["meta"]
+    if meta.get("version") != INDEX_VERSION:
+        raise DatabaseError(
+            f"{path}: index version {meta.get('version')}, expected {INDEX_VERSION}"
+        )
+    arrays: dict[str, NDArray[Any]] = {}  # np.memmap, or in-memory arrays without mmap
+    for e in header["arrays"]:
+        dt = np.dtype(e["dtype"])
+        shape = tuple(e["shape"])
+        nbytes = int(np.prod(shape)) * dt.itemsize
+        if base + e["offset"] + nbytes > size:
+            raise DatabaseError(f"{path}: truncated index (array {e['name']})")
+        if mmap:
+            arrays[e["name"]] = np.memmap(
+                path, dtype=dt, mode="r", offset=base + e["offset"], shape=shape
+            )
+        else:
+            with open(path, "rb") as f:
+                f.seek(base + e["offset"])
+                arrays[e["name"]] = np.frombuffer(f.read(nbytes), dtype=dt).reshape(shape)
+    missing = [a for a in required if a not in arrays]
+    if missing:
+        raise DatabaseError(f"{path}: corrupt index (missing arrays {', '.join(missing)})")
+    meta["skeleton"]["end_sites"] = [
+        [np.nan if x is None else x for x in row] for row in meta["skeleton"]["end_sites"]
+    ]
+    return arrays, meta
+
+
+# --------------------------------------------------------------------------------------------
+# Cache policy
+
+
+def source_key(files: Sequence[Path]) -> str:
+    """Cache key from the sources' content: size plus the first and last 4 KiB of each file.
+
+    Reading whole files would cost more than loading the index; the head holds the skeleton
+    and frame count, the tail the last frames, the size everything in between.
+    """
+    h = hashlib.sha256(f"v{INDEX_VERSION}".encode())
+    for f in files:
+        size = f.stat().st_size
+        h.update(f"{f.name}\0{size}\0".encode())
+        with open(f, "rb") as fh:
+            h.update(fh.read(4096))
+            if size > 8192:
+                fh.seek(-4096, os.SEEK_END)
+            h.update(fh.read(4096))
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$DMG_CACHE/index``, or the user cache folder of ``dmg`` + ``/index``."""
+    return Path(os.environ.get(ENV_CACHE, platformdirs.user_cache_dir("dmg"))) / "index"
+
+
+def cached_index_path(key: str, cache_dir: str | os.PathLike[str] | None = None) -> Path:
+    """Where the index of sources with :func:`source_key` ``key`` is cached."""
+    return Path(default_cache_dir() if cache_dir is None else cache_dir) / f"{key[:24]}.dmgidx"

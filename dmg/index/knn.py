@@ -1,0 +1,177 @@
+"""k nearest database frames in feature space: a kd-tree over the PCA basis of the features,
+one tree per label filter, with frame masks (frames left in the clip, caller's mask) applied
+by over-fetching.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from dmg.index import labels as lab
+from dmg.index.store import ClipStore
+from dmg.motion.features import FEATURE_DIM
+
+# Leaves of 32: below that, 15-d queries spend their time walking nodes rather than
+# scanning points (measured 124 µs at 8 vs 88 µs at 32, k=64, dataset 2).
+LEAF_SIZE = 32
+# Frames sampled to fit the PCA basis (every n-th frame so that about this many remain).
+PCA_SAMPLE = 50000
+
+_Tree = tuple[cKDTree, NDArray[np.int64] | None]
+
+
+class FeatureIndex:
+    """The kNN index over a store's ``features``; trees are built on first use per filter.
+
+    ``kd_order``: frames in the leaf order of the unfiltered kd-tree, saved with the index so
+    a warm start builds one tree instead of two (computed on first use if not given).
+    """
+
+    def __init__(self, store: ClipStore, kd_order: NDArray[np.int64] | None = None) -> None:
+        self.store = store
+        self.kd_order = kd_order
+        self._trees: dict[tuple[tuple[str, tuple[str, ...]], ...] | None, _Tree] = {}
+        self._pca: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
+
+    def tree(self, labels: Mapping[str, Sequence[str]] | None) -> _Tree:
+        """The tree of the frames matching ``labels`` and ``frames``, the database frame of
+        each tree point (point i is frame ``frames[i]``)."""
+        key = lab.filter_key(labels)
+        hit = self._trees.get(key)
+        if hit is None:
+            store = self.store
+            mask = store.label_mask(labels)
+            ids = None if mask is None else np.flatnonzero(mask)
+            data = store.features if ids is None else store.features[ids]
+            if data.shape[0] == 0:
+                raise KeyError(f"no frames match labels {labels}")
+            # The tree lives in the PCA basis of the features: a rotation, so distances are
+            # unchanged, but the splits follow the directions the poses actually vary along,
+            # which prunes far better than the raw hand/foot/head axes.
+            pts = self.to_pca(data)
+            # Built over the points in a kd-tree's own leaf order: the same splits, but each
+            # leaf's points lie side by side in memory, so a query scans contiguous rows
+            # instead of gathering from all over 40 MB (35-45% faster at k=64). The order of
+            # the unfiltered tree is saved in the index, so a warm start builds one tree.
+            order = self.kd_order if ids is None else None
+            if order is None or order.shape != (pts.shape[0],):
+                order = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).indices.astype(
+                    np.int64
+                )
+                if ids is None:
+                    self.kd_order = order
+            tree = cKDTree(pts[order], leafsize=LEAF_SIZE, balanced_tree=False)
+            hit = (tree, order if ids is None else ids[order])
+            self._trees[key] = hit
+        return hit
+
+    def to_pca(self, x: NDArray[np.floating]) -> NDArray[np.float64]:
+        """Features ``[..., 15]`` in the PCA basis (fitted once on a sample of the store)."""
+        if self._pca is None:
+            f = self.store.features
+            sample = np.asarray(f[:: max(1, f.shape[0] // PCA_SAMPLE)], np.float64)
+            mean = sample.mean(axis=0)
+            _, vecs = np.linalg.eigh(np.cov((sample - mean).T))
+            self._pca = (mean, vecs[:, ::-1].copy())
+        mean, vecs = self._pca
+        return (np.asarray(x, np.float64) - mean) @ vecs
+
+    def query(
+        self,
+        query: NDArray[np.floating],
+        k: int,
+        *,
+        labels: Mapping[str, Sequence[str]] | None = None,
+        min_remaining: int = 0,
+        allowed: NDArray[np.bool_] | None = None,
+    ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+        """See :meth:`dmg.index.Database.knn`."""
+        q = np.asarray(query, dtype=np.float32)
+        if q.shape[-1:] != (FEATURE_DIM,):
+            raise ValueError(f"query must have shape [..., {FEATURE_DIM}], got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("query contains NaN or Inf")
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
+        num_frames = self.store.num_frames
+        if allowed is not None:
+            allowed = np.asarray(allowed)
+            if allowed.shape != (num_frames,) or allowed.dtype != np.bool_:
+                raise ValueError(
+                    f"allowed must be a bool mask of shape ({num_frames},), "
+                    f"got {allowed.dtype} {allowed.shape}"
+                )
+        tree, ids = self.tree(labels)
+        n = tree.n
+        batch = self.to_pca(q.reshape(-1, FEATURE_DIM))
+        ok = self.remaining_mask(min_remaining)
+        if allowed is not None:
+            ok = allowed if ok is None else ok & allowed
+        if ok is None:  # every frame qualifies: one query, no filtering
+            fetch = min(n, k)
+            d, i = tree.query(batch, k=fetch)
+            d = d.reshape(-1, fetch)
+            i = i.reshape(-1, fetch)
+            frames = i if ids is None else ids[i]
+            out_f = np.full((batch.shape[0], k), -1, dtype=np.int64)
+            out_d = np.full((batch.shape[0], k), np.inf, dtype=np.float32)
+            out_f[:, :fetch] = frames
+            out_d[:, :fetch] = d
+        else:
+            out_f, out_d = filtered_query(tree, ids, batch, k, ok)
+        shape = q.shape[:-1] + (k,)
+        return out_f.reshape(shape), out_d.reshape(shape)
+
+    def remaining_mask(self, min_remaining: int) -> NDArray[np.bool_] | None:
+        """Frames with at least ``min_remaining`` frames after them (before them if negative),
+        cached: the search asks for the same few values on every query."""
+        if min_remaining == 0:
+            return None
+        hit = self._remaining_masks.get(min_remaining)
+        if hit is None:
+            s = self.store
+            if min_remaining > 0:
+                hit = s.frames_to_end >= min_remaining
+            else:
+                since = np.arange(s.num_frames) - s.clip_starts[s.clip_ids]
+                hit = since >= -min_remaining
+            self._remaining_masks[min_remaining] = hit
+        return hit
+
+
+def filtered_query(
+    tree: cKDTree,
+    ids: NDArray[np.int64] | None,
+    batch: NDArray[np.float64],
+    k: int,
+    ok: NDArray[np.bool_],
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """k nearest frames passing ``ok``: fetch a few more than k, and fetch again (4x
+    deeper) for the rows whose neighbourhood was mostly excluded."""
+    n = tree.n
+    out_f = np.full((batch.shape[0], k), -1, dtype=np.int64)
+    out_d = np.full((batch.shape[0], k), np.inf, dtype=np.float32)
+    todo = np.arange(batch.shape[0])
+    fetch = min(n, 2 * k + 8)
+    while todo.size:
+        d, i = tree.query(batch[todo], k=fetch)
+        d = d.reshape(todo.size, fetch)
+        i = i.reshape(todo.size, fetch)
+        valid = i < n
+        frames = np.where(valid, i, 0)
+        if ids is not None:
+            frames = ids[frames]
+        valid &= ok[frames]
+        enough = (valid.sum(axis=1) >= k) | (fetch >= n)
+        for row in np.flatnonzero(enough):  # loops over query rows, not frames
+            sel = np.flatnonzero(valid[row])[:k]
+            out_f[todo[row], : sel.size] = frames[row, sel]
+            out_d[todo[row], : sel.size] = d[row, sel]
+        todo = todo[~enough]
+        fetch = min(n, fetch * 4)
+    return out_f, out_d

@@ -1,0 +1,152 @@
+"""The store: every attribute of every database frame as one array, frames first, and the
+clip lookups over them.
+
+Arrays (F frames, J joints, C clips, S skeleton variants):
+- ``local_rotations (F, J, 4) float32`` w-first; ``root_positions (F, 3) float32`` metres
+- ``global_positions (F, J, 3) float32`` metres (world, Y-up)
+- ``features (F, 15) float32`` F_E^15 in leg lengths (see :mod:`dmg.motion.features`)
+- ``contacts (F, 4) bool`` left ankle, left toe, right ankle, right toe
+- ``clip_starts, clip_stops (C,) int64``; ``clip_ids (F,) int32``; ``skeleton_ids (F,) int16``
+- ``offsets (S, J, 3) float64`` metres; ``leg_lengths (S,) float64`` metres
+
+``meta`` is the JSON side: fps, clip names/sources/labels, the skeleton topology, the joint
+roles and where the data came from. The arrays may be memory-mapped (read-only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.index import labels as lab
+from dmg.motion.roles import JointRoles
+from dmg.motion.skeleton import Motion, Skeleton
+
+# The per-frame and per-clip arrays of a store, in file order (the index file also holds
+# the kNN index's ``kd_order``).
+STORE_ARRAYS = (
+    "local_rotations",
+    "root_positions",
+    "global_positions",
+    "features",
+    "contacts",
+    "clip_starts",
+    "clip_stops",
+    "clip_ids",
+    "skeleton_ids",
+    "offsets",
+    "leg_lengths",
+)
+
+
+class ClipStore:
+    """The arrays (one per attribute, see the module doc), ``meta``, and clip lookups."""
+
+    def __init__(self, arrays: Mapping[str, NDArray[Any]], meta: dict[str, Any]) -> None:
+        self.local_rotations: NDArray[np.float32] = arrays["local_rotations"]
+        self.root_positions: NDArray[np.float32] = arrays["root_positions"]
+        self.global_positions: NDArray[np.float32] = arrays["global_positions"]
+        self.features: NDArray[np.float32] = arrays["features"]
+        self.contacts: NDArray[np.bool_] = arrays["contacts"]
+        self.clip_starts: NDArray[np.int64] = arrays["clip_starts"]
+        self.clip_stops: NDArray[np.int64] = arrays["clip_stops"]
+        self.clip_ids: NDArray[np.int32] = arrays["clip_ids"]
+        self.skeleton_ids: NDArray[np.int16] = arrays["skeleton_ids"]
+        self.offsets: NDArray[np.float64] = arrays["offsets"]
+        self.leg_lengths: NDArray[np.float64] = arrays["leg_lengths"]
+        self.meta = meta
+        self.fps: float = float(meta["fps"])
+        self.clip_names: list[str] = list(meta["clip_names"])
+        self.clip_sources: list[str] = list(meta["clip_sources"])
+        self.clip_labels: list[dict[str, str]] = [dict(x) for x in meta["clip_labels"]]
+        sk = meta["skeleton"]
+        self.skeleton = Skeleton(
+            names=tuple(sk["names"]),
+            parents=np.array(sk["parents"], dtype=np.int32),
+            offsets=self.offsets[0],
+            root=int(sk["root"]),
+            end_sites=np.array(sk["end_sites"], dtype=np.float64),
+            rotation_orders=tuple(sk["rotation_orders"]) if sk.get("rotation_orders") else None,
+        )
+        self.roles = JointRoles(**meta["roles"])
+        self._name_to_clip = {n: i for i, n in enumerate(self.clip_names)}
+        self._label_values: dict[str, list[str]] | None = None
+        # Frames left in the clip after each frame (0 at a clip's last frame).
+        self.frames_to_end = self.clip_stops[self.clip_ids] - 1 - np.arange(self.num_frames)
+
+    # ---- facts -----------------------------------------------------------------------------
+    @property
+    def num_frames(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def num_clips(self) -> int:
+        return len(self.clip_names)
+
+    @property
+    def num_joints(self) -> int:
+        return self.skeleton.num_joints
+
+    @property
+    def duration_s(self) -> float:
+        return self.num_frames / self.fps
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "clips": self.num_clips,
+            "frames": self.num_frames,
+            "fps": self.fps,
+            "joints": self.num_joints,
+            "duration_s": round(self.duration_s, 3),
+            "skeleton_variants": int(self.offsets.shape[0]),
+            "labels": self.label_values(),
+            "joint_names": list(self.skeleton.names),
+            "source_key": self.meta.get("source_key"),
+            "build_time_s": self.meta.get("build_time_s"),
+            "source_units": self.meta.get("source_units"),
+        }
+
+    # ---- clips -----------------------------------------------------------------------------
+    def has_clip(self, name: str) -> bool:
+        """Whether a clip of this name (file stem, or ``folder/stem``) is in the store."""
+        return name in self._name_to_clip
+
+    def clip_index(self, name: str) -> int:
+        """Clip index by name (file stem); ``KeyError`` naming the clip if unknown."""
+        try:
+            return self._name_to_clip[name]
+        except KeyError:
+            raise KeyError(f"unknown clip {name!r}") from None
+
+    def skeleton_of(self, frame: int) -> Skeleton:
+        """The bone-length variant that a database frame was recorded with."""
+        return self.skeleton.with_offsets(self.offsets[int(self.skeleton_ids[frame])])
+
+    def clip_motion(self, clip: int) -> Motion:
+        a, b = int(self.clip_starts[clip]), int(self.clip_stops[clip])
+        return Motion(
+            skeleton=self.skeleton_of(a),
+            local_rotations=np.asarray(self.local_rotations[a:b]),
+            root_positions=np.asarray(self.root_positions[a:b]),
+            fps=self.fps,
+            name=self.clip_names[clip],
+            labels=self.clip_labels[clip],
+            source=self.clip_sources[clip],
+        )
+
+    # ---- labels ----------------------------------------------------------------------------
+    def label_values(self) -> dict[str, list[str]]:
+        """Every label key with its sorted distinct values."""
+        if self._label_values is None:  # every request validates against it: compute once
+            self._label_values = lab.label_values(self.clip_labels)
+        return {k: list(v) for k, v in self._label_values.items()}
+
+    def label_mask(self, labels: Mapping[str, Sequence[str]] | None) -> NDArray[np.bool_] | None:
+        """Frames whose clip matches every ``{key: [allowed values]}``; None if no filter."""
+        if not labels:
+            return None
+        ok = lab.clip_mask(self.clip_labels, self.label_values(), labels)
+        return ok[self.clip_ids]
