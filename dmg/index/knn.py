@@ -34,7 +34,7 @@ class FeatureIndex:
     def __init__(self, store: ClipStore, kd_order: NDArray[np.int64] | None = None) -> None:
         self.store = store
         self.kd_order = kd_order
-        self._trees: dict[tuple[tuple[str, tuple[str, ...]], ...] | None, _Tree] = {}
+        self._trees: dict[lab.FilterKey, _Tree] = {}
         self._pca: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
 

@@ -11,6 +11,7 @@ import json
 import logging
 import re
 from collections.abc import Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,8 @@ _BANDAI_STEM = re.compile(r"^dataset-\d+_([^_]+)_([^_]+)_\d+$")
 
 # Content and style label lists of a Bandai folder, or None where there is no cfg/.
 BandaiCfg = tuple[list[str], list[str]] | None
+# A label filter as a hashable, order-independent key (None: no filter).
+FilterKey = tuple[tuple[str, tuple[str, ...]], ...] | None
 
 
 def bandai_label_list(path: Path) -> list[str]:
@@ -78,7 +81,9 @@ def clip_labels(path: Path, cfg_cache: dict[Path, BandaiCfg] | None = None) -> d
     return labels
 
 
-def matches(labels: Mapping[str, str], select: Mapping[str, Sequence[str]]) -> bool:
+def matches(
+    labels: Mapping[str, str], select: Mapping[str, Sequence[str] | AbstractSet[str]]
+) -> bool:
     """True when ``labels`` has, for every key of ``select``, one of its allowed values."""
     return all(labels.get(k) in v for k, v in select.items())
 
@@ -106,10 +111,11 @@ def clip_mask(
         if bad:
             raise KeyError(f"unknown value(s) {bad} for label {key!r}")
     allowed = {k: set(v) for k, v in select.items()}
-    return np.array([matches(lab, allowed) for lab in clip_labels], dtype=bool).reshape(-1)
+    ok: NDArray[np.bool_] = np.array([matches(lab, allowed) for lab in clip_labels], np.bool_)
+    return ok.reshape(-1)
 
 
-def filter_key(select: Mapping[str, Sequence[str]] | None) -> tuple[tuple[str, tuple[str, ...]], ...] | None:
+def filter_key(select: Mapping[str, Sequence[str]] | None) -> FilterKey:
     """A hashable, order-independent key of a filter (None for no filter), for caches."""
     if not select:
         return None
