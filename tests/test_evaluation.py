@@ -46,10 +46,10 @@ def holdout(folder: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_key_frames() -> None:
-    assert ev.key_frames(121, 60).tolist() == [0, 60, 120]
-    assert ev.key_frames(120, 60).tolist() == [0, 60]
+    assert ev.key_frames(121, 30.0, 2.0).tolist() == [0, 60, 120]
+    assert ev.key_frames(120, 30.0, 2.0).tolist() == [0, 60]
     with pytest.raises(ValueError):
-        ev.key_frames(10, 0)
+        ev.key_frames(10, 30.0, 0.0)
 
 
 def test_baselines(folder: Path) -> None:

@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import functools
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,28 +19,28 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dmg.index import leg_length
+from dmg.io import load_motion
 from dmg.io.bvh import read_bvh
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.roles import ROLE_NAMES, JointRoles
+from dmg.motion.roles import leg_length as motion_leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 
 
-def _data_root() -> Path:
-    return Path(
-        os.environ.get("DMG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-    )
-
-
-BANDAI1 = _data_root() / "bandai-namco-1" / "data"
-needs_bandai1 = pytest.mark.skipif(not BANDAI1.is_dir(), reason=f"{BANDAI1} not found")
+@pytest.fixture(scope="module")
+def bandai1(shared_data: Path) -> Path:
+    d = shared_data / "bandai-namco-1" / "data"
+    if not d.is_dir():
+        pytest.skip(f"{d} not found")
+    return d
 
 
 @functools.cache
-def _clip(name: str) -> Motion:
+def _clip(folder: Path, name: str) -> Motion:
     # float64 so that the invariance checks measure the feature, not float32 FK noise.
-    return read_bvh(BANDAI1 / f"{name}.bvh", dtype=np.float64)
+    return read_bvh(folder / f"{name}.bvh", dtype=np.float64)
 
 
 def _flat_skeleton(names: list[str]) -> Skeleton:
@@ -131,21 +130,17 @@ def test_roles_survive_reordering(convention):
     assert got == want
 
 
-@needs_bandai1
-def test_roles_on_real_bandai_and_cmu_skeletons(shared_data):
-    skel = _clip("dataset-1_walk_normal_001").skeleton
+def test_roles_on_real_bandai_and_cmu_skeletons(shared_data, bandai1):
+    skel = _clip(bandai1, "dataset-1_walk_normal_001").skeleton
     roles = JointRoles.from_skeleton(skel)
     assert skel.names[roles.hips] == "Hips"  # not the static joint_Root above it
     assert [skel.names[j] for j in roles.feature_joints] == [
         "Hand_L", "Hand_R", "Foot_L", "Foot_R", "Head"]
     amc = shared_data / "cmu-asfamc" / "02" / "02_01.amc"
-    if amc.is_file():
-        pytest.importorskip("dmg.io.asfamc")
-        from dmg.io import load_motion
-
-        cmu = load_motion(amc).skeleton
-        r = JointRoles.from_skeleton(cmu)
-        assert [cmu.names[j] for j in r.contact_joints] == ["lfoot", "ltoes", "rfoot", "rtoes"]
+    assert amc.is_file(), f"{amc} missing from the shared data"
+    cmu = load_motion(amc).skeleton
+    r = JointRoles.from_skeleton(cmu)
+    assert [cmu.names[j] for j in r.contact_joints] == ["lfoot", "ltoes", "rfoot", "rtoes"]
 
 
 def test_roles_override_wins_and_fills_gaps():
@@ -192,16 +187,13 @@ FEATURE_CLIPS = ["dataset-1_walk_normal_001", "dataset-1_dance-short_normal_001"
 
 def _features_of(m: Motion, lrot: np.ndarray, rpos: np.ndarray, offsets=None) -> np.ndarray:
     skel = m.skeleton if offsets is None else m.skeleton.with_offsets(offsets)
-    lpos = np.repeat(skel.offsets[None], lrot.shape[0], axis=0)
-    lpos[:, skel.root] = rpos
-    _, g = rot.fk(lrot, lpos, skel.parents)
+    _, g = rot.fk(lrot, skel.local_positions(rpos), skel.parents)
     roles = JointRoles.from_skeleton(skel)
     return feat.features(g, roles, leg_length(skel.offsets, roles))
 
 
-@needs_bandai1
-def test_features_shape_and_meaning():
-    m = _clip("dataset-1_walk_normal_001")
+def test_features_shape_and_meaning(bandai1):
+    m = _clip(bandai1, "dataset-1_walk_normal_001")
     roles = JointRoles.from_skeleton(m.skeleton)
     leg = leg_length(m.skeleton.offsets, roles)
     g = m.global_positions()
@@ -221,7 +213,6 @@ def test_features_shape_and_meaning():
         feat.features(np.zeros((22, 2)), roles, leg)
 
 
-@needs_bandai1
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     clip=st.sampled_from(FEATURE_CLIPS),
@@ -230,8 +221,10 @@ def test_features_shape_and_meaning():
     dx=st.floats(min_value=-50.0, max_value=50.0),
     dz=st.floats(min_value=-50.0, max_value=50.0),
 )
-def test_features_invariant_to_root_yaw_and_horizontal_translation(clip, frame, yaw, dx, dz):
-    m = _clip(clip)
+def test_features_invariant_to_root_yaw_and_horizontal_translation(
+    bandai1, clip, frame, yaw, dx, dz
+):
+    m = _clip(bandai1, clip)
     f0 = frame % m.num_frames
     lrot = np.array(m.local_rotations[f0 : f0 + 5])
     rpos = np.array(m.root_positions[f0 : f0 + 5])
@@ -250,22 +243,20 @@ def test_features_invariant_to_root_yaw_and_horizontal_translation(clip, frame, 
     np.testing.assert_allclose(b, a, atol=1e-5)
 
 
-@needs_bandai1
 @pytest.mark.parametrize("clip", FEATURE_CLIPS)
-def test_features_vertical_move_is_not_invariant(clip):
+def test_features_vertical_move_is_not_invariant(bandai1, clip):
     # Height is kept on purpose (every clip shares the floor): lifting the root changes it.
-    m = _clip(clip)
+    m = _clip(bandai1, clip)
     lrot, rpos = m.local_rotations[:10], m.root_positions[:10]
     a = _features_of(m, lrot, rpos)
     b = _features_of(m, lrot, rpos + np.array([0.0, 0.2, 0.0]))
     assert np.abs(b - a).max() > 0.1
 
 
-@needs_bandai1
 @pytest.mark.parametrize("clip", FEATURE_CLIPS)
 @pytest.mark.parametrize("scale", [1.3, 0.7])
-def test_features_scale_normalized(clip, scale):
-    m = _clip(clip)
+def test_features_scale_normalized(bandai1, clip, scale):
+    m = _clip(bandai1, clip)
     lrot, rpos = m.local_rotations, m.root_positions
     a = _features_of(m, lrot, rpos)
     b = _features_of(m, lrot, rpos * scale, offsets=m.skeleton.offsets * scale)
@@ -296,22 +287,16 @@ def _longest_run(x: np.ndarray) -> int:
     return best
 
 
-def _bandai_clips(content: str) -> list[str]:
-    if not BANDAI1.is_dir():
-        return []
-    return sorted(p.stem for p in BANDAI1.glob(f"dataset-1_{content}_*.bvh"))
+def _bandai_clips(folder: Path, content: str) -> list[str]:
+    return sorted(p.stem for p in folder.glob(f"dataset-1_{content}_*.bvh"))
 
 
-WALKS = _bandai_clips("walk")
-RUNS = _bandai_clips("run")
-
-
-@needs_bandai1
-def test_contacts_walks_alternate_at_a_walking_cadence():
-    assert len(WALKS) == 30
+def test_contacts_walks_alternate_at_a_walking_cadence(bandai1):
+    walks = _bandai_clips(bandai1, "walk")
+    assert len(walks) == 30
     cadences = []
-    for name in WALKS:
-        m = _clip(name)
+    for name in walks:
+        m = _clip(bandai1, name)
         left, right = _foot_contacts(m)
         events = sorted([(t, "L") for t in _onsets(left)] + [(t, "R") for t in _onsets(right)])
         seq = "".join(s for _, s in events)
@@ -336,11 +321,11 @@ def test_contacts_walks_alternate_at_a_walking_cadence():
     assert 1.5 <= np.median(cadences) <= 2.2
 
 
-@needs_bandai1
-def test_contacts_runs_have_flight_phases():
-    assert len(RUNS) == 15
-    for name in RUNS:
-        m = _clip(name)
+def test_contacts_runs_have_flight_phases(bandai1):
+    runs = _bandai_clips(bandai1, "run")
+    assert len(runs) == 15
+    for name in runs:
+        m = _clip(bandai1, name)
         left, right = _foot_contacts(m)
         flight = ~left & ~right
         assert _longest_run(flight) >= 2, name
@@ -351,9 +336,8 @@ def test_contacts_runs_have_flight_phases():
         assert "LL" not in seq and "RR" not in seq, f"{name}: {seq}"
 
 
-@needs_bandai1
-def test_contacts_standing_clip_keeps_both_feet_down():
-    m = _clip("dataset-1_bow_normal_001")
+def test_contacts_standing_clip_keeps_both_feet_down(bandai1):
+    m = _clip(bandai1, "dataset-1_bow_normal_001")
     left, right = _foot_contacts(m)
     assert left.mean() > 0.95 and right.mean() > 0.95
 
@@ -361,3 +345,31 @@ def test_contacts_standing_clip_keeps_both_feet_down():
 def test_contacts_bad_shape():
     with pytest.raises(ValueError, match=r"\(10, 3\)"):
         detect_contacts(np.zeros((10, 3)), 30.0, (0, 1))
+
+
+# ---- leg length ------------------------------------------------------------------------------
+
+
+def test_leg_length_by_hand_and_the_index_export():
+    # Hips, then per side upper leg (hip joint, offset from the hips), knee and ankle: the leg
+    # length is the mean over both legs of |knee offset| + |ankle offset|; the hip joint's own
+    # offset (hip width) and the toes are not part of it.
+    names = ("Hips", "Head", "LeftHand", "RightHand",
+             "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
+             "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase")
+    parents = np.array([-1, 0, 0, 0, 0, 4, 5, 6, 0, 8, 9, 10])
+    offsets = np.zeros((12, 3))
+    offsets[4] = [0.1, 0.0, 0.0]       # left hip, 10 cm to the side: not counted
+    offsets[5] = [0.0, -0.3, 0.4]      # left thigh: 0.5 m (3-4-5)
+    offsets[6] = [0.0, -0.4, 0.0]      # left shin: 0.4 m
+    offsets[7] = [0.0, 0.0, 0.15]      # left toe: not counted
+    offsets[8] = [-0.1, 0.0, 0.0]
+    offsets[9] = [0.0, -0.6, 0.0]      # right thigh: 0.6 m
+    offsets[10] = [0.0, -0.3, -0.4]    # right shin: 0.5 m
+    offsets[11] = [0.0, 0.0, 0.15]
+    skel = Skeleton(names=names, parents=parents, offsets=offsets)
+    roles = JointRoles.from_skeleton(skel)
+    want = 0.5 * ((0.5 + 0.4) + (0.6 + 0.5))  # = 1.0 m
+    assert leg_length(skel.offsets, roles) == pytest.approx(want, abs=1e-12)
+    assert motion_leg_length(skel.offsets, roles) == leg_length(skel.offsets, roles)
+    assert not hasattr(Skeleton, "leg_length")  # one definition, in dmg.motion.roles

@@ -12,6 +12,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from dmg.index import Database, DatabaseError
+from dmg.io.errors import MotionFormatError
+
 log = logging.getLogger(__name__)
 
 
@@ -42,9 +45,6 @@ def _print_summary(info: dict[str, Any], out: TextIO = sys.stdout) -> None:
 
 
 def _cmd_index_build(args: argparse.Namespace) -> int:
-    from dmg.index import Database, DatabaseError
-    from dmg.io.errors import MotionFormatError
-
     t0 = time.perf_counter()
     try:
         db = Database.build(args.paths, progress=not args.quiet, workers=args.workers)
@@ -60,8 +60,6 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_index_info(args: argparse.Namespace) -> int:
-    from dmg.index import Database, DatabaseError
-
     try:
         db = Database.load(args.index)
     except DatabaseError as e:

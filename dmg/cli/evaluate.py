@@ -9,6 +9,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dmg.evaluation import protocol as ev
+from dmg.index import Database, DatabaseError
+from dmg.io.atomic import atomic_write
+from dmg.synthesis import RequestError, SynthesisOptions
+
 
 def _pairs(flag: str, pairs: list[str] | None) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {}
@@ -32,11 +37,6 @@ def _jsonable(x: Any) -> Any:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from dmg.evaluation import protocol as ev
-    from dmg.index import Database, DatabaseError
-    from dmg.io.atomic import atomic_write
-    from dmg.synthesis import RequestError, SynthesisOptions
-
     try:
         db = Database.load(args.index)
     except (DatabaseError, OSError) as e:

@@ -15,7 +15,12 @@ import logging
 import sys
 from pathlib import Path
 
-import numpy as np
+from dmg.evaluation.preview import render_preview
+from dmg.io import MotionFormatError, load_motion, write_bvh
+from dmg.io.usd import write_usd
+from dmg.motion.skeleton import Motion
+from dmg.synthesis.keys import frames_every
+from dmg.synthesis.request import RequestError
 
 log = logging.getLogger(__name__)
 
@@ -27,43 +32,34 @@ def _fail(cmd: str, message: object) -> int:
     return 2
 
 
-def _load(cmd: str, path: str, asf: str | None = None):
-    """(motion, None) or (None, exit code) with the reason printed."""
-    from dmg.io import MotionFormatError, load_motion
-
+def _load(cmd: str, path: str, asf: str | None = None) -> Motion | int:
+    """The motion, or the exit code with the reason printed."""
     p = Path(path)
     if not p.is_file():
-        return None, _fail(cmd, f"{path}: no such file")
+        return _fail(cmd, f"{path}: no such file")
     kwargs = {"asf": asf} if asf and p.suffix.lower() == ".amc" else {}
     try:
-        return load_motion(p, **kwargs), None
+        return load_motion(p, **kwargs)
     except (MotionFormatError, ValueError, OSError, KeyError) as e:
-        return None, _fail(cmd, e)
-
-
-def keyframes_every(num_frames: int, fps: float, seconds: float) -> list[int]:
-    """Frame indices every ``seconds`` (first and last frame included)."""
-    if not seconds > 0:
-        raise ValueError(f"--keys-every must be a positive number of seconds, got {seconds}")
-    keys = np.round(np.arange(0.0, (num_frames - 1) / fps + 1e-9, seconds) * fps).astype(int)
-    return sorted({*keys.tolist(), num_frames - 1})
+        return _fail(cmd, e)
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
-    from dmg.evaluation.preview import render_preview
-
     out = Path(args.output)
     if out.suffix.lower() not in (".gif", ".png"):
         return _fail("preview", f"output must be a .gif or .png file, got {out.name!r}")
-    motion, code = _load("preview", args.motion, args.asf)
-    if motion is None:
-        return code
+    motion = _load("preview", args.motion, args.asf)
+    if isinstance(motion, int):
+        return motion
     try:
         keys = (
-            keyframes_every(motion.num_frames, motion.fps, args.keys_every)
+            frames_every(motion.num_frames, motion.fps, args.keys_every)
             if args.keys_every is not None
             else []
         )
+    except RequestError as e:  # name the flag, not the request field
+        return _fail("preview", f"--keys-every {e.problem}")
+    try:
         n = render_preview(motion, out, keyframes=keys, fps=args.fps, poses=args.poses)
     except (ValueError, OSError) as e:
         return _fail("preview", e)
@@ -80,13 +76,11 @@ def _cmd_convert(args: argparse.Namespace) -> int:
                      f"{', '.join(_OUT_SUFFIXES)}")
     if Path(args.input).resolve() == out.resolve():
         return _fail("convert", "input and output are the same file")
-    motion, code = _load("convert", args.input, args.asf)
-    if motion is None:
-        return code
+    motion = _load("convert", args.input, args.asf)
+    if isinstance(motion, int):
+        return motion
     try:
         if suffix == ".bvh":
-            from dmg.io import write_bvh
-
             # Unset options keep what the source used (a Bandai file stays cm, Y-up).
             write_bvh(
                 out,
@@ -96,8 +90,6 @@ def _cmd_convert(args: argparse.Namespace) -> int:
                     args.units],
             )
         else:
-            from dmg.io.usd import write_usd
-
             write_usd(out, motion, up=args.up or "Y", units=args.units or "m")
     except (ValueError, OSError) as e:
         return _fail("convert", e)

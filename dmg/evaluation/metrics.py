@@ -1,6 +1,15 @@
-"""Motion quality metrics of the evaluation protocol (DESIGN.md, "Evaluation protocol").
+"""Motion quality metrics of the evaluation protocol (:mod:`dmg.evaluation.protocol` states
+the protocol: which frames are measured, against what).
 
-All take global positions ``(F, J, 3)`` metres and/or global rotations ``(F, J, 4)`` w-first.
+All take global positions ``(F, J, 3)`` metres and/or global rotations ``(F, J, 4)`` w-first:
+- position error: :func:`l2p_cm` (L2 norm over all joints per frame, LaFAN1's L2P) and
+  :func:`mpjpe_cm` (mean per-joint error), centimetres;
+- rotation error: :func:`l2q` (L2 norm of sign-aligned global quaternions, LaFAN1's L2Q);
+- spectrum: :func:`npss` (Gopalakrishnan et al. 2019);
+- foot skate: :func:`foot_skate_cm_s`, horizontal foot speed weighted by nearness to the floor
+  level of :func:`dmg.motion.contacts.floor_levels`;
+- smoothness: :func:`acceleration_p99` (compared against ground truth's by the protocol);
+- keys: :func:`max_key_error_m`, how far the output is from the poses it was keyed with.
 """
 
 from __future__ import annotations
@@ -9,15 +18,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import floor_levels
 
 SKATE_H_M = 0.02
 
 
 def floor_heights(
     gpos: NDArray[np.floating], joints: list[int] | tuple[int, ...]
-) -> NDArray[np.floating]:
-    """Per-joint floor level ``(C,)``: the 1st percentile of each joint's height."""
-    return np.percentile(np.asarray(gpos)[:, list(joints), 1], 1.0, axis=0)
+) -> NDArray[np.float64]:
+    """Floor level ``(C,)`` metres of ``joints`` in global positions ``(F, J, 3)``: their
+    heights through :func:`dmg.motion.contacts.floor_levels` (the one definition)."""
+    return floor_levels(np.asarray(gpos)[:, list(joints), 1])
 
 
 def foot_skate_cm_s(
@@ -29,7 +40,7 @@ def foot_skate_cm_s(
     """Mean height-weighted horizontal foot speed in cm/s.
 
     Weight ``clamp(2 - 2**(h/H), 0, 1)`` with ``h`` the height above the joint's floor level
-    (``floor_m``, by default the motion's own 1st percentile) and ``H`` = 2 cm.
+    (``floor_m``, by default the motion's own :func:`floor_heights`) and ``H`` = 2 cm.
     """
     p = np.asarray(gpos, np.float64)[:, list(joints)]
     if p.shape[0] < 2:

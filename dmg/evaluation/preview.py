@@ -29,6 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.io.atomic import atomic_path
+from dmg.motion.contacts import detect_contacts, floor_levels
+from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Motion, Skeleton
 
 log = logging.getLogger(__name__)
@@ -80,10 +82,8 @@ def guess_foot_joints(skeleton: Skeleton) -> tuple[int, ...]:
     """Ankle and toe joints by name: left ankle, left toe, right ankle, right toe (those
     found). Uses :mod:`dmg.motion.roles` when it knows the skeleton, else a name search."""
     try:
-        from dmg.motion.roles import JointRoles
-
         return tuple(JointRoles.from_skeleton(skeleton).contact_joints)
-    except (ImportError, ValueError):
+    except ValueError:  # roles not found by name: fall back to a looser search for feet
         pass
     found = []
     for side in ("left", "right"):
@@ -115,31 +115,11 @@ def _bones(skeleton: Skeleton) -> tuple[NDArray[np.int64], NDArray[np.int64], li
     return np.array(par), np.array(chi), side
 
 
-def simple_contacts(
-    gpos: NDArray[np.floating], fps: float, foot_joints: Sequence[int]
-) -> NDArray[np.bool_]:
-    """``(F, C) bool``: a foot joint is in contact when it is within 4 cm of its clip's floor
-    level (2nd percentile of its height) and slower than 0.6 m/s. A fallback for when
-    :mod:`dmg.motion.contacts` is not available."""
-    p = np.asarray(gpos, dtype=np.float64)[:, list(foot_joints)]
-    h = p[..., 1] - np.percentile(p[..., 1], 2.0, axis=0)
-    v = np.zeros_like(h)
-    if len(p) > 1:
-        step = np.linalg.norm(np.diff(p, axis=0), axis=-1) * fps
-        v[1:] = step
-        v[0] = step[0]
-    return (h < 0.04) & (v < 0.6)
-
-
 def _contacts(
     gpos: NDArray[np.floating], fps: float, foot_joints: Sequence[int]
 ) -> NDArray[np.bool_]:
     if not foot_joints:
         return np.zeros((len(gpos), 0), dtype=bool)
-    try:
-        from dmg.motion.contacts import detect_contacts
-    except ImportError:
-        return simple_contacts(gpos, fps, foot_joints)
     return np.asarray(detect_contacts(gpos, fps, tuple(foot_joints)), dtype=bool)
 
 
@@ -245,7 +225,8 @@ def _setup_axes(ax, xlim: tuple[float, float], ylim: tuple[float, float]) -> Non
 
 def _frame_layout(gpos: NDArray[np.float64]) -> tuple[float, float]:
     """Floor height and figure height (metres) of a clip."""
-    floor = float(np.percentile(gpos[..., 1].min(axis=1), 2.0))
+    # The floor of the lowest joint of each frame, by the project's one floor-level rule.
+    floor = float(floor_levels(gpos[..., 1].min(axis=1)))
     height = float(np.percentile(gpos[..., 1].max(axis=1), 98.0) - floor)
     return floor, max(height, 0.5)
 

@@ -1,13 +1,31 @@
-"""The evaluation protocol (DESIGN.md, "Evaluation protocol"): held-out clips, keys every
-``gap`` seconds, synthesis through them, metrics on the in-between frames against ground
-truth, beside two baselines computed in the same run (interpolation and zero-velocity).
+"""The evaluation protocol: held-out clips keyed every ``gap`` seconds, the synthesis run
+through the keys, and metrics of the in-between frames against ground truth, beside two
+baselines computed in the same run (interpolation and zero-velocity).
 
-Per clip and gap: keys at frames ``0, n, 2n, ...`` (``n = round(gap * fps)``), given to the
-synthesis as explicit poses (root position + local rotations of the held-out clip), so the
-clip's own frames never enter the search even if a clip of the same name is in the index
-(that clip is also excluded with ``SynthesisOptions.exclude_clips``). Every method's output
-is expressed on the held-out clip's skeleton before measuring, so the metrics compare the
-same character.
+Protocol, per held-out clip and gap:
+1. Keys: the frames of :func:`dmg.synthesis.keys.frames_every` on the regular grid only,
+   ``round(i * gap * fps)`` for ``i = 0, 1, ...`` (:func:`key_frames`). The shared rule also
+   keys a clip's last frame; the protocol does not, and evaluates the clip trimmed to its
+   last regular key instead, so every pair spans one full gap and the figures at a gap
+   measure that gap. (Where ``gap * fps`` is a whole number, as for 1, 2 and 4 s at 30 fps,
+   these are exactly frames ``0, n, 2n, ...`` with ``n = gap * fps``.) Clips with fewer than
+   two keys are skipped.
+2. Synthesis: the keys are given as explicit poses (root position + local rotations of the
+   held-out clip), so the clip's own frames never enter the search; a clip of the same name
+   in the index is also excluded with ``SynthesisOptions.exclude_clips``.
+3. Baselines over the same keys: :func:`interpolate_keys` (root lerp, local rotation slerp)
+   and :func:`zero_velocity_keys` (every frame holds the previous key).
+4. Metrics (:func:`score`, definitions in :mod:`dmg.evaluation.metrics`): every method's
+   output on the held-out clip's skeleton. Position and rotation errors (L2P, MPJPE, L2Q)
+   over the in-between frames (keys excluded); NPSS over each window strictly between two
+   keys; foot skate, key error and p99 acceleration (smoothness, as a ratio to ground
+   truth's) over the whole span, foot skate against the floor level of ground truth's feet
+   (:func:`dmg.motion.contacts.floor_levels`).
+5. Summary (:func:`summarize`): means over clips per content label (and ``all``), gap and
+   method; success (pairs connected) and per-pair latency pooled over pairs.
+
+The layers and the data flow of the project are described in ``ARCHITECTURE.md`` at the
+repository root.
 """
 
 from __future__ import annotations
@@ -21,9 +39,14 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from dmg.evaluation import metrics
+from dmg.evaluation.preview import render_comparison
 from dmg.index import Database, clip_labels
+from dmg.index.labels import matches
+from dmg.io import MOTION_SUFFIXES, load_motion
+from dmg.io.atomic import atomic_path
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import (
@@ -34,6 +57,8 @@ from dmg.synthesis import (
     concatenate,
     synthesize,
 )
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.keys import frames_every
 
 log = logging.getLogger(__name__)
 
@@ -51,11 +76,23 @@ class EvaluationError(ValueError):
 # Keys and baselines
 
 
-def key_frames(num_frames: int, step: int) -> NDArray[np.int64]:
-    """Key frame indices ``0, step, 2 step, ...`` inside ``[0, num_frames)``, shape (K,)."""
-    if step < 1:
-        raise ValueError(f"step must be >= 1 frame, got {step}")
-    return np.arange(0, num_frames, step, dtype=np.int64)
+def key_frames(num_frames: int, fps: float, gap_s: float) -> NDArray[np.int64]:
+    """The protocol's key frames ``(K,)`` of a ``num_frames`` clip: those of
+    :func:`dmg.synthesis.keys.frames_every` that lie on its regular grid, i.e. without the
+    last frame that the shared rule adds when it is off the grid (the clip is evaluated up
+    to its last regular key; see the module doc).
+
+    Raises ``ValueError`` unless the gap is at least one frame.
+    """
+    if not round(gap_s * fps) >= 1:
+        raise ValueError(f"the gap must be at least one frame, got {gap_s} s at {fps:g} fps")
+    keys = frames_every(num_frames, fps, gap_s)
+    if len(keys) >= 2:
+        # frames_every always ends on the last frame; keep it only if it is a grid point.
+        i = round(keys[-1] / (gap_s * fps))
+        if round(i * gap_s * fps) != keys[-1]:
+            keys = keys[:-1]
+    return np.asarray(keys, dtype=np.int64)
 
 
 def interpolate_keys(
@@ -99,9 +136,15 @@ def zero_velocity_keys(
 
 def _fk(skel: Skeleton, lrot: NDArray[np.floating], root: NDArray[np.floating]
         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    lpos = np.repeat(np.asarray(skel.offsets, np.float64)[None], lrot.shape[0], axis=0)
-    lpos[:, skel.root] = root
-    return rot.fk(np.asarray(lrot, np.float64), lpos, skel.parents)
+    return rot.fk(np.asarray(lrot, np.float64), skel.local_positions(root), skel.parents)
+
+
+def _diag(s: Segment, key: str) -> float:
+    """One diagnostics figure of a segment, whether ``Segment.diagnostics`` is still the
+    dict or already the typed record."""
+    # TEMP until h1 merges (Segment.diagnostics becomes a PairDiagnostics): then getattr only.
+    d = s.diagnostics
+    return float(getattr(d, key) if isinstance(d, PairDiagnostics) else d[key])
 
 
 def score(
@@ -214,12 +257,11 @@ def evaluate_clip(
     """
     check_clip(db, motion)
     options = options or SynthesisOptions()
-    step = int(round(gap_s * db.fps))
-    keys = key_frames(motion.num_frames, step)
+    keys = key_frames(motion.num_frames, db.fps, gap_s)
     if keys.size < 2:
         raise EvaluationError(
             f"{motion.name}: {motion.num_frames} frames is too short for a {gap_s:g} s gap")
-    excluded = motion.name in db._name_to_clip
+    excluded = db.has_clip(motion.name)
     if excluded and motion.name not in options.exclude_clips:
         options = replace(options, exclude_clips=[*options.exclude_clips, motion.name])
     span = int(keys[-1]) + 1
@@ -265,8 +307,8 @@ def evaluate_clip(
         clip=motion.name, label=label, gap_s=float(gap_s), frames=span, keys=int(keys.size),
         excluded_from_index=excluded, metrics=results,
         connected=[bool(s.connected) for s in segs],
-        pair_ms=[float(s.diagnostics["ms"]) for s in segs],
-        search_ms=[float(s.diagnostics["search_ms"]) for s in segs],
+        pair_ms=[_diag(s, "ms") for s in segs],
+        search_ms=[_diag(s, "search_ms") for s in segs],
         first_segment_ms=first_ms, motions=clip_motions,
     )
 
@@ -277,17 +319,11 @@ def evaluate_clip(
 
 def holdout_files(folder: str | Path) -> list[Path]:
     """Motion clips in ``folder`` (recursively), sorted by path."""
-    from dmg.io import MOTION_SUFFIXES
-
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such folder")
     return sorted(p for p in folder.rglob("*") if p.suffix.lower() in MOTION_SUFFIXES
                   and p.is_file())
-
-
-def _matches(labels: dict[str, str], select: dict[str, list[str]]) -> bool:
-    return all(labels.get(k) in v for k, v in select.items())
 
 
 def preview_selection(
@@ -319,8 +355,6 @@ def evaluate(
 
     previews: keep the motions (:attr:`ClipResult.motions`) of this many clips, chosen by
     :func:`preview_selection`, for ``on_result`` to draw (see :func:`preview_clip`)."""
-    from dmg.io import load_motion
-
     options = options or SynthesisOptions()
     results: list[ClipResult] = []
     skipped: list[dict[str, str]] = []
@@ -329,7 +363,7 @@ def evaluate(
     chosen = []
     for f in files:
         labels = clip_labels(Path(f).resolve())
-        if select and not _matches(labels, select):
+        if select and not matches(labels, select):
             continue
         chosen.append((Path(f), labels))
     if limit is not None:
@@ -337,8 +371,6 @@ def evaluate(
     keep = set(preview_selection(chosen, previews)) if previews > 0 else set()
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(chosen), unit="clip", desc="evaluating", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
@@ -352,7 +384,7 @@ def evaluate(
                     bar.update(1)
                 continue
             motion.name = path.stem
-            if motion.name in db._name_to_clip:
+            if db.has_clip(motion.name):
                 excluded.append(motion.name)
             for gap in gaps:
                 try:
@@ -469,8 +501,6 @@ def plot(rows: Sequence[dict[str, Any]], path: str | Path, label: str = "all") -
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dmg.io.atomic import atomic_path
-
     panels = (("l2p_cm", "L2P (cm)"), ("l2q", "L2Q"), ("npss", "NPSS"),
               ("foot_skate_cm_s", "foot skate (cm/s)"), ("smoothness", "accel p99 / GT"),
               ("mpjpe_cm", "MPJPE (cm)"))
@@ -514,8 +544,6 @@ def preview_clip(
     interval) or a ``.gif`` with one column per motion. Shows the first ``max_intervals``
     key intervals; keyframes in gold; each row/column titled with its method and MPJPE over
     the whole clip. Written atomically; returns the path."""
-    from dmg.evaluation.preview import render_comparison
-
     if result.motions is None:
         raise ValueError(f"{result.clip}: evaluated without keep_motions, nothing to draw")
     keys = np.asarray(result.motions.keys, np.int64)

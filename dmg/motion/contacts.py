@@ -21,9 +21,23 @@ SPEED_ON = 0.55
 SPEED_OFF = 1.05
 
 
-def floor_levels(heights: NDArray[np.floating]) -> NDArray[np.floating]:
-    """Per-joint floor level ``[..., C]`` from heights ``(F, C)``: the 2nd percentile."""
-    return np.percentile(heights, 2.0, axis=0)
+# Percentile of a joint's height over a clip taken as its floor level (see floor_levels).
+FLOOR_PERCENTILE = 2.0
+
+
+def floor_levels(heights: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Floor level in metres per column of ``heights (F, ...)`` metres (e.g. ``(F, C)`` foot
+    joint heights gives ``(C,)``): the :data:`FLOOR_PERCENTILE` (2nd) percentile over frames.
+
+    The one floor level of the project: contact detection (so the contacts stored in every
+    index), the foot-skate metric of the evaluation and the previews' ground all use it.
+    A low percentile rather than the minimum, because mocap feet dip below the floor for a
+    frame or two (marker noise, solver pops); the 2nd rather than the 1st because a 1-2 s
+    evaluation window has only 30-60 frames, where the 1st percentile is nearly the single
+    lowest frame. It is also the level the stored contacts were detected with: changing it
+    would change every index's contacts and so the synthesis output.
+    """
+    return np.percentile(np.asarray(heights, np.float64), FLOOR_PERCENTILE, axis=0)
 
 
 def detect_contacts(
@@ -36,7 +50,7 @@ def detect_contacts(
     """Contact flags ``(F, C) bool`` for ``joints`` (C of them) of one clip.
 
     gpos: ``(F, J, 3)`` metres, Y-up. floor_m: ``(C,)`` floor height per joint (default: the
-    clip's own low percentile, so a clip recorded on a raised stage still works).
+    clip's own :func:`floor_levels`, so a clip recorded on a raised stage still works).
     """
     gpos = np.asarray(gpos, dtype=np.float64)
     if gpos.ndim != 3 or gpos.shape[-1] != 3:
