@@ -24,8 +24,7 @@ def _dmg(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str
 @pytest.fixture(scope="module")
 def bandai1_data(shared_data) -> Path:
     d = shared_data / "bandai-namco-1" / "data"
-    if not d.is_dir():
-        pytest.skip(f"{d} not found")
+    assert d.is_dir(), f"{d} missing from the shared data"
     return d
 
 

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from dmg.index import labels as lab
 from dmg.index.database import INDEX_MAGIC, INDEX_VERSION, Database, DatabaseError, find_sources
+from dmg.io.asfamc import read_asf
 from dmg.io.bvh import read_bvh
 
 BANDAI1_FRAMES = 31_914
@@ -30,7 +31,6 @@ def bandai1_dir(shared_data) -> Path:
 
 @pytest.fixture(scope="module")
 def cmu_dir(shared_data) -> Path:
-    pytest.importorskip("dmg.io.asfamc")
     d = shared_data / "cmu-asfamc"
     if not d.is_dir():
         pytest.skip(f"{d} not found")
@@ -93,6 +93,7 @@ def test_bandai1_clip_matches_its_file(db1, bandai1_dir):
 def test_bandai1_labels_from_json_and_cfg(db1, bandai1_dir):
     content = (bandai1_dir / "cfg" / "content_label.txt").read_text().split()
     style = (bandai1_dir / "cfg" / "style_label.txt").read_text().split()
+    assert len(db1.clip_names) == BANDAI1_CLIPS
     for c, name in enumerate(db1.clip_names):
         idx = json.loads((bandai1_dir / "data" / f"{name}.json").read_text())
         want_c = content[idx["content"]].removeprefix("dataset-1_")
@@ -136,6 +137,9 @@ def test_cmu_facts(cmu_dir):
     assert db.num_joints == 31
     assert db.label_values()["folder"] == ["02", "03"]
     assert db.offsets.shape[0] == 2  # two subjects, one topology
+    asf = sorted((cmu_dir / "02").glob("*.asf"))
+    assert len(asf) == 1, asf
+    assert db.skeleton.names == read_asf(asf[0]).names
 
 
 def test_mixing_files_and_folders(cmu_dir, bandai1_dir):
@@ -197,25 +201,27 @@ def test_save_load_round_trip_memory_mapped(db1, db1_saved):
     assert db.features.ctypes.data % 16 == 0
 
 
-def test_open_builds_once_then_loads_from_cache(bandai1_dir, tmp_path):
+def test_open_builds_once_then_loads_from_cache(bandai1_dir, tmp_path, monkeypatch):
+    # (How long the cached open takes against the build: bench/index.py, "cache open".)
     cache = tmp_path / "cache"
-    t0 = time.perf_counter()
     first = Database.open([bandai1_dir], cache, progress=False)
-    build_s = time.perf_counter() - t0
     files = list(cache.glob("*.dmgidx"))
     assert len(files) == 1
     mtime = files[0].stat().st_mtime_ns
-    t0 = time.perf_counter()
+
+    def no_build(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("Database.open rebuilt although the cache was valid")
+
+    # The cached open parses no motion file: it neither builds nor reads a BVH.
+    monkeypatch.setattr(Database, "build", classmethod(no_build))
+    monkeypatch.setattr("dmg.index.build.load_motion", no_build)
     second = Database.open([bandai1_dir], cache, progress=False)
-    load_s = time.perf_counter() - t0
     assert files[0].stat().st_mtime_ns == mtime  # not rewritten
     assert list(cache.glob("*")) == files  # nothing else written either
     assert isinstance(second.features, np.memmap)
+    # The kd-tree order came from the file: the unfiltered tree is ready without a rebuild.
+    assert isinstance(second.kd_order, np.memmap)
     _assert_same_db(first, second)
-    # Parsing 174 BVH files takes most of a second; loading the cache reads 1.5 KiB of each
-    # file for the key and maps the index.
-    assert load_s < 0.5, f"cached open took {load_s:.2f} s (build {build_s:.2f} s)"
-    assert load_s < build_s / 2
 
 
 def test_open_rebuilds_when_sources_change(bandai1_dir, tmp_path):
@@ -423,3 +429,50 @@ def test_knn_bad_queries(db1, kwargs, exc, words):
 def test_knn_bad_allowed_mask_shape(db1):
     with pytest.raises(ValueError, match=r"\(10,\)"):
         db1.knn(np.zeros(15), 4, allowed=np.ones(10, dtype=bool))
+
+
+# ---- labels ----------------------------------------------------------------------------------
+
+
+def test_label_parsing_bandai_and_elsewhere(bandai1_dir, tmp_path):
+    # Bandai names and cfg lines, parsed in one place.
+    assert lab.bandai_stem_labels("dataset-1_walk-left_sad_001") == {
+        "content": "walk-left", "style": "sad"}
+    assert lab.bandai_stem_labels("02_01") == {}
+    lines = lab.bandai_label_list(bandai1_dir / "cfg" / "content_label.txt")
+    assert len(lines) == 17 and "walk" in lines and not any(x.startswith("dataset-") for x in lines)
+    # A Bandai clip copied without its json falls back to its file name.
+    bvh = tmp_path / "takes" / "dataset-1_run_happy_002.bvh"
+    bvh.parent.mkdir()
+    shutil.copy(bandai1_dir / "data" / "dataset-1_run_normal_001.bvh", bvh)
+    assert lab.clip_labels(bvh) == {"folder": "takes", "content": "run", "style": "happy"}
+    # Anything else: the folder only.
+    other = tmp_path / "takes" / "jump.bvh"
+    shutil.copy(bvh, other)
+    assert lab.clip_labels(other) == {"folder": "takes"}
+    # An unreadable json is ignored (with a warning), the name still gives the labels.
+    bvh.with_suffix(".json").write_text("{not json")
+    assert lab.clip_labels(bvh)["content"] == "run"
+
+
+def test_label_filter(db1):
+    assert lab.matches({"content": "walk", "style": "sad"}, {"content": ["walk", "run"]})
+    assert not lab.matches({"content": "walk"}, {"content": ["walk"], "style": ["sad"]})
+    assert lab.matches({"content": "walk"}, {})
+    assert lab.filter_key(None) is None and lab.filter_key({}) is None
+    assert lab.filter_key({"b": ["y", "x"], "a": ["z"]}) == lab.filter_key(
+        {"a": ["z"], "b": ["x", "y"]})
+    mask = db1.label_mask({"content": ["walk"], "style": ["normal", "sad"]})
+    want = [lb["content"] == "walk" and lb["style"] in ("normal", "sad") for lb in db1.clip_labels]
+    assert sum(want) >= 2
+    np.testing.assert_array_equal(mask, np.asarray(want)[db1.clip_ids])
+    assert db1.label_mask(None) is None and db1.label_mask({}) is None
+    with pytest.raises(KeyError, match="mood"):
+        db1.label_mask({"mood": ["x"]})
+    with pytest.raises(KeyError, match="moonwalk"):
+        db1.label_mask({"content": ["moonwalk"]})
+
+
+def test_has_clip(db1):
+    assert db1.has_clip("dataset-1_walk_normal_001")
+    assert not db1.has_clip("dataset-1_walk_normal_999")

@@ -5,15 +5,20 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from dmg.cli import main
+from dmg.evaluation import metrics
 from dmg.evaluation import protocol as ev
 from dmg.index import Database
 from dmg.io import load_motion
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import FLOOR_PERCENTILE, floor_levels
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.keys import frames_every
 
 TRAIN = [f"dataset-1_walk_{s}_00{t}" for s in ("normal", "angry", "happy", "proud") for t in (1, 2)]
 HELD = ["dataset-1_walk_tired_001", "dataset-1_walk_normal_001"]  # the second is in the index
@@ -22,8 +27,8 @@ HELD = ["dataset-1_walk_tired_001", "dataset-1_walk_normal_001"]  # the second i
 @pytest.fixture(scope="module")
 def folder(shared_data: Path) -> Path:
     f = shared_data / "bandai-namco-1" / "data"
-    if not all((f / f"{n}.bvh").is_file() for n in TRAIN + HELD):
-        pytest.skip("dataset-1 walks missing")
+    missing = [n for n in TRAIN + HELD if not (f / f"{n}.bvh").is_file()]
+    assert not missing, f"dataset-1 walks missing from the shared data: {missing}"
     return f
 
 
@@ -42,6 +47,7 @@ def holdout(folder: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         for ext in (".bvh", ".json"):
             if (folder / f"{n}{ext}").is_file():
                 (d / f"{n}{ext}").symlink_to(folder / f"{n}{ext}")
+    assert len(list(d.iterdir())) == 2 * len(HELD)  # every clip with its labels
     return d
 
 
@@ -50,6 +56,40 @@ def test_key_frames() -> None:
     assert ev.key_frames(120, 30.0, 2.0).tolist() == [0, 60]
     with pytest.raises(ValueError):
         ev.key_frames(10, 30.0, 0.0)
+
+
+def test_key_frames_follow_the_shared_rule_on_its_grid() -> None:
+    # frames_every keys the last frame too; the protocol keeps only the regular grid, so the
+    # clip is evaluated up to its last regular key and every pair spans one whole gap.
+    for n, fps, gap in [(121, 30.0, 2.0), (146, 30.0, 2.0), (61, 30.0, 1.0), (100, 25.0, 0.5),
+                        (7, 30.0, 1.0)]:
+        shared = frames_every(n, fps, gap)
+        keys = ev.key_frames(n, fps, gap).tolist()
+        grid = [round(i * gap * fps) for i in range(n) if round(i * gap * fps) < n]
+        assert keys == sorted(set(grid)), (n, fps, gap)
+        assert set(keys) <= set(shared) and set(shared) - set(keys) <= {n - 1}
+    # 25 fps, 0.5 s: 12.5 frames; keys at the nearest frames of the true times.
+    assert ev.key_frames(40, 25.0, 0.5).tolist() == [0, 12, 25, 38]
+
+
+def test_protocol_floor_is_the_contacts_floor(folder: Path) -> None:
+    # One floor level for contacts, the foot-skate metric and the previews.
+    m = load_motion(folder / f"{HELD[0]}.bvh")
+    g = m.global_positions()
+    feet = [3, 4, 7, 8]
+    np.testing.assert_array_equal(metrics.floor_heights(g, feet), floor_levels(g[:, feet, 1]))
+    np.testing.assert_allclose(floor_levels(g[:, feet, 1]),
+                               np.percentile(g[:, feet, 1], FLOOR_PERCENTILE, axis=0))
+
+
+def test_pair_figures_from_dict_or_typed_diagnostics() -> None:
+    typed = PairDiagnostics(
+        pair_index=0, connected=True, iterations=1, out_tree_nodes=1, in_tree_nodes=1,
+        connections_found=1, path_cost=0.0, path_frames=10, frames=10, time_warp=1.0,
+        foot_skate_cm_s=0.0, key_error_m=0.0, search_ms=2.5, ms=7.0)
+    for diag in (typed, typed.as_dict()):
+        seg = SimpleNamespace(diagnostics=diag)
+        assert ev._diag(seg, "ms") == 7.0 and ev._diag(seg, "search_ms") == 2.5  # type: ignore[arg-type]
 
 
 def test_baselines(folder: Path) -> None:
@@ -110,8 +150,7 @@ def test_clip_in_index_is_excluded(folder: Path, index: Path) -> None:
 def test_wrong_topology_is_rejected(index: Path, shared_data: Path) -> None:
     db = Database.load(index)
     amc = sorted((shared_data / "cmu-asfamc").rglob("*.amc"))
-    if not amc:
-        pytest.skip("no CMU clips")
+    assert amc, "no CMU clips in the shared data"
     m = load_motion(amc[0])
     with pytest.raises(ev.EvaluationError, match="topology"):
         ev.evaluate_clip(db, m, 2.0)

@@ -4,14 +4,13 @@ Bandai and CMU clips."""
 from __future__ import annotations
 
 import argparse
-import os
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from dmg.cli import main as dmg_main
 from dmg.cli import media as cli_media
 from dmg.evaluation.preview import (
     MAX_GIF_FPS,
@@ -21,29 +20,39 @@ from dmg.evaluation.preview import (
     render_preview,
 )
 from dmg.io import load_motion, read_bvh
+from dmg.io.usd import read_usd
 from dmg.motion.skeleton import Motion
-
-DATA = Path(
-    os.environ.get("DMG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
-)
-BANDAI_DIR = DATA / "bandai-namco-1" / "data"
-WALK = BANDAI_DIR / "dataset-1_walk_active_001.bvh"
-DANCE = BANDAI_DIR / "dataset-1_dance-short_normal_001.bvh"
-CMU_AMC = DATA / "cmu-asfamc" / "02" / "02_01.amc"
+from dmg.synthesis.keys import frames_every
 
 GOLD = np.array([0xE8, 0xA3, 0x17])
 GREEN = np.array([0x2B, 0xB2, 0x4C])
 
 
 def _need(path: Path) -> Path:
-    if not path.exists():
-        pytest.skip(f"data not found at {path}")
+    # The shared data is there (the shared_data fixture skips otherwise): a missing clip is a
+    # broken setup, not a reason to pass.
+    assert path.is_file(), f"data not found at {path}"
     return path
 
 
 @pytest.fixture(scope="module")
-def walk() -> Motion:
-    return read_bvh(_need(WALK))
+def walk_file(shared_data: Path) -> Path:
+    return _need(shared_data / "bandai-namco-1" / "data" / "dataset-1_walk_active_001.bvh")
+
+
+@pytest.fixture(scope="module")
+def dance_file(shared_data: Path) -> Path:
+    return _need(shared_data / "bandai-namco-1" / "data" / "dataset-1_dance-short_normal_001.bvh")
+
+
+@pytest.fixture(scope="module")
+def cmu_amc(shared_data: Path) -> Path:
+    return _need(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+
+
+@pytest.fixture(scope="module")
+def walk(walk_file: Path) -> Motion:
+    return read_bvh(walk_file)
 
 
 def _gif_frames(path: Path) -> tuple[list[np.ndarray], list[int]]:
@@ -156,13 +165,16 @@ def test_comparison(walk: Motion, tmp_path: Path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp.gif", "cmp.png"]
 
 
-def test_long_gif_is_fast(tmp_path: Path):
-    motion = read_bvh(_need(DANCE)).slice(0, 200)
-    t0 = time.perf_counter()
-    n = render_preview(motion, tmp_path / "dance.gif", keyframes=[0, 100, 199])
-    elapsed = time.perf_counter() - t0
-    assert n == 101
-    assert elapsed < 8.0, f"200-frame GIF took {elapsed:.1f} s"
+def test_long_gif(dance_file: Path, tmp_path: Path):
+    # (How long it takes: bench/preview.py.)
+    motion = read_bvh(dance_file).slice(0, 200)
+    out = tmp_path / "dance.gif"
+    n = render_preview(motion, out, keyframes=[0, 100, 199])
+    assert n == 101  # 200 frames at 30 fps shown at 15 fps, the odd last key included
+    frames, durations = _gif_frames(out)
+    assert len(frames) == n
+    # Every GIF frame lasts the motion time it covers: 199 frame steps at 30 fps in all.
+    assert abs(sum(durations) - 1000.0 * 200 / motion.fps) <= 10 * n
 
 
 def test_gif_fps_is_capped(walk: Motion, tmp_path: Path):
@@ -172,9 +184,8 @@ def test_gif_fps_is_capped(walk: Motion, tmp_path: Path):
     assert MAX_GIF_FPS == 15
 
 
-def test_cmu_preview(tmp_path: Path):
-    pytest.importorskip("dmg.io.asfamc", reason="ASF/AMC reader not written yet")
-    motion = load_motion(_need(CMU_AMC)).slice(0, 240)
+def test_cmu_preview(cmu_amc: Path, tmp_path: Path):
+    motion = load_motion(cmu_amc).slice(0, 240)
     names = motion.skeleton.names
     assert [names[j] for j in guess_foot_joints(motion.skeleton)] == [
         "lfoot", "ltoes", "rfoot", "rtoes"]
@@ -215,25 +226,30 @@ def _run(argv: list[str]) -> int:
     return args.func(args)
 
 
-def test_keyframes_every():
-    assert cli_media.keyframes_every(146, 30.0, 2.0) == [0, 60, 120, 145]
+def test_keyframes_every(walk_file: Path, tmp_path: Path, capsys):
+    # dmg preview --keys-every uses the shared rule (first and last frame included).
+    assert frames_every(146, 30.0, 2.0) == [0, 60, 120, 145]
     with pytest.raises(ValueError):
-        cli_media.keyframes_every(146, 30.0, 0.0)
+        frames_every(146, 30.0, 0.0)
+    never = tmp_path / "never.png"
+    assert _run(["preview", str(walk_file), "-o", str(never), "--keys-every", "0"]) == 2
+    assert "--keys-every must be a positive number" in capsys.readouterr().err
+    assert not never.exists()
 
 
-def test_cli_preview(tmp_path: Path, capsys):
+def test_cli_preview(walk_file: Path, tmp_path: Path, capsys):
     out = tmp_path / "w.png"
-    assert _run(["preview", str(_need(WALK)), "-o", str(out), "--keys-every", "2"]) == 0
+    assert _run(["preview", str(walk_file), "-o", str(out), "--keys-every", "2"]) == 0
     assert Image.open(out).size == (1600, 340)
     assert "4 keyframes" in capsys.readouterr().out
     assert _run(["preview", str(tmp_path / "missing.bvh"), "-o", str(out)]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert _run(["preview", str(WALK), "-o", str(tmp_path / "w.mp4")]) == 2
+    assert _run(["preview", str(walk_file), "-o", str(tmp_path / "w.mp4")]) == 2
 
 
-def test_cli_convert_bvh_usd_bvh(walk: Motion, tmp_path: Path, capsys):
+def test_cli_convert_bvh_usd_bvh(walk: Motion, walk_file: Path, tmp_path: Path, capsys):
     usd = tmp_path / "walk.usdc"
-    assert _run(["convert", str(WALK), str(usd), "--up", "Z", "--units", "cm"]) == 0
+    assert _run(["convert", str(walk_file), str(usd), "--up", "Z", "--units", "cm"]) == 0
     from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(usd))
@@ -246,32 +262,27 @@ def test_cli_convert_bvh_usd_bvh(walk: Motion, tmp_path: Path, capsys):
     assert np.abs(again.global_positions() - walk.global_positions()).max() < 1e-4
 
 
-def test_cli_convert_cmu_to_usd(tmp_path: Path):
-    pytest.importorskip("dmg.io.asfamc", reason="ASF/AMC reader not written yet")
+def test_cli_convert_cmu_to_usd(cmu_amc: Path, tmp_path: Path):
     out = tmp_path / "cmu.usda"
-    assert _run(["convert", str(_need(CMU_AMC)), str(out)]) == 0
-    from dmg.io.usd import read_usd
-
+    assert _run(["convert", str(cmu_amc), str(out)]) == 0
     back = read_usd(out)
-    want = load_motion(CMU_AMC)
+    want = load_motion(cmu_amc)
     assert back.num_frames == want.num_frames
     assert np.abs(back.global_positions() - want.global_positions()).max() < 1e-4
 
 
-def test_cli_convert_errors(tmp_path: Path, capsys):
+def test_cli_convert_errors(walk_file: Path, tmp_path: Path, capsys):
     junk = tmp_path / "junk.bvh"
     junk.write_text("HIERARCHY\nROOT Hips\n{\n")
     assert _run(["convert", str(junk), str(tmp_path / "o.usda")]) == 2
     err = capsys.readouterr().err
     assert "junk.bvh" in err and "error" in err
-    assert _run(["convert", str(_need(WALK)), str(tmp_path / "o.fbx")]) == 2
+    assert _run(["convert", str(walk_file), str(tmp_path / "o.fbx")]) == 2
     assert _run(["convert", str(tmp_path / "nope.usda"), str(tmp_path / "o.bvh")]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.bvh"]
 
 
-def test_main_cli_has_the_media_commands(tmp_path: Path):
-    from dmg.cli import main
-
+def test_main_cli_has_the_media_commands(walk_file: Path, tmp_path: Path):
     out = tmp_path / "w.usda"
-    assert main(["convert", str(_need(WALK)), str(out)]) == 0
+    assert dmg_main(["convert", str(walk_file), str(out)]) == 0
     assert out.exists()
