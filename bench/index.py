@@ -9,6 +9,8 @@ or reused from ``$DMG_BENCH_CACHE`` when it already holds ``bandai-namco-2/data`
 
 Every phase runs in a fresh subprocess, so its peak RSS (``getrusage`` high-water mark) is
 its own: ``build`` (parse + FK + features + contacts over worker processes, then save),
+``open`` (``Database.open`` on an empty cache, then again on the cache it wrote: the figure
+``tests/test_database.py`` used to assert as wall-clock),
 ``warm`` (``Database.load`` and the first kNN query, which builds the kd-tree, timed apart)
 followed by the kNN latencies for k = 16, 64, 256 on realistic queries (database features
 plus small noise), single and batched (256 queries), against a brute-force numpy kNN in the
@@ -29,8 +31,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+
+from _machine import print_machine  # noqa: E402
+
+from dmg.index import Database  # noqa: E402
 
 TARGETS = {
     "build_s": 8.0,  # dataset 2 cold build
@@ -61,8 +69,6 @@ def _peak_rss() -> dict[str, int]:
 
 
 def phase_build(paths: list[str], index: str, workers: int | None) -> dict:
-    from dmg.index import Database
-
     t0 = time.perf_counter()
     db = Database.build(paths, progress=False, workers=workers)
     t1 = time.perf_counter()
@@ -87,8 +93,6 @@ def _time_calls(fn, n: int) -> list[float]:  # type: ignore[no-untyped-def]
 
 def _brute_knn(feats, sq, q, k):  # type: ignore[no-untyped-def]
     """Exact kNN by numpy: squared distances through one matrix product, then argpartition."""
-    import numpy as np
-
     d2 = sq[None, :] - 2.0 * (q @ feats.T) + np.einsum("ij,ij->i", q, q)[:, None]
     part = np.argpartition(d2, k - 1, axis=1)[:, :k]
     dd = np.take_along_axis(d2, part, axis=1)
@@ -99,18 +103,12 @@ def _brute_knn(feats, sq, q, k):  # type: ignore[no-untyped-def]
 
 def _naive_knn(feats, q, k):  # type: ignore[no-untyped-def]
     """The brute force anyone writes first: every distance, then argpartition."""
-    import numpy as np
-
     d = np.linalg.norm(feats - q, axis=1)
     part = np.argpartition(d, k - 1)[:k]
     return part[np.argsort(d[part])]
 
 
 def phase_warm(index: str, n_single: int) -> dict:
-    import numpy as np
-
-    from dmg.index import Database
-
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
     db = Database.load(index)
@@ -151,6 +149,17 @@ def phase_warm(index: str, n_single: int) -> dict:
         }
     res["rss"] = _peak_rss()
     return res
+
+
+def phase_open(paths: list[str], cache: str) -> dict:
+    """``Database.open`` twice on an empty cache folder: the first builds, saves and maps the
+    index; the second only hashes the sources' heads and tails and maps the cached file."""
+    t0 = time.perf_counter()
+    Database.open(paths, cache, progress=False)
+    t1 = time.perf_counter()
+    Database.open(paths, cache, progress=False)
+    t2 = time.perf_counter()
+    return {"cold_open_s": t1 - t0, "cached_open_s": t2 - t1}
 
 
 def _run_phase(args: list[str]) -> dict:
@@ -202,6 +211,8 @@ def bench_dataset(name: str, paths: list[Path], tmp: Path, n_single: int,
     index = tmp / f"{name}.dmgidx"
     b = _run_phase(["build", str(index), str(workers or 0), *map(str, paths)])
     w = _run_phase(["warm", str(index), str(n_single)])
+    o = _run_phase(["open", str(tmp / f"{name}-open-cache"), *map(str, paths)])
+    shutil.rmtree(tmp / f"{name}-open-cache", ignore_errors=True)
     size = index.stat().st_size
     print(f"\n== {name}: {b['clips']} clips, {b['frames']:,} frames at {b['fps']:g} fps, "
           f"{b['variants']} skeleton variants, {b['workers']} worker processes")
@@ -212,6 +223,9 @@ def bench_dataset(name: str, paths: list[Path], tmp: Path, n_single: int,
           f"{_mib(b['rss']['children'])}")
     print(f"warm start:         load {_fmt_us(w['load_s'])} + first query (kd-tree build) "
           f"{_fmt_us(w['first_query_s'])} = {_fmt_us(w['load_s'] + w['first_query_s'])}")
+    print(f"cache open:         first {o['cold_open_s']:.2f} s (build + save + map), cached "
+          f"{_fmt_us(o['cached_open_s'])} (source key + map) = "
+          f"{o['cold_open_s'] / o['cached_open_s']:.0f}x faster")
     print(f"serving RSS:        {_mib(w['rss_warm'])} after load + tree, "
           f"{_mib(w['rss']['self'])} peak incl. brute-force baseline")
     print(f"kNN ({n_single} single queries, batches of {BATCH}; noise {NOISE} leg lengths):")
@@ -226,7 +240,7 @@ def bench_dataset(name: str, paths: list[Path], tmp: Path, n_single: int,
               f"{r['brute_single_s'] / r['single_med_s']:>8.0f}x/"
               f"{r['brute_batch_s'] / r['batch_s']:<5.0f}"
               f"  {'yes' if r['agree'] else 'NO'}")
-    return {"build": b, "warm": w, "size": size}
+    return {"build": b, "warm": w, "open": o, "size": size}
 
 
 def print_targets(res: dict, label: str) -> None:
@@ -272,12 +286,13 @@ def main(argv: list[str] | None = None) -> int:
         if kind == "build":
             index, workers, *paths = rest
             out = phase_build(paths, index, int(workers) or None)
+        elif kind == "open":
+            cache, *paths = rest
+            out = phase_open(paths, cache)
         else:
             out = phase_warm(rest[0], int(rest[1]))
         print(json.dumps(out))
         return 0
-
-    from _machine import print_machine
 
     print_machine()
     d1 = _shared_data() / "bandai-namco-1"

@@ -40,6 +40,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench._machine import print_machine  # noqa: E402
+from bench.holdout import make_split  # noqa: E402
+from dmg.evaluation.protocol import diagnostic, key_frames  # noqa: E402
 from dmg.index import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.motion import features as feat  # noqa: E402
@@ -49,11 +51,11 @@ from dmg.synthesis import ExplicitPose, Keyframe, SynthesisOptions, synthesize  
 
 
 def _keys(m: Motion, db: Database, gap_s: float) -> list[Keyframe]:
-    step = int(round(gap_s * db.fps))
+    """Explicit-pose keys on the evaluation protocol's frames (its regular grid)."""
     lrot = rot.normalize(np.asarray(m.local_rotations, np.float64))
     root = np.asarray(m.root_positions, np.float64)
-    return [Keyframe(time_s=f / db.fps, pose=ExplicitPose(root[f], lrot[f]))
-            for f in range(0, m.num_frames, step)]
+    return [Keyframe(time_s=int(f) / db.fps, pose=ExplicitPose(root[f], lrot[f]))
+            for f in key_frames(m.num_frames, db.fps, gap_s)]
 
 
 def run(db: Database, motions: list[Motion], gap_s: float) -> dict[str, list[float]]:
@@ -63,14 +65,14 @@ def run(db: Database, motions: list[Motion], gap_s: float) -> dict[str, list[flo
         keys = _keys(m, db, gap_s)
         if len(keys) < 2:
             continue
-        opts = SynthesisOptions(exclude_clips=[m.name] if m.name in db.clip_names else [])
+        opts = SynthesisOptions(exclude_clips=[m.name] if db.has_clip(m.name) else [])
         t0 = time.perf_counter()
         try:
             for i, s in enumerate(synthesize(db, keys, opts)):
                 if i == 0:
                     out["first_ms"].append((time.perf_counter() - t0) * 1000.0)
-                out["ms"].append(s.diagnostics["ms"])
-                out["search_ms"].append(s.diagnostics["search_ms"])
+                out["ms"].append(diagnostic(s, "ms"))
+                out["search_ms"].append(diagnostic(s, "search_ms"))
                 out["connected"].append(float(s.connected))
         except Exception as e:  # an engine crash is reported, the benchmark goes on
             print(f"  {m.name} at {gap_s:g} s: synthesis failed: {type(e).__name__}: {e}")
@@ -197,8 +199,6 @@ def main() -> int:
     args = ap.parse_args()
     print_machine()
     if not (args.d1 and args.d2 and args.holdout):
-        from bench.holdout import make_split
-
         d2, holdout, d1 = make_split(args.split)
         args.d2, args.holdout, args.d1 = args.d2 or d2, args.holdout or holdout, args.d1 or d1
     files = sorted(glob.glob(os.path.join(args.holdout, "*.bvh")))

@@ -89,7 +89,7 @@ def test_pair_figures_from_dict_or_typed_diagnostics() -> None:
         foot_skate_cm_s=0.0, key_error_m=0.0, search_ms=2.5, ms=7.0)
     for diag in (typed, typed.as_dict()):
         seg = SimpleNamespace(diagnostics=diag)
-        assert ev._diag(seg, "ms") == 7.0 and ev._diag(seg, "search_ms") == 2.5  # type: ignore[arg-type]
+        assert ev.diagnostic(seg, "ms") == 7.0 and ev.diagnostic(seg, "search_ms") == 2.5  # type: ignore[arg-type]
 
 
 def test_baselines(folder: Path) -> None:

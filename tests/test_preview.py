@@ -4,6 +4,7 @@ Bandai and CMU clips."""
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -135,8 +136,6 @@ def test_png_strip(walk: Motion, tmp_path: Path):
 def test_comparison(walk: Motion, tmp_path: Path):
     """Several motions in one picture: rows of a PNG strip, columns of a GIF, all framed by
     the first motion (a copy moved 30 cm sideways is drawn off-centre, not re-centred)."""
-    from dataclasses import replace
-
     clip = walk.slice(0, 61)
     moved = replace(clip, root_positions=clip.root_positions + np.array([0.3, 0.0, 0.0]))
     out = tmp_path / "cmp.png"

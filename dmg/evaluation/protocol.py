@@ -139,7 +139,7 @@ def _fk(skel: Skeleton, lrot: NDArray[np.floating], root: NDArray[np.floating]
     return rot.fk(np.asarray(lrot, np.float64), skel.local_positions(root), skel.parents)
 
 
-def _diag(s: Segment, key: str) -> float:
+def diagnostic(s: Segment, key: str) -> float:
     """One diagnostics figure of a segment, whether ``Segment.diagnostics`` is still the
     dict or already the typed record."""
     # TEMP until h1 merges (Segment.diagnostics becomes a PairDiagnostics): then getattr only.
@@ -307,8 +307,8 @@ def evaluate_clip(
         clip=motion.name, label=label, gap_s=float(gap_s), frames=span, keys=int(keys.size),
         excluded_from_index=excluded, metrics=results,
         connected=[bool(s.connected) for s in segs],
-        pair_ms=[_diag(s, "ms") for s in segs],
-        search_ms=[_diag(s, "search_ms") for s in segs],
+        pair_ms=[diagnostic(s, "ms") for s in segs],
+        search_ms=[diagnostic(s, "search_ms") for s in segs],
         first_segment_ms=first_ms, motions=clip_motions,
     )
 
