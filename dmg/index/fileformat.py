@@ -22,16 +22,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import platformdirs
 from numpy.typing import NDArray
 
 from dmg.index.errors import DatabaseError
 from dmg.io.atomic import atomic_write
+from dmg.io.datasets import cache_dir as dmg_cache_dir
 
 INDEX_MAGIC = b"DMGIDX01"
 INDEX_VERSION = 2
 _ALIGN = 64
-ENV_CACHE = "DMG_CACHE"
 
 
 def _aligned(n: int) -> int:
@@ -171,8 +170,9 @@ def source_key(files: Sequence[Path]) -> str:
 
 
 def default_cache_dir() -> Path:
-    """``$DMG_CACHE/index``, or the user cache folder of ``dmg`` + ``/index``."""
-    return Path(os.environ.get(ENV_CACHE, platformdirs.user_cache_dir("dmg"))) / "index"
+    """``index/`` in the cache folder of ``dmg`` (``$DMG_CACHE``, else the user cache folder),
+    the same folder :mod:`dmg.io.datasets` unpacks archives into."""
+    return dmg_cache_dir() / "index"
 
 
 def cached_index_path(key: str, cache_dir: str | os.PathLike[str] | None = None) -> Path:
