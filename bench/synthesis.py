@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO))
 
 from bench._machine import print_machine  # noqa: E402
 from bench.holdout import make_split  # noqa: E402
-from dmg.evaluation.protocol import diagnostic, key_frames  # noqa: E402
+from dmg.evaluation.protocol import key_frames  # noqa: E402
 from dmg.index import Database  # noqa: E402
 from dmg.io import load_motion  # noqa: E402
 from dmg.motion import features as feat  # noqa: E402
@@ -71,8 +71,8 @@ def run(db: Database, motions: list[Motion], gap_s: float) -> dict[str, list[flo
             for i, s in enumerate(synthesize(db, keys, opts)):
                 if i == 0:
                     out["first_ms"].append((time.perf_counter() - t0) * 1000.0)
-                out["ms"].append(diagnostic(s, "ms"))
-                out["search_ms"].append(diagnostic(s, "search_ms"))
+                out["ms"].append(s.diagnostics.ms)
+                out["search_ms"].append(s.diagnostics.search_ms)
                 out["connected"].append(float(s.connected))
         except Exception as e:  # an engine crash is reported, the benchmark goes on
             print(f"  {m.name} at {gap_s:g} s: synthesis failed: {type(e).__name__}: {e}")

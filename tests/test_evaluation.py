@@ -5,19 +5,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from dmg.cli import main
-from dmg.evaluation import metrics
 from dmg.evaluation import protocol as ev
 from dmg.index import Database
 from dmg.io import load_motion
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import FLOOR_PERCENTILE, floor_levels
-from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.keys import frames_every
 
 TRAIN = [f"dataset-1_walk_{s}_00{t}" for s in ("normal", "angry", "happy", "proud") for t in (1, 2)]
@@ -77,19 +74,8 @@ def test_protocol_floor_is_the_contacts_floor(folder: Path) -> None:
     m = load_motion(folder / f"{HELD[0]}.bvh")
     g = m.global_positions()
     feet = [3, 4, 7, 8]
-    np.testing.assert_array_equal(metrics.floor_heights(g, feet), floor_levels(g[:, feet, 1]))
     np.testing.assert_allclose(floor_levels(g[:, feet, 1]),
                                np.percentile(g[:, feet, 1], FLOOR_PERCENTILE, axis=0))
-
-
-def test_pair_figures_from_dict_or_typed_diagnostics() -> None:
-    typed = PairDiagnostics(
-        pair_index=0, connected=True, iterations=1, out_tree_nodes=1, in_tree_nodes=1,
-        connections_found=1, path_cost=0.0, path_frames=10, frames=10, time_warp=1.0,
-        foot_skate_cm_s=0.0, key_error_m=0.0, search_ms=2.5, ms=7.0)
-    for diag in (typed, typed.as_dict()):
-        seg = SimpleNamespace(diagnostics=diag)
-        assert ev.diagnostic(seg, "ms") == 7.0 and ev.diagnostic(seg, "search_ms") == 2.5  # type: ignore[arg-type]
 
 
 def test_baselines(folder: Path) -> None:

@@ -283,7 +283,7 @@ BAD_REQUESTS = [
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], _good_rotations(j - 1)), INVALID,
          "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [2.0, 0, 0, 0] * j), INVALID,
-         "keyframes[1].pose.local_rotations_wxyz"),
+         "keyframes[1].pose.local_rotations_wxyz[0]"),
     _bad(lambda r, j: _set_pose(r, 1, [0, 1, 0], [math.nan, 0, 0, 0] * j), INVALID,
          "keyframes[1].pose.local_rotations_wxyz"),
     _bad(lambda r, j: _set_pose(r, 1, [0, math.inf, 0], _good_rotations(j)), INVALID,

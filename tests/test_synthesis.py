@@ -16,7 +16,7 @@ from dmg.evaluation import metrics
 from dmg.index import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
-from dmg.motion.contacts import detect_contacts
+from dmg.motion.contacts import detect_contacts, floor_levels, foot_skate_cm_s
 from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import (
     ExplicitPose,
@@ -347,12 +347,12 @@ def test_clean_foot_skate_reduces_skate_and_keeps_keys(db: Database, walk_segmen
     root[:, 0] += 0.3 * np.sin(np.pi * phase)
     lpos = np.repeat(skel.offsets[None], t.size, axis=0)
     lpos[:, skel.root] = root
-    floor = metrics.floor_heights(g, foot)
-    base = metrics.foot_skate_cm_s(g, fps, foot, floor)
-    before = metrics.foot_skate_cm_s(rot.fk(lrot, lpos, skel.parents)[1], fps, foot, floor)
+    floor = floor_levels(g[:, foot, 1])
+    base = foot_skate_cm_s(g, fps, foot, floor)
+    before = foot_skate_cm_s(rot.fk(lrot, lpos, skel.parents)[1], fps, foot, floor)
     lr2, rr2 = clean_foot_skate(skel, db.roles, lrot, root, contacts, keys)
     lpos[:, skel.root] = rr2
-    after = metrics.foot_skate_cm_s(rot.fk(lr2, lpos, skel.parents)[1], fps, foot, floor)
+    after = foot_skate_cm_s(rot.fk(lr2, lpos, skel.parents)[1], fps, foot, floor)
     # Most of the added skate is removed (the drift moves feet during real contacts).
     assert before > base + 2.0
     assert after - base < 0.5 * (before - base)

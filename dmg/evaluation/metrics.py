@@ -18,38 +18,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
-from dmg.motion.contacts import floor_levels
-
-SKATE_H_M = 0.02
-
-
-def floor_heights(
-    gpos: NDArray[np.floating], joints: list[int] | tuple[int, ...]
-) -> NDArray[np.float64]:
-    """Floor level ``(C,)`` metres of ``joints`` in global positions ``(F, J, 3)``: their
-    heights through :func:`dmg.motion.contacts.floor_levels` (the one definition)."""
-    return floor_levels(np.asarray(gpos)[:, list(joints), 1])
-
-
-def foot_skate_cm_s(
-    gpos: NDArray[np.floating],
-    fps: float,
-    joints: list[int] | tuple[int, ...],
-    floor_m: NDArray[np.floating] | None = None,
-) -> float:
-    """Mean height-weighted horizontal foot speed in cm/s.
-
-    Weight ``clamp(2 - 2**(h/H), 0, 1)`` with ``h`` the height above the joint's floor level
-    (``floor_m``, by default the motion's own :func:`floor_heights`) and ``H`` = 2 cm.
-    """
-    p = np.asarray(gpos, np.float64)[:, list(joints)]
-    if p.shape[0] < 2:
-        return 0.0
-    floor = floor_heights(gpos, joints) if floor_m is None else np.asarray(floor_m)
-    h = 0.5 * (p[1:, :, 1] + p[:-1, :, 1]) - floor
-    w = np.clip(2.0 - np.power(2.0, h / SKATE_H_M), 0.0, 1.0)
-    v = np.linalg.norm(p[1:, :, [0, 2]] - p[:-1, :, [0, 2]], axis=-1) * fps
-    return float(np.mean(w * v) * 100.0)
 
 
 def l2p_cm(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:

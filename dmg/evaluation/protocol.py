@@ -48,6 +48,7 @@ from dmg.index.labels import matches
 from dmg.io import MOTION_SUFFIXES, load_motion
 from dmg.io.atomic import atomic_path
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import floor_levels, foot_skate_cm_s
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import (
     ExplicitPose,
@@ -57,7 +58,6 @@ from dmg.synthesis import (
     concatenate,
     synthesize,
 )
-from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.keys import frames_every
 
 log = logging.getLogger(__name__)
@@ -139,14 +139,6 @@ def _fk(skel: Skeleton, lrot: NDArray[np.floating], root: NDArray[np.floating]
     return rot.fk(np.asarray(lrot, np.float64), skel.local_positions(root), skel.parents)
 
 
-def diagnostic(s: Segment, key: str) -> float:
-    """One diagnostics figure of a segment, whether ``Segment.diagnostics`` is still the
-    dict or already the typed record."""
-    # TEMP until h1 merges (Segment.diagnostics becomes a PairDiagnostics): then getattr only.
-    d = s.diagnostics
-    return float(getattr(d, key) if isinstance(d, PairDiagnostics) else d[key])
-
-
 def score(
     skel: Skeleton, gt_lrot: NDArray[np.floating], gt_root: NDArray[np.floating],
     lrot: NDArray[np.floating], root: NDArray[np.floating], keys: NDArray[np.int64],
@@ -167,7 +159,7 @@ def score(
     between = np.ones(F, bool)
     between[keys] = False
     foot = list(foot_joints)
-    floor = metrics.floor_heights(g_pos, foot)
+    floor = floor_levels(g_pos[:, foot, 1])
     out: dict[str, float] = {}
     if between.any():
         out["l2p_cm"] = metrics.l2p_cm(p_pos[between], g_pos[between])
@@ -184,8 +176,8 @@ def score(
     else:
         out.update(l2p_cm=float("nan"), mpjpe_cm=float("nan"), l2q=float("nan"),
                    npss=float("nan"))
-    out["foot_skate_cm_s"] = metrics.foot_skate_cm_s(p_pos, fps, foot, floor)
-    out["gt_foot_skate_cm_s"] = metrics.foot_skate_cm_s(g_pos, fps, foot, floor)
+    out["foot_skate_cm_s"] = foot_skate_cm_s(p_pos, fps, foot, floor)
+    out["gt_foot_skate_cm_s"] = foot_skate_cm_s(g_pos, fps, foot, floor)
     out["key_error_mm"] = metrics.max_key_error_m(p_pos[keys], g_pos[keys]) * 1000.0
     acc_gt = metrics.acceleration_p99(g_pos, fps)
     acc = metrics.acceleration_p99(p_pos, fps)
@@ -307,8 +299,8 @@ def evaluate_clip(
         clip=motion.name, label=label, gap_s=float(gap_s), frames=span, keys=int(keys.size),
         excluded_from_index=excluded, metrics=results,
         connected=[bool(s.connected) for s in segs],
-        pair_ms=[diagnostic(s, "ms") for s in segs],
-        search_ms=[diagnostic(s, "search_ms") for s in segs],
+        pair_ms=[s.diagnostics.ms for s in segs],
+        search_ms=[s.diagnostics.search_ms for s in segs],
         first_segment_ms=first_ms, motions=clip_motions,
     )
 

@@ -23,6 +23,9 @@ SPEED_OFF = 1.05
 
 # Percentile of a joint's height over a clip taken as its floor level (see floor_levels).
 FLOOR_PERCENTILE = 2.0
+# Height scale of the foot-skate weight: a foot 2 cm above its floor counts fully as planted
+# at 0 cm and not at all from 2 cm up.
+SKATE_H_M = 0.02
 
 
 def floor_levels(heights: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -85,3 +88,24 @@ def contact_changes(contacts: NDArray[np.bool_]) -> NDArray[np.bool_]:
     out = np.zeros(c.shape[0], dtype=bool)
     out[1:] = np.any(c[1:] != c[:-1], axis=-1)
     return out
+
+
+def foot_skate_cm_s(
+    gpos: NDArray[np.floating],
+    fps: float,
+    joints: list[int] | tuple[int, ...],
+    floor_m: NDArray[np.floating] | None = None,
+) -> float:
+    """Mean height-weighted horizontal foot speed in cm/s.
+
+    Weight ``clamp(2 - 2**(h/H), 0, 1)`` with ``h`` the height above the joint's floor level
+    (``floor_m``, by default the motion's own :func:`floor_levels`) and ``H`` = 2 cm.
+    """
+    p = np.asarray(gpos, np.float64)[:, list(joints)]
+    if p.shape[0] < 2:
+        return 0.0
+    floor = floor_levels(p[..., 1]) if floor_m is None else np.asarray(floor_m)
+    h = 0.5 * (p[1:, :, 1] + p[:-1, :, 1]) - floor
+    w = np.clip(2.0 - np.power(2.0, h / SKATE_H_M), 0.0, 1.0)
+    v = np.linalg.norm(p[1:, :, [0, 2]] - p[:-1, :, [0, 2]], axis=-1) * fps
+    return float(np.mean(w * v) * 100.0)

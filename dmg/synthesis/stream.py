@@ -21,11 +21,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg.evaluation import metrics
-from dmg.index import Database, leg_length
+from dmg.index import Database
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import foot_skate_cm_s
 from dmg.motion.curves import smoothstep
+from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.blend import (
     Piece,
@@ -408,7 +409,7 @@ def _diagnose(
     used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
     conn = res.connection
     foot = list(db.roles.contact_joints)
-    skate = round(metrics.foot_skate_cm_s(g, db.fps, foot), 3)
+    skate = round(foot_skate_cm_s(g, db.fps, foot), 3)
     key_error = float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max()))
     return PairDiagnostics(
         pair_index=i,
