@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from test_server import _keys, _walk_clip, db, server, small_index  # noqa: F401 - fixtures
 
-from dmg.cli import build_parser
+from dmg.cli import build_parser, evaluate
 from dmg.cli import main as dmg_main
 from dmg.cli.synth import options_from_args, parse_labels
 from dmg.index import Database
@@ -123,3 +123,12 @@ def test_label_with_two_values_reaches_the_search(
     out = tmp_path / "bad.bvh"
     assert dmg_main(["synth", *_where(kind, small_index, server), *argv, "-o", str(out),
                      "--label", "content=walk,swim"]) == 2
+
+
+def test_eval_and_synth_read_label_flags_alike() -> None:
+    # One parser for every KEY=VALUE label flag: commas separate values, repeats accumulate.
+    want = {"content": ["walk", "run"], "style": ["happy"]}
+    assert parse_labels(["content=walk,run", "style=happy"]) == want
+    assert evaluate._labels("--labels", ["content=walk", "content=run", "style=happy"]) == want
+    with pytest.raises(SystemExit, match="--search-label"):
+        evaluate._labels("--search-label", ["content"])

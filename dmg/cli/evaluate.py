@@ -9,21 +9,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dmg.cli.synth import parse_labels
 from dmg.evaluation import protocol as ev
 from dmg.index import Database, DatabaseError
 from dmg.io.atomic import atomic_write
 from dmg.synthesis import RequestError, SynthesisOptions
 
 
-def _pairs(flag: str, pairs: list[str] | None) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {}
-    for p in pairs or []:
-        for item in p.split(","):
-            if "=" not in item:
-                raise SystemExit(f"dmg eval: {flag} wants KEY=VALUE, got {item!r}")
-            k, v = item.split("=", 1)
-            out.setdefault(k.strip(), []).append(v.strip())
-    return out
+def _labels(flag: str, items: list[str] | None) -> dict[str, list[str]]:
+    try:
+        return parse_labels(items, flag)
+    except RequestError as e:
+        raise SystemExit(f"dmg eval: {e}") from None
 
 
 def _jsonable(x: Any) -> Any:
@@ -54,7 +51,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if any(g * db.fps < 1 for g in gaps):
         print("dmg eval: error: every --gap must be at least one frame", file=sys.stderr)
         return 2
-    opts = SynthesisOptions(labels=_pairs("--search-label", args.search_label), seed=args.seed)
+    opts = SynthesisOptions(labels=_labels("--search-label", args.search_label), seed=args.seed)
     if args.k is not None:
         opts.k = args.k
     if args.b is not None:
@@ -67,7 +64,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     db.prepare(opts.labels or None)
     drawn: list[ev.ClipResult] = []  # results that kept their motions for --previews
     try:
-        report = ev.evaluate(db, files, gaps, opts, select=_pairs("--labels", args.labels),
+        report = ev.evaluate(db, files, gaps, opts, select=_labels("--labels", args.labels),
                              limit=args.limit, progress=not args.quiet,
                              previews=args.previews_count if args.previews else 0,
                              on_result=lambda r: drawn.append(r) if r.motions else None)
@@ -130,10 +127,11 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--previews-format", choices=("png", "gif"), default="png",
                    help="png: one row per method; gif: one column per method (default png)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate at most N clips")
-    p.add_argument("--labels", action="append", metavar="KEY=VALUE",
-                   help="evaluate only held-out clips with these labels, e.g. content=walk")
-    p.add_argument("--search-label", action="append", metavar="KEY=VALUE",
-                   help="restrict the search to index clips with these labels")
+    p.add_argument("--labels", action="append", metavar="KEY=VALUE[,VALUE]",
+                   help="evaluate only held-out clips with these labels, e.g. content=walk,run "
+                        "(repeatable; values of one key are alternatives)")
+    p.add_argument("--search-label", action="append", metavar="KEY=VALUE[,VALUE]",
+                   help="restrict the search to index clips with these labels (as --labels)")
     p.add_argument("--k", type=int, help="neighbours per expanded node")
     p.add_argument("--b", type=int, help="nodes expanded per tree and iteration")
     p.add_argument("--iterations", type=int, help="search iterations per pair")

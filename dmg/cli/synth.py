@@ -70,14 +70,16 @@ class UsageError(Exception):
 # The request from the command line
 
 
-def parse_labels(items: Iterable[str] | None) -> dict[str, list[str]]:
+def parse_labels(items: Iterable[str] | None, flag: str = "--label") -> dict[str, list[str]]:
     """``["content=walk,run", "style=happy"]`` -> ``{"content": ["walk", "run"], "style":
-    ["happy"]}``: values split on commas, a key given twice accumulates values."""
+    ["happy"]}``: values split on commas, a key given twice accumulates values. The one
+    parser of ``KEY=VALUE`` label flags (``dmg synth --label``, ``dmg eval --labels`` and
+    ``--search-label``); errors name ``flag``."""
     out: dict[str, list[str]] = {}
     for item in items or []:
         key, sep, values = item.partition("=")
         if not sep or not key.strip() or not values.strip():
-            raise RequestError("--label", f"expects KEY=VALUE[,VALUE...], got {item!r}")
+            raise RequestError(flag, f"expects KEY=VALUE[,VALUE...], got {item!r}")
         bucket = out.setdefault(key.strip(), [])
         for v in (v.strip() for v in values.split(",")):
             if v and v not in bucket:
