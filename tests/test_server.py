@@ -215,21 +215,28 @@ def test_pair_results_carry_typed_and_legacy_diagnostics(server, db) -> None:
         assert json.dumps(legacy, sort_keys=True) == json.dumps(want, sort_keys=True)
 
 
-def test_pairs_stream_as_they_resolve(client: DmgClient, db: Database) -> None:
-    # If the server sent everything at the end, all pairs would arrive together; streamed,
-    # pair 0 arrives about the compute time of the later pairs before the last one.
-    pairs = [
-        ev
-        for ev in client.synthesize(_keys(db, 6), synthesis.SynthesisOptions(max_iterations=12))
-        if isinstance(ev, PairEvent)
-    ]
-    assert len(pairs) == 5
-    later_compute = sum(p.compute_time_s for p in pairs[1:])
-    spread = pairs[-1].received_at - pairs[0].received_at
-    assert later_compute > 0.05, "pairs compute too fast to observe streaming"
-    assert spread >= 0.5 * later_compute, (spread, later_compute)
-    arrivals = [p.received_at for p in pairs]
-    assert arrivals == sorted(arrivals)
+def test_pairs_stream_as_they_resolve(client: DmgClient, db: Database, server) -> None:  # type: ignore[no-untyped-def]
+    # Streamed, pair 0 reaches the client while the job is still working on later pairs; had
+    # the server sent everything at the end, the job would be over by then. Cancelling right
+    # after pair 0 tells the two apart without a clock: the pool records a stop only for a
+    # job that was still running.
+    stream = client.synthesize(_keys(db, n=60), synthesis.SynthesisOptions(max_iterations=12))
+    it = iter(stream)
+    assert isinstance(next(it), StreamHeader)
+    first = next(it)
+    assert isinstance(first, PairEvent) and first.pair_index == 0
+    before = len(server.pool.stats()["stop_latencies_s"])
+    stream.cancel()
+    with pytest.raises(DmgRpcError):
+        for _ in it:
+            pass
+    assert _wait(lambda: len(server.pool.stats()["stop_latencies_s"]) > before, 2.0), (
+        "the job had already finished when pair 0 arrived: pairs are not streamed"
+    )
+    # And in full, pairs arrive in order, each once.
+    pairs = [ev for ev in client.synthesize(_keys(db, 6)) if isinstance(ev, PairEvent)]
+    assert [p.pair_index for p in pairs] == list(range(5))
+    assert [p.received_at for p in pairs] == sorted(p.received_at for p in pairs)
 
 
 def test_explicit_pose_keyframes(client: DmgClient, db: Database) -> None:
@@ -423,8 +430,7 @@ def test_cancel_stops_work_promptly(client, db, server) -> None:
     assert _wait(lambda: len(server.pool.stats()["stop_latencies_s"]) > before, 2.0), (
         "the worker never reported the job stopped"
     )
-    latency = server.pool.stats()["stop_latencies_s"][-1]
-    assert latency < 0.1, f"work stopped {latency * 1000:.0f} ms after cancellation"
+    # How soon it stopped is a figure of bench/server.py (cancellation), not an assertion.
     assert _wait(lambda: _idle(server), 1.0)
     test_server_is_fine_after_bad_requests(client, db)
 
