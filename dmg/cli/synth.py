@@ -39,7 +39,6 @@ from dmg.io import MotionFormatError, load_motion, save_motion
 from dmg.io.atomic import atomic_write
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 from dmg.synthesis import (
-    ExplicitPose,
     Keyframe,
     RequestError,
     Segment,
@@ -48,7 +47,7 @@ from dmg.synthesis import (
     synthesize,
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.keys import frames_every, load_keys
+from dmg.synthesis.keys import frames_every, keyframes_at, load_keys
 from dmg_clients.client import (
     DmgClient,
     DmgRpcError,
@@ -110,19 +109,6 @@ class KeyRequest:
     units: SourceUnits | None = None
 
 
-def _explicit_keys(motion: Motion, frames: list[int]) -> list[Keyframe]:
-    return [
-        Keyframe(
-            time_s=f / motion.fps,
-            pose=ExplicitPose(
-                root_position=np.asarray(motion.root_positions[f], np.float64),
-                local_rotations=np.asarray(motion.local_rotations[f], np.float64),
-            ),
-        )
-        for f in frames
-    ]
-
-
 def request_from_args(
     args: argparse.Namespace, clip_frames: Mapping[str, int], fps: float
 ) -> KeyRequest:
@@ -143,7 +129,7 @@ def request_from_args(
             duration = (clip_frames[source] - 1) / fps
         else:
             motion = load_motion(source)
-            keys = _explicit_keys(motion, frames_every(motion.num_frames, motion.fps, args.every))
+            keys = keyframes_at(motion, frames_every(motion.num_frames, motion.fps, args.every))
             req = KeyRequest(keys, SynthesisOptions(), motion.skeleton, motion.units)
             key_clip, duration = motion.name, motion.duration_s
         if len(keys) < 2:

@@ -8,6 +8,7 @@ Clips must share one joint topology, root and frame rate; bone-length variants o
 from __future__ import annotations
 
 import functools
+import multiprocessing
 import os
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -126,6 +127,18 @@ def read_clips(paths: list[str], role_overrides: dict[str, str] | None = None) -
     ]
 
 
+def _pool_context() -> multiprocessing.context.BaseContext:
+    """Worker processes start from a clean fork server, not a fork of the caller: a caller
+    such as a test runner or a server already runs threads (gRPC, pool managers), and a
+    forked child inherits their objects without the threads, so a finalizer that joins one
+    spins forever, and signal handlers installed by the caller run in the child too."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])  # the fork server imports numpy/scipy/dmg once
+    return ctx
+
+
 def ingest(
     files: Sequence[Path],
     *,
@@ -145,7 +158,7 @@ def ingest(
     chunks = [names[i : i + chunk] for i in range(0, len(names), chunk)]
     try:
         if workers > 1 and len(chunks) > 1:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as ex:
                 work = functools.partial(read_clips, role_overrides=role_overrides)
                 for part in ex.map(work, chunks):
                     clips.extend(part)

@@ -218,15 +218,9 @@ def frames_every(num_frames: int, fps: float, every_s: float) -> list[int]:
     return sorted({*steps.tolist(), num_frames - 1})
 
 
-def keyframes_from_clip(motion: Motion, every_s: float) -> tuple[list[Keyframe], list[int]]:
-    """Keys every ``every_s`` seconds of the clip, its last frame included
-    (:func:`frames_every`), as explicit poses. Returns the keys and their frame indices."""
-    frames = frames_every(motion.num_frames, motion.fps, every_s)
-    if len(frames) < 2:
-        raise RequestError(
-            "every", f"{every_s} s gives fewer than 2 keys in a {motion.duration_s:.2f} s clip"
-        )
-    keys = [
+def keyframes_at(motion: Motion, frames: list[int]) -> list[Keyframe]:
+    """Explicit-pose keys at ``frames`` of ``motion`` (time ``frame / fps`` seconds)."""
+    return [
         Keyframe(
             time_s=f / motion.fps,
             pose=ExplicitPose(
@@ -236,4 +230,15 @@ def keyframes_from_clip(motion: Motion, every_s: float) -> tuple[list[Keyframe],
         )
         for f in frames
     ]
+
+
+def keyframes_from_clip(motion: Motion, every_s: float) -> tuple[list[Keyframe], list[int]]:
+    """Keys every ``every_s`` seconds of the clip, its last frame included
+    (:func:`frames_every`), as explicit poses. Returns the keys and their frame indices."""
+    frames = frames_every(motion.num_frames, motion.fps, every_s)
+    if len(frames) < 2:
+        raise RequestError(
+            "every", f"{every_s} s gives fewer than 2 keys in a {motion.duration_s:.2f} s clip"
+        )
+    keys = keyframes_at(motion, frames)
     return keys, frames
