@@ -67,6 +67,10 @@ def problem_from_request_error(err: RequestError) -> RequestProblem:
 
 
 def skeleton_to_proto(skeleton: Skeleton) -> pb.Skeleton:
+    """A :class:`Skeleton` on the wire, with its source rotation orders and end sites (so a
+    BVH written from streamed frames has the source's channels, as one written locally)."""
+    ends = skeleton.end_sites
+    has_ends = ends is not None and bool(np.isfinite(ends).any())
     return pb.Skeleton(
         joint_names=list(skeleton.names),
         parent_indices=[int(p) for p in skeleton.parents],
@@ -74,7 +78,12 @@ def skeleton_to_proto(skeleton: Skeleton) -> pb.Skeleton:
         root_joint_index=int(skeleton.root),
         up_axis=pb.UP_AXIS_Y,
         metres_per_unit=1.0,
+        rotation_orders=list(skeleton.rotation_orders or ()),
+        end_sites=np.asarray(ends, np.float64).ravel().tolist() if has_ends else [],
     )
+
+
+_EULER_ORDERS = frozenset(("xyz", "xzy", "yxz", "yzx", "zxy", "zyx"))
 
 
 def skeleton_from_proto(msg: pb.Skeleton) -> Skeleton:
@@ -83,11 +92,22 @@ def skeleton_from_proto(msg: pb.Skeleton) -> Skeleton:
     offsets = np.asarray(msg.rest_offsets, dtype=np.float64)
     if offsets.shape != (n * 3,):
         raise ValueError(f"rest_offsets must hold {n} x 3 values, got {offsets.shape[0]}")
+    orders = tuple(str(o).lower() for o in msg.rotation_orders)
+    if orders and (len(orders) != n or not set(orders) <= _EULER_ORDERS):
+        raise ValueError(
+            f"rotation_orders must be empty or {n} Euler orders such as 'zxy', got "
+            f"{len(orders)} values"
+        )
+    ends = np.asarray(msg.end_sites, dtype=np.float64)
+    if ends.size and ends.shape != (n * 3,):
+        raise ValueError(f"end_sites must be empty or hold {n} x 3 values, got {ends.shape[0]}")
     return Skeleton(
         names=tuple(msg.joint_names),
         parents=np.asarray(msg.parent_indices, dtype=np.int32),
         offsets=offsets.reshape(n, 3),
         root=int(msg.root_joint_index),
+        end_sites=ends.reshape(n, 3) if ends.size else None,
+        rotation_orders=orders or None,
     )
 
 

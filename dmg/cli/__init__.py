@@ -1,4 +1,4 @@
-"""The ``dmg`` command line: index, datasets, synth, eval, preview, convert."""
+"""The ``dmg`` command line: index, datasets, keys, synth, status, eval, preview, convert."""
 
 from __future__ import annotations
 
@@ -12,6 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from dmg import __version__
+from dmg.cli.catalog import add_clips_parser
 from dmg.index import Database, DatabaseError
 from dmg.io.errors import MotionFormatError
 
@@ -83,6 +85,8 @@ _PLUGINS = (
     ("dmg.cli.synth", "register_cli"),
     ("dmg.cli.media", "register_cli"),
     ("dmg.cli.evaluate", "register_cli"),
+    ("dmg.cli.keys", "register_cli"),
+    ("dmg.cli.catalog", "register_cli"),
 )
 
 
@@ -92,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Dynamic Motion Graphs in-betweening: index mocap, synthesize, evaluate.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    p.add_argument("--version", action="version", version=f"dmg {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     idx = sub.add_parser("index", help="build or inspect a motion database index")
@@ -106,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("index", metavar="INDEX")
     i.add_argument("--json", action="store_true", help="machine-readable output")
     i.set_defaults(func=_cmd_index_info)
+    add_clips_parser(isub)
 
     for module, fn in _PLUGINS:
         try:

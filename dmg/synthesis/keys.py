@@ -32,6 +32,7 @@ from __future__ import annotations
 import difflib
 import json
 import os
+import re
 from collections.abc import Collection
 from pathlib import Path
 from typing import Any
@@ -95,17 +96,49 @@ def _placement(d: dict[str, Any], where: str) -> Placement:
     )
 
 
+def _numbers(v: Any) -> bool:
+    return isinstance(v, list) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+    )
+
+
 def _pose(d: dict[str, Any], where: str) -> ExplicitPose:
+    """An explicit pose; a malformed array names its exact path and the shape expected
+    (``J`` is the database skeleton's joint count, checked by ``validate``)."""
     _check_keys(d, POSE_KEYS, where)
-    arrays = []
     for key in POSE_KEYS:
-        try:
-            arrays.append(np.asarray(d[key], dtype=np.float64))
-        except KeyError:
-            raise RequestError(f"{where}.{key}", "missing") from None
-        except (TypeError, ValueError) as e:
-            raise RequestError(f"{where}.{key}", f"not an array of numbers ({e})") from None
-    return ExplicitPose(root_position=arrays[0], local_rotations=arrays[1])
+        if key not in d:
+            raise RequestError(f"{where}.{key}", "missing")
+    root, lrot = d["root_position_m"], d["local_rotations_wxyz"]
+    if not _numbers(root) or len(root) != 3:
+        raise RequestError(
+            f"{where}.root_position_m",
+            f"must be [x, y, z]: 3 numbers, metres, Y-up; got {_show(root)}",
+        )
+    if not isinstance(lrot, list) or not lrot:
+        raise RequestError(
+            f"{where}.local_rotations_wxyz",
+            f"must be a list of J rows [w, x, y, z], one per joint of the database skeleton "
+            f"(shape (J, 4)); got {_show(lrot)}",
+        )
+    for j, row in enumerate(lrot):
+        if not _numbers(row) or len(row) != 4:
+            raise RequestError(
+                f"{where}.local_rotations_wxyz[{j}]",
+                f"must be [w, x, y, z]: 4 numbers (a unit quaternion, w first); got "
+                f"{_show(row)} (the whole array has shape (J, 4), one row per joint; "
+                f"'dmg keys from' writes it from a motion file)",
+            )
+    return ExplicitPose(
+        root_position=np.asarray(root, dtype=np.float64),
+        local_rotations=np.asarray(lrot, dtype=np.float64),
+    )
+
+
+def _show(v: Any, limit: int = 40) -> str:
+    """``v`` as JSON, shortened for a message."""
+    text = json.dumps(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _keyframe(k: Any, where: str) -> Keyframe:
@@ -202,6 +235,17 @@ def keyframes_to_json(
             "exclude_clips": options.exclude_clips,
         }
     return res
+
+
+_NUMBER_LIST = re.compile(r"\[\s*(-?[0-9][^\[\]{}\"]*?)\s*\]", re.S)
+
+
+def dumps_keys(data: dict[str, Any]) -> str:
+    """A keys JSON document as text: indented, but every list of numbers (a position, a
+    quaternion) on one line, so a pose reads as one ``[w, x, y, z]`` row per joint."""
+    text = json.dumps(data, indent=2)
+    return _NUMBER_LIST.sub(lambda m: "[" + ", ".join(re.split(r",\s*", m.group(1))) + "]",
+                            text) + "\n"
 
 
 def frames_every(num_frames: int, fps: float, every_s: float) -> list[int]:

@@ -26,20 +26,24 @@ USD_FORMAT_USDC: UsdFormat
 USD_FORMAT_USDA: UsdFormat
 
 class Skeleton(_message.Message):
-    __slots__ = ("joint_names", "parent_indices", "rest_offsets", "root_joint_index", "up_axis", "metres_per_unit")
+    __slots__ = ("joint_names", "parent_indices", "rest_offsets", "root_joint_index", "up_axis", "metres_per_unit", "rotation_orders", "end_sites")
     JOINT_NAMES_FIELD_NUMBER: _ClassVar[int]
     PARENT_INDICES_FIELD_NUMBER: _ClassVar[int]
     REST_OFFSETS_FIELD_NUMBER: _ClassVar[int]
     ROOT_JOINT_INDEX_FIELD_NUMBER: _ClassVar[int]
     UP_AXIS_FIELD_NUMBER: _ClassVar[int]
     METRES_PER_UNIT_FIELD_NUMBER: _ClassVar[int]
+    ROTATION_ORDERS_FIELD_NUMBER: _ClassVar[int]
+    END_SITES_FIELD_NUMBER: _ClassVar[int]
     joint_names: _containers.RepeatedScalarFieldContainer[str]
     parent_indices: _containers.RepeatedScalarFieldContainer[int]
     rest_offsets: _containers.RepeatedScalarFieldContainer[float]
     root_joint_index: int
     up_axis: UpAxis
     metres_per_unit: float
-    def __init__(self, joint_names: _Optional[_Iterable[str]] = ..., parent_indices: _Optional[_Iterable[int]] = ..., rest_offsets: _Optional[_Iterable[float]] = ..., root_joint_index: _Optional[int] = ..., up_axis: _Optional[_Union[UpAxis, str]] = ..., metres_per_unit: _Optional[float] = ...) -> None: ...
+    rotation_orders: _containers.RepeatedScalarFieldContainer[str]
+    end_sites: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, joint_names: _Optional[_Iterable[str]] = ..., parent_indices: _Optional[_Iterable[int]] = ..., rest_offsets: _Optional[_Iterable[float]] = ..., root_joint_index: _Optional[int] = ..., up_axis: _Optional[_Union[UpAxis, str]] = ..., metres_per_unit: _Optional[float] = ..., rotation_orders: _Optional[_Iterable[str]] = ..., end_sites: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class BoneLengthVariant(_message.Message):
     __slots__ = ("index", "rest_offsets")

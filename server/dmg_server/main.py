@@ -24,6 +24,7 @@ import threading
 from pathlib import Path
 from types import FrameType
 
+from dmg import __version__
 from dmg.index import Database
 from dmg.io import datasets
 from dmg_server.service import start_server
@@ -63,6 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dmg-server", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    p.add_argument("--version", action="version", version=f"dmg-server {__version__}")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--index", help="index file (.dmgidx) to serve")
     src.add_argument(
