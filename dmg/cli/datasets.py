@@ -112,7 +112,10 @@ def _cmd_fetch(args: argparse.Namespace) -> int:
     except DatasetError as exc:
         print(f"error: {exc}", file=err)
         return 1
-    if not result.downloaded:
+    if result.unpacked_from is not None:
+        print(f"{args.name}: unpacked {result.unpacked_from} into {result.path} (once; later "
+              f"runs reuse it), nothing downloaded", file=err)
+    elif not result.downloaded:
         print(f"{args.name}: already present, nothing downloaded", file=err)
     for d in result.downloads:
         if d.pinned:

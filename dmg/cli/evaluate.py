@@ -62,41 +62,44 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print("dmg eval: error: --previews-count must be >= 0", file=sys.stderr)
         return 2
     db.prepare(opts.labels or None)
-    drawn: list[ev.ClipResult] = []  # results that kept their motions for --previews
+    results: list[ev.ClipResult] = []
     try:
         report = ev.evaluate(db, files, gaps, opts, select=_labels("--labels", args.labels),
                              limit=args.limit, progress=not args.quiet,
                              previews=args.previews_count if args.previews else 0,
-                             on_result=lambda r: drawn.append(r) if r.motions else None)
+                             on_result=results.append)
     except RequestError as e:
         print(f"dmg eval: error: {e}", file=sys.stderr)
         return 2
     report["index"] = str(Path(args.index).resolve())
     report["holdout"] = str(Path(args.holdout).resolve())
     print(ev.format_table(report["table"]))
+    if report["table"]:
+        print("\ncolumns (means over clips; see dmg eval --help):")
+        print(ev.columns_help())
+    print()
+    print(_counts(report))
     n_ex = len(report["excluded_from_index"])
-    print(f"\n{report['clips_evaluated']} clip(s) evaluated, {len(report['skipped'])} skipped, "
-          f"{report['wall_s']:.1f} s")
     if n_ex:
+        shown = ", ".join(report["excluded_from_index"][:3])
         print(f"note: {n_ex} held-out clip(s) are also in the index; excluded from the search "
-              f"with exclude_clips ({', '.join(report['excluded_from_index'][:3])}...)")
+              f"with exclude_clips ({shown}{', ...' if n_ex > 3 else ''})")
     for err in report["errors"]:
         print(f"error: {err['clip']} at {err['gap_s']:g} s: {err['error']}", file=sys.stderr)
-    if report["errors"]:
-        print(f"{len(report['errors'])} clip/gap run(s) crashed in synthesis (not in the table)")
-    for s in report["skipped"][:5]:
-        print(f"skipped: {s['clip']}: {s['reason']}", file=sys.stderr)
+    for line in skip_lines(report["skipped"], args.show_skipped):
+        print(line, file=sys.stderr)
     if args.previews:
         report["previews"] = []
-        for r in drawn:
+        for r in ev.choose_previews(results, args.previews_count):
             try:
                 path = ev.preview_clip(r, ev.preview_path(args.previews, r, args.previews_format))
             except (ValueError, OSError) as e:
                 print(f"dmg eval: error: preview of {r.clip}: {e}", file=sys.stderr)
                 continue
-            r.motions = None
             report["previews"].append(str(path))
             print(f"wrote preview {path}")
+        for r in results:
+            r.motions = None
     if args.json:
         with atomic_write(args.json) as f:
             json.dump(_jsonable(report), f, indent=1)
@@ -106,12 +109,42 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0 if report["clips_evaluated"] else 1
 
 
+def _counts(report: dict[str, Any]) -> str:
+    """Clips and clip x gap runs, counted apart."""
+    gaps = ", ".join(f"{g:g}" for g in report["gaps_s"])
+    text = (f"{report['clips_evaluated']} clip(s) evaluated of {report['clips_selected']} "
+            f"selected; {report['runs_evaluated']} clip x gap run(s) at gap(s) {gaps} s")
+    if report["runs_skipped"]:
+        text += f", {report['runs_skipped']} run(s) skipped"
+    if report["runs_crashed"]:
+        text += f", {report['runs_crashed']} crashed in synthesis (not in the table)"
+    if report["clips_unreadable"]:
+        text += f"; {report['clips_unreadable']} clip(s) unreadable"
+    return text + f"; {report['wall_s']:.1f} s"
+
+
+def skip_lines(skipped: list[dict[str, Any]], limit: int) -> list[str]:
+    """One line per skipped run or file, ``skipped: CLIP at G s: REASON`` (the clip named
+    once), at most ``limit`` (0: all), then ``... and N more``."""
+    lines = []
+    for s in skipped:
+        at = f" at {float(s['gap_s']):g} s" if "gap_s" in s else ""
+        lines.append(f"skipped: {s['clip']}{at}: {s['reason']}")
+    if limit and len(lines) > limit:
+        more = len(lines) - limit
+        lines = [*lines[:limit], f"... and {more} more skipped (all listed under 'skipped' in "
+                 f"--json, or use --show-skipped 0)"]
+    return lines
+
+
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "eval", help="evaluate in-betweening on held-out clips against baselines",
         description="Keys every --gap seconds of each held-out clip, synthesis through them, "
         "and L2P/L2Q/NPSS/foot skate/key error/smoothness/success/latency against ground "
-        "truth, beside interpolation and zero-velocity baselines, split by content label.")
+        "truth, beside interpolation and zero-velocity baselines, split by content label.",
+        epilog="Table columns (means over the clips of a row):\n" + ev.columns_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--index", required=True, metavar="INDEX", help="index from 'dmg index build'")
     p.add_argument("--holdout", required=True, metavar="DIR", help="folder of held-out clips")
     p.add_argument("--gap", type=float, action="append", metavar="SECONDS",
@@ -122,8 +155,11 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="draw stick figures of ground truth, dmg and interpolation for a few "
                    "clips into DIR (CLIP_gapGs.png or .gif, one per gap)")
     p.add_argument("--previews-count", type=int, default=3, metavar="N",
-                   help="clips to draw: the first clip of each content label in turn "
+                   help="clips to draw, each at every gap: spread over kinds of motion "
+                   "(walk, run, wave, raise, ...), preferring clips long enough for every gap "
                    "(default 3)")
+    p.add_argument("--show-skipped", type=int, default=10, metavar="N",
+                   help="print at most N skipped runs, then 'and N more' (0: all; default 10)")
     p.add_argument("--previews-format", choices=("png", "gif"), default="png",
                    help="png: one row per method; gif: one column per method (default png)")
     p.add_argument("--limit", type=int, metavar="N", help="evaluate at most N clips")

@@ -72,6 +72,8 @@ def remote_export(
 def refusal(server: str, e: DmgRpcError) -> tuple[str, int]:
     """``(message, exit code)`` of a failed call."""
     if e.code in _REFUSED:
-        where = f" ({e.field})" if e.field else ""
-        return f"server refused the request{where}: {e.details}", 2
+        # The server's details already start with the field ("keyframes[1].time_s: ..."):
+        # name it once.
+        named = not e.field or e.details.startswith(f"{e.field}:")
+        return f"server refused the request: {e.details if named else f'{e.field}: {e.details}'}", 2
     return f"{server}: {e.code.name}: {e.details}", 1

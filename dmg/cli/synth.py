@@ -13,8 +13,12 @@ library's :func:`~dmg.synthesis.synthesize` in this process, or the stream of a 
   repeated flags merge;
 - output by extension; with ``--server`` a ``.usda``/``.usdc`` is written by the server
   (``ExportUsd``) unless ``--preview`` needs the frames here;
-- a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per message
-  (``{"type": "header"|"pair"|"summary", ..., "received_at": unix seconds}``).
+- a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per line,
+  the same objects for both sources: ``header``, one ``pair`` per pair, ``summary``, and always
+  a last ``result`` line (``status`` ok/error/interrupted, ``code``, ``field``, ``message``),
+  also when the run fails or is interrupted (schema in the README, "JSON lines").
+
+``--index`` and ``--server`` together are refused (the server has its own database).
 
 Exit codes: 0 done (also when some pairs were not connected: they are reported), 2 bad input or
 the server refused the request, 1 anything else (server unreachable, I/O), 130 interrupted.
@@ -47,6 +51,7 @@ from dmg.synthesis import (
     synthesize,
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.request import validate
 from dmg.synthesis.keys import frames_every, keyframes_at, load_keys
 from dmg_clients.client import (
     DmgClient,
@@ -151,45 +156,79 @@ def request_from_args(
 
 @dataclass
 class Progress:
-    """Prints one line (or JSON object) per resolved pair and collects the diagnostics."""
+    """Prints one line (text) or one JSON object (``jsonl``) per resolved pair and collects
+    the diagnostics. In jsonl the objects are the same for both sources (schema in the README,
+    "JSON lines"): one ``header``, one ``pair`` per pair in pair order, one ``summary``, then
+    the final ``result`` line (:func:`result_line`)."""
 
     jsonl: bool
     pair_count: int
     diagnostics: list[PairDiagnostics] = field(default_factory=list)
+    header_sent: bool = False
+    summary_sent: bool = False
+    frame_count: int = 0  # frames of the output so far
+    compute_time_s: float = 0.0
 
     def _emit(self, obj: Mapping[str, object]) -> None:
-        sys.stdout.write(json.dumps(obj, default=float) + "\n")
-        sys.stdout.flush()
+        emit_json(obj)
+
+    def header(self, keyframe_count: int, fps: float, joints: int, received_at: float) -> None:
+        """The ``header`` object (once, before the first pair)."""
+        if self.header_sent:
+            return
+        self.header_sent = True
+        if self.jsonl:
+            self._emit({"type": "header", "pair_count": self.pair_count,
+                        "keyframe_count": keyframe_count, "fps": fps, "joints": joints,
+                        "received_at": received_at})
 
     def pair(
         self,
         d: PairDiagnostics,
-        frames: int,
+        frame_count: int,
         compute_time_s: float,
         received_at: float,
         start_frame: int | None = None,
     ) -> None:
-        """``frames``: frames of the pair in the output (pair 0 holds key 0, every pair its
-        end key); ``d.frames`` counts both keys."""
+        """``frame_count``: frames this pair adds to the output (pair 0 holds key 0, every
+        pair its end key, so they sum to the output's frames); ``d.frames`` is the pair's span
+        key to key with both keys counted (``frame_count + 1`` for every pair after 0)."""
         self.diagnostics.append(d)
+        start = self.frame_count if start_frame is None else int(start_frame)
+        self.frame_count = start + int(frame_count)
+        self.compute_time_s += float(compute_time_s)
         if self.jsonl:
-            obj: dict[str, object] = {
-                "type": "pair", "pair_index": d.pair_index, "frames": frames,
-                "connected": d.connected, "compute_time_s": compute_time_s,
-                "diagnostics": d.as_dict(), "received_at": received_at,
-            }
-            if start_frame is not None:
-                obj["start_frame"] = start_frame
-            self._emit(obj)
+            self._emit({
+                "type": "pair", "pair_index": d.pair_index, "start_frame": start,
+                "frame_count": frame_count, "connected": d.connected,
+                "compute_time_s": compute_time_s, "diagnostics": d.as_dict(),
+                "received_at": received_at,
+            })
             return
         mark = "ok " if d.connected else "BEST-EFFORT"
         print(
-            f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {d.frames:4d} "
+            f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {frame_count:4d} "
             f"warp {d.time_warp:.3f} iter {d.iterations:2d} "
             f"nodes {d.out_tree_nodes}+{d.in_tree_nodes} "
             f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms",
             flush=True,
         )
+
+    def summary(self, received_at: float, queue_time_s: float = 0.0,
+                compute_time_s: float | None = None) -> None:
+        """The ``summary`` object (once, after the last pair)."""
+        if self.summary_sent:
+            return
+        self.summary_sent = True
+        if self.jsonl:
+            unconnected = [d.pair_index for d in self.diagnostics if not d.connected]
+            self._emit({"type": "summary", "pair_count": len(self.diagnostics),
+                        "connected_pair_count": len(self.diagnostics) - len(unconnected),
+                        "unconnected_pair_indices": unconnected,
+                        "frame_count": self.frame_count,
+                        "compute_time_s": (self.compute_time_s if compute_time_s is None
+                                           else compute_time_s),
+                        "queue_time_s": queue_time_s, "received_at": received_at})
 
     def local(self, seg: Segment) -> None:
         """A segment synthesized in this process."""
@@ -203,17 +242,27 @@ class Progress:
                       ev.start_frame)
         elif isinstance(ev, ExportProgress):
             self.pair(ev.diagnostics, ev.frame_count, ev.compute_time_s, ev.received_at)
-        elif not self.jsonl:
-            return
         elif isinstance(ev, StreamHeader):
-            self._emit({"type": "header", "pair_count": ev.pair_count, "fps": ev.fps,
-                        "joints": ev.skeleton.num_joints, "received_at": ev.received_at})
+            self.header(ev.keyframe_count, ev.fps, ev.skeleton.num_joints, ev.received_at)
         elif isinstance(ev, StreamSummary):
-            self._emit({"type": "summary", "pair_count": ev.pair_count,
-                        "connected_pair_count": ev.connected_pair_count,
-                        "unconnected_pair_indices": ev.unconnected_pair_indices,
-                        "frame_count": ev.frame_count, "compute_time_s": ev.compute_time_s,
-                        "queue_time_s": ev.queue_time_s, "received_at": ev.received_at})
+            self.summary(ev.received_at, ev.queue_time_s, ev.compute_time_s)
+
+
+def emit_json(obj: Mapping[str, object]) -> None:
+    """One JSON object on one line of stdout, flushed (NaN written as null)."""
+    sys.stdout.write(json.dumps(_finite(obj), default=float) + "\n")
+    sys.stdout.flush()
+
+
+def _finite(x: object) -> object:
+    """``x`` with NaN and Inf floats as None (JSON has neither)."""
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, Mapping):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
 
 
 # --------------------------------------------------------------------------------------------
@@ -234,9 +283,23 @@ class Outcome:
     where: str
 
 
-def _fail(message: str, code: int = 2) -> int:
-    print(f"dmg synth: {message}", file=sys.stderr)
-    return code
+class SynthFailure(Exception):
+    """Why ``dmg synth`` failed: ``message`` (stderr), ``exit_code``, ``code`` (a gRPC status
+    name, also for local runs: INVALID_ARGUMENT, NOT_FOUND, ...) and ``field`` (keys-file
+    spelling, or a flag such as ``--index``; empty when no single field is at fault)."""
+
+    def __init__(self, message: str, exit_code: int = 2, code: str = "INVALID_ARGUMENT",
+                 field: str = "") -> None:
+        super().__init__(message)
+        self.message, self.exit_code, self.code, self.field = message, exit_code, code, field
+
+
+def result_line(status: str, code: str, field: str = "", message: str = "",
+                **extra: object) -> dict[str, object]:
+    """The final JSON line of ``--progress jsonl``: ``{"type": "result", "status": "ok" |
+    "error" | "interrupted", "code", "field", "message", "exit_code", ...}``."""
+    return {"type": "result", "status": status, "code": code, "field": field,
+            "message": message, **extra}
 
 
 def _save(segments: list[Segment], out: Path, units: SourceUnits | None) -> Motion:
@@ -244,15 +307,18 @@ def _save(segments: list[Segment], out: Path, units: SourceUnits | None) -> Moti
     motion = concatenate(segments, name=out.stem)
     if units is not None:
         motion.units = units
-    save_motion(out, motion)
+    try:
+        save_motion(out, motion)
+    except (ValueError, OSError) as e:
+        raise SynthFailure(f"cannot write {out}: {e}", 1, "UNKNOWN", "--output") from None
     return motion
 
 
-def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome | int:
+def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome:
     try:
         db = Database.load(args.index)
     except DatabaseError as e:
-        return _fail(str(e))
+        raise SynthFailure(str(e), 2, "INVALID_ARGUMENT", "--index") from None
     clip_frames = {
         name: int(db.clip_stops[c] - db.clip_starts[c]) for c, name in enumerate(db.clip_names)
     }
@@ -260,22 +326,23 @@ def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome | int:
     db.prepare(req.options.labels or None)
     t_ready = time.perf_counter()
     progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
+    validate(db, req.keyframes, req.options, skeleton=req.skeleton)  # no header when refused
+    progress.header(len(req.keyframes), db.fps, db.num_joints, time.time())
     segments = []
     for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton):
         segments.append(seg)
         progress.local(seg)
-    try:
-        motion = _save(segments, out, req.units)
-    except (ValueError, OSError) as e:
-        return _fail(f"cannot write {out}: {e}")
+    progress.summary(time.time(), compute_time_s=time.perf_counter() - t_ready)
+    motion = _save(segments, out, req.units)
     where = f"{t_ready - t0:.2f} s loading"
     return Outcome(req, motion, motion.num_frames, db.fps, progress.diagnostics, where)
 
 
-def _run_remote(args: argparse.Namespace, out: Path) -> Outcome | int:
+def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
     suffix = out.suffix.lower()
     if suffix not in REMOTE_SUFFIXES:
-        return _fail(f"output must be .bvh, .usda or .usdc, got {out.name!r}")
+        raise SynthFailure(f"output must be .bvh, .usda or .usdc, got {out.name!r}",
+                           field="--output")
     where = f"server {args.server}"
     with DmgClient(args.server) as client:
         info = client.describe()
@@ -285,67 +352,94 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome | int:
             segments = list(remote_segments(
                 client, req.keyframes, req.options, req.skeleton, progress.event
             ))
+            progress.summary(time.time())  # a no-op: the server's summary came last
             motion = _save(segments, out, req.units)
             return Outcome(req, motion, motion.num_frames, info.fps, progress.diagnostics, where)
-        pairs: list[ExportProgress] = []
 
         def on_progress(p: ExportProgress) -> None:
-            pairs.append(p)
+            progress.header(len(req.keyframes), info.fps, info.skeleton.num_joints, time.time())
             progress.event(p)
 
         fmt = "usda" if suffix == ".usda" else "usdc"
         data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress)
-        with atomic_write(out, "wb") as f:
-            f.write(data)
-        frames = sum(p.frame_count for p in pairs)
-        return Outcome(req, None, frames, info.fps, progress.diagnostics, where)
+        progress.summary(time.time())  # ExportUsd's summary is not passed on by the client
+        try:
+            with atomic_write(out, "wb") as f:
+                f.write(data)
+        except OSError as e:
+            raise SynthFailure(f"cannot write {out}: {e}", 1, "UNKNOWN", "--output") from None
+        return Outcome(req, None, progress.frame_count, info.fps, progress.diagnostics, where)
+
+
+def _failure(args: argparse.Namespace, e: BaseException) -> SynthFailure:
+    """Any error of a run as a :class:`SynthFailure`."""
+    if isinstance(e, SynthFailure):
+        return e
+    if isinstance(e, UsageError):
+        return SynthFailure(str(e))
+    if isinstance(e, DmgRpcError):
+        message, exit_code = refusal(args.server, e)
+        return SynthFailure(message, exit_code, e.code.name, e.field)
+    if isinstance(e, RequestError):
+        return SynthFailure(f"error: {e}", 2, "NOT_FOUND" if e.not_found else
+                            "INVALID_ARGUMENT", e.field)
+    if isinstance(e, MotionFormatError):
+        return SynthFailure(f"error: {e}", 2, "INVALID_ARGUMENT", "--keys-from")
+    if isinstance(e, (KeyError, ValueError)):
+        return SynthFailure(f"error: {e}")
+    if isinstance(e, KeyboardInterrupt):
+        return SynthFailure("interrupted; nothing written", 130, "CANCELLED")
+    return SynthFailure(f"error: {e}", 1, "UNKNOWN")
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    if not args.server and not args.index:
-        return _fail("give --index INDEX (or --server HOST:PORT)")
     out = Path(args.output)
     jsonl = args.progress == "jsonl"
     t0 = time.perf_counter()
     try:
+        if args.server and args.index:
+            raise SynthFailure("give --index INDEX or --server HOST:PORT, not both "
+                               "(the server has its own database)", field="--index")
+        if not args.server and not args.index:
+            raise SynthFailure("give --index INDEX (or --server HOST:PORT)", field="--index")
         result = _run_remote(args, out) if args.server else _run_local(args, out, t0)
-    except UsageError as e:
-        return _fail(str(e))
-    except DmgRpcError as e:
-        message, code = refusal(args.server, e)
-        return _fail(message, code)
-    except (RequestError, MotionFormatError, KeyError, ValueError) as e:
-        return _fail(f"error: {e}")
-    except OSError as e:
-        return _fail(f"error: {e}", 1)
-    except KeyboardInterrupt:
-        print("interrupted; nothing written", file=sys.stderr)
-        return 130
-    if isinstance(result, int):
-        return result
+    except (SynthFailure, UsageError, DmgRpcError, RequestError, MotionFormatError, KeyError,
+            ValueError, OSError, KeyboardInterrupt) as e:
+        f = _failure(args, e)
+        print(f"dmg synth: {f.message}", file=sys.stderr)
+        if jsonl:
+            emit_json(result_line("interrupted" if f.exit_code == 130 else "error", f.code,
+                                  f.field, f.message, exit_code=f.exit_code))
+        return f.exit_code
     diags, req = result.diagnostics, result.request
     if args.diagnostics:
-        with atomic_write(args.diagnostics, "w") as f:
+        with atomic_write(args.diagnostics, "w") as fh:
             json.dump(
                 {"pairs": [d.as_dict() for d in diags], "frames": result.frames,
                  "fps": result.fps},
-                f,
+                fh,
                 indent=2,
                 default=float,
             )
+    connected = sum(d.connected for d in diags)
     if not jsonl:
-        connected = sum(d.connected for d in diags)
         ms = np.median([d.ms for d in diags]) if diags else float("nan")
         print(
             f"wrote {out}: {result.frames} frames at {result.fps:g} fps, "
             f"{connected}/{len(diags)} pairs connected, median {ms:.0f} ms/pair, "
             f"{time.perf_counter() - t0:.2f} s total ({result.where})"
         )
+    written = [str(out)]
     if args.preview and result.motion is not None:
         t_first = req.keyframes[0].time_s
         key_frames = [int(round((k.time_s - t_first) * result.fps)) for k in req.keyframes]
         render_preview(result.motion, args.preview, keyframes=key_frames)
+        written.append(str(args.preview))
         print(f"wrote {args.preview}", file=sys.stderr if jsonl else sys.stdout)
+    if jsonl:
+        emit_json(result_line("ok", "OK", exit_code=0, output=str(out), written=written,
+                              frame_count=result.frames, fps=result.fps,
+                              pair_count=len(diags), connected_pair_count=connected))
     return 0
 
 
@@ -353,7 +447,9 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``dmg synth`` (local and remote alike)."""
     defaults = SynthesisOptions()
     p.add_argument("--index", metavar="INDEX", help="index file from 'dmg index build'")
-    p.add_argument("--server", metavar="HOST:PORT", help="synthesize on a dmg-server instead")
+    p.add_argument("--server", metavar="HOST:PORT",
+                   help="synthesize on a dmg-server instead (not with --index: the server "
+                   "has its own database)")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keys", metavar="KEYS.json", help="keyframes file")
     src.add_argument(
@@ -388,7 +484,9 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
         "--progress",
         choices=["text", "jsonl"],
         default="text",
-        help="jsonl writes one JSON object per pair (and, with --server, per streamed message)",
+        help="jsonl: one JSON object per line, locally and with --server alike: header, one "
+        "per pair, summary, then a final result line (also on failure or interrupt; schema "
+        "in the README)",
     )
 
 

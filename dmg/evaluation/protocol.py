@@ -318,22 +318,67 @@ def holdout_files(folder: str | Path) -> list[Path]:
                   and p.is_file())
 
 
+def _family(label: str) -> str:
+    """The kind of motion a content label belongs to: its first word (``raise-up-left-hand``
+    -> ``raise``, ``walk-turn-left`` -> ``walk``), so previews spread over kinds first."""
+    return label.split("-", 1)[0]
+
+
+def _spread(items: Sequence[tuple[str, Any]]) -> list[Any]:
+    """``(label, item)`` pairs in a deterministic order that covers as many kinds of motion
+    as it can: round-robin over label families (alphabetically), within a family over its
+    labels, within a label in the given order."""
+    tree: dict[str, dict[str, list[Any]]] = {}
+    for label, item in items:
+        tree.setdefault(_family(label), {}).setdefault(label, []).append(item)
+    # Each family: its labels interleaved, so a family's first picks differ in label.
+    families = []
+    for fam in sorted(tree):
+        queues = [list(tree[fam][lab]) for lab in sorted(tree[fam])]
+        order: list[Any] = []
+        while any(queues):
+            for q in queues:
+                if q:
+                    order.append(q.pop(0))
+        families.append(order)
+    out: list[Any] = []
+    while any(families):
+        for q in families:
+            if q:
+                out.append(q.pop(0))
+    return out
+
+
 def preview_selection(
     chosen: Sequence[tuple[Path, dict[str, str]]], count: int
 ) -> list[Path]:
-    """Up to ``count`` clips to draw, deterministically: the first clip (in the given order)
-    of each content label, labels in alphabetical order, then the second of each, and so on
-    (so a few previews cover as many kinds of motion as they can)."""
-    by_label: dict[str, list[Path]] = {}
-    for path, labels in chosen:
-        by_label.setdefault(labels.get("content", "?"), []).append(Path(path))
-    queues = [list(by_label[k]) for k in sorted(by_label)]
-    picked: list[Path] = []
-    while len(picked) < count and any(queues):
-        for q in queues:
-            if q and len(picked) < count:
-                picked.append(q.pop(0))
-    return picked
+    """Up to ``count`` clips to draw, deterministically and spread over kinds of motion
+    (:func:`_spread`: round-robin over label families such as walk/run/wave/raise, then over
+    the labels of a family, then over clips in the given order)."""
+    order = _spread([(labels.get("content", "?"), Path(path)) for path, labels in chosen])
+    return order[: max(count, 0)]
+
+
+def choose_previews(results: Sequence[ClipResult], count: int) -> list[ClipResult]:
+    """The results to draw: ``count`` clips spread over kinds of motion (:func:`_spread`),
+    preferring clips evaluated at every gap, each drawn at every gap it was evaluated at;
+    and, for a gap those clips miss (too short for it), one more clip that has it. Results
+    without motions (``keep_motions`` off) are ignored. Ordered by clip, then gap."""
+    have = [r for r in results if r.motions is not None]
+    gaps = sorted({r.gap_s for r in have})
+    by_clip: dict[str, list[ClipResult]] = {}
+    for r in have:
+        by_clip.setdefault(r.clip, []).append(r)
+    full = [(rs[0].label, c) for c, rs in by_clip.items() if {r.gap_s for r in rs} >= set(gaps)]
+    rest = [(rs[0].label, c) for c, rs in by_clip.items() if (rs[0].label, c) not in full]
+    picked = (_spread(full) + _spread(rest))[: max(count, 0)]
+    if count > 0:
+        for gap in gaps:
+            if not any(r.gap_s == gap for c in picked for r in by_clip[c]):
+                extra = _spread([(rs[0].label, c) for c, rs in by_clip.items()
+                                 if any(r.gap_s == gap for r in rs) and c not in picked])
+                picked += extra[:1]
+    return [r for c in picked for r in sorted(by_clip[c], key=lambda r: r.gap_s)]
 
 
 def evaluate(
@@ -345,8 +390,9 @@ def evaluate(
     """Evaluate every clip of ``files`` at every gap; returns the JSON-ready report
     (``results`` per clip and gap, ``table`` rows by label/gap/method, skipped clips).
 
-    previews: keep the motions (:attr:`ClipResult.motions`) of this many clips, chosen by
-    :func:`preview_selection`, for ``on_result`` to draw (see :func:`preview_clip`)."""
+    previews: keep the motions (:attr:`ClipResult.motions`) of enough clips of every label
+    at every gap for :func:`choose_previews` to pick this many (``on_result`` gets every
+    result; draw the chosen ones with :func:`preview_clip`)."""
     options = options or SynthesisOptions()
     results: list[ClipResult] = []
     skipped: list[dict[str, str]] = []
@@ -360,7 +406,12 @@ def evaluate(
         chosen.append((Path(f), labels))
     if limit is not None:
         chosen = chosen[:limit]
-    keep = set(preview_selection(chosen, previews)) if previews > 0 else set()
+    # Motions kept for previews: enough clips of every label at every gap for
+    # choose_previews to spread its picks over labels and cover every gap (a clip too short
+    # for a gap is skipped there), so at most ceil(previews / labels) + 1 per label and gap.
+    n_labels = max(len({lab.get("content", "?") for _, lab in chosen}), 1)
+    per_label = -(-previews // n_labels) + 1 if previews > 0 else 0
+    kept: dict[tuple[float, str], int] = {}
     bar = None
     if progress:
         bar = tqdm(total=len(chosen), unit="clip", desc="evaluating", dynamic_ncols=True)
@@ -370,7 +421,8 @@ def evaluate(
             try:
                 motion = load_motion(path)
             except Exception as e:  # a broken file is reported, not fatal
-                skipped.append({"clip": str(path), "reason": f"{type(e).__name__}: {e}"})
+                skipped.append({"clip": path.stem, "path": str(path),
+                                "reason": f"{type(e).__name__}: {e}"})
                 log.warning("%s: skipped (%s)", path, e)
                 if bar is not None:
                     bar.update(1)
@@ -379,11 +431,13 @@ def evaluate(
             if db.has_clip(motion.name):
                 excluded.append(motion.name)
             for gap in gaps:
+                label = labels.get("content", "?")
+                keep = kept.get((float(gap), label), 0) < per_label
                 try:
-                    r = evaluate_clip(db, motion, gap, options, labels.get("content", "?"),
-                                      keep_motions=path in keep)
+                    r = evaluate_clip(db, motion, gap, options, label, keep_motions=keep)
                 except EvaluationError as e:
-                    skipped.append({"clip": motion.name, "gap_s": str(gap), "reason": str(e)})
+                    reason = str(e).removeprefix(f"{motion.name}: ")  # the clip is named apart
+                    skipped.append({"clip": motion.name, "gap_s": float(gap), "reason": reason})
                     continue
                 except Exception as e:  # a synthesis crash is a result to report, not fatal
                     log.exception("%s at %g s: synthesis failed", motion.name, gap)
@@ -391,6 +445,8 @@ def evaluate(
                                    "error": f"{type(e).__name__}: {e}"})
                     continue
                 results.append(r)
+                if keep:
+                    kept[(float(gap), label)] = kept.get((float(gap), label), 0) + 1
                 if on_result is not None:
                     on_result(r)
             if bar is not None:
@@ -402,8 +458,14 @@ def evaluate(
         log.warning("%d held-out clip(s) are in the index and were excluded from the search: %s",
                     len(excluded), ", ".join(excluded[:5]) + (" ..." if len(excluded) > 5 else ""))
     return {
+        # Clips and clip x gap runs are counted apart: a clip evaluated at 3 gaps is 1 clip
+        # and 3 runs; a clip too short for the largest gap has 2 runs and 1 skipped run.
         "clips_evaluated": len({r.clip for r in results}),
         "clips_selected": len(chosen),
+        "runs_evaluated": len(results),
+        "runs_skipped": sum(1 for s in skipped if "gap_s" in s),
+        "runs_crashed": len(errors),
+        "clips_unreadable": sum(1 for s in skipped if "gap_s" not in s),
         "gaps_s": [float(g) for g in gaps],
         "excluded_from_index": excluded,
         "skipped": skipped,
@@ -463,6 +525,32 @@ _HEAD = {"label": "label", "gap_s": "gap", "method": "method", "clips": "clips",
          "foot_skate_cm_s": "skate", "gt_foot_skate_cm_s": "gt sk", "key_error_mm_max": "key mm",
          "smoothness": "acc x", "success": "succ", "pair_ms_median": "ms p50",
          "pair_ms_p95": "ms p95"}
+
+
+#: What each column of :func:`format_table` means (printed under the table by ``dmg eval``
+#: and in its ``--help``).
+COLUMN_HELP = (
+    ("label", "content label of the held-out clips (all: every clip)"),
+    ("gap", "seconds between keys"),
+    ("clips", "held-out clips in the row (each evaluated once at this gap)"),
+    ("method", "dmg (this search), interpolation, zero-velocity (baselines on the same keys)"),
+    ("L2P cm", "global joint positions: per-frame L2 norm over all joints, mean over the "
+               "in-between frames, cm"),
+    ("MPJPE", "mean per-joint position error over the in-between frames, cm"),
+    ("L2Q", "global rotations: per-frame L2 norm of the quaternion differences, mean"),
+    ("NPSS", "power-spectrum distance to ground truth per key interval (0 = same spectrum)"),
+    ("skate", "foot skate, cm/s of foot sliding near the floor (gt sk: ground truth's own)"),
+    ("key mm", "worst distance from a key pose at a key frame over the clips, mm"),
+    ("acc x", "p99 joint acceleration as a multiple of ground truth's (1 = as smooth)"),
+    ("succ", "pairs connected by the search (dmg only; the baselines always 'succeed')"),
+    ("ms p50/p95", "synthesis time per keyframe pair, median and 95th percentile"),
+)
+
+
+def columns_help() -> str:
+    """:data:`COLUMN_HELP` as lines ``name: meaning``."""
+    width = max(len(k) for k, _ in COLUMN_HELP)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in COLUMN_HELP)
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:

@@ -639,6 +639,8 @@ class FetchResult:
 
     path: Path
     downloads: tuple[Download, ...] = field(default_factory=tuple)
+    #: The archive this call unpacked into ``path`` (None: nothing was unpacked now).
+    unpacked_from: Path | None = None
 
     @property
     def downloaded(self) -> bool:
@@ -714,9 +716,14 @@ def fetch_report(
 ) -> FetchResult:
     """``fetch``, also telling what was downloaded and each file's sha256 (see ``fetch``)."""
     entry = entry or get_entry(name)
+    before = status(entry.name, entry=entry)  # never unpacks: tells whether locate will
     found = locate(entry.name, entry=entry)
     if found is not None:
-        return FetchResult(found)
+        archive = None
+        if before.state == "archive":
+            archive = next((data_dir() / p.path for p in entry.packed
+                            if (data_dir() / p.path).is_file()), None)
+        return FetchResult(found, unpacked_from=archive)
     if entry.manual is not None:
         raise ManualDownloadRequired(manual_instructions(entry))
     if not entry.sources:
