@@ -36,9 +36,9 @@ def _run(tmp: Path, where: list[str], *argv: str) -> tuple[Motion, dict]:
 
 
 def _assert_same_frames(a: Motion, b: Motion) -> None:
-    # The BVH text holds 6 decimals of Euler angles (degrees) and positions; the two files may
-    # spell the channels in different Euler orders (the wire skeleton has no rotation orders),
-    # so compare what they mean: joint rotations and root positions.
+    # The BVH text holds 6 decimals of Euler angles (degrees) and positions, so compare what
+    # they mean: joint rotations and root positions (both files use the source's channel
+    # order: tests/test_front_door.py).
     assert a.num_frames == b.num_frames and a.fps == b.fps
     assert a.skeleton.names == b.skeleton.names
     np.testing.assert_allclose(a.root_positions, b.root_positions, atol=1e-5)

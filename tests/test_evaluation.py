@@ -220,3 +220,65 @@ def test_preview_clip_gif(index: Path, folder: Path, tmp_path: Path) -> None:
     assert all(_count(last[:, c * 360:(c + 1) * 360], GOLD) > 300 for c in range(3))
     with pytest.raises(ValueError, match="keep_motions"):
         ev.preview_clip(ev.evaluate_clip(db, m, 2.0), tmp_path / "x.png")
+
+
+def _result(clip: str, label: str, gap: float) -> ev.ClipResult:
+    return ev.ClipResult(clip=clip, label=label, gap_s=gap, frames=100, keys=3,
+                         excluded_from_index=False, metrics={},
+                         motions=ev.ClipMotions(keys=np.array([0, 50, 99]), motions={}))
+
+
+def test_previews_spread_over_kinds_of_motion_and_cover_every_gap() -> None:
+    # Dataset 2's contents: three raise-hands labels sort first; they must not take all three.
+    labels = ["raise-up-both-hand", "raise-up-left-hand", "raise-up-right-hand", "run",
+              "walk", "walk-turn-left", "wave-both-hand"]
+    results = [_result(f"{lab}_{i}", lab, g) for lab in labels for i in range(2)
+               for g in (1.0, 2.0)]
+    results.append(_result("walk_long", "walk", 4.0))  # the only clip long enough for 4 s
+    results += [_result("walk_long", "walk", g) for g in (1.0, 2.0)]
+    picked = ev.choose_previews(results, 3)
+    clips = list(dict.fromkeys(r.clip for r in picked))
+    assert clips[0] == "walk_long"  # evaluated at every gap: preferred
+    kinds = {r.label.split("-")[0] for r in picked}
+    assert len(kinds) == 3 and len(clips) == 3
+    assert {r.gap_s for r in picked} == {1.0, 2.0, 4.0}
+    # Every chosen clip is drawn at every gap it has.
+    assert sorted((r.clip, r.gap_s) for r in picked if r.clip == "walk_long") == [
+        ("walk_long", 1.0), ("walk_long", 2.0), ("walk_long", 4.0)]
+    # A gap only a fourth clip has gets that clip too.
+    only4 = [r for r in results if r.clip != "walk_long"] + [_result("x", "walk", 4.0)]
+    assert {r.gap_s for r in ev.choose_previews(only4, 3)} == {1.0, 2.0, 4.0}
+
+
+def test_dmg_eval_counts_clips_and_runs_apart_and_names_skipped_clips_once(
+        index: Path, holdout: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, js = tmp_path / "previews", tmp_path / "ev.json"
+    # normal_001 (195 frames) is too short for a 7 s gap; tired_001 (247 frames) is not.
+    rc = main(["eval", "--index", str(index), "--holdout", str(holdout), "--gap", "2",
+               "--gap", "7", "--iterations", "4", "--previews", str(out), "--previews-count",
+               "1", "--json", str(js), "-q"])
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert ("2 clip(s) evaluated of 2 selected; 3 clip x gap run(s) at gap(s) 2, 7 s, "
+            "1 run(s) skipped") in captured.out
+    skipped = [line for line in captured.err.splitlines() if line.startswith("skipped:")]
+    assert skipped == [f"skipped: {HELD[1]} at 7 s: 195 frames is too short for a 7 s gap"]
+    # The column legend under the table and in --help.
+    assert "columns (means over clips" in captured.out and "MPJPE" in captured.out
+    # One clip, drawn at every gap: the one evaluated at both.
+    assert sorted(p.name for p in out.iterdir()) == [f"{HELD[0]}_gap2s.png",
+                                                     f"{HELD[0]}_gap7s.png"]
+    report = json.loads(js.read_text())
+    assert report["runs_evaluated"] == 3 and report["clips_evaluated"] == 2
+    assert report["skipped"] == [{"clip": HELD[1], "gap_s": 7.0,
+                                  "reason": "195 frames is too short for a 7 s gap"}]
+
+
+def test_skip_lines_end_with_and_n_more() -> None:
+    from dmg.cli.evaluate import skip_lines
+
+    skipped = [{"clip": f"c{i}", "gap_s": 4.0, "reason": "too short"} for i in range(12)]
+    lines = skip_lines(skipped, 10)
+    assert len(lines) == 11 and lines[0] == "skipped: c0 at 4 s: too short"
+    assert lines[-1].startswith("... and 2 more skipped")
+    assert len(skip_lines(skipped, 0)) == 12
