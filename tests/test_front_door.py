@@ -189,8 +189,8 @@ def test_status_fails_while_loading_and_when_nothing_listens(capsys) -> None:
 
 
 def _check_stream(objs: list[dict], pairs: int) -> None:
-    assert [o["type"] for o in objs] == ["header", *["pair"] * pairs, "summary", "result"]
-    header, body, summary, result = objs[0], objs[1:-2], objs[-2], objs[-1]
+    assert [o["type"] for o in objs] == ["header", *["pair"] * pairs, "summary"]
+    header, body, summary = objs[0], objs[1:-1], objs[-1]
     assert header["pair_count"] == pairs
     assert [p["pair_index"] for p in body] == list(range(pairs))
     # frame_count: frames the pair adds to the output; diagnostics.frames: key to key, both
@@ -200,8 +200,7 @@ def _check_stream(objs: list[dict], pairs: int) -> None:
         assert p["start_frame"] == start
         start += p["frame_count"]
         assert p["diagnostics"]["frames"] == p["frame_count"] + (p["pair_index"] > 0)
-    assert summary["frame_count"] == start == result["frame_count"]
-    assert result["status"] == "ok" and result["code"] == "OK" and result["exit_code"] == 0
+    assert summary["frame_count"] == start
 
 
 def test_jsonl_locally_and_remotely_gives_the_same_objects(
@@ -213,7 +212,7 @@ def test_jsonl_locally_and_remotely_gives_the_same_objects(
         assert dmg_main(["synth", *where, "--keys-from", name, "--every", "1", *SEARCH,
                          "-o", str(tmp_path / "o.bvh"), "--progress", "jsonl"]) == 0
         objs = _jsonl(capsys.readouterr().out)
-        _check_stream(objs, len(objs) - 3)
+        _check_stream(objs, len(objs) - 2)
         runs[where[0]] = objs
     local, remote = runs["--index"], runs["--server"]
     assert [sorted(o) for o in local] == [sorted(o) for o in remote]

@@ -14,9 +14,10 @@ library's :func:`~dmg.synthesis.synthesize` in this process, or the stream of a 
 - output by extension; with ``--server`` a ``.usda``/``.usdc`` is written by the server
   (``ExportUsd``) unless ``--preview`` needs the frames here;
 - a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per line,
-  the same objects for both sources: ``header``, one ``pair`` per pair, ``summary``, and always
-  a last ``result`` line (``status`` ok/error/interrupted, ``code``, ``field``, ``message``),
-  also when the run fails or is interrupted (schema in the README, "JSON lines").
+  the same objects for both sources: ``header``, one ``pair`` per pair, ``summary`` (the last
+  line of a successful run); a run that fails or is interrupted ends with a ``result`` line
+  (``status`` error/interrupted, ``code``, ``field``, ``message``) instead (schema in the
+  README, "JSON lines").
 
 ``--index`` and ``--server`` together are refused (the server has its own database).
 
@@ -51,8 +52,8 @@ from dmg.synthesis import (
     synthesize,
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.request import validate
 from dmg.synthesis.keys import frames_every, keyframes_at, load_keys
+from dmg.synthesis.request import validate
 from dmg_clients.client import (
     DmgClient,
     DmgRpcError,
@@ -200,7 +201,9 @@ class Progress:
         if self.jsonl:
             self._emit({
                 "type": "pair", "pair_index": d.pair_index, "start_frame": start,
-                "frame_count": frame_count, "connected": d.connected,
+                "frame_count": frame_count,
+                "frames": frame_count,  # deprecated alias of frame_count (older readers)
+                "connected": d.connected,
                 "compute_time_s": compute_time_s, "diagnostics": d.as_dict(),
                 "received_at": received_at,
             })
@@ -296,8 +299,8 @@ class SynthFailure(Exception):
 
 def result_line(status: str, code: str, field: str = "", message: str = "",
                 **extra: object) -> dict[str, object]:
-    """The final JSON line of ``--progress jsonl``: ``{"type": "result", "status": "ok" |
-    "error" | "interrupted", "code", "field", "message", "exit_code", ...}``."""
+    """The final JSON line of a failed ``--progress jsonl`` run: ``{"type": "result",
+    "status": "error" | "interrupted", "code", "field", "message", "exit_code"}``."""
     return {"type": "result", "status": status, "code": code, "field": field,
             "message": message, **extra}
 
@@ -429,17 +432,11 @@ def _cmd_synth(args: argparse.Namespace) -> int:
             f"{connected}/{len(diags)} pairs connected, median {ms:.0f} ms/pair, "
             f"{time.perf_counter() - t0:.2f} s total ({result.where})"
         )
-    written = [str(out)]
     if args.preview and result.motion is not None:
         t_first = req.keyframes[0].time_s
         key_frames = [int(round((k.time_s - t_first) * result.fps)) for k in req.keyframes]
         render_preview(result.motion, args.preview, keyframes=key_frames)
-        written.append(str(args.preview))
         print(f"wrote {args.preview}", file=sys.stderr if jsonl else sys.stdout)
-    if jsonl:
-        emit_json(result_line("ok", "OK", exit_code=0, output=str(out), written=written,
-                              frame_count=result.frames, fps=result.fps,
-                              pair_count=len(diags), connected_pair_count=connected))
     return 0
 
 
@@ -485,8 +482,8 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
         choices=["text", "jsonl"],
         default="text",
         help="jsonl: one JSON object per line, locally and with --server alike: header, one "
-        "per pair, summary, then a final result line (also on failure or interrupt; schema "
-        "in the README)",
+        "per pair, summary; a failed or interrupted run ends with a result line instead "
+        "(schema in the README)",
     )
 
 

@@ -395,7 +395,7 @@ def evaluate(
     result; draw the chosen ones with :func:`preview_clip`)."""
     options = options or SynthesisOptions()
     results: list[ClipResult] = []
-    skipped: list[dict[str, str]] = []
+    skipped: list[dict[str, Any]] = []
     excluded: list[str] = []
     errors: list[dict[str, Any]] = []
     chosen = []
