@@ -1,4 +1,4 @@
-"""The ``dmg`` command line: index, datasets, synth, eval, preview, convert."""
+"""The ``dmg`` command line: index, datasets, keys, synth, status, eval, preview, convert."""
 
 from __future__ import annotations
 
@@ -6,12 +6,15 @@ import argparse
 import importlib
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from dmg import __version__
+from dmg.cli.catalog import add_clips_parser
 from dmg.index import Database, DatabaseError
 from dmg.io.errors import MotionFormatError
 
@@ -83,6 +86,8 @@ _PLUGINS = (
     ("dmg.cli.synth", "register_cli"),
     ("dmg.cli.media", "register_cli"),
     ("dmg.cli.evaluate", "register_cli"),
+    ("dmg.cli.keys", "register_cli"),
+    ("dmg.cli.catalog", "register_cli"),
 )
 
 
@@ -92,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Dynamic Motion Graphs in-betweening: index mocap, synthesize, evaluate.",
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    p.add_argument("--version", action="version", version=f"dmg {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     idx = sub.add_parser("index", help="build or inspect a motion database index")
@@ -106,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("index", metavar="INDEX")
     i.add_argument("--json", action="store_true", help="machine-readable output")
     i.set_defaults(func=_cmd_index_info)
+    add_clips_parser(isub)
 
     for module, fn in _PLUGINS:
         try:
@@ -130,6 +137,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `dmg index clips ... | head`: the reader is gone, not an error
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":
