@@ -48,6 +48,7 @@ from dmg_clients.client import (
     StreamSummary,
     keyframe_to_proto,
 )
+from dmg_server.limits import Limits
 from dmg_server.service import (
     FIELD_METADATA_KEY,
     SERVICE_NAME,
@@ -87,7 +88,9 @@ def db(small_index: Path) -> Database:
 
 @pytest.fixture(scope="module")
 def server(small_index: Path):
-    with _running_server(small_index, workers=2, max_concurrent=3) as rs:
+    # One client connection may take every slot here (the per-peer limit has its own tests).
+    with _running_server(small_index, workers=2, max_concurrent=3,
+                         limits=Limits(max_per_peer=3)) as rs:
         yield rs
 
 

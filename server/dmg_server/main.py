@@ -8,8 +8,14 @@
 Datasets are indexed once; the index is cached by content (``Database.open``), so the second
 start only memory-maps it. The server listens at once with health NOT_SERVING (and calls
 answering UNAVAILABLE), loads, starts ``--workers`` synthesis processes, then reports SERVING
-and logs ``ready``. SIGTERM or SIGINT: health goes NOT_SERVING, new calls are refused,
-in-flight streams get ``--grace`` seconds to finish, then the process exits 0.
+and logs ``ready``. SIGTERM or SIGINT: health goes NOT_SERVING and new calls get UNAVAILABLE
+while the port still answers (so probes see the drain), in-flight streams get ``--grace``
+seconds to finish, then the process exits 0. A port that is taken (on any address ``--host``
+names) is an error message and exit status 2, never a traceback or a half-bound server.
+
+Limits (README "Limits"): ``--max-call-s``, ``--idle-timeout-s``, ``--stall-s``,
+``--max-frames``, ``--max-call-mb``, ``--max-per-peer``, ``--max-heavy``, ``--heavy-budget``,
+``--kill-after-s``.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from types import FrameType
 
 from dmg.index import Database
 from dmg.io import datasets
+from dmg_server.limits import Limits
 from dmg_server.service import start_server
 
 log = logging.getLogger("dmg.server")
@@ -83,8 +90,62 @@ def build_parser() -> argparse.ArgumentParser:
         "--grace", type=float, default=10.0,
         help="seconds in-flight streams get to finish on SIGTERM (default 10)",
     )
+    d = Limits()
+    lim = p.add_argument_group("limits (README \"Limits\")")
+    lim.add_argument("--max-call-s", type=float, default=d.max_call_s,
+                     help="longest a call may run, then DEADLINE_EXCEEDED "
+                          f"(default {d.max_call_s:g})")
+    lim.add_argument("--idle-timeout-s", type=float, default=d.idle_timeout_s,
+                     help="longest a client may leave a response message untaken, then "
+                          f"DEADLINE_EXCEEDED (default {d.idle_timeout_s:g})")
+    lim.add_argument("--stall-s", type=float, default=d.stall_s,
+                     help="a call whose client left a message untaken this long gives its slot "
+                          f"and worker to waiting calls (default {d.stall_s:g})")
+    lim.add_argument("--max-frames", type=int, default=d.max_frames,
+                     help=f"frames per call: key span x fps (default {d.max_frames})")
+    lim.add_argument("--max-call-mb", type=float, default=d.max_call_mb,
+                     help="memory per call, estimated up front and watched "
+                          f"(default {d.max_call_mb:g})")
+    lim.add_argument("--max-per-peer", type=int, default=0,
+                     help="calls in flight per client connection "
+                          "(default --max-concurrent minus 1)")
+    lim.add_argument("--max-heavy", type=int, default=0,
+                     help="calls over --heavy-budget at once (default half the workers)")
+    lim.add_argument("--heavy-budget", type=int, default=d.heavy_budget,
+                     help="search budget pairs x k x b x max_iterations above which a call is "
+                          f"heavy (default {d.heavy_budget})")
+    lim.add_argument("--kill-after-s", type=float, default=d.kill_after_s,
+                     help="a cancelled job still running this long gets its worker killed "
+                          f"(default {d.kill_after_s:g})")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
     return p
+
+
+def limits_of(args: argparse.Namespace) -> Limits:
+    return Limits(
+        max_concurrent=args.max_concurrent or 0, max_per_peer=args.max_per_peer,
+        max_heavy=args.max_heavy, heavy_budget=args.heavy_budget, max_call_s=args.max_call_s,
+        idle_timeout_s=args.idle_timeout_s, stall_s=args.stall_s, max_frames=args.max_frames,
+        max_call_mb=args.max_call_mb, kill_after_s=args.kill_after_s,
+    )
+
+
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT set ``stop`` in this process only. A process forked from this one
+    (a library's process pool) inherits the handlers; there they restore the default action
+    and re-raise, so the child dies as it should instead of "draining" a server it is not."""
+    owner = os.getpid()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        if os.getpid() != owner:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        log.info("received %s: draining", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,18 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("received %s: draining", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
+    install_signal_handlers(stop)
     try:
         rs = start_server(
-            args.port, host=args.host, workers=max(1, args.workers),
-            max_concurrent=args.max_concurrent,
+            args.port, host=args.host, workers=max(1, args.workers), limits=limits_of(args),
         )
     except OSError as e:
         log.error("%s", e)

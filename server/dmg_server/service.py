@@ -17,15 +17,18 @@ of 10 s at 30 fps on 21 joints is ~0.1 MiB, USD chunks are 1 MiB.
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.util
 import logging
+import socket
 import threading
 import time
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
 from concurrent import futures
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import grpc
 from google.protobuf import any_pb2
@@ -38,6 +41,7 @@ from dmg import wire
 from dmg.index import Database
 from dmg.v1 import dmg_pb2 as pb
 from dmg.wire import ParsedRequest, RequestProblem
+from dmg_server.limits import Admission, Call, Limits, Refused
 from dmg_server.workers import (
     Done,
     ExportJob,
@@ -58,20 +62,44 @@ FIELD_METADATA_KEY = "dmg-field"  # the field in trailing metadata, for clients 
 _USD_FORMATS = {pb.USD_FORMAT_UNSPECIFIED: "usdc", pb.USD_FORMAT_USDC: "usdc",
                 pb.USD_FORMAT_USDA: "usda"}
 
+WATCHDOG_S = 0.01  # how often time limits and worker backstops are checked
+# Rough peak bytes per joint and frame of one call in its worker (segments, the concatenated
+# motion, the serialized messages; for USD also the stage and the file), for the up-front
+# per-call memory check. Measured on the Bandai skeleton; see bench/chaos.py.
+BYTES_PER_JOINT_FRAME = {"": 400, "usdc": 800, "usda": 2000}
+
 Response = pb.SynthesizeResponse | pb.ExportUsdResponse | bytes
+
+
+MAX_ECHO_CHARS = 200  # longest user text a status message, a detail or the trailer repeats
+
+
+def bounded(text: str, limit: int = MAX_ECHO_CHARS) -> str:
+    """``text`` cut to ``limit`` characters. Error messages echo request fields (clip names,
+    labels); unbounded, a 20 KB name overflows gRPC's metadata limit and the status turns
+    into RESOURCE_EXHAUSTED instead of the real one."""
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit - 24]}... ({len(text)} characters)"
+
+
+def _ascii_header(text: str) -> str:
+    # Metadata values must be printable ASCII; a field name built from user text may not be.
+    return bounded(text).encode("ascii", "backslashreplace").decode("ascii")
 
 
 def rich_status(p: RequestProblem) -> status_pb2.Status:
     """``p`` as a ``google.rpc.Status``; a problem with a field carries a
-    ``google.rpc.BadRequest`` naming it (the standard way clients find the field)."""
-    status = status_pb2.Status(code=p.code.value[0], message=str(p))
+    ``google.rpc.BadRequest`` naming it (the standard way clients find the field). Echoed
+    text is bounded (:func:`bounded`)."""
+    status = status_pb2.Status(code=p.code.value[0], message=bounded(str(p), 2 * MAX_ECHO_CHARS))
     if p.field:
         detail = any_pb2.Any()
         detail.Pack(
             error_details_pb2.BadRequest(
                 field_violations=[
                     error_details_pb2.BadRequest.FieldViolation(
-                        field=p.field, description=p.problem
+                        field=bounded(p.field), description=bounded(p.problem)
                     )
                 ]
             )
@@ -84,7 +112,7 @@ def _abort(context: grpc.ServicerContext, p: RequestProblem) -> NoReturn:
     status = rpc_status.to_status(rich_status(p))
     trailing = tuple(status.trailing_metadata)
     if p.field:
-        trailing += ((FIELD_METADATA_KEY, p.field),)
+        trailing += ((FIELD_METADATA_KEY, _ascii_header(p.field)),)
     # Not abort_with_status: it would replace the trailing metadata and drop `dmg-field`.
     context.set_trailing_metadata(trailing)
     context.abort(status.code, status.details)
@@ -92,24 +120,75 @@ def _abort(context: grpc.ServicerContext, p: RequestProblem) -> NoReturn:
 
 
 def _abort_code(context: grpc.ServicerContext, code: grpc.StatusCode, message: str) -> NoReturn:
-    context.abort(code, message)
+    context.abort(code, bounded(message, 2 * MAX_ECHO_CHARS))
     raise AssertionError("context.abort returned")
+
+
+def _end_rpc(context: grpc.ServicerContext) -> Callable[[grpc.StatusCode, str], None]:
+    """A function that ends the call with a status from any thread, also while its stream is
+    blocked in a send to a client that stopped reading (``context.abort`` only works from
+    the handler's own thread)."""
+    rpc_call = getattr(getattr(context, "_rpc_event", None), "call", None)
+
+    def end(code: grpc.StatusCode, message: str) -> None:
+        try:
+            # grpcio's server context has no public cancel-with-status; the core call has.
+            rpc_call.cancel(code.value[0], message)  # type: ignore[union-attr]
+        except Exception:  # noqa: BLE001 - another grpcio: a plain cancel (CANCELLED)
+            context.cancel()
+
+    return end
+
+
+def _internal(context: grpc.ServicerContext, what: str) -> NoReturn:
+    # Details of an unexpected failure go to the log, never to the caller; the reference
+    # ties the two together.
+    ref = uuid.uuid4().hex[:12]
+    log.exception("%s failed (ref %s)", what, ref)
+    _abort_code(context, grpc.StatusCode.INTERNAL, f"internal error (ref {ref})")
+
+
+def _guarded(what: str, fn: Callable[..., Iterator[Response]]) -> Callable[..., Iterator[Response]]:
+    """``fn`` (a streaming handler) with unexpected exceptions turned into a clean INTERNAL
+    (grpcio would answer UNKNOWN with the exception's text)."""
+
+    @functools.wraps(fn)
+    def handler(request: Any, context: grpc.ServicerContext) -> Iterator[Response]:
+        try:
+            yield from fn(request, context)
+        except Exception:
+            if context.code() is not None:
+                raise  # an abort of ours, already carrying its status
+            _internal(context, what)
+
+    return handler
 
 
 class DmgServicer:
     """Implements ``dmg.v1.DmgService`` over a loaded database and a worker pool.
 
     ``db`` and ``pool`` are set by :meth:`attach` once loading finishes; until then every call
-    answers UNAVAILABLE (and health says NOT_SERVING).
+    answers UNAVAILABLE (and health says NOT_SERVING). ``limits`` (:mod:`dmg_server.limits`)
+    bound every call; a watchdog thread applies the time limits and the pool's backstops.
     """
 
-    def __init__(self, max_concurrent: int) -> None:
+    def __init__(self, limits: Limits) -> None:
         self.db: Database | None = None
         self.pool: WorkerPool | None = None
-        self.max_concurrent = max(1, int(max_concurrent))
-        self._slots = threading.BoundedSemaphore(self.max_concurrent)
+        self.limits = limits
+        self.admission = Admission(limits)
         self._describe: dict[bool, pb.DescribeDatabaseResponse] = {}
-        self.rejected = 0
+        self._stop = threading.Event()
+        self._watchdog = threading.Thread(target=self._watch, name="dmg-watchdog", daemon=True)
+        self._watchdog.start()
+
+    @property
+    def max_concurrent(self) -> int:
+        return self.limits.max_concurrent
+
+    @property
+    def rejected(self) -> int:
+        return self.admission.rejected
 
     def attach(self, db: Database, pool: WorkerPool) -> None:
         self._describe = {
@@ -117,7 +196,26 @@ class DmgServicer:
         }
         self.db, self.pool = db, pool
 
+    def drain(self) -> None:
+        """Refuse new calls (UNAVAILABLE); calls in flight go on."""
+        self.admission.draining = True
+
+    def close(self) -> None:
+        self._stop.set()
+
+    def _watch(self) -> None:
+        while not self._stop.wait(WATCHDOG_S):
+            try:
+                pool = self.pool
+                self.admission.tick(workers_wanted=pool is not None and pool.waiting > 0)
+                if pool is not None:
+                    pool.supervise()
+            except Exception:  # noqa: BLE001 - the watchdog must outlive any one failure
+                log.exception("watchdog tick failed")
+
     def _ready(self, context: grpc.ServicerContext) -> tuple[Database, WorkerPool]:
+        if self.admission.draining:
+            _abort_code(context, grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
         if self.db is None or self.pool is None:
             _abort_code(context, grpc.StatusCode.UNAVAILABLE, "the database is still loading")
         return self.db, self.pool
@@ -156,28 +254,32 @@ class DmgServicer:
         # A generator, so that everything it takes is given back in its `finally`: grpc runs it
         # on first `next()` and closes it when the call ends. `fmt` is set for ExportUsd only.
         db, pool = self._ready(context)
-        if not self._slots.acquire(blocking=False):
-            self.rejected += 1
-            _abort_code(
-                context,
-                grpc.StatusCode.RESOURCE_EXHAUSTED,
-                f"the server runs at most {self.max_concurrent} synthesis calls at once; "
-                "retry later",
-            )
+        try:
+            call = self.admission.admit(context.peer(), _end_rpc(context))
+        except Refused as r:
+            _abort_code(context, r.code, r.message)
+        # Released also when grpc ends the call without closing this generator soon.
+        context.add_callback(lambda: self.admission.release(call))
         try:
             try:
                 parsed = wire.parse_request(db, request)
+                budget = check_size(db, parsed, fmt, self.limits)
             except RequestProblem as p:
                 _abort(context, p)
+            try:
+                self.admission.classify(call, budget)
+            except Refused as r:
+                _abort_code(context, r.code, r.message)
             spec: JobSpec
             if isinstance(request, pb.ExportUsdRequest):
                 spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt)
             else:
                 spec = SynthesizeJob(parsed.keyframes, parsed.options, parsed.skeleton)
-                yield pb.SynthesizeResponse(header=self._header(db, parsed))
-            yield from self._run(context, pool, spec)
+                yield from _hand_over(context, call,
+                                      pb.SynthesizeResponse(header=self._header(db, parsed)))
+            yield from self._run(context, call, pool, spec)
         finally:
-            self._slots.release()
+            self.admission.release(call)
 
     @staticmethod
     def _header(db: Database, parsed: ParsedRequest) -> pb.SynthesisHeader:
@@ -190,29 +292,83 @@ class DmgServicer:
         )
 
     def _run(
-        self, context: grpc.ServicerContext, pool: WorkerPool, spec: JobSpec
+        self, context: grpc.ServicerContext, call: Call, pool: WorkerPool, spec: JobSpec
     ) -> Iterator[Response]:
         job = None
         try:
-            job = pool.submit(spec, is_active=context.is_active)
+            job = pool.submit(
+                spec, is_active=lambda: context.is_active() and call.ended is None
+            )
             if job is None:
+                _check_ended(context, call)
                 return  # the caller went away while queued
+            call.job = job
             context.add_callback(job.cancel)
-            for ev in job.events():
+            if call.ended is not None:
+                job.cancel()
+            for ev in job.events(stop=lambda: call.ended is not None):
                 if isinstance(ev, Streamed):
-                    yield ev.data  # already serialized by the worker
+                    yield from _hand_over(context, call, ev.data)  # serialized by the worker
                 elif isinstance(ev, Failed):
                     _abort(context, RequestProblem(grpc.StatusCode[ev.code], ev.field, ev.problem))
                 elif isinstance(ev, Done):
                     if ev.summary.stopped:
-                        return
-                    yield _summary(spec, ev.summary, job.queue_time_s)
+                        break
+                    yield from _hand_over(context, call,
+                                          _summary(spec, ev.summary, job.queue_time_s))
+            _check_ended(context, call)
         except WorkerCrashed as e:
             log.error("%s", e)
-            _abort_code(context, grpc.StatusCode.INTERNAL, f"synthesis failed: {e}")
+            if e.code == "RESOURCE_EXHAUSTED":
+                _abort_code(context, grpc.StatusCode.RESOURCE_EXHAUSTED,
+                            f"the call used more than the server's per-call memory limit of "
+                            f"{self.limits.max_call_mb:g} MiB")
+            _check_ended(context, call)
+            _internal(context, "synthesis")
         finally:
             if job is not None:
                 job.cancel()  # no-op if it ended; stops the worker if the stream was abandoned
+
+
+def _hand_over(context: grpc.ServicerContext, call: Call, msg: Response) -> Iterator[Response]:
+    # grpc resumes this generator only once it has sent the previous message into the
+    # transport's flow-control window, i.e. once the client has made room for it: the time
+    # between yield and resume is how long the client leaves a message untaken (idle / stall).
+    call.waiting_since = time.monotonic()
+    try:
+        yield msg
+    finally:
+        call.waiting_since = None
+    _check_ended(context, call)
+
+
+def _check_ended(context: grpc.ServicerContext, call: Call) -> None:
+    if call.ended is not None:
+        _abort_code(context, *call.ended)
+
+
+def check_size(db: Database, parsed: ParsedRequest, fmt: str, limits: Limits) -> int:
+    """Refuse a request over the per-call frame or memory limit (INVALID_ARGUMENT naming
+    ``keyframes``: the same request would never fit); its search budget."""
+    keys = parsed.keyframes
+    span_s = float(keys[-1].time_s - keys[0].time_s) if keys else 0.0
+    frames = int(span_s * float(db.fps)) + 1
+    if frames > limits.max_frames:
+        raise wire.invalid(
+            "keyframes",
+            f"the keys span {span_s:.1f} s = {frames} frames at {float(db.fps):g} fps; the "
+            f"server synthesizes at most {limits.max_frames} frames per call",
+        )
+    per_frame = BYTES_PER_JOINT_FRAME.get(fmt, BYTES_PER_JOINT_FRAME[""])
+    estimate = frames * len(db.skeleton.names) * per_frame
+    if estimate > limits.max_call_mb * 2**20:
+        raise wire.invalid(
+            "keyframes",
+            f"{frames} frames{' as ' + fmt if fmt else ''} need about {estimate / 2**20:.0f} "
+            f"MiB; the server's per-call memory limit is {limits.max_call_mb:g} MiB",
+        )
+    o = parsed.options
+    return max(1, len(keys) - 1) * int(o.k) * int(o.b) * int(o.max_iterations)
 
 
 def _summary(spec: JobSpec, s: JobSummary, queue_time_s: float) -> Response:
@@ -252,12 +408,12 @@ def _handlers(servicer: DmgServicer) -> grpc.GenericRpcHandler:
                 response_serializer=pb.DescribeDatabaseResponse.SerializeToString,
             ),
             "Synthesize": stream(
-                servicer.Synthesize,
+                _guarded("Synthesize", servicer.Synthesize),
                 request_deserializer=pb.SynthesizeRequest.FromString,
                 response_serializer=_serialize_response,
             ),
             "ExportUsd": stream(
-                servicer.ExportUsd,
+                _guarded("ExportUsd", servicer.ExportUsd),
                 request_deserializer=pb.ExportUsdRequest.FromString,
                 response_serializer=_serialize_response,
             ),
@@ -281,7 +437,11 @@ class RunningServer:
         """Open the index (in this process and in every worker), then report SERVING."""
         t0 = time.perf_counter()
         db = db if db is not None else Database.load(index_path)
-        self.pool = WorkerPool(str(index_path), self.workers)
+        lim = self.servicer.limits
+        self.pool = WorkerPool(
+            str(index_path), self.workers, kill_after_s=lim.kill_after_s,
+            max_job_bytes=int(lim.max_call_mb * 2**20),
+        )
         if not self.pool.wait_ready(timeout=600):
             raise RuntimeError("workers did not start within 600 s")
         self.servicer.attach(db, self.pool)
@@ -293,11 +453,55 @@ class RunningServer:
         )
 
     def stop(self, grace: float | None = 5.0) -> None:
-        """Stop accepting calls, let in-flight streams finish within ``grace`` s, stop workers."""
+        """Drain, then stop: health goes NOT_SERVING and new calls get UNAVAILABLE while the
+        listener stays open (probes see the drain instead of a refused connection); in-flight
+        calls get up to ``grace`` s to finish; then the listener closes, what is left is
+        cancelled, and the workers stop."""
         self.health.enter_graceful_shutdown()
-        self.server.stop(grace).wait()
+        self.servicer.drain()
+        t_end = time.monotonic() + (grace or 0.0)
+        while self.servicer.admission.in_flight() and time.monotonic() < t_end:
+            time.sleep(0.02)
+        self.server.stop(max(0.0, t_end - time.monotonic())).wait()
+        self.servicer.close()
         if self.pool is not None:
             self.pool.close()
+
+
+def _bind(server: grpc.Server, host: str, port: int) -> int:
+    """Listen on ``host:port`` on every address the host names, or raise :class:`OSError`.
+
+    grpcio binds a name such as ``localhost`` to whichever of its addresses are free and
+    reports success if any is: beside a server on 127.0.0.1:port it would take [::1]:port
+    alone and "start". So a name is resolved here and each address bound explicitly, all or
+    nothing. grpcio raises RuntimeError (not OSError) when a bind fails."""
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        socket.inet_pton(socket.AF_INET6 if ":" in bare else socket.AF_INET, bare)
+        addresses = [host]  # an address literal (or a wildcard): one bind
+    except OSError:
+        try:
+            infos = socket.getaddrinfo(bare, None, type=socket.SOCK_STREAM)
+        except socket.gaierror as e:
+            raise OSError(f"cannot listen on {host}:{port}: {e}") from None
+        seen = dict.fromkeys(
+            f"[{i[4][0]}]" if i[0] == socket.AF_INET6 else str(i[4][0]) for i in infos
+        )
+        addresses = list(seen)
+    bound = port
+    for addr in addresses:
+        try:
+            got = server.add_insecure_port(f"{addr}:{bound}")
+        except RuntimeError:
+            got = 0
+        if got == 0:
+            raise OSError(
+                f"cannot listen on {addr}:{bound}"
+                + (f" (for {host})" if addr != host else "")
+                + ": the address is in use or not available"
+            )
+        bound = got  # port 0: the other addresses take the port the first one got
+    return bound
 
 
 def start_server(
@@ -307,15 +511,18 @@ def start_server(
     workers: int = 2,
     max_concurrent: int | None = None,
     threads: int | None = None,
+    limits: Limits | None = None,
 ) -> RunningServer:
     """Start listening (health NOT_SERVING, calls UNAVAILABLE) before anything is loaded;
-    call :meth:`RunningServer.load` next. ``port=0`` picks a free port."""
-    max_concurrent = max_concurrent or 2 * workers
-    servicer = DmgServicer(max_concurrent)
+    call :meth:`RunningServer.load` next. ``port=0`` picks a free port. ``limits`` bound the
+    calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry."""
+    limits = limits or Limits(max_concurrent=0)
+    mc = max_concurrent or limits.max_concurrent or 2 * workers
+    limits = replace(limits, max_concurrent=mc).resolved(workers)
     # Enough threads for every admitted stream plus headroom for health checks, describe calls
     # and for answering RESOURCE_EXHAUSTED. Beyond `threads` active calls of any kind, grpc
     # itself answers RESOURCE_EXHAUSTED (maximum_concurrent_rpcs) instead of queueing forever.
-    threads = threads or max_concurrent + 32
+    threads = threads or limits.max_concurrent + 32
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="dmg-rpc"),
         options=[
@@ -325,6 +532,12 @@ def start_server(
         ],
         maximum_concurrent_rpcs=threads,
     )
+    try:
+        bound = _bind(server, host, port)
+    except OSError:
+        server.stop(None)
+        raise
+    servicer = DmgServicer(limits)
     server.add_generic_rpc_handlers((_handlers(servicer),))
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
     for name in ("", SERVICE_NAME):
@@ -333,9 +546,6 @@ def start_server(
     reflection.enable_server_reflection(
         (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server
     )
-    bound = server.add_insecure_port(f"{host}:{port}")
-    if bound == 0:
-        raise OSError(f"cannot listen on {host}:{port}")
     server.start()
     log.info("listening on %s:%d (not serving until the database is loaded)", host, bound)
     return RunningServer(server, bound, servicer, health_servicer, workers)
@@ -348,9 +558,11 @@ def _running_server(
     *,
     workers: int = 2,
     max_concurrent: int | None = None,
+    limits: Limits | None = None,
 ) -> Iterator[RunningServer]:
     """A loaded server on ``127.0.0.1:port`` for the duration of the block (tests, benches)."""
-    rs = start_server(port, host="127.0.0.1", workers=workers, max_concurrent=max_concurrent)
+    rs = start_server(port, host="127.0.0.1", workers=workers, max_concurrent=max_concurrent,
+                      limits=limits)
     try:
         rs.load(index_path)
         yield rs

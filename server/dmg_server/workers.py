@@ -20,6 +20,7 @@ more (cancelled). A worker that dies (crash, OOM kill) fails only its own job an
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import multiprocessing as mp
@@ -32,7 +33,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import TypedDict
+from typing import NoReturn, TypedDict
 
 from dmg import wire
 from dmg.index import Database
@@ -252,9 +253,12 @@ def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Even
         conn.send(Failed(job.job_id, p.code.name, p.field, p.problem))
     except (BrokenPipeError, EOFError):
         raise
-    except Exception as e:  # noqa: BLE001 - one failing request must not take the worker down
-        log.exception("job %d failed", job.job_id)
-        conn.send(Failed(job.job_id, "INTERNAL", "", f"{type(e).__name__}: {e}"))
+    except Exception:  # noqa: BLE001 - one failing request must not take the worker down
+        # The details stay in the log: a status message must not carry exception classes,
+        # messages or paths to the caller. The reference ties the two together.
+        ref = f"{os.getpid()}-{job.job_id}"
+        log.exception("job %d failed (ref %s)", job.job_id, ref)
+        conn.send(Failed(job.job_id, "INTERNAL", "", f"internal error (ref {ref})"))
     return JobSummary(
         pair_count=len(segments),
         unconnected=tuple(int(s.pair_index) for s in segments if not s.connected),
@@ -270,20 +274,35 @@ def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Even
 
 
 class WorkerCrashed(RuntimeError):
-    """The worker process running a job died."""
+    """The worker process running a job died; ``code`` is the ``grpc.StatusCode`` name the
+    call should end with (``RESOURCE_EXHAUSTED`` when the pool killed it for its memory)."""
+
+    def __init__(self, reason: str, code: str = "INTERNAL") -> None:
+        super().__init__(reason)
+        self.code = code
 
 
 @dataclass
 class Job:
-    """One request's run on a worker. Iterate :meth:`events` for its messages."""
+    """One request's run on a worker. Iterate :meth:`events` for its messages.
+
+    Flow control: ``events_q`` holds at most one message. The worker's pipe reader blocks on
+    it, so while the consumer (the gRPC response stream) has not taken the previous message,
+    the reader stops reading the pipe and the worker blocks in its next send: a client that
+    stops reading pauses its job instead of making the server buffer the whole response.
+    After :meth:`cancel` the reader discards the job's messages, so the worker never stays
+    blocked on a pipe nobody reads.
+    """
 
     id: int
     worker: _Worker
     queue_time_s: float
-    events_q: queue.Queue[JobEvent | Crashed] = field(default_factory=queue.Queue)
+    events_q: queue.Queue[JobEvent | Crashed] = field(default_factory=lambda: queue.Queue(1))
     cancel_time: float | None = None
     end_time: float | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    crash: Crashed | None = None
+    over_memory: bool = False
 
     def cancel(self) -> None:
         """Ask the worker to stop this job (idempotent, safe from any thread)."""
@@ -292,19 +311,46 @@ class Job:
         self.cancel_time = time.perf_counter()
         self.worker.send_control(Cancel(self.id))
 
-    def events(self, poll_s: float = 0.05) -> Iterator[JobEvent]:
+    def deliver(self, ev: JobEvent | Crashed) -> None:
+        """Reader side: hand ``ev`` to the consumer, waiting while it holds the previous one;
+        dropped once the job is cancelled (nobody will take it)."""
+        while True:
+            if self.cancel_time is not None and not isinstance(ev, Done | Crashed):
+                return
+            try:
+                self.events_q.put(ev, timeout=0.02)
+                return
+            except queue.Full:
+                if self.cancel_time is not None:
+                    return  # the consumer left; `done` / `crash` tell a late one
+
+    def events(
+        self, poll_s: float = 0.02, stop: Callable[[], bool] = lambda: False
+    ) -> Iterator[JobEvent]:
         """Yield the job's :class:`Streamed`, :class:`Failed` and, last, :class:`Done`
-        messages; raises :class:`WorkerCrashed` if the worker died."""
+        messages; raises :class:`WorkerCrashed` if the worker died. Returns early once
+        ``stop()`` is true."""
         while True:
             try:
                 ev = self.events_q.get(timeout=poll_s)
             except queue.Empty:
+                if stop():
+                    return
+                if self.cancel_time is not None and self.done.is_set() and self.events_q.empty():
+                    if self.crash is not None:
+                        self._raise(self.crash)
+                    return  # ended while its last messages were discarded (cancelled)
                 continue
             if isinstance(ev, Crashed):
-                raise WorkerCrashed(ev.reason)
+                self._raise(ev)
             yield ev
             if isinstance(ev, Done):
                 return
+
+    def _raise(self, ev: Crashed) -> NoReturn:
+        if self.over_memory:
+            raise WorkerCrashed(ev.reason, "RESOURCE_EXHAUSTED")
+        raise WorkerCrashed(ev.reason)
 
 
 class _Worker:
@@ -324,6 +370,7 @@ class _Worker:
         child_conn.close()
         child_ctrl.close()
         self.job: Job | None = None
+        self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
         self.reader = threading.Thread(
@@ -354,27 +401,38 @@ class _Worker:
                 break
             if isinstance(msg, Ready):
                 log.info("worker %d ready (pid %d)", self.slot, msg.pid)
+                self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
                 self.ready.set()
                 self.pool._release(self)
                 continue
             job = self.job
             if job is None or msg.job_id != job.id:
                 continue
-            job.events_q.put(msg)
             if isinstance(msg, Done):
+                # Released before delivery: the worker is free even if the consumer is gone.
                 job.end_time = time.perf_counter()
-                job.done.set()
                 self.job = None
                 self.pool._job_finished(job)
                 self.pool._release(self)
+                job.done.set()
+                job.deliver(msg)
+                continue
+            job.deliver(msg)
         # The pipe closed: an orderly exit, or the process died.
         job, self.job = self.job, None
         self.proc.join(timeout=1.0)
         code = self.proc.exitcode
         if job is not None:
-            job.events_q.put(Crashed(f"worker process {self.pid} died (exit code {code})"))
+            job.crash = Crashed(f"worker process {self.pid} died (exit code {code})")
             job.done.set()
+            job.deliver(job.crash)
         self.pool._worker_died(self, code)
+
+    def kill(self) -> None:
+        """SIGKILL the process; the reader sees the pipe close, fails the job, and the pool
+        starts a replacement."""
+        with contextlib.suppress(OSError, AttributeError):
+            self.proc.kill()
 
     def close(self, timeout: float) -> None:
         try:
@@ -390,6 +448,21 @@ class _Worker:
         self.ctrl.close()
 
 
+def anon_rss_bytes(pid: int | None) -> int | None:
+    """Private resident memory (``RssAnon``) of process ``pid``: the memory-mapped index is
+    file-backed and shared by every worker, so it is not counted against a job."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("RssAnon:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 class PoolStats(TypedDict):
     """A snapshot of the pool: ``stop_latencies_s`` are the seconds from cancel to the end of
     each recent cancelled job; ``pids`` the worker process ids."""
@@ -400,6 +473,9 @@ class PoolStats(TypedDict):
     jobs_done: int
     stop_latencies_s: list[float]
     pids: list[int | None]
+    waiting: int
+    killed_overdue: int
+    killed_memory: int
 
 
 class WorkerPool:
@@ -408,11 +484,29 @@ class WorkerPool:
     ``submit`` blocks until a worker is idle (polling ``is_active`` so an abandoned caller
     gives up), starts the job and returns it. ``stats()`` reports what tests and benchmarks
     need: stop latencies of cancelled jobs, restarts, busy workers.
+
+    :meth:`supervise` (called periodically by the server's watchdog) enforces two backstops
+    that do not depend on the job cooperating: a cancelled job still running
+    ``kill_after_s`` after its cancel gets its worker killed (and replaced), and so does a
+    job whose worker's private memory grew by more than ``max_job_bytes``; that job fails
+    with RESOURCE_EXHAUSTED.
     """
 
-    def __init__(self, index_path: str, n: int) -> None:
+    def __init__(
+        self,
+        index_path: str,
+        n: int,
+        *,
+        kill_after_s: float = 2.0,
+        max_job_bytes: int | None = None,
+    ) -> None:
         self.index_path = str(index_path)
         self.n = max(1, int(n))
+        self.kill_after_s = float(kill_after_s)
+        self.max_job_bytes = max_job_bytes
+        self.waiting = 0  # callers blocked in submit: the watchdog frees stalled jobs for them
+        self.killed_overdue = 0
+        self.killed_memory = 0
         self._idle: queue.Queue[_Worker] = queue.Queue()
         self._ids = itertools.count(1)
         self._closing = False
@@ -451,18 +545,24 @@ class WorkerPool:
     ) -> Job | None:
         """Start a job on the next idle worker; None if ``is_active()`` turned false first."""
         t0 = time.perf_counter()
-        while True:
-            if self._closing:
-                raise RuntimeError("worker pool is shutting down")
-            try:
-                w = self._idle.get(timeout=0.05)
-            except queue.Empty:
-                if not is_active():
-                    return None
-                continue
-            if w.job is not None or not w.proc.is_alive():
-                continue  # stale entry (worker died while idle)
-            break
+        with self._lock:
+            self.waiting += 1
+        try:
+            while True:
+                if self._closing:
+                    raise RuntimeError("worker pool is shutting down")
+                try:
+                    w = self._idle.get(timeout=0.02)
+                except queue.Empty:
+                    if not is_active():
+                        return None
+                    continue
+                if w.job is not None or not w.proc.is_alive():
+                    continue  # stale entry (worker died while idle)
+                break
+        finally:
+            with self._lock:
+                self.waiting -= 1
         job = Job(id=next(self._ids), worker=w, queue_time_s=time.perf_counter() - t0)
         try:
             w.start_job(job, spec)
@@ -491,6 +591,30 @@ class WorkerPool:
             nw = _Worker(self, w.slot)
             self.workers[w.slot] = nw
 
+    def supervise(self) -> None:
+        """Kill workers whose job ignores its cancel or outgrows the memory limit."""
+        now = time.perf_counter()
+        for w in list(self.workers):
+            job = w.job
+            if job is None or job.done.is_set():
+                continue
+            if job.cancel_time is not None and now - job.cancel_time > self.kill_after_s:
+                log.warning("job %d still runs %.1f s after its cancel: killing worker %d",
+                            job.id, now - job.cancel_time, w.slot)
+                with self._lock:
+                    self.killed_overdue += 1
+                w.kill()
+                continue
+            if self.max_job_bytes is not None:
+                anon = anon_rss_bytes(w.pid)
+                if anon is not None and anon - w.base_anon_bytes > self.max_job_bytes:
+                    log.warning("job %d uses %d MiB over the worker's base: killing worker %d",
+                                job.id, (anon - w.base_anon_bytes) >> 20, w.slot)
+                    job.over_memory = True
+                    with self._lock:
+                        self.killed_memory += 1
+                    w.kill()
+
     def stats(self) -> PoolStats:
         with self._lock:
             return {
@@ -500,6 +624,9 @@ class WorkerPool:
                 "jobs_done": self.jobs_done,
                 "stop_latencies_s": list(self.stop_latencies_s),
                 "pids": [w.pid for w in self.workers],
+                "waiting": self.waiting,
+                "killed_overdue": self.killed_overdue,
+                "killed_memory": self.killed_memory,
             }
 
     def close(self, timeout: float = 5.0) -> None:
