@@ -318,6 +318,11 @@ class DmgServicer:
                                           _summary(spec, ev.summary, job.queue_time_s))
             _check_ended(context, call)
         except WorkerCrashed as e:
+            if job is not None and job.cancel_time is not None and e.code == "INTERNAL":
+                # Killed after its cancel (kill_after_s): the call was already over.
+                log.info("cancelled job %d ended with its worker: %s", job.id, e)
+                _check_ended(context, call)
+                return
             log.error("%s", e)
             if e.code == "RESOURCE_EXHAUSTED":
                 _abort_code(context, grpc.StatusCode.RESOURCE_EXHAUSTED,

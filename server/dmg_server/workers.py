@@ -370,6 +370,7 @@ class _Worker:
         child_conn.close()
         child_ctrl.close()
         self.job: Job | None = None
+        self.killed = False
         self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
@@ -431,6 +432,7 @@ class _Worker:
     def kill(self) -> None:
         """SIGKILL the process; the reader sees the pipe close, fails the job, and the pool
         starts a replacement."""
+        self.killed = True
         with contextlib.suppress(OSError, AttributeError):
             self.proc.kill()
 
@@ -442,7 +444,7 @@ class _Worker:
             pass
         self.proc.join(timeout)
         if self.proc.is_alive():
-            self.proc.terminate()
+            self.proc.kill()  # not terminate(): workers ignore SIGTERM (the parent drains)
             self.proc.join(1.0)
         self.conn.close()
         self.ctrl.close()
@@ -596,7 +598,7 @@ class WorkerPool:
         now = time.perf_counter()
         for w in list(self.workers):
             job = w.job
-            if job is None or job.done.is_set():
+            if job is None or job.done.is_set() or w.killed:
                 continue
             if job.cancel_time is not None and now - job.cancel_time > self.kill_after_s:
                 log.warning("job %d still runs %.1f s after its cancel: killing worker %d",
@@ -631,5 +633,10 @@ class WorkerPool:
 
     def close(self, timeout: float = 5.0) -> None:
         self._closing = True
+        busy = [w for w in self.workers if w.job is not None]
+        for w in busy:
+            assert w.job is not None
+            w.job.cancel()  # a job left after the grace period: stop it before waiting
         for w in list(self.workers):
-            w.close(timeout)
+            # A job that ignores its cancel gets the same kill_after_s as under the watchdog.
+            w.close(min(timeout, self.kill_after_s) if w in busy else timeout)
