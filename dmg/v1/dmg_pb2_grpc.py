@@ -36,6 +36,28 @@ class DmgServiceStub:
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
+    INTERNAL carries only "internal error (ref ...)"; the details stay in the server's log.
+    Status messages and details that repeat request text (clip names, labels) cut it to 200
+    characters.
+
+    Limits (per call and per server; `dmg-server` flags, defaults in brackets; README "Limits"):
+    - duration: a call running longer than `--max-call-s` [300] ends with DEADLINE_EXCEEDED,
+    whatever deadline the client set;
+    - flow control: the server produces the next response message only when the client has
+    taken the previous one (its job pauses meanwhile); a client that leaves a message untaken
+    for `--idle-timeout-s` [30] gets DEADLINE_EXCEEDED, and one that leaves it for
+    `--stall-s` [1] while other calls wait for a slot or a worker gives them its slot and
+    ends with RESOURCE_EXHAUSTED;
+    - size: the keys may span at most `--max-frames` [36000] frames (span x database fps), and
+    the call's estimated memory at most `--max-call-mb` [1024] MiB, else INVALID_ARGUMENT
+    naming `keyframes`; a worker whose memory grows by more during the call is stopped and
+    the call ends with RESOURCE_EXHAUSTED;
+    - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
+    `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
+    [half the workers] with a search budget (pairs x k x b x max_iterations) over
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    - a cancelled job still running `--kill-after-s` [2] later has its worker process
+    replaced.
     """
 
     def __init__(self, channel):
@@ -72,6 +94,28 @@ class DmgServiceServicer:
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
+    INTERNAL carries only "internal error (ref ...)"; the details stay in the server's log.
+    Status messages and details that repeat request text (clip names, labels) cut it to 200
+    characters.
+
+    Limits (per call and per server; `dmg-server` flags, defaults in brackets; README "Limits"):
+    - duration: a call running longer than `--max-call-s` [300] ends with DEADLINE_EXCEEDED,
+    whatever deadline the client set;
+    - flow control: the server produces the next response message only when the client has
+    taken the previous one (its job pauses meanwhile); a client that leaves a message untaken
+    for `--idle-timeout-s` [30] gets DEADLINE_EXCEEDED, and one that leaves it for
+    `--stall-s` [1] while other calls wait for a slot or a worker gives them its slot and
+    ends with RESOURCE_EXHAUSTED;
+    - size: the keys may span at most `--max-frames` [36000] frames (span x database fps), and
+    the call's estimated memory at most `--max-call-mb` [1024] MiB, else INVALID_ARGUMENT
+    naming `keyframes`; a worker whose memory grows by more during the call is stopped and
+    the call ends with RESOURCE_EXHAUSTED;
+    - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
+    `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
+    [half the workers] with a search budget (pairs x k x b x max_iterations) over
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    - a cancelled job still running `--kill-after-s` [2] later has its worker process
+    replaced.
     """
 
     def DescribeDatabase(self, request, context):
@@ -135,6 +179,28 @@ class DmgService:
     usable motion), RESOURCE_EXHAUSTED (more concurrent synthesis calls than the server admits),
     UNAVAILABLE (the server is loading or shutting down), DEADLINE_EXCEEDED, CANCELLED. A call
     that is cancelled or whose deadline expires stops its server-side work promptly.
+    INTERNAL carries only "internal error (ref ...)"; the details stay in the server's log.
+    Status messages and details that repeat request text (clip names, labels) cut it to 200
+    characters.
+
+    Limits (per call and per server; `dmg-server` flags, defaults in brackets; README "Limits"):
+    - duration: a call running longer than `--max-call-s` [300] ends with DEADLINE_EXCEEDED,
+    whatever deadline the client set;
+    - flow control: the server produces the next response message only when the client has
+    taken the previous one (its job pauses meanwhile); a client that leaves a message untaken
+    for `--idle-timeout-s` [30] gets DEADLINE_EXCEEDED, and one that leaves it for
+    `--stall-s` [1] while other calls wait for a slot or a worker gives them its slot and
+    ends with RESOURCE_EXHAUSTED;
+    - size: the keys may span at most `--max-frames` [36000] frames (span x database fps), and
+    the call's estimated memory at most `--max-call-mb` [1024] MiB, else INVALID_ARGUMENT
+    naming `keyframes`; a worker whose memory grows by more during the call is stopped and
+    the call ends with RESOURCE_EXHAUSTED;
+    - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
+    `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
+    [half the workers] with a search budget (pairs x k x b x max_iterations) over
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    - a cancelled job still running `--kill-after-s` [2] later has its worker process
+    replaced.
     """
 
     @staticmethod

@@ -581,6 +581,9 @@ class WorkerPool:
             self.jobs_done += 1
             if job.cancel_time is not None and job.end_time is not None:
                 self.stop_latencies_s.append(job.end_time - job.cancel_time)
+                # bench/chaos.py reads this line from a dmg-server subprocess.
+                log.info("job %d stopped %.1f ms after its cancel", job.id,
+                         1000 * (job.end_time - job.cancel_time))
 
     def _worker_died(self, w: _Worker, code: int | None) -> None:
         if self._closing:
