@@ -7,9 +7,15 @@ Clips must share one joint topology, root and frame rate; bone-length variants o
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import functools
 import multiprocessing
 import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -85,13 +91,55 @@ def analyse(
     return c
 
 
-def read_clips(paths: list[str], role_overrides: dict[str, str] | None = None) -> list[Clip]:
+@dataclass(frozen=True)
+class Skipped:
+    """A source file left out of a build, and why (the reader's or the check's message)."""
+
+    source: str
+    problem: str
+
+
+def _load(p: str) -> Motion | Skipped:
+    """The file's motion, or why it cannot be indexed. Only picklable plain data crosses
+    the process pool: an exception raised in a worker used to break the whole pool."""
+    try:
+        m = load_motion(p)
+    except MemoryError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any reader failure skips this one file
+        msg = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+        return Skipped(p, msg if msg.startswith(p) else f"{p}: {msg}")
+    return m
+
+
+def read_clips(
+    paths: list[str], role_overrides: dict[str, str] | None = None
+) -> list[Clip | Skipped]:
     """Read a chunk of files and run FK once over all of their frames (FK loops over
-    joints, so one call over many clips costs about as much as one call over one)."""
-    motions = [load_motion(p) for p in paths]
+    joints, so one call over many clips costs about as much as one call over one).
+    A file that cannot be read or analysed comes back as :class:`Skipped` in its place."""
+    loaded = [_load(p) for p in paths]
+    out: list[Clip | Skipped] = [x for x in loaded if isinstance(x, Skipped)]
+    keep = [i for i, x in enumerate(loaded) if not isinstance(x, Skipped)]
+    order = {p: n for n, p in enumerate(paths)}
+    paths = [paths[i] for i in keep]
+    motions = [m for m in loaded if isinstance(m, Motion)]
     by_topo: dict[_Topology, list[int]] = {}
     for i, m in enumerate(motions):
         by_topo.setdefault((m.skeleton.topology_key(), m.skeleton.root), []).append(i)
+    # Roles by name matching cost more than a clip's features: once per topology.
+    roles_of: dict[int, JointRoles] = {}
+    for idx in list(by_topo.values()):
+        try:
+            r = JointRoles.from_skeleton(motions[idx[0]].skeleton, role_overrides)
+        except ValueError as e:
+            out.extend(Skipped(paths[i], f"{paths[i]}: joint roles: {e}") for i in idx)
+            for k, v in list(by_topo.items()):
+                if v is idx:
+                    del by_topo[k]
+            continue
+        for i in idx:
+            roles_of[i] = r
     gpos_of: dict[int, NDArray[np.float32]] = {}
     for idx in by_topo.values():
         lrot = np.concatenate([motions[i].local_rotations for i in idx])
@@ -101,30 +149,74 @@ def read_clips(paths: list[str], role_overrides: dict[str, str] | None = None) -
         for i, gi in zip(idx, np.split(g.astype(np.float32), cuts), strict=True):
             gpos_of[i] = gi
     cfg_cache: dict[Path, BandaiCfg] = {}
-    # Roles by name matching cost more than a clip's features: once per topology.
-    roles_of: dict[int, JointRoles] = {}
-    for idx in by_topo.values():
-        r = JointRoles.from_skeleton(motions[idx[0]].skeleton, role_overrides)
-        for i in idx:
-            roles_of[i] = r
-    return [
-        analyse(
-            Clip(
-                name=m.name,
-                source=p,
-                labels=clip_labels(Path(p), cfg_cache),
-                fps=m.fps,
-                skeleton=m.skeleton,
-                lrot=np.asarray(m.local_rotations, dtype=np.float32),
-                rpos=np.asarray(m.root_positions, dtype=np.float32),
-                gpos=gpos_of[i],
-                units=m.units,
-            ),
-            role_overrides,
-            roles_of[i],
-        )
-        for i, (p, m) in enumerate(zip(paths, motions, strict=True))
-    ]
+    for i, (p, m) in enumerate(zip(paths, motions, strict=True)):
+        if i not in roles_of:
+            continue
+        try:
+            c = analyse(
+                Clip(
+                    name=m.name,
+                    source=p,
+                    labels=clip_labels(Path(p), cfg_cache),
+                    fps=m.fps,
+                    skeleton=m.skeleton,
+                    lrot=np.asarray(m.local_rotations, dtype=np.float32),
+                    rpos=np.asarray(m.root_positions, dtype=np.float32),
+                    gpos=gpos_of[i],
+                    units=m.units,
+                ),
+                role_overrides,
+                roles_of[i],
+            )
+        except MemoryError:
+            raise
+        except Exception as e:  # noqa: BLE001 - one clip's failure skips that clip only
+            out.append(Skipped(p, f"{p}: analysis failed ({type(e).__name__}: {e})"))
+            continue
+        problem = _numbers_problem(c)
+        if problem:
+            out.append(Skipped(p, f"{p}: {problem}"))
+            continue
+        out.append(c)
+    out.sort(key=lambda x: order[x.source])  # file order, as given
+    return out
+
+
+def _numbers_problem(c: Clip) -> str:
+    """Why a clip's arrays cannot be indexed (non-finite or degenerate), or ``""``."""
+    for what, a in (("positions", c.gpos), ("features", c.features), ("rotations", c.lrot),
+                    ("root positions", c.rpos)):
+        if a is not None and not np.all(np.isfinite(a)):
+            return f"non-finite {what} after forward kinematics (values out of range)"
+    return ""
+
+
+def _watch_parent(parent_pid: int) -> None:
+    """Pool initializer: the worker exits when the building process dies, even by kill -9
+    (the pool's own shutdown never runs then, and workers lived on under PID 1).
+
+    Linux: ``PR_SET_PDEATHSIG`` kills the worker when its parent (the fork server) exits;
+    everywhere: a daemon thread polls that ``parent_pid`` (the building process) still
+    exists, every 0.2 s."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.2)
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:  # pid reused by another user's process: gone too
+                os._exit(1)
+
+    threading.Thread(target=watch, name="dmg-parent-watch", daemon=True).start()
+
+
+_PR_SET_PDEATHSIG = 1
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
@@ -145,12 +237,14 @@ def ingest(
     progress: bool = True,
     workers: int | None = None,
     role_overrides: dict[str, str] | None = None,
-) -> list[Clip]:
+) -> tuple[list[Clip], list[Skipped]]:
     """Every file read and analysed, in ``files`` order, over ``workers`` processes (default:
-    one per CPU). Files go out in chunks of up to 64 (about four per worker at least) so
-    FK runs over many clips at once and the pool's per-task cost is paid rarely."""
+    one per CPU), and the files that could not be (malformed, out-of-range numbers, joints
+    without roles), each with its problem. Files go out in chunks of up to 64 (about four
+    per worker at least) so FK runs over many clips at once and the pool's per-task cost is
+    paid rarely."""
     workers = workers or min(len(files), os.cpu_count() or 1)
-    clips: list[Clip] = []
+    results: list[Clip | Skipped] = []
     bar = tqdm(total=len(files), unit="file", desc="indexing", dynamic_ncols=True) if progress \
         else None
     names = [str(f) for f in files]
@@ -158,21 +252,28 @@ def ingest(
     chunks = [names[i : i + chunk] for i in range(0, len(names), chunk)]
     try:
         if workers > 1 and len(chunks) > 1:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as ex:
+            with ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=_pool_context(),
+                initializer=_watch_parent,
+                initargs=(os.getpid(),),
+            ) as ex:
                 work = functools.partial(read_clips, role_overrides=role_overrides)
                 for part in ex.map(work, chunks):
-                    clips.extend(part)
+                    results.extend(part)
                     if bar is not None:
                         bar.update(len(part))
         else:
             for c in chunks:
-                clips.extend(read_clips(c, role_overrides))
+                results.extend(read_clips(c, role_overrides))
                 if bar is not None:
                     bar.update(len(c))
     finally:
         if bar is not None:
             bar.close()
-    return clips
+    clips = [c for c in results if isinstance(c, Clip)]
+    skipped = [c for c in results if isinstance(c, Skipped)]
+    return clips, skipped
 
 
 def clips_from_motions(
@@ -181,6 +282,7 @@ def clips_from_motions(
     """Motions already in memory (tests, USD sources, augmented data) as analysed clips."""
     clips = []
     for m in motions:
+        check_motion_numbers(m)
         _, gpos = m.fk()
         clip = Clip(
             m.name,
@@ -193,8 +295,26 @@ def clips_from_motions(
             gpos.astype(np.float32),
             m.units,
         )
-        clips.append(analyse(clip, role_overrides))
+        try:
+            clips.append(analyse(clip, role_overrides))
+        except ValueError as e:
+            raise DatabaseError(f"{m.source or m.name}: {e}") from None
+        problem = _numbers_problem(clips[-1])
+        if problem:
+            raise DatabaseError(f"{m.source or m.name}: {problem}")
     return clips
+
+
+def check_motion_numbers(m: Motion) -> None:
+    """:class:`DatabaseError` for a motion in memory whose numbers cannot be indexed."""
+    where = m.source or m.name
+    if not (np.isfinite(m.fps) and 1.0 <= m.fps <= 1000.0):
+        raise DatabaseError(f"{where}: frame rate {m.fps} is outside [1, 1000]")
+    for what, a in (("root positions", m.root_positions), ("rotations", m.local_rotations),
+                    ("offsets", m.skeleton.offsets)):
+        a = np.asarray(a, np.float64)
+        if not np.all(np.isfinite(a)) or (a.size and np.abs(a).max() > 1e4):
+            raise DatabaseError(f"{where}: {what} are not finite or beyond 10 km")
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,7 +346,10 @@ def assemble(
     if len(set(names)) != len(names):
         # Same stem in different folders: qualify with the folder name.
         names = [f"{Path(c.source).parent.name}/{c.name}" for c in clips]
-    roles = JointRoles.from_skeleton(ref, role_overrides)
+    try:
+        roles = JointRoles.from_skeleton(ref, role_overrides)
+    except ValueError as e:
+        raise DatabaseError(f"{clips[0].source}: joint roles: {e}") from None
 
     # Bone-length variants: offsets except the root's (its rest translation is unused,
     # the animated root_positions replace it) rounded to 0.1 mm.

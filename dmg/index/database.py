@@ -33,7 +33,7 @@ from dmg.index.fileformat import (
 )
 from dmg.index.knn import FeatureIndex
 from dmg.index.labels import clip_labels
-from dmg.index.store import STORE_ARRAYS, ClipStore
+from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
 
@@ -51,6 +51,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+# Bad files named in the error when no file of a build is usable.
+MAX_SKIPPED_LISTED = 20
+
 
 class Database(ClipStore):
     """The indexed store. Build with :meth:`build`, persist with :meth:`save`, reopen with
@@ -65,6 +68,8 @@ class Database(ClipStore):
 
     def __init__(self, arrays: Mapping[str, NDArray[Any]], meta: dict[str, Any]) -> None:
         super().__init__(arrays, meta)
+        # Source files a build left out, each with its problem (see :meth:`build`).
+        self.skipped: list[_build.Skipped] = []
         self._knn = FeatureIndex(self, arrays.get("kd_order"))
 
     # ---- kNN -------------------------------------------------------------------------------
@@ -109,17 +114,36 @@ class Database(ClipStore):
         workers: int | None = None,
         role_overrides: dict[str, str] | None = None,
     ) -> Database:
-        """Read every motion file under ``paths`` and index it (parallel over files)."""
+        """Read every motion file under ``paths`` and index it (parallel over files).
+
+        A file that cannot be indexed (malformed, numbers out of range, joints that map to
+        no roles) is skipped with a warning: the good files of a large folder are indexed,
+        and :attr:`skipped` (also ``meta["skipped_sources"]``) lists the others with their
+        problems. Raises :class:`DatabaseError` naming them when no file is usable, and for
+        files that are usable but do not fit together (skeleton, frame rate).
+        """
         t0 = time.perf_counter()
         paths = list(paths)
         files = find_sources(paths)
         if not files:
             raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
         key = source_key(files)
-        clips = _build.ingest(
+        clips, skipped = _build.ingest(
             files, progress=progress, workers=workers, role_overrides=role_overrides
         )
+        if not clips:
+            listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
+            more = len(skipped) - MAX_SKIPPED_LISTED
+            raise DatabaseError(
+                f"no usable motion file among {len(files)}: {listed}"
+                + (f"; and {more} more" if more > 0 else "")
+            )
+        for s in skipped:
+            log.warning("skipped %s", s.problem)
         db = cls(*_build.assemble(clips, role_overrides))
+        db.skipped = skipped
+        db.meta["skipped_sources"] = [{"source": s.source, "problem": s.problem}
+                                      for s in skipped]
         db.meta["source_key"] = key
         db.meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
         db.meta["build_time_s"] = round(time.perf_counter() - t0, 3)
@@ -143,9 +167,23 @@ class Database(ClipStore):
         write_index(path, {name: getattr(self, name) for name in self._ARRAYS}, meta)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], *, mmap: bool = True) -> Database:
-        """Open an index file written by :meth:`save` (memory-mapped, read-only, by default)."""
-        return cls(*read_index(path, cls._ARRAYS, mmap=mmap))
+    def load(
+        cls, path: str | os.PathLike[str], *, mmap: bool = True, verify: bool = True
+    ) -> Database:
+        """Open an index file written by :meth:`save` (memory-mapped, read-only, by default).
+
+        The file verifies itself: header checksum and structural invariants always, each
+        array's CRC-32 with ``verify`` (default; 0.12 s for the 220 MB dataset-2 index).
+        Anything wrong raises :class:`DatabaseError` naming the file and the problem.
+        """
+        arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify)
+        problem = check_store(arrays, meta)
+        if problem:
+            raise DatabaseError(f"{path}: corrupt index ({problem})")
+        try:
+            return cls(arrays, meta)
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise DatabaseError(f"{path}: corrupt index ({type(e).__name__}: {e})") from None
 
     @classmethod
     def open(

@@ -76,8 +76,12 @@ class FeatureIndex:
             f = self.store.features
             sample = np.asarray(f[:: max(1, f.shape[0] // PCA_SAMPLE)], np.float64)
             mean = sample.mean(axis=0)
-            _, vecs = np.linalg.eigh(np.cov((sample - mean).T))
-            self._pca = (mean, vecs[:, ::-1].copy())
+            if sample.shape[0] > 1 and np.all(np.isfinite(sample)):
+                _, vecs = np.linalg.eigh(np.cov((sample - mean).T))
+                vecs = vecs[:, ::-1].copy()
+            else:  # one frame (no covariance): the identity basis
+                vecs = np.eye(sample.shape[1])
+            self._pca = (mean, vecs)
         mean, vecs = self._pca
         return (np.asarray(x, np.float64) - mean) @ vecs
 

@@ -42,6 +42,91 @@ STORE_ARRAYS = (
 )
 
 
+def check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) -> str:
+    """The first broken structural invariant of a store's ``(arrays, meta)`` in words, or
+    ``""``: what every lookup relies on (shapes agree, clips tile the frames in order,
+    ids in range, a valid skeleton, finite numbers where the search reads them).
+    Vectorized: a few milliseconds for the 310k frames of dataset 2."""
+    try:
+        return _check_store(arrays, meta)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        return f"malformed metadata ({type(e).__name__}: {e})"
+
+
+def _check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) -> str:
+    sk = meta["skeleton"]
+    names, parents = list(sk["names"]), [int(p) for p in sk["parents"]]
+    J = len(names)
+    if J == 0 or len(parents) != J:
+        return f"skeleton has {J} names and {len(parents)} parents"
+    par = np.asarray(parents)
+    if par[0] != -1 or np.any(par[1:] < 0) or np.any(par[1:] >= np.arange(1, J)):
+        return "skeleton parents are not a tree in topological order"
+    if not 0 <= int(sk["root"]) < J:
+        return f"skeleton root {sk['root']} is not a joint"
+    if np.asarray(sk["end_sites"], dtype=np.float64).shape != (J, 3):
+        return "skeleton end_sites do not have one row per joint"
+    fps = float(meta["fps"])
+    if not (np.isfinite(fps) and 1.0 <= fps <= 1000.0):
+        return f"fps {fps} is not in [1, 1000]"
+    F = int(arrays["features"].shape[0])
+    if F == 0:
+        return "no frames"
+    shapes = {
+        "local_rotations": (F, J, 4),
+        "root_positions": (F, 3),
+        "global_positions": (F, J, 3),
+        "features": (F, 15),
+        "contacts": (F, 4),
+        "clip_ids": (F,),
+        "skeleton_ids": (F,),
+    }
+    if "kd_order" in arrays:
+        shapes["kd_order"] = (F,)
+    for name, shape in shapes.items():
+        if tuple(arrays[name].shape) != shape:
+            return f"{name} has shape {tuple(arrays[name].shape)}, expected {shape}"
+    C = len(meta["clip_names"])
+    if C == 0 or len(meta["clip_sources"]) != C or len(meta["clip_labels"]) != C:
+        return "clip names, sources and labels disagree in number"
+    starts, stops = np.asarray(arrays["clip_starts"]), np.asarray(arrays["clip_stops"])
+    if starts.shape != (C,) or stops.shape != (C,):
+        return f"clip_starts/clip_stops do not have {C} entries"
+    if starts[0] != 0 or stops[-1] != F or np.any(stops <= starts) or np.any(
+        starts[1:] != stops[:-1]
+    ):
+        return "clip_starts/clip_stops do not tile the frames in order"
+    lengths = stops - starts
+    if not np.array_equal(np.asarray(arrays["clip_ids"]), np.repeat(np.arange(C), lengths)):
+        return "clip_ids disagree with clip_starts/clip_stops"
+    S = int(arrays["offsets"].shape[0])
+    if S == 0 or tuple(arrays["offsets"].shape) != (S, J, 3):
+        return f"offsets have shape {tuple(arrays['offsets'].shape)}, expected (S, {J}, 3)"
+    if tuple(arrays["leg_lengths"].shape) != (S,):
+        return f"leg_lengths do not have {S} entries"
+    sid = np.asarray(arrays["skeleton_ids"])
+    if sid.min() < 0 or sid.max() >= S:
+        return "skeleton_ids out of range"
+    legs = np.asarray(arrays["leg_lengths"])
+    if not (np.all(np.isfinite(legs)) and np.all(legs > 0)):
+        return "leg_lengths are not finite and positive"
+    if not np.all(np.isfinite(np.asarray(arrays["offsets"]))):
+        return "offsets are not finite"
+    for name in ("features", "root_positions"):
+        if not np.all(np.isfinite(np.asarray(arrays[name]))):
+            return f"{name} contain NaN or Inf"
+    if "kd_order" in arrays:
+        kd = np.asarray(arrays["kd_order"])
+        if kd.min() < 0 or kd.max() >= F:
+            return "kd_order out of range"
+    roles = dict(meta["roles"])
+    JointRoles(**roles)  # every role present, no unknown one
+    bad = [k for k, v in roles.items() if not 0 <= int(v) < J]
+    if bad:
+        return f"roles {', '.join(bad)} are not joints"
+    return ""
+
+
 class ClipStore:
     """The arrays (one per attribute, see the module doc), ``meta``, and clip lookups."""
 

@@ -54,7 +54,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg.io.errors import MotionFormatError, parse_float, read_text
+from dmg.io.errors import (
+    MAX_ANGLE_DEG,
+    MotionFormatError,
+    check_metres,
+    check_size,
+    parse_float,
+    read_text,
+)
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
@@ -193,9 +200,9 @@ def parse_asf(
         if section == ":units":
             if key == "length":
                 length_mult = _floats(path, args, 1, line, "units length")[0]
-                if length_mult <= 0:
+                if not 1e-6 <= length_mult <= 1e6:
                     raise MotionFormatError(
-                        path, line, f"units length must be > 0, got {length_mult}"
+                        path, line, f"units length must be > 0 and in [1e-6, 1e6], got {length_mult:.6g}"
                     )
             elif key == "angle":
                 unit = args[0].lower() if args else ""
@@ -213,8 +220,12 @@ def parse_asf(
                 root_axis = _parse_order(path, args[0], line)
             elif key == "position":
                 root_pos = _floats(path, args, 3, line, "root position")
+                if max(abs(x) for x in root_pos) > 1e7:
+                    raise MotionFormatError(path, line, "root position is out of range (|x| <= 1e7)")
             elif key == "orientation":
                 root_orient = _floats(path, args, 3, line, "root orientation")
+                if max(abs(x) for x in root_orient) > MAX_ANGLE_DEG:
+                    raise MotionFormatError(path, line, "root orientation is out of range")
                 orient_line = line
         elif section == ":bonedata":
             if key == "begin":
@@ -244,12 +255,18 @@ def parse_asf(
                 bone.line = line
             elif key == "direction":
                 bone.direction = _floats(path, args, 3, line, "direction")
+                if max(abs(x) for x in bone.direction) > 1e6:
+                    raise MotionFormatError(path, line, "direction is out of range (|x| <= 1e6)")
             elif key == "length":
                 bone.length = _floats(path, args, 1, line, "length")[0]
-                if bone.length < 0:
-                    raise MotionFormatError(path, line, f"length must be >= 0, got {bone.length}")
+                if not 0 <= bone.length <= 1e7:
+                    raise MotionFormatError(
+                        path, line, f"length must be >= 0 and <= 1e7, got {bone.length:.6g}"
+                    )
             elif key == "axis":
                 vals = _floats(path, args, 3, line, "axis")
+                if max(abs(x) for x in vals) > MAX_ANGLE_DEG:
+                    raise MotionFormatError(path, line, "axis angle is out of range")
                 order = _parse_order(path, args[3], line) if len(args) > 3 else "xyz"
                 bone.axis = (vals, order)
             elif key == "dof":
@@ -295,7 +312,8 @@ def parse_asf(
         me = len(names) - 1
         # Reversed so that the first-listed child is visited first (file order).
         stack.extend((c, me) for c in reversed(children.get(name, [])))
-    unreached = [b for b in bones if b not in names]
+    reached = set(names)  # a set: a list here made a long chain of bones quadratic
+    unreached = [b for b in bones if b not in reached]
     if unreached:
         first = bones[unreached[0]]
         raise MotionFormatError(
@@ -323,6 +341,9 @@ def parse_asf(
     offsets = np.zeros((J, 3))
     offsets[0] = np.array(root_pos) * s
     offsets[1:] = vec[parents_arr[1:]]  # the root has no length: its children start at it
+    check_metres(path, offsets, 0, "bone offsets (direction * length)")
+    if J > 1 and not np.any(offsets[1:]) and not np.any(vec):
+        raise MotionFormatError(path, 0, "every bone length is zero (the skeleton has no size)")
     is_leaf = np.ones(J, dtype=bool)
     is_leaf[parents_arr[1:]] = False
     end_sites = np.where(is_leaf[:, None], vec, np.nan)
@@ -431,7 +452,7 @@ def _parse_fast(
         layout.append((toks[pos], pos))
         pos += 1 + ndof[toks[pos]]
     K = pos
-    if K > len(toks) or len(toks) % K:
+    if not layout or K > len(toks) or len(toks) % K:
         return None
     names_seen = [n for n, _ in layout]
     if len(set(names_seen)) != len(names_seen):
@@ -469,6 +490,10 @@ def _parse_slow(
         if head.startswith(":"):
             continue
         if len(toks) == 1 and head.isdigit():
+            if frames and not in_frame:
+                # Without this a file of frame numbers alone (7 bytes a frame) became
+                # gigabytes of zero dofs.
+                raise MotionFormatError(path, lineno, f"frame {frames[-1]} has no bone data")
             frames.append(int(head))
             in_frame = set()
             continue
@@ -489,6 +514,8 @@ def _parse_slow(
         in_frame.add(head)
         rows[head][0].append(len(frames) - 1)
         rows[head][1].append(vals)
+    if frames and not in_frame:
+        raise MotionFormatError(path, first_line, f"frame {frames[-1]} has no bone data")
     F = len(frames)
     out: dict[str, NDArray[np.float64]] = {}
     missing = []
@@ -558,6 +585,20 @@ def read_amc(
         log.warning("%s: frame numbers are not consecutive (%d gaps or repeats)",
                     path, int(np.count_nonzero(steps != 1)))
 
+    check_size(path, F, skel.num_joints, len(text), n_header + 1)
+    for name, dofs in zip(skel.names, model.dofs, strict=True):
+        v = values.get(name)
+        if v is None or not v.size:
+            continue
+        limit = np.array([MAX_ANGLE_DEG if d[0] == "r" else 1e7 for d in dofs])
+        big = np.abs(v) > limit
+        if big.any():
+            r, c = np.argwhere(big)[0]
+            raise MotionFormatError(
+                path, 0, f"frame {int(frame_numbers[r])}: bone {name!r} {dofs[c]} value "
+                f"{v[r, c]:.6g} is out of range (|x| <= {limit[c]:g})",
+            )
+
     # ---- dofs -> local rotations and root translation (loop over joints) -------------------
     J = skel.num_joints
     lrot = np.empty((F, J, 4))
@@ -582,6 +623,7 @@ def read_amc(
     if ignored:
         log.warning("%s: ignoring translation/stretch dofs (static skeleton): %s",
                     path, ", ".join(ignored))
+    check_metres(path, root_pos, 0, "root position")
     return Motion(
         skeleton=skel,
         local_rotations=rot.normalize(lrot).astype(dtype),

@@ -1,4 +1,9 @@
-"""Atomic file writes: a temporary sibling, then a rename, so no reader sees half a file."""
+"""Atomic file writes: a temporary sibling, then a rename, so no reader sees half a file.
+
+The temporary file is named ``.<name>.<pid>.<random>.tmp<suffix>`` beside its target: a
+writer killed before the rename (kill -9, power loss) leaves it behind, and the next write
+of the same target removes every such file whose writing process no longer exists
+(:func:`clean_stale`)."""
 
 from __future__ import annotations
 
@@ -34,6 +39,46 @@ def _publish(tmp: str | Path, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def _tmp_prefix(stem: str) -> str:
+    return f".{stem}.{os.getpid()}."
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def clean_stale(path: str | os.PathLike[str]) -> list[Path]:
+    """Remove temporary siblings of ``path`` left by writers that died before renaming
+    (their pid, in the name, no longer runs); returns what was removed."""
+    target = Path(path)
+    removed = []
+    stems = {target.name, target.stem}
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return removed
+    for f in entries:
+        if not f.name.startswith(".") or ".tmp" not in f.name:
+            continue
+        for stem in stems:
+            head = f".{stem}."
+            if not f.name.startswith(head):
+                continue
+            pid_s = f.name[len(head):].split(".", 1)[0]
+            if pid_s.isdigit() and not _pid_alive(int(pid_s)):
+                with contextlib.suppress(OSError):
+                    f.unlink()
+                    removed.append(f)
+                break
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike[str], mode: str = "w", **kwargs: Any) -> Iterator[IO[Any]]:
     """Open a temporary file next to ``path``; on success rename it over ``path``.
@@ -42,7 +87,8 @@ def atomic_write(path: str | os.PathLike[str], mode: str = "w", **kwargs: Any) -
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    clean_stale(path)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
@@ -63,8 +109,9 @@ def atomic_path(path: str | os.PathLike[str]) -> contextlib.AbstractContextManag
     def _cm() -> Iterator[Path]:
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(target)
         fd, tmp = tempfile.mkstemp(
-            prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}", dir=target.parent
+            prefix=_tmp_prefix(target.stem), suffix=f".tmp{target.suffix}", dir=target.parent
         )
         os.close(fd)
         try:

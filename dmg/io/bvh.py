@@ -21,7 +21,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.io.atomic import atomic_write
-from dmg.io.errors import MotionFormatError, parse_float
+from dmg.io.errors import (
+    MAX_ANGLE_DEG,
+    MotionFormatError,
+    check_fps,
+    check_metres,
+    check_size,
+    parse_float,
+)
 from dmg.motion import rotations as rot
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
@@ -121,6 +128,8 @@ def _parse_hierarchy(path: str, header: str, header_lines: int) -> _Hierarchy:
             if i + 3 >= len(toks):
                 raise MotionFormatError(path, line, "OFFSET needs three numbers")
             vals = [parse_float(path, toks[i + k][0], toks[i + k][1], "OFFSET") for k in (1, 2, 3)]
+            if max(abs(v) for v in vals) > 1e7:  # 10 km in millimetres, the smallest unit
+                raise MotionFormatError(path, line, f"OFFSET {vals} is out of range (|x| <= 1e7)")
             if stack[-1] == -2:
                 # The End Site's owner is the innermost joint below it on the stack.
                 owner = next(s for s in reversed(stack) if s >= 0)
@@ -229,7 +238,11 @@ def read_bvh(
         raise MotionFormatError(
             path, motion_line + 2, f"Frame Time must be positive, got {frame_time}"
         )
+    # 1 / 5e-324 overflows a float: compare the frame time instead of dividing first.
+    fps = 1.0 / frame_time if frame_time > 1e-9 else float("inf")
+    check_fps(path, fps, motion_line + 2, f"Frame Time {frame_time:.6g}")
     first_data_line = motion_line + 3
+    check_size(path, n_frames, len(names), len(raw), motion_line + 1)
 
     width = sum(len(c) for c in channels)
     if b"\r" in body or b"\t" in body:
@@ -269,6 +282,17 @@ def read_bvh(
         r, c = np.argwhere(bad)[0]
         raise MotionFormatError(
             path, first_data_line + int(r), f"non-finite value {data[r, c]} in column {c + 1}"
+        )
+    rot_col = np.array([not c.endswith("position") for chans in channels for c in chans], bool)
+    # Any unit: 1e7 is 10 km in millimetres; angles are bounded tighter below.
+    limit = np.where(rot_col, MAX_ANGLE_DEG, 1e7)
+    big = np.abs(data) > limit
+    if big.any():
+        r, c = np.argwhere(big)[0]
+        what = "angle" if rot_col[c] else "position"
+        raise MotionFormatError(
+            path, first_data_line + int(r),
+            f"{what} {data[r, c]:.6g} in column {c + 1} is out of range (|x| <= {limit[c]:g})",
         )
 
     # ---- channels -> rotations and translations (loop over joints) -------------------------
@@ -340,6 +364,10 @@ def read_bvh(
     s = float(metres_per_unit)
     root_pos = ltrans[:, root] * s
     static_offsets = static_offsets * s
+    check_metres(path, static_offsets, 1, "OFFSET")
+    check_metres(path, root_pos, first_data_line, "root position")
+    if J > 1 and not np.any(static_offsets[np.arange(J) != root]):
+        raise MotionFormatError(path, 1, "every joint OFFSET is zero (the skeleton has no size)")
     ends = np.full((J, 3), np.nan)
     for j, end in end_sites.items():
         ends[j] = np.array(end) * s
@@ -365,7 +393,7 @@ def read_bvh(
         skeleton=skel,
         local_rotations=rot.normalize(lrot).astype(dtype),
         root_positions=root_pos.astype(dtype),
-        fps=_nice_rate(1.0 / frame_time),
+        fps=_nice_rate(fps),
         name=Path(path).stem,
         source=path,
         units=SourceUnits(metres_per_unit=s, angles="deg", up=up.upper(), format="bvh"),
