@@ -248,7 +248,7 @@ def parse_request(
         else None
     )
     try:
-        validate(db, keyframes, options)
+        validate(db, keyframes, options, skeleton=skeleton)
     except RequestError as e:
         raise problem_from_request_error(e) from None
     _check_usable(db, options)

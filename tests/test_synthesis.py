@@ -438,13 +438,16 @@ def test_stop_event_during_search_stops_the_search(
     stop = CountingEvent()
     gen = synthesize(db, keys, _opts(max_iterations=30), stop_event=stop)
     assert next(gen).pair_index == 0
-    stop.arm(3)  # checks: before pair 1, then search iterations 1 and 2; set at iteration 3
+    # The search looks at the event inside its iterations too (between leaf chunks, kd
+    # query chunks, node batches): set it at the 20th look, a few iterations in.
+    stop.arm(20)
     assert list(gen) == []  # nothing more after the stop
     assert len(searches) == 2
-    assert searches[1].iterations == 2 and not searches[1].connected
-    # After the event was set: the search's loop, its fallback pass and the generator each
-    # looked once, and stopped (the fallback pass did not run).
-    assert stop.checks_after_set == 3
+    s1 = searches[1]
+    assert 1 < s1.iterations < 30 and not s1.connected and s1.stop_reason == "cancelled"
+    # After the event was set: the search looked once and stopped where it was (no fallback
+    # pass), and the generator looked once.
+    assert stop.checks_after_set == 2
 
 
 def test_closest_nodes_in_blocks_equal_the_whole_matrix(monkeypatch: pytest.MonkeyPatch) -> None:

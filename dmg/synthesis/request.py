@@ -15,11 +15,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Skeleton
 
 # Limits of a request, refused before any work is done.
 MAX_KEYS = 10_000
 MAX_GAP_S = 60.0
+MAX_POSITION_M = 1e4  # positions and bone offsets: within 10 km
+MIN_LEG_M = 1e-3  # a pose skeleton's leg (features are in leg lengths): at least 1 mm
+SEED_RANGE = (0, 2**63 - 1)  # the wire's int64, non-negative (numpy seeds are)
 # Inclusive ranges of the integer search options (defaults on SynthesisOptions).
 OPTION_RANGES: dict[str, tuple[int, int]] = {
     "k": (1, 256),
@@ -110,6 +114,10 @@ def validate(
         v = getattr(options, name)
         if not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
             raise RequestError(f"options.{name}", f"must be an integer in [{lo}, {hi}], got {v}")
+    seed = options.seed
+    lo, hi = SEED_RANGE
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not lo <= seed <= hi:
+        raise RequestError("options.seed", f"must be an integer in [0, 2**63 - 1], got {seed}")
     known = db.label_values()
     for key, values in options.labels.items():
         if key not in known:
@@ -124,12 +132,8 @@ def validate(
             raise RequestError(
                 f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
             )
-    if skeleton is not None and skeleton.topology_key() != db.skeleton.topology_key():
-        raise RequestError(
-            "skeleton",
-            f"joint topology differs from the database's "
-            f"({skeleton.num_joints} vs {db.num_joints} joints)",
-        )
+    if skeleton is not None:
+        check_skeleton(db, skeleton)
     J = db.num_joints
     prev = -np.inf
     for i, k in enumerate(keyframes):
@@ -170,6 +174,8 @@ def validate(
                 raise RequestError(pf, f"expected shape (3,), got {p.shape}")
             if not np.all(np.isfinite(p)):
                 raise RequestError(pf, "contains NaN or Inf")
+            if np.abs(p).max() > MAX_POSITION_M:
+                raise RequestError(pf, "farther than 10 km from the origin")
             if not np.all(np.isfinite(r)):
                 raise RequestError(rf, "contains NaN or Inf")
             bad = np.flatnonzero(np.abs(np.linalg.norm(r, axis=-1) - 1.0) > 1e-3)
@@ -188,3 +194,25 @@ def validate(
                     )
 
 
+
+
+def check_skeleton(db: Database, skeleton: Skeleton) -> None:
+    """:class:`RequestError` (field ``skeleton``) unless the explicit poses' skeleton has the
+    database's joint topology and sensible bone offsets: finite, within 10 km, and legs of
+    at least 1 mm (the search measures poses in leg lengths)."""
+    if skeleton.topology_key() != db.skeleton.topology_key():
+        raise RequestError(
+            "skeleton",
+            f"joint topology differs from the database's "
+            f"({skeleton.num_joints} vs {db.num_joints} joints)",
+        )
+    off = np.asarray(skeleton.offsets, dtype=np.float64)
+    if not np.all(np.isfinite(off)):
+        raise RequestError("skeleton", "rest offsets contain NaN or Inf")
+    if off.size and np.abs(off).max() > MAX_POSITION_M:
+        raise RequestError("skeleton", "rest offsets longer than 10 km")
+    leg = leg_length(off, db.roles)
+    if not leg >= MIN_LEG_M:
+        raise RequestError(
+            "skeleton", f"rest offsets give a leg of {leg:.3g} m (at least 1 mm needed)"
+        )

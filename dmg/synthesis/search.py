@@ -31,6 +31,31 @@ log = logging.getLogger(__name__)
 
 _DEFAULTS = SynthesisOptions()  # k, b and max_iterations default to the request's
 
+# Memory per grown segment frame (15 world coordinates, node/frame/time/left, kd-tree share)
+# and per node (tree lists, alignment, points), in bytes: the node cap's unit.
+BYTES_PER_SEGMENT_FRAME = 200
+BYTES_PER_NODE_ENTRY = 600
+# Work between two looks at the stop event: leaves of one expansion, rows of one kd query,
+# nodes added. Each step is a few milliseconds, so a stop is seen within 50 ms.
+_STOP_LEAVES = 4
+_STOP_ROWS = 4096
+_STOP_NODES = 1024
+
+# Why a pair's search ended (``SearchResult.stop_reason``).
+STOP_CONNECTED = "connected"  # connected, and the extra iterations after it ran
+STOP_BUDGET = "max_iterations"  # the iteration budget ran out
+STOP_NODE_LIMIT = "node_limit"  # the node cap (memory budget) was reached: best effort
+STOP_CANCELLED = "cancelled"  # the stop event (cancel, deadline) was set
+
+
+class _Stopped(Exception):
+    """The stop event was seen inside an iteration (internal to :func:`search_pair`)."""
+
+
+def _check(stop_event: threading.Event | None) -> None:
+    if stop_event is not None and stop_event.is_set():
+        raise _Stopped
+
 
 @dataclass(frozen=True)
 class SearchParams:
@@ -63,6 +88,21 @@ class SearchParams:
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
     speed_weight: float = 0.05
+    memory_budget_mb: float = 64.0
+    max_nodes: int = 0
+
+    def node_cap(self) -> int:
+        """Nodes of both trees together that one pair may grow: ``max_nodes`` if set, else
+        derived from ``memory_budget_mb`` at ``BYTES_PER_NODE`` each (a node's segment
+        frames, world points and connection kd-tree share, and its tree entry). The default
+        64 MB gives about 10,000 nodes: a default request grows under 2,000, while
+        k=256, b=64 grew 32,000 per iteration and 1.9 GB in a few minutes before the cap.
+        Also bounds the connection kd-tree to about 150,000 frames a tree (built in < 50 ms).
+        """
+        if self.max_nodes > 0:
+            return self.max_nodes
+        per_node = self.max_segment * BYTES_PER_SEGMENT_FRAME + BYTES_PER_NODE_ENTRY
+        return max(2, int(self.memory_budget_mb * 1e6 // per_node))
 
 
 @dataclass
@@ -87,6 +127,7 @@ class SearchResult:
     connected: bool
     iterations: int
     connections_found: int
+    stop_reason: str = STOP_BUDGET
 
 
 @dataclass(frozen=True)
@@ -159,16 +200,19 @@ class _GrowContext:
     prev_change: NDArray[np.int64]
     unit: float
     pace: float
+    stop_event: threading.Event | None = None
 
 
 @dataclass(frozen=True)
 class _ConnectLimits:
     """When two windows connect: requested duration ``target`` (frames), largest mean
-    point distance ``distance_m`` over the window, accepted duration ratio ``max_warp``."""
+    point distance ``distance_m`` over the window, accepted duration ratio ``max_warp``;
+    ``stop_event`` is looked at between query chunks."""
 
     target: int
     distance_m: float
     max_warp: float
+    stop_event: threading.Event | None = None
 
 
 def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -265,6 +309,7 @@ def search_pair(
         prev_change=prv,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T,
+        stop_event=stop_event,
     )
 
     trees = (Tree(forward=True), Tree(forward=False))
@@ -284,65 +329,99 @@ def search_pair(
     found = 0
     iterations = 0
     stop_after: int | None = None
-    for it in range(params.max_iterations):
-        if stop_event is not None and stop_event.is_set():
-            break
-        iterations = it + 1
-        # D_node: world-space distance of every node to the closest node of the other tree.
-        pts = [t.points_array() for t in trees]
-        for side in (0, 1):
-            d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
-            trees[side].d_node = list(d)
-        for side in (0, 1):
-            tree = trees[side]
-            cand = np.array(
-                [
-                    n
-                    for n in range(len(tree))
-                    if not tree.expanded[n] and tree.time[n] < max_time - params.min_segment
-                ],
-                dtype=np.int64,
+    cap = params.node_cap()
+    reason = STOP_BUDGET
+    try:
+        for it in range(params.max_iterations):
+            _check(stop_event)
+            if len(trees[0]) + len(trees[1]) >= cap:
+                reason = STOP_NODE_LIMIT
+                break
+            iterations = it + 1
+            # D_node: world-space distance of every node to the closest node of the other
+            # tree.
+            pts = [t.points_array() for t in trees]
+            for side in (0, 1):
+                d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
+                trees[side].d_node = list(d)
+            for side in (0, 1):
+                _check(stop_event)
+                tree = trees[side]
+                cand = np.array(
+                    [
+                        n
+                        for n in range(len(tree))
+                        if not tree.expanded[n] and tree.time[n] < max_time - params.min_segment
+                    ],
+                    dtype=np.int64,
+                )
+                room = cap - len(trees[0]) - len(trees[1])
+                if cand.size == 0 or room <= 0:
+                    continue
+                dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
+                # Never more leaves than the node cap leaves room for (k nodes each at most):
+                # the default request is far below it, so its leaves are unchanged.
+                n_leaves = min(params.b, max(1, -(-room // params.k)))
+                leaves = cand[np.argsort(dn)[:n_leaves]]
+                new = _grow(ctx, tree, keys[side], leaves, room)
+                if new is None:
+                    continue
+                segs[side].add(new)
+                # Fast motions (runs) move the feature points far between frames; when the
+                # strict threshold has found nothing for a while, accept looser windows.
+                loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
+                limits = _ConnectLimits(
+                    T, params.connect_distance_m * loosen, params.max_warp, stop_event
+                )
+                c, n_found = _connect(trees, segs, side, new, limits, params)
+                found += n_found
+                if c is not None and (best is None or c.cost < best.cost):
+                    best = c
+            if best is not None and stop_after is None:
+                stop_after = it + params.extra_iterations
+            if stop_after is not None and it >= stop_after:
+                reason = STOP_CONNECTED
+                break
+        else:
+            if best is not None:
+                reason = STOP_CONNECTED
+        if best is None and segs[0].parts:
+            # Budget spent without a connection: the trees usually do meet, but at a duration
+            # the warp limit rejects (the database moves faster than the keys ask for) or
+            # just beyond the last distance threshold. One pass over everything grown,
+            # accepting a larger warp and a wider distance, still beats the best-effort
+            # long blend.
+            _check(stop_event)
+            everything = segs[0].arrays()
+            assert everything is not None
+            late = max(0, iterations - 1 - params.strict_iterations)
+            loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
+            limits = _ConnectLimits(
+                T, params.connect_distance_m * loosen, params.fallback_warp, stop_event
             )
-            if cand.size == 0:
-                continue
-            dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
-            leaves = cand[np.argsort(dn)[: params.b]]
-            new = _grow(ctx, tree, keys[side], leaves)
-            if new is None:
-                continue
-            segs[side].add(new)
-            # Fast motions (runs) move the feature points far between frames; when the
-            # strict threshold has found nothing for a while, accept looser windows.
-            loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
-            limits = _ConnectLimits(T, params.connect_distance_m * loosen, params.max_warp)
-            c, n_found = _connect(trees, segs, side, new, limits, params)
+            best, n_found = _connect(trees, segs, 0, everything, limits, params)
             found += n_found
-            if c is not None and (best is None or c.cost < best.cost):
-                best = c
-        if best is not None and stop_after is None:
-            stop_after = it + params.extra_iterations
-        if stop_after is not None and it >= stop_after:
-            break
-    if best is None and not (stop_event is not None and stop_event.is_set()) and segs[0].parts:
-        # Budget spent without a connection: the trees usually do meet, but at a duration
-        # the warp limit rejects (the database moves faster than the keys ask for) or just
-        # beyond the last distance threshold. One pass over everything grown, accepting a
-        # larger warp and a wider distance, still beats the best-effort long blend.
-        everything = segs[0].arrays()
-        assert everything is not None
-        late = max(0, iterations - 1 - params.strict_iterations)
-        loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
-        limits = _ConnectLimits(T, params.connect_distance_m * loosen, params.fallback_warp)
-        best, n_found = _connect(trees, segs, 0, everything, limits, params)
-        found += n_found
-    return SearchResult(trees[0], trees[1], best, best is not None, iterations, found)
+    except _Stopped:
+        reason = STOP_CANCELLED
+    if reason == STOP_NODE_LIMIT:
+        log.info("pair search stopped at the node cap (%d nodes): best effort", cap)
+    return SearchResult(
+        trees[0], trees[1], best, best is not None, iterations, found, reason
+    )
 
 
 def _grow(
-    ctx: _GrowContext, tree: Tree, key: KeyPose, leaves: NDArray[np.int64]
+    ctx: _GrowContext,
+    tree: Tree,
+    key: KeyPose,
+    leaves: NDArray[np.int64],
+    room: int | None = None,
 ) -> _SegmentFrames | None:
-    """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``;
-    returns the new segments' frames (None if no neighbour gave a segment)."""
+    """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``
+    (at most ``room`` of them); returns the new segments' frames (None if no neighbour gave
+    a segment). Raises :class:`_Stopped` when the stop event is set."""
+    stop = ctx.stop_event
+    room = np.iinfo(np.int64).max if room is None else room
     db, params, nxt, prv = ctx.db, ctx.params, ctx.next_change, ctx.prev_change
     roles = db.roles
     fj = list(roles.feature_joints)
@@ -367,14 +446,19 @@ def _grow(
     score = np.take_along_axis(score, rank, axis=1)
     leaf_of, nbr, dist = [], [], []
     gap = params.min_segment // 2 + 1
+    _check(stop)
     for li, leaf in enumerate(leaves):
+        if li % _STOP_LEAVES == _STOP_LEAVES - 1:
+            _check(stop)
+        if len(nbr) >= room:
+            break
         tree.expanded[int(leaf)] = True
         row = nb_f[li]
         ok = row >= 0
         taken = 0
         blocked: set[int] = set()  # frames within `gap` of one already taken
         for f, d in zip(row[ok].tolist(), score[li][ok].tolist(), strict=True):
-            if taken >= params.k:
+            if taken >= params.k or len(nbr) >= room:
                 break
             if f in blocked:
                 continue
@@ -411,7 +495,14 @@ def _grow(
     uniq = np.unique(leaf_arr)
     l_origin, l_yaw = feat.root_frames(leaf_g, roles)
     li = np.searchsorted(uniq, leaf_arr)
-    n_origin, n_yaw = feat.root_frames(np.asarray(gpos[f], np.float64), roles)
+    # Row-wise work in chunks with a look at the stop event between them (one chunk for a
+    # default request, so its values come from the very same calls).
+    n_origin = np.empty((f.size, 3))
+    n_yaw = np.empty(f.size)
+    for c0 in range(0, f.size, _STOP_NODES):
+        _check(stop)
+        sl = slice(c0, c0 + _STOP_NODES)
+        n_origin[sl], n_yaw[sl] = feat.root_frames(np.asarray(gpos[f[sl]], np.float64), roles)
     theta = l_yaw[li] - n_yaw
     q = rot.from_yaw(theta)
     shift = l_origin[li] - rot.rotate(q, n_origin)
@@ -420,12 +511,20 @@ def _grow(
     seg_id = np.repeat(np.arange(f.size), length)
     offs = np.arange(seg_id.size) - np.repeat(np.cumsum(length) - length, length)
     frames = first[seg_id] + offs
-    pts = rot.rotate(q[seg_id][:, None, :], np.asarray(gpos[frames][:, fj], np.float64))
-    pts = (pts + shift[seg_id][:, None, :]).reshape(-1, 15)
+    pts = np.empty((frames.size, 15))
+    for c0 in range(0, frames.size, 8 * _STOP_NODES):
+        _check(stop)
+        sl = slice(c0, c0 + 8 * _STOP_NODES)
+        sid = seg_id[sl]
+        p = rot.rotate(q[sid][:, None, :], np.asarray(gpos[frames[sl]][:, fj], np.float64))
+        pts[sl] = (p + shift[sid][:, None, :]).reshape(-1, 15)
     left = length[seg_id] - 1 - offs  # frames after this one in its segment
     nodes = np.empty(f.size, dtype=np.int64)
     ends = np.cumsum(length) - 1
+    _check(stop)
     for s in range(f.size):
+        if s % _STOP_NODES == _STOP_NODES - 1:
+            _check(stop)
         leaf = int(leaf_arr[s])
         node_row = ends[s] if tree.forward else ends[s] - length[s] + 1
         nodes[s] = tree.add(
@@ -477,15 +576,25 @@ def _connect(
     )
     if live.size == 0:
         return None, 0
+    _check(limits.stop_event)
     kd = other.index()
     assert kd is not None
+    _check(limits.stop_event)
     radius = connect_distance_m * np.sqrt(5)
     kq = min(4, len(o_pts))
     # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
     # and exact 15-d queries against a tree the query points are far from cost seconds on
     # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
-    _, near = kd.query(pts[live], k=kq, distance_upper_bound=radius, eps=1.0)
-    near = np.asarray(near).reshape(live.size, kq)
+    # In chunks, looking at the stop event between them (rows are independent queries, so
+    # the result is the one of a single call).
+    parts = []
+    for c0 in range(0, live.size, _STOP_ROWS):
+        _check(limits.stop_event)
+        _, nc = kd.query(
+            pts[live[c0 : c0 + _STOP_ROWS]], k=kq, distance_upper_bound=radius, eps=1.0
+        )
+        parts.append(np.asarray(nc).reshape(-1, kq))
+    near = np.concatenate(parts)
     i, jj = np.nonzero(near < len(o_pts))
     if i.size == 0:
         return None, 0
@@ -499,15 +608,22 @@ def _connect(
     w = params.window
     win = np.minimum(np.minimum(left[i], o_left[j]) + 1, w)
     steps = np.arange(w)
-    valid = steps[None, :] < win[:, None]
-    ii = np.where(valid, i[:, None] + steps, i[:, None])
-    jw = np.where(valid, j[:, None] + steps, j[:, None])
-    if side == 0:
-        ia, ib = pts[ii], o_pts[jw]
-    else:
-        ia, ib = o_pts[jw], pts[ii]
-    d = np.linalg.norm(ia - ib, axis=-1) / np.sqrt(5)
-    dist = (d * valid).sum(axis=1) / win
+    # Window distances in chunks of rows (elementwise, so chunking changes no value): all at
+    # once, a large pair of trees needed gigabytes here.
+    dist = np.empty(i.size)
+    for c0 in range(0, i.size, 4 * _STOP_ROWS):
+        _check(limits.stop_event)
+        sl = slice(c0, c0 + 4 * _STOP_ROWS)
+        ic, jc, wc = i[sl], j[sl], win[sl]
+        valid = steps[None, :] < wc[:, None]
+        ii = np.where(valid, ic[:, None] + steps, ic[:, None])
+        jw = np.where(valid, jc[:, None] + steps, jc[:, None])
+        if side == 0:
+            ia, ib = pts[ii], o_pts[jw]
+        else:
+            ia, ib = o_pts[jw], pts[ii]
+        d = np.linalg.norm(ia - ib, axis=-1) / np.sqrt(5)
+        dist[sl] = (d * valid).sum(axis=1) / wc
     good = dist <= connect_distance_m
     if not good.any():
         return None, 0

@@ -59,6 +59,9 @@ class Segment:
     motion: Motion
     connected: bool
     diagnostics: PairDiagnostics
+    # Why the pair's search ended (dmg.synthesis.search.STOP_*): "connected",
+    # "max_iterations", or "node_limit" when the per-call node cap (memory budget) ended it.
+    stop_reason: str = ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,8 +199,14 @@ class _Path:
 _CLOSEST_CHUNK = 1 << 22  # float64 values per block of the node-distance matrix (32 MiB)
 
 
+class _Cancelled(Exception):
+    """The stop event was seen while a pair was being assembled (internal)."""
+
+
 def _closest_nodes(
-    out_points: NDArray[np.float64], in_points: NDArray[np.float64]
+    out_points: NDArray[np.float64],
+    in_points: NDArray[np.float64],
+    stop_event: threading.Event | None = None,
 ) -> tuple[int, int, float]:
     """The (out node, in node) pair with the smallest mean distance (m) of their five feature
     points, and that distance; the first such pair in row-major order on ties.
@@ -208,6 +217,8 @@ def _closest_nodes(
     rows = max(1, _CLOSEST_CHUNK // max(1, in_points.shape[0] * in_points.shape[1]))
     best = (0, 0, np.inf)
     for start in range(0, out_points.shape[0], rows):
+        if stop_event is not None and stop_event.is_set():  # each block takes ~10 ms
+            raise _Cancelled
         block = out_points[start : start + rows]
         d = np.linalg.norm(block[:, None] - in_points[None], axis=-1) / np.sqrt(5)
         io, ii = np.unravel_index(np.argmin(d), d.shape)
@@ -216,7 +227,14 @@ def _closest_nodes(
     return best
 
 
-def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: float) -> _Path:
+def _assemble(
+    db: Database,
+    res: SearchResult,
+    ka: _Key,
+    kb: _Key,
+    leg_out: float,
+    stop_event: threading.Event | None = None,
+) -> _Path:
     """Frames from key a to key b (both included) along the chosen path."""
     c = res.connection
     if c is not None:
@@ -248,7 +266,9 @@ def _assemble(db: Database, res: SearchResult, ka: _Key, kb: _Key, leg_out: floa
         )
         return _Path(lrot, root, con, frames, round(c.distance, 4))
     # Best effort: the closest pair of nodes, joined by a blend over the whole in-side.
-    io, ii, dist = _closest_nodes(res.out_tree.points_array(), res.in_tree.points_array())
+    io, ii, dist = _closest_nodes(
+        res.out_tree.points_array(), res.in_tree.points_array(), stop_event
+    )
     outs, ins = _chain_pieces(db, res, leg_out, io, ii, None, None)
     splice_forward(outs, ka.lrot, ka.root)
     splice_backward(ins, kb.lrot, kb.root)
@@ -370,12 +390,20 @@ def _solve_pair(
     )
 
 
-def _finish_pair(db: Database, plan: _Plan, i: int, res: SearchResult) -> _Finished:
-    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys."""
+def _finish_pair(
+    db: Database,
+    plan: _Plan,
+    i: int,
+    res: SearchResult,
+    stop_event: threading.Event | None = None,
+) -> _Finished:
+    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys.
+    Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
+    best-effort pair (the one step that grows with the trees)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
     n = _pair_frames(plan, i)
     if len(res.out_tree) + len(res.in_tree) > 2:
-        path = _assemble(db, res, ka, kb, plan.leg_out)
+        path = _assemble(db, res, ka, kb, plan.leg_out, stop_event)
     else:
         path = _direct_path(ka, kb)
     m = path.lrot.shape[0] - 1
@@ -460,7 +488,12 @@ def synthesize(
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
-        done = _finish_pair(db, plan, i, res)
+        try:
+            done = _finish_pair(db, plan, i, res, stop_event)
+        except _Cancelled:
+            return
+        if stop_event is not None and stop_event.is_set():
+            return
         diag = _diagnose(db, plan, i, res, done, t0, t_search)
         first = 0 if i == 0 else 1
         motion = Motion(
@@ -476,6 +509,7 @@ def synthesize(
             motion=motion,
             connected=res.connected,
             diagnostics=diag,
+            stop_reason=res.stop_reason,
         )
 
 
