@@ -219,6 +219,12 @@ def _watch_parent(parent_pid: int) -> None:
 _PR_SET_PDEATHSIG = 1
 
 
+def _worker_pid(_: object = None) -> int:
+    """The pid of the worker that runs it (tests of the pool's lifetime)."""
+    time.sleep(0.05)
+    return os.getpid()
+
+
 def _pool_context() -> multiprocessing.context.BaseContext:
     """Worker processes start from a clean fork server, not a fork of the caller: a caller
     such as a test runner or a server already runs threads (gRPC, pool managers), and a

@@ -342,7 +342,7 @@ def parse_asf(
     offsets[0] = np.array(root_pos) * s
     offsets[1:] = vec[parents_arr[1:]]  # the root has no length: its children start at it
     check_metres(path, offsets, 0, "bone offsets (direction * length)")
-    if J > 1 and not np.any(offsets[1:]) and not np.any(vec):
+    if J > 1 and max(np.abs(offsets[1:]).max(), np.abs(vec).max()) < 1e-6:  # under 1 um
         raise MotionFormatError(path, 0, "every bone length is zero (the skeleton has no size)")
     is_leaf = np.ones(J, dtype=bool)
     is_leaf[parents_arr[1:]] = False

@@ -366,7 +366,7 @@ def read_bvh(
     static_offsets = static_offsets * s
     check_metres(path, static_offsets, 1, "OFFSET")
     check_metres(path, root_pos, first_data_line, "root position")
-    if J > 1 and not np.any(static_offsets[np.arange(J) != root]):
+    if J > 1 and np.abs(static_offsets[np.arange(J) != root]).max() < 1e-6:  # under 1 um
         raise MotionFormatError(path, 1, "every joint OFFSET is zero (the skeleton has no size)")
     ends = np.full((J, 3), np.nan)
     for j, end in end_sites.items():
