@@ -136,7 +136,8 @@ class ParsedRequest:
 def _flat(values: Sequence[float], n: int, field: str, what: str) -> NDArray[np.float64]:
     """``values`` as float64 after checking the flat length and, before any reshape, that
     every value is finite."""
-    a = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):  # a repeated field's NaN: refused just below
+        a = np.asarray(values, dtype=np.float64)
     if a.shape != (n,):
         raise invalid(field, f"expected {what} = {n} values, got {a.shape[0]}")
     if not np.all(np.isfinite(a)):

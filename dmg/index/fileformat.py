@@ -44,8 +44,9 @@ _ALIGN = 64
 _CHUNK = 1 << 24  # CRC-32 in 16 MiB steps: one call over a whole memory map holds the GIL
 
 
-def _crc32(a: NDArray[Any] | memoryview) -> int:
-    mv = memoryview(a).cast("B") if not isinstance(a, memoryview) else a.cast("B")
+def _crc32(a: memoryview) -> int:
+    """CRC-32 of a buffer (an array's ``.data``), in chunks."""
+    mv = a.cast("B")
     c = 0
     for i in range(0, len(mv), _CHUNK):
         c = zlib.crc32(mv[i : i + _CHUNK], c)

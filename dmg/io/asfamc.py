@@ -202,7 +202,9 @@ def parse_asf(
                 length_mult = _floats(path, args, 1, line, "units length")[0]
                 if not 1e-6 <= length_mult <= 1e6:
                     raise MotionFormatError(
-                        path, line, f"units length must be > 0 and in [1e-6, 1e6], got {length_mult:.6g}"
+                        path,
+                        line,
+                        f"units length must be > 0 and in [1e-6, 1e6], got {length_mult:.6g}",
                     )
             elif key == "angle":
                 unit = args[0].lower() if args else ""
@@ -221,7 +223,9 @@ def parse_asf(
             elif key == "position":
                 root_pos = _floats(path, args, 3, line, "root position")
                 if max(abs(x) for x in root_pos) > 1e7:
-                    raise MotionFormatError(path, line, "root position is out of range (|x| <= 1e7)")
+                    raise MotionFormatError(
+                        path, line, "root position is out of range (|x| <= 1e7)"
+                    )
             elif key == "orientation":
                 root_orient = _floats(path, args, 3, line, "root orientation")
                 if max(abs(x) for x in root_orient) > MAX_ANGLE_DEG:
@@ -489,7 +493,7 @@ def _parse_slow(
         head = toks[0]
         if head.startswith(":"):
             continue
-        if len(toks) == 1 and head.isdigit():
+        if len(toks) == 1 and head.isascii() and head.isdigit():  # "²".isdigit() is True
             if frames and not in_frame:
                 # Without this a file of frame numbers alone (7 bytes a frame) became
                 # gigabytes of zero dofs.

@@ -57,7 +57,7 @@ def clean_stale(path: str | os.PathLike[str]) -> list[Path]:
     """Remove temporary siblings of ``path`` left by writers that died before renaming
     (their pid, in the name, no longer runs); returns what was removed."""
     target = Path(path)
-    removed = []
+    removed: list[Path] = []
     stems = {target.name, target.stem}
     try:
         entries = list(target.parent.iterdir())

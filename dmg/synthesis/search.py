@@ -444,7 +444,9 @@ def _grow(
     rank = np.argsort(score, axis=1, kind="stable")
     nb_f = np.take_along_axis(nb_f, rank, axis=1)
     score = np.take_along_axis(score, rank, axis=1)
-    leaf_of, nbr, dist = [], [], []
+    leaf_of: list[int] = []
+    nbr: list[int] = []
+    dist: list[float] = []
     gap = params.min_segment // 2 + 1
     _check(stop)
     for li, leaf in enumerate(leaves):
