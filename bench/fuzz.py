@@ -254,6 +254,40 @@ def fuzz(target: Target, *, inputs: int, seconds: float, seed: int, out: Path | 
     return rep
 
 
+def amplification(shared: Path, work: Path) -> None:
+    """Peak traced memory / input size of whole real files and of the reported hostile
+    shapes (AMC of frame numbers only, BVH of channel-less joints), one line each."""
+    cmu = shared / "cmu-asfamc" / "02"
+    b1 = sorted((shared / "bandai-namco-1" / "data").glob("*.bvh"))
+    amc_frames = work / "frames.amc"
+    amc_frames.write_bytes(b":DEGREES\n" + b"".join(b"%d\n" % i for i in range(1, 1_000_001)))
+    joints = "".join(f"JOINT j{i}\n{{\nOFFSET 0 1 0\n}}\n" for i in range(400))
+    flat = work / "flat.bvh"
+    flat.write_text("HIERARCHY\nROOT r\n{\nOFFSET 0 0 0\nCHANNELS 1 Xposition\n" + joints
+                    + "}\nMOTION\nFrames: 200000\nFrame Time: 0.033333\n" + "0\n" * 200_000)
+    model = parse_asf(cmu / "02.asf")
+    cases: list[tuple[str, Path, Callable[[Path], object]]] = [
+        ("bvh dataset-1 clip", max(b1, key=lambda f: f.stat().st_size), read_bvh),
+        ("amc CMU 02_01", cmu / "02_01.amc", lambda p: read_amc(p, model)),
+        ("amc 1M frame numbers, no bones", amc_frames, lambda p: read_amc(p, model)),
+        ("bvh 400 channel-less joints x 200k", flat, read_bvh),
+    ]
+    for name, path, fn in cases:
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        try:
+            fn(path)
+            result = "read"
+        except CLEAN as e:
+            result = f"refused ({str(e).split(': ', 1)[-1][:60]})"
+        dt = time.perf_counter() - t0
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        size = path.stat().st_size
+        print(f"  {name:36s} {size / 1e6:7.2f} MB in, peak {peak / 1e6:8.1f} MB "
+              f"({peak / size:5.1f}x), {dt:5.2f} s, {result}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="per target (default 60)")
@@ -270,6 +304,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir="/dev/shm" if Path("/dev/shm").is_dir() else None) \
             as work:
         targets = build_targets(args.data, Path(work), args.targets.split(","))
+        print("amplification (peak traced memory / file size; target <= 50x):")
+        amplification(args.data, Path(work))
         total_fail = 0
         for t in targets:
             rep = fuzz(t, inputs=args.inputs, seconds=args.seconds, seed=args.seed,
