@@ -471,7 +471,9 @@ def synthesize(
 
     Never raises for a pair that cannot be connected: that pair is joined best-effort and
     marked ``connected=False``. Returns early, without yielding more, once ``stop_event`` is
-    set (checked before each pair, by the search every iteration, and after it). Raises
+    set (checked before each pair, by the search inside every iteration — between leaf chunks, kd
+    query chunks and node batches, so within tens of milliseconds — and while a pair is
+    assembled). Raises
     :class:`RequestError` for invalid input before any work.
 
     skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
