@@ -343,6 +343,7 @@ def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
         ms=float(d.ms),
         blend_distance_m=float(d.blend_distance_m),
         clips_used=list(d.clips_used),
+        stop_reason=d.stop_reason,
     )
 
 
@@ -364,6 +365,7 @@ def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
         ms=msg.ms,
         blend_distance_m=msg.blend_distance_m,
         clips_used=tuple(msg.clips_used),
+        stop_reason=msg.stop_reason,
     )
 
 

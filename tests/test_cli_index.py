@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from dmg import cli
+from dmg.index import Database
 
 
 def _dmg(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -112,3 +113,20 @@ def test_index_build_requires_output(bandai1_data):
     r = _dmg("index", "build", str(bandai1_data))
     assert r.returncode == 2
     assert "-o/--output" in r.stderr
+
+
+def test_index_build_of_a_folder_with_a_bad_file_lists_it_and_indexes_the_rest(
+    shared_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A studio folder with one broken export: the good clips are indexed, the bad one named.
+    folder = tmp_path / "library"
+    folder.mkdir()
+    for name in ("dataset-1_walk_normal_001", "dataset-1_run_normal_001"):
+        (folder / f"{name}.bvh").write_bytes(
+            (shared_data / "bandai-namco-1" / "data" / f"{name}.bvh").read_bytes())
+    (folder / "broken.bvh").write_text("HIERARCHY\n")
+    out = tmp_path / "lib.dmgidx"
+    assert cli.main(["index", "build", str(folder), "-o", str(out), "-q", "--workers", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 1 file(s):" in err and "broken.bvh" in err
+    assert Database.load(out).num_clips == 2

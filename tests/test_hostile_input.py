@@ -386,7 +386,7 @@ def test_node_cap_ends_a_maximum_options_pair_best_effort(small_db: Database) ->
     params = SearchParams(k=256, b=64, max_iterations=200, max_nodes=3000)
     (seg,) = list(synthesize(small_db, _far_keys(), opts, params=params))
     d = seg.diagnostics
-    assert seg.stop_reason == "node_limit"
+    assert d.stop_reason == "node_limit" and d.best_effort
     assert d.out_tree_nodes + d.in_tree_nodes <= 3000
     assert seg.motion.num_frames == 60 * 30 + 1 and np.all(np.isfinite(seg.motion.root_positions))
 

@@ -57,6 +57,10 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
         return 2
     info = db.summary()
     info["build_time_s"] = time.perf_counter() - t0
+    if db.skipped:
+        print(f"skipped {len(db.skipped)} file(s):", file=sys.stderr)
+        for s in db.skipped:
+            print(f"  {s.problem}", file=sys.stderr)
     print(f"wrote {args.output}")
     _print_summary(info)
     return 0
@@ -102,7 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     idx = sub.add_parser("index", help="build or inspect a motion database index")
     isub = idx.add_subparsers(dest="index_command", required=True, metavar="ACTION")
-    b = isub.add_parser("build", help="index BVH and ASF/AMC files and folders")
+    b = isub.add_parser(
+        "build", help="index BVH and ASF/AMC files and folders",
+        description="Index BVH and ASF/AMC files and folders (searched recursively). A file "
+                    "that cannot be indexed (malformed, out-of-range numbers, joints that map "
+                    "to no roles) is skipped with a line naming it and its problem; the build "
+                    "fails only when no file is usable.")
     b.add_argument("paths", nargs="+", metavar="PATH", help="files or folders (recursive)")
     b.add_argument("-o", "--output", required=True, metavar="INDEX", help="index file to write")
     b.add_argument("--workers", type=int, default=None, help="parser processes (default: cores)")

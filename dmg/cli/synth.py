@@ -208,7 +208,7 @@ class Progress:
                 "received_at": received_at,
             })
             return
-        mark = "ok " if d.connected else "BEST-EFFORT"
+        mark = "ok " if d.connected else f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
         print(
             f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {frame_count:4d} "
             f"warp {d.time_warp:.3f} iter {d.iterations:2d} "

@@ -34,6 +34,10 @@ class PairDiagnostics:
     ms: float
     blend_distance_m: float = math.nan
     clips_used: tuple[str, ...] = field(default_factory=tuple)
+    # Why the search ended (dmg.synthesis.search.STOP_*): "connected", "max_iterations",
+    # "node_limit" (the per-call node cap, from the memory budget, ended it: best effort) or
+    # "cancelled".
+    stop_reason: str = ""
 
     @property
     def best_effort(self) -> bool:

@@ -59,9 +59,6 @@ class Segment:
     motion: Motion
     connected: bool
     diagnostics: PairDiagnostics
-    # Why the pair's search ended (dmg.synthesis.search.STOP_*): "connected",
-    # "max_iterations", or "node_limit" when the per-call node cap (memory budget) ended it.
-    stop_reason: str = ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -456,6 +453,7 @@ def _diagnose(
         ms=round((time.perf_counter() - t0) * 1000, 2),
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
+        stop_reason=res.stop_reason,
     )
 
 
@@ -511,7 +509,6 @@ def synthesize(
             motion=motion,
             connected=res.connected,
             diagnostics=diag,
-            stop_reason=res.stop_reason,
         )
 
 

@@ -189,7 +189,7 @@ class SynthesizeRequest(_message.Message):
     def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
-    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used")
+    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason")
     PAIR_INDEX_FIELD_NUMBER: _ClassVar[int]
     CONNECTED_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -206,6 +206,7 @@ class PairDiagnostics(_message.Message):
     MS_FIELD_NUMBER: _ClassVar[int]
     BLEND_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
     CLIPS_USED_FIELD_NUMBER: _ClassVar[int]
+    STOP_REASON_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     connected: bool
     iterations: int
@@ -222,7 +223,8 @@ class PairDiagnostics(_message.Message):
     ms: float
     blend_distance_m: float
     clips_used: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ...) -> None: ...
+    stop_reason: str
+    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ...) -> None: ...
 
 class DiagnosticValue(_message.Message):
     __slots__ = ("number_value", "int_value", "bool_value", "string_value")
