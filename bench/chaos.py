@@ -99,6 +99,22 @@ def tree_rss_mb(pid: int) -> float:
     return sum(_rss_kb(p) for p in _tree(pid)) / 1024
 
 
+def _anon_kb(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("RssAnon:"):
+                    return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def rss_breakdown(pid: int) -> str:
+    """VmRSS (of it private, RssAnon) per process of the tree, the server first, in MB."""
+    return " + ".join(f"{_rss_kb(p) / 1024:.0f} ({_anon_kb(p) / 1024:.0f})" for p in _tree(pid))
+
+
 class Server:
     def __init__(self, index: str, workers: int, extra: list[str]) -> None:
         cmd = [sys.executable, "-m", "dmg_server.main", "--index", index, "--host", "127.0.0.1",
@@ -283,6 +299,7 @@ def main() -> int:
     ap.add_argument("--baseline", type=float, default=10.0, help="seconds unloaded")
     ap.add_argument("--duration", type=float, default=30.0, help="seconds of chaos")
     ap.add_argument("--settle", type=float, default=5.0, help="seconds before 'after'")
+    ap.add_argument("--log", help="also write the server's log to this file")
     ap.add_argument("--server-arg", action="append", default=[],
                     help="extra dmg-server argument (repeatable), e.g. --server-arg=--stall-s=2")
     args = ap.parse_args()
@@ -303,6 +320,7 @@ def main() -> int:
         n_end = time.perf_counter() + 2.0
         chaos.normal(lambda: time.perf_counter() > n_end, warm, "warm-up")
         rss_base = tree_rss_mb(server.proc.pid)
+        split_base = rss_breakdown(server.proc.pid)
         base: list[float] = []
         t_end = time.perf_counter() + args.baseline
         chaos.normal(lambda: time.perf_counter() > t_end, base, "normal (unloaded)")
@@ -322,12 +340,15 @@ def main() -> int:
             t.join(60)
         time.sleep(args.settle)
         rss_after = tree_rss_mb(server.proc.pid)
+        split_after = rss_breakdown(server.proc.pid)
         after: list[float] = []
         t_end = time.perf_counter() + min(args.baseline, 5.0)
         chaos.normal(lambda: time.perf_counter() > t_end, after, "normal (after)")
     finally:
         stop_sampling.set()
         server.stop()
+    if args.log:
+        Path(args.log).write_text("".join(server.lines))
 
     b99, l99 = _pct(base, 99), _pct(loaded, 99)
     ok = chaos.codes.get("normal (chaos)", Counter())
@@ -347,6 +368,7 @@ def main() -> int:
     print(f"\nserver memory (VmRSS, server + workers): baseline {rss_base:.0f} MB, peak under "
           f"chaos {peak:.0f} MB, after {rss_after:.0f} MB "
           f"({100 * (rss_after / rss_base - 1):+.1f}%, target within 10%)")
+    print(f"  per process (server + workers, MB): baseline {split_base}; after {split_after}")
     step = max(1, len(samples) // 16)
     print("  timeline (s, MB, health): " + "; ".join(
         f"{t:.0f} {m:.0f} {h}" for t, m, h in samples[::step]))

@@ -137,7 +137,9 @@ def test_a_non_reader_is_ended_by_the_idle_limit(small_index: Path, db: Database
 def test_a_stalled_stream_gives_its_slot_to_a_new_call(small_index: Path, db: Database) -> None:
     # One slot, held by a client that stopped reading: the next call gets it instead of
     # RESOURCE_EXHAUSTED, and the stalled call ends with RESOURCE_EXHAUSTED.
-    with _server(small_index, max_concurrent=1, stall_s=0.05, idle_timeout_s=60) as rs:
+    # No express worker: the cheap call needs the regular slot (see the express tests below).
+    with _server(small_index, max_concurrent=1, stall_s=0.05, idle_timeout_s=60,
+                 express_workers=0) as rs:
         with _stub(rs, NON_READER) as hog, _stub(rs) as other:
             stalled = hog.Synthesize(_request(db, 41, max_iterations=1))
             assert _wait(lambda: _stalled(rs), 20)
@@ -154,7 +156,7 @@ def test_a_stalled_stream_gives_its_worker_to_a_waiting_call(
     # One worker, paused by a non-reader; a second admitted call waits for it. The watchdog
     # ends the stalled call so the waiting one runs.
     with _server(small_index, workers=1, max_concurrent=2, stall_s=0.05,
-                 idle_timeout_s=60) as rs:
+                 idle_timeout_s=60, express_workers=0) as rs:
         with _stub(rs, NON_READER) as hog, _stub(rs) as other:
             stalled = hog.Synthesize(_request(db, 41, max_iterations=1))
             assert _wait(lambda: _stalled(rs) and rs.pool.stats()["busy"] == 1, 20)
@@ -221,6 +223,69 @@ def test_heavy_calls_leave_room_for_normal_calls(small_index: Path, db: Database
             assert "search budget" in e.value.details()
             assert _code(c.Synthesize(_request(db, 3, max_iterations=2))) == grpc.StatusCode.OK
             first.cancel()
+
+
+HEAVY = {"k": 256, "b": 64, "max_iterations": 200}
+
+
+def test_a_cheap_call_is_served_while_non_readers_and_a_heavy_call_hold_the_slots(
+    small_index: Path, db: Database
+) -> None:
+    # Every regular slot is taken (a maximum-option call on the only regular worker, two
+    # non-readers queued behind it), nobody has stalled long enough to be evicted: a further
+    # long call is refused, but a cheap call takes an express slot and runs on the express
+    # worker, and none of the others is ended for it.
+    with _server(small_index, workers=1, max_concurrent=3, max_per_peer=1, stall_s=60,
+                 idle_timeout_s=60, kill_after_s=0.2) as rs:
+        with (_stub(rs) as a, _stub(rs, NON_READER) as b, _stub(rs, NON_READER) as c,
+              _stub(rs) as d, _stub(rs) as e):
+            heavy = a.Synthesize(_request(db, 3, **HEAVY))
+            next(heavy)  # admitted, running
+            hogs = [s.Synthesize(_request(db, 41, max_iterations=1)) for s in (b, c)]
+            assert _wait(lambda: rs.servicer.admission.in_flight() == 3, 20)
+            assert _wait(lambda: rs.pool.stats()["waiting"] >= 1, 20)
+            assert _code(d.Synthesize(_request(db, 41, max_iterations=1))) == \
+                grpc.StatusCode.RESOURCE_EXHAUSTED
+            for _ in range(3):
+                assert _code(e.Synthesize(_request(db, 3))) == grpc.StatusCode.OK
+            assert rs.servicer.admission.in_flight() == 3  # the others are still in flight
+            assert not rs.servicer.admission.ended
+            heavy.cancel()
+            for h in hogs:
+                h.cancel()
+
+
+def test_heavy_and_long_calls_never_take_the_express_worker(
+    small_index: Path, db: Database
+) -> None:
+    # A long call waits for the busy regular worker instead of taking the idle express one.
+    with _server(small_index, workers=1, max_concurrent=4, kill_after_s=0.2) as rs:
+        with _stub(rs) as a, _stub(rs) as b, _stub(rs) as c:
+            heavy = a.Synthesize(_request(db, 3, **HEAVY))
+            next(heavy)
+            long = b.Synthesize(_request(db, 60, max_iterations=12))
+            next(long)  # header: admitted
+            assert _wait(lambda: rs.pool.stats()["waiting"] == 1, 20)
+            (express,) = [w for w in rs.pool.workers if w.express]
+            assert express.job is None and rs.pool.stats()["express"] == 1
+            assert _code(c.Synthesize(_request(db, 3))) == grpc.StatusCode.OK
+            heavy.cancel()  # the long call gets the regular worker and completes
+            assert _code(long) == grpc.StatusCode.OK
+
+
+def test_a_worker_that_kept_memory_after_its_job_is_recycled(
+    small_index: Path, db: Database
+) -> None:
+    # Any growth is "too much" here: the worker is replaced after its job (not counted as a
+    # restart), and the next call runs on the fresh one.
+    with _server(small_index, express_workers=0, recycle_mb=0.001) as rs, _stub(rs) as stub:
+        (w,) = rs.pool.workers
+        first = w.pid
+        assert _code(stub.Synthesize(_request(db, 11))) == grpc.StatusCode.OK
+        assert _wait(lambda: rs.pool.workers[0].pid != first, 20)
+        assert rs.pool.wait_ready(timeout=60)
+        assert rs.pool.stats()["recycled"] == 1 and rs.pool.stats()["restarts"] == 0
+        assert _code(stub.Synthesize(_request(db, 3))) == grpc.StatusCode.OK
 
 
 @pytest.mark.parametrize(

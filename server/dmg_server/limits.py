@@ -7,6 +7,9 @@ comments document them). :class:`Admission` tracks the admitted calls (:class:`C
   one peer (a gRPC peer is one client connection, ``context.peer()``), at most ``max_heavy``
   of them with a search budget over ``heavy_budget``, so one client or a few maximum-option
   calls cannot take every slot; beyond, RESOURCE_EXHAUSTED;
+- express calls (cheap Synthesize calls, ``express_budget`` / ``express_frames``) may also
+  take one of ``max_express`` extra slots, and run on reserved express workers, so hostile
+  or long calls filling ``max_concurrent`` never refuse or delay them;
 - a call whose client has not taken the message the server handed to gRPC for ``stall_s``
   is *stalled*: it gives its slot (and its worker) to a call that needs one, ending with
   RESOURCE_EXHAUSTED; with nobody waiting it may stay stalled up to ``idle_timeout_s``, then
@@ -25,7 +28,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import grpc
@@ -36,6 +39,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DEFAULT_COST = 16 * 4 * 12  # k * b * max_iterations of the default options
+LARGE_CALL_BYTES = 1 << 20  # a call that sent more: the server trims its heap after it
 
 
 @dataclass(frozen=True)
@@ -65,21 +69,36 @@ class Limits:
     worker is killed (RESOURCE_EXHAUSTED) if its private memory grows by more."""
     kill_after_s: float = 2.0
     """A cancelled job still running this long after its cancel gets its worker killed."""
+    express_workers: int = 1
+    """Worker processes on top of ``--workers`` reserved for express calls (a Synthesize
+    call within ``express_budget`` and ``express_frames``), so cheap calls never queue behind
+    exports or maximum-option searches."""
+    express_budget: int = 4 * DEFAULT_COST
+    """Search budget (pairs x k x b x max_iterations) up to which a Synthesize call is
+    express (4 pairs at the default options)."""
+    express_frames: int = 900
+    """Frames (key span x fps) up to which a Synthesize call is express (30 s at 30 fps)."""
+    max_express: int = 0
+    """Express calls admitted beyond ``max_concurrent`` when its slots are taken; 0: twice
+    the express workers."""
+    bulk_nice: int = 10
+    """Nice increment of the regular workers, so the express workers and the gRPC process
+    get the CPU first when the machine is busy (no effect on an idle machine)."""
+    recycle_mb: float = 64.0
+    """A worker whose private memory stays this far over its start-up level after a job is
+    replaced by a fresh process, so memory comes back after large calls; 0: never."""
 
     def resolved(self, workers: int) -> Limits:
         """These limits with the 0 ("derived") entries filled in for ``workers`` workers."""
         mc = max(1, int(self.max_concurrent))
-        return Limits(
+        ew = max(0, int(self.express_workers))
+        return replace(
+            self,
             max_concurrent=mc,
             max_per_peer=int(self.max_per_peer) or max(1, mc - 1),
             max_heavy=int(self.max_heavy) or max(1, workers // 2),
-            heavy_budget=self.heavy_budget,
-            max_call_s=self.max_call_s,
-            idle_timeout_s=self.idle_timeout_s,
-            stall_s=self.stall_s,
-            max_frames=self.max_frames,
-            max_call_mb=self.max_call_mb,
-            kill_after_s=self.kill_after_s,
+            express_workers=ew,
+            max_express=int(self.max_express) or 2 * ew,
         )
 
 
@@ -101,12 +120,17 @@ class Call:
     """Ends the gRPC call with a status, from any thread (the stream may be blocked)."""
     started: float = field(default_factory=time.monotonic)
     heavy: bool = False
+    express: bool = False
+    slot: str = ""
+    """"regular" (``max_concurrent``) or "express" (``max_express``) once classified."""
     waiting_since: float | None = None
     """Set while a response message is with gRPC and the client has not taken it."""
     ended: tuple[grpc.StatusCode, str] | None = None
     """Set when the server ended the call (limits): the stream aborts with it."""
     job: Job | None = None
     released: bool = False
+    bytes_out: int = 0
+    """Bytes of response messages handed to gRPC (what the server buffered for it)."""
 
     def stalled_for(self, now: float) -> float:
         return 0.0 if self.waiting_since is None else now - self.waiting_since
@@ -122,10 +146,12 @@ class Admission:
         self.draining = False
         self.rejected = 0
         self.ended: dict[str, int] = {}  # calls the server ended, by reason
+        self.trim_wanted = False  # a large call ended: the watchdog gives memory back
 
     # ---- admission -------------------------------------------------------------------------
     def admit(self, peer: str, end_rpc: Callable[[grpc.StatusCode, str], None]) -> Call:
-        """A new call from ``peer``, or :class:`Refused`. A stalled call makes room."""
+        """A new call from ``peer``, or :class:`Refused` (per-connection limit; a stalled call
+        of the same connection makes room). Its server slot is taken by :meth:`classify`."""
         lim = self.limits
         now = time.monotonic()
         with self._lock:
@@ -139,34 +165,47 @@ class Admission:
                     f"this connection already has {len(mine)} synthesis calls in flight, the "
                     f"most the server admits per client; retry later",
                 )
-            if len(self._calls) >= lim.max_concurrent and not self._evict(self._calls, now):
-                self.rejected += 1
-                raise Refused(
-                    grpc.StatusCode.RESOURCE_EXHAUSTED,
-                    f"the server runs at most {lim.max_concurrent} synthesis calls at once; "
-                    "retry later",
-                )
             call = Call(peer=peer, end_rpc=end_rpc)
             self._calls.append(call)
             return call
 
-    def classify(self, call: Call, budget: int) -> None:
-        """Mark ``call`` heavy if its search budget exceeds the limit; :class:`Refused` when
-        the heavy calls already take their share."""
+    def classify(self, call: Call, budget: int, express: bool = False) -> None:
+        """Give ``call`` its slot, knowing its search budget and whether it is express, or
+        :class:`Refused`: heavy calls (budget over ``heavy_budget``) take at most
+        ``max_heavy`` slots; any call takes one of ``max_concurrent`` (a stalled call makes
+        room), and an express call, when those are taken, one of ``max_express``."""
         lim = self.limits
-        if budget <= lim.heavy_budget:
-            return
+        now = time.monotonic()
         with self._lock:
-            heavy = sum(c.heavy for c in self._calls)
-            if heavy >= lim.max_heavy:
-                self.rejected += 1
-                raise Refused(
-                    grpc.StatusCode.RESOURCE_EXHAUSTED,
-                    f"the server runs at most {lim.max_heavy} calls with a search budget over "
-                    f"{lim.heavy_budget} (pairs x k x b x max_iterations) at once, and this one "
-                    f"has {budget}; retry later or use smaller options",
-                )
-            call.heavy = True
+            if budget > lim.heavy_budget:
+                heavy = sum(c.heavy for c in self._calls)
+                if heavy >= lim.max_heavy:
+                    self.rejected += 1
+                    raise Refused(
+                        grpc.StatusCode.RESOURCE_EXHAUSTED,
+                        f"the server runs at most {lim.max_heavy} calls with a search budget "
+                        f"over {lim.heavy_budget} (pairs x k x b x max_iterations) at once, "
+                        f"and this one has {budget}; retry later or use smaller options",
+                    )
+                call.heavy = True
+            call.express = express
+            slotted = [c for c in self._calls if c.slot == "regular"]
+            if len(slotted) < lim.max_concurrent:
+                call.slot = "regular"
+                return
+            if express and sum(c.slot == "express" for c in self._calls) < lim.max_express:
+                call.slot = "express"  # no need to end a stalled call for a cheap one
+                return
+            if self._evict(slotted, now):
+                call.slot = "regular"
+                return
+            self.rejected += 1
+            call.heavy = False
+            raise Refused(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"the server runs at most {lim.max_concurrent} synthesis calls at once; "
+                "retry later",
+            )
 
     def release(self, call: Call) -> None:
         """The call no longer holds a slot (idempotent)."""
@@ -174,6 +213,8 @@ class Admission:
             if not call.released:
                 call.released = True
                 self._calls.remove(call)
+                if call.bytes_out > LARGE_CALL_BYTES:
+                    self.trim_wanted = True
 
     def in_flight(self) -> int:
         with self._lock:

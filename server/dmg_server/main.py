@@ -15,7 +15,8 @@ names) is an error message and exit status 2, never a traceback or a half-bound 
 
 Limits (README "Limits"): ``--max-call-s``, ``--idle-timeout-s``, ``--stall-s``,
 ``--max-frames``, ``--max-call-mb``, ``--max-per-peer``, ``--max-heavy``, ``--heavy-budget``,
-``--kill-after-s``.
+``--kill-after-s``, ``--express-workers``, ``--express-budget``, ``--express-frames``,
+``--max-express``, ``--bulk-nice``, ``--recycle-mb``.
 """
 
 from __future__ import annotations
@@ -119,6 +120,24 @@ def build_parser() -> argparse.ArgumentParser:
     lim.add_argument("--kill-after-s", type=float, default=d.kill_after_s,
                      help="a cancelled job still running this long gets its worker killed "
                           f"(default {d.kill_after_s:g})")
+    lim.add_argument("--express-workers", type=int, default=d.express_workers,
+                     help="worker processes on top of --workers reserved for express calls "
+                          f"(cheap Synthesize calls; default {d.express_workers})")
+    lim.add_argument("--express-budget", type=int, default=d.express_budget,
+                     help="search budget up to which a Synthesize call is express "
+                          f"(default {d.express_budget})")
+    lim.add_argument("--express-frames", type=int, default=d.express_frames,
+                     help=f"frames up to which a Synthesize call is express "
+                          f"(default {d.express_frames})")
+    lim.add_argument("--max-express", type=int, default=0,
+                     help="express calls admitted beyond --max-concurrent "
+                          "(default twice --express-workers)")
+    lim.add_argument("--bulk-nice", type=int, default=d.bulk_nice,
+                     help="nice increment of the regular workers, so express work and the "
+                          f"server process come first on a busy machine (default {d.bulk_nice})")
+    lim.add_argument("--recycle-mb", type=float, default=d.recycle_mb,
+                     help="a worker keeping this much private memory over its start after a "
+                          f"job is replaced by a fresh one; 0 never (default {d.recycle_mb:g})")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
     return p
 
@@ -129,6 +148,9 @@ def limits_of(args: argparse.Namespace) -> Limits:
         max_heavy=args.max_heavy, heavy_budget=args.heavy_budget, max_call_s=args.max_call_s,
         idle_timeout_s=args.idle_timeout_s, stall_s=args.stall_s, max_frames=args.max_frames,
         max_call_mb=args.max_call_mb, kill_after_s=args.kill_after_s,
+        express_workers=args.express_workers, express_budget=args.express_budget,
+        express_frames=args.express_frames, max_express=args.max_express,
+        bulk_nice=args.bulk_nice, recycle_mb=args.recycle_mb,
     )
 
 

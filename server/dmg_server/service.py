@@ -52,6 +52,7 @@ from dmg_server.workers import (
     SynthesizeJob,
     WorkerCrashed,
     WorkerPool,
+    trim_memory,
 )
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,7 @@ _USD_FORMATS = {pb.USD_FORMAT_UNSPECIFIED: "usdc", pb.USD_FORMAT_USDC: "usdc",
                 pb.USD_FORMAT_USDA: "usda"}
 
 WATCHDOG_S = 0.01  # how often time limits and worker backstops are checked
+TRIM_EVERY_S = 1.0  # at most this often the parent's heap is trimmed after large calls
 # Rough peak bytes per joint and frame of one call in its worker (segments, the concatenated
 # motion, the serialized messages; for USD also the stage and the file), for the up-front
 # per-call memory check. Measured on the Bandai skeleton; see bench/chaos.py.
@@ -204,12 +206,20 @@ class DmgServicer:
         self._stop.set()
 
     def _watch(self) -> None:
+        last_trim = 0.0
         while not self._stop.wait(WATCHDOG_S):
             try:
                 pool = self.pool
                 self.admission.tick(workers_wanted=pool is not None and pool.waiting > 0)
                 if pool is not None:
                     pool.supervise()
+                now = time.monotonic()
+                if self.admission.trim_wanted and now - last_trim >= TRIM_EVERY_S:
+                    # Large calls ended: hand the freed buffers back to the OS (glibc keeps
+                    # them otherwise). No gc pass: that would hold the GIL from the streams.
+                    self.admission.trim_wanted = False
+                    last_trim = now
+                    trim_memory(collect=False)
             except Exception:  # noqa: BLE001 - the watchdog must outlive any one failure
                 log.exception("watchdog tick failed")
 
@@ -263,11 +273,13 @@ class DmgServicer:
         try:
             try:
                 parsed = wire.parse_request(db, request)
-                budget = check_size(db, parsed, fmt, self.limits)
+                budget, frames = check_size(db, parsed, fmt, self.limits)
             except RequestProblem as p:
                 _abort(context, p)
+            lim = self.limits
+            express = not fmt and budget <= lim.express_budget and frames <= lim.express_frames
             try:
-                self.admission.classify(call, budget)
+                self.admission.classify(call, budget, express)
             except Refused as r:
                 _abort_code(context, r.code, r.message)
             spec: JobSpec
@@ -297,7 +309,8 @@ class DmgServicer:
         job = None
         try:
             job = pool.submit(
-                spec, is_active=lambda: context.is_active() and call.ended is None
+                spec, is_active=lambda: context.is_active() and call.ended is None,
+                express=call.express,
             )
             if job is None:
                 _check_ended(context, call)
@@ -340,6 +353,8 @@ def _hand_over(context: grpc.ServicerContext, call: Call, msg: Response) -> Iter
     # transport's flow-control window, i.e. once the client has made room for it: the time
     # between yield and resume is how long the client leaves a message untaken (idle / stall).
     call.waiting_since = time.monotonic()
+    if isinstance(msg, bytes):
+        call.bytes_out += len(msg)
     try:
         yield msg
     finally:
@@ -352,9 +367,11 @@ def _check_ended(context: grpc.ServicerContext, call: Call) -> None:
         _abort_code(context, *call.ended)
 
 
-def check_size(db: Database, parsed: ParsedRequest, fmt: str, limits: Limits) -> int:
+def check_size(
+    db: Database, parsed: ParsedRequest, fmt: str, limits: Limits
+) -> tuple[int, int]:
     """Refuse a request over the per-call frame or memory limit (INVALID_ARGUMENT naming
-    ``keyframes``: the same request would never fit); its search budget."""
+    ``keyframes``: the same request would never fit); its search budget and frames."""
     keys = parsed.keyframes
     span_s = float(keys[-1].time_s - keys[0].time_s) if keys else 0.0
     frames = int(span_s * float(db.fps)) + 1
@@ -373,7 +390,7 @@ def check_size(db: Database, parsed: ParsedRequest, fmt: str, limits: Limits) ->
             f"MiB; the server's per-call memory limit is {limits.max_call_mb:g} MiB",
         )
     o = parsed.options
-    return max(1, len(keys) - 1) * int(o.k) * int(o.b) * int(o.max_iterations)
+    return max(1, len(keys) - 1) * int(o.k) * int(o.b) * int(o.max_iterations), frames
 
 
 def _summary(spec: JobSpec, s: JobSummary, queue_time_s: float) -> Response:
@@ -445,7 +462,9 @@ class RunningServer:
         lim = self.servicer.limits
         self.pool = WorkerPool(
             str(index_path), self.workers, kill_after_s=lim.kill_after_s,
-            max_job_bytes=int(lim.max_call_mb * 2**20),
+            max_job_bytes=int(lim.max_call_mb * 2**20), express=lim.express_workers,
+            bulk_nice=lim.bulk_nice,
+            recycle_bytes=int(lim.recycle_mb * 2**20) if lim.recycle_mb > 0 else None,
         )
         if not self.pool.wait_ready(timeout=600):
             raise RuntimeError("workers did not start within 600 s")

@@ -14,13 +14,18 @@ once and then runs one job at a time. Per worker there are two pipes:
   exits the worker.
 
 In the parent, one reader thread per worker routes job-pipe messages to the job's queue and
-puts the worker back on the idle queue when its job ends, also when nobody reads the job any
+puts the worker back among the idle ones once its job ended and it freed the job's memory
+(:class:`Trimmed`), also when nobody reads the job any
 more (cancelled). A worker that dies (crash, OOM kill) fails only its own job and is replaced.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import functools
+import gc
 import itertools
 import logging
 import multiprocessing as mp
@@ -44,6 +49,7 @@ from dmg.v1 import dmg_pb2 as pb
 
 log = logging.getLogger(__name__)
 
+RECYCLE_IDLE_S = 2.0  # idle this long and still large: the worker is replaced (recycle_bytes)
 CHUNK_BYTES = 1 << 20  # USD export chunk size (1 MiB), well under the message size limit
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -142,6 +148,14 @@ class Done:
 
 
 @dataclass(frozen=True)
+class Trimmed:
+    """Worker -> parent, after :class:`Done`: the job's memory is freed (``trim_memory``);
+    the worker takes the next job (or is recycled, if it still holds too much)."""
+
+    job_id: int
+
+
+@dataclass(frozen=True)
 class Crashed:
     """Reader thread -> job queue: the worker process died while running the job."""
 
@@ -150,17 +164,46 @@ class Crashed:
 
 JobEvent = Streamed | Failed | Done
 ToWorker = StartJob | Exit
-FromWorker = Ready | Streamed | Failed | Done
+FromWorker = Ready | Streamed | Failed | Done | Trimmed
 
 
 # --------------------------------------------------------------------------------------------
 # Worker side
 
 
-def _worker_main(index_path: str, slot: int, conn: Connection, ctrl: Connection) -> None:
+def trim_memory(collect: bool = True) -> None:
+    """Give freed heap memory back to the OS: a collection (``collect``), then glibc's
+    ``malloc_trim(0)`` (a no-op elsewhere; ctypes releases the GIL while it runs). After a
+    large job or call, glibc would otherwise keep the freed arenas and the process would stay
+    at its peak."""
+    if collect:
+        gc.collect()
+    libc = _libc()
+    if libc is not None:
+        with contextlib.suppress(Exception):
+            libc.malloc_trim(0)
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        libc.malloc_trim  # noqa: B018 - glibc only
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def _worker_main(
+    index_path: str, slot: int, conn: Connection, ctrl: Connection, nice: int = 0
+) -> None:
     # The parent decides when workers stop (after draining), not the terminal's signals.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if nice > 0:
+        with contextlib.suppress(OSError):
+            os.nice(nice)  # bulk worker: express jobs and the gRPC process come first
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s worker{slot} %(message)s")
     db = Database.load(index_path)
     try:
@@ -184,6 +227,8 @@ def _worker_main(index_path: str, slot: int, conn: Connection, ctrl: Connection)
                 stop.set()
         try:
             conn.send(Done(msg.job_id, _run_job(db, conn, msg, stop)))
+            trim_memory()  # after Done, so a cancelled job's stop is not delayed by it
+            conn.send(Trimmed(msg.job_id))
         except (BrokenPipeError, EOFError, OSError):
             return
         finally:
@@ -318,7 +363,7 @@ class Job:
             if self.cancel_time is not None and not isinstance(ev, Done | Crashed):
                 return
             try:
-                self.events_q.put(ev, timeout=0.02)
+                self.events_q.put(ev, timeout=0.005)  # short: a cancel frees the worker soon
                 return
             except queue.Full:
                 if self.cancel_time is not None:
@@ -357,12 +402,15 @@ class _Worker:
     def __init__(self, pool: WorkerPool, slot: int) -> None:
         self.pool = pool
         self.slot = slot
+        self.express = slot >= pool.n  # reserved for express jobs (see WorkerPool)
+        self.recycling = False
         ctx = mp.get_context("spawn")
         self.conn, child_conn = ctx.Pipe(duplex=True)
         self.ctrl, child_ctrl = ctx.Pipe(duplex=False)[::-1]  # parent writes, child reads
+        nice = 0 if self.express else pool.bulk_nice
         self.proc = ctx.Process(
             target=_worker_main,
-            args=(pool.index_path, slot, child_conn, child_ctrl),
+            args=(pool.index_path, slot, child_conn, child_ctrl, nice),
             name=f"dmg-worker-{slot}",
             daemon=True,
         )
@@ -372,6 +420,8 @@ class _Worker:
         self.job: Job | None = None
         self.killed = False
         self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
+        self.base_rss_bytes = 0  # all resident memory once ready (shared libraries, index pages)
+        self.idle_since = 0.0
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
         self.reader = threading.Thread(
@@ -403,18 +453,25 @@ class _Worker:
             if isinstance(msg, Ready):
                 log.info("worker %d ready (pid %d)", self.slot, msg.pid)
                 self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
+                self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
                 self.ready.set()
                 self.pool._release(self)
+                continue
+            if isinstance(msg, Trimmed):
+                # Between jobs: free again (released even if the job's consumer is gone),
+                # or replaced by a fresh process if its job left it too large.
+                if self.pool._should_recycle(self):
+                    self.recycle()
+                else:
+                    self.pool._release(self)
                 continue
             job = self.job
             if job is None or msg.job_id != job.id:
                 continue
             if isinstance(msg, Done):
-                # Released before delivery: the worker is free even if the consumer is gone.
                 job.end_time = time.perf_counter()
                 self.job = None
                 self.pool._job_finished(job)
-                self.pool._release(self)
                 job.done.set()
                 job.deliver(msg)
                 continue
@@ -428,6 +485,16 @@ class _Worker:
             job.done.set()
             job.deliver(job.crash)
         self.pool._worker_died(self, code)
+
+    def recycle(self) -> None:
+        """Ask the (idle) worker to exit; the reader sees the pipe close and the pool starts
+        a fresh one, so the memory a job left behind goes back to the OS."""
+        self.recycling = True
+        try:
+            with self._send_lock:
+                self.conn.send(Exit())
+        except (BrokenPipeError, OSError):
+            pass
 
     def kill(self) -> None:
         """SIGKILL the process; the reader sees the pipe close, fails the job, and the pool
@@ -450,15 +517,16 @@ class _Worker:
         self.ctrl.close()
 
 
-def anon_rss_bytes(pid: int | None) -> int | None:
+def anon_rss_bytes(pid: int | None, entry: str = "RssAnon:") -> int | None:
     """Private resident memory (``RssAnon``) of process ``pid``: the memory-mapped index is
-    file-backed and shared by every worker, so it is not counted against a job."""
+    file-backed and shared by every worker, so it is not counted against a job. ``entry``
+    ``"VmRSS:"``: all its resident memory, file-backed pages included."""
     if pid is None:
         return None
     try:
         with open(f"/proc/{pid}/status") as f:
             for line in f:
-                if line.startswith("RssAnon:"):
+                if line.startswith(entry):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         return None
@@ -478,6 +546,8 @@ class PoolStats(TypedDict):
     waiting: int
     killed_overdue: int
     killed_memory: int
+    express: int
+    recycled: int
 
 
 class WorkerPool:
@@ -501,15 +571,26 @@ class WorkerPool:
         *,
         kill_after_s: float = 2.0,
         max_job_bytes: int | None = None,
+        express: int = 0,
+        bulk_nice: int = 0,
+        recycle_bytes: int | None = None,
     ) -> None:
         self.index_path = str(index_path)
         self.n = max(1, int(n))
+        self.n_express = max(0, int(express))
+        self.bulk_nice = max(0, int(bulk_nice))
         self.kill_after_s = float(kill_after_s)
         self.max_job_bytes = max_job_bytes
+        self.recycle_bytes = recycle_bytes
         self.waiting = 0  # callers blocked in submit: the watchdog frees stalled jobs for them
         self.killed_overdue = 0
         self.killed_memory = 0
-        self._idle: queue.Queue[_Worker] = queue.Queue()
+        self.recycled = 0
+        self._last_idle_check = 0.0
+        self._idle: list[_Worker] = []
+        self._cond = threading.Condition()
+        self._queue: deque[tuple[int, bool]] = deque()  # waiting submits: (ticket, express)
+        self._tickets = itertools.count(1)
         self._ids = itertools.count(1)
         self._closing = False
         self._lock = threading.Lock()
@@ -521,7 +602,7 @@ class WorkerPool:
         for k in _THREAD_ENV:
             os.environ.setdefault(k, "1")
         try:
-            self.workers = [_Worker(self, i) for i in range(self.n)]
+            self.workers = [_Worker(self, i) for i in range(self.n + self.n_express)]
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -543,38 +624,100 @@ class WorkerPool:
         return True
 
     def submit(
-        self, spec: JobSpec, is_active: Callable[[], bool] = lambda: True
+        self, spec: JobSpec, is_active: Callable[[], bool] = lambda: True, express: bool = False
     ) -> Job | None:
-        """Start a job on the next idle worker; None if ``is_active()`` turned false first."""
+        """Start a job on the next idle worker; None if ``is_active()`` turned false first.
+
+        Waiting submits are served in order, express ones (cheap calls, see
+        ``Limits.express_budget``) first. An express job takes an idle express worker, else
+        any idle worker; any other job only a regular (bulk) worker, so cheap calls never
+        queue behind long ones while an express worker is free."""
         t0 = time.perf_counter()
-        with self._lock:
+        ticket = (next(self._tickets), express)
+        with self._cond:
             self.waiting += 1
-        try:
-            while True:
-                if self._closing:
-                    raise RuntimeError("worker pool is shutting down")
-                try:
-                    w = self._idle.get(timeout=0.02)
-                except queue.Empty:
+            self._queue.append(ticket)
+            try:
+                while True:
+                    if self._closing:
+                        raise RuntimeError("worker pool is shutting down")
+                    w = self._pick(ticket)
+                    if w is not None:
+                        break
+                    self._cond.wait(0.02)
                     if not is_active():
                         return None
-                    continue
-                if w.job is not None or not w.proc.is_alive():
-                    continue  # stale entry (worker died while idle)
-                break
-        finally:
-            with self._lock:
+            finally:
                 self.waiting -= 1
-        job = Job(id=next(self._ids), worker=w, queue_time_s=time.perf_counter() - t0)
+                self._queue.remove(ticket)
+                self._cond.notify_all()
+            job = Job(id=next(self._ids), worker=w, queue_time_s=time.perf_counter() - t0)
+            w.job = job  # taken before the lock goes: no other submit picks it
         try:
             w.start_job(job, spec)
-        except (BrokenPipeError, OSError) as e:
-            raise WorkerCrashed(f"worker {w.slot} is gone: {e}") from None
+        except (BrokenPipeError, OSError):
+            raise WorkerCrashed(f"worker {w.slot} is gone") from None
         return job
+
+    def _pick(self, ticket: tuple[int, bool]) -> _Worker | None:
+        # Under self._cond. The worker for `ticket` if it is its turn, else None.
+        self._idle = [w for w in self._idle if w.job is None and w.proc.is_alive()]
+        order = [t for t in self._queue if t[1]] + [t for t in self._queue if not t[1]]
+        free = list(self._idle)
+        for t in order:  # hand idle workers out in queue order; stop at our own ticket
+            usable = [w for w in free if t[1] or not w.express]
+            if not usable:
+                continue
+            w = min(usable, key=lambda w: (not w.express) if t[1] else 0)
+            if t == ticket:
+                self._idle.remove(w)
+                return w
+            free.remove(w)
+        return None
 
     def _release(self, w: _Worker) -> None:
         if not self._closing:
-            self._idle.put(w)
+            with self._cond:
+                w.idle_since = time.monotonic()
+                self._idle.append(w)
+                self._cond.notify_all()
+
+    def _recycle_idle(self) -> None:
+        # A worker idle for RECYCLE_IDLE_S whose resident memory (the shared libraries and
+        # index pages its jobs pulled in, e.g. USD's) stays recycle_bytes over its start:
+        # replaced by a fresh process while nobody needs it, so memory returns after a busy
+        # spell without restarting workers while they are in demand.
+        now = time.monotonic()
+        if self.recycle_bytes is None or self._closing or now - self._last_idle_check < 0.5:
+            return
+        self._last_idle_check = now
+        with self._cond:
+            idle = [w for w in self._idle if now - w.idle_since >= RECYCLE_IDLE_S]
+        for w in idle:
+            rss = anon_rss_bytes(w.pid, "VmRSS:")
+            if rss is None or rss - w.base_rss_bytes <= self.recycle_bytes:
+                continue
+            with self._cond:
+                if w not in self._idle or w.job is not None:
+                    continue
+                self._idle.remove(w)
+            log.info("worker %d, idle, holds %d MiB over its start: recycling it",
+                     w.slot, (rss - w.base_rss_bytes) >> 20)
+            with self._lock:
+                self.recycled += 1
+            w.recycle()
+
+    def _should_recycle(self, w: _Worker) -> bool:
+        if self.recycle_bytes is None or self._closing:
+            return False
+        anon = anon_rss_bytes(w.pid)
+        if anon is None or anon - w.base_anon_bytes <= self.recycle_bytes:
+            return False
+        log.info("worker %d keeps %d MiB over its base after its job: recycling it",
+                 w.slot, (anon - w.base_anon_bytes) >> 20)
+        with self._lock:
+            self.recycled += 1
+        return True
 
     def _job_finished(self, job: Job) -> None:
         with self._lock:
@@ -588,16 +731,20 @@ class WorkerPool:
     def _worker_died(self, w: _Worker, code: int | None) -> None:
         if self._closing:
             return
-        log.error(
-            "worker %d (pid %s) died with exit code %s; starting a new one", w.slot, w.pid, code
-        )
+        if w.recycling:
+            log.info("worker %d (pid %s) recycled; a fresh one starts", w.slot, w.pid)
+        else:
+            log.error("worker %d (pid %s) died with exit code %s; starting a new one",
+                      w.slot, w.pid, code)
         with self._lock:
-            self.restarts += 1
+            self.restarts += 0 if w.recycling else 1
             nw = _Worker(self, w.slot)
             self.workers[w.slot] = nw
 
     def supervise(self) -> None:
-        """Kill workers whose job ignores its cancel or outgrows the memory limit."""
+        """Kill workers whose job ignores its cancel or outgrows the memory limit; recycle
+        idle workers that kept too much memory."""
+        self._recycle_idle()
         now = time.perf_counter()
         for w in list(self.workers):
             job = w.job
@@ -632,6 +779,8 @@ class WorkerPool:
                 "waiting": self.waiting,
                 "killed_overdue": self.killed_overdue,
                 "killed_memory": self.killed_memory,
+                "express": self.n_express,
+                "recycled": self.recycled,
             }
 
     def close(self, timeout: float = 5.0) -> None:
