@@ -385,8 +385,9 @@ def main() -> int:
     ended = Counter(m.group(1) for line in server.lines
                     if (m := re.search(r"ending a call from \S+ \((\w+)\)", line)))
     restarts = sum("starting a new one" in line for line in server.lines)
+    recycled = sum("recycling it" in line for line in server.lines)
     print(f"calls ended by the server: {dict(ended)}; worker kills: "
-          f"{dict(kills) or 0}; restarts {restarts}")
+          f"{dict(kills) or 0}; restarts {restarts}; workers recycled for memory {recycled}")
     if loaded:
         print(f"  (mean normal latency under chaos {1000 * statistics.fmean(loaded):.0f} ms)")
     return 0

@@ -55,7 +55,11 @@ class DmgServiceStub:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
+    `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
+    slots when those are taken, and run on `--express-workers` [1] worker processes that
+    other calls never use, so long or hostile calls neither refuse nor delay them;
     - a cancelled job still running `--kill-after-s` [2] later has its worker process
     replaced.
     """
@@ -113,7 +117,11 @@ class DmgServiceServicer:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
+    `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
+    slots when those are taken, and run on `--express-workers` [1] worker processes that
+    other calls never use, so long or hostile calls neither refuse nor delay them;
     - a cancelled job still running `--kill-after-s` [2] later has its worker process
     replaced.
     """
@@ -198,7 +206,11 @@ class DmgService:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later);
+    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
+    `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
+    slots when those are taken, and run on `--express-workers` [1] worker processes that
+    other calls never use, so long or hostile calls neither refuse nor delay them;
     - a cancelled job still running `--kill-after-s` [2] later has its worker process
     replaced.
     """

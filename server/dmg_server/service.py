@@ -1,10 +1,12 @@
 """The gRPC servicer (thin: conversions in :mod:`dmg.wire`, work in :mod:`dmg`) and a
 server factory that tests, benchmarks and :mod:`dmg_server.main` share.
 
-Request flow of ``Synthesize``: admission (``max_concurrent`` in-flight synthesis calls, else
-RESOURCE_EXHAUSTED) -> :func:`dmg.wire.parse_request` (wire checks, then
-:func:`dmg.synthesis.request.validate`) in this process (bad requests never take a worker; their
-status carries a ``google.rpc.BadRequest`` naming the field) -> header sent at once -> the job
+Request flow of ``Synthesize``: admission per connection (``max_per_peer``) ->
+:func:`dmg.wire.parse_request` (wire checks, then :func:`dmg.synthesis.request.validate`) in
+this process (bad requests never take a worker; their status carries a
+``google.rpc.BadRequest`` naming the field) -> size checks and a server slot (``max_concurrent``,
+``max_heavy``, or for a cheap call an express slot; else RESOURCE_EXHAUSTED,
+:mod:`dmg_server.limits`) -> header sent at once -> the job
 runs on a worker process (:mod:`dmg_server.workers`) whose serialized messages are forwarded as
 they arrive -> summary.
 ``context.add_callback`` cancels the job when the call ends early (client cancel, deadline,
