@@ -255,6 +255,34 @@ def test_a_cheap_call_is_served_while_non_readers_and_a_heavy_call_hold_the_slot
                 h.cancel()
 
 
+def test_a_call_waits_for_a_slot_in_arrival_order(small_index: Path, db: Database) -> None:
+    # One regular slot, taken; two calls wait for it (queue_wait_s far longer than the test):
+    # when it frees, the older one gets it, and the younger one after that. With no waiting
+    # allowed, the same call is refused at once.
+    with _server(small_index, max_concurrent=1, max_per_peer=1, express_workers=0,
+                 queue_wait_s=120) as rs:
+        with _stub(rs) as a, _stub(rs) as b, _stub(rs) as c:
+            first = a.Synthesize(_request(db, 60, max_iterations=12))
+            next(first)
+            older = b.Synthesize(_request(db, 3, max_iterations=2))
+            assert _wait(lambda: len(rs.servicer.admission._queue) == 1, 20)
+            younger = c.Synthesize(_request(db, 3, max_iterations=2))
+            assert _wait(lambda: len(rs.servicer.admission._queue) == 2, 20)
+            assert rs.servicer.admission._queue[0].peer != rs.servicer.admission._queue[1].peer
+            head = rs.servicer.admission._queue[0]
+            first.cancel()
+            assert _code(older) == grpc.StatusCode.OK
+            assert head.slot == "regular"
+            assert _code(younger) == grpc.StatusCode.OK
+    with _server(small_index, max_concurrent=1, express_workers=0, queue_wait_s=0) as rs:
+        with _stub(rs) as a, _stub(rs) as b:
+            first = a.Synthesize(_request(db, 60, max_iterations=12))
+            next(first)
+            assert _code(b.Synthesize(_request(db, 3, max_iterations=2))) == \
+                grpc.StatusCode.RESOURCE_EXHAUSTED
+            first.cancel()
+
+
 def test_heavy_and_long_calls_never_take_the_express_worker(
     small_index: Path, db: Database
 ) -> None:

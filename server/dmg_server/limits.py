@@ -84,6 +84,12 @@ class Limits:
     bulk_nice: int = 10
     """Nice increment of the regular workers, so the express workers and the gRPC process
     get the CPU first when the machine is busy (no effect on an idle machine)."""
+    queue_wait_s: float = 2.0
+    """Longest a call waits for a server slot (``max_concurrent`` or ``max_heavy``) before
+    RESOURCE_EXHAUSTED; waiting calls get slots in arrival order. 0: refuse at once."""
+    max_queued: int = 0
+    """Calls waiting for a slot at once; beyond, refused at once. 0: four times
+    ``max_concurrent``."""
     recycle_mb: float = 64.0
     """A worker whose private memory stays this far over its start-up level after a job is
     replaced by a fresh process, so memory comes back after large calls; 0: never."""
@@ -99,6 +105,7 @@ class Limits:
             max_heavy=int(self.max_heavy) or max(1, workers // 2),
             express_workers=ew,
             max_express=int(self.max_express) or 2 * ew,
+            max_queued=int(self.max_queued) or 4 * mc,
         )
 
 
@@ -120,6 +127,8 @@ class Call:
     """Ends the gRPC call with a status, from any thread (the stream may be blocked)."""
     started: float = field(default_factory=time.monotonic)
     heavy: bool = False
+    """Holds one of the ``max_heavy`` slots."""
+    wants_heavy: bool = False
     express: bool = False
     slot: str = ""
     """"regular" (``max_concurrent``) or "express" (``max_express``) once classified."""
@@ -142,6 +151,8 @@ class Admission:
     def __init__(self, limits: Limits) -> None:
         self.limits = limits
         self._lock = threading.RLock()
+        self._freed = threading.Condition(self._lock)  # notified when a slot is released
+        self._queue: list[Call] = []  # calls waiting for a slot, oldest first
         self._calls: list[Call] = []
         self.draining = False
         self.rejected = 0
@@ -169,43 +180,69 @@ class Admission:
             self._calls.append(call)
             return call
 
-    def classify(self, call: Call, budget: int, express: bool = False) -> None:
+    def classify(
+        self, call: Call, budget: int, express: bool = False,
+        is_active: Callable[[], bool] = lambda: True,
+    ) -> None:
         """Give ``call`` its slot, knowing its search budget and whether it is express, or
         :class:`Refused`: heavy calls (budget over ``heavy_budget``) take at most
         ``max_heavy`` slots; any call takes one of ``max_concurrent`` (a stalled call makes
-        room), and an express call, when those are taken, one of ``max_express``."""
+        room), and an express call, when those are taken, one of ``max_express``. Without a
+        slot the call waits up to ``queue_wait_s`` (in arrival order, at most ``max_queued``
+        calls; while ``is_active()``), then is refused."""
+        lim = self.limits
+        deadline = time.monotonic() + lim.queue_wait_s
+        call.express = express
+        heavy = call.wants_heavy = budget > lim.heavy_budget
+        with self._lock:
+            queued = False
+            try:
+                while True:
+                    refusal = self._take_slot(call, heavy, budget, first=not self._ahead(call))
+                    if refusal is None:
+                        return
+                    now = time.monotonic()
+                    if (now >= deadline or call.ended is not None or not is_active()
+                            or (not queued and len(self._queue) >= lim.max_queued)):
+                        self.rejected += 1
+                        raise Refused(grpc.StatusCode.RESOURCE_EXHAUSTED, refusal)
+                    if not queued:
+                        queued = True
+                        self._queue.append(call)
+                    self._freed.wait(min(0.05, deadline - now))
+            finally:
+                if queued:
+                    self._queue.remove(call)
+                    self._freed.notify_all()
+
+    def _ahead(self, call: Call) -> bool:
+        # Under the lock: an older call waits for a regular slot (`call` does not jump it);
+        # heavy calls waiting for a heavy slot hold nobody up.
+        ahead = self._queue[: self._queue.index(call)] if call in self._queue else self._queue
+        heavy_full = sum(c.heavy for c in self._calls) >= self.limits.max_heavy
+        return any(not (c.wants_heavy and heavy_full) for c in ahead)
+
+    def _take_slot(self, call: Call, heavy: bool, budget: int, first: bool) -> str | None:
+        # Under the lock: the slot for `call`, or why there is none.
         lim = self.limits
         now = time.monotonic()
-        with self._lock:
-            if budget > lim.heavy_budget:
-                heavy = sum(c.heavy for c in self._calls)
-                if heavy >= lim.max_heavy:
-                    self.rejected += 1
-                    raise Refused(
-                        grpc.StatusCode.RESOURCE_EXHAUSTED,
-                        f"the server runs at most {lim.max_heavy} calls with a search budget "
-                        f"over {lim.heavy_budget} (pairs x k x b x max_iterations) at once, "
-                        f"and this one has {budget}; retry later or use smaller options",
-                    )
-                call.heavy = True
-            call.express = express
-            slotted = [c for c in self._calls if c.slot == "regular"]
-            if len(slotted) < lim.max_concurrent:
-                call.slot = "regular"
-                return
-            if express and sum(c.slot == "express" for c in self._calls) < lim.max_express:
-                call.slot = "express"  # no need to end a stalled call for a cheap one
-                return
-            if self._evict(slotted, now):
-                call.slot = "regular"
-                return
-            self.rejected += 1
-            call.heavy = False
-            raise Refused(
-                grpc.StatusCode.RESOURCE_EXHAUSTED,
-                f"the server runs at most {lim.max_concurrent} synthesis calls at once; "
-                "retry later",
-            )
+        if heavy and sum(c.heavy for c in self._calls) >= lim.max_heavy:
+            return (f"the server runs at most {lim.max_heavy} calls with a search budget "
+                    f"over {lim.heavy_budget} (pairs x k x b x max_iterations) at once, "
+                    f"and this one has {budget}; retry later or use smaller options")
+        slotted = [c for c in self._calls if c.slot == "regular"]
+        if first and len(slotted) < lim.max_concurrent:
+            call.slot = "regular"
+        elif (call.express
+              and sum(c.slot == "express" for c in self._calls) < lim.max_express):
+            call.slot = "express"  # no need to end a stalled call for a cheap one
+        elif first and self._evict(slotted, now):
+            call.slot = "regular"
+        else:
+            return (f"the server runs at most {lim.max_concurrent} synthesis calls at once; "
+                    "retry later")
+        call.heavy = heavy
+        return None
 
     def release(self, call: Call) -> None:
         """The call no longer holds a slot (idempotent)."""
@@ -215,6 +252,7 @@ class Admission:
                 self._calls.remove(call)
                 if call.bytes_out > LARGE_CALL_BYTES:
                     self.trim_wanted = True
+                self._freed.notify_all()
 
     def in_flight(self) -> int:
         with self._lock:

@@ -16,7 +16,7 @@ names) is an error message and exit status 2, never a traceback or a half-bound 
 Limits (README "Limits"): ``--max-call-s``, ``--idle-timeout-s``, ``--stall-s``,
 ``--max-frames``, ``--max-call-mb``, ``--max-per-peer``, ``--max-heavy``, ``--heavy-budget``,
 ``--kill-after-s``, ``--express-workers``, ``--express-budget``, ``--express-frames``,
-``--max-express``, ``--bulk-nice``, ``--recycle-mb``.
+``--max-express``, ``--bulk-nice``, ``--recycle-mb``, ``--queue-wait-s``, ``--max-queued``.
 """
 
 from __future__ import annotations
@@ -135,6 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
     lim.add_argument("--bulk-nice", type=int, default=d.bulk_nice,
                      help="nice increment of the regular workers, so express work and the "
                           f"server process come first on a busy machine (default {d.bulk_nice})")
+    lim.add_argument("--queue-wait-s", type=float, default=d.queue_wait_s,
+                     help="longest a call waits for a slot, in arrival order, before "
+                          f"RESOURCE_EXHAUSTED; 0 refuse at once (default {d.queue_wait_s:g})")
+    lim.add_argument("--max-queued", type=int, default=0,
+                     help="calls waiting for a slot at once (default 4x --max-concurrent)")
     lim.add_argument("--recycle-mb", type=float, default=d.recycle_mb,
                      help="a worker keeping this much private memory over its start after a "
                           f"job is replaced by a fresh one; 0 never (default {d.recycle_mb:g})")
@@ -151,6 +156,7 @@ def limits_of(args: argparse.Namespace) -> Limits:
         express_workers=args.express_workers, express_budget=args.express_budget,
         express_frames=args.express_frames, max_express=args.max_express,
         bulk_nice=args.bulk_nice, recycle_mb=args.recycle_mb,
+        queue_wait_s=args.queue_wait_s, max_queued=args.max_queued,
     )
 
 

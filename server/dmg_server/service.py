@@ -281,7 +281,7 @@ class DmgServicer:
             lim = self.limits
             express = not fmt and budget <= lim.express_budget and frames <= lim.express_frames
             try:
-                self.admission.classify(call, budget, express)
+                self.admission.classify(call, budget, express, is_active=context.is_active)
             except Refused as r:
                 _abort_code(context, r.code, r.message)
             spec: JobSpec
@@ -548,7 +548,7 @@ def start_server(
     # Enough threads for every admitted stream plus headroom for health checks, describe calls
     # and for answering RESOURCE_EXHAUSTED. Beyond `threads` active calls of any kind, grpc
     # itself answers RESOURCE_EXHAUSTED (maximum_concurrent_rpcs) instead of queueing forever.
-    threads = threads or limits.max_concurrent + 32
+    threads = threads or limits.max_concurrent + limits.max_express + limits.max_queued + 32
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=threads, thread_name_prefix="dmg-rpc"),
         options=[
