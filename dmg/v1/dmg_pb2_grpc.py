@@ -55,7 +55,8 @@ class DmgServiceStub:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    `--heavy-budget` [49152]; a call that finds no slot waits for one, in arrival order, up
+    to `--queue-wait-s` [2], then RESOURCE_EXHAUSTED (retry later). Express calls,
     Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
     `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
     slots when those are taken, and run on `--express-workers` [1] worker processes that
@@ -117,7 +118,8 @@ class DmgServiceServicer:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    `--heavy-budget` [49152]; a call that finds no slot waits for one, in arrival order, up
+    to `--queue-wait-s` [2], then RESOURCE_EXHAUSTED (retry later). Express calls,
     Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
     `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
     slots when those are taken, and run on `--express-workers` [1] worker processes that
@@ -206,7 +208,8 @@ class DmgService:
     - admission: at most `--max-concurrent` [2 x workers] synthesis calls at once, at most
     `--max-per-peer` [that minus 1] from one client connection, at most `--max-heavy`
     [half the workers] with a search budget (pairs x k x b x max_iterations) over
-    `--heavy-budget` [49152]; beyond, RESOURCE_EXHAUSTED (retry later). Express calls,
+    `--heavy-budget` [49152]; a call that finds no slot waits for one, in arrival order, up
+    to `--queue-wait-s` [2], then RESOURCE_EXHAUSTED (retry later). Express calls,
     Synthesize calls within `--express-budget` [3072: 4 pairs at the default options] and
     `--express-frames` [900], may take one of `--max-express` [2 x express workers] further
     slots when those are taken, and run on `--express-workers` [1] worker processes that
