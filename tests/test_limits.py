@@ -215,7 +215,9 @@ def test_heavy_calls_leave_room_for_normal_calls(small_index: Path, db: Database
     with _server(small_index, workers=2, max_concurrent=4, max_heavy=1, kill_after_s=0.2) as rs:
         with _stub(rs) as a, _stub(rs) as b, _stub(rs) as c:
             heavy = {"k": 256, "b": 64, "max_iterations": 200}
-            first = a.Synthesize(_request(db, 3, **heavy))
+            # 40 pairs: with the search's node cap a maximum-option pair ends within about a
+            # second, so a call that stays heavy for the whole test needs many of them.
+            first = a.Synthesize(_request(db, 41, **heavy))
             next(first)
             with pytest.raises(grpc.RpcError) as e:
                 list(b.Synthesize(_request(db, 3, **heavy)))
@@ -239,7 +241,7 @@ def test_a_cheap_call_is_served_while_non_readers_and_a_heavy_call_hold_the_slot
                  idle_timeout_s=60, kill_after_s=0.2) as rs:
         with (_stub(rs) as a, _stub(rs, NON_READER) as b, _stub(rs, NON_READER) as c,
               _stub(rs) as d, _stub(rs) as e):
-            heavy = a.Synthesize(_request(db, 3, **HEAVY))
+            heavy = a.Synthesize(_request(db, 41, **HEAVY))  # 40 capped pairs: long enough
             next(heavy)  # admitted, running
             hogs = [s.Synthesize(_request(db, 41, max_iterations=1)) for s in (b, c)]
             assert _wait(lambda: rs.servicer.admission.in_flight() == 3, 20)
@@ -289,7 +291,7 @@ def test_heavy_and_long_calls_never_take_the_express_worker(
     # A long call waits for the busy regular worker instead of taking the idle express one.
     with _server(small_index, workers=1, max_concurrent=4, kill_after_s=0.2) as rs:
         with _stub(rs) as a, _stub(rs) as b, _stub(rs) as c:
-            heavy = a.Synthesize(_request(db, 3, **HEAVY))
+            heavy = a.Synthesize(_request(db, 41, **HEAVY))  # 40 capped pairs: long enough
             next(heavy)
             long = b.Synthesize(_request(db, 60, max_iterations=12))
             next(long)  # header: admitted
