@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from dmg.index import Database
 from dmg.io import datasets
 
 
@@ -69,3 +70,23 @@ def synthesized_inbetween(shared_data: Path, tmp_path_factory: pytest.TempPathFa
         dmg("synth", "--index", str(index), "--keys-from", str(held_out), "--every", "1",
             "-o", str(path))
     return usdc, bvh
+
+
+@pytest.fixture(scope="session")
+def small_index(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The server tests' index: the first 6 walk and 4 run clips of Bandai dataset 1."""
+    folder = shared_data / "bandai-namco-1" / "data"
+    files = sorted(folder.glob("dataset-1_walk_*.bvh"))[:6] + sorted(
+        folder.glob("dataset-1_run_*.bvh")
+    )[:4]
+    assert len(files) == 10, f"dataset 1 incomplete under {folder}"
+    path = tmp_path_factory.mktemp("index") / "small.dmgidx"
+    Database.build(files, progress=False).save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def db(small_index: Path) -> Database:
+    """:func:`small_index` loaded (modules with their own ``db`` fixture override it)."""
+    return Database.load(small_index)
+

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_server import _keys, _walk_clip, db, server, small_index  # noqa: F401 - fixtures
+from test_server import _keys, _walk_clip, server  # noqa: F401 - fixture
 
 from dmg.cli import build_parser, evaluate
 from dmg.cli import main as dmg_main

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_datasets import _small_bandai2, dirs  # noqa: F401 - fixture
-from test_server import BANDAI1, _walk_clip, db, server, small_index  # noqa: F401 - fixtures
+from test_server import BANDAI1, _walk_clip, server  # noqa: F401 - fixture
 
 from dmg import wire
 from dmg.cli import main as dmg_main

@@ -28,7 +28,7 @@ import pytest
 from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_status import rpc_status
-from test_server import BANDAI1, REPO, _keys, _wait
+from test_server import REPO, _keys, _wait
 
 from dmg.index import Database
 from dmg.index.build import _pool_context
@@ -44,24 +44,6 @@ from dmg_server.service import FIELD_METADATA_KEY, MAX_ECHO_CHARS, _running_serv
 # A client that never reads: no BDP probing and a 16 KiB stream window, so the server's sends
 # block after a few pairs (a default channel would take a few MB first; same behaviour, later).
 NON_READER = [("grpc.http2.bdp_probe", 0), ("grpc.http2.lookahead_bytes", 16384)]
-
-
-@pytest.fixture(scope="module")
-def small_index(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # The same small index as tests/test_server.py: 6 walk and 4 run clips.
-    if not BANDAI1.is_dir():
-        pytest.skip(f"Bandai dataset 1 not found at {BANDAI1}")
-    files = sorted(BANDAI1.glob("dataset-1_walk_*.bvh"))[:6] + sorted(
-        BANDAI1.glob("dataset-1_run_*.bvh")
-    )[:4]
-    path = tmp_path_factory.mktemp("index") / "small.dmgidx"
-    Database.build(files, progress=False, workers=1).save(path)
-    return path
-
-
-@pytest.fixture(scope="module")
-def db(small_index: Path) -> Database:
-    return Database.load(small_index)
 
 
 @contextmanager

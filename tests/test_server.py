@@ -68,24 +68,6 @@ def _shared_data() -> Path:
 BANDAI1 = _shared_data() / "bandai-namco-1" / "data"
 
 
-@pytest.fixture(scope="session")
-def small_index(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if not BANDAI1.is_dir():
-        pytest.skip(f"Bandai dataset 1 not found at {BANDAI1}")
-    files = sorted(BANDAI1.glob("dataset-1_walk_*.bvh"))[:6] + sorted(
-        BANDAI1.glob("dataset-1_run_*.bvh")
-    )[:4]
-    assert len(files) == 10
-    path = tmp_path_factory.mktemp("index") / "small.dmgidx"
-    Database.build(files, progress=False).save(path)
-    return path
-
-
-@pytest.fixture(scope="session")
-def db(small_index: Path) -> Database:
-    return Database.load(small_index)
-
-
 @pytest.fixture(scope="module")
 def server(small_index: Path):
     # One client connection may take every slot here (the per-peer limit has its own tests).
