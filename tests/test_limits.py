@@ -437,7 +437,9 @@ def test_sigterm_drain_is_visible_to_probes(small_index: Path, db: Database) -> 
         assert port, "server never logged ready"
         threading.Thread(target=proc.stderr.read, daemon=True).start()
         target = f"127.0.0.1:{port}"
-        with grpc.insecure_channel(target) as ch:
+        # A small window, so the in-flight call cannot finish into transport buffers while
+        # the test is not reading: it stays in flight until the test reads it below.
+        with grpc.insecure_channel(target, options=NON_READER) as ch:
             stream = pb_grpc.DmgServiceStub(ch).Synthesize(_request(db, 30, max_iterations=12))
             next(stream)
             next(stream)  # in flight
