@@ -205,7 +205,10 @@ def _worker_main(
         with contextlib.suppress(OSError):
             os.nice(nice)  # bulk worker: express jobs and the gRPC process come first
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s worker{slot} %(message)s")
-    db = Database.load(index_path)
+    # The server verified this file's array checksums before starting the pool; a worker
+    # checks only the header sum and the invariants, instead of hashing (and paging in) the
+    # whole index again at every start and every recycle.
+    db = Database.load(index_path, verify=False)
     try:
         db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
     except Exception:  # noqa: BLE001 - a worker without a warm tree still works
