@@ -8,13 +8,16 @@ names in :class:`RequestError` follow the keys-file spelling (``keyframes[2].cli
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.motion.resample import MAX_FPS, MIN_FPS
+from dmg.motion.rigmap import RigMapError, find_joint_map
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Skeleton
 
@@ -78,6 +81,7 @@ class SynthesisOptions:
     labels: dict[str, list[str]] = field(default_factory=dict)
     seed: int = 0
     exclude_clips: list[str] = field(default_factory=list)
+    fps: float | None = None
 
 
 class RequestError(ValueError):
@@ -100,11 +104,13 @@ def validate(
     options: SynthesisOptions,
     *,
     skeleton: Skeleton | None = None,
+    joint_map: Mapping[str, Any] | None = None,
 ) -> None:
     """Raise :class:`RequestError` naming the first invalid field (keys-file spelling).
 
-    skeleton: the skeleton of explicit-pose keys, if not the database's: it must have the
-    database's joint topology.
+    skeleton: the skeleton of explicit-pose keys, if not the database's: the database's
+    joint topology, or any humanoid one that maps onto the roles (with ``joint_map``, role
+    overrides, if given; :mod:`dmg.motion.rigmap`).
     """
     if len(keyframes) < 2:
         raise RequestError("keyframes", f"need at least 2 keyframes, got {len(keyframes)}")
@@ -132,9 +138,17 @@ def validate(
             raise RequestError(
                 f"options.exclude_clips[{i}]", f"unknown clip {clip!r}", not_found=True
             )
+    fps = options.fps
+    if fps is not None and (
+        isinstance(fps, bool) or not isinstance(fps, (int, float, np.floating))
+        or not np.isfinite(fps) or not MIN_FPS <= fps <= MAX_FPS
+    ):
+        raise RequestError(
+            "options.fps", f"must be a frame rate in [{MIN_FPS:g}, {MAX_FPS:g}], got {fps}"
+        )
     if skeleton is not None:
-        check_skeleton(db, skeleton)
-    J = db.num_joints
+        check_skeleton(db, skeleton, joint_map)
+    J = db.num_joints if skeleton is None else skeleton.num_joints
     prev = -np.inf
     for i, k in enumerate(keyframes):
         f = f"keyframes[{i}]"
@@ -146,6 +160,11 @@ def validate(
         if i and round((t - prev) * db.fps) < 1:
             raise RequestError(
                 f"{f}.time_s", f"less than one frame ({1 / db.fps:.4f} s) after the previous key"
+            )
+        if i and fps is not None and round((t - prev) * fps) < 1:
+            raise RequestError(
+                f"{f}.time_s", f"less than one output frame ({1 / fps:.4f} s) after the "
+                "previous key"
             )
         if i and t - prev > MAX_GAP_S:
             raise RequestError(f"{f}.time_s", f"gap of {t - prev:.1f} s exceeds {MAX_GAP_S:.0f} s")
@@ -196,22 +215,25 @@ def validate(
 
 
 
-def check_skeleton(db: Database, skeleton: Skeleton) -> None:
-    """:class:`RequestError` (field ``skeleton``) unless the explicit poses' skeleton has the
-    database's joint topology and sensible bone offsets: finite, within 10 km, and legs of
-    at least 1 mm (the search measures poses in leg lengths)."""
+def check_skeleton(
+    db: Database, skeleton: Skeleton, joint_map: Mapping[str, Any] | None = None
+) -> None:
+    """:class:`RequestError` (field ``skeleton``, or ``joint_map`` for bad overrides) unless
+    the explicit poses' skeleton has the database's joint topology or maps onto the humanoid
+    roles, and sensible bone offsets: finite, within 10 km, and legs of at least 1 mm (the
+    search measures poses in leg lengths)."""
+    roles = db.roles
     if skeleton.topology_key() != db.skeleton.topology_key():
-        raise RequestError(
-            "skeleton",
-            f"joint topology differs from the database's "
-            f"({skeleton.num_joints} vs {db.num_joints} joints)",
-        )
+        try:
+            roles = find_joint_map(skeleton, joint_map).joint_roles()
+        except RigMapError as e:
+            raise RequestError("joint_map" if joint_map else "skeleton", str(e)) from None
     off = np.asarray(skeleton.offsets, dtype=np.float64)
     if not np.all(np.isfinite(off)):
         raise RequestError("skeleton", "rest offsets contain NaN or Inf")
     if off.size and np.abs(off).max() > MAX_POSITION_M:
         raise RequestError("skeleton", "rest offsets longer than 10 km")
-    leg = leg_length(off, db.roles)
+    leg = leg_length(off, roles)
     if not leg >= MIN_LEG_M:
         raise RequestError(
             "skeleton", f"rest offsets give a leg of {leg:.3g} m (at least 1 mm needed)"

@@ -15,8 +15,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +42,7 @@ from dmg.synthesis.blend import (
 from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.refine import clean_foot_skate
 from dmg.synthesis.request import Keyframe, SynthesisOptions, validate
+from dmg.synthesis.rig import needs_rig, synthesize_on_rig
 from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
 
 log = logging.getLogger(__name__)
@@ -464,6 +466,7 @@ def synthesize(
     stop_event: threading.Event | None = None,
     params: SearchParams | None = None,
     skeleton: Skeleton | None = None,
+    joint_map: Mapping[str, Any] | None = None,
 ) -> Iterator[Segment]:
     """Yield one :class:`Segment` per keyframe pair, as each resolves (see module doc).
 
@@ -474,11 +477,20 @@ def synthesize(
     assembled). Raises
     :class:`RequestError` for invalid input before any work.
 
-    skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
-    lengths; default the database's). The output is on the first key's skeleton.
+    skeleton: the skeleton of explicit-pose keys (default the database's). The output is on
+    the first key's skeleton. Any humanoid topology (``joint_map``: role overrides, see
+    :mod:`dmg.motion.rigmap`) or an ``options.fps`` other than the database's goes through
+    :mod:`dmg.synthesis.rig` (retargeted both ways, resampled; still pair by pair).
     """
     options = options or SynthesisOptions()
-    validate(db, keyframes, options, skeleton=skeleton)
+    validate(db, keyframes, options, skeleton=skeleton, joint_map=joint_map)
+    if needs_rig(db, skeleton, options):
+        yield from synthesize_on_rig(
+            db, keyframes, options, skeleton,
+            lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel),
+            joint_map,
+        )
+        return
     plan = _resolve(db, keyframes, options, params, skeleton)
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():

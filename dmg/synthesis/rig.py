@@ -1,0 +1,295 @@
+"""Synthesis for keys on any rig and output at any frame rate.
+
+:func:`dmg.synthesis.stream.synthesize` hands a request here when the keys' skeleton has
+another topology than the database's or an output ``fps`` other than the database's is
+asked for (:func:`needs_rig`). Then, per request:
+
+1. every key is put on both rigs: an explicit pose on the keys' rig is placed (its
+   ``placement``) on that rig and retargeted onto the database skeleton
+   (:class:`dmg.motion.retarget.Retargeter`); a database frame reference is placed on the
+   database rig and retargeted onto the keys' rig;
+2. the database-rig keys are synthesized as any request (the same search, blend, refine);
+3. each :class:`Segment`, as soon as it is yielded, is transferred back onto the keys' rig
+   (joints without a role keep the keys' rotations, slerped from key to key), the
+   residual at both keys (the rigs' round trip is not exact where chains differ) is spread
+   over the pair so the keys are reproduced exactly, foot skate is cleaned with two-bone IK
+   on the keys' own legs, and the pair is resampled to the output rate (slerp/lerp, keys
+   exact). Its diagnostics are recomputed on that rig and at that rate.
+
+Segments keep streaming pair by pair.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.index import Database
+from dmg.motion import rotations as rot
+from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
+from dmg.motion.curves import smoothstep
+from dmg.motion.resample import resample_arrays
+from dmg.motion.retarget import Retargeter
+from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
+from dmg.motion.roles import JointRoles, leg_length
+from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.refine import clean_foot_skate
+from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
+from dmg.synthesis.search import alignment, place
+
+log = logging.getLogger(__name__)
+
+# The core synthesis on the database rig: (keys, options, skeleton) -> segments.
+Core = Callable[[list[Keyframe], SynthesisOptions, Skeleton | None], Iterator[Any]]
+
+
+def foreign(db: Database, skeleton: Skeleton | None) -> bool:
+    """The keys' skeleton has another topology than the database's."""
+    return skeleton is not None and skeleton.topology_key() != db.skeleton.topology_key()
+
+
+def needs_rig(db: Database, skeleton: Skeleton | None, options: SynthesisOptions) -> bool:
+    """The request needs this module: a foreign skeleton or an output rate other than the
+    database's."""
+    fps = options.fps
+    return foreign(db, skeleton) or (fps is not None and abs(fps - db.fps) > 1e-9)
+
+
+def joint_map_of(
+    skeleton: Skeleton, overrides: Mapping[str, Any] | None = None, field: str = "skeleton"
+) -> JointMap:
+    """The skeleton's :class:`JointMap` or a :class:`RequestError` naming ``field`` (the
+    joint map's field when overrides were given)."""
+    try:
+        return find_joint_map(skeleton, overrides)
+    except RigMapError as e:
+        raise RequestError("joint_map" if overrides else field, str(e)) from None
+
+
+@dataclass(frozen=True)
+class RigPair:
+    """The keys' rig against the database's: maps, the two retargeters, the keys' roles."""
+
+    skeleton: Skeleton
+    joint_map: JointMap
+    roles: JointRoles
+    to_db: Retargeter
+    from_db: Retargeter
+
+
+_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], RigPair] = {}
+_CACHE_SIZE = 16
+
+
+def rig_pair(
+    db: Database, skeleton: Skeleton, overrides: Mapping[str, Any] | None = None
+) -> RigPair:
+    """The :class:`RigPair` of ``skeleton`` against ``db`` (cached per skeleton and map:
+    the alignment is computed once per pair of rigs)."""
+    key = (
+        id(db),
+        np.asarray(skeleton.offsets).tobytes() + "\0".join(skeleton.names).encode()
+        + np.asarray(skeleton.parents).tobytes() + bytes([skeleton.root % 256]),
+        tuple(sorted((k, str(v)) for k, v in (overrides or {}).items())),
+    )
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    jm = joint_map_of(skeleton, overrides)
+    db_map = joint_map_of(db.skeleton, None, "database skeleton")
+    pair = RigPair(
+        skeleton=skeleton,
+        joint_map=jm,
+        roles=jm.joint_roles(),
+        to_db=Retargeter(skeleton, db.skeleton, jm, db_map),
+        from_db=Retargeter(db.skeleton, skeleton, db_map, jm),
+    )
+    if len(_CACHE) >= _CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = pair
+    return pair
+
+
+# --------------------------------------------------------------------------------------------
+# Keys on both rigs
+
+
+@dataclass(frozen=True)
+class _RigKey:
+    lrot: NDArray[np.float64]  # (Jt, 4) on the keys' rig, placed
+    root: NDArray[np.float64]  # (3,) m
+    gpos: NDArray[np.float64]  # (Jt, 3) m
+
+
+def _placed(
+    skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
+    k: Keyframe,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """A pose with the key's placement applied (as the core does on the database rig):
+    ``(lrot (J, 4), root (3,), gpos (J, 3))``."""
+    lrot = np.array(lrot, np.float64)
+    root = np.array(root, np.float64)
+    _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    if k.placement is not None:
+        theta, shift = alignment(
+            gpos, np.array([k.placement.x_m, 0.0, k.placement.z_m]), k.placement.heading_rad,
+            roles,
+        )
+        lrot[skel.root] = rot.mul(rot.from_yaw(np.array(theta)), lrot[skel.root])
+        root = place(root, theta, shift)
+        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    return lrot, root, gpos
+
+
+def _keys_on_both(
+    db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton
+) -> tuple[list[Keyframe], list[_RigKey]]:
+    """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
+    on the keys' rig. ``rig`` None: the same topology (only the rate differs)."""
+    db_keys, rig_keys = [], []
+    for k in keyframes:
+        if k.clip is not None:
+            f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
+            skel_f = db.skeleton_of(f)
+            lrot, root, _ = _placed(
+                skel_f, db.roles, np.asarray(db.local_rotations[f], np.float64),
+                np.asarray(db.root_positions[f], np.float64), k,
+            )
+            if rig is None:
+                t_lrot, t_root = lrot, root
+            else:
+                tl, tr = rig.from_db.transfer(lrot[None], root[None])
+                t_lrot, t_root = tl[0], tr[0]
+            db_keys.append(replace(k, clip=None, frame=None, placement=None,
+                                   pose=ExplicitPose(root_position=root, local_rotations=lrot)))
+        else:
+            assert k.pose is not None
+            roles = db.roles if rig is None else rig.roles
+            t_lrot, t_root, _ = _placed(
+                skeleton, roles, rot.normalize(np.asarray(k.pose.local_rotations, np.float64)),
+                np.asarray(k.pose.root_position, np.float64), k,
+            )
+            if rig is None:
+                d_lrot, d_root = t_lrot, t_root
+            else:
+                dl, dr = rig.to_db.transfer(t_lrot[None], t_root[None])
+                d_lrot, d_root = dl[0], dr[0]
+            db_keys.append(replace(k, placement=None,
+                                   pose=ExplicitPose(root_position=d_root, local_rotations=d_lrot)))
+        _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+        rig_keys.append(_RigKey(t_lrot, t_root, g))
+    return db_keys, rig_keys
+
+
+# --------------------------------------------------------------------------------------------
+# One pair back on the keys' rig
+
+
+def _exact_keys(
+    lrot: NDArray[np.float64], root: NDArray[np.float64], ka: _RigKey, kb: _RigKey
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Spread the residual at both keys over the pair (a displacement map, smooth), so the
+    first and last frames are the keys. Shapes ``(n + 1, J, 4)``, ``(n + 1, 3)``."""
+    n = lrot.shape[0] - 1
+    s = smoothstep(np.linspace(0.0, 1.0, n + 1))
+    off_a = rot.mul_inv(ka.lrot, lrot[0])
+    off_b = rot.mul_inv(kb.lrot, lrot[-1])
+    off = rot.slerp(off_a[None], off_b[None], s[:, None])
+    lrot = rot.mul(off, lrot)
+    root = root + (1.0 - s)[:, None] * (ka.root - root[0]) + s[:, None] * (kb.root - root[-1])
+    lrot[0], root[0] = ka.lrot, ka.root
+    lrot[-1], root[-1] = kb.lrot, kb.root
+    return lrot, root
+
+
+def synthesize_on_rig(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions,
+    skeleton: Skeleton | None,
+    core: Core,
+    joint_map: Mapping[str, Any] | None = None,
+) -> Iterator[Any]:
+    """Segments on ``skeleton`` (default the database's) at ``options.fps`` (default the
+    database's rate); ``core`` runs the database-rig synthesis (the stream's own
+    ``synthesize`` with the same database, stop event and search parameters). ``joint_map``:
+    role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
+    stream's ``Segment`` type."""
+    skel = skeleton or db.skeleton
+    rig = rig_pair(db, skel, joint_map) if foreign(db, skel) else None
+    roles = db.roles if rig is None else rig.roles
+    fps = float(options.fps if options.fps is not None else db.fps)
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
+    times = np.array([k.time_s for k in keyframes])
+    kf_out = np.round((times - times[0]) * fps).astype(np.int64)
+    contact = list(roles.contact_joints)
+    # Floor per contact joint: its lowest height over the keys (a pair alone may never
+    # put a foot down, so its own percentile would not be the floor).
+    floor = np.min(np.stack([k.gpos[contact, 1] for k in rig_keys]), axis=0)
+    leg = leg_length(skel.offsets, roles)
+    prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    for seg in core(db_keys, replace(options, fps=None), db.skeleton):
+        t0 = time.perf_counter()
+        i = int(seg.pair_index)
+        m = seg.motion
+        lrot_db = np.asarray(m.local_rotations, np.float64)
+        root_db = np.asarray(m.root_positions, np.float64)
+        if i > 0:
+            assert prev_last is not None
+            lrot_db = np.concatenate([prev_last[0][None], lrot_db])
+            root_db = np.concatenate([prev_last[1][None], root_db])
+        prev_last = (lrot_db[-1], root_db[-1])
+        ka, kb = rig_keys[i], rig_keys[i + 1]
+        n_db = lrot_db.shape[0] - 1
+        if rig is None:
+            lrot, root = lrot_db, root_db
+        else:
+            s = np.linspace(0.0, 1.0, n_db + 1)
+            fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
+            lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
+            lrot, root = _exact_keys(lrot, root, ka, kb)
+            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+            con = detect_contacts(g, db.fps, contact, leg, floor)
+            lrot, root = clean_foot_skate(skel, roles, lrot, root, con, [0, n_db])
+        n_out = int(kf_out[i + 1] - kf_out[i])
+        if n_out != n_db:
+            lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
+                                         np.linspace(0.0, n_db, n_out + 1))
+        lrot = rot.normalize(lrot)
+        lrot[0], root[0] = ka.lrot, ka.root
+        lrot[-1], root[-1] = kb.lrot, kb.root
+        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        d: PairDiagnostics = seg.diagnostics
+        diag = replace(
+            d,
+            frames=n_out + 1,
+            foot_skate_cm_s=round(foot_skate_cm_s(g, fps, contact), 3),
+            key_error_m=float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
+            ms=round(d.ms + (time.perf_counter() - t0) * 1000, 2),
+        )
+        first = 0 if i == 0 else 1
+        motion = Motion(
+            skeleton=skel,
+            local_rotations=lrot[first:].astype(np.float32),
+            root_positions=root[first:].astype(np.float32),
+            fps=fps,
+            name=m.name,
+        )
+        yield replace(seg, start_frame=int(kf_out[i]) + first, motion=motion, diagnostics=diag)
+
+
+__all__ = [
+    "RigPair",
+    "foreign",
+    "joint_map_of",
+    "needs_rig",
+    "rig_pair",
+    "synthesize_on_rig",
+]
