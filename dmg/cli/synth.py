@@ -11,6 +11,11 @@ library's :func:`~dmg.synthesis.synthesize` in this process, or the stream of a 
 - ``--k/--b/--iterations/--seed/--label`` override the keys file's options only when given
   (defaults: :class:`dmg.synthesis.SynthesisOptions`); ``--label KEY=VALUE[,VALUE...]``,
   repeated flags merge;
+- keys on any humanoid rig (``--keys-from`` a CMU ``.amc``, a Mixamo or UE-named BVH, ...):
+  the output is on that rig (:mod:`dmg.synthesis.rig`), its roles found by name or topology
+  or given by ``--joint-map map.json`` (format in :mod:`dmg.motion.rigmap`); ``--fps`` sets
+  the output rate, by default the key file's own rate for ``--keys-from`` a motion file and
+  the database's otherwise;
 - output by extension; with ``--server`` a ``.usda``/``.usdc`` is written by the server
   (``ExportUsd``) unless ``--preview`` needs the frames here;
 - a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per line,
@@ -42,6 +47,7 @@ from dmg.evaluation.preview import render_preview
 from dmg.index import Database, DatabaseError
 from dmg.io import MotionFormatError, load_motion, save_motion
 from dmg.io.atomic import atomic_write
+from dmg.motion.rigmap import load_joint_map_file
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 from dmg.synthesis import (
     Keyframe,
@@ -101,6 +107,7 @@ def options_from_args(args: argparse.Namespace, base: SynthesisOptions) -> Synth
         max_iterations=base.max_iterations if args.iterations is None else int(args.iterations),
         seed=base.seed if args.seed is None else int(args.seed),
         labels=parse_labels(args.label) or base.labels,
+        fps=base.fps if getattr(args, "fps", None) is None else float(args.fps),
     )
 
 
@@ -113,6 +120,7 @@ class KeyRequest:
     options: SynthesisOptions
     skeleton: Skeleton | None = None
     units: SourceUnits | None = None
+    joint_map: dict[str, object] | None = None
 
 
 def request_from_args(
@@ -136,7 +144,9 @@ def request_from_args(
         else:
             motion = load_motion(source)
             keys = keyframes_at(motion, frames_every(motion.num_frames, motion.fps, args.every))
-            req = KeyRequest(keys, SynthesisOptions(), motion.skeleton, motion.units)
+            # Output at the key file's own rate unless --fps says otherwise.
+            req = KeyRequest(keys, SynthesisOptions(fps=float(motion.fps)), motion.skeleton,
+                             motion.units)
             key_clip, duration = motion.name, motion.duration_s
         if len(keys) < 2:
             raise RequestError(
@@ -145,6 +155,11 @@ def request_from_args(
     else:
         raise UsageError("give --keys KEYS.json or --keys-from CLIP --every SECONDS")
     req.options = options_from_args(args, req.options)
+    if getattr(args, "joint_map", None):
+        try:
+            req.joint_map = load_joint_map_file(args.joint_map)
+        except ValueError as e:
+            raise RequestError("--joint-map", str(e)) from None
     if key_clip is not None and key_clip in clip_frames:
         req.options.exclude_clips = [*req.options.exclude_clips, key_clip]
         print(f"excluding {key_clip} (the key clip) from the search", file=sys.stderr)
@@ -329,16 +344,20 @@ def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome:
     db.prepare(req.options.labels or None)
     t_ready = time.perf_counter()
     progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
-    validate(db, req.keyframes, req.options, skeleton=req.skeleton)  # no header when refused
-    progress.header(len(req.keyframes), db.fps, db.num_joints, time.time())
+    validate(db, req.keyframes, req.options, skeleton=req.skeleton,
+             joint_map=req.joint_map)  # no header when refused
+    fps = db.fps if req.options.fps is None else req.options.fps
+    joints = db.num_joints if req.skeleton is None else req.skeleton.num_joints
+    progress.header(len(req.keyframes), fps, joints, time.time())
     segments = []
-    for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton):
+    for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton,
+                          joint_map=req.joint_map):
         segments.append(seg)
         progress.local(seg)
     progress.summary(time.time(), compute_time_s=time.perf_counter() - t_ready)
     motion = _save(segments, out, req.units)
     where = f"{t_ready - t0:.2f} s loading"
-    return Outcome(req, motion, motion.num_frames, db.fps, progress.diagnostics, where)
+    return Outcome(req, motion, motion.num_frames, fps, progress.diagnostics, where)
 
 
 def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
@@ -458,6 +477,16 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
         "-o", "--output", required=True, metavar="OUT", help="output motion (.bvh, .usda, .usdc)"
     )
     p.add_argument("--diagnostics", metavar="FILE.json", help="write per-pair diagnostics")
+    p.add_argument(
+        "--fps", type=float, metavar="FPS",
+        help="output frame rate, 1-1000 (default: the rate of the --keys-from motion file, "
+        "else the database's); resampled with the keys exact",
+    )
+    p.add_argument(
+        "--joint-map", metavar="MAP.json",
+        help='roles of the keys\' rig, {"roles": {"hand_l": "MyHand", ...}}, overriding the '
+        "automatic map (by names, else topology); see the README, 'Any rig'",
+    )
     p.add_argument("--preview", metavar="OUT.gif", help="render a stick-figure preview")
     # Default None = "not given": a keys file's options are overridden only by flags passed.
     p.add_argument("--k", type=int, help=f"neighbours per expanded node (default {defaults.k})")
