@@ -49,6 +49,7 @@ from dmg.io import MOTION_SUFFIXES, load_motion
 from dmg.io.atomic import atomic_path
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import floor_levels, foot_skate_cm_s
+from dmg.motion.rigmap import RigMapError, find_joint_map
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import (
     ExplicitPose,
@@ -226,15 +227,26 @@ class ClipResult:
 
 
 def check_clip(db: Database, motion: Motion) -> None:
-    """Raise :class:`EvaluationError` if ``motion`` cannot be keyed for this index."""
-    if motion.skeleton.topology_key() != db.skeleton.topology_key():
-        raise EvaluationError(
-            f"{motion.name}: skeleton ({motion.skeleton.num_joints} joints) does not have the "
-            f"index topology ({db.num_joints} joints)")
+    """Raise :class:`EvaluationError` if ``motion`` cannot be keyed for this index: a clip
+    on another rig must map onto the humanoid roles (it is then evaluated on its own rig at
+    its own rate, :func:`cross_rig`)."""
+    if cross_rig(db, motion):
+        try:
+            find_joint_map(motion.skeleton)
+        except RigMapError as e:
+            raise EvaluationError(f"{motion.name}: {e}") from None
+        return
     if motion.skeleton.root != db.skeleton.root:
         raise EvaluationError(f"{motion.name}: motion root differs from the index's")
     if abs(motion.fps - db.fps) > 1e-3 * db.fps:
         raise EvaluationError(f"{motion.name}: {motion.fps:.4g} fps, index is {db.fps:.4g} fps")
+
+
+def cross_rig(db: Database, motion: Motion) -> bool:
+    """The clip is on another rig than the index (another joint topology): keys, output and
+    scores are then on the clip's rig at the clip's rate (retargeted both ways,
+    :mod:`dmg.synthesis.rig`), the baselines on the same rig."""
+    return motion.skeleton.topology_key() != db.skeleton.topology_key()
 
 
 def evaluate_clip(
@@ -249,7 +261,11 @@ def evaluate_clip(
     """
     check_clip(db, motion)
     options = options or SynthesisOptions()
-    keys = key_frames(motion.num_frames, db.fps, gap_s)
+    foreign = cross_rig(db, motion)
+    fps = float(motion.fps) if foreign else db.fps
+    if foreign:
+        options = replace(options, fps=fps)
+    keys = key_frames(motion.num_frames, fps, gap_s)
     if keys.size < 2:
         raise EvaluationError(
             f"{motion.name}: {motion.num_frames} frames is too short for a {gap_s:g} s gap")
@@ -259,13 +275,13 @@ def evaluate_clip(
     span = int(keys[-1]) + 1
     gt_lrot = rot.normalize(np.asarray(motion.local_rotations[:span], np.float64))
     gt_root = np.asarray(motion.root_positions[:span], np.float64)
-    kf = [Keyframe(time_s=float(k) / db.fps,
+    kf = [Keyframe(time_s=float(k) / fps,
                    pose=ExplicitPose(root_position=gt_root[k], local_rotations=gt_lrot[k]))
           for k in keys]
     t0 = time.perf_counter()
     segs: list[Segment] = []
     first_ms = float("nan")
-    for s in synthesize(db, kf, options):
+    for s in synthesize(db, kf, options, skeleton=motion.skeleton if foreign else None):
         if not segs:
             first_ms = (time.perf_counter() - t0) * 1000.0
         segs.append(s)
@@ -273,11 +289,11 @@ def evaluate_clip(
     if out.num_frames != span:
         raise RuntimeError(
             f"{motion.name}: synthesis gave {out.num_frames} frames, expected {span}")
-    foot = db.roles.contact_joints
     skel = motion.skeleton
+    foot = find_joint_map(skel).joint_roles().contact_joints if foreign else db.roles.contact_joints
     results = {
         "dmg": score(skel, gt_lrot, gt_root, np.asarray(out.local_rotations, np.float64),
-                     np.asarray(out.root_positions, np.float64), keys, db.fps, foot),
+                     np.asarray(out.root_positions, np.float64), keys, fps, foot),
     }
     kept: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {
         "ground truth": (gt_lrot, gt_root),
@@ -287,11 +303,11 @@ def evaluate_clip(
     for name, fn in (("interpolation", interpolate_keys), ("zero-velocity", zero_velocity_keys)):
         lr, rr = fn(gt_lrot, gt_root, keys)
         kept[name] = (lr, rr)
-        results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, db.fps, foot)
+        results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, fps, foot)
     clip_motions = None
     if keep_motions:
         clip_motions = ClipMotions(keys=keys, motions={
-            name: Motion(skeleton=skel, local_rotations=lr, root_positions=rr, fps=db.fps,
+            name: Motion(skeleton=skel, local_rotations=lr, root_positions=rr, fps=fps,
                          name=f"{motion.name} ({name})", labels=dict(motion.labels))
             for name, (lr, rr) in kept.items()
         })

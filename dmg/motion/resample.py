@@ -1,4 +1,11 @@
-"""Frame-rate conversion: slerp for rotations, lerp for root positions, keys exact.
+"""Frame-rate conversion with the keys exact: cubic (Catmull-Rom) or slerp/lerp.
+
+Two interpolants (``method``): ``"linear"``, slerp for rotations and lerp for root
+positions, the simplest, but piecewise linear: upsampled 4x (30 to 120 fps) its velocity
+jumps at every source frame, which shows as acceleration spikes and high-frequency power
+(NPSS); and ``"cubic"`` (the default), a Catmull-Rom spline through the source frames on
+the root positions and on the sign-aligned quaternion components (renormalized), which
+passes through every source frame as well and keeps the velocity continuous.
 
 The time map from input to output frames is piecewise linear through the keys: key frame
 ``k`` (input index) lands on output frame ``round(k / fps_in * fps_out)`` exactly, and the
@@ -46,12 +53,35 @@ def sample_positions(
     return np.interp(t, k_out, k_in)
 
 
+METHODS = ("cubic", "linear")
+
+
+def _catmull_rom(x: NDArray[np.float64], lo: NDArray[np.int64], w: NDArray[np.float64]
+                 ) -> NDArray[np.float64]:
+    """Catmull-Rom samples of ``x (F, ...)`` between frames ``lo`` and ``lo + 1`` at ``w``.
+    The outer neighbours of the end frames are extrapolated linearly, so the velocity at an
+    end is that of its last step (repeating the end frame would halve it: a kink at every
+    key where pairs meet)."""
+    F = x.shape[0]
+    if F < 2:
+        return np.broadcast_to(x[lo], (len(lo), *x.shape[1:])).copy()
+    pad = np.concatenate([2.0 * x[:1] - x[1:2], x, 2.0 * x[-1:] - x[-2:-1]])
+    p0, p1 = pad[lo], pad[lo + 1]
+    p2, p3 = pad[np.minimum(lo + 2, F)], pad[np.minimum(lo + 3, F + 1)]
+    t = w.reshape((-1,) + (1,) * (x.ndim - 1))
+    return 0.5 * (2.0 * p1 + (p2 - p0) * t + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t**2
+                  + (3.0 * (p1 - p2) + p3 - p0) * t**3)
+
+
 def resample_arrays(
-    lrot: NDArray[np.floating], root: NDArray[np.floating], positions: NDArray[np.float64]
+    lrot: NDArray[np.floating], root: NDArray[np.floating], positions: NDArray[np.float64],
+    method: str = "cubic",
 ) -> tuple[NDArray[np.floating], NDArray[np.floating]]:
     """Local rotations ``(F, J, 4)`` and root ``(F, 3)`` sampled at fractional frames
-    ``positions (N,)`` in ``[0, F - 1]``: slerp and lerp between the two frames around each
-    (shortest arc); integer positions return the input frames bit for bit. Keeps the dtype."""
+    ``positions (N,)`` in ``[0, F - 1]`` (``method``, see the module doc); integer positions
+    return the input frames bit for bit. Keeps the dtype."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     lrot = np.asarray(lrot)
     root = np.asarray(root)
     F = lrot.shape[0]
@@ -59,8 +89,12 @@ def resample_arrays(
     lo = np.floor(pos).astype(np.int64)
     hi = np.minimum(lo + 1, F - 1)
     w = pos - lo
-    q = rot.slerp(lrot[lo], lrot[hi], w[:, None])
-    r = root[lo] + (root[hi] - root[lo]) * w[:, None].astype(root.dtype)
+    if method == "linear":
+        q = rot.slerp(lrot[lo], lrot[hi], w[:, None])
+        r = root[lo] + (root[hi] - root[lo]) * w[:, None].astype(root.dtype)
+    else:
+        q = rot.normalize(_catmull_rom(rot.unroll(np.asarray(lrot, np.float64), axis=0), lo, w))
+        r = _catmull_rom(np.asarray(root, np.float64), lo, w)
     exact = w == 0.0
     q[exact] = lrot[lo[exact]]
     r[exact] = root[lo[exact]]
@@ -68,7 +102,8 @@ def resample_arrays(
 
 
 def resample(
-    motion: Motion, fps: float, key_frames: Sequence[int] | None = None
+    motion: Motion, fps: float, key_frames: Sequence[int] | None = None,
+    method: str = "cubic",
 ) -> tuple[Motion, NDArray[np.int64]]:
     """``motion`` at ``fps`` (1-1000), with ``key_frames`` (input indices, increasing; default
     the first and last frame) exact. Returns the new motion (from the first key to the last)
@@ -78,5 +113,5 @@ def resample(
     keys = [0, motion.num_frames - 1] if key_frames is None else list(key_frames)
     out_keys = output_key_frames(keys, motion.fps, fps)
     pos = sample_positions(keys, out_keys)
-    lrot, root = resample_arrays(motion.local_rotations, motion.root_positions, pos)
+    lrot, root = resample_arrays(motion.local_rotations, motion.root_positions, pos, method)
     return replace(motion, local_rotations=lrot, root_positions=root, fps=float(fps)), out_keys

@@ -13,9 +13,15 @@ exchange motion correctly, and Bandai's rest (every bone along +X) needs nothing
 - Spine and neck chains of different lengths share their rotation: the target's joint at
   fraction ``u`` of its chain takes the source delta slerped at ``u`` of the source's chain
   (the pelvis at 0, the chest at 1), so the chest is exact and the bend is spread.
+- Feet: the toe bone of a flat foot points down by a rig's own angle (ankle height against
+  foot length), so a foot's canonical aim is its rig's flat-foot toe direction, not +Z, and
+  a flat foot stays flat on the other rig (toes neither in the floor nor lifted). That
+  angle and the hip height come from a :class:`Stance`: from a standing rest pose
+  (:func:`stance_from_rest`, most DCC rigs) or measured on motion whose feet are down
+  (:func:`stance_from_motion`, e.g. a database whose rest is no pose at all, as Bandai's).
 - The root translation is the source pelvis position scaled by the hip-height ratio
-  (target leg length over source leg length, thigh plus shin, both sides averaged),
-  written into the target's motion root so that the target pelvis lands there.
+  (target over source: the pelvis above the lowest foot joint when standing), written
+  into the target's motion root so that the target pelvis lands there.
 - Target joints without a role (twist bones, fingers, props) keep the rotations given in
   ``fill_lrot`` (the key's, interpolated by the caller) or their rest (identity).
 - An optional role one rig lacks: a target clavicle follows the chest, a target toe the
@@ -28,6 +34,7 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,19 +64,85 @@ def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.flo
     return np.stack([x, y, z], axis=1)
 
 
-def leg_length(skeleton: Skeleton, jm: JointMap) -> float:
-    """Thigh plus shin bone length in metres, mean of both sides (the hip-height measure)."""
+@dataclass(frozen=True, eq=False)
+class Stance:
+    """How a rig stands: ``foot_pitch_rad``, the angle of the foot-to-toe bone below the
+    horizontal with the sole flat (0 for a rig without toes), ``hip_height_m``, the pelvis
+    above the lowest foot joint (metres), and ``reference``, the local rotations ``(J, 4)``
+    of a standing pose that fixes each bone's twist (the body's sideways and forward
+    directions in every bone's frame); None: the rest pose stands and is the reference."""
+
+    foot_pitch_rad: float
+    hip_height_m: float
+    reference: NDArray[np.float64] | None = None
+
+
+def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angle (rad) of directions ``[..., 3]`` below the plane normal to ``up``."""
+    n = np.linalg.norm(toe_dir, axis=-1)
+    return np.arcsin(np.clip(-(toe_dir @ up) / np.maximum(n, _EPS), -1.0, 1.0))
+
+
+def stance_from_rest(skeleton: Skeleton, jm: JointMap) -> Stance:
+    """The :class:`Stance` of a rig whose rest pose stands (T or A pose, feet flat)."""
     p = skeleton.rest_global_positions()
-    total = 0.0
+    up = _unit(p[jm.chest] - p[jm.pelvis])
+    pitches, lows = [], []
     for s in SIDES:
-        thigh, shin, foot = jm.side("thigh", s), jm.side("shin", s), jm.side("foot", s)
-        total += float(np.linalg.norm(p[shin] - p[thigh]) + np.linalg.norm(p[foot] - p[shin]))
-    return 0.5 * total
+        foot, toe = jm.side("foot", s), jm.side("toe", s)
+        assert foot is not None
+        lows.append(float(p[foot] @ up))
+        if toe is not None:
+            pitches.append(float(_pitch(p[toe] - p[foot], up)))
+            lows.append(float(p[toe] @ up))
+    hip = float(p[jm.pelvis] @ up) - min(lows)
+    return Stance(float(np.mean(pitches)) if pitches else 0.0, hip if hip > _EPS else 1.0)
 
 
-def canonical_alignment(skeleton: Skeleton, jm: JointMap) -> NDArray[np.float64]:
+def stance_from_motion(
+    skeleton: Skeleton, jm: JointMap, lrot: NDArray[np.floating], root: NDArray[np.floating],
+    flat: NDArray[np.bool_],
+) -> Stance:
+    """The :class:`Stance` measured on motion ``lrot (F, J, 4)``, ``root (F, 3)`` m (Y up):
+    ``flat (F, 2)`` is True where the left/right foot is flat on the floor (ankle and toe in
+    contact). Pitch and hip height are medians over those frames, the reference pose the
+    frame with both feet flat whose hip height is nearest the median (the rest pose's
+    values where there are no such frames)."""
+    rest = stance_from_rest(skeleton, jm)
+    lrot = np.asarray(lrot, np.float64)
+    _, g = rot.fk(lrot, skeleton.local_positions(np.asarray(root, np.float64)),
+                  skeleton.parents)
+    flat = np.asarray(flat, bool)
+    pitches, hips = [], []
+    for k, s in enumerate(SIDES):
+        foot, toe = jm.side("foot", s), jm.side("toe", s)
+        assert foot is not None
+        rows = np.flatnonzero(flat[:, k])
+        if rows.size == 0:
+            continue
+        low = g[rows, foot, 1]
+        if toe is not None:
+            pitches.append(_pitch(g[rows, toe] - g[rows, foot], _Y))
+            low = np.minimum(low, g[rows, toe, 1])
+        hips.append(g[rows, jm.pelvis, 1] - low)
+    pitch = float(np.median(np.concatenate(pitches))) if pitches else rest.foot_pitch_rad
+    hip = float(np.median(np.concatenate(hips))) if hips else rest.hip_height_m
+    both = np.flatnonzero(flat[:, 0] & flat[:, 1])
+    if both.size == 0:
+        return Stance(pitch, hip)
+    low = np.min(g[both][:, [jm.foot_l, jm.foot_r], 1], axis=1)
+    best = both[int(np.argmin(np.abs(g[both, jm.pelvis, 1] - low - hip)))]
+    return Stance(pitch, hip, lrot[best])
+
+
+def canonical_alignment(
+    skeleton: Skeleton, jm: JointMap, stance: Stance | None = None
+) -> NDArray[np.float64]:
     """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
-    onto the canonical T pose's (identity for joints without a role)."""
+    onto the canonical T pose's (identity for joints without a role); the feet's canonical
+    aim is pitched down by ``stance.foot_pitch_rad`` (default :func:`stance_from_rest`)."""
+    stance = stance or stance_from_rest(skeleton, jm)
+    flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = skeleton.rest_global_positions()
     out = rot.identity((skeleton.num_joints,))
 
@@ -79,18 +152,37 @@ def canonical_alignment(skeleton: Skeleton, jm: JointMap) -> NDArray[np.float64]
                 return _unit(v)
         return _unit(vs[-1])
 
-    up = first_nonzero(p[jm.chest] - p[jm.pelvis], p[jm.head] - p[jm.pelvis])
-    hips = first_nonzero(
-        p[jm.thigh_l] - p[jm.thigh_r], p[jm.shin_l] - p[jm.shin_r], p[jm.foot_l] - p[jm.foot_r]
-    )
-    shoulders = first_nonzero(p[jm.upperarm_l] - p[jm.upperarm_r], hips)
-    fwd = _unit(np.cross(hips - (hips @ up) * up, up))
-    body = ((hips, _X), (fwd, _Z), (up, _Y), (shoulders, _X))
+    def body_dirs(
+        q: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
+        up = first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
+        hips = first_nonzero(
+            q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
+            q[jm.foot_l] - q[jm.foot_r],
+        )
+        shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
+        fwd = _unit(np.cross(hips - (hips @ up) * up, up))
+        return up, hips, shoulders, fwd
+
+    # Aims come from the rest offsets (a bone's direction in its own frame); the twist
+    # references (body directions) from a standing pose, in each bone's own frame.
+    up, hips, shoulders, fwd = body_dirs(p)
+    if stance.reference is None:
+        g_ref = rot.identity((skeleton.num_joints,))
+        ref_dirs = (up, hips, shoulders, fwd)
+    else:
+        g_ref, p_ref = rot.fk(np.asarray(stance.reference, np.float64),
+                              skeleton.offsets, skeleton.parents)
+        ref_dirs = body_dirs(p_ref)
+    up_w, hips_w, shoulders_w, fwd_w = ref_dirs
+    body = ((hips_w, _X), (fwd_w, _Z), (up_w, _Y), (shoulders_w, _X))
 
     def align(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
               sec: tuple[NDArray[np.float64], NDArray[np.float64]]) -> None:
         aim_r = _unit(aim_r)
-        for sec_r, sec_c in (sec, *body):
+        for sec_w, sec_c in (sec, *body):
+            sec_r = rot.inv_rotate(g_ref[j], sec_w)
             # A body direction nearly along the bone cannot fix its twist: try the next one.
             if np.linalg.norm(np.cross(aim_r, sec_r)) > 0.2 and np.linalg.norm(
                 np.cross(aim_c, sec_c)
@@ -101,28 +193,29 @@ def canonical_alignment(skeleton: Skeleton, jm: JointMap) -> NDArray[np.float64]
         out[j] = rot.between(aim_r, aim_c)
 
     torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
-    align(jm.pelvis, up, _Y, (hips, _X))
+    align(jm.pelvis, up, _Y, (hips_w, _X))
     for k, j in enumerate(torso[1:-1], start=1):
         nxt = first_nonzero(*(p[c] - p[j] for c in torso[k + 1 :]), up)
-        align(j, nxt, _Y, (shoulders, _X))
-    align(jm.head, first_nonzero(p[jm.head] - p[torso[-2]], up), _Y, (shoulders, _X))
+        align(j, nxt, _Y, (shoulders_w, _X))
+    align(jm.head, first_nonzero(p[jm.head] - p[torso[-2]], up), _Y, (shoulders_w, _X))
     for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
         arm = jm.arm(s)
         for a, b in zip(arm[:-1], arm[1:], strict=True):
-            align(a, first_nonzero(p[b] - p[a], sign * shoulders), sign * _X, (fwd, _Z))
+            align(a, first_nonzero(p[b] - p[a], sign * shoulders), sign * _X, (fwd_w, _Z))
         hand, fore = jm.side("hand", s), jm.side("forearm", s)
         assert hand is not None and fore is not None
-        align(hand, first_nonzero(p[hand] - p[fore], sign * shoulders), sign * _X, (fwd, _Z))
+        align(hand, first_nonzero(p[hand] - p[fore], sign * shoulders), sign * _X,
+              (fwd_w, _Z))
         thigh, shin, foot, toe = (jm.side(r, s) for r in ("thigh", "shin", "foot", "toe"))
         assert thigh is not None and shin is not None and foot is not None
-        align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd, _Z))
-        align(shin, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd, _Z))
+        align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd_w, _Z))
+        align(shin, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
         if toe is not None:
             toe_dir = first_nonzero(p[toe] - p[foot], fwd)
-            align(foot, toe_dir, _Z, (hips, _X))
-            align(toe, toe_dir, _Z, (hips, _X))
+            align(foot, toe_dir, flat_toe, (hips_w, _X))
+            align(toe, toe_dir, flat_toe, (hips_w, _X))
         else:
-            align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd, _Z))
+            align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
     return out
 
 
@@ -147,7 +240,8 @@ class Retargeter:
     Built once per skeleton pair (the maps are found if not given; raises
     :class:`~dmg.motion.rigmap.RigMapError`); :meth:`transfer` is vectorized over frames.
 
-    ``root_scale``: the hip-height ratio, target over source.
+    ``source_stance``/``target_stance``: how each rig stands (:class:`Stance`; default from
+    its rest pose). ``root_scale``: the hip-height ratio, target over source.
     """
 
     def __init__(
@@ -156,15 +250,19 @@ class Retargeter:
         target: Skeleton,
         source_map: JointMap | None = None,
         target_map: JointMap | None = None,
+        source_stance: Stance | None = None,
+        target_stance: Stance | None = None,
     ) -> None:
         self.source = source
         self.target = target
         self.source_map = source_map or find_joint_map(source)
         self.target_map = target_map or find_joint_map(target)
         sm, tm = self.source_map, self.target_map
-        self._c_src = canonical_alignment(source, sm)
-        self._c_tgt = canonical_alignment(target, tm)
-        self.root_scale = leg_length(target, tm) / leg_length(source, sm)
+        s_st = source_stance or stance_from_rest(source, sm)
+        t_st = target_stance or stance_from_rest(target, tm)
+        self._c_src = canonical_alignment(source, sm, s_st)
+        self._c_tgt = canonical_alignment(target, tm, t_st)
+        self.root_scale = t_st.hip_height_m / s_st.hip_height_m
         # Per target joint: (source a, source b, weight of b), or absent: no role.
         recipe: dict[int, tuple[int, int, float]] = {tm.pelvis: (sm.pelvis, sm.pelvis, 0.0)}
         j: int

@@ -35,7 +35,7 @@ from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
-from dmg.motion.retarget import Retargeter
+from dmg.motion.retarget import Retargeter, Stance, stance_from_motion
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
@@ -104,17 +104,33 @@ def rig_pair(
         return hit
     jm = joint_map_of(skeleton, overrides)
     db_map = joint_map_of(db.skeleton, None, "database skeleton")
+    st = database_stance(db, db_map)
     pair = RigPair(
         skeleton=skeleton,
         joint_map=jm,
         roles=jm.joint_roles(),
-        to_db=Retargeter(skeleton, db.skeleton, jm, db_map),
-        from_db=Retargeter(db.skeleton, skeleton, db_map, jm),
+        to_db=Retargeter(skeleton, db.skeleton, jm, db_map, target_stance=st),
+        from_db=Retargeter(db.skeleton, skeleton, db_map, jm, source_stance=st),
     )
     if len(_CACHE) >= _CACHE_SIZE:
         _CACHE.pop(next(iter(_CACHE)))
     _CACHE[key] = pair
     return pair
+
+
+STANCE_SAMPLE = 20_000  # database frames measured for its stance (evenly spaced)
+
+
+def database_stance(db: Database, db_map: JointMap) -> Stance:
+    """How the database's rig stands (:func:`dmg.motion.retarget.stance_from_motion`),
+    measured on up to :data:`STANCE_SAMPLE` frames where a foot's ankle and toe are both in
+    contact: a database rest need not be a pose (Bandai's bones all point along +X)."""
+    step = max(1, db.num_frames // STANCE_SAMPLE)
+    rows = np.arange(0, db.num_frames, step)
+    con = np.asarray(db.contacts[rows])
+    flat = np.stack([con[:, 0] & con[:, 1], con[:, 2] & con[:, 3]], axis=1)
+    return stance_from_motion(db.skeleton, db_map, np.asarray(db.local_rotations[rows]),
+                              np.asarray(db.root_positions[rows]), flat)
 
 
 # --------------------------------------------------------------------------------------------
