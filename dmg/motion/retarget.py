@@ -34,7 +34,8 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,6 +76,42 @@ class Stance:
     foot_pitch_rad: float
     hip_height_m: float
     reference: NDArray[np.float64] | None = None
+    hinges: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+
+
+HINGE_MIN_RAD = np.radians(10.0)  # bends smaller than this do not show a hinge's axis
+
+
+def hinge_axes(
+    jm: JointMap, lrot: NDArray[np.floating]
+) -> dict[str, NDArray[np.float64]]:
+    """The elbows' and knees' hinge axes (unit ``(3,)`` in the rest frame) measured on local
+    rotations ``lrot (F, J, 4)``: the mean direction of the forearm's (shin's) rotation
+    vector over the frames where it bends more than :data:`HINGE_MIN_RAD` (they bend one
+    way, so the mean also fixes the sign). Keys ``elbow_l``, ``elbow_r``, ``knee_l``,
+    ``knee_r``; a joint that never bends is left out.
+
+    The hinge fixes the limb bones' twist anatomically: a rest pose says which way a bone
+    points, not which way its elbow bends (CMU's forearm frames are turned 30 degrees from
+    a palms-down T pose; Bandai's right arm is mirrored with its frame turned 180)."""
+    q = np.asarray(lrot, np.float64)
+    out: dict[str, NDArray[np.float64]] = {}
+    for s in SIDES:
+        for name, role in (("elbow", "forearm"), ("knee", "shin")):
+            j = jm.side(role, s)
+            assert j is not None
+            v = rot.to_scaled_angle_axis(q[:, j])
+            v = v[np.linalg.norm(v, axis=-1) > HINGE_MIN_RAD]
+            if len(v):
+                m = v.mean(axis=0)
+                if np.linalg.norm(m) > 1e-6:
+                    out[f"{name}_{s}"] = m / np.linalg.norm(m)
+    return out
+
+
+def with_hinges(stance: Stance, jm: JointMap, lrot: NDArray[np.floating]) -> Stance:
+    """``stance`` with the hinge axes measured on ``lrot (F, J, 4)`` (:func:`hinge_axes`)."""
+    return replace(stance, hinges=hinge_axes(jm, lrot))
 
 
 def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -127,12 +164,13 @@ def stance_from_motion(
         hips.append(g[rows, jm.pelvis, 1] - low)
     pitch = float(np.median(np.concatenate(pitches))) if pitches else rest.foot_pitch_rad
     hip = float(np.median(np.concatenate(hips))) if hips else rest.hip_height_m
+    hinges = hinge_axes(jm, lrot)
     both = np.flatnonzero(flat[:, 0] & flat[:, 1])
     if both.size == 0:
-        return Stance(pitch, hip)
+        return Stance(pitch, hip, None, hinges)
     low = np.min(g[both][:, [jm.foot_l, jm.foot_r], 1], axis=1)
     best = both[int(np.argmin(np.abs(g[both, jm.pelvis, 1] - low - hip)))]
-    return Stance(pitch, hip, lrot[best])
+    return Stance(pitch, hip, lrot[best], hinges)
 
 
 def canonical_alignment(
@@ -179,10 +217,13 @@ def canonical_alignment(
     body = ((hips_w, _X), (fwd_w, _Z), (up_w, _Y), (shoulders_w, _X))
 
     def align(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
-              sec: tuple[NDArray[np.float64], NDArray[np.float64]]) -> None:
+              sec: tuple[NDArray[np.float64], NDArray[np.float64]],
+              hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
         aim_r = _unit(aim_r)
-        for sec_w, sec_c in (sec, *body):
-            sec_r = rot.inv_rotate(g_ref[j], sec_w)
+        # (direction in the bone's rest frame, its canonical direction): the hinge first.
+        pairs = [] if hinge is None else [hinge]
+        pairs += [(rot.inv_rotate(g_ref[j], w), c) for w, c in (sec, *body)]
+        for sec_r, sec_c in pairs:
             # A body direction nearly along the bone cannot fix its twist: try the next one.
             if np.linalg.norm(np.cross(aim_r, sec_r)) > 0.2 and np.linalg.norm(
                 np.cross(aim_c, sec_c)
@@ -199,17 +240,25 @@ def canonical_alignment(
         align(j, nxt, _Y, (shoulders_w, _X))
     align(jm.head, first_nonzero(p[jm.head] - p[torso[-2]], up), _Y, (shoulders_w, _X))
     for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        # Canonical hinges: a left elbow bends the hand forward from +X to +Z, about -Y (a
+        # right one about +Y); a knee swings the shin back from -Y to -Z, about +X.
+        h = stance.hinges.get(f"elbow_{s}")
+        elbow = None if h is None else (h, -sign * _Y)
+        h = stance.hinges.get(f"knee_{s}")
+        knee = None if h is None else (h, _X)
         arm = jm.arm(s)
+        upper = jm.side("upperarm", s)
         for a, b in zip(arm[:-1], arm[1:], strict=True):
-            align(a, first_nonzero(p[b] - p[a], sign * shoulders), sign * _X, (fwd_w, _Z))
+            align(a, first_nonzero(p[b] - p[a], sign * shoulders), sign * _X, (fwd_w, _Z),
+                  None if a == jm.side("clavicle", s) else elbow)
         hand, fore = jm.side("hand", s), jm.side("forearm", s)
-        assert hand is not None and fore is not None
+        assert hand is not None and fore is not None and upper is not None
         align(hand, first_nonzero(p[hand] - p[fore], sign * shoulders), sign * _X,
-              (fwd_w, _Z))
+              (fwd_w, _Z), elbow)
         thigh, shin, foot, toe = (jm.side(r, s) for r in ("thigh", "shin", "foot", "toe"))
         assert thigh is not None and shin is not None and foot is not None
-        align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd_w, _Z))
-        align(shin, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
+        align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd_w, _Z), knee)
+        align(shin, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z), knee)
         if toe is not None:
             toe_dir = first_nonzero(p[toe] - p[foot], fwd)
             align(foot, toe_dir, flat_toe, (hips_w, _X))

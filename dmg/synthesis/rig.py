@@ -35,7 +35,13 @@ from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
-from dmg.motion.retarget import Retargeter, Stance, stance_from_motion
+from dmg.motion.retarget import (
+    Retargeter,
+    Stance,
+    stance_from_motion,
+    stance_from_rest,
+    with_hinges,
+)
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
@@ -84,15 +90,19 @@ class RigPair:
     from_db: Retargeter
 
 
-_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], RigPair] = {}
+_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], tuple[JointMap, JointMap, Stance]] = {}
 _CACHE_SIZE = 16
 
 
 def rig_pair(
-    db: Database, skeleton: Skeleton, overrides: Mapping[str, Any] | None = None
+    db: Database,
+    skeleton: Skeleton,
+    overrides: Mapping[str, Any] | None = None,
+    key_lrot: NDArray[np.floating] | None = None,
 ) -> RigPair:
-    """The :class:`RigPair` of ``skeleton`` against ``db`` (cached per skeleton and map:
-    the alignment is computed once per pair of rigs)."""
+    """The :class:`RigPair` of ``skeleton`` against ``db``. The maps and the database's
+    stance are cached per skeleton and map; the keys' rig's elbow and knee hinges are
+    measured on ``key_lrot (K, J, 4)`` (the keys' local rotations) when given."""
     key = (
         id(db),
         np.asarray(skeleton.offsets).tobytes() + "\0".join(skeleton.names).encode()
@@ -100,22 +110,24 @@ def rig_pair(
         tuple(sorted((k, str(v)) for k, v in (overrides or {}).items())),
     )
     hit = _CACHE.get(key)
-    if hit is not None:
-        return hit
-    jm = joint_map_of(skeleton, overrides)
-    db_map = joint_map_of(db.skeleton, None, "database skeleton")
-    st = database_stance(db, db_map)
-    pair = RigPair(
+    if hit is None:
+        jm = joint_map_of(skeleton, overrides)
+        db_map = joint_map_of(db.skeleton, None, "database skeleton")
+        hit = (jm, db_map, database_stance(db, db_map))
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = hit
+    jm, db_map, st = hit
+    key_st = stance_from_rest(skeleton, jm)
+    if key_lrot is not None and len(key_lrot):
+        key_st = with_hinges(key_st, jm, key_lrot)
+    return RigPair(
         skeleton=skeleton,
         joint_map=jm,
         roles=jm.joint_roles(),
-        to_db=Retargeter(skeleton, db.skeleton, jm, db_map, target_stance=st),
-        from_db=Retargeter(db.skeleton, skeleton, db_map, jm, source_stance=st),
+        to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
+        from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
     )
-    if len(_CACHE) >= _CACHE_SIZE:
-        _CACHE.pop(next(iter(_CACHE)))
-    _CACHE[key] = pair
-    return pair
 
 
 STANCE_SAMPLE = 20_000  # database frames measured for its stance (evenly spaced)
@@ -239,7 +251,11 @@ def synthesize_on_rig(
     role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
     stream's ``Segment`` type."""
     skel = skeleton or db.skeleton
-    rig = rig_pair(db, skel, joint_map) if foreign(db, skel) else None
+    rig = None
+    if foreign(db, skel):
+        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
+                 if k.pose is not None]
+        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
     roles = db.roles if rig is None else rig.roles
     fps = float(options.fps if options.fps is not None else db.fps)
     db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
