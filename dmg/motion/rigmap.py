@@ -373,6 +373,30 @@ def _by_topology(skeleton: Skeleton) -> dict[str, int]:
     return found
 
 
+_END = re.compile(r"(end|top|nub|tip)$")
+
+
+def _head_above_arms(skeleton: Skeleton, hand_l: int, hand_r: int) -> int | None:
+    """The head of a rig whose head is not named so (Rigify's ``spine.006``): the end of the
+    longest chain going on from where the arms branch, not into an arm; an end marker
+    (``head_end``, ``HeadTop_End``) is skipped."""
+    par = skeleton.parents
+    branch = _lca(par, hand_l, hand_r)
+    arms = {hand_l, hand_r, *_ancestors(par, hand_l), *_ancestors(par, hand_r)}
+    best: tuple[int, int] | None = None
+    for j in range(skeleton.num_joints):
+        if j in arms or branch not in _ancestors(par, j) or skeleton.children(j):
+            continue
+        path = _path_between(par, branch, j) or []
+        if any(p in arms for p in path):
+            continue
+        if _END.search(normalize_name(skeleton.names[j])) and len(path) > 1:
+            j, path = path[-2], path[:-1]
+        if best is None or len(path) > best[0]:
+            best = (len(path), j)
+    return None if best is None else best[1]
+
+
 def _complete(skeleton: Skeleton, ends: Mapping[str, int]) -> tuple[dict[str, Any], list[str]]:
     """The whole map from its ends (hands, feet, head, maybe pelvis and toes), walking the
     hierarchy; returns the roles and the list of required roles it could not find."""
@@ -381,6 +405,11 @@ def _complete(skeleton: Skeleton, ends: Mapping[str, int]) -> tuple[dict[str, An
     roles.update({k: v for k, v in ends.items()})
     roles.setdefault("toe_l", None)
     roles.setdefault("toe_r", None)
+    if "head" not in ends and "hand_l" in ends and "hand_r" in ends:
+        head = _head_above_arms(skeleton, ends["hand_l"], ends["hand_r"])
+        if head is not None:
+            ends = {**ends, "head": head}
+            roles["head"] = head
     missing = [r for r in ("hand_l", "hand_r", "foot_l", "foot_r", "head") if r not in ends]
     if missing:
         return roles, missing

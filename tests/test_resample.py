@@ -1,0 +1,75 @@
+"""Frame-rate conversion (dmg.motion.resample): keys exact in the output for both
+interpolants and dtypes, down- and upsampling, smoothness, and the errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmg.evaluation.metrics import acceleration_p99
+from dmg.motion.resample import output_key_frames, resample, resample_arrays
+from tests import rigzoo
+
+
+@pytest.mark.parametrize("method", ["cubic", "linear"])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("fps", [24.0, 30.0, 60.0, 144.0])
+def test_keys_exact(shared_data: Path, method: str, dtype: type, fps: float) -> None:
+    src = rigzoo.cmu_source(shared_data)
+    src.local_rotations = src.local_rotations.astype(dtype)
+    src.root_positions = src.root_positions.astype(dtype)
+    keys = [0, 57, 120, 181, 240]
+    out, out_keys = resample(src, fps, keys, method)
+    assert out.fps == fps and out.local_rotations.dtype == dtype
+    assert list(out_keys) == [round(k / 120 * fps) for k in keys]
+    assert out.num_frames == out_keys[-1] + 1
+    for k, o in zip(keys, out_keys, strict=True):
+        assert np.array_equal(out.local_rotations[o], src.local_rotations[k])
+        assert np.array_equal(out.root_positions[o], src.root_positions[k])
+    np.testing.assert_allclose(np.linalg.norm(out.local_rotations, axis=-1), 1.0, atol=1e-5)
+
+
+def test_downsample_by_an_integer_factor_picks_frames(shared_data: Path) -> None:
+    src = rigzoo.cmu_source(shared_data)
+    out, _ = resample(src, 30.0)
+    assert np.array_equal(out.local_rotations, src.local_rotations[::4])
+
+
+def test_upsampling_is_smooth(shared_data: Path) -> None:
+    """30 -> 120 fps: the cubic keeps the velocity continuous (no more acceleration than the
+    120-fps recording's), slerp/lerp has a kink at every 30-fps frame."""
+    src = rigzoo.cmu_source(shared_data)
+    low, _ = resample(src, 30.0)
+    gt = src.global_positions()
+    acc = {}
+    for method in ("cubic", "linear"):
+        up, _ = resample(low, 120.0, None, method)
+        assert up.num_frames == src.num_frames
+        g = up.global_positions()
+        acc[method] = acceleration_p99(g, 120.0)
+        assert np.abs(g - gt).max() < (0.03 if method == "cubic" else 0.05)
+    ref = acceleration_p99(gt, 120.0)
+    assert acc["cubic"] < ref < acc["linear"]
+
+
+def test_quaternion_sign_flips_do_not_spin(shared_data: Path) -> None:
+    src = rigzoo.cmu_source(shared_data)
+    q = np.asarray(src.local_rotations[:20], np.float64).copy()
+    q[1::2] *= -1.0  # the same rotations, every other frame negated
+    a, _ = resample_arrays(q, src.root_positions[:20], np.linspace(0, 19, 77))
+    b, _ = resample_arrays(src.local_rotations[:20], src.root_positions[:20],
+                           np.linspace(0, 19, 77))
+    assert np.abs(np.abs(np.sum(a * b, -1)) - 1).max() < 1e-6
+
+
+def test_errors(shared_data: Path) -> None:
+    src = rigzoo.cmu_source(shared_data)
+    for bad in (0.5, 2000.0, float("nan")):
+        with pytest.raises(ValueError, match="fps must be in"):
+            resample(src, bad)
+    with pytest.raises(ValueError, match="closer than one output frame"):
+        output_key_frames([0, 1, 2], 120.0, 24.0)
+    with pytest.raises(ValueError, match="method"):
+        resample_arrays(src.local_rotations, src.root_positions, np.zeros(2), "spline")

@@ -1,0 +1,133 @@
+"""Motion transfer between rigs (dmg.motion.retarget): identity, round trips through every
+rig of the zoo within stated tolerances, bone directions across T and A poses, the root's
+hip-height scaling, and a database rig whose rest is no pose (Bandai)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmg.index import Database
+from dmg.motion import rotations as rot
+from dmg.motion.retarget import Retargeter, hinge_axes, stance_from_rest, with_hinges
+from dmg.motion.rigmap import find_joint_map
+from dmg.motion.skeleton import Motion
+from dmg.synthesis.rig import database_stance
+from tests import rigzoo
+
+# Round trip CMU -> rig -> CMU, largest joint position error (m) over the clip. Exact (float
+# noise) where the rigs have the same chains; the spine and neck chains of other lengths
+# share their rotation (a bent spine is spread over other joints), a few millimetres there.
+ROUND_TRIP_M = {
+    "extra_spine": 0.01, "short_spine": 0.02,
+}
+EXACT_M = 1e-5
+
+
+def _gpos(m: Motion, lrot: np.ndarray, root: np.ndarray) -> np.ndarray:
+    return rot.fk(lrot, m.skeleton.local_positions(root), m.skeleton.parents)[1]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_identity(shared_data: Path, dtype: type) -> None:
+    m = rigzoo.cmu_source(shared_data)
+    rt = Retargeter(m.skeleton, m.skeleton)
+    lrot, root = rt.transfer(m.local_rotations.astype(dtype), m.root_positions.astype(dtype),
+                             m.local_rotations)
+    err = np.abs(_gpos(m, lrot, root) - m.global_positions()).max()
+    assert err < (1e-4 if dtype == np.float32 else EXACT_M)
+
+
+@pytest.mark.parametrize("rig", [r for r in rigzoo.RIGS if not r.startswith("fps")])
+def test_round_trip_through_zoo(shared_data: Path, rig: str) -> None:
+    """CMU -> rig -> CMU reproduces the motion (joints without roles carried as given)."""
+    src = rigzoo.cmu_source(shared_data)
+    tgt, _ = rigzoo.zoo(shared_data, rig)
+    there = Retargeter(src.skeleton, tgt.skeleton)
+    back = Retargeter(tgt.skeleton, src.skeleton)
+    lrot_t, root_t = there.transfer(src.local_rotations, src.root_positions)
+    lrot_b, root_b = back.transfer(lrot_t, root_t, src.local_rotations)
+    err = np.abs(_gpos(src, lrot_b, root_b) - src.global_positions()).max()
+    assert err < ROUND_TRIP_M.get(rig, EXACT_M), f"{rig}: {err * 1000:.3f} mm"
+
+
+@pytest.mark.parametrize("rig", ["apose", "ue", "twist", "small_cm_zup"])
+def test_bones_point_the_same_way(shared_data: Path, rig: str) -> None:
+    """Every mapped bone of the target points where the source's does (a T-pose rig's
+    motion on an A-pose rig has its arms where they were, not 45 degrees lower)."""
+    src = rigzoo.cmu_source(shared_data)
+    tgt, _ = rigzoo.zoo(shared_data, rig)
+    rt = Retargeter(src.skeleton, tgt.skeleton)
+    lrot, root = rt.transfer(src.local_rotations, src.root_positions)
+    gs, gt = src.global_positions(), _gpos(tgt, lrot, root)
+    ms, mt = find_joint_map(src.skeleton), find_joint_map(tgt.skeleton)
+    for s in ("l", "r"):
+        for a, b in (("upperarm", "forearm"), ("forearm", "hand"), ("thigh", "shin"),
+                     ("shin", "foot"), ("foot", "toe")):
+            ds = gs[:, ms.side(b, s)] - gs[:, ms.side(a, s)]
+            dt = gt[:, mt.side(b, s)] - gt[:, mt.side(a, s)]
+            cos = np.sum(ds * dt, -1) / np.linalg.norm(ds, axis=-1) / np.linalg.norm(dt, axis=-1)
+            assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.5, (rig, a, b, s)
+
+
+def test_root_scales_with_hip_height(shared_data: Path) -> None:
+    src = rigzoo.cmu_source(shared_data)
+    small, _ = rigzoo.zoo(shared_data, "small_cm_zup")
+    rt = Retargeter(src.skeleton, small.skeleton)
+    assert rt.root_scale == pytest.approx(0.7, abs=1e-9)
+    lrot, root = rt.transfer(src.local_rotations, src.root_positions, src.local_rotations)
+    np.testing.assert_allclose(_gpos(small, lrot, root), 0.7 * src.global_positions(),
+                               atol=1e-6)
+
+
+def test_vectorized_cost(shared_data: Path) -> None:
+    """A 2-s pair (61 frames at 30 fps) transfers in a few milliseconds."""
+    import time
+
+    src = rigzoo.cmu_source(shared_data)
+    tgt, _ = rigzoo.zoo(shared_data, "ue")
+    rt = Retargeter(src.skeleton, tgt.skeleton)
+    lrot, root = src.local_rotations[:61], src.root_positions[:61]
+    rt.transfer(lrot, root)
+    t = time.perf_counter()
+    for _ in range(5):
+        rt.transfer(lrot, root)
+    assert (time.perf_counter() - t) / 5 < 0.05
+
+
+def test_database_rig_without_a_pose_rest(db: Database, shared_data: Path) -> None:
+    """Bandai's rest has every bone along +X: its stance (flat-foot pitch, hip height,
+    hinges) is measured on its frames, and its flat feet land flat on the CMU rig."""
+    src = rigzoo.cmu_source(shared_data)
+    db_map = find_joint_map(db.skeleton)
+    st = database_stance(db, db_map)
+    assert 0.5 < st.hip_height_m < 1.2 and 0.0 < st.foot_pitch_rad < 1.2
+    assert set(st.hinges) == {"elbow_l", "elbow_r", "knee_l", "knee_r"}
+    cmu_map = find_joint_map(src.skeleton)
+    cmu_st = with_hinges(stance_from_rest(src.skeleton, cmu_map), cmu_map, src.local_rotations)
+    rt = Retargeter(db.skeleton, src.skeleton, db_map, cmu_map, st, cmu_st)
+    con = np.asarray(db.contacts)
+    rows = np.flatnonzero(con[:, 0] & con[:, 1])[::25][:400]
+    lrot, root = rt.transfer(db.local_rotations[rows], db.root_positions[rows])
+    g = _gpos(src, lrot, root)
+    toe = g[:, cmu_map.toe_l] - g[:, cmu_map.foot_l]
+    pitch = np.arcsin(-toe[:, 1] / np.linalg.norm(toe, axis=-1))
+    assert abs(np.median(pitch) - cmu_st.foot_pitch_rad) < np.radians(3)
+    # The knee bends forward on the CMU rig as on Bandai's (not sideways, not backwards).
+    thigh = g[:, cmu_map.shin_l] - g[:, cmu_map.thigh_l]
+    shin = g[:, cmu_map.foot_l] - g[:, cmu_map.shin_l]
+    hips = g[:, cmu_map.thigh_l] - g[:, cmu_map.thigh_r]
+    bend = np.cross(thigh, shin)
+    bent = np.linalg.norm(bend, axis=-1) > 0.02 * np.linalg.norm(thigh, axis=-1) * 0.4
+    assert np.mean(np.sum(bend[bent] * hips[bent], -1) > 0) > 0.9
+
+
+def test_hinges_of_the_cmu_rig(shared_data: Path) -> None:
+    """CMU's elbows bend about the forearm's local -Y/+Y (tilted towards Z by the ASF axes),
+    the knees about +X: the canonical hinges, found on its walk."""
+    src = rigzoo.cmu_source(shared_data)
+    h = hinge_axes(find_joint_map(src.skeleton), src.local_rotations)
+    assert h["elbow_l"][1] < -0.7 and h["elbow_r"][1] > 0.7
+    assert h["knee_l"][0] > 0.8 and h["knee_r"][0] > 0.8
