@@ -341,6 +341,10 @@ def _by_topology(skeleton: Skeleton) -> dict[str, int]:
     by_height = sorted(leaves, key=lambda j: gpos[j, 1])
     legs = by_height[:2]
     head = by_height[-1]
+    # Legs end well below the pelvis, the head well above it (else this is no standing rest).
+    span = gpos[head, 1] - gpos[pelvis, 1]
+    if span <= 0 or max(gpos[legs, 1]) > gpos[pelvis, 1] - span:
+        return {}
     # Left/right: +X when facing +Z; facing from the toes (the last bone of each leg).
     fwd = np.zeros(3)
     feet: list[tuple[int, int | None]] = []

@@ -1,0 +1,194 @@
+"""Keys on any rig, output on that rig at its rate (dmg.synthesis.rig through
+``synthesize``): every zoo rig and CMU 02/03 clips, keys reproduced within 1 mm, frames at
+the output rate, streaming pair by pair, the per-pair diagnostics on the target rig, the
+local CLI on an .amc, the cross-rig evaluation, and the errors of bad requests."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmg.evaluation.protocol import evaluate_clip
+from dmg.index import Database
+from dmg.io import load_motion
+from dmg.motion import rotations as rot
+from dmg.motion.rigmap import find_joint_map
+from dmg.motion.skeleton import Motion
+from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis.keys import keyframes_at
+from tests import rigzoo
+
+KEY_ERROR_M = 1e-3
+
+
+def _keys_every(m: Motion, every_s: float) -> tuple[list, list[int]]:
+    frames = list(range(0, m.num_frames, round(every_s * m.fps)))
+    return keyframes_at(m, frames), frames
+
+
+def _check_result(m: Motion, segs: list, frames: list[int], fps: float) -> Motion:
+    """Pairs in order, frame counts at ``fps``, keys within 1 mm on the rig, diagnostics."""
+    assert [s.pair_index for s in segs] == list(range(len(frames) - 1))
+    out = concatenate(segs)
+    assert out.skeleton is m.skeleton and out.fps == fps
+    out_keys = [round(f / m.fps * fps) for f in frames]
+    assert out.num_frames == out_keys[-1] + 1
+    g = out.global_positions()
+    gk = m.global_positions()[frames]
+    assert np.abs(g[out_keys] - gk).max() <= KEY_ERROR_M
+    for s, a, b in zip(segs, out_keys[:-1], out_keys[1:], strict=True):
+        d = s.diagnostics
+        assert d.frames == b - a + 1 and s.start_frame == (a if s.pair_index == 0 else a + 1)
+        assert d.key_error_m <= KEY_ERROR_M
+        assert np.isfinite(d.foot_skate_cm_s) and d.ms > 0
+    assert np.all(np.isfinite(g))
+    return out
+
+
+@pytest.mark.parametrize("rig", rigzoo.RIGS)
+def test_keys_from_every_zoo_rig(db: Database, shared_data: Path, rig: str) -> None:
+    m, _ = rigzoo.zoo(shared_data, rig)
+    keys, frames = _keys_every(m, 1.0)
+    segs = list(synthesize(db, keys, SynthesisOptions(fps=m.fps), skeleton=m.skeleton))
+    _check_result(m, segs, frames, m.fps)
+
+
+@pytest.mark.parametrize("clip", ["02/02_01", "02/02_02", "03/03_01"])
+@pytest.mark.parametrize("fps", [120.0, 30.0, 24.0])
+def test_cmu_clips_at_any_rate(db: Database, shared_data: Path, clip: str, fps: float) -> None:
+    m = load_motion(shared_data / "cmu-asfamc" / f"{clip}.amc").slice(0, 361)
+    keys, frames = _keys_every(m, 1.0)
+    segs = list(synthesize(db, keys, SynthesisOptions(fps=fps), skeleton=m.skeleton))
+    out = _check_result(m, segs, frames, fps)
+    if clip.startswith("03"):
+        return  # subject 03 walks on uneven terrain: no one floor level to compare
+    # On the floor, like the recording: feet neither sunk nor floating (2 cm).
+    jm = find_joint_map(m.skeleton)
+    feet = [jm.foot_l, jm.toe_l, jm.foot_r, jm.toe_r]
+    low_out = np.percentile(out.global_positions()[:, feet, 1], 1, axis=0)
+    low_gt = np.percentile(m.global_positions()[:, feet, 1], 1, axis=0)
+    assert np.abs(low_out - low_gt).max() < 0.02
+
+
+def test_segments_stream(db: Database, shared_data: Path) -> None:
+    """The first pair arrives before the later ones are computed (a generator, pair by
+    pair), and a stop event ends the stream."""
+    import threading
+
+    m, _ = rigzoo.zoo(shared_data, "ue")
+    keys, _ = _keys_every(m, 0.5)
+    stop = threading.Event()
+    gen = synthesize(db, keys, SynthesisOptions(fps=60.0), stop_event=stop, skeleton=m.skeleton)
+    first = next(gen)
+    assert first.pair_index == 0 and first.motion.fps == 60.0
+    stop.set()
+    assert list(gen) == []
+
+
+def test_same_rig_other_rate(db: Database) -> None:
+    """The database's own rig at another rate: only resampled, keys exact."""
+    c = db.clip_names[0]
+    n = int(db.clip_stops[0] - db.clip_starts[0])
+    from dmg.synthesis import Keyframe
+
+    keys = [Keyframe(time_s=f / db.fps, clip=c, frame=f) for f in (0, 30, min(60, n - 1))]
+    segs = list(synthesize(db, keys, SynthesisOptions(fps=60.0)))
+    out = concatenate(segs)
+    assert out.fps == 60.0 and out.num_frames == 2 * (keys[-1].frame or 0) + 1
+    assert all(s.diagnostics.key_error_m <= KEY_ERROR_M for s in segs)
+
+
+def test_joint_map_argument(db: Database, shared_data: Path) -> None:
+    m, _ = rigzoo.zoo(shared_data, "cmu")
+    keys, frames = _keys_every(m, 1.0)
+    segs = list(synthesize(db, keys, SynthesisOptions(fps=m.fps), skeleton=m.skeleton,
+                           joint_map={"hand_l": "lhand", "hand_r": "rhand"}))
+    _check_result(m, segs, frames, m.fps)
+
+
+def test_request_errors(db: Database, shared_data: Path) -> None:
+    m, _ = rigzoo.zoo(shared_data, "mixamo")
+    keys, _ = _keys_every(m, 1.0)
+    for fps in (0.5, 1001.0, float("nan"), True):
+        with pytest.raises(RequestError) as e:
+            list(synthesize(db, keys, SynthesisOptions(fps=fps), skeleton=m.skeleton))
+        assert e.value.field == "options.fps"
+    with pytest.raises(RequestError) as e:
+        list(synthesize(db, keys, SynthesisOptions(fps=m.fps), skeleton=m.skeleton,
+                        joint_map={"hand_l": "nosuch"}))
+    assert e.value.field == "joint_map" and "mixamorig:LeftHand" in str(e.value)
+    # Keys closer than one output frame.
+    with pytest.raises(RequestError) as e:
+        list(synthesize(db, [keys[0], type(keys[0])(time_s=0.04, pose=keys[1].pose)],
+                        SynthesisOptions(fps=10.0), skeleton=m.skeleton))
+    assert e.value.field == "keyframes[1].time_s"
+
+
+def test_unmappable_skeleton_is_refused(db: Database, shared_data: Path) -> None:
+    """No legs: neither the names nor the shape give feet."""
+    arms_only, _ = rigzoo.zoo(shared_data, "cmu")
+    for side in "lr":
+        for name in ("toes", "foot", "tibia", "femur", "hipjoint"):
+            arms_only = rigzoo.remove_joint(arms_only, side + name)
+    keys, _ = _keys_every(arms_only, 1.0)
+    with pytest.raises(RequestError) as e:
+        list(synthesize(db, keys, SynthesisOptions(), skeleton=arms_only.skeleton))
+    assert e.value.field == "skeleton"
+    assert "foot_l" in str(e.value) and "lhumerus" in str(e.value)
+
+
+def test_cli_keys_from_amc(db: Database, small_index: Path, shared_data: Path,
+                           tmp_path: Path) -> None:
+    """``dmg synth --keys-from some_cmu.amc --every 1 -o out.bvh``: the output is on the CMU
+    rig at its 120 fps, the keys exact; ``--fps 24`` and a joint-map file are taken."""
+    amc = shared_data / "cmu-asfamc" / "02" / "02_01.amc"
+    out = tmp_path / "out.bvh"
+    diag = tmp_path / "d.json"
+    r = subprocess.run([sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index),
+                        "--keys-from", str(amc), "--every", "1", "-o", str(out),
+                        "--diagnostics", str(diag)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    got = load_motion(out)
+    src = load_motion(amc)
+    assert got.fps == 120.0 and got.skeleton.names == src.skeleton.names
+    assert got.num_frames == 343  # keys at 0, 1, 2 s and the last frame
+    frames = [0, 120, 240, 342]
+    err = np.abs(got.global_positions()[frames] - src.global_positions()[frames]).max()
+    assert err < 2e-3  # the BVH text has 6 decimals of the CMU unit (5.6 cm)
+    d = json.loads(diag.read_text())
+    assert d["fps"] == 120.0 and d["frames"] == 343
+    jm = tmp_path / "map.json"
+    jm.write_text(json.dumps({"roles": {"hand_l": "lhand"}}))
+    r = subprocess.run([sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index),
+                        "--keys-from", str(amc), "--every", "1", "--fps", "24",
+                        "--joint-map", str(jm), "-o", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert load_motion(out).fps == 24.0
+    jm.write_text(json.dumps({"roles": {"hand_l": "nosuch"}}))
+    r = subprocess.run([sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index),
+                        "--keys-from", str(amc), "--every", "1", "--joint-map", str(jm),
+                        "-o", str(out), "--progress", "jsonl"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2
+    last = json.loads(r.stdout.strip().splitlines()[-1])
+    assert last["field"] == "joint_map" and "lwrist" in last["message"]
+
+
+def test_cross_rig_evaluation(db: Database, shared_data: Path) -> None:
+    """A CMU clip against a Bandai index: scored on the CMU rig at 120 fps, keys exact, the
+    interpolation baseline on the same rig."""
+    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+    r = evaluate_clip(db, m, 1.0)
+    assert r.frames == 241 and r.keys == 3 and all(r.connected)
+    for method in ("dmg", "interpolation"):
+        assert r.metrics[method]["key_error_mm"] < 1.0
+    assert r.metrics["dmg"]["mpjpe_cm"] < 30.0
+    gt = rot.normalize(np.asarray(m.local_rotations[:241], np.float64))
+    assert np.isfinite(r.metrics["dmg"]["npss"]) and gt.shape[0] == r.frames
