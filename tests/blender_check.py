@@ -4,6 +4,7 @@ Run in a subprocess by ``tests/test_blender.py`` so Blender's global state and i
 time stay out of the test process::
 
     python tests/blender_check.py IN.usda OUT.json FRAME [FRAME ...] [--export=BACK.usda]
+                                  [--restore-names]
 
 Writes JSON: the armature's bone names, the scene's frame range, fps and unit scale, and for
 every requested frame (a USD time code) each bone's head in Blender world space
@@ -15,6 +16,11 @@ Blender's USD importer sets the scene's frame range from the stage but not its f
 (``timeCodesPerSecond`` and ``framesPerSecond`` are ignored; Blender 5.0): ``fps_imported``
 is the rate the import left, ``fps`` the rate after the README's workaround
 (:func:`set_scene_fps`).
+
+Blender names bones after the last element of each UsdSkel joint path, which ``dmg`` makes a
+valid identifier (``mixamorig:Hips`` -> ``mixamorig_Hips``); the original names are the
+Skeleton's ``jointNames``. With ``--restore-names`` the README's rename snippet
+(:func:`restore_joint_names`) runs after the import, and ``bones`` lists the names after it.
 """
 
 from __future__ import annotations
@@ -35,11 +41,34 @@ def set_scene_fps(scene, usd_path: str) -> float:
     return rate
 
 
+def restore_joint_names(arm, usd_path: str) -> int:
+    """The README's rename: each bone named after its joint path element gets the joint's
+    original name from the Skeleton's ``jointNames``. Returns the number of bones renamed."""
+    from pxr import Usd, UsdSkel
+
+    renamed = 0
+    stage = Usd.Stage.Open(usd_path)  # held: its prims expire with it
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdSkel.Skeleton):
+            continue
+        skel = UsdSkel.Skeleton(prim)
+        paths, names = skel.GetJointsAttr().Get(), skel.GetJointNamesAttr().Get()
+        if paths is None or names is None or len(paths) != len(names):
+            continue
+        for path, name in zip(paths, names, strict=True):
+            bone = arm.data.bones.get(str(path).rsplit("/", 1)[-1])
+            if bone is not None and bone.name != name:
+                bone.name = str(name)
+                renamed += 1
+    return renamed
+
+
 def main(argv: list[str]) -> int:
     import bpy
 
     exports = [a.split("=", 1)[1] for a in argv if a.startswith("--export=")]
-    src, out, *frames = [a for a in argv if not a.startswith("--export=")]
+    restore = "--restore-names" in argv
+    src, out, *frames = [a for a in argv if not a.startswith("--")]
     bpy.ops.wm.read_factory_settings(use_empty=True)
     result = bpy.ops.wm.usd_import(filepath=src)
     scene = bpy.context.scene
@@ -59,6 +88,9 @@ def main(argv: list[str]) -> int:
     report["fps"] = scene.render.fps / scene.render.fps_base
     if arms:
         arm = arms[0]
+        report["imported_bones"] = [b.name for b in arm.data.bones]
+        if restore:
+            report["renamed"] = restore_joint_names(arm, src)
         report["bones"] = [b.name for b in arm.data.bones]
         heads: dict[str, list[list[float]]] = {}
         for f in frames:

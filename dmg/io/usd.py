@@ -57,17 +57,40 @@ def _pxr():
 
 
 def _prim_name(name: str) -> str:
-    """A valid USD prim identifier from a clip name (``dataset-1_walk`` -> ``dataset_1_walk``)."""
-    out = "".join(c if c.isalnum() or c == "_" else "_" for c in name) or "Motion"
+    """A valid USD prim identifier from a clip or joint name (``dataset-1_walk`` ->
+    ``dataset_1_walk``, ``mixamorig:Hips`` -> ``mixamorig_Hips``, ``thigh.L`` -> ``thigh_L``).
+
+    ASCII letters, digits and ``_`` only: OpenUSD accepts UTF-8 identifiers, DCC importers
+    (Blender) do not all do.
+    """
+    out = "".join(c if c.isascii() and (c.isalnum() or c == "_") else "_" for c in name)
+    out = out or "_"
     return out if not out[0].isdigit() else f"_{out}"
 
 
 def joint_paths(skeleton: Skeleton) -> list[str]:
-    """UsdSkel joint paths in topological order, e.g. ``joint_Root/Hips/Spine``."""
-    names = [_prim_name(n) for n in skeleton.names]
+    """UsdSkel joint paths in topological order, e.g. ``joint_Root/Hips/Spine``.
+
+    Each path element is the joint's name made a valid identifier (:func:`_prim_name`), and
+    unique over the whole skeleton, not only among siblings: Blender names its bones after
+    the last path element and an armature's bone names must be unique, so ``thigh.L`` and
+    ``thigh_L`` in one rig become ``thigh_L`` and ``thigh_L_2`` (the first in joint order
+    keeps the plain name; the same skeleton always gets the same paths). The original names
+    go to the Skeleton's ``jointNames`` and come back from :func:`read_usd`.
+    """
+    taken: set[str] = set()
+    elements: list[str] = []
+    for name in skeleton.names:
+        base = _prim_name(name)
+        elem, n = base, 1
+        while elem.lower() in taken:  # case-insensitively: some file systems and DCCs fold
+            n += 1
+            elem = f"{base}_{n}"
+        taken.add(elem.lower())
+        elements.append(elem)
     paths: list[str] = []
     for j, p in enumerate(skeleton.parents):
-        paths.append(names[j] if p < 0 else f"{paths[p]}/{names[j]}")
+        paths.append(elements[j] if p < 0 else f"{paths[p]}/{elements[j]}")
     return paths
 
 
