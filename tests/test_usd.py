@@ -335,6 +335,8 @@ def test_synthesized_inbetween_exports_a_valid_stage(synthesized_inbetween):  # 
     assert ok, why
     frames = [0, 15, 30, motion.num_frames // 2, motion.num_frames - 1]
     got = _usd_world_positions(stage, frames)
-    want = _to_stage(motion.global_positions()[frames], "Y", "m")
-    assert np.abs(got - want).max() < 1e-4
+    # The keys came from a cm BVH: the stage is in the rig's own centimetres.
+    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.01)
+    want = _to_stage(motion.global_positions()[frames], "Y", "cm")
+    assert np.abs(got - want).max() < 1e-3
     assert _validation_errors(stage) == []

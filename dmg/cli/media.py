@@ -90,7 +90,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
                     args.units],
             )
         else:
-            write_usd(out, motion, up=args.up or "Y", units=args.units or "m")
+            write_usd(out, motion, up=args.up, units=args.units)
     except (ValueError, OSError) as e:
         return _fail("convert", e)
     print(f"wrote {out} ({motion.num_frames} frames at {motion.fps:g} fps, "
@@ -120,8 +120,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("input", metavar="IN", help="BVH, ASF/AMC or UsdSkel file")
     c.add_argument("output", metavar="OUT", help=".bvh, .usda, .usdc or .usd to write")
     c.add_argument("--up", choices=("Y", "Z"), default=None,
-                   help="up axis of the output (default: Y for USD, the source's for BVH)")
+                   help="up axis of the output (default: the source's)")
     c.add_argument("--units", choices=("m", "cm"), default=None,
-                   help="length unit of the output (default: m for USD, the source's for BVH)")
+                   help="length unit of the output (default: the source's; m for ASF/AMC)")
     c.add_argument("--asf", default=None, metavar="ASF", help="skeleton for an .amc input")
     c.set_defaults(func=_cmd_convert)

@@ -134,7 +134,10 @@ def request_from_args(
             req, key_clip = KeyRequest(keys, SynthesisOptions()), source
             duration = (clip_frames[source] - 1) / fps
         else:
-            motion = load_motion(source)
+            up = getattr(args, "keys_up", None)
+            if up is not None and Path(source).suffix.lower() != ".bvh":
+                raise UsageError("--keys-up is for BVH files (ASF/AMC is Y-up, USD says its own)")
+            motion = load_motion(source, **({"up": up} if up else {}))
             keys = keyframes_at(motion, frames_every(motion.num_frames, motion.fps, args.every))
             req = KeyRequest(keys, SynthesisOptions(), motion.skeleton, motion.units)
             key_clip, duration = motion.name, motion.duration_s
@@ -454,6 +457,11 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
         help="take keys from this motion file (or a clip of the database, by name)",
     )
     p.add_argument("--every", type=float, metavar="SECONDS", help="key spacing for --keys-from")
+    p.add_argument(
+        "--keys-up", choices=("Y", "Z"), default=None,
+        help="up axis of a --keys-from BVH file (BVH does not say; default Y). The output "
+        "file is written in the keys file's up axis and units",
+    )
     p.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="output motion (.bvh, .usda, .usdc)"
     )

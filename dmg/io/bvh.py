@@ -457,9 +457,12 @@ def write_bvh(
     """
     skel = motion.skeleton
     if metres_per_unit is None:
-        # Readers of BVH guess cm from a human-sized skeleton; other sources (ASF's 0.45 in)
-        # would not survive that guess, so they are written in centimetres.
-        metres_per_unit = motion.units.metres_per_unit if motion.units.format == "bvh" else 0.01
+        # Readers of BVH guess cm or m from a human-sized skeleton; other units (ASF's
+        # 0.45 in, a USD stage in inches) would not survive that guess, so they are written
+        # in centimetres.
+        src = motion.units
+        keep = src.format == "bvh" or (src.format == "usd" and src.metres_per_unit in (1.0, 0.01))
+        metres_per_unit = src.metres_per_unit if keep else 0.01
     s = float(metres_per_unit)
     up = (up or motion.units.up or "Y").upper()
     lrot = np.asarray(motion.local_rotations, dtype=np.float64)

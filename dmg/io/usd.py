@@ -123,11 +123,23 @@ def _basis(up: str) -> NDArray[np.float64]:
     raise ValueError(f"up must be 'Y' or 'Z', got {up!r}")
 
 
-def _check_options(up: str, units: str) -> float:
+def _stage_convention(motion: Motion, up: str | None, units: str | None) -> tuple[str, float]:
+    """``(up axis, metersPerUnit)`` of the stage written for ``motion``.
+
+    Unset (``None``) they are the rig's own, from ``motion.units``: its up axis, and its
+    length unit when it came from a BVH or USD file (a cm BVH rig gives a cm stage). Other
+    sources (ASF's 0.45 inch, synthesized motion) give metres.
+    """
+    up = (up or motion.units.up or "Y").upper()
     _basis(up)
+    if units is None:
+        mpu = float(motion.units.metres_per_unit)
+        if motion.units.format in ("bvh", "usd") and np.isfinite(mpu) and mpu > 0:
+            return up, mpu
+        return up, 1.0
     if units not in _UNITS:
         raise ValueError(f"units must be one of {sorted(_UNITS)}, got {units!r}")
-    return _UNITS[units]
+    return up, _UNITS[units]
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,14 +238,14 @@ def bone_mesh(
 def _build_stage(
     motion: Motion,
     *,
-    up: str = "Y",
-    units: str = "m",
+    up: str | None = None,
+    units: str | None = None,
     mesh: bool = True,
     keyframes: Sequence[int] | None = None,
 ):
     """An in-memory stage holding ``motion`` as UsdSkel."""
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
-    mpu = _check_options(up, units)
+    up, mpu = _stage_convention(motion, up, units)
     skel_def = motion.skeleton
     n_frames, n_joints = motion.num_frames, skel_def.num_joints
     lrot = np.asarray(motion.local_rotations, dtype=np.float64)
@@ -342,8 +354,8 @@ def write_usd(
     path: str | os.PathLike[str],
     motion: Motion,
     *,
-    up: str = "Y",
-    units: str = "m",
+    up: str | None = None,
+    units: str | None = None,
     mesh: bool = True,
     keyframes: Sequence[int] | None = None,
 ) -> None:
@@ -351,6 +363,8 @@ def write_usd(
     atomically.
 
     up: ``"Y"`` or ``"Z"`` stage up axis. units: ``"m"`` or ``"cm"`` (``metersPerUnit``).
+    Unset, both are the rig's own (``motion.units``: a cm Z-up BVH rig gives a cm Z-up
+    stage; synthesized motion without a source, metres Y-up).
     mesh: add a rigidly skinned box-per-bone mesh so any viewer shows the motion.
     keyframes: frame indices to record on the animation (``userProperties:dmg:keyframes``).
     """
