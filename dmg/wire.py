@@ -125,6 +125,14 @@ def describe_database(db: Database, omit_clips: bool = False) -> pb.DescribeData
         resp.bone_length_variants.add(
             index=s, rest_offsets=np.asarray(db.offsets[s], np.float64).ravel().tolist()
         )
+    for r in db.rigs:
+        resp.rigs.add(
+            name=r.name,
+            joint_count=r.skeleton.num_joints,
+            source=r.source,
+            clip_count=r.clip_count,
+            skeleton=skeleton_to_proto(r.skeleton),
+        )
     if not omit_clips:
         starts = np.asarray(db.clip_starts)
         stops = np.asarray(db.clip_stops)
@@ -135,6 +143,7 @@ def describe_database(db: Database, omit_clips: bool = False) -> pb.DescribeData
                 global_start_frame=int(starts[c]),
                 frame_count=int(stops[c] - starts[c]),
                 bone_length_variant=int(variants[c]),
+                rig_index=int(db.clip_rigs[c]),
             )
             clip.labels.update(db.clip_labels[c])
     return resp

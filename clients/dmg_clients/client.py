@@ -21,8 +21,8 @@ Arrays follow the library's conventions: metres, Y-up, quaternions w-first.
 from __future__ import annotations
 
 import time
-from collections.abc import AsyncIterator, Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import grpc
@@ -91,6 +91,19 @@ class ClipInfo:
     frame_count: int
     labels: dict[str, str]
     bone_length_variant: int
+    rig_index: int = 0  # into DatabaseInfo.rigs
+
+
+@dataclass
+class RigInfo:
+    """One rig the database's clips were recorded on (``DescribeDatabase``'s ``rigs``):
+    ``skeleton`` as recorded, metres, Y-up (keys may be sent on it as ``skeleton=``)."""
+
+    name: str
+    joint_count: int
+    source: str
+    clip_count: int
+    skeleton: Skeleton
 
 
 @dataclass
@@ -104,6 +117,7 @@ class DatabaseInfo:
     clips: list[ClipInfo]
     label_values: dict[str, list[str]]
     bone_length_offsets: NDArray[np.float64]  # (S, J, 3) metres
+    rigs: list[RigInfo] = field(default_factory=list)
 
     def clip(self, name: str) -> ClipInfo:
         for c in self.clips:
@@ -269,22 +283,31 @@ def _database_info(r: pb.DescribeDatabaseResponse) -> DatabaseInfo:
         clip_count=r.clip_count,
         clips=[
             ClipInfo(c.name, c.global_start_frame, c.frame_count, dict(c.labels),
-                     c.bone_length_variant)
+                     c.bone_length_variant, c.rig_index)
             for c in r.clips
         ],
         label_values={k: list(v.values) for k, v in r.label_values.items()},
         bone_length_offsets=variants,
+        rigs=[
+            RigInfo(g.name, g.joint_count, g.source, g.clip_count,
+                    wire.skeleton_from_proto(g.skeleton))
+            for g in r.rigs
+        ],
     )
 
 
 def _request(
-    keyframes: Sequence[Keyframe], options: SynthesisOptions | None, skeleton: Skeleton | None
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions | None,
+    skeleton: Skeleton | None,
+    joint_map: Mapping[str, str] | None = None,
 ) -> pb.SynthesizeRequest:
     req = pb.SynthesizeRequest(
         keyframes=[keyframe_to_proto(k) for k in keyframes], options=options_to_proto(options)
     )
     if skeleton is not None:
         req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
+    req.joint_map.update(joint_map or {})
     return req
 
 
@@ -375,11 +398,17 @@ class DmgClient:
         options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
+        joint_map: Mapping[str, str] | None = None,
     ) -> SynthesisStream:
         """Start a ``Synthesize`` call; iterate the result for events as they arrive.
 
-        ``skeleton``: bone lengths of explicit-pose keys (same joints as the database's)."""
-        return self.synthesize_request(_request(keyframes, options, skeleton), timeout)
+        ``skeleton``: the rig of explicit-pose keys, any humanoid (default the database's);
+        the output is on it. ``joint_map``: role -> joint name of ``skeleton`` where the
+        automatic map needs help. The output rate is ``options.fps`` (default the
+        database's)."""
+        return self.synthesize_request(
+            _request(keyframes, options, skeleton, joint_map), timeout
+        )
 
     def synthesize_request(
         self, request: pb.SynthesizeRequest, timeout: float | None = None
@@ -394,10 +423,11 @@ class DmgClient:
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,
+        joint_map: Mapping[str, str] | None = None,
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
         events = _Collector(on_event)
-        for ev in self.synthesize(keyframes, options, timeout, skeleton):
+        for ev in self.synthesize(keyframes, options, timeout, skeleton, joint_map):
             events.add(ev)
         return events.result()
 
@@ -409,6 +439,7 @@ class DmgClient:
         timeout: float | None = None,
         on_progress: Callable[[ExportProgress], None] | None = None,
         skeleton: Skeleton | None = None,
+        joint_map: Mapping[str, str] | None = None,
     ) -> bytes:
         """Synthesize on the server and return the UsdSkel file (``fmt`` ``usdc``/``usda``)."""
         if fmt not in _USD_FORMATS:
@@ -420,6 +451,7 @@ class DmgClient:
         )
         if skeleton is not None:
             req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
+        req.joint_map.update(joint_map or {})
         chunks: list[bytes] = []
         try:
             for msg in self.stub.ExportUsd(req, timeout=self._timeout(timeout)):
@@ -495,10 +527,11 @@ class AsyncDmgClient:
         options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
+        joint_map: Mapping[str, str] | None = None,
     ) -> AsyncIterator[StreamEvent]:
         """Events of one ``Synthesize`` call as they arrive (see :meth:`DmgClient.synthesize`)."""
         call = self.stub.Synthesize(
-            _request(keyframes, options, skeleton), timeout=self._timeout(timeout)
+            _request(keyframes, options, skeleton, joint_map), timeout=self._timeout(timeout)
         )
         try:
             async for msg in call:
@@ -517,9 +550,10 @@ class AsyncDmgClient:
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,
+        joint_map: Mapping[str, str] | None = None,
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
         events = _Collector(on_event)
-        async for ev in self.synthesize(keyframes, options, timeout, skeleton):
+        async for ev in self.synthesize(keyframes, options, timeout, skeleton, joint_map):
             events.add(ev)
         return events.result()

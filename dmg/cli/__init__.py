@@ -38,6 +38,9 @@ def _print_summary(info: dict[str, Any], out: TextIO = sys.stdout) -> None:
     )
     print(f"joints:            {info['joints']}", file=out)
     print(f"skeleton variants: {info['skeleton_variants']}", file=out)
+    for r in info.get("rigs", []):
+        print(f"rig:               {r['name']}: {r['joints']} joints, {r['clips']} clip(s), "
+              f"from {r['source']}", file=out)
     for key, values in labels.items():
         if key == "folder" and len(values) > 8:
             print(f"labels[{key}]:  {len(values)} folders", file=out)

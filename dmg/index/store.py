@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import labels as lab
+from dmg.index.rigs import Rig, check_rigs, rigs_of_store
 from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Motion, Skeleton
 
@@ -124,7 +125,7 @@ def _check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) ->
     bad = [k for k, v in roles.items() if not 0 <= int(v) < J]
     if bad:
         return f"roles {', '.join(bad)} are not joints"
-    return ""
+    return check_rigs(meta, C)
 
 
 class ClipStore:
@@ -157,6 +158,12 @@ class ClipStore:
             rotation_orders=tuple(sk["rotation_orders"]) if sk.get("rotation_orders") else None,
         )
         self.roles = JointRoles(**meta["roles"])
+        # The rigs the clips were recorded on (dmg.index.rigs); all are stored on `skeleton`.
+        self.rigs: list[Rig]
+        self.clip_rigs: NDArray[np.int32]
+        self.rigs, self.clip_rigs = rigs_of_store(
+            meta, self.skeleton, len(self.clip_names), self.clip_sources[0]
+        )
         self._name_to_clip = {n: i for i, n in enumerate(self.clip_names)}
         self._label_values: dict[str, list[str]] | None = None
         # Frames left in the clip after each frame (0 at a clip's last frame).
@@ -192,6 +199,11 @@ class ClipStore:
             "source_key": self.meta.get("source_key"),
             "build_time_s": self.meta.get("build_time_s"),
             "source_units": self.meta.get("source_units"),
+            "rigs": [
+                {"name": r.name, "joints": r.skeleton.num_joints, "source": r.source,
+                 "clips": r.clip_count}
+                for r in self.rigs
+            ],
         }
 
     # ---- clips -----------------------------------------------------------------------------

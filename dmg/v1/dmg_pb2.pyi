@@ -54,7 +54,7 @@ class BoneLengthVariant(_message.Message):
     def __init__(self, index: _Optional[int] = ..., rest_offsets: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Clip(_message.Message):
-    __slots__ = ("name", "global_start_frame", "frame_count", "labels", "bone_length_variant")
+    __slots__ = ("name", "global_start_frame", "frame_count", "labels", "bone_length_variant", "rig_index")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -67,12 +67,28 @@ class Clip(_message.Message):
     FRAME_COUNT_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     BONE_LENGTH_VARIANT_FIELD_NUMBER: _ClassVar[int]
+    RIG_INDEX_FIELD_NUMBER: _ClassVar[int]
     name: str
     global_start_frame: int
     frame_count: int
     labels: _containers.ScalarMap[str, str]
     bone_length_variant: int
-    def __init__(self, name: _Optional[str] = ..., global_start_frame: _Optional[int] = ..., frame_count: _Optional[int] = ..., labels: _Optional[_Mapping[str, str]] = ..., bone_length_variant: _Optional[int] = ...) -> None: ...
+    rig_index: int
+    def __init__(self, name: _Optional[str] = ..., global_start_frame: _Optional[int] = ..., frame_count: _Optional[int] = ..., labels: _Optional[_Mapping[str, str]] = ..., bone_length_variant: _Optional[int] = ..., rig_index: _Optional[int] = ...) -> None: ...
+
+class DatabaseRig(_message.Message):
+    __slots__ = ("name", "joint_count", "source", "clip_count", "skeleton")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    JOINT_COUNT_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    CLIP_COUNT_FIELD_NUMBER: _ClassVar[int]
+    SKELETON_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    joint_count: int
+    source: str
+    clip_count: int
+    skeleton: Skeleton
+    def __init__(self, name: _Optional[str] = ..., joint_count: _Optional[int] = ..., source: _Optional[str] = ..., clip_count: _Optional[int] = ..., skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
 class LabelValues(_message.Message):
     __slots__ = ("values",)
@@ -87,7 +103,7 @@ class DescribeDatabaseRequest(_message.Message):
     def __init__(self, omit_clips: _Optional[bool] = ...) -> None: ...
 
 class DescribeDatabaseResponse(_message.Message):
-    __slots__ = ("skeleton", "fps", "frame_count", "clip_count", "clips", "label_values", "bone_length_variants")
+    __slots__ = ("skeleton", "fps", "frame_count", "clip_count", "clips", "label_values", "bone_length_variants", "rigs")
     class LabelValuesEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -102,6 +118,7 @@ class DescribeDatabaseResponse(_message.Message):
     CLIPS_FIELD_NUMBER: _ClassVar[int]
     LABEL_VALUES_FIELD_NUMBER: _ClassVar[int]
     BONE_LENGTH_VARIANTS_FIELD_NUMBER: _ClassVar[int]
+    RIGS_FIELD_NUMBER: _ClassVar[int]
     skeleton: Skeleton
     fps: float
     frame_count: int
@@ -109,7 +126,8 @@ class DescribeDatabaseResponse(_message.Message):
     clips: _containers.RepeatedCompositeFieldContainer[Clip]
     label_values: _containers.MessageMap[str, LabelValues]
     bone_length_variants: _containers.RepeatedCompositeFieldContainer[BoneLengthVariant]
-    def __init__(self, skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., fps: _Optional[float] = ..., frame_count: _Optional[int] = ..., clip_count: _Optional[int] = ..., clips: _Optional[_Iterable[_Union[Clip, _Mapping]]] = ..., label_values: _Optional[_Mapping[str, LabelValues]] = ..., bone_length_variants: _Optional[_Iterable[_Union[BoneLengthVariant, _Mapping]]] = ...) -> None: ...
+    rigs: _containers.RepeatedCompositeFieldContainer[DatabaseRig]
+    def __init__(self, skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., fps: _Optional[float] = ..., frame_count: _Optional[int] = ..., clip_count: _Optional[int] = ..., clips: _Optional[_Iterable[_Union[Clip, _Mapping]]] = ..., label_values: _Optional[_Mapping[str, LabelValues]] = ..., bone_length_variants: _Optional[_Iterable[_Union[BoneLengthVariant, _Mapping]]] = ..., rigs: _Optional[_Iterable[_Union[DatabaseRig, _Mapping]]] = ...) -> None: ...
 
 class FrameReference(_message.Message):
     __slots__ = ("clip", "frame")
@@ -156,7 +174,7 @@ class LabelFilter(_message.Message):
     def __init__(self, values: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class SynthesisOptions(_message.Message):
-    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips")
+    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips", "fps")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -170,23 +188,34 @@ class SynthesisOptions(_message.Message):
     LABELS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     EXCLUDE_CLIPS_FIELD_NUMBER: _ClassVar[int]
+    FPS_FIELD_NUMBER: _ClassVar[int]
     k: int
     b: int
     max_iterations: int
     labels: _containers.MessageMap[str, LabelFilter]
     seed: int
     exclude_clips: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ...) -> None: ...
+    fps: float
+    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ...) -> None: ...
 
 class SynthesizeRequest(_message.Message):
-    __slots__ = ("keyframes", "options", "pose_skeleton")
+    __slots__ = ("keyframes", "options", "pose_skeleton", "joint_map")
+    class JointMapEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     POSE_SKELETON_FIELD_NUMBER: _ClassVar[int]
+    JOINT_MAP_FIELD_NUMBER: _ClassVar[int]
     keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
     options: SynthesisOptions
     pose_skeleton: Skeleton
-    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
+    joint_map: _containers.ScalarMap[str, str]
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
     __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason")
@@ -308,16 +337,25 @@ class SynthesizeResponse(_message.Message):
     def __init__(self, header: _Optional[_Union[SynthesisHeader, _Mapping]] = ..., pair: _Optional[_Union[PairResult, _Mapping]] = ..., summary: _Optional[_Union[SynthesisSummary, _Mapping]] = ...) -> None: ...
 
 class ExportUsdRequest(_message.Message):
-    __slots__ = ("keyframes", "options", "format", "pose_skeleton")
+    __slots__ = ("keyframes", "options", "format", "pose_skeleton", "joint_map")
+    class JointMapEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     POSE_SKELETON_FIELD_NUMBER: _ClassVar[int]
+    JOINT_MAP_FIELD_NUMBER: _ClassVar[int]
     keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
     options: SynthesisOptions
     format: UsdFormat
     pose_skeleton: Skeleton
-    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., format: _Optional[_Union[UsdFormat, str]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
+    joint_map: _containers.ScalarMap[str, str]
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., format: _Optional[_Union[UsdFormat, str]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ExportProgress(_message.Message):
     __slots__ = ("pair_index", "pair_count", "connected", "frame_count", "diagnostics", "compute_time_s", "pair_diagnostics")

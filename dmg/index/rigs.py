@@ -1,0 +1,157 @@
+"""Databases of several rigs: clips recorded on different skeletons in one index.
+
+A *rig* is a joint topology (names, parents, motion root). ``dmg index build`` may mix rigs
+(Bandai Namco's 22-joint BVH skeleton and CMU's 31-joint ASF one): :func:`unify` stores every
+clip on one *canonical* rig, the rig holding the most frames (the first one on a tie), with
+clips of the other rigs retargeted onto it (:func:`dmg.motion.retarget.retarget`: rest poses
+aligned, world-space rotation changes copied, root translation scaled by the hip-height
+ratio) and resampled to its frame rate. The store, the kNN index, the search, blend and
+refinement then see one skeleton, as for a single-rig database; keys on any rig are mapped
+onto it by the synthesis.
+
+Why store retargeted rather than search in role space: a role-space search keeps each
+rig's own arrays, so every step after the search (blend, refine, the per-frame arrays, the
+index file's single skeleton table) would have to handle several topologies at once; stored
+retargeted, nothing downstream changes, the retargeting is paid once at build time, and the
+search's features are role features measured in leg lengths either way. The measured cost
+and quality are in the README ("Mixed-rig databases") with the command that prints them.
+
+What the database remembers of the rigs, in ``meta`` (JSON, so the index file format is
+unchanged; an index without it holds one rig, its skeleton): ``rigs`` (per rig: name, joint
+names, parents, root, rest offsets of its first clip in metres, source, clip count) and
+``clip_rigs`` (the rig of each clip).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.motion.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+_Topology = tuple[tuple[tuple[str, ...], tuple[int, ...]], int]
+
+
+@dataclass(frozen=True)
+class Rig:
+    """One rig of a database.
+
+    name: unique in the database, e.g. ``"bvh-22j"`` (source format and joint count).
+    skeleton: the rig as recorded (its first clip's bone lengths), metres, Y-up.
+    source: format and folder of its first clip, e.g. ``"bvh: bandai-namco-1/data"``.
+    clip_count: clips of the database recorded on it.
+    """
+
+    name: str
+    skeleton: Skeleton
+    source: str
+    clip_count: int
+
+    def as_meta(self) -> dict[str, Any]:
+        s = self.skeleton
+        return {
+            "name": self.name,
+            "names": list(s.names),
+            "parents": [int(p) for p in s.parents],
+            "root": int(s.root),
+            "offsets": np.asarray(s.offsets, np.float64).tolist(),
+            "source": self.source,
+            "clip_count": int(self.clip_count),
+        }
+
+    @staticmethod
+    def from_meta(m: Mapping[str, Any]) -> Rig:
+        skel = Skeleton(
+            names=tuple(str(n) for n in m["names"]),
+            parents=np.asarray(m["parents"], dtype=np.int32),
+            offsets=np.asarray(m["offsets"], dtype=np.float64),
+            root=int(m["root"]),
+        )
+        return Rig(str(m["name"]), skel, str(m["source"]), int(m["clip_count"]))
+
+
+def topology(skeleton: Skeleton) -> _Topology:
+    """What makes two skeletons the same rig: joint names, parents and motion root."""
+    return skeleton.topology_key(), int(skeleton.root)
+
+
+def _source_of(path: str, fmt: str) -> str:
+    p = Path(path)
+    folder = "/".join(p.parts[-3:-1]) if len(p.parts) >= 3 else str(p.parent)
+    return f"{fmt or p.suffix.lstrip('.')}: {folder}" if path else fmt or "memory"
+
+
+def group_rigs(
+    skeletons: Sequence[Skeleton], sources: Sequence[str], formats: Sequence[str]
+) -> tuple[list[Rig], NDArray[np.int32]]:
+    """The rigs of clips with these skeletons (in order of first appearance) and each
+    clip's rig index ``(C,) int32``. Rig names are the source format and the joint count
+    (``bvh-22j``, ``asf-amc-31j``), numbered when two rigs would share one."""
+    first: dict[_Topology, int] = {}
+    clip_rig = np.empty(len(skeletons), dtype=np.int32)
+    for i, s in enumerate(skeletons):
+        clip_rig[i] = first.setdefault(topology(s), len(first))
+    counts = np.bincount(clip_rig, minlength=len(first))
+    rigs: list[Rig] = []
+    taken: set[str] = set()
+    for r, i in enumerate(first.values()):
+        fmt = formats[i] or Path(sources[i]).suffix.lstrip(".")
+        base = f"{fmt.replace('/', '-') or 'rig'}-{skeletons[i].num_joints}j"
+        name, n = base, 1
+        while name in taken:
+            n += 1
+            name = f"{base}-{n}"
+        taken.add(name)
+        rigs.append(Rig(name, skeletons[i], _source_of(sources[i], fmt), int(counts[r])))
+    return rigs, clip_rig
+
+
+def rigs_meta(rigs: Sequence[Rig], clip_rig: NDArray[np.integer]) -> dict[str, Any]:
+    """The ``meta`` entries of a database's rigs (see the module doc)."""
+    return {"rigs": [r.as_meta() for r in rigs], "clip_rigs": [int(r) for r in clip_rig]}
+
+
+def rigs_of_store(
+    meta: Mapping[str, Any], skeleton: Skeleton, num_clips: int, source: str = ""
+) -> tuple[list[Rig], NDArray[np.int32]]:
+    """The rigs a store's ``meta`` records, and each clip's rig; an index without them
+    (single-rig, or built before rigs were recorded) holds one rig: its own skeleton."""
+    if meta.get("rigs"):
+        rigs = [Rig.from_meta(m) for m in meta["rigs"]]
+        return rigs, np.asarray(meta["clip_rigs"], dtype=np.int32)
+    units = meta.get("source_units") or {}
+    fmt = str(units.get("format") or "")
+    rig, _ = group_rigs([skeleton], [source], [fmt])
+    only = Rig(rig[0].name, skeleton, rig[0].source, num_clips)
+    return [only], np.zeros(num_clips, dtype=np.int32)
+
+
+def check_rigs(meta: Mapping[str, Any], num_clips: int) -> str:
+    """The first broken invariant of a store's rig entries in words, or ``""``."""
+    if not meta.get("rigs"):
+        return ""
+    n = len(meta["rigs"])
+    for i, m in enumerate(meta["rigs"]):
+        try:
+            Rig.from_meta(m)
+        except (KeyError, TypeError, ValueError) as e:
+            return f"rig {i}: {e}"
+    cr = np.asarray(meta.get("clip_rigs", []))
+    if cr.shape != (num_clips,):
+        return f"clip_rigs has {cr.shape} entries for {num_clips} clips"
+    if num_clips and (cr.min() < 0 or cr.max() >= n):
+        return f"clip_rigs out of range 0..{n - 1}"
+    return ""
+
+
+def elapsed_ms(t0: float) -> float:
+    return round((time.perf_counter() - t0) * 1e3, 1)
