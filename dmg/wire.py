@@ -2,23 +2,28 @@
 
 The edge of the service: protobuf in, :mod:`dmg.synthesis.request` types out (and back for
 results). Only what the wire form alone can get wrong is checked here (pose oneof unset, flat
-array lengths, NaN/Inf before reshaping, oversize before converting, a pose skeleton that does
-not fit the database); every semantic check is :func:`dmg.synthesis.request.validate`'s. A
-refused request raises :class:`RequestProblem` with the gRPC status code and the field in the
-*keys-file spelling* (``keyframes[2].clip``, ``keyframes[1].pose.local_rotations_wxyz``,
-``options.k``, ``skeleton``), the same name a local run reports.
+array lengths, NaN/Inf before reshaping, oversize before converting, a pose skeleton's array
+shapes, joint-map entries of the wrong arity); every semantic check is
+:func:`dmg.synthesis.request.validate`'s (a pose skeleton of any humanoid topology is mapped
+onto the roles there). A refused request raises :class:`RequestProblem` with the gRPC status
+code and the field in the *keys-file spelling* (``keyframes[2].clip``,
+``keyframes[1].pose.local_rotations_wxyz``, ``options.k``, ``options.fps``), the same name a
+local run reports; the keys' skeleton and its joint map are the wire's ``pose_skeleton`` and
+``joint_map`` (``joint_map[hand_l]``), the fields a wire client set.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import grpc
 import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.motion.rigmap import CHAIN_ROLES, REQUIRED_ROLES, ROLES
 from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import Segment
 from dmg.synthesis.diagnostics import PairDiagnostics
@@ -32,6 +37,7 @@ from dmg.synthesis.request import (
     SynthesisOptions,
     validate,
 )
+from dmg.synthesis.rig import needs_rig
 from dmg.v1 import dmg_pb2 as pb
 
 DiagnosticScalar = float | int | bool | str
@@ -160,6 +166,7 @@ class ParsedRequest:
     keyframes: list[Keyframe]
     options: SynthesisOptions
     skeleton: Skeleton | None  # of the explicit poses; None: the database's
+    joint_map: dict[str, Any] | None = None  # role overrides of `skeleton`
 
 
 def _flat(values: Sequence[float], n: int, field: str, what: str) -> NDArray[np.float64]:
@@ -204,11 +211,15 @@ def keyframe_from_proto(key: pb.Keyframe, i: int, num_joints: int) -> Keyframe:
     return Keyframe(time_s=key.time_s, pose=pose, placement=placement)
 
 
-def keyframes_from_proto(db: Database, keys: Sequence[pb.Keyframe]) -> list[Keyframe]:
-    """``repeated Keyframe`` as :class:`Keyframe` s (see the module doc for what is checked)."""
+def keyframes_from_proto(
+    db: Database, keys: Sequence[pb.Keyframe], skeleton: Skeleton | None = None
+) -> list[Keyframe]:
+    """``repeated Keyframe`` as :class:`Keyframe` s (see the module doc for what is checked);
+    explicit poses have the joints of ``skeleton`` (default the database's)."""
     if len(keys) > MAX_KEYS:  # before converting a huge request
         raise invalid("keyframes", f"at most {MAX_KEYS} keyframes, got {len(keys)}")
-    return [keyframe_from_proto(key, i, db.num_joints) for i, key in enumerate(keys)]
+    j = db.num_joints if skeleton is None else skeleton.num_joints
+    return [keyframe_from_proto(key, i, j) for i, key in enumerate(keys)]
 
 
 def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
@@ -226,27 +237,61 @@ def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
             raise invalid(f"options.labels[{key}]", "list at least one allowed value")
         out.labels[key] = values
     out.exclude_clips = list(opts.exclude_clips)
+    if opts.HasField("fps"):
+        out.fps = float(opts.fps)  # range checked by validate (options.fps)
     return out
 
 
 def pose_skeleton_from_proto(db: Database, msg: pb.Skeleton) -> Skeleton:
-    """The request's pose skeleton, which must have the database's joints, parents and root."""
+    """The request's pose skeleton: any topology (validate maps it onto the roles); one with
+    the database's joints and parents must also have its motion root."""
     try:
         skel = skeleton_from_proto(msg)
     except ValueError as e:
-        raise invalid("skeleton", str(e)) from None
-    if skel.topology_key() != db.skeleton.topology_key():
+        raise invalid("pose_skeleton", str(e)) from None
+    if skel.topology_key() == db.skeleton.topology_key() and skel.root != db.skeleton.root:
         raise invalid(
-            "skeleton",
-            f"joints and parents must equal the database's ({skel.num_joints} joints given, "
-            f"{db.skeleton.num_joints} in the database)",
-        )
-    if skel.root != db.skeleton.root:
-        raise invalid(
-            "skeleton", f"the motion root must be the database's joint {db.skeleton.root}, "
-            f"got {skel.root}"
+            "pose_skeleton", f"the motion root must be the database's joint "
+            f"{db.skeleton.root}, got {skel.root}"
         )
     return skel
+
+
+def joint_map_from_proto(msg: Mapping[str, pb.RoleJoints]) -> dict[str, Any]:
+    """A wire joint map as the overrides :func:`dmg.motion.rigmap.find_joint_map` takes: a
+    list of names for the chain roles, one name (or None: absent) for the others."""
+    out: dict[str, Any] = {}
+    for role in sorted(msg):
+        f = f"joint_map[{role}]"
+        if role not in ROLES:
+            raise invalid(f, f"unknown role; roles: {', '.join(ROLES)}")
+        joints = [str(j) for j in msg[role].joints]
+        if role in CHAIN_ROLES:
+            out[role] = joints
+        elif len(joints) > 1:
+            raise invalid(f, f"takes one joint name, got {len(joints)}")
+        elif not joints and role in REQUIRED_ROLES:
+            raise invalid(f, "is required: give its joint")
+        else:
+            out[role] = joints[0] if joints else None
+    return out
+
+
+def joint_map_to_proto(
+    overrides: Mapping[str, Any], target: MutableMapping[str, pb.RoleJoints]
+) -> None:
+    """Overrides (role -> name, list of names, or None) into a wire ``joint_map``."""
+    for role, v in overrides.items():
+        names = [] if v is None else [v] if isinstance(v, str) else list(v)
+        target[role].joints.extend(str(n) for n in names)
+
+
+def _wire_field(field: str) -> str:
+    """A library field name as the wire client set it: the keys' ``skeleton`` is the
+    request's ``pose_skeleton``."""
+    if field == "skeleton" or field.startswith("skeleton."):
+        return "pose_" + field
+    return field
 
 
 def _check_usable(db: Database, options: SynthesisOptions) -> None:
@@ -270,26 +315,42 @@ def parse_request(
 ) -> ParsedRequest:
     """A request as library types, checked by the wire rules and then by :func:`validate`;
     raises :class:`RequestProblem`."""
-    keyframes = keyframes_from_proto(db, request.keyframes)
-    options = options_from_proto(request.options)
     skeleton = (
         pose_skeleton_from_proto(db, request.pose_skeleton)
         if request.HasField("pose_skeleton")
         else None
     )
+    keyframes = keyframes_from_proto(db, request.keyframes, skeleton)
+    options = options_from_proto(request.options)
+    joint_map = joint_map_from_proto(request.joint_map) or None
+    if joint_map is not None and skeleton is None:
+        raise invalid("joint_map", "a joint map needs the pose_skeleton it maps")
     try:
-        validate(db, keyframes, options, skeleton=skeleton)
+        validate(db, keyframes, options, skeleton=skeleton, joint_map=joint_map)
     except RequestError as e:
-        raise problem_from_request_error(e) from None
+        p = problem_from_request_error(e)
+        raise RequestProblem(p.code, _wire_field(p.field), p.problem) from None
     _check_usable(db, options)
-    return ParsedRequest(keyframes, options, skeleton)
+    return ParsedRequest(keyframes, options, skeleton, joint_map)
+
+
+def output_fps(db: Database, options: SynthesisOptions) -> float:
+    """Frames per second of the output: ``options.fps``, else the database's."""
+    return float(db.fps if options.fps is None else options.fps)
 
 
 def stream_skeleton(
-    db: Database, keyframes: Sequence[Keyframe], pose_skeleton: Skeleton | None = None
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    pose_skeleton: Skeleton | None = None,
+    options: SynthesisOptions | None = None,
 ) -> Skeleton:
-    """Skeleton of the streamed frames: the first keyframe's (its bone-length variant for a
+    """Skeleton of the streamed frames, as :func:`dmg.synthesis.synthesize` gives them: the
+    keys' rig for a foreign pose skeleton or another output rate (the pose skeleton, else the
+    database's reference), otherwise the first keyframe's (its bone-length variant for a
     database frame, the pose skeleton for an explicit pose)."""
+    if needs_rig(db, pose_skeleton, options or SynthesisOptions()):
+        return pose_skeleton if pose_skeleton is not None else db.skeleton
     k0 = keyframes[0]
     if k0.clip is not None:
         c = db.clip_index(k0.clip)
@@ -327,6 +388,8 @@ def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
     for key, values in options.labels.items():
         msg.labels[key].values.extend(values)
     msg.exclude_clips.extend(options.exclude_clips)
+    if options.fps is not None:
+        msg.fps = float(options.fps)
     return msg
 
 

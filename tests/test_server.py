@@ -301,7 +301,7 @@ BAD_REQUESTS = [
          "options.labels[style]"),
     _bad(lambda r, j: r.pose_skeleton.CopyFrom(pb.Skeleton(
         joint_names=["a", "b"], parent_indices=[-1, 0], rest_offsets=[0.0] * 6)), INVALID,
-         "skeleton"),
+         "pose_skeleton"),
     _bad(lambda r, j: r.options.exclude_clips.append("no-such-clip"), NOT_FOUND,
          "options.exclude_clips[0]"),
 ]

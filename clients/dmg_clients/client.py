@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator, Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import grpc
 import numpy as np
@@ -300,14 +300,14 @@ def _request(
     keyframes: Sequence[Keyframe],
     options: SynthesisOptions | None,
     skeleton: Skeleton | None,
-    joint_map: Mapping[str, str] | None = None,
+    joint_map: Mapping[str, Any] | None = None,
 ) -> pb.SynthesizeRequest:
     req = pb.SynthesizeRequest(
         keyframes=[keyframe_to_proto(k) for k in keyframes], options=options_to_proto(options)
     )
     if skeleton is not None:
         req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
-    req.joint_map.update(joint_map or {})
+    wire.joint_map_to_proto(joint_map or {}, req.joint_map)
     return req
 
 
@@ -398,14 +398,15 @@ class DmgClient:
         options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
-        joint_map: Mapping[str, str] | None = None,
+        joint_map: Mapping[str, Any] | None = None,
     ) -> SynthesisStream:
         """Start a ``Synthesize`` call; iterate the result for events as they arrive.
 
         ``skeleton``: the rig of explicit-pose keys, any humanoid (default the database's);
-        the output is on it. ``joint_map``: role -> joint name of ``skeleton`` where the
-        automatic map needs help. The output rate is ``options.fps`` (default the
-        database's)."""
+        the output is on it. ``joint_map``: role -> joint name of ``skeleton`` (a list for
+        ``spine``/``neck``, None for an absent optional role; the joint-map file's
+        ``roles``) where the automatic map needs help. The output rate is ``options.fps``
+        (default the database's)."""
         return self.synthesize_request(
             _request(keyframes, options, skeleton, joint_map), timeout
         )
@@ -423,7 +424,7 @@ class DmgClient:
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,
-        joint_map: Mapping[str, str] | None = None,
+        joint_map: Mapping[str, Any] | None = None,
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
         events = _Collector(on_event)
@@ -439,7 +440,7 @@ class DmgClient:
         timeout: float | None = None,
         on_progress: Callable[[ExportProgress], None] | None = None,
         skeleton: Skeleton | None = None,
-        joint_map: Mapping[str, str] | None = None,
+        joint_map: Mapping[str, Any] | None = None,
     ) -> bytes:
         """Synthesize on the server and return the UsdSkel file (``fmt`` ``usdc``/``usda``)."""
         if fmt not in _USD_FORMATS:
@@ -451,7 +452,7 @@ class DmgClient:
         )
         if skeleton is not None:
             req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
-        req.joint_map.update(joint_map or {})
+        wire.joint_map_to_proto(joint_map or {}, req.joint_map)
         chunks: list[bytes] = []
         try:
             for msg in self.stub.ExportUsd(req, timeout=self._timeout(timeout)):
@@ -527,7 +528,7 @@ class AsyncDmgClient:
         options: SynthesisOptions | None = None,
         timeout: float | None = None,
         skeleton: Skeleton | None = None,
-        joint_map: Mapping[str, str] | None = None,
+        joint_map: Mapping[str, Any] | None = None,
     ) -> AsyncIterator[StreamEvent]:
         """Events of one ``Synthesize`` call as they arrive (see :meth:`DmgClient.synthesize`)."""
         call = self.stub.Synthesize(
@@ -550,7 +551,7 @@ class AsyncDmgClient:
         timeout: float | None = None,
         on_event: Callable[[StreamEvent], None] | None = None,
         skeleton: Skeleton | None = None,
-        joint_map: Mapping[str, str] | None = None,
+        joint_map: Mapping[str, Any] | None = None,
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
         events = _Collector(on_event)

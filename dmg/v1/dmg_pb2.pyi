@@ -205,8 +205,8 @@ class SynthesizeRequest(_message.Message):
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
-        value: str
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+        value: RoleJoints
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[RoleJoints, _Mapping]] = ...) -> None: ...
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     POSE_SKELETON_FIELD_NUMBER: _ClassVar[int]
@@ -214,8 +214,14 @@ class SynthesizeRequest(_message.Message):
     keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
     options: SynthesisOptions
     pose_skeleton: Skeleton
-    joint_map: _containers.ScalarMap[str, str]
-    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    joint_map: _containers.MessageMap[str, RoleJoints]
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, RoleJoints]] = ...) -> None: ...
+
+class RoleJoints(_message.Message):
+    __slots__ = ("joints",)
+    JOINTS_FIELD_NUMBER: _ClassVar[int]
+    joints: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, joints: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
     __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason")
@@ -343,8 +349,8 @@ class ExportUsdRequest(_message.Message):
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
-        value: str
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+        value: RoleJoints
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[RoleJoints, _Mapping]] = ...) -> None: ...
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     OPTIONS_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
@@ -354,8 +360,8 @@ class ExportUsdRequest(_message.Message):
     options: SynthesisOptions
     format: UsdFormat
     pose_skeleton: Skeleton
-    joint_map: _containers.ScalarMap[str, str]
-    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., format: _Optional[_Union[UsdFormat, str]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, str]] = ...) -> None: ...
+    joint_map: _containers.MessageMap[str, RoleJoints]
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., format: _Optional[_Union[UsdFormat, str]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ..., joint_map: _Optional[_Mapping[str, RoleJoints]] = ...) -> None: ...
 
 class ExportProgress(_message.Message):
     __slots__ = ("pair_index", "pair_count", "connected", "frame_count", "diagnostics", "compute_time_s", "pair_diagnostics")

@@ -286,9 +286,11 @@ class DmgServicer:
                 _abort_code(context, r.code, r.message)
             spec: JobSpec
             if isinstance(request, pb.ExportUsdRequest):
-                spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt)
+                spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt,
+                                 parsed.joint_map)
             else:
-                spec = SynthesizeJob(parsed.keyframes, parsed.options, parsed.skeleton)
+                spec = SynthesizeJob(parsed.keyframes, parsed.options, parsed.skeleton,
+                                     parsed.joint_map)
                 yield from _hand_over(context, call,
                                       pb.SynthesizeResponse(header=self._header(db, parsed)))
             yield from self._run(context, call, pool, spec)
@@ -297,10 +299,11 @@ class DmgServicer:
 
     @staticmethod
     def _header(db: Database, parsed: ParsedRequest) -> pb.SynthesisHeader:
-        skeleton = wire.stream_skeleton(db, parsed.keyframes, parsed.skeleton)
+        # The output rig and rate (#15): the pose skeleton's, at options.fps when set.
+        skeleton = wire.stream_skeleton(db, parsed.keyframes, parsed.skeleton, parsed.options)
         return pb.SynthesisHeader(
             skeleton=wire.skeleton_to_proto(skeleton),
-            fps=float(db.fps),
+            fps=wire.output_fps(db, parsed.options),
             pair_count=len(parsed.keyframes) - 1,
             keyframe_count=len(parsed.keyframes),
         )
@@ -376,15 +379,20 @@ def check_size(
     ``keyframes``: the same request would never fit); its search budget and frames."""
     keys = parsed.keyframes
     span_s = float(keys[-1].time_s - keys[0].time_s) if keys else 0.0
-    frames = int(span_s * float(db.fps)) + 1
+    # Frames at the output rate (options.fps, #15), on the database rig or the keys' (more
+    # joints costs more per frame): whichever is larger.
+    fps = max(float(db.fps), wire.output_fps(db, parsed.options))
+    frames = int(span_s * fps) + 1
     if frames > limits.max_frames:
         raise wire.invalid(
             "keyframes",
-            f"the keys span {span_s:.1f} s = {frames} frames at {float(db.fps):g} fps; the "
+            f"the keys span {span_s:.1f} s = {frames} frames at {fps:g} fps; the "
             f"server synthesizes at most {limits.max_frames} frames per call",
         )
     per_frame = BYTES_PER_JOINT_FRAME.get(fmt, BYTES_PER_JOINT_FRAME[""])
-    estimate = frames * len(db.skeleton.names) * per_frame
+    joints = max(db.skeleton.num_joints,
+                 parsed.skeleton.num_joints if parsed.skeleton is not None else 0)
+    estimate = frames * joints * per_frame
     if estimate > limits.max_call_mb * 2**20:
         raise wire.invalid(
             "keyframes",

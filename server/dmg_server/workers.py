@@ -38,7 +38,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import NoReturn, TypedDict
+from typing import Any, NoReturn, TypedDict
 
 from dmg import wire
 from dmg.index import Database
@@ -65,6 +65,7 @@ class SynthesizeJob:
     keyframes: list[Keyframe]
     options: SynthesisOptions
     skeleton: Skeleton | None
+    joint_map: dict[str, Any] | None = None  # role overrides of `skeleton` (rigmap)
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ class ExportJob:
     options: SynthesisOptions
     skeleton: Skeleton | None
     fmt: str
+    joint_map: dict[str, Any] | None = None
 
 
 JobSpec = SynthesizeJob | ExportJob
@@ -281,7 +283,7 @@ def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Even
     byte_count = 0
     try:
         for seg in synthesize(db, spec.keyframes, spec.options, stop_event=stop,
-                              skeleton=spec.skeleton):
+                              skeleton=spec.skeleton, joint_map=spec.joint_map):
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             if stop.is_set():
