@@ -155,10 +155,12 @@ def test_mixing_files_and_folders(cmu_dir, bandai1_dir):
     assert len(find_sources([data, data / "dataset-1_walk_normal_001.bvh"])) == BANDAI1_CLIPS
 
 
-def test_mixing_topologies_raises(cmu_dir, bandai1_dir):
+def test_mixing_topologies_builds_one_index_of_two_rigs(cmu_dir, bandai1_dir):
+    # #15: the CMU clip is stored retargeted onto the Bandai skeleton (tests/test_mixed_index).
     paths = [bandai1_dir / "data" / "dataset-1_walk_normal_001.bvh", cmu_dir / "02" / "02_01.amc"]
-    with pytest.raises(DatabaseError, match="topology"):
-        Database.build(paths, progress=False, workers=1)
+    db = Database.build(paths, progress=False, workers=1)
+    assert db.skeleton.num_joints == 22 and db.fps == 30.0
+    assert [r.skeleton.num_joints for r in db.rigs] == [22, 31]
 
 
 def test_build_bad_paths(tmp_path):

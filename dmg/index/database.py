@@ -33,6 +33,7 @@ from dmg.index.fileformat import (
 )
 from dmg.index.knn import FeatureIndex
 from dmg.index.labels import clip_labels
+from dmg.index.rigs import unify
 from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
@@ -138,9 +139,16 @@ class Database(ClipStore):
                 f"no usable motion file among {len(files)}: {listed}"
                 + (f"; and {more} more" if more > 0 else "")
             )
+        # Clips of several rigs: all onto one (dmg.index.rigs).
+        clips, off_rig, rig_meta = unify(clips, role_overrides)
+        skipped = [*skipped, *off_rig]
+        if not clips:
+            raise DatabaseError("no usable motion file: " + "; ".join(
+                s.problem for s in skipped[:MAX_SKIPPED_LISTED]))
         for s in skipped:
             log.warning("skipped %s", s.problem)
-        db = cls(*_build.assemble(clips, role_overrides))
+        arrays, meta = _build.assemble(clips, role_overrides)
+        db = cls(arrays, {**meta, **rig_meta})
         db.skipped = skipped
         db.meta["skipped_sources"] = [{"source": s.source, "problem": s.problem}
                                       for s in skipped]
@@ -153,9 +161,14 @@ class Database(ClipStore):
     def from_motions(
         cls, motions: Sequence[Motion], role_overrides: dict[str, str] | None = None
     ) -> Database:
-        """Index motions already in memory (tests, USD sources, augmented data)."""
+        """Index motions already in memory (tests, USD sources, augmented data); motions on
+        several rigs are retargeted onto one (:mod:`dmg.index.rigs`)."""
         clips = _build.clips_from_motions(motions, role_overrides)
-        return cls(*_build.assemble(clips, role_overrides))
+        clips, off_rig, rig_meta = unify(clips, role_overrides)
+        if off_rig:
+            raise DatabaseError(off_rig[0].problem)
+        arrays, meta = _build.assemble(clips, role_overrides)
+        return cls(arrays, {**meta, **rig_meta})
 
     # ---- persistence -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:

@@ -2,8 +2,8 @@
 
 A *rig* is a joint topology (names, parents, motion root). ``dmg index build`` may mix rigs
 (Bandai Namco's 22-joint BVH skeleton and CMU's 31-joint ASF one): :func:`unify` stores every
-clip on one *canonical* rig, the rig holding the most frames (the first one on a tie), with
-clips of the other rigs retargeted onto it (:func:`dmg.motion.retarget.retarget`: rest poses
+clip on one *canonical* rig, the rig holding the most motion time (the first one on a tie), with
+clips of the other rigs retargeted onto it (:class:`dmg.motion.retarget.Retargeter`: rest poses
 aligned, world-space rotation changes copied, root translation scaled by the hip-height
 ratio) and resampled to its frame rate. The store, the kNN index, the search, blend and
 refinement then see one skeleton, as for a single-rig database; keys on any rig are mapped
@@ -34,7 +34,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dmg.motion.skeleton import Skeleton
+from dmg.index.build import Clip, Skipped, analyse
+from dmg.index.errors import DatabaseError
+from dmg.motion import rotations as rot
+from dmg.motion.resample import resample
+from dmg.motion.retarget import Retargeter
+from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
+from dmg.motion.roles import JointRoles
+from dmg.motion.skeleton import Motion, Skeleton
 
 log = logging.getLogger(__name__)
 
@@ -96,14 +103,18 @@ def group_rigs(
     """The rigs of clips with these skeletons (in order of first appearance) and each
     clip's rig index ``(C,) int32``. Rig names are the source format and the joint count
     (``bvh-22j``, ``asf-amc-31j``), numbered when two rigs would share one."""
-    first: dict[_Topology, int] = {}
+    rig_of: dict[_Topology, int] = {}
+    first_clip: list[int] = []
     clip_rig = np.empty(len(skeletons), dtype=np.int32)
     for i, s in enumerate(skeletons):
-        clip_rig[i] = first.setdefault(topology(s), len(first))
-    counts = np.bincount(clip_rig, minlength=len(first))
+        r = rig_of.setdefault(topology(s), len(rig_of))
+        if r == len(first_clip):
+            first_clip.append(i)
+        clip_rig[i] = r
+    counts = np.bincount(clip_rig, minlength=len(rig_of))
     rigs: list[Rig] = []
     taken: set[str] = set()
-    for r, i in enumerate(first.values()):
+    for r, i in enumerate(first_clip):
         fmt = formats[i] or Path(sources[i]).suffix.lstrip(".")
         base = f"{fmt.replace('/', '-') or 'rig'}-{skeletons[i].num_joints}j"
         name, n = base, 1
@@ -153,5 +164,94 @@ def check_rigs(meta: Mapping[str, Any], num_clips: int) -> str:
     return ""
 
 
-def elapsed_ms(t0: float) -> float:
-    return round((time.perf_counter() - t0) * 1e3, 1)
+def unify(
+    clips: Sequence[Clip], role_overrides: dict[str, str] | None = None
+) -> tuple[list[Clip], list[Skipped], dict[str, Any]]:
+    """Every clip on one rig (see the module doc): ``(clips, skipped, meta entries)``.
+
+    Clips of the canonical rig (most seconds of motion) pass unchanged; the others are
+    retargeted onto its skeleton (its first clip's bone lengths), resampled to its frame rate
+    (first and last frame exact) and analysed again (features, contacts). A rig whose joints
+    cannot be mapped onto the roles has its clips skipped, with the mapping's reason;
+    ``meta`` records the rigs that have clips in the database, the canonical one and the
+    retargeting time.
+    """
+    if not clips:
+        return [], [], {}
+    rigs, clip_rig = group_rigs(
+        [c.skeleton for c in clips], [c.source for c in clips],
+        [c.units.format if c.units is not None else "" for c in clips],
+    )
+    if len(rigs) == 1:
+        return list(clips), [], rigs_meta(rigs, clip_rig)
+    t0 = time.perf_counter()
+    # The canonical rig holds the most motion time (frames would favour 120 fps rigs).
+    seconds = np.bincount(clip_rig, weights=[c.lrot.shape[0] / c.fps for c in clips],
+                          minlength=len(rigs))
+    canon = int(np.argmax(seconds))  # first on a tie
+    first = int(np.flatnonzero(clip_rig == canon)[0])
+    target, fps = clips[first].skeleton, clips[first].fps
+    try:
+        target_map = find_joint_map(target)
+    except RigMapError as e:
+        raise DatabaseError(f"{clips[first].source}: the canonical rig {rigs[canon].name} "
+                            f"cannot be mapped onto the roles: {e}") from None
+    target_roles = JointRoles.from_skeleton(target, role_overrides)
+    maps: dict[int, JointMap | RigMapError] = {}
+    retargeters: dict[bytes, Retargeter] = {}
+    out: list[Clip] = []
+    skipped: list[Skipped] = []
+    kept = np.zeros(len(clips), dtype=bool)
+    for i, c in enumerate(clips):
+        r = int(clip_rig[i])
+        if r == canon:
+            out.append(c)
+            kept[i] = True
+            continue
+        if r not in maps:
+            try:
+                maps[r] = find_joint_map(c.skeleton)
+            except RigMapError as e:
+                maps[r] = e
+        jm = maps[r]
+        if isinstance(jm, RigMapError):
+            skipped.append(Skipped(c.source, f"{c.source}: rig {rigs[r].name} cannot be "
+                                   f"retargeted onto {rigs[canon].name}: {jm}"))
+            continue
+        key = np.asarray(c.skeleton.offsets).tobytes() + bytes([r % 256])
+        if key not in retargeters:  # one per performer (bone lengths) of the rig
+            retargeters[key] = Retargeter(c.skeleton, target, jm, target_map)
+        out.append(_retargeted(c, retargeters[key], fps, role_overrides, target_roles))
+        kept[i] = True
+    log.info("retargeted %d clip(s) of %d other rig(s) onto %s in %.2f s",
+             int(np.sum(clip_rig != canon)), len(rigs) - 1, rigs[canon].name,
+             time.perf_counter() - t0)
+    # Rigs in first-appearance order, counted over the clips that made it in.
+    counts = np.bincount(clip_rig[kept], minlength=len(rigs))
+    rigs = [Rig(g.name, g.skeleton, g.source, int(n)) for g, n in zip(rigs, counts, strict=True)]
+    used = [g for g in range(len(rigs)) if counts[g] > 0]
+    renum = {g: n for n, g in enumerate(used)}
+    meta = rigs_meta([rigs[g] for g in used], np.array([renum[int(g)] for g in clip_rig[kept]]))
+    meta["canonical_rig"] = rigs[canon].name
+    meta["retarget_time_s"] = round(time.perf_counter() - t0, 3)
+    return out, skipped, meta
+
+
+def _retargeted(
+    c: Clip, rt: Retargeter, fps: float, role_overrides: dict[str, str] | None,
+    roles: JointRoles,
+) -> Clip:
+    """Clip ``c`` moved onto ``rt.target`` at ``fps``, analysed again."""
+    lrot, root = rt.transfer(c.lrot, c.rpos)
+    m = Motion(rt.target, rot.normalize(lrot), root, c.fps)
+    if abs(c.fps - fps) > 1e-3 * fps:
+        m, _ = resample(m, fps)
+    lrot32 = np.asarray(m.local_rotations, np.float32)
+    rpos32 = np.asarray(m.root_positions, np.float32)
+    _, gpos = rot.fk(lrot32, rt.target.local_positions(rpos32), rt.target.parents)
+    out = Clip(
+        name=c.name, source=c.source, labels=dict(c.labels), fps=float(fps),
+        skeleton=rt.target, lrot=lrot32, rpos=rpos32, gpos=gpos.astype(np.float32),
+        units=c.units,
+    )
+    return analyse(out, role_overrides, roles)
