@@ -57,17 +57,40 @@ def _pxr():
 
 
 def _prim_name(name: str) -> str:
-    """A valid USD prim identifier from a clip name (``dataset-1_walk`` -> ``dataset_1_walk``)."""
-    out = "".join(c if c.isalnum() or c == "_" else "_" for c in name) or "Motion"
+    """A valid USD prim identifier from a clip or joint name (``dataset-1_walk`` ->
+    ``dataset_1_walk``, ``mixamorig:Hips`` -> ``mixamorig_Hips``, ``thigh.L`` -> ``thigh_L``).
+
+    ASCII letters, digits and ``_`` only: OpenUSD accepts UTF-8 identifiers, DCC importers
+    (Blender) do not all do.
+    """
+    out = "".join(c if c.isascii() and (c.isalnum() or c == "_") else "_" for c in name)
+    out = out or "_"
     return out if not out[0].isdigit() else f"_{out}"
 
 
 def joint_paths(skeleton: Skeleton) -> list[str]:
-    """UsdSkel joint paths in topological order, e.g. ``joint_Root/Hips/Spine``."""
-    names = [_prim_name(n) for n in skeleton.names]
+    """UsdSkel joint paths in topological order, e.g. ``joint_Root/Hips/Spine``.
+
+    Each path element is the joint's name made a valid identifier (:func:`_prim_name`), and
+    unique over the whole skeleton, not only among siblings: Blender names its bones after
+    the last path element and an armature's bone names must be unique, so ``thigh.L`` and
+    ``thigh_L`` in one rig become ``thigh_L`` and ``thigh_L_2`` (the first in joint order
+    keeps the plain name; the same skeleton always gets the same paths). The original names
+    go to the Skeleton's ``jointNames`` and come back from :func:`read_usd`.
+    """
+    taken: set[str] = set()
+    elements: list[str] = []
+    for name in skeleton.names:
+        base = _prim_name(name)
+        elem, n = base, 1
+        while elem.lower() in taken:  # case-insensitively: some file systems and DCCs fold
+            n += 1
+            elem = f"{base}_{n}"
+        taken.add(elem.lower())
+        elements.append(elem)
     paths: list[str] = []
     for j, p in enumerate(skeleton.parents):
-        paths.append(names[j] if p < 0 else f"{paths[p]}/{names[j]}")
+        paths.append(elements[j] if p < 0 else f"{paths[p]}/{elements[j]}")
     return paths
 
 
@@ -100,11 +123,23 @@ def _basis(up: str) -> NDArray[np.float64]:
     raise ValueError(f"up must be 'Y' or 'Z', got {up!r}")
 
 
-def _check_options(up: str, units: str) -> float:
+def _stage_convention(motion: Motion, up: str | None, units: str | None) -> tuple[str, float]:
+    """``(up axis, metersPerUnit)`` of the stage written for ``motion``.
+
+    Unset (``None``) they are the rig's own, from ``motion.units``: its up axis, and its
+    length unit when it came from a BVH or USD file (a cm BVH rig gives a cm stage). Other
+    sources (ASF's 0.45 inch, synthesized motion) give metres.
+    """
+    up = (up or motion.units.up or "Y").upper()
     _basis(up)
+    if units is None:
+        mpu = float(motion.units.metres_per_unit)
+        if motion.units.format in ("bvh", "usd") and np.isfinite(mpu) and mpu > 0:
+            return up, mpu
+        return up, 1.0
     if units not in _UNITS:
         raise ValueError(f"units must be one of {sorted(_UNITS)}, got {units!r}")
-    return _UNITS[units]
+    return up, _UNITS[units]
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,14 +238,14 @@ def bone_mesh(
 def _build_stage(
     motion: Motion,
     *,
-    up: str = "Y",
-    units: str = "m",
+    up: str | None = None,
+    units: str | None = None,
     mesh: bool = True,
     keyframes: Sequence[int] | None = None,
 ):
     """An in-memory stage holding ``motion`` as UsdSkel."""
     Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt = _pxr()
-    mpu = _check_options(up, units)
+    up, mpu = _stage_convention(motion, up, units)
     skel_def = motion.skeleton
     n_frames, n_joints = motion.num_frames, skel_def.num_joints
     lrot = np.asarray(motion.local_rotations, dtype=np.float64)
@@ -319,8 +354,8 @@ def write_usd(
     path: str | os.PathLike[str],
     motion: Motion,
     *,
-    up: str = "Y",
-    units: str = "m",
+    up: str | None = None,
+    units: str | None = None,
     mesh: bool = True,
     keyframes: Sequence[int] | None = None,
 ) -> None:
@@ -328,6 +363,8 @@ def write_usd(
     atomically.
 
     up: ``"Y"`` or ``"Z"`` stage up axis. units: ``"m"`` or ``"cm"`` (``metersPerUnit``).
+    Unset, both are the rig's own (``motion.units``: a cm Z-up BVH rig gives a cm Z-up
+    stage; synthesized motion without a source, metres Y-up).
     mesh: add a rigidly skinned box-per-bone mesh so any viewer shows the motion.
     keyframes: frame indices to record on the animation (``userProperties:dmg:keyframes``).
     """
