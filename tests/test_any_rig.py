@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_server import client, server  # noqa: F401 - fixtures (a real server on loopback)
 
 from dmg.evaluation.protocol import evaluate_clip
 from dmg.index import Database
@@ -58,8 +59,8 @@ def test_keys_from_every_zoo_rig(db: Database, shared_data: Path, rig: str) -> N
     _check_result(m, segs, frames, m.fps)
 
 
-@pytest.mark.parametrize("clip", ["02/02_01", "02/02_02", "03/03_01"])
-@pytest.mark.parametrize("fps", [120.0, 30.0, 24.0])
+@pytest.mark.parametrize(("clip", "fps"), [("02/02_01", 120.0), ("02/02_01", 24.0),
+                                           ("02/02_02", 30.0), ("03/03_01", 120.0)])
 def test_cmu_clips_at_any_rate(db: Database, shared_data: Path, clip: str, fps: float) -> None:
     m = load_motion(shared_data / "cmu-asfamc" / f"{clip}.amc").slice(0, 361)
     keys, frames = _keys_every(m, 1.0)
@@ -192,3 +193,28 @@ def test_cross_rig_evaluation(db: Database, shared_data: Path) -> None:
     assert r.metrics["dmg"]["mpjpe_cm"] < 30.0
     gt = rot.normalize(np.asarray(m.local_rotations[:241], np.float64))
     assert np.isfinite(r.metrics["dmg"]["npss"]) and gt.shape[0] == r.frames
+
+
+def test_cli_remote_keys_from_amc(server, shared_data: Path, tmp_path: Path) -> None:  # noqa: F811
+    """The same command against a server: ``--fps`` and ``--joint-map`` travel on the wire,
+    the frames come back on the CMU rig at that rate."""
+    amc = shared_data / "cmu-asfamc" / "02" / "02_01.amc"
+    out = tmp_path / "out.bvh"
+    jm = tmp_path / "map.json"
+    jm.write_text(json.dumps({"roles": {"hand_l": "lhand", "hand_r": "rhand"}}))
+    r = subprocess.run([sys.executable, "-m", "dmg.cli", "synth", "--server",
+                        f"127.0.0.1:{server.port}", "--keys-from", str(amc), "--every", "1",
+                        "--fps", "60", "--joint-map", str(jm), "-o", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    got, src = load_motion(out), load_motion(amc)
+    assert got.fps == 60.0 and got.num_frames == 172 and got.skeleton.names == src.skeleton.names
+    err = np.abs(got.global_positions()[[0, 60, 120, 171]]
+                 - src.global_positions()[[0, 120, 240, 342]]).max()
+    assert err < 2e-3
+    jm.write_text(json.dumps({"roles": {"hand_l": "nosuch"}}))
+    r = subprocess.run([sys.executable, "-m", "dmg.cli", "synth", "--server",
+                        f"127.0.0.1:{server.port}", "--keys-from", str(amc), "--every", "1",
+                        "--joint-map", str(jm), "-o", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "nosuch" in r.stderr

@@ -13,7 +13,8 @@ only runs the request on the server, through :class:`dmg_clients.client.DmgClien
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import grpc
 
@@ -42,11 +43,12 @@ def remote_segments(
     options: SynthesisOptions,
     skeleton: Skeleton | None,
     on_event: Callable[[StreamEvent], None],
+    joint_map: Mapping[str, Any] | None = None,
 ) -> Iterator[Segment]:
     """One segment per streamed pair, in pair order; every stream event goes to ``on_event``
-    first (header, pairs, summary)."""
+    first (header, pairs, summary). ``joint_map``: role overrides of ``skeleton``."""
     header: StreamHeader | None = None
-    for ev in client.synthesize(keyframes, options, skeleton=skeleton):
+    for ev in client.synthesize(keyframes, options, skeleton=skeleton, joint_map=joint_map):
         on_event(ev)
         if isinstance(ev, PairEvent):
             if header is None:  # the server always sends the header first
@@ -63,10 +65,11 @@ def remote_export(
     skeleton: Skeleton | None,
     fmt: str,
     on_progress: Callable[[ExportProgress], None],
+    joint_map: Mapping[str, Any] | None = None,
 ) -> bytes:
     """The UsdSkel file (``fmt`` "usda" or "usdc") the server writes for the request."""
     return client.export_usd(keyframes, options, fmt=fmt, on_progress=on_progress,
-                             skeleton=skeleton)
+                             skeleton=skeleton, joint_map=joint_map)
 
 
 def refusal(server: str, e: DmgRpcError) -> tuple[str, int]:

@@ -375,7 +375,7 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
         progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
         if suffix == ".bvh" or args.preview:
             segments = list(remote_segments(
-                client, req.keyframes, req.options, req.skeleton, progress.event
+                client, req.keyframes, req.options, req.skeleton, progress.event, req.joint_map
             ))
             progress.summary(time.time())  # a no-op: the server's summary came last
             motion = _save(segments, out, req.units)
@@ -386,7 +386,8 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
             progress.event(p)
 
         fmt = "usda" if suffix == ".usda" else "usdc"
-        data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress)
+        data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress,
+                             req.joint_map)
         progress.summary(time.time())  # ExportUsd's summary is not passed on by the client
         try:
             with atomic_write(out, "wb") as f:
