@@ -1,0 +1,86 @@
+"""What real motion of a label does, measured once per database: the per-joint snap
+thresholds of :mod:`dmg.motion.snaps` for the clips of each content label.
+
+"Real motion" is the database's own clips of the label. Thresholds are computed lazily, the
+first time a label is asked for, on an evenly spaced sample of at most
+:data:`SAMPLE_FRAMES` of the label's frames (each measured with its own neighbours, never
+across a clip boundary), and cached per database and label for the life of the
+:class:`~dmg.index.store.ClipStore` object. Sampling reads ~3 x 30,000 rows of the
+memory-mapped ``global_positions``, a few milliseconds, instead of paging in all of them.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from collections.abc import Iterable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.index.store import ClipStore
+from dmg.motion import snaps
+
+# At most this many frames per label are measured: the 99.9th percentile of 30,000 samples
+# rests on the 30 largest, which is stable to a few percent.
+SAMPLE_FRAMES = 30_000
+LABEL_KEY = "content"  # the label whose clips are "real motion of the same label"
+
+_cache: weakref.WeakKeyDictionary[ClipStore, dict[str | None, NDArray[np.float64]]] = (
+    weakref.WeakKeyDictionary()
+)
+_lock = threading.Lock()
+
+
+def _label_clips(db: ClipStore, value: str | None) -> NDArray[np.bool_]:
+    """``(C,) bool`` clips whose :data:`LABEL_KEY` is ``value`` (all clips for None)."""
+    if value is None:
+        return np.ones(db.num_clips, bool)
+    return np.array([lab.get(LABEL_KEY) == value for lab in db.clip_labels], bool)
+
+
+def _measure(db: ClipStore, clips: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """Thresholds ``(J,)`` m/s^2 from a sample of the frames of ``clips``."""
+    s = snaps.stride(db.fps)
+    f = np.arange(db.num_frames)
+    ids = np.asarray(db.clip_ids)
+    since_start = f - np.asarray(db.clip_starts)[ids]
+    ok = clips[ids] & (since_start >= s) & (np.asarray(db.frames_to_end) >= s)
+    centres = np.flatnonzero(ok)
+    if centres.size == 0:
+        raise ValueError("no clip of the label is long enough for an acceleration")
+    if centres.size > SAMPLE_FRAMES:
+        centres = centres[np.linspace(0, centres.size - 1, SAMPLE_FRAMES).astype(np.int64)]
+    g = db.global_positions
+    p0 = np.asarray(g[centres - s], np.float64)
+    p1 = np.asarray(g[centres], np.float64)
+    p2 = np.asarray(g[centres + s], np.float64)
+    acc = np.linalg.norm(p2 - 2.0 * p1 + p0, axis=-1) * (db.fps / s) ** 2
+    return snaps.thresholds_from_accelerations(acc)
+
+
+def label_thresholds(db: ClipStore, value: str | None) -> NDArray[np.float64]:
+    """Per-joint snap thresholds ``(J,)`` m/s^2 of the clips whose content label is
+    ``value`` (None or a label no clip has: every clip of the database). Cached."""
+    with _lock:
+        per_db = _cache.setdefault(db, {})
+        if value in per_db:
+            return per_db[value]
+    clips = _label_clips(db, value)
+    if not clips.any():
+        return label_thresholds(db, None)
+    thr = _measure(db, clips)
+    thr.setflags(write=False)
+    with _lock:
+        _cache.setdefault(db, {})[value] = thr
+    return thr
+
+
+def clip_thresholds(db: ClipStore, clips: Iterable[int]) -> NDArray[np.float64]:
+    """Snap thresholds ``(J,)`` m/s^2 for motion made of these database clips: per joint the
+    largest threshold of their content labels (a walk that turns into a run may accelerate
+    as a run does). No clip (a path of keys alone): every clip of the database."""
+    values = sorted({db.clip_labels[int(c)].get(LABEL_KEY) or "" for c in clips})
+    if not values:
+        return label_thresholds(db, None)
+    return np.max([label_thresholds(db, v or None) for v in values], axis=0)
