@@ -9,6 +9,8 @@ All take global positions ``(F, J, 3)`` metres and/or global rotations ``(F, J, 
 - foot skate: :func:`foot_skate_cm_s`, horizontal foot speed weighted by nearness to the floor
   level of :func:`dmg.motion.contacts.floor_levels`;
 - smoothness: :func:`acceleration_p99` (compared against ground truth's by the protocol);
+- snaps: :func:`snaps_against`, the frames where a joint accelerates beyond 1.5x the 99.9th
+  percentile of that joint in real motion (:mod:`dmg.motion.snaps`);
 - keys: :func:`max_key_error_m`, how far the output is from the poses it was keyed with.
 """
 
@@ -18,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 
 
 def l2p_cm(a: NDArray[np.floating], b: NDArray[np.floating]) -> float:
@@ -75,6 +78,14 @@ def acceleration_p99(gpos: NDArray[np.floating], fps: float) -> float:
         return 0.0
     acc = (p[2:] - 2 * p[1:-1] + p[:-2]) * fps * fps
     return float(np.percentile(np.linalg.norm(acc, axis=-1), 99.0))
+
+
+def snaps_against(
+    gpos: NDArray[np.floating], reference_gpos: NDArray[np.floating], fps: float
+) -> snaps.Snaps:
+    """Snap frames of ``gpos (F, J, 3)`` metres, thresholds from the real motion
+    ``reference_gpos (F', J, 3)`` (ground truth), both at ``fps``."""
+    return snaps.find_snaps(gpos, fps, snaps.joint_thresholds([(reference_gpos, fps)]))
 
 
 def max_key_error_m(gpos: NDArray[np.floating], key_gpos: NDArray[np.floating]) -> float:

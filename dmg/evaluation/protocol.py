@@ -20,9 +20,15 @@ Protocol, per held-out clip and gap:
    over the in-between frames (keys excluded); NPSS over each window strictly between two
    keys; foot skate, key error and p99 acceleration (smoothness, as a ratio to ground
    truth's) over the whole span, foot skate against the floor level of ground truth's feet
-   (:func:`dmg.motion.contacts.floor_levels`).
+   (:func:`dmg.motion.contacts.floor_levels`). Snaps (:mod:`dmg.motion.snaps`) over the
+   whole span: frames where some joint accelerates beyond 1.5x the 99.9th percentile of
+   that joint over ground truth of the same content label, i.e. all held-out clips of the
+   label being evaluated (:func:`snap_thresholds`; a clip evaluated alone: its own ground
+   truth). One clip is too small a sample of "real motion of that kind": a standing
+   ground truth would call the first step any method takes a snap.
 5. Summary (:func:`summarize`): means over clips per content label (and ``all``), gap and
-   method; success (pairs connected) and per-pair latency pooled over pairs.
+   method; snap frames summed over the clips, with the share of clips that have one;
+   success (pairs connected) and per-pair latency pooled over pairs.
 
 The layers and the data flow of the project are described in ``ARCHITECTURE.md`` at the
 repository root.
@@ -48,6 +54,7 @@ from dmg.index.labels import matches
 from dmg.io import MOTION_SUFFIXES, load_motion
 from dmg.io.atomic import atomic_path
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import floor_levels, foot_skate_cm_s
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import (
@@ -143,12 +150,14 @@ def score(
     skel: Skeleton, gt_lrot: NDArray[np.floating], gt_root: NDArray[np.floating],
     lrot: NDArray[np.floating], root: NDArray[np.floating], keys: NDArray[np.int64],
     fps: float, foot_joints: Sequence[int],
+    snap_thresholds: NDArray[np.floating] | None = None,
 ) -> dict[str, float]:
     """Protocol metrics of one motion against ground truth, both ``(keys[-1] + 1, ...)``.
 
-    Position/rotation metrics use only in-between frames (keys excluded); foot skate and
-    smoothness the whole span (the floor level of every foot joint from ground truth);
-    NPSS is the spectrum of each in-between window (the frames strictly between two keys).
+    Position/rotation metrics use only in-between frames (keys excluded); foot skate,
+    smoothness and snaps the whole span (the floor level of every foot joint from ground
+    truth); NPSS is the spectrum of each in-between window (the frames strictly between two
+    keys). snap_thresholds: ``(J,)`` m/s^2 (default: from this ground truth alone).
     """
     keys = np.asarray(keys, np.int64)
     F = int(keys[-1]) + 1
@@ -184,6 +193,11 @@ def score(
     out["accel_p99"] = acc
     out["gt_accel_p99"] = acc_gt
     out["smoothness"] = acc / acc_gt if acc_gt > 0 else float("nan")
+    if snap_thresholds is None:
+        snap_thresholds = snaps.joint_thresholds([(g_pos, fps)])
+    found = snaps.find_snaps(p_pos, fps, snap_thresholds)
+    out["snap_frames"] = float(found.count)
+    out["snap_worst_ratio"] = found.worst_ratio
     return out
 
 
@@ -240,9 +254,12 @@ def check_clip(db: Database, motion: Motion) -> None:
 def evaluate_clip(
     db: Database, motion: Motion, gap_s: float, options: SynthesisOptions | None = None,
     label: str = "", keep_motions: bool = False,
+    snap_thresholds: NDArray[np.floating] | None = None,
 ) -> ClipResult:
     """Run the protocol on one held-out clip at one gap (see module doc). With
     ``keep_motions`` the result also carries the motions it measured (``.motions``).
+    snap_thresholds: ``(J,)`` m/s^2 of the clip's label (:func:`snap_thresholds`; default
+    from the clip's own ground truth).
 
     Raises :class:`EvaluationError` if the clip does not fit the index or is shorter than
     two keys.
@@ -277,7 +294,8 @@ def evaluate_clip(
     skel = motion.skeleton
     results = {
         "dmg": score(skel, gt_lrot, gt_root, np.asarray(out.local_rotations, np.float64),
-                     np.asarray(out.root_positions, np.float64), keys, db.fps, foot),
+                     np.asarray(out.root_positions, np.float64), keys, db.fps, foot,
+                     snap_thresholds),
     }
     kept: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {
         "ground truth": (gt_lrot, gt_root),
@@ -287,7 +305,8 @@ def evaluate_clip(
     for name, fn in (("interpolation", interpolate_keys), ("zero-velocity", zero_velocity_keys)):
         lr, rr = fn(gt_lrot, gt_root, keys)
         kept[name] = (lr, rr)
-        results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, db.fps, foot)
+        results[name] = score(skel, gt_lrot, gt_root, lr, rr, keys, db.fps, foot,
+                              snap_thresholds)
     clip_motions = None
     if keep_motions:
         clip_motions = ClipMotions(keys=keys, motions={
@@ -381,6 +400,29 @@ def choose_previews(results: Sequence[ClipResult], count: int) -> list[ClipResul
     return [r for c in picked for r in sorted(by_clip[c], key=lambda r: r.gap_s)]
 
 
+def snap_thresholds(
+    chosen: Sequence[tuple[Path, dict[str, str]]], progress: bool = False
+) -> dict[str, NDArray[np.float64]]:
+    """Per content label of ``chosen`` (``(path, labels)`` of held-out clips), the snap
+    thresholds ``(J,)`` m/s^2 of its ground truth: every clip of the label, whole. Clips
+    that cannot be read are left out (the evaluation reports them)."""
+    accs: dict[str, list[NDArray[np.float64]]] = {}
+    for path, labels in tqdm(chosen, unit="clip", desc="ground truth", disable=not progress,
+                             dynamic_ncols=True):
+        try:
+            m = load_motion(path)
+        except Exception:  # noqa: BLE001 - reported by the evaluation itself
+            continue
+        a = snaps.joint_accelerations(m.global_positions(), m.fps)
+        s = snaps.stride(m.fps)
+        same = accs.setdefault(labels.get("content", "?"), [])
+        # A clip of another skeleton cannot be evaluated either (check_clip): leave it out.
+        if a.shape[0] > 2 * s and (not same or same[0].shape[1] == a.shape[1]):
+            same.append(a[s:-s])
+    return {lab: snaps.thresholds_from_accelerations(np.concatenate(a))
+            for lab, a in accs.items() if a}
+
+
 def evaluate(
     db: Database, files: Sequence[Path], gaps: Sequence[float],
     options: SynthesisOptions | None = None, *, select: dict[str, list[str]] | None = None,
@@ -412,6 +454,7 @@ def evaluate(
     n_labels = max(len({lab.get("content", "?") for _, lab in chosen}), 1)
     per_label = -(-previews // n_labels) + 1 if previews > 0 else 0
     kept: dict[tuple[float, str], int] = {}
+    thresholds = snap_thresholds(chosen, progress)
     bar = None
     if progress:
         bar = tqdm(total=len(chosen), unit="clip", desc="evaluating", dynamic_ncols=True)
@@ -434,7 +477,8 @@ def evaluate(
                 label = labels.get("content", "?")
                 keep = kept.get((float(gap), label), 0) < per_label
                 try:
-                    r = evaluate_clip(db, motion, gap, options, label, keep_motions=keep)
+                    r = evaluate_clip(db, motion, gap, options, label, keep_motions=keep,
+                                      snap_thresholds=thresholds.get(label))
                 except EvaluationError as e:
                     reason = str(e).removeprefix(f"{motion.name}: ")  # the clip is named apart
                     skipped.append({"clip": motion.name, "gap_s": float(gap), "reason": reason})
@@ -498,6 +542,9 @@ def summarize(results: Sequence[ClipResult]) -> list[dict[str, Any]]:
                 for m in MEAN_METRICS:
                     row[m] = float(np.nanmean([r.metrics[method][m] for r in rs]))
                 row["key_error_mm_max"] = float(max(r.metrics[method]["key_error_mm"] for r in rs))
+                snapped = [r.metrics[method]["snap_frames"] for r in rs]
+                row["snap_frames"] = int(sum(snapped))
+                row["snap_clips"] = float(np.mean([n > 0 for n in snapped]))
                 if method == "dmg":
                     con = [c for r in rs for c in r.connected]
                     ms = [x for r in rs for x in r.pair_ms]
@@ -518,12 +565,14 @@ _COLUMNS = (("label", "{:<20}", 20), ("gap_s", "{:>4.1f}", 4), ("method", "{:<13
             ("clips", "{:>5d}", 5), ("l2p_cm", "{:>7.2f}", 7), ("mpjpe_cm", "{:>7.2f}", 7),
             ("l2q", "{:>6.3f}", 6), ("npss", "{:>7.4f}", 7), ("foot_skate_cm_s", "{:>6.2f}", 6),
             ("gt_foot_skate_cm_s", "{:>6.2f}", 6), ("key_error_mm_max", "{:>7.3f}", 7),
-            ("smoothness", "{:>6.2f}", 6), ("success", "{:>6.1%}", 6),
+            ("smoothness", "{:>6.2f}", 6), ("snap_frames", "{:>5d}", 5),
+            ("snap_clips", "{:>6.1%}", 6), ("success", "{:>6.1%}", 6),
             ("pair_ms_median", "{:>6.1f}", 6), ("pair_ms_p95", "{:>6.1f}", 6))
 _HEAD = {"label": "label", "gap_s": "gap", "method": "method", "clips": "clips",
          "l2p_cm": "L2P cm", "mpjpe_cm": "MPJPE", "l2q": "L2Q", "npss": "NPSS",
          "foot_skate_cm_s": "skate", "gt_foot_skate_cm_s": "gt sk", "key_error_mm_max": "key mm",
-         "smoothness": "acc x", "success": "succ", "pair_ms_median": "ms p50",
+         "smoothness": "acc x", "snap_frames": "snaps", "snap_clips": "snap%",
+         "success": "succ", "pair_ms_median": "ms p50",
          "pair_ms_p95": "ms p95"}
 
 
@@ -542,6 +591,9 @@ COLUMN_HELP = (
     ("skate", "foot skate, cm/s of foot sliding near the floor (gt sk: ground truth's own)"),
     ("key mm", "worst distance from a key pose at a key frame over the clips, mm"),
     ("acc x", "p99 joint acceleration as a multiple of ground truth's (1 = as smooth)"),
+    ("snaps", "snap frames summed over the clips: some joint accelerates beyond 1.5x ground "
+              "truth's 99.9th percentile for that joint (target 0)"),
+    ("snap%", "share of clips with at least one snap frame"),
     ("succ", "pairs connected by the search (dmg only; the baselines always 'succeed')"),
     ("ms p50/p95", "synthesis time per keyframe pair, median and 95th percentile"),
 )

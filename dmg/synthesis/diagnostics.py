@@ -38,6 +38,16 @@ class PairDiagnostics:
     # "node_limit" (the per-call node cap, from the memory budget, ended it: best effort) or
     # "cancelled".
     stop_reason: str = ""
+    # Snaps (dmg.motion.snaps): frames where some joint accelerates beyond 1.5x the 99.9th
+    # percentile of that joint over the database's clips of the labels the path used. Counted
+    # on the frames whose acceleration this pair settles: from its first key (measured with
+    # the previous pair's frames) to the frame before its last key, so the counts of all
+    # pairs add up to the whole output's. snap_at: those frames on the output timeline;
+    # snap_joint / snap_ratio: the joint and acceleration / threshold of the worst one.
+    snap_frames: int = 0
+    snap_joint: str = ""
+    snap_ratio: float = 0.0
+    snap_at: tuple[int, ...] = field(default_factory=tuple)
 
     @property
     def best_effort(self) -> bool:
@@ -45,8 +55,9 @@ class PairDiagnostics:
         return not self.connected
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: every field plus ``best_effort``; ``clips_used`` as a list."""
+        """JSON-ready: every field plus ``best_effort``; ``clips_used``, ``snap_at`` as lists."""
         d = dataclasses.asdict(self)
         d["clips_used"] = list(self.clips_used)
+        d["snap_at"] = list(self.snap_at)
         d["best_effort"] = self.best_effort
         return d

@@ -22,8 +22,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.roles import leg_length
@@ -414,6 +416,29 @@ def _finish_pair(
     return _Finished(lrot_w, root_w, path)
 
 
+def _pair_snaps(
+    db: Database, plan: _Plan, i: int, g: NDArray[np.float64], used: list[int],
+    before: _Finished | None,
+) -> snaps.Snaps:
+    """Snaps of pair ``i`` (frames ``g (n + 1, J, 3)``, key a to key b) on the output
+    timeline: the frames from key a (measured with ``before``, the previous pair, whose last
+    frame is key a) to the one before key b, against the thresholds of the clips ``used``."""
+    s = snaps.stride(db.fps)
+    skel = plan.out_skel
+    lead = 0
+    if before is not None:
+        tail = slice(-s - 1, -1)  # the previous pair's frames before key a
+        _, gb = rot.fk(before.lrot[tail], skel.local_positions(before.root[tail]),
+                       skel.parents)
+        lead = gb.shape[0]
+        g = np.concatenate([gb, g])
+    found = snaps.find_snaps(g, db.fps, clip_thresholds(db, used))
+    at = found.frames - lead
+    keep = (at >= 0) & (at < g.shape[0] - lead - 1)
+    return snaps.Snaps(frames=at[keep] + int(plan.key_frames[i]), joints=found.joints[keep],
+                       ratios=found.ratios[keep])
+
+
 def _diagnose(
     db: Database,
     plan: _Plan,
@@ -422,9 +447,10 @@ def _diagnose(
     done: _Finished,
     t0: float,
     t_search: float,
+    before: _Finished | None = None,
 ) -> PairDiagnostics:
     """The pair's typed record; ``t0`` and ``t_search`` (perf_counter s) are when its work
-    and its search started and ended."""
+    and its search started and ended; ``before`` the previous pair (for the snaps at key a)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
     n = _pair_frames(plan, i)
     m = done.path.lrot.shape[0] - 1
@@ -432,6 +458,7 @@ def _diagnose(
     _, g = rot.fk(done.lrot, skel.local_positions(done.root), skel.parents)
     frames = done.path.frames
     used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+    snapped = _pair_snaps(db, plan, i, g, used, before)
     conn = res.connection
     foot = list(db.roles.contact_joints)
     skate = round(foot_skate_cm_s(g, db.fps, foot), 3)
@@ -454,6 +481,10 @@ def _diagnose(
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
         stop_reason=res.stop_reason,
+        snap_frames=snapped.count,
+        snap_joint=skel.names[snapped.worst_joint] if snapped.count else "",
+        snap_ratio=round(snapped.worst_ratio, 3),
+        snap_at=tuple(int(f) for f in snapped.frames),
     )
 
 
@@ -480,6 +511,7 @@ def synthesize(
     options = options or SynthesisOptions()
     validate(db, keyframes, options, skeleton=skeleton)
     plan = _resolve(db, keyframes, options, params, skeleton)
+    done: _Finished | None = None  # the previous pair's, for the snaps at the shared key
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
@@ -488,13 +520,14 @@ def synthesize(
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
+        before = done
         try:
             done = _finish_pair(db, plan, i, res, stop_event)
         except _Cancelled:
             return
         if stop_event is not None and stop_event.is_set():
             return
-        diag = _diagnose(db, plan, i, res, done, t0, t_search)
+        diag = _diagnose(db, plan, i, res, done, t0, t_search, before)
         first = 0 if i == 0 else 1
         motion = Motion(
             skeleton=plan.out_skel,
