@@ -19,6 +19,11 @@ from dmg.motion import rotations as rot
 from dmg.motion.curves import smoothstep
 
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
+# Frames on each side of a connection over which half of the two trees' residual difference
+# is spread. The matched windows are short (often 1-2 frames), and a cross-fade that short
+# turns the residual (up to ~12 cm of root, degrees of every joint) into a one-frame jump:
+# ramped in over 15 frames (0.5 s at 30 fps) the same 12 cm adds ~1.5 m/s^2.
+CONNECT_SPREAD_FRAMES = 15
 
 
 @dataclass
@@ -109,6 +114,36 @@ def splice_backward(
         drot, droot = pose_offset(next_lrot, next_root, p.anchor_lrot, p.anchor_root)
         p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p))[::-1].copy())
         next_lrot, next_root = p.lrot[0], p.root[0]
+
+
+def ramp_up(n: int, tail: int, length: int) -> NDArray[np.float64]:
+    """Weights ``(n,)``: 1 on the last ``tail`` frames, rising smoothly from 0 over the
+    ``length`` frames before them, 0 before that (a displacement map's envelope)."""
+    k = np.arange(n, dtype=np.float64)
+    x = (k - (n - tail - length) + 1.0) / (length + 1.0)
+    return smoothstep(np.clip(x, 0.0, 1.0))
+
+
+def spread_connection(o: Piece, i: Piece, window: int,
+                      length: int = CONNECT_SPREAD_FRAMES) -> None:
+    """Meet halfway at a connection, in place: ``o`` (the T_out side, its last ``window``
+    frames matched with the first ``window`` of the T_in side ``i``) takes half of the
+    offset from its window's middle frame onto ``i``'s, ramped in over up to ``length``
+    frames before the window; ``i`` takes the other half the other way, ramped out after
+    it. The cross-fade of the window then blends two nearly equal poses. Neither ramp
+    reaches the keys (they lie outside ``o`` and ``i``)."""
+    w = window
+    if w < 1 or len(o) < w or len(i) < w:
+        return
+    j = w // 2
+    drot, droot = pose_offset(i.lrot[j], i.root[j], o.lrot[len(o) - w + j],
+                              o.root[len(o) - w + j])
+    lo = min(length, len(o) - w)
+    li = min(length, len(i) - w)
+    o.lrot, o.root = apply_offset(o.lrot, o.root, 0.5 * drot, 0.5 * droot,
+                                  ramp_up(len(o), w, lo))
+    i.lrot, i.root = apply_offset(i.lrot, i.root, -0.5 * drot, -0.5 * droot,
+                                  ramp_up(len(i), w, li)[::-1].copy())
 
 
 def blend_window(

@@ -94,6 +94,62 @@ def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64
     return np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0)
 
 
+# Soft reach (after Andy Dill's "soft IK"): a chain asked to reach beyond this fraction of
+# its full length gets there along an exponential that only tends to the full length. The
+# knee angle of an exact two-bone solve goes as the square root of the missing length, so
+# its speed is unbounded as the leg straightens: a target moving 1 mm near full reach turns
+# the knee by degrees in one frame (the bent-to-straight snap). Softened, the knee turns at
+# most ~0.1 rad per cm of target motion; the price is an ankle up to SOFT_REACH_FRACTION / e
+# of the leg (5 mm for an adult) short of a target at or beyond full reach.
+SOFT_REACH_FRACTION = 0.015
+
+
+def soft_reach(
+    d: NDArray[np.float64], length: NDArray[np.float64] | float,
+    fraction: float = SOFT_REACH_FRACTION,
+) -> NDArray[np.float64]:
+    """Distances ``d`` (m) a chain of full ``length`` (m) is asked to span, softened: ``d``
+    itself up to ``(1 - fraction) * length``, then ``length - s * exp(-(d - (length - s)) / s)``
+    with ``s = fraction * length``, smooth (C1) at the start and always short of
+    ``length``."""
+    s = fraction * np.asarray(length, np.float64)
+    start = np.asarray(length, np.float64) - s
+    over = np.maximum(d - start, 0.0)
+    return np.where(d > start, start + s * (1.0 - np.exp(-over / np.maximum(s, 1e-12))), d)
+
+
+def _knee_angle(d: NDArray[np.float64], lab: NDArray[np.float64], lcb: NDArray[np.float64]
+                ) -> NDArray[np.float64]:
+    """Interior knee angle (rad, pi = straight) of a chain of bones ``lab``, ``lcb`` whose
+    ends are ``d`` apart (law of cosines)."""
+    return np.arccos(np.clip((lab**2 + lcb**2 - d**2) / (2 * lab * lcb), -1.0, 1.0))
+
+
+def _hinge_axes(
+    a_gr: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
+    c: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """World bend axes ``(F, 3)`` of a knee: the bend-plane normal ``(c - a) x (b - a)``
+    averaged in the thigh's frame over the frames (weighted by its squared length, so the
+    bent frames decide), then carried by the thigh. A knee is a hinge fixed in the thigh, so
+    the axis is the same there every frame; measured per frame it is noise on a nearly
+    straight leg, and an IK that bends a straight knee about noise swings the knee from side
+    to side each frame. A leg straight throughout bends about the thigh's axis most
+    perpendicular to the thigh bone."""
+    n = np.cross(c - a, b - a)
+    local = rot.inv_rotate(a_gr, n)
+    w = np.sum(n * n, axis=-1, keepdims=True)
+    axis = np.sum(local * w, axis=0)
+    thigh = np.mean(rot.inv_rotate(a_gr, b - a), axis=0)
+    thigh /= max(float(np.linalg.norm(thigh)), 1e-12)
+    axis -= thigh * float(axis @ thigh)  # a hinge is perpendicular to its bone
+    if np.linalg.norm(axis) < 1e-9:
+        e = np.eye(3)[int(np.argmin(np.abs(thigh)))]
+        axis = np.cross(thigh, e)
+    axis = axis / np.linalg.norm(axis)
+    return rot.rotate(a_gr, np.broadcast_to(axis, a.shape))
+
+
 def two_bone_ik(
     grot_parent: NDArray[np.float64],
     hip: NDArray[np.float64],
@@ -103,16 +159,19 @@ def two_bone_ik(
     hip_lrot: NDArray[np.float64],
     knee_lrot: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """New local rotations ``(F, 4)`` of hip and knee putting the ankle on ``target (F, 3)``.
+    """New local rotations ``(F, 4)`` of hip and knee putting the ankle on ``target (F, 3)``
+    (or as near as :func:`soft_reach` allows).
 
-    Analytic (law of cosines), after Holden's two-joint IK: bend the knee to the needed
-    angle in the current bend plane, then swing the hip so the chain points at the target.
+    Analytic, after Holden's two-joint IK: bend the knee in its hinge plane
+    (:func:`_hinge_axes`), then swing the hip so the chain points at the target. The knee
+    bends by the change of the soft-reach solution between the leg's own extension and the
+    target's, so a frame whose target is its own ankle keeps its pose exactly, and the knee
+    angle is a smooth function of the target (no bent-to-straight snap at full reach).
     """
-    eps = 1e-6
     a, b, c, t = hip, knee, ankle, target
     lab = np.linalg.norm(b - a, axis=-1)
     lcb = np.linalg.norm(b - c, axis=-1)
-    lat = np.clip(np.linalg.norm(t - a, axis=-1), np.abs(lab - lcb) + eps, lab + lcb - eps)
+    full = lab + lcb
 
     def nrm(v: NDArray[np.float64]) -> NDArray[np.float64]:
         return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
@@ -120,15 +179,23 @@ def two_bone_ik(
     def angle(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.arccos(np.clip(np.sum(nrm(u) * nrm(v), axis=-1), -1.0, 1.0))
 
-    ac_ab_0 = angle(c - a, b - a)
-    ba_bc_0 = angle(a - b, c - b)
-    ac_at_0 = angle(c - a, t - a)
-    ac_ab_1 = np.arccos(np.clip((lcb**2 - lab**2 - lat**2) / (-2 * lab * lat), -1.0, 1.0))
-    ba_bc_1 = np.arccos(np.clip((lat**2 - lab**2 - lcb**2) / (-2 * lab * lcb), -1.0, 1.0))
-    axis0 = nrm(np.cross(c - a, b - a))
-    axis1 = nrm(np.cross(c - a, t - a))
     a_gr = rot.mul(grot_parent, hip_lrot)
     b_gr = rot.mul(a_gr, knee_lrot)
+    axis0 = _hinge_axes(a_gr, a, b, c)
+    # Signed angles in the hinge plane: the bend measured about the hinge axis, so a knee
+    # bent the anatomical way is below pi and the fix-up rotations turn the right way.
+    ba_bc_0 = angle(a - b, c - b)
+    ac_ab_0 = angle(c - a, b - a)
+    lat0 = np.linalg.norm(c - a, axis=-1)
+    lat = np.maximum(np.linalg.norm(t - a, axis=-1), np.abs(lab - lcb) + 1e-6)
+    bend = _knee_angle(soft_reach(lat, full), lab, lcb) - _knee_angle(
+        soft_reach(lat0, full), lab, lcb)
+    ba_bc_1 = np.clip(ba_bc_0 + bend, 0.0, np.pi)
+    # The hip angle of the bent chain, by its geometry (smooth through a straight leg,
+    # unlike the law of cosines on the chain length).
+    ac_ab_1 = np.arctan2(lcb * np.sin(ba_bc_1), lab - lcb * np.cos(ba_bc_1))
+    ac_at_0 = angle(c - a, t - a)
+    axis1 = nrm(np.cross(c - a, t - a))
     r0 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis0), ac_ab_1 - ac_ab_0)
     r1 = rot.from_axis_angle(rot.inv_rotate(b_gr, axis0), ba_bc_1 - ba_bc_0)
     r2 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis1), ac_at_0)

@@ -38,6 +38,7 @@ from dmg.synthesis.blend import (
     pose_offset,
     splice_backward,
     splice_forward,
+    spread_connection,
     time_warp,
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
@@ -245,6 +246,7 @@ def _assemble(
         o = join_pieces(outs, db.num_joints)
         i = join_pieces(ins, db.num_joints)
         w = c.window
+        spread_connection(o, i, w)
         b_lrot, b_root = blend_window(o.lrot[-w:], o.root[-w:], i.lrot[:w], i.root[:w])
         lrot = np.concatenate([ka.lrot[None], o.lrot[:-w], b_lrot, i.lrot[w:], kb.lrot[None]])
         root = np.concatenate([ka.root[None], o.root[:-w], b_root, i.root[w:], kb.root[None]])
