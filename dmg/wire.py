@@ -344,6 +344,10 @@ def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
         blend_distance_m=float(d.blend_distance_m),
         clips_used=list(d.clips_used),
         stop_reason=d.stop_reason,
+        snap_frames=int(d.snap_frames),
+        snap_joint=d.snap_joint,
+        snap_ratio=float(d.snap_ratio),
+        snap_at=[int(f) for f in d.snap_at],
     )
 
 
@@ -366,6 +370,10 @@ def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
         blend_distance_m=msg.blend_distance_m,
         clips_used=tuple(msg.clips_used),
         stop_reason=msg.stop_reason,
+        snap_frames=msg.snap_frames,
+        snap_joint=msg.snap_joint,
+        snap_ratio=msg.snap_ratio,
+        snap_at=tuple(msg.snap_at),
     )
 
 
@@ -375,7 +383,7 @@ def _legacy_diagnostics(
     """Fill the deprecated ``map<string, DiagnosticValue>`` with the scalar fields (and
     ``best_effort``), as old clients read them."""
     for key, v in d.as_dict().items():
-        if isinstance(v, list):  # clips_used: only in the typed message
+        if isinstance(v, list):  # clips_used, snap_at: only in the typed message
             continue
         dv = target[key]
         if isinstance(v, bool):

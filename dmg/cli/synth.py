@@ -209,11 +209,14 @@ class Progress:
             })
             return
         mark = "ok " if d.connected else f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+        worst = f" ({d.snap_joint} {d.snap_ratio:.1f}x)" if d.snap_frames else ""
         print(
             f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {frame_count:4d} "
             f"warp {d.time_warp:.3f} iter {d.iterations:2d} "
             f"nodes {d.out_tree_nodes}+{d.in_tree_nodes} "
-            f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms",
+            f"skate {d.foot_skate_cm_s:.1f} cm/s "
+            f"snaps {d.snap_frames}{worst}"
+            f"  {d.ms:.0f} ms",
             flush=True,
         )
 

@@ -19,6 +19,13 @@ from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Skeleton
 
 RAMP_FRAMES = 5
+# A pin's offset fades in before its contact run and out after it over at least RAMP_FRAMES
+# and, for a large offset, long enough that the fade adds at most FADE_ACCEL_M_S2 to the
+# foot's acceleration (a smoothstep over T seconds peaks at 6 d / T^2): a 10 cm offset
+# dropped in 5 frames at 30 fps adds ~22 m/s^2 at the ankle and more at a near-straight knee
+# (a snap), over 10 frames ~5. At most MAX_FADE_S.
+FADE_ACCEL_M_S2 = 5.0
+MAX_FADE_S = 0.5
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -75,14 +82,35 @@ def _pin_offsets(
     return off
 
 
-def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], ramp: int) -> NDArray[np.float64]:
-    """Extend offsets beyond their runs with a linear fade over ``ramp`` frames."""
-    if not mask.any():
+def fade_frames(offset_m: float, fps: float) -> int:
+    """Frames over which an offset of ``offset_m`` metres fades (see FADE_ACCEL_M_S2)."""
+    t = float(np.sqrt(6.0 * abs(offset_m) / FADE_ACCEL_M_S2))
+    return int(np.clip(np.ceil(t * fps), RAMP_FRAMES, max(RAMP_FRAMES, MAX_FADE_S * fps)))
+
+
+def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDArray[np.float64]:
+    """Offsets ``(F, 3)`` of the contact runs (``mask``) extended beyond them: each run's
+    first and last offset fade smoothly to zero over :func:`fade_frames` frames before and
+    after it. Between two runs whose fades overlap the two are mixed with weights that sum
+    to at most 1, so the correction never exceeds the larger of the two."""
+    F = off.shape[0]
+    runs = _intervals(mask)
+    if not runs:
         return off
-    dist, (nearest,) = ndimage.distance_transform_edt(~mask, return_indices=True)
-    w = np.clip(1.0 - dist / (ramp + 1.0), 0.0, 1.0)
-    w = smoothstep(w)  # a linear fade would kink the foot path at both ends
-    return off[nearest] * w[:, None]
+    out = np.where(mask[:, None], off, 0.0)
+    wsum = np.zeros(F)
+    acc = np.zeros_like(off)
+    t = np.arange(F, dtype=np.float64)
+    for a, b in runs:
+        for edge, direction in ((a, -1), (b - 1, 1)):
+            n = fade_frames(float(np.linalg.norm(off[edge])), fps)
+            dist = (t - edge) * direction  # frames away from the run, on its outer side
+            w = np.where(dist > 0, 1.0 - smoothstep(dist / (n + 1.0)), 0.0)
+            wsum += w
+            acc += w[:, None] * off[edge][None]
+    gap = ~mask
+    out[gap] = acc[gap] / np.maximum(wsum[gap], 1.0)[:, None]
+    return out
 
 
 def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -211,11 +239,12 @@ def clean_foot_skate(
     root: NDArray[np.float64],
     contacts: NDArray[np.bool_],
     keys: NDArray[np.int64] | list[int],
+    fps: float = 30.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pin feet during contacts; returns new ``(lrot (F, J, 4), root (F, 3))``.
 
     contacts: ``(F, 4)`` left ankle, left toe, right ankle, right toe. keys: frame indices
-    that must not change.
+    that must not change. fps: frame rate (pins fade over times, not frame counts).
     """
     keys = np.asarray(keys, dtype=np.int64)
     F = lrot.shape[0]
@@ -237,12 +266,13 @@ def clean_foot_skate(
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
-        off = _fade(off, mask, RAMP_FRAMES) * _key_weights(F, keys[~mask[keys]])[:, None]
+        off = _fade(off, mask, fps) * _key_weights(F, keys[~mask[keys]])[:, None]
         targets.append(gpos[:, ankle] + off)
     # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
     drop = np.zeros(F)
     for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
-        reach = 0.995 * (np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle]))
+        reach = 0.995 * (
+            np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle]))
         d = tgt - gpos[:, hip]
         horiz2 = d[:, 0] ** 2 + d[:, 2] ** 2
         need = np.sqrt(np.maximum(reach**2 - horiz2, 0.0))  # largest allowed vertical span

@@ -410,7 +410,8 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
-    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
+    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
+                                      db.fps)
     lrot_w = rot.normalize(lrot_w)
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root

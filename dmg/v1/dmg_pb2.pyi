@@ -189,7 +189,7 @@ class SynthesizeRequest(_message.Message):
     def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
-    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason")
+    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason", "snap_frames", "snap_joint", "snap_ratio", "snap_at")
     PAIR_INDEX_FIELD_NUMBER: _ClassVar[int]
     CONNECTED_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -207,6 +207,10 @@ class PairDiagnostics(_message.Message):
     BLEND_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
     CLIPS_USED_FIELD_NUMBER: _ClassVar[int]
     STOP_REASON_FIELD_NUMBER: _ClassVar[int]
+    SNAP_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    SNAP_JOINT_FIELD_NUMBER: _ClassVar[int]
+    SNAP_RATIO_FIELD_NUMBER: _ClassVar[int]
+    SNAP_AT_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     connected: bool
     iterations: int
@@ -224,7 +228,11 @@ class PairDiagnostics(_message.Message):
     blend_distance_m: float
     clips_used: _containers.RepeatedScalarFieldContainer[str]
     stop_reason: str
-    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ...) -> None: ...
+    snap_frames: int
+    snap_joint: str
+    snap_ratio: float
+    snap_at: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ..., snap_frames: _Optional[int] = ..., snap_joint: _Optional[str] = ..., snap_ratio: _Optional[float] = ..., snap_at: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class DiagnosticValue(_message.Message):
     __slots__ = ("number_value", "int_value", "bool_value", "string_value")
