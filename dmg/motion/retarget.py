@@ -345,6 +345,19 @@ class Retargeter:
         log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
                   target.num_joints, self.root_scale)
 
+    def joint_sources(self) -> NDArray[np.int64]:
+        """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
+        (the first of two shared ones), for a joint without a role its nearest ancestor's
+        (a twist bone or finger moves with its limb), the source pelvis above them all."""
+        out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
+        for j in range(self.target.num_joints):
+            r = self._recipe.get(j)
+            if r is not None:
+                out[j] = r[0]
+            elif self.target.parents[j] >= 0:
+                out[j] = out[int(self.target.parents[j])]
+        return out
+
     @property
     def unmapped_target_joints(self) -> tuple[int, ...]:
         """Target joints without a role (they keep ``fill_lrot`` or their rest)."""

@@ -31,7 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.index.reference import clip_thresholds
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
@@ -267,6 +269,7 @@ def synthesize_on_rig(
     floor = np.min(np.stack([k.gpos[contact, 1] for k in rig_keys]), axis=0)
     leg = leg_length(skel.offsets, roles)
     prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
     for seg in core(db_keys, replace(options, fps=None), db.skeleton):
         t0 = time.perf_counter()
         i = int(seg.pair_index)
@@ -299,8 +302,14 @@ def synthesize_on_rig(
         lrot[-1], root[-1] = kb.lrot, kb.root
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
+        found = _snaps_on_rig(db, rig, d, g, prev_g, fps)
+        prev_g = g
         diag = replace(
             d,
+            snap_frames=found.count,
+            snap_joint=skel.names[found.worst_joint] if found.count else "",
+            snap_ratio=round(found.worst_ratio, 3),
+            snap_at=tuple(int(f) + int(kf_out[i]) for f in found.frames),
             frames=n_out + 1,
             foot_skate_cm_s=round(foot_skate_cm_s(g, fps, contact), 3),
             key_error_m=float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
@@ -315,6 +324,31 @@ def synthesize_on_rig(
             name=m.name,
         )
         yield replace(seg, start_frame=int(kf_out[i]) + first, motion=motion, diagnostics=diag)
+
+
+def _snaps_on_rig(
+    db: Database, rig: RigPair | None, d: PairDiagnostics, g: NDArray[np.float64],
+    before: NDArray[np.float64] | None, fps: float,
+) -> snaps.Snaps:
+    """Snaps of one pair on the keys' rig at the output rate (frames from key a, measured
+    with the previous pair's frames ``before``, to the one before key b, relative to key a).
+    Thresholds: those of the database clips the pair used, each rig joint taking its source
+    joint's (:meth:`Retargeter.joint_sources`), scaled by the rigs' size ratio."""
+    used = [db.clip_index(n) for n in d.clips_used]
+    thr = clip_thresholds(db, used)
+    if rig is not None:
+        thr = np.maximum(thr[rig.from_db.joint_sources()] * rig.from_db.root_scale,
+                         snaps.MIN_THRESHOLD_M_S2)
+    s = snaps.stride(fps)
+    lead = 0
+    if before is not None:
+        tail = before[-s - 1 : -1]
+        lead = tail.shape[0]
+        g = np.concatenate([tail, g])
+    found = snaps.find_snaps(g, fps, thr)
+    at = found.frames - lead
+    keep = (at >= 0) & (at < g.shape[0] - lead - 1)
+    return snaps.Snaps(frames=at[keep], joints=found.joints[keep], ratios=found.ratios[keep])
 
 
 __all__ = [
