@@ -239,6 +239,85 @@ def _exact_keys(
     return lrot, root
 
 
+@dataclass(frozen=True)
+class RigRequest:
+    """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
+    database's own, only resampled), the output ``fps``, the keys on that rig, their frames
+    on the output timeline, the contact joints, their floor levels (m) and the leg (m)."""
+
+    db_fps: float
+    skeleton: Skeleton
+    rig: RigPair | None
+    roles: JointRoles
+    fps: float
+    keys: tuple[_RigKey, ...]
+    key_frames: NDArray[np.int64]
+    contact: tuple[int, ...]
+    floor_m: NDArray[np.float64]
+    leg_m: float
+
+
+def prepare(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions,
+    skeleton: Skeleton | None,
+    joint_map: Mapping[str, Any] | None = None,
+) -> tuple[RigRequest, list[Keyframe]]:
+    """The :class:`RigRequest` and the keys on the database rig (explicit, placed)."""
+    skel = skeleton or db.skeleton
+    rig = None
+    if foreign(db, skel):
+        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
+                 if k.pose is not None]
+        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
+    roles = db.roles if rig is None else rig.roles
+    fps = float(options.fps if options.fps is not None else db.fps)
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
+    times = np.array([k.time_s for k in keyframes])
+    contact = tuple(roles.contact_joints)
+    # Floor per contact joint: its lowest height over the keys (a pair alone may never
+    # put a foot down, so its own percentile would not be the floor).
+    floor = np.min(np.stack([k.gpos[list(contact), 1] for k in rig_keys]), axis=0)
+    req = RigRequest(
+        db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
+        key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
+        floor_m=floor, leg_m=leg_length(skel.offsets, roles),
+    )
+    return req, db_keys
+
+
+def pair_on_rig(
+    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Pair ``i`` of the database-rig synthesis, ``lrot_db (n + 1, Jdb, 4)`` and ``root_db
+    (n + 1, 3)`` m from key a to key b, on the keys' rig at the output rate: transferred
+    (joints without a role slerped from key to key), the keys' residual spread, foot skate
+    cleaned with IK on the rig's legs, resampled; the keys exact. Returns ``(lrot (m + 1,
+    J, 4), root (m + 1, 3))`` float64."""
+    skel, rig = req.skeleton, req.rig
+    ka, kb = req.keys[i], req.keys[i + 1]
+    n_db = lrot_db.shape[0] - 1
+    if rig is None:
+        lrot, root = lrot_db, root_db
+    else:
+        s = np.linspace(0.0, 1.0, n_db + 1)
+        fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
+        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
+        lrot, root = _exact_keys(lrot, root, ka, kb)
+        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+        lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+    n_out = int(req.key_frames[i + 1] - req.key_frames[i])
+    if n_out != n_db:
+        lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
+                                     np.linspace(0.0, n_db, n_out + 1))
+    lrot = rot.normalize(lrot)
+    lrot[0], root[0] = ka.lrot, ka.root
+    lrot[-1], root[-1] = kb.lrot, kb.root
+    return lrot, root
+
+
 def synthesize_on_rig(
     db: Database,
     keyframes: Sequence[Keyframe],
@@ -252,22 +331,8 @@ def synthesize_on_rig(
     ``synthesize`` with the same database, stop event and search parameters). ``joint_map``:
     role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
     stream's ``Segment`` type."""
-    skel = skeleton or db.skeleton
-    rig = None
-    if foreign(db, skel):
-        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
-                 if k.pose is not None]
-        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
-    roles = db.roles if rig is None else rig.roles
-    fps = float(options.fps if options.fps is not None else db.fps)
-    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
-    times = np.array([k.time_s for k in keyframes])
-    kf_out = np.round((times - times[0]) * fps).astype(np.int64)
-    contact = list(roles.contact_joints)
-    # Floor per contact joint: its lowest height over the keys (a pair alone may never
-    # put a foot down, so its own percentile would not be the floor).
-    floor = np.min(np.stack([k.gpos[contact, 1] for k in rig_keys]), axis=0)
-    leg = leg_length(skel.offsets, roles)
+    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map)
+    skel, fps, kf_out = req.skeleton, req.fps, req.key_frames
     prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
     prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
     for seg in core(db_keys, replace(options, fps=None), db.skeleton):
@@ -281,28 +346,12 @@ def synthesize_on_rig(
             lrot_db = np.concatenate([prev_last[0][None], lrot_db])
             root_db = np.concatenate([prev_last[1][None], root_db])
         prev_last = (lrot_db[-1], root_db[-1])
-        ka, kb = rig_keys[i], rig_keys[i + 1]
-        n_db = lrot_db.shape[0] - 1
-        if rig is None:
-            lrot, root = lrot_db, root_db
-        else:
-            s = np.linspace(0.0, 1.0, n_db + 1)
-            fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
-            lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
-            lrot, root = _exact_keys(lrot, root, ka, kb)
-            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-            con = detect_contacts(g, db.fps, contact, leg, floor)
-            lrot, root = clean_foot_skate(skel, roles, lrot, root, con, [0, n_db])
-        n_out = int(kf_out[i + 1] - kf_out[i])
-        if n_out != n_db:
-            lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
-                                         np.linspace(0.0, n_db, n_out + 1))
-        lrot = rot.normalize(lrot)
-        lrot[0], root[0] = ka.lrot, ka.root
-        lrot[-1], root[-1] = kb.lrot, kb.root
+        ka, kb = req.keys[i], req.keys[i + 1]
+        lrot, root = pair_on_rig(req, i, lrot_db, root_db)
+        n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
-        found = _snaps_on_rig(db, rig, d, g, prev_g, fps)
+        found = _snaps_on_rig(db, req.rig, d, g, prev_g, fps)
         prev_g = g
         diag = replace(
             d,
@@ -311,7 +360,7 @@ def synthesize_on_rig(
             snap_ratio=round(found.worst_ratio, 3),
             snap_at=tuple(int(f) + int(kf_out[i]) for f in found.frames),
             frames=n_out + 1,
-            foot_skate_cm_s=round(foot_skate_cm_s(g, fps, contact), 3),
+            foot_skate_cm_s=round(foot_skate_cm_s(g, fps, list(req.contact)), 3),
             key_error_m=float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
             ms=round(d.ms + (time.perf_counter() - t0) * 1000, 2),
         )
@@ -353,6 +402,9 @@ def _snaps_on_rig(
 
 __all__ = [
     "RigPair",
+    "RigRequest",
+    "pair_on_rig",
+    "prepare",
     "foreign",
     "joint_map_of",
     "needs_rig",
