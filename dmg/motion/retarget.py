@@ -33,6 +33,7 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -173,13 +174,34 @@ def stance_from_motion(
     return Stance(pitch, hip, lrot[best], hinges)
 
 
+_ALIGNED: dict[tuple[int, JointMap, int], tuple[Skeleton, Stance, NDArray[np.float64]]] = {}
+_ALIGNED_SIZE = 32
+
+
 def canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance | None = None
 ) -> NDArray[np.float64]:
     """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
-    onto the canonical T pose's (identity for joints without a role); the feet's canonical
-    aim is pitched down by ``stance.foot_pitch_rad`` (default :func:`stance_from_rest`)."""
+    onto the canonical T pose's (:func:`_canonical_alignment`), cached per skeleton, map and
+    stance object (a database's rig is aligned once, not per request)."""
     stance = stance or stance_from_rest(skeleton, jm)
+    key = (id(skeleton), jm, id(stance))
+    hit = _ALIGNED.get(key)
+    if hit is not None and hit[0] is skeleton and hit[1] is stance:
+        return hit[2]
+    out = _canonical_alignment(skeleton, jm, stance)
+    if len(_ALIGNED) >= _ALIGNED_SIZE:
+        _ALIGNED.pop(next(iter(_ALIGNED)))
+    _ALIGNED[key] = (skeleton, stance, out)
+    return out
+
+
+def _canonical_alignment(
+    skeleton: Skeleton, jm: JointMap, stance: Stance
+) -> NDArray[np.float64]:
+    """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
+    onto the canonical T pose's (identity for joints without a role); the feet's canonical
+    aim is pitched down by ``stance.foot_pitch_rad``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = skeleton.rest_global_positions()
     out = rot.identity((skeleton.num_joints,))
@@ -220,10 +242,12 @@ def canonical_alignment(
               sec: tuple[NDArray[np.float64], NDArray[np.float64]],
               hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
         aim_r = _unit(aim_r)
-        # (direction in the bone's rest frame, its canonical direction): the hinge first.
-        pairs = [] if hinge is None else [hinge]
-        pairs += [(rot.inv_rotate(g_ref[j], w), c) for w, c in (sec, *body)]
-        for sec_r, sec_c in pairs:
+        # (direction in the bone's rest frame, its canonical direction): the hinge first;
+        # a generator, as the first pair nearly always does.
+        pairs = (p for p in ([] if hinge is None else [hinge]))
+        ref = ((rot.inv_rotate(g_ref[j], w) if stance.reference is not None else w, c)
+               for w, c in (sec, *body))
+        for sec_r, sec_c in itertools.chain(pairs, ref):
             # A body direction nearly along the bone cannot fix its twist: try the next one.
             if np.linalg.norm(np.cross(aim_r, sec_r)) > 0.2 and np.linalg.norm(
                 np.cross(aim_c, sec_c)
@@ -400,11 +424,21 @@ class Retargeter:
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
         want = self.root_scale * gpos_s[:, self.source_map.pelvis]
-        zero = np.zeros((F, 3))
-        grot0, gpos0 = rot.fk(out, tgt.local_positions(zero), tgt.parents)
-        pr = int(tgt.parents[tgt.root])
-        shift = want - gpos0[:, self.target_map.pelvis]
-        root_t = shift if pr < 0 else rot.inv_rotate(grot0[:, pr], shift)
+        # FK along the chain from the top joint to the pelvis only, root translation 0.
+        chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
+        g_rot = rot.identity((F,))
+        g_pos = np.zeros((F, 3))
+        g_par = g_rot
+        for j in chain:
+            if j == tgt.root:
+                g_par = g_rot  # the root's parent frame (static joints above it)
+                step = np.zeros(3)
+            else:
+                step = tgt.offsets[j]
+            g_pos = g_pos + rot.rotate(g_rot, np.broadcast_to(step, (F, 3)))
+            g_rot = rot.mul(g_rot, out[:, j])
+        shift = want - g_pos
+        root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
         return out, root_t
 
 

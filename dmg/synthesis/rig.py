@@ -182,39 +182,43 @@ def _keys_on_both(
     db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
-    on the keys' rig. ``rig`` None: the same topology (only the rate differs)."""
-    db_keys, rig_keys = [], []
-    for k in keyframes:
+    on the keys' rig. ``rig`` None: the same topology (only the rate differs). Each side's
+    keys are retargeted in one batch."""
+    K = len(keyframes)
+    db_lrot = np.empty((K, db.num_joints, 4))
+    db_root = np.empty((K, 3))
+    t_lrot = np.empty((K, skeleton.num_joints, 4))
+    t_root = np.empty((K, 3))
+    from_db = [i for i, k in enumerate(keyframes) if k.clip is not None]
+    to_db = [i for i, k in enumerate(keyframes) if k.clip is None]
+    roles = db.roles if rig is None else rig.roles
+    for i, k in enumerate(keyframes):
         if k.clip is not None:
             f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
-            skel_f = db.skeleton_of(f)
-            lrot, root, _ = _placed(
-                skel_f, db.roles, np.asarray(db.local_rotations[f], np.float64),
+            db_lrot[i], db_root[i], _ = _placed(
+                db.skeleton_of(f), db.roles, np.asarray(db.local_rotations[f], np.float64),
                 np.asarray(db.root_positions[f], np.float64), k,
             )
-            if rig is None:
-                t_lrot, t_root = lrot, root
-            else:
-                tl, tr = rig.from_db.transfer(lrot[None], root[None])
-                t_lrot, t_root = tl[0], tr[0]
-            db_keys.append(replace(k, clip=None, frame=None, placement=None,
-                                   pose=ExplicitPose(root_position=root, local_rotations=lrot)))
         else:
             assert k.pose is not None
-            roles = db.roles if rig is None else rig.roles
-            t_lrot, t_root, _ = _placed(
+            t_lrot[i], t_root[i], _ = _placed(
                 skeleton, roles, rot.normalize(np.asarray(k.pose.local_rotations, np.float64)),
                 np.asarray(k.pose.root_position, np.float64), k,
             )
-            if rig is None:
-                d_lrot, d_root = t_lrot, t_root
-            else:
-                dl, dr = rig.to_db.transfer(t_lrot[None], t_root[None])
-                d_lrot, d_root = dl[0], dr[0]
-            db_keys.append(replace(k, placement=None,
-                                   pose=ExplicitPose(root_position=d_root, local_rotations=d_lrot)))
-        _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
-        rig_keys.append(_RigKey(t_lrot, t_root, g))
+    if rig is None:
+        t_lrot[from_db], t_root[from_db] = db_lrot[from_db], db_root[from_db]
+        db_lrot[to_db], db_root[to_db] = t_lrot[to_db], t_root[to_db]
+    else:
+        if from_db:
+            t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
+                                                                    db_root[from_db])
+        if to_db:
+            db_lrot[to_db], db_root[to_db] = rig.to_db.transfer(t_lrot[to_db], t_root[to_db])
+    _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    db_keys = [replace(k, clip=None, frame=None, placement=None,
+                       pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
+               for i, k in enumerate(keyframes)]
+    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i]) for i in range(K)]
     return db_keys, rig_keys
 
 
