@@ -73,3 +73,18 @@ def test_errors(shared_data: Path) -> None:
         output_key_frames([0, 1, 2], 120.0, 24.0)
     with pytest.raises(ValueError, match="method"):
         resample_arrays(src.local_rotations, src.root_positions, np.zeros(2), "spline")
+
+
+def test_keys_file_fps_round_trip() -> None:
+    """``options.fps`` of a keys file: read, checked as a number, written back."""
+    from dmg.synthesis import RequestError, SynthesisOptions
+    from dmg.synthesis.keys import keyframes_from_json, keyframes_to_json
+
+    doc = {"keyframes": [{"time_s": 0.0, "clip": "a", "frame": 0}], "options": {"fps": 60}}
+    _, opts = keyframes_from_json(doc)
+    assert opts.fps == 60.0
+    assert keyframes_to_json([], SynthesisOptions(fps=24.0))["options"]["fps"] == 24.0
+    assert "fps" not in keyframes_to_json([], SynthesisOptions())["options"]
+    with pytest.raises(RequestError) as e:
+        keyframes_from_json({**doc, "options": {"fps": "fast"}})
+    assert e.value.field == "options.fps"

@@ -44,7 +44,7 @@ from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestErro
 
 # The keys each level of a keys file may hold.
 TOP_KEYS = ("keyframes", "options")
-OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips")
+OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips", "fps")
 KEYFRAME_KEYS = ("time_s", "clip", "frame", "pose", "placement")
 PLACEMENT_KEYS = ("x_m", "z_m", "heading_deg", "heading_rad")
 POSE_KEYS = ("root_position_m", "local_rotations_wxyz")
@@ -180,6 +180,7 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
         seed=_integer(o, "seed", "options", defaults.seed),
         labels={str(a): [str(v) for v in vs] for a, vs in labels.items()},
         exclude_clips=[str(c) for c in exclude],
+        fps=None if o.get("fps") is None else _number(o, "fps", "options"),
     )
 
 
@@ -234,6 +235,8 @@ def keyframes_to_json(
             "labels": options.labels,
             "exclude_clips": options.exclude_clips,
         }
+        if options.fps is not None:
+            res["options"]["fps"] = options.fps
     return res
 
 
