@@ -58,11 +58,17 @@ def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return v / n if n > _EPS else np.zeros(3)
 
 
+def _cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cross product of two 3-vectors (``np.cross`` costs ~20x more on one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.float64]:
     """Orthonormal basis (columns) with x along ``aim`` and y towards ``sec``."""
     x = _unit(aim)
-    z = _unit(np.cross(x, sec))
-    y = np.cross(z, x)
+    z = _unit(_cross3(x, sec))
+    y = _cross3(z, x)
     return np.stack([x, y, z], axis=1)
 
 
@@ -204,7 +210,9 @@ def _canonical_alignment(
     aim is pitched down by ``stance.foot_pitch_rad``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = skeleton.rest_global_positions()
-    out = rot.identity((skeleton.num_joints,))
+    # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
+    # overhead is most of the cost of a rig's alignment otherwise).
+    mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
 
     def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
         for v in vs:
@@ -222,7 +230,7 @@ def _canonical_alignment(
             q[jm.foot_l] - q[jm.foot_r],
         )
         shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
-        fwd = _unit(np.cross(hips - (hips @ up) * up, up))
+        fwd = _unit(_cross3(hips - (hips @ up) * up, up))
         return up, hips, shoulders, fwd
 
     # Aims come from the rest offsets (a bone's direction in its own frame); the twist
@@ -249,13 +257,12 @@ def _canonical_alignment(
                for w, c in (sec, *body))
         for sec_r, sec_c in itertools.chain(pairs, ref):
             # A body direction nearly along the bone cannot fix its twist: try the next one.
-            if np.linalg.norm(np.cross(aim_r, sec_r)) > 0.2 and np.linalg.norm(
-                np.cross(aim_c, sec_c)
+            if np.linalg.norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and np.linalg.norm(
+                _cross3(aim_c, sec_c)
             ) > 0.2:
-                m = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
-                out[j] = rot.from_matrix(m)
+                mats[j] = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
                 return
-        out[j] = rot.between(aim_r, aim_c)
+        mats[j] = rot.to_matrix(rot.between(aim_r, aim_c))
 
     torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
     align(jm.pelvis, up, _Y, (hips_w, _X))
@@ -289,7 +296,7 @@ def _canonical_alignment(
             align(toe, toe_dir, flat_toe, (hips_w, _X))
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
-    return out
+    return rot.from_matrix(mats)
 
 
 def _chain_recipe(
