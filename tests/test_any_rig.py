@@ -220,3 +220,27 @@ def test_cli_remote_keys_from_amc(server, shared_data: Path, tmp_path: Path) -> 
                         "--joint-map", str(jm), "-o", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "nosuch" in r.stderr
+
+
+def test_placed_keys_and_database_frames_on_a_foreign_rig(db: Database,
+                                                          shared_data: Path) -> None:
+    """A key's placement moves it on the caller's rig (ground position and heading of its
+    own hip line), and database-frame keys come out on the caller's rig too."""
+    from dmg.motion.features import heading_angles
+    from dmg.synthesis import Keyframe, Placement
+
+    m, _ = rigzoo.zoo(shared_data, "ue")
+    keys, _ = _keys_every(m, 1.0)
+    keys[1] = Keyframe(time_s=keys[1].time_s, pose=keys[1].pose,
+                       placement=Placement(x_m=1.5, z_m=-0.5, heading_rad=0.3))
+    clip = db.clip_names[0]
+    keys[2] = Keyframe(time_s=keys[2].time_s, clip=clip, frame=10)
+    segs = list(synthesize(db, keys, SynthesisOptions(fps=m.fps), skeleton=m.skeleton))
+    out = concatenate(segs)
+    g = out.global_positions()
+    roles = find_joint_map(m.skeleton).joint_roles()
+    k1 = round(keys[1].time_s * m.fps)
+    assert np.allclose(g[k1, roles.hips, [0, 2]], [1.5, -0.5], atol=1e-3)
+    assert abs(float(heading_angles(g[k1], roles)) - 0.3) < 1e-3
+    assert all(s.diagnostics.key_error_m <= KEY_ERROR_M for s in segs)
+    assert out.skeleton is m.skeleton
