@@ -11,6 +11,8 @@ a walk at 120 fps, T-pose rest) by operations that keep the motion a real one:
   and a missing one (:func:`remove_joint`: the joint's rotation folded into its children);
 - twist joints (:func:`add_leaf`: UE-style ``*_twist_01_*`` children half-way down the
   upper arms, forearms and thighs, turning with half their child's rotation);
+- a UE-style ``root`` joint on the floor above the pelvis carrying the translation
+  (:func:`ground_root`);
 - a smaller rig marked as centimetres and Z-up (:func:`scaled`; inside ``dmg`` lengths are
   metres and Y up, the file convention rides along in ``Motion.units``);
 - 24, 60 and 120 fps (:func:`dmg.motion.resample.resample`).
@@ -101,7 +103,7 @@ SIDE_SPELLING = {
 }
 
 RIGS = (
-    "cmu", "ue", "mixamo", "blender", "blender_def", "3dsmax", "biped", "apose",
+    "cmu", "ue", "ue_root", "mixamo", "blender", "blender_def", "3dsmax", "biped", "apose",
     "extra_spine", "short_spine", "twist", "small_cm_zup", "fps24", "fps60",
 )
 
@@ -230,6 +232,23 @@ def add_leaf(m: Motion, parent: str, towards: str, new_name: str) -> Motion:
     return replace(m, skeleton=new, local_rotations=np.concatenate([lrot, half[:, None]], 1))
 
 
+def ground_root(m: Motion, name: str = "root", height_m: float = 0.9) -> Motion:
+    """A new top joint on the floor carrying the translation (as UE's ``root``): the old
+    root hangs under it at a fixed ``height_m`` and keeps its rotation; the world motion is
+    unchanged."""
+    skel = m.skeleton
+    n = skel.num_joints
+    parents = np.concatenate([[-1], np.where(skel.parents < 0, 0, skel.parents + 1)])
+    offsets = np.vstack([np.zeros(3), skel.offsets])
+    offsets[1 + skel.root] = [0.0, height_m, 0.0]
+    lrot = np.concatenate([rot.identity((m.num_frames, 1)),
+                           np.asarray(m.local_rotations, np.float64)], axis=1)
+    root = np.asarray(m.root_positions, np.float64) - [0.0, height_m, 0.0]
+    new = Skeleton((name, *skel.names), parents.astype(np.int32), offsets, root=0)
+    assert new.num_joints == n + 1
+    return replace(m, skeleton=new, local_rotations=lrot, root_positions=root)
+
+
 def scaled(m: Motion, k: float) -> Motion:
     """The rig and its motion ``k`` times the size."""
     skel = replace(m.skeleton, offsets=m.skeleton.offsets * k, end_sites=None)
@@ -251,6 +270,9 @@ def zoo(shared_data: Path, name: str) -> tuple[Motion, dict[str, object]]:
     expected = expected_roles(None)
     if name == "cmu":
         return base, expected
+    if name == "ue_root":
+        ue, exp = zoo(shared_data, "ue")
+        return ground_root(ue), exp
     if name in CONVENTIONS or name == "blender_def":
         conv = "blender" if name == "blender_def" else name
         names = [_convention_name(conv, n) for n in base.skeleton.names]
