@@ -13,6 +13,15 @@ from dmg.io import load_motion
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.skeleton import Motion
+from dmg.synthesis import concatenate, synthesize
+from dmg.synthesis.keys import load_keys
+from dmg.synthesis.refine import (
+    RAMP_FRAMES,
+    SOFT_REACH_FRACTION,
+    _fade,
+    fade_frames,
+    two_bone_ik,
+)
 
 WALKS = ("active_001", "angry_002", "childish_001", "happy_001", "proud_001", "sad_001",
          "old_001", "tired_001")
@@ -134,3 +143,146 @@ def test_database_thresholds_are_per_label_and_cached(db: Database) -> None:
     np.testing.assert_array_equal(both, np.maximum(walk, run))
     np.testing.assert_array_equal(reference.clip_thresholds(db, []),
                                   reference.label_thresholds(db, None))
+
+
+# --------------------------------------------------------------------------------------------
+# Causes: the knee IK at full reach, pins, splices; and the result on the README's example
+
+
+def _leg_chain(m: Motion, frames: np.ndarray) -> dict[str, np.ndarray]:
+    skel = m.skeleton
+    names = list(skel.names)
+    hip, knee, ankle = (names.index(n) for n in ("UpperLeg_L", "LowerLeg_L", "Foot_L"))
+    lrot = np.asarray(m.local_rotations, np.float64)[frames]
+    grot, gpos = rot.fk(lrot, skel.local_positions(np.asarray(m.root_positions)[frames]),
+                        skel.parents)
+    return {"lrot": lrot, "grot": grot, "gpos": gpos, "hip": hip, "knee": knee,
+            "ankle": ankle, "parent": int(skel.parents[hip])}
+
+
+def _knee_angles(c: dict[str, np.ndarray], hip_l: np.ndarray, knee_l: np.ndarray,
+                 m: Motion, frames: np.ndarray) -> np.ndarray:
+    lrot = c["lrot"].copy()
+    lrot[:, c["hip"]], lrot[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lrot, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    u = g[:, c["hip"]] - g[:, c["knee"]]
+    v = g[:, c["ankle"]] - g[:, c["knee"]]
+    cos = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_long_reach_does_not_straighten_the_knee_in_one_frame(walks) -> None:  # type: ignore[no-untyped-def]
+    # A planted foot the body walks away from: the ankle's target recedes from the hip at
+    # 5 mm per frame from 96% to 104% of the leg's length (beyond reach). The exact two-bone
+    # solution straightens the knee ~14 degrees in the frame the target leaves its reach; the
+    # soft reach spreads it over frames.
+    _, m = walks
+    frames = np.full(17, 40)
+    c = _leg_chain(m, frames)
+    a = c["gpos"][:, c["hip"]]
+    full = float(np.linalg.norm(m.skeleton.offsets[c["knee"]])
+                 + np.linalg.norm(m.skeleton.offsets[c["ankle"]]))
+    direction = c["gpos"][0, c["ankle"]] - a[0]
+    direction /= np.linalg.norm(direction)
+    reach = full * 0.96 + 0.005 * np.arange(frames.size)
+    target = a + reach[:, None] * direction
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], a, c["gpos"][:, c["knee"]],
+                                c["gpos"][:, c["ankle"]], target, c["lrot"][:, c["hip"]],
+                                c["lrot"][:, c["knee"]])
+    knee = _knee_angles(c, hip_l, knee_l, m, frames)
+    assert knee[0] < 170 and knee[-1] > 176  # bent at the start, (nearly) straight at the end
+    assert np.max(np.abs(np.diff(knee))) < 8.0, np.round(np.diff(knee), 1)
+    # Reachable targets are still reached (the softening starts just short of full reach).
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, reached = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                        m.skeleton.parents)
+    ok = reach < (1 - 2 * SOFT_REACH_FRACTION) * full
+    err = np.linalg.norm(reached[:, c["ankle"]] - target, axis=-1)
+    assert ok.sum() >= 3 and err[ok].max() < 1e-3
+
+
+def test_ik_keeps_a_straight_standing_leg_steady(walks) -> None:  # type: ignore[no-untyped-def]
+    # A nearly straight leg whose ankle target moves 1 mm per frame: the knee must not swing
+    # from side to side (the per-frame bend plane of a straight leg is noise).
+    _, m = walks
+    lrot = np.asarray(m.local_rotations, np.float64)
+    names = list(m.skeleton.names)
+    knee_j = names.index("LowerLeg_L")
+    bend = 2 * np.degrees(np.arccos(np.clip(np.abs(lrot[:, knee_j, 0]), 0, 1)))
+    f = int(np.argmin(bend))
+    frames = np.full(20, f)
+    c = _leg_chain(m, frames)
+    target = c["gpos"][:, c["ankle"]] + np.arange(20)[:, None] * np.array([0.001, 0.0005, 0.0])
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], c["gpos"][:, c["hip"]],
+                                c["gpos"][:, c["knee"]], c["gpos"][:, c["ankle"]], target,
+                                c["lrot"][:, c["hip"]], c["lrot"][:, c["knee"]])
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    acc = snaps.joint_accelerations(g, m.fps)[:, c["knee"]]
+    assert acc.max() < 2.0, acc.round(2)  # m/s^2; a swinging knee shows tens
+
+
+def test_a_target_on_its_ankle_changes_nothing_short_of_full_reach(walks) -> None:  # type: ignore[no-untyped-def]
+    # Frames whose leg is short of the soft zone keep their pose; a straight leg bends a
+    # little (the soft reach never quite arrives), its ankle staying within s / e of place.
+    _, m = walks
+    frames = np.arange(20, 140)
+    c = _leg_chain(m, frames)
+    a, k, t = c["gpos"][:, c["hip"]], c["gpos"][:, c["knee"]], c["gpos"][:, c["ankle"]]
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], a, k, t, t,
+                                c["lrot"][:, c["hip"]], c["lrot"][:, c["knee"]])
+    full = float(np.linalg.norm(m.skeleton.offsets[c["knee"]])
+                 + np.linalg.norm(m.skeleton.offsets[c["ankle"]]))
+    short = np.linalg.norm(t - a, axis=-1) < (1 - 2 * SOFT_REACH_FRACTION) * full
+    assert 10 < short.sum() < frames.size  # both kinds of frame are in the walk
+    for new, old in ((hip_l, c["lrot"][:, c["hip"]]), (knee_l, c["lrot"][:, c["knee"]])):
+        np.testing.assert_allclose(np.abs(np.sum(new * old, -1))[short], 1, atol=1e-9)
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    assert np.linalg.norm(g[:, c["ankle"]] - t, axis=-1).max() < SOFT_REACH_FRACTION * full / 2
+
+
+def test_pin_fade_is_as_long_as_the_offset_needs() -> None:
+    assert fade_frames(0.0, 30.0) == RAMP_FRAMES
+    assert fade_frames(0.10, 30.0) > 2 * RAMP_FRAMES  # 10 cm: ~0.35 s
+    assert fade_frames(0.10, 120.0) == pytest.approx(4 * fade_frames(0.10, 30.0), abs=4)
+    # Between two runs the faded offsets never exceed the larger of the two.
+    off = np.zeros((30, 3))
+    mask = np.zeros(30, bool)
+    mask[:10] = mask[14:] = True
+    off[:10, 0] = 0.1
+    off[14:, 0] = 0.1
+    out = _fade(off, mask, 30.0)
+    assert out[:, 0].max() <= 0.1 + 1e-12 and np.all(out[10:14, 0] > 0.05)
+
+
+@pytest.fixture(scope="module")
+def example_index(shared_data: Path) -> Database:
+    """The clips examples/keys.json keys on, and a few more dataset-1 walks to search."""
+    data = shared_data / "bandai-namco-1" / "data"
+    styles = ("normal_001", "happy_001", "sad_001", "normal_002", "happy_002", "sad_002",
+              "proud_001", "tired_001", "active_001", "old_001")
+    return Database.build([data / f"dataset-1_walk_{s}.bvh" for s in styles], progress=False)
+
+
+def test_examples_keys_have_no_snaps(example_index: Database) -> None:
+    # The README's example, on an index of dataset-1 walks (the full dataset-1 index is
+    # bench/snaps.py's).
+    db = example_index
+    keys, opts = load_keys(Path(__file__).resolve().parents[1] / "examples" / "keys.json")
+    segs = list(synthesize(db, keys, opts))
+    found = [(s.diagnostics.pair_index, s.diagnostics.snap_at, s.diagnostics.snap_joint)
+             for s in segs if s.diagnostics.snap_frames]
+    assert all(s.connected for s in segs)
+    assert not found, found
+    # The diagnostics count what the metric finds on the whole output (pairs add up).
+    out = concatenate(segs)
+    used = sorted({db.clip_index(c) for s in segs for c in s.diagnostics.clips_used})
+    whole = snaps.find_snaps(out.global_positions(), db.fps, reference.clip_thresholds(db, used))
+    assert whole.count == 0

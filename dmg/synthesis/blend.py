@@ -19,6 +19,7 @@ from dmg.motion import rotations as rot
 from dmg.motion.curves import smoothstep
 
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
+
 # Frames on each side of a connection over which half of the two trees' residual difference
 # is spread. The matched windows are short (often 1-2 frames), and a cross-fade that short
 # turns the residual (up to ~12 cm of root, degrees of every joint) into a one-frame jump:
@@ -144,6 +145,35 @@ def spread_connection(o: Piece, i: Piece, window: int,
                                   ramp_up(len(o), w, lo))
     i.lrot, i.root = apply_offset(i.lrot, i.root, -0.5 * drot, -0.5 * droot,
                                   ramp_up(len(i), w, li)[::-1].copy())
+
+
+def match_entry_velocity(
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    prev_lrot: NDArray[np.float64],
+    prev_root: NDArray[np.float64],
+    length: int = SPLICE_FRAMES,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Frames ``lrot (n, J, 4)``, ``root (n, 3)`` starting at a key (frame 0, unchanged) made
+    to leave it at the velocity the frame ``prev_*`` before the key arrived with.
+
+    Two pairs meet at a key with each its own velocity (their paths come from different
+    database segments): a step in velocity is a one-frame spike of acceleration at the key.
+    The difference of the two steps ``D`` (per joint, rotation vectors, and root metres per
+    frame) is added as the displacement map ``h(t) D``, ``h(t) = t (1 - t/N)^2`` over
+    ``N = min(length, n - 1)`` frames: zero at the key, slope 1 there (so the first step
+    equals the incoming one), and zero with zero slope at ``N``, which lies before the
+    pair's other key.
+    """
+    n = lrot.shape[0]
+    N = min(length, n - 1)
+    if N < 2:
+        return lrot, root
+    v_in_rot, v_in_root = pose_offset(lrot[0], root[0], prev_lrot, prev_root)
+    v_out_rot, v_out_root = pose_offset(lrot[1], root[1], lrot[0], root[0])
+    t = np.arange(n, dtype=np.float64)
+    h = np.where(t <= N, t * (1.0 - t / N) ** 2, 0.0)
+    return apply_offset(lrot, root, v_in_rot - v_out_rot, v_in_root - v_out_root, h)
 
 
 def blend_window(

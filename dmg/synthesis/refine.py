@@ -14,8 +14,9 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import SPEED_OFF, SPEED_ON
 from dmg.motion.curves import smoothstep
-from dmg.motion.roles import JointRoles
+from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Skeleton
 
 RAMP_FRAMES = 5
@@ -26,12 +27,34 @@ RAMP_FRAMES = 5
 # (a snap), over 10 frames ~5. At most MAX_FADE_S.
 FADE_ACCEL_M_S2 = 5.0
 MAX_FADE_S = 0.5
+# Leg lengths per second: the ends of a contact run where the foot moves faster are not pinned
+# (between the contact detection's entry and exit speeds, 0.55 and 1.05).
+PIN_SPEED = 0.8
+assert SPEED_ON < PIN_SPEED < SPEED_OFF
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
     """[start, stop) runs of True."""
     d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def _trim_runs(mask: NDArray[np.bool_], speed: NDArray[np.float64], limit: float
+               ) -> NDArray[np.bool_]:
+    """``mask`` with each run's leading and trailing frames dropped while ``speed`` there is
+    above ``limit``: a contact run of the database (hysteresis: it ends only above the loose
+    speed) holds on into the push-off, while the foot already moves at up to ~0.9 m/s; pinned
+    there, the foot is held back by ~10 cm that must then be let go within a few frames, and
+    the leg, stretched to full reach behind the body, straightens at the knee (a snap)."""
+    out = mask.copy()
+    for a, b in _intervals(mask):
+        while a < b and speed[b - 1] > limit:
+            b -= 1
+            out[b] = False
+        while a < b and speed[a] > limit:
+            out[a] = False
+            a += 1
+    return out
 
 
 def _pin_offsets(
@@ -82,6 +105,16 @@ def _pin_offsets(
     return off
 
 
+def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
+    """Horizontal speed ``(F,)`` m/s of positions ``p (F, 3)`` m, central differences."""
+    v = np.zeros(p.shape[0])
+    if p.shape[0] > 1:
+        step = np.linalg.norm(np.diff(p[:, [0, 2]], axis=0), axis=-1) * fps
+        v[1:-1] = 0.5 * (step[1:] + step[:-1])
+        v[0], v[-1] = step[0], step[-1]
+    return v
+
+
 def fade_frames(offset_m: float, fps: float) -> int:
     """Frames over which an offset of ``offset_m`` metres fades (see FADE_ACCEL_M_S2)."""
     t = float(np.sqrt(6.0 * abs(offset_m) / FADE_ACCEL_M_S2))
@@ -114,12 +147,14 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDAr
 
 
 def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
-    """``(F,)`` 0 at each key rising linearly to 1 over ``RAMP_FRAMES``: nothing may move at a
-    key, so corrections ramp in around it."""
+    """``(F,)`` 0 at each key rising smoothly to 1 over ``RAMP_FRAMES``: nothing may move at a
+    key, so corrections ramp in around it. Smooth (zero slope at the key) because the pairs
+    on either side of a key are refined apart: linear ramps would leave each side its own
+    slope there, a velocity step at every key between pairs."""
     if not keys.size:
         return np.ones(num_frames)
     dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
-    return np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0)
+    return smoothstep(np.clip(dist / float(RAMP_FRAMES), 0.0, 1.0))
 
 
 # Soft reach (after Andy Dill's "soft IK"): a chain asked to reach beyond this fraction of
@@ -129,7 +164,7 @@ def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64
 # the knee by degrees in one frame (the bent-to-straight snap). Softened, the knee turns at
 # most ~0.1 rad per cm of target motion; the price is an ankle up to SOFT_REACH_FRACTION / e
 # of the leg (5 mm for an adult) short of a target at or beyond full reach.
-SOFT_REACH_FRACTION = 0.015
+SOFT_REACH_FRACTION = 0.005
 
 
 def soft_reach(
@@ -214,21 +249,24 @@ def two_bone_ik(
     # bent the anatomical way is below pi and the fix-up rotations turn the right way.
     ba_bc_0 = angle(a - b, c - b)
     ac_ab_0 = angle(c - a, b - a)
-    lat0 = np.linalg.norm(c - a, axis=-1)
     lat = np.maximum(np.linalg.norm(t - a, axis=-1), np.abs(lab - lcb) + 1e-6)
-    bend = _knee_angle(soft_reach(lat, full), lab, lcb) - _knee_angle(
-        soft_reach(lat0, full), lab, lcb)
-    ba_bc_1 = np.clip(ba_bc_0 + bend, 0.0, np.pi)
+    ba_bc_1 = _knee_angle(soft_reach(lat, full), lab, lcb)
     # The hip angle of the bent chain, by its geometry (smooth through a straight leg,
     # unlike the law of cosines on the chain length).
     ac_ab_1 = np.arctan2(lcb * np.sin(ba_bc_1), lab - lcb * np.cos(ba_bc_1))
-    ac_at_0 = angle(c - a, t - a)
-    axis1 = nrm(np.cross(c - a, t - a))
-    r0 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis0), ac_ab_1 - ac_ab_0)
-    r1 = rot.from_axis_angle(rot.inv_rotate(b_gr, axis0), ba_bc_1 - ba_bc_0)
+    phi, psi = ac_ab_1 - ac_ab_0, ba_bc_1 - ba_bc_0
+    # Where the bend puts the ankle (the hinge axis is not exactly normal to this frame's
+    # chain, so it leaves the hip-ankle line): the swing is measured from there.
+    turn_hip = rot.from_axis_angle(axis0, phi)
+    bent = a + rot.rotate(turn_hip, b - a) + rot.rotate(
+        rot.mul(turn_hip, rot.from_axis_angle(axis0, psi)), c - b)
+    ac_at_0 = angle(bent - a, t - a)
+    axis1 = nrm(np.cross(bent - a, t - a))
+    r0 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis0), phi)
+    r1 = rot.from_axis_angle(rot.inv_rotate(b_gr, axis0), psi)
     r2 = rot.from_axis_angle(rot.inv_rotate(a_gr, axis1), ac_at_0)
-    # Bend first (r0, r1 were measured on the current chain), then swing onto the target:
-    # in the hip's local frame the swing r2 must be the outer factor.
+    # Bend first, then swing onto the target: in the hip's local frame the swing r2 must be
+    # the outer factor.
     return rot.mul(hip_lrot, rot.mul(r2, r0)), rot.mul(knee_lrot, r1)
 
 
@@ -258,9 +296,11 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
+    # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
+    limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
-        heel_down = contacts[:, ca]
-        toe_only = contacts[:, ct] & ~heel_down
+        heel_down = _trim_runs(contacts[:, ca], _speed(gpos[:, ankle], fps), limit)
+        toe_only = _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit) & ~heel_down
         off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
         mask = heel_down | toe_only
         # A key inside a contact run is that run's pin, so its offset is zero already and

@@ -35,6 +35,7 @@ from dmg.synthesis.blend import (
     apply_offset,
     blend_window,
     join_pieces,
+    match_entry_velocity,
     pose_offset,
     splice_backward,
     splice_forward,
@@ -397,8 +398,10 @@ def _finish_pair(
     i: int,
     res: SearchResult,
     stop_event: threading.Event | None = None,
+    before: _Finished | None = None,
 ) -> _Finished:
-    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys.
+    """Assemble the path, warp it to the gap, leave key a at the velocity the previous pair
+    (``before``) arrived with, clean foot skate, and restore the keys.
     Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
     best-effort pair (the one step that grows with the trees)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
@@ -410,6 +413,8 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
+    if before is not None:
+        lrot_w, root_w = match_entry_velocity(lrot_w, root_w, before.lrot[-2], before.root[-2])
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
     lrot_w = rot.normalize(lrot_w)
@@ -525,7 +530,7 @@ def synthesize(
         t_search = time.perf_counter()
         before = done
         try:
-            done = _finish_pair(db, plan, i, res, stop_event)
+            done = _finish_pair(db, plan, i, res, stop_event, before)
         except _Cancelled:
             return
         if stop_event is not None and stop_event.is_set():
