@@ -134,11 +134,20 @@ def test_clip_in_index_is_excluded(folder: Path, index: Path) -> None:
 
 
 def test_wrong_topology_is_rejected(index: Path, shared_data: Path) -> None:
+    """A clip of another rig is evaluated on its own rig (tests/test_any_rig.py) if it maps
+    onto the humanoid roles; one whose joints cannot be mapped is rejected."""
+    from dataclasses import replace
+
     db = Database.load(index)
     amc = sorted((shared_data / "cmu-asfamc").rglob("*.amc"))
     assert amc, "no CMU clips in the shared data"
     m = load_motion(amc[0])
-    with pytest.raises(ev.EvaluationError, match="topology"):
+    s = m.skeleton
+    # Nonsense names and the rest rotated to lie on its side: neither names nor shape map.
+    off = s.offsets[:, [1, 0, 2]]
+    m = replace(m, skeleton=replace(s, names=tuple(f"j{i}" for i in range(s.num_joints)),
+                                    offsets=off))
+    with pytest.raises(ev.EvaluationError, match="missing roles"):
         ev.evaluate_clip(db, m, 2.0)
 
 

@@ -569,9 +569,15 @@ def test_validation_errors_name_the_field(db: Database, change, field: str) -> N
 
 
 def test_skeleton_of_another_topology_is_refused(db: Database) -> None:
+    """Another topology is fine if it maps onto the humanoid roles (tests/test_any_rig.py);
+    one without a right leg does not."""
     skel = db.skeleton
-    other = Skeleton(names=skel.names[:-1], parents=skel.parents[:-1],
-                     offsets=skel.offsets[:-1], root=skel.root)
+    keep = [j for j, n in enumerate(skel.names) if not n.endswith("Leg_R")
+            and n not in ("Foot_R", "Toes_R")]
+    other = Skeleton(names=tuple(skel.names[j] for j in keep),
+                     parents=np.array([keep.index(int(skel.parents[j])) if skel.parents[j] >= 0
+                                       else -1 for j in keep]),
+                     offsets=skel.offsets[keep], root=keep.index(skel.root))
     with pytest.raises(RequestError) as e:
         next(synthesize(db, _keys(db, [0, 60]), _opts(), skeleton=other))
-    assert e.value.field == "skeleton"
+    assert e.value.field == "skeleton" and "foot_r" in str(e.value)
