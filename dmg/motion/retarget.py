@@ -409,24 +409,41 @@ class Retargeter:
         F = lrot_s.shape[0]
         src, tgt = self.source, self.target
         grot_s, gpos_s = rot.fk(lrot_s, src.local_positions(root_s), src.parents)
-        deltas = {a: rot.mul_inv(grot_s[:, a], self._c_src[a]) for a in self._sources}
+        # Every mapped target joint's global rotation at once: its source delta (slerped
+        # along shared chains) times its alignment.
+        srcs = np.asarray(self._sources)
+        deltas = np.empty((F, tgt.num_joints, 4))
+        d_src = rot.mul_inv(grot_s[:, srcs], self._c_src[srcs])
+        at = {int(a): k for k, a in enumerate(srcs)}
+        mapped = np.array(sorted(self._recipe))
+        a_idx = np.array([at[self._recipe[j][0]] for j in mapped])
+        b_idx = np.array([at[self._recipe[j][1]] for j in mapped])
+        w = np.array([self._recipe[j][2] for j in mapped])
+        d = d_src[:, a_idx]
+        shared = w > 0.0
+        if shared.any():
+            d[:, shared] = rot.slerp(d_src[:, a_idx[shared]], d_src[:, b_idx[shared]],
+                                     np.broadcast_to(w[shared], (F, int(shared.sum()))))
+        deltas[:, mapped] = d
         if fill_lrot is None:
             fill = rot.identity((F, tgt.num_joints))
         else:
             fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
-        out = np.empty((F, tgt.num_joints, 4))
-        grot = np.empty_like(out)
-        for j in range(tgt.num_joints):
+        grot = np.empty((F, tgt.num_joints, 4))
+        grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
+        # Joints without a role hang from their parents with their fill rotation: parents
+        # first (topological order), one joint at a time (they are few).
+        is_mapped = np.zeros(tgt.num_joints, bool)
+        is_mapped[mapped] = True
+        for j in np.flatnonzero(~is_mapped):
             p = int(tgt.parents[j])
-            r = self._recipe.get(j)
-            if r is None:
-                out[:, j] = fill[:, j]
-                grot[:, j] = out[:, j] if p < 0 else rot.mul(grot[:, p], out[:, j])
-                continue
-            a, b, w = r
-            d = deltas[a] if w == 0.0 else rot.slerp(deltas[a], deltas[b], w)
-            grot[:, j] = rot.mul(d, self._c_tgt[j])
-            out[:, j] = grot[:, j] if p < 0 else rot.inv_mul(grot[:, p], grot[:, j])
+            grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
+        out = np.array(fill, dtype=np.float64, copy=True)
+        par = tgt.parents[mapped]
+        child = mapped[par >= 0]
+        out[:, child] = rot.inv_mul(grot[:, tgt.parents[child]], grot[:, child])
+        top = mapped[par < 0]
+        out[:, top] = grot[:, top]
         out = rot.normalize(out)
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
