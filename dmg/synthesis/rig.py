@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -92,7 +93,11 @@ class RigPair:
     from_db: Retargeter
 
 
-_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], tuple[JointMap, JointMap, Stance]] = {}
+# (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance). The
+# weak reference tells a live database from a new one that got a dead one's id, without
+# keeping any index alive.
+_CACHE: dict[tuple[int, bytes, tuple[Any, ...]],
+             tuple[weakref.ref[Database], JointMap, JointMap, Stance]] = {}
 _CACHE_SIZE = 16
 
 
@@ -112,14 +117,14 @@ def rig_pair(
         tuple(sorted((k, str(v)) for k, v in (overrides or {}).items())),
     )
     hit = _CACHE.get(key)
-    if hit is None:
+    if hit is None or hit[0]() is not db:
         jm = joint_map_of(skeleton, overrides)
         db_map = joint_map_of(db.skeleton, None, "database skeleton")
-        hit = (jm, db_map, database_stance(db, db_map))
-        if len(_CACHE) >= _CACHE_SIZE:
+        hit = (weakref.ref(db), jm, db_map, database_stance(db, db_map))
+        if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = hit
-    jm, db_map, st = hit
+    _, jm, db_map, st = hit
     key_st = stance_from_rest(skeleton, jm)
     if key_lrot is not None and len(key_lrot):
         key_st = with_hinges(key_st, jm, key_lrot)
