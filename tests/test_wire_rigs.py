@@ -21,6 +21,7 @@ from test_server import client, server  # noqa: F401 - fixtures
 from dmg import synthesis, wire
 from dmg.index import Database
 from dmg.io import load_motion, read_bvh
+from dmg.io.usd import read_usd
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.keys import frames_every, keyframes_at
 from dmg.v1 import dmg_pb2 as pb
@@ -111,6 +112,20 @@ def test_ue_rig_at_60_fps(client, db: Database, walk: Motion) -> None:  # noqa: 
     assert sum(p.num_frames for p in pairs) == 2 * 60 + 1  # keys at 0, 1, 2 s
     _assert_same_as_local(db, pairs, keys, options, m.skeleton)
     assert _key_error_m(m.skeleton, pairs, keys, 60.0) < 1e-3
+
+
+def test_export_usd_on_the_ue_rig(client, walk: Motion, tmp_path: Path) -> None:  # noqa: F811
+    """ExportUsd: the file is on the keys' rig at the asked rate (metres, Y-up: the wire's)."""
+    m = _renamed(walk, tuple(UE[n] for n in walk.skeleton.names))
+    keys = _keys(m, 1.0)
+    data = client.export_usd(keys, synthesis.SynthesisOptions(**FAST, fps=24.0), fmt="usda",
+                             skeleton=m.skeleton)
+    path = tmp_path / "ue.usda"
+    path.write_bytes(data)
+    back = read_usd(path)
+    assert back.skeleton.names == m.skeleton.names
+    assert back.fps == 24.0 and back.num_frames == 2 * 24 + 1
+    assert (back.units.metres_per_unit, back.units.up) == (1.0, "Y")
 
 
 def test_cmu_rig_at_its_120_fps(client, db: Database, cmu: Motion) -> None:  # noqa: F811
