@@ -38,7 +38,7 @@ from dmg.index.build import Clip, Skipped, analyse
 from dmg.index.errors import DatabaseError
 from dmg.motion import rotations as rot
 from dmg.motion.resample import resample
-from dmg.motion.retarget import Retargeter
+from dmg.motion.retarget import Retargeter, Stance, stance_from_motion
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Motion, Skeleton
@@ -197,7 +197,13 @@ def unify(
         raise DatabaseError(f"{clips[first].source}: the canonical rig {rigs[canon].name} "
                             f"cannot be mapped onto the roles: {e}") from None
     target_roles = JointRoles.from_skeleton(target, role_overrides)
+    target_stance = stance_of(target, target_map, [c for c, r in zip(clips, clip_rig,
+                                                                     strict=True) if r == canon])
     maps: dict[int, JointMap | RigMapError] = {}
+    performers: dict[bytes, list[Clip]] = {}  # clips of each other-rig skeleton (bone lengths)
+    for c, r in zip(clips, clip_rig, strict=True):
+        if r != canon:
+            performers.setdefault(_performer(c, int(r)), []).append(c)
     retargeters: dict[bytes, Retargeter] = {}
     out: list[Clip] = []
     skipped: list[Skipped] = []
@@ -218,9 +224,12 @@ def unify(
             skipped.append(Skipped(c.source, f"{c.source}: rig {rigs[r].name} cannot be "
                                    f"retargeted onto {rigs[canon].name}: {jm}"))
             continue
-        key = np.asarray(c.skeleton.offsets).tobytes() + bytes([r % 256])
+        key = _performer(c, r)
         if key not in retargeters:  # one per performer (bone lengths) of the rig
-            retargeters[key] = Retargeter(c.skeleton, target, jm, target_map)
+            retargeters[key] = Retargeter(
+                c.skeleton, target, jm, target_map,
+                stance_of(c.skeleton, jm, performers[key]), target_stance,
+            )
         out.append(_retargeted(c, retargeters[key], fps, role_overrides, target_roles))
         kept[i] = True
     log.info("retargeted %d clip(s) of %d other rig(s) onto %s in %.2f s",
@@ -237,17 +246,45 @@ def unify(
     return out, skipped, meta
 
 
+def _performer(c: Clip, rig: int) -> bytes:
+    return np.asarray(c.skeleton.offsets).tobytes() + rig.to_bytes(4, "little")
+
+
+STANCE_SAMPLE = 5_000  # frames measured for a rig's stance (evenly spaced over its clips)
+
+
+def stance_of(skeleton: Skeleton, jm: JointMap, clips: Sequence[Clip]) -> Stance:
+    """How a rig stands, measured on its clips (:func:`dmg.motion.retarget.stance_from_motion`
+    over frames where a foot's ankle and toe are both in contact, up to
+    :data:`STANCE_SAMPLE` frames): a rest pose need not stand (Bandai's bones all point
+    along +X), and the elbow and knee hinges come from the motion."""
+    lrot = np.concatenate([c.lrot for c in clips])
+    rpos = np.concatenate([c.rpos for c in clips])
+    con = np.concatenate([_analysed_contacts(c) for c in clips])
+    rows = np.arange(0, lrot.shape[0], max(1, lrot.shape[0] // STANCE_SAMPLE))
+    flat = np.stack([con[rows, 0] & con[rows, 1], con[rows, 2] & con[rows, 3]], axis=1)
+    return stance_from_motion(skeleton, jm, lrot[rows], rpos[rows], flat)
+
+
+def _analysed_contacts(c: Clip) -> NDArray[np.bool_]:
+    if c.contacts is None:
+        raise DatabaseError(f"{c.source}: clip was not analysed (no contacts)")
+    return c.contacts
+
+
 def _retargeted(
     c: Clip, rt: Retargeter, fps: float, role_overrides: dict[str, str] | None,
     roles: JointRoles,
 ) -> Clip:
-    """Clip ``c`` moved onto ``rt.target`` at ``fps``, analysed again."""
-    lrot, root = rt.transfer(c.lrot, c.rpos)
-    m = Motion(rt.target, rot.normalize(lrot), root, c.fps)
+    """Clip ``c`` moved onto ``rt.target`` at ``fps``, analysed again. Resampled on its own
+    rig first (first and last frame exact), so the transfer runs on the frames kept (a
+    120 fps clip into a 30 fps database: a quarter of them)."""
+    src = Motion(c.skeleton, c.lrot, c.rpos, c.fps)
     if abs(c.fps - fps) > 1e-3 * fps:
-        m, _ = resample(m, fps)
-    lrot32 = np.asarray(m.local_rotations, np.float32)
-    rpos32 = np.asarray(m.root_positions, np.float32)
+        src, _ = resample(src, fps)
+    lrot, root = rt.transfer(src.local_rotations, src.root_positions)
+    lrot32 = rot.normalize(lrot).astype(np.float32)
+    rpos32 = np.asarray(root, np.float32)
     _, gpos = rot.fk(lrot32, rt.target.local_positions(rpos32), rt.target.parents)
     out = Clip(
         name=c.name, source=c.source, labels=dict(c.labels), fps=float(fps),
