@@ -118,9 +118,11 @@ def test_foreign_rig_round_trip(foreign: Motion, tmp_path: Path):
     ok, why = query.GetTopology().Validate()
     assert ok, why
     g = foreign.global_positions()
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)  # the BVH rig's own centimetres
+    assert mpu == pytest.approx(0.01)
     for f in (0, 5, 11):
         world = np.array(query.ComputeJointWorldTransforms(UsdGeom.XformCache(Usd.TimeCode(f))))
-        np.testing.assert_allclose(world[:, 3, :3], g[f], atol=1e-5)
+        np.testing.assert_allclose(world[:, 3, :3] * mpu, g[f], atol=1e-5)
     back = read_usd(path)
     assert back.skeleton.names == foreign.skeleton.names
     np.testing.assert_array_equal(back.skeleton.parents, foreign.skeleton.parents)
