@@ -41,6 +41,10 @@ from dmg.synthesis.rig import needs_rig
 from dmg.v1 import dmg_pb2 as pb
 
 DiagnosticScalar = float | int | bool | str
+# Joints of a pose skeleton: any rig is mapped onto the roles by loops over its joints, so a
+# bound keeps a hostile skeleton from pinning a worker (production rigs with fingers, twist
+# and face joints have a few hundred).
+MAX_POSE_JOINTS = 2048
 
 
 @dataclass(frozen=True)
@@ -245,6 +249,9 @@ def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
 def pose_skeleton_from_proto(db: Database, msg: pb.Skeleton) -> Skeleton:
     """The request's pose skeleton: any topology (validate maps it onto the roles); one with
     the database's joints and parents must also have its motion root."""
+    if len(msg.joint_names) > MAX_POSE_JOINTS:  # before converting anything
+        raise invalid("pose_skeleton", f"at most {MAX_POSE_JOINTS} joints, got "
+                      f"{len(msg.joint_names)}")
     try:
         skel = skeleton_from_proto(msg)
     except ValueError as e:

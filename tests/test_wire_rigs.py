@@ -225,6 +225,10 @@ def test_bad_joint_maps_and_rates_name_their_field(client, walk: Motion) -> None
     req = pb.SynthesizeRequest(keyframes=req.keyframes)
     req.joint_map["hand_l"].joints.append("Hand_L")
     assert _refused(client, req).field == "joint_map"  # no pose_skeleton to map
+    huge = pb.Skeleton(joint_names=[f"j{i}" for i in range(wire.MAX_POSE_JOINTS + 1)])
+    req = pb.SynthesizeRequest(keyframes=req.keyframes, pose_skeleton=huge)
+    err = _refused(client, req)
+    assert err.field == "pose_skeleton" and "at most" in err.details
 
 
 def test_describe_lists_the_rigs(client, db: Database) -> None:  # noqa: F811
