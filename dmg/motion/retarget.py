@@ -33,6 +33,7 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
+import itertools
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -57,11 +58,17 @@ def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
     return v / n if n > _EPS else np.zeros(3)
 
 
+def _cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cross product of two 3-vectors (``np.cross`` costs ~20x more on one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.float64]:
     """Orthonormal basis (columns) with x along ``aim`` and y towards ``sec``."""
     x = _unit(aim)
-    z = _unit(np.cross(x, sec))
-    y = np.cross(z, x)
+    z = _unit(_cross3(x, sec))
+    y = _cross3(z, x)
     return np.stack([x, y, z], axis=1)
 
 
@@ -173,16 +180,39 @@ def stance_from_motion(
     return Stance(pitch, hip, lrot[best], hinges)
 
 
+_ALIGNED: dict[tuple[int, JointMap, int], tuple[Skeleton, Stance, NDArray[np.float64]]] = {}
+_ALIGNED_SIZE = 32
+
+
 def canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance | None = None
 ) -> NDArray[np.float64]:
     """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
-    onto the canonical T pose's (identity for joints without a role); the feet's canonical
-    aim is pitched down by ``stance.foot_pitch_rad`` (default :func:`stance_from_rest`)."""
+    onto the canonical T pose's (:func:`_canonical_alignment`), cached per skeleton, map and
+    stance object (a database's rig is aligned once, not per request)."""
     stance = stance or stance_from_rest(skeleton, jm)
+    key = (id(skeleton), jm, id(stance))
+    hit = _ALIGNED.get(key)
+    if hit is not None and hit[0] is skeleton and hit[1] is stance:
+        return hit[2]
+    out = _canonical_alignment(skeleton, jm, stance)
+    if len(_ALIGNED) >= _ALIGNED_SIZE:
+        _ALIGNED.pop(next(iter(_ALIGNED)))
+    _ALIGNED[key] = (skeleton, stance, out)
+    return out
+
+
+def _canonical_alignment(
+    skeleton: Skeleton, jm: JointMap, stance: Stance
+) -> NDArray[np.float64]:
+    """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
+    onto the canonical T pose's (identity for joints without a role); the feet's canonical
+    aim is pitched down by ``stance.foot_pitch_rad``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = skeleton.rest_global_positions()
-    out = rot.identity((skeleton.num_joints,))
+    # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
+    # overhead is most of the cost of a rig's alignment otherwise).
+    mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
 
     def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
         for v in vs:
@@ -200,7 +230,7 @@ def canonical_alignment(
             q[jm.foot_l] - q[jm.foot_r],
         )
         shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
-        fwd = _unit(np.cross(hips - (hips @ up) * up, up))
+        fwd = _unit(_cross3(hips - (hips @ up) * up, up))
         return up, hips, shoulders, fwd
 
     # Aims come from the rest offsets (a bone's direction in its own frame); the twist
@@ -220,18 +250,19 @@ def canonical_alignment(
               sec: tuple[NDArray[np.float64], NDArray[np.float64]],
               hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
         aim_r = _unit(aim_r)
-        # (direction in the bone's rest frame, its canonical direction): the hinge first.
-        pairs = [] if hinge is None else [hinge]
-        pairs += [(rot.inv_rotate(g_ref[j], w), c) for w, c in (sec, *body)]
-        for sec_r, sec_c in pairs:
+        # (direction in the bone's rest frame, its canonical direction): the hinge first;
+        # a generator, as the first pair nearly always does.
+        pairs = (p for p in ([] if hinge is None else [hinge]))
+        ref = ((rot.inv_rotate(g_ref[j], w) if stance.reference is not None else w, c)
+               for w, c in (sec, *body))
+        for sec_r, sec_c in itertools.chain(pairs, ref):
             # A body direction nearly along the bone cannot fix its twist: try the next one.
-            if np.linalg.norm(np.cross(aim_r, sec_r)) > 0.2 and np.linalg.norm(
-                np.cross(aim_c, sec_c)
+            if np.linalg.norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and np.linalg.norm(
+                _cross3(aim_c, sec_c)
             ) > 0.2:
-                m = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
-                out[j] = rot.from_matrix(m)
+                mats[j] = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
                 return
-        out[j] = rot.between(aim_r, aim_c)
+        mats[j] = rot.to_matrix(rot.between(aim_r, aim_c))
 
     torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
     align(jm.pelvis, up, _Y, (hips_w, _X))
@@ -265,7 +296,7 @@ def canonical_alignment(
             align(toe, toe_dir, flat_toe, (hips_w, _X))
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
-    return out
+    return rot.from_matrix(mats)
 
 
 def _chain_recipe(
@@ -345,6 +376,19 @@ class Retargeter:
         log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
                   target.num_joints, self.root_scale)
 
+    def joint_sources(self) -> NDArray[np.int64]:
+        """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
+        (the first of two shared ones), for a joint without a role its nearest ancestor's
+        (a twist bone or finger moves with its limb), the source pelvis above them all."""
+        out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
+        for j in range(self.target.num_joints):
+            r = self._recipe.get(j)
+            if r is not None:
+                out[j] = r[0]
+            elif self.target.parents[j] >= 0:
+                out[j] = out[int(self.target.parents[j])]
+        return out
+
     @property
     def unmapped_target_joints(self) -> tuple[int, ...]:
         """Target joints without a role (they keep ``fill_lrot`` or their rest)."""
@@ -387,11 +431,21 @@ class Retargeter:
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
         want = self.root_scale * gpos_s[:, self.source_map.pelvis]
-        zero = np.zeros((F, 3))
-        grot0, gpos0 = rot.fk(out, tgt.local_positions(zero), tgt.parents)
-        pr = int(tgt.parents[tgt.root])
-        shift = want - gpos0[:, self.target_map.pelvis]
-        root_t = shift if pr < 0 else rot.inv_rotate(grot0[:, pr], shift)
+        # FK along the chain from the top joint to the pelvis only, root translation 0.
+        chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
+        g_rot = rot.identity((F,))
+        g_pos = np.zeros((F, 3))
+        g_par = g_rot
+        for j in chain:
+            if j == tgt.root:
+                g_par = g_rot  # the root's parent frame (static joints above it)
+                step = np.zeros(3)
+            else:
+                step = tgt.offsets[j]
+            g_pos = g_pos + rot.rotate(g_rot, np.broadcast_to(step, (F, 3)))
+            g_rot = rot.mul(g_rot, out[:, j])
+        shift = want - g_pos
+        root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
         return out, root_t
 
 

@@ -31,7 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.index.reference import clip_thresholds
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
@@ -180,39 +182,43 @@ def _keys_on_both(
     db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
-    on the keys' rig. ``rig`` None: the same topology (only the rate differs)."""
-    db_keys, rig_keys = [], []
-    for k in keyframes:
+    on the keys' rig. ``rig`` None: the same topology (only the rate differs). Each side's
+    keys are retargeted in one batch."""
+    K = len(keyframes)
+    db_lrot = np.empty((K, db.num_joints, 4))
+    db_root = np.empty((K, 3))
+    t_lrot = np.empty((K, skeleton.num_joints, 4))
+    t_root = np.empty((K, 3))
+    from_db = [i for i, k in enumerate(keyframes) if k.clip is not None]
+    to_db = [i for i, k in enumerate(keyframes) if k.clip is None]
+    roles = db.roles if rig is None else rig.roles
+    for i, k in enumerate(keyframes):
         if k.clip is not None:
             f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
-            skel_f = db.skeleton_of(f)
-            lrot, root, _ = _placed(
-                skel_f, db.roles, np.asarray(db.local_rotations[f], np.float64),
+            db_lrot[i], db_root[i], _ = _placed(
+                db.skeleton_of(f), db.roles, np.asarray(db.local_rotations[f], np.float64),
                 np.asarray(db.root_positions[f], np.float64), k,
             )
-            if rig is None:
-                t_lrot, t_root = lrot, root
-            else:
-                tl, tr = rig.from_db.transfer(lrot[None], root[None])
-                t_lrot, t_root = tl[0], tr[0]
-            db_keys.append(replace(k, clip=None, frame=None, placement=None,
-                                   pose=ExplicitPose(root_position=root, local_rotations=lrot)))
         else:
             assert k.pose is not None
-            roles = db.roles if rig is None else rig.roles
-            t_lrot, t_root, _ = _placed(
+            t_lrot[i], t_root[i], _ = _placed(
                 skeleton, roles, rot.normalize(np.asarray(k.pose.local_rotations, np.float64)),
                 np.asarray(k.pose.root_position, np.float64), k,
             )
-            if rig is None:
-                d_lrot, d_root = t_lrot, t_root
-            else:
-                dl, dr = rig.to_db.transfer(t_lrot[None], t_root[None])
-                d_lrot, d_root = dl[0], dr[0]
-            db_keys.append(replace(k, placement=None,
-                                   pose=ExplicitPose(root_position=d_root, local_rotations=d_lrot)))
-        _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
-        rig_keys.append(_RigKey(t_lrot, t_root, g))
+    if rig is None:
+        t_lrot[from_db], t_root[from_db] = db_lrot[from_db], db_root[from_db]
+        db_lrot[to_db], db_root[to_db] = t_lrot[to_db], t_root[to_db]
+    else:
+        if from_db:
+            t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
+                                                                    db_root[from_db])
+        if to_db:
+            db_lrot[to_db], db_root[to_db] = rig.to_db.transfer(t_lrot[to_db], t_root[to_db])
+    _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    db_keys = [replace(k, clip=None, frame=None, placement=None,
+                       pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
+               for i, k in enumerate(keyframes)]
+    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i]) for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -237,6 +243,85 @@ def _exact_keys(
     return lrot, root
 
 
+@dataclass(frozen=True)
+class RigRequest:
+    """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
+    database's own, only resampled), the output ``fps``, the keys on that rig, their frames
+    on the output timeline, the contact joints, their floor levels (m) and the leg (m)."""
+
+    db_fps: float
+    skeleton: Skeleton
+    rig: RigPair | None
+    roles: JointRoles
+    fps: float
+    keys: tuple[_RigKey, ...]
+    key_frames: NDArray[np.int64]
+    contact: tuple[int, ...]
+    floor_m: NDArray[np.float64]
+    leg_m: float
+
+
+def prepare(
+    db: Database,
+    keyframes: Sequence[Keyframe],
+    options: SynthesisOptions,
+    skeleton: Skeleton | None,
+    joint_map: Mapping[str, Any] | None = None,
+) -> tuple[RigRequest, list[Keyframe]]:
+    """The :class:`RigRequest` and the keys on the database rig (explicit, placed)."""
+    skel = skeleton or db.skeleton
+    rig = None
+    if foreign(db, skel):
+        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
+                 if k.pose is not None]
+        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
+    roles = db.roles if rig is None else rig.roles
+    fps = float(options.fps if options.fps is not None else db.fps)
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
+    times = np.array([k.time_s for k in keyframes])
+    contact = tuple(roles.contact_joints)
+    # Floor per contact joint: its lowest height over the keys (a pair alone may never
+    # put a foot down, so its own percentile would not be the floor).
+    floor = np.min(np.stack([k.gpos[list(contact), 1] for k in rig_keys]), axis=0)
+    req = RigRequest(
+        db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
+        key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
+        floor_m=floor, leg_m=leg_length(skel.offsets, roles),
+    )
+    return req, db_keys
+
+
+def pair_on_rig(
+    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Pair ``i`` of the database-rig synthesis, ``lrot_db (n + 1, Jdb, 4)`` and ``root_db
+    (n + 1, 3)`` m from key a to key b, on the keys' rig at the output rate: transferred
+    (joints without a role slerped from key to key), the keys' residual spread, foot skate
+    cleaned with IK on the rig's legs, resampled; the keys exact. Returns ``(lrot (m + 1,
+    J, 4), root (m + 1, 3))`` float64."""
+    skel, rig = req.skeleton, req.rig
+    ka, kb = req.keys[i], req.keys[i + 1]
+    n_db = lrot_db.shape[0] - 1
+    if rig is None:
+        lrot, root = lrot_db, root_db
+    else:
+        s = np.linspace(0.0, 1.0, n_db + 1)
+        fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
+        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
+        lrot, root = _exact_keys(lrot, root, ka, kb)
+        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+        lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+    n_out = int(req.key_frames[i + 1] - req.key_frames[i])
+    if n_out != n_db:
+        lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
+                                     np.linspace(0.0, n_db, n_out + 1))
+    lrot = rot.normalize(lrot)
+    lrot[0], root[0] = ka.lrot, ka.root
+    lrot[-1], root[-1] = kb.lrot, kb.root
+    return lrot, root
+
+
 def synthesize_on_rig(
     db: Database,
     keyframes: Sequence[Keyframe],
@@ -250,23 +335,10 @@ def synthesize_on_rig(
     ``synthesize`` with the same database, stop event and search parameters). ``joint_map``:
     role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
     stream's ``Segment`` type."""
-    skel = skeleton or db.skeleton
-    rig = None
-    if foreign(db, skel):
-        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
-                 if k.pose is not None]
-        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
-    roles = db.roles if rig is None else rig.roles
-    fps = float(options.fps if options.fps is not None else db.fps)
-    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
-    times = np.array([k.time_s for k in keyframes])
-    kf_out = np.round((times - times[0]) * fps).astype(np.int64)
-    contact = list(roles.contact_joints)
-    # Floor per contact joint: its lowest height over the keys (a pair alone may never
-    # put a foot down, so its own percentile would not be the floor).
-    floor = np.min(np.stack([k.gpos[contact, 1] for k in rig_keys]), axis=0)
-    leg = leg_length(skel.offsets, roles)
+    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map)
+    skel, fps, kf_out = req.skeleton, req.fps, req.key_frames
     prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
     for seg in core(db_keys, replace(options, fps=None), db.skeleton):
         t0 = time.perf_counter()
         i = int(seg.pair_index)
@@ -278,31 +350,21 @@ def synthesize_on_rig(
             lrot_db = np.concatenate([prev_last[0][None], lrot_db])
             root_db = np.concatenate([prev_last[1][None], root_db])
         prev_last = (lrot_db[-1], root_db[-1])
-        ka, kb = rig_keys[i], rig_keys[i + 1]
-        n_db = lrot_db.shape[0] - 1
-        if rig is None:
-            lrot, root = lrot_db, root_db
-        else:
-            s = np.linspace(0.0, 1.0, n_db + 1)
-            fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
-            lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
-            lrot, root = _exact_keys(lrot, root, ka, kb)
-            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-            con = detect_contacts(g, db.fps, contact, leg, floor)
-            lrot, root = clean_foot_skate(skel, roles, lrot, root, con, [0, n_db])
-        n_out = int(kf_out[i + 1] - kf_out[i])
-        if n_out != n_db:
-            lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
-                                         np.linspace(0.0, n_db, n_out + 1))
-        lrot = rot.normalize(lrot)
-        lrot[0], root[0] = ka.lrot, ka.root
-        lrot[-1], root[-1] = kb.lrot, kb.root
+        ka, kb = req.keys[i], req.keys[i + 1]
+        lrot, root = pair_on_rig(req, i, lrot_db, root_db)
+        n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
+        found = _snaps_on_rig(db, req.rig, d, g, prev_g, fps)
+        prev_g = g
         diag = replace(
             d,
+            snap_frames=found.count,
+            snap_joint=skel.names[found.worst_joint] if found.count else "",
+            snap_ratio=round(found.worst_ratio, 3),
+            snap_at=tuple(int(f) + int(kf_out[i]) for f in found.frames),
             frames=n_out + 1,
-            foot_skate_cm_s=round(foot_skate_cm_s(g, fps, contact), 3),
+            foot_skate_cm_s=round(foot_skate_cm_s(g, fps, list(req.contact)), 3),
             key_error_m=float(max(np.abs(g[0] - ka.gpos).max(), np.abs(g[-1] - kb.gpos).max())),
             ms=round(d.ms + (time.perf_counter() - t0) * 1000, 2),
         )
@@ -317,8 +379,36 @@ def synthesize_on_rig(
         yield replace(seg, start_frame=int(kf_out[i]) + first, motion=motion, diagnostics=diag)
 
 
+def _snaps_on_rig(
+    db: Database, rig: RigPair | None, d: PairDiagnostics, g: NDArray[np.float64],
+    before: NDArray[np.float64] | None, fps: float,
+) -> snaps.Snaps:
+    """Snaps of one pair on the keys' rig at the output rate (frames from key a, measured
+    with the previous pair's frames ``before``, to the one before key b, relative to key a).
+    Thresholds: those of the database clips the pair used, each rig joint taking its source
+    joint's (:meth:`Retargeter.joint_sources`), scaled by the rigs' size ratio."""
+    used = [db.clip_index(n) for n in d.clips_used]
+    thr = clip_thresholds(db, used)
+    if rig is not None:
+        thr = np.maximum(thr[rig.from_db.joint_sources()] * rig.from_db.root_scale,
+                         snaps.MIN_THRESHOLD_M_S2)
+    s = snaps.stride(fps)
+    lead = 0
+    if before is not None:
+        tail = before[-s - 1 : -1]
+        lead = tail.shape[0]
+        g = np.concatenate([tail, g])
+    found = snaps.find_snaps(g, fps, thr)
+    at = found.frames - lead
+    keep = (at >= 0) & (at < g.shape[0] - lead - 1)
+    return snaps.Snaps(frames=at[keep], joints=found.joints[keep], ratios=found.ratios[keep])
+
+
 __all__ = [
     "RigPair",
+    "RigRequest",
+    "pair_on_rig",
+    "prepare",
     "foreign",
     "joint_map_of",
     "needs_rig",

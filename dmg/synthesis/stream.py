@@ -23,8 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
+from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.roles import leg_length
@@ -37,6 +39,7 @@ from dmg.synthesis.blend import (
     pose_offset,
     splice_backward,
     splice_forward,
+    spread_connection,
     time_warp,
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
@@ -245,6 +248,7 @@ def _assemble(
         o = join_pieces(outs, db.num_joints)
         i = join_pieces(ins, db.num_joints)
         w = c.window
+        spread_connection(o, i, w)
         b_lrot, b_root = blend_window(o.lrot[-w:], o.root[-w:], i.lrot[:w], i.root[:w])
         lrot = np.concatenate([ka.lrot[None], o.lrot[:-w], b_lrot, i.lrot[w:], kb.lrot[None]])
         root = np.concatenate([ka.root[None], o.root[:-w], b_root, i.root[w:], kb.root[None]])
@@ -408,12 +412,36 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
-    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
+    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
+                                      db.fps)
     lrot_w = rot.normalize(lrot_w)
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root
     lrot_w[-1], root_w[-1] = kb.lrot, kb.root
     return _Finished(lrot_w, root_w, path)
+
+
+def _pair_snaps(
+    db: Database, plan: _Plan, i: int, g: NDArray[np.float64], used: list[int],
+    before: _Finished | None,
+) -> snaps.Snaps:
+    """Snaps of pair ``i`` (frames ``g (n + 1, J, 3)``, key a to key b) on the output
+    timeline: the frames from key a (measured with ``before``, the previous pair, whose last
+    frame is key a) to the one before key b, against the thresholds of the clips ``used``."""
+    s = snaps.stride(db.fps)
+    skel = plan.out_skel
+    lead = 0
+    if before is not None:
+        tail = slice(-s - 1, -1)  # the previous pair's frames before key a
+        _, gb = rot.fk(before.lrot[tail], skel.local_positions(before.root[tail]),
+                       skel.parents)
+        lead = gb.shape[0]
+        g = np.concatenate([gb, g])
+    found = snaps.find_snaps(g, db.fps, clip_thresholds(db, used))
+    at = found.frames - lead
+    keep = (at >= 0) & (at < g.shape[0] - lead - 1)
+    return snaps.Snaps(frames=at[keep] + int(plan.key_frames[i]), joints=found.joints[keep],
+                       ratios=found.ratios[keep])
 
 
 def _diagnose(
@@ -424,9 +452,10 @@ def _diagnose(
     done: _Finished,
     t0: float,
     t_search: float,
+    before: _Finished | None = None,
 ) -> PairDiagnostics:
     """The pair's typed record; ``t0`` and ``t_search`` (perf_counter s) are when its work
-    and its search started and ended."""
+    and its search started and ended; ``before`` the previous pair (for the snaps at key a)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
     n = _pair_frames(plan, i)
     m = done.path.lrot.shape[0] - 1
@@ -434,6 +463,7 @@ def _diagnose(
     _, g = rot.fk(done.lrot, skel.local_positions(done.root), skel.parents)
     frames = done.path.frames
     used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+    snapped = _pair_snaps(db, plan, i, g, used, before)
     conn = res.connection
     foot = list(db.roles.contact_joints)
     skate = round(foot_skate_cm_s(g, db.fps, foot), 3)
@@ -456,6 +486,10 @@ def _diagnose(
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
         stop_reason=res.stop_reason,
+        snap_frames=snapped.count,
+        snap_joint=skel.names[snapped.worst_joint] if snapped.count else "",
+        snap_ratio=round(snapped.worst_ratio, 3),
+        snap_at=tuple(int(f) for f in snapped.frames),
     )
 
 
@@ -492,6 +526,7 @@ def synthesize(
         )
         return
     plan = _resolve(db, keyframes, options, params, skeleton)
+    done: _Finished | None = None  # the previous pair's, for the snaps at the shared key
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
@@ -500,13 +535,14 @@ def synthesize(
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
+        before = done
         try:
             done = _finish_pair(db, plan, i, res, stop_event)
         except _Cancelled:
             return
         if stop_event is not None and stop_event.is_set():
             return
-        diag = _diagnose(db, plan, i, res, done, t0, t_search)
+        diag = _diagnose(db, plan, i, res, done, t0, t_search, before)
         first = 0 if i == 0 else 1
         motion = Motion(
             skeleton=plan.out_skel,
