@@ -30,6 +30,25 @@ OPTION_RANGES: dict[str, tuple[int, int]] = {
     "b": (1, 64),
     "max_iterations": (1, 200),
 }
+# Wall-clock budget of one pair's search, ms: the range of options.budget_ms, and the
+# default sized to the gap (a floor, plus a share per second of gap).
+BUDGET_MS_RANGE = (1.0, 600_000.0)
+BUDGET_FLOOR_MS = 250.0
+BUDGET_MS_PER_S = 100.0
+# max_iterations counts iterations per this many seconds of gap (the paper's key spacing).
+ITERATIONS_PER_S = 2.0
+
+
+def default_budget_ms(gap_s: float) -> float:
+    """The default wall-clock budget (ms) of a pair whose keys are ``gap_s`` apart: long gaps
+    need deeper trees, so the budget grows with the gap (250 ms + 100 ms per second)."""
+    return BUDGET_FLOOR_MS + BUDGET_MS_PER_S * float(gap_s)
+
+
+def iteration_cap(max_iterations: int, gap_s: float) -> int:
+    """Iterations a pair ``gap_s`` long may run: ``max_iterations`` per 2 s of gap (at least
+    ``max_iterations``), so a 2-s gap keeps its old cap and longer gaps grow deeper trees."""
+    return int(max_iterations * max(1.0, np.ceil(float(gap_s) / ITERATIONS_PER_S)))
 
 
 @dataclass
@@ -66,8 +85,12 @@ class Keyframe:
 @dataclass
 class SynthesisOptions:
     """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
-    (1-64). max_iterations: search budget per pair (1-200); ranges in ``OPTION_RANGES``, and
-    these defaults are the only ones (keys files, wire and CLI take theirs from here).
+    (1-64). max_iterations: iteration cap per 2 s of gap (1-200; a 10-s pair may run 5x as
+    many, :func:`iteration_cap`); ranges in ``OPTION_RANGES``, and these defaults are the only
+    ones (keys files, wire and CLI take theirs from here). budget_ms: wall-clock budget of
+    each pair's search in milliseconds (``BUDGET_MS_RANGE``; None: sized to the gap,
+    :func:`default_budget_ms`): the trees grow until they connect, the budget or the
+    iteration cap is spent, or the node cap is reached.
     labels: restrict the search to clips with these label values, e.g.
     ``{"content": ["walk"]}``. seed: tie-breaking; the same request and seed give identical
     frames. exclude_clips: clips not to use."""
@@ -75,6 +98,7 @@ class SynthesisOptions:
     k: int = 16
     b: int = 4
     max_iterations: int = 12
+    budget_ms: float | None = None
     labels: dict[str, list[str]] = field(default_factory=dict)
     seed: int = 0
     exclude_clips: list[str] = field(default_factory=list)
@@ -114,6 +138,15 @@ def validate(
         v = getattr(options, name)
         if not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
             raise RequestError(f"options.{name}", f"must be an integer in [{lo}, {hi}], got {v}")
+    budget = options.budget_ms
+    if budget is not None:
+        blo, bhi = BUDGET_MS_RANGE
+        if (isinstance(budget, bool) or not isinstance(budget, (int, float, np.integer,
+                                                               np.floating))
+                or not np.isfinite(budget) or not blo <= budget <= bhi):
+            raise RequestError(
+                "options.budget_ms", f"must be a number in [{blo:g}, {bhi:g}] ms, got {budget}"
+            )
     seed = options.seed
     lo, hi = SEED_RANGE
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not lo <= seed <= hi:

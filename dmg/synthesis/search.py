@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,8 @@ _STOP_NODES = 1024
 
 # Why a pair's search ended (``SearchResult.stop_reason``).
 STOP_CONNECTED = "connected"  # connected, and the extra iterations after it ran
-STOP_BUDGET = "max_iterations"  # the iteration budget ran out
+STOP_BUDGET = "max_iterations"  # the iteration cap ran out
+STOP_TIME = "budget_ms"  # the wall-clock budget ran out
 STOP_NODE_LIMIT = "node_limit"  # the node cap (memory budget) was reached: best effort
 STOP_CANCELLED = "cancelled"  # the stop event (cancel, deadline) was set
 
@@ -69,8 +71,14 @@ class SearchParams:
     speed_weight: metres-equivalent cost per m/s of root-speed difference between a node and
     a neighbour (F_E^15 is a pose, blind to speed: without it a walk's key matches runs).
     extra_iterations: iterations run after the first connection (better paths are cheap
-    then). strict_iterations / loosen_per_iteration: after that many iterations without a
-    connection, the distance threshold grows by this fraction per iteration.
+    then). strict_iterations / loosen_per_iteration / max_loosen: after that many iterations
+    without a connection, the distance threshold grows by this fraction per iteration, up
+    to ``max_loosen`` times the strict one.
+    budget_ms: wall-clock budget of the pair's search (0: none): the trees grow until they
+    connect, the budget is spent, ``max_iterations`` ran or the node cap is reached.
+    time_weight: how far apart in time two nodes of the trees count, as a multiple of the
+    pace between the keys (m/s): D_node measures space-time, so the trees grow to cover
+    the gap's duration as well as its distance.
     """
 
     k: int = _DEFAULTS.k
@@ -81,12 +89,15 @@ class SearchParams:
     window: int = 6
     connect_distance_m: float = 0.12
     duration_weight: float = 0.6
-    max_warp: float = 1.45
+    max_warp: float = 1.25
     fallback_warp: float = 2.0
     fallback_loosen: float = 1.5
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
+    max_loosen: float = 2.0
+    budget_ms: float = 0.0
+    time_weight: float = 1.0
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -293,13 +304,24 @@ def search_pair(
     stop_event: threading.Event | None = None,
     rng: np.random.Generator | None = None,
 ) -> SearchResult:
-    """Grow T_out from ``key_a`` and T_in from ``key_b`` until they connect (see module doc)."""
+    """Grow T_out from ``key_a`` and T_in from ``key_b`` until they connect (see module doc).
+
+    The search stops at the first of: connected (plus ``extra_iterations``), the wall-clock
+    ``params.budget_ms``, ``params.max_iterations``, the node cap, or ``stop_event``.
+    Leaves are chosen by space-time D_node: a node's distance to the other tree counts its
+    hands, feet and head in the world and its time on the pair's timeline (frames from key a;
+    a T_in node sits at ``target - time``), the time measured as the distance covered at
+    the pace between the keys. So a long gap grows deep trees that meet in time too, instead
+    of shallow ones that meet in space at a fraction of the duration.
+    """
+    t_start = time.perf_counter()
     nxt, prv = _contact_change_tables(db)
     rng = rng or np.random.default_rng(0)
     T = max(int(target_frames), 1)
     max_time = int(np.ceil(T * params.max_warp))
     # The keys' own speed is unknown (single poses): the pace between them stands in for it.
     ra, rb = key_a.gpos[db.skeleton.root], key_b.gpos[db.skeleton.root]
+    pace = float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T
     ctx = _GrowContext(
         db=db,
         params=params,
@@ -308,9 +330,12 @@ def search_pair(
         next_change=nxt,
         prev_change=prv,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
-        pace=float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T,
+        pace=pace,
         stop_event=stop_event,
     )
+    # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
+    # a slow walk's pace, so that keys placed on one spot still grow to the gap's duration.
+    m_per_frame = params.time_weight * max(pace, 0.5) / db.fps * np.sqrt(5)
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -331,30 +356,29 @@ def search_pair(
     stop_after: int | None = None
     cap = params.node_cap()
     reason = STOP_BUDGET
+    budget_s = params.budget_ms / 1e3 if params.budget_ms > 0 else np.inf
     try:
         for it in range(params.max_iterations):
             _check(stop_event)
             if len(trees[0]) + len(trees[1]) >= cap:
                 reason = STOP_NODE_LIMIT
                 break
+            if it and time.perf_counter() - t_start >= budget_s:
+                reason = STOP_CONNECTED if best is not None else STOP_TIME
+                break
             iterations = it + 1
-            # D_node: world-space distance of every node to the closest node of the other
-            # tree.
-            pts = [t.points_array() for t in trees]
+            # D_node: space-time distance of every node to the closest node of the other tree.
+            pts = [_spacetime(t, T, m_per_frame) for t in trees]
             for side in (0, 1):
                 d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
                 trees[side].d_node = list(d)
             for side in (0, 1):
                 _check(stop_event)
                 tree = trees[side]
-                cand = np.array(
-                    [
-                        n
-                        for n in range(len(tree))
-                        if not tree.expanded[n] and tree.time[n] < max_time - params.min_segment
-                    ],
-                    dtype=np.int64,
-                )
+                t_arr = np.asarray(tree.time)
+                cand = np.flatnonzero(
+                    ~np.asarray(tree.expanded, bool) & (t_arr < max_time - params.min_segment)
+                ).astype(np.int64)
                 room = cap - len(trees[0]) - len(trees[1])
                 if cand.size == 0 or room <= 0:
                     continue
@@ -369,9 +393,9 @@ def search_pair(
                 segs[side].add(new)
                 # Fast motions (runs) move the feature points far between frames; when the
                 # strict threshold has found nothing for a while, accept looser windows.
-                loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
                 limits = _ConnectLimits(
-                    T, params.connect_distance_m * loosen, params.max_warp, stop_event
+                    T, params.connect_distance_m * _loosen(params, it), params.max_warp,
+                    stop_event,
                 )
                 c, n_found = _connect(trees, segs, side, new, limits, params)
                 found += n_found
@@ -390,12 +414,11 @@ def search_pair(
             # the warp limit rejects (the database moves faster than the keys ask for) or
             # just beyond the last distance threshold. One pass over everything grown,
             # accepting a larger warp and a wider distance, still beats the best-effort
-            # long blend.
+            # long blend (the pair's diagnostics flag the warp).
             _check(stop_event)
             everything = segs[0].arrays()
             assert everything is not None
-            late = max(0, iterations - 1 - params.strict_iterations)
-            loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
+            loosen = _loosen(params, iterations - 1) * params.fallback_loosen
             limits = _ConnectLimits(
                 T, params.connect_distance_m * loosen, params.fallback_warp, stop_event
             )
@@ -408,6 +431,21 @@ def search_pair(
     return SearchResult(
         trees[0], trees[1], best, best is not None, iterations, found, reason
     )
+
+
+def _loosen(params: SearchParams, it: int) -> float:
+    """Factor on the connection distance after ``it`` iterations (see :class:`SearchParams`)."""
+    late = max(0, it - params.strict_iterations)
+    return min(1.0 + params.loosen_per_iteration * late, params.max_loosen)
+
+
+def _spacetime(tree: Tree, target: int, m_per_frame: float) -> NDArray[np.float64]:
+    """``(n, 16)``: each node's 15 world point coordinates and its time on the pair's
+    timeline (frames after key a) in metres (``m_per_frame``)."""
+    t = np.asarray(tree.time, np.float64)
+    if not tree.forward:
+        t = target - t
+    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None]], axis=1)
 
 
 def _grow(

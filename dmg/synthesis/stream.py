@@ -40,7 +40,13 @@ from dmg.synthesis.blend import (
 )
 from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.refine import clean_foot_skate
-from dmg.synthesis.request import Keyframe, SynthesisOptions, validate
+from dmg.synthesis.request import (
+    Keyframe,
+    SynthesisOptions,
+    default_budget_ms,
+    iteration_cap,
+    validate,
+)
 from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
 
 log = logging.getLogger(__name__)
@@ -323,6 +329,7 @@ class _Plan:
     labels: dict[str, list[str]] | None
     allowed: NDArray[np.bool_] | None
     seed: int
+    budget_ms: float | None = None  # per pair; None: default_budget_ms(gap)
 
 
 @dataclass(frozen=True)
@@ -362,6 +369,7 @@ def _resolve(
         labels={k: list(v) for k, v in options.labels.items()} or None,
         allowed=allowed,
         seed=options.seed,
+        budget_ms=options.budget_ms,
     )
 
 
@@ -373,13 +381,22 @@ def _pair_frames(plan: _Plan, i: int) -> int:
 def _solve_pair(
     db: Database, plan: _Plan, i: int, stop_event: threading.Event | None
 ) -> SearchResult:
-    """The bidirectional search of pair ``i``, seeded by the request seed and the pair."""
+    """The bidirectional search of pair ``i``, seeded by the request seed and the pair, within
+    its wall-clock budget (``options.budget_ms``, by default sized to the gap) and an
+    iteration cap that grows with the gap (``max_iterations`` per 2 s of gap)."""
+    n = _pair_frames(plan, i)
+    gap_s = n / db.fps
+    params = replace(
+        plan.params,
+        budget_ms=plan.budget_ms if plan.budget_ms is not None else default_budget_ms(gap_s),
+        max_iterations=iteration_cap(plan.params.max_iterations, gap_s),
+    )
     return search_pair(
         db,
         plan.keys[i].pose,
         plan.keys[i + 1].pose,
-        _pair_frames(plan, i),
-        plan.params,
+        n,
+        params,
         labels=plan.labels,
         allowed=plan.allowed,
         stop_event=stop_event,
