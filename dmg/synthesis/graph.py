@@ -42,7 +42,12 @@ class Tree:
     seg_stop: list[int] = field(default_factory=list)
     anchor: list[int] = field(default_factory=list)
     expanded: list[bool] = field(default_factory=list)
-    d_node: list[float] = field(default_factory=list)
+    _points_cache: NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros((0, 15)), repr=False
+    )
+    _time_cache: NDArray[np.int64] = field(
+        default_factory=lambda: np.zeros(0, np.int64), repr=False
+    )
 
     def __len__(self) -> int:
         return len(self.frame)
@@ -72,14 +77,28 @@ class Tree:
         self.seg_stop.append(seg_stop)
         self.anchor.append(anchor)
         self.expanded.append(False)
-        self.d_node.append(np.inf)
         return len(self.frame) - 1
 
     def points_array(
         self, nodes: list[int] | NDArray[np.int64] | None = None
     ) -> NDArray[np.float64]:
-        idx = range(len(self)) if nodes is None else nodes
-        return np.stack([self.points[i] for i in idx]).reshape(-1, 15)
+        """``(n, 15)`` world points of ``nodes`` (all by default). Nodes are append-only, so
+        the whole array is kept and only new nodes are stacked (the search asks every
+        iteration: restacking thousands of nodes each time was its largest cost)."""
+        cache = self._points_cache
+        if cache.shape[0] < len(self):
+            new = np.stack(self.points[cache.shape[0]:]).reshape(-1, 15)
+            cache = new if cache.shape[0] == 0 else np.concatenate([cache, new])
+            self._points_cache = cache
+        return cache if nodes is None else cache[np.asarray(nodes, np.int64)]
+
+    def time_array(self) -> NDArray[np.int64]:
+        """``(n,)`` node times (frames from the tree's key), kept like :meth:`points_array`."""
+        cache = self._time_cache
+        if cache.shape[0] < len(self):
+            cache = np.asarray(self.time, np.int64)
+            self._time_cache = cache
+        return cache
 
     def chain(self, node: int) -> list[int]:
         """Nodes from ``node`` back to the key (excluded), nearest first."""

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from dmg.index import Database
 from dmg.motion import features as feat
@@ -357,6 +358,8 @@ def search_pair(
     cap = params.node_cap()
     reason = STOP_BUDGET
     budget_s = params.budget_ms / 1e3 if params.budget_ms > 0 else np.inf
+    d_node = [np.zeros(0), np.zeros(0)]  # per tree: space-time distance to the other tree
+    seen = [0, 0]  # nodes of each tree that d_node of the other already accounts for
     try:
         for it in range(params.max_iterations):
             _check(stop_event)
@@ -368,21 +371,23 @@ def search_pair(
                 break
             iterations = it + 1
             # D_node: space-time distance of every node to the closest node of the other tree.
+            # Trees only grow, so each node's distance only shrinks: update it with the
+            # nodes added since the last iteration instead of querying everything again.
             pts = [_spacetime(t, T, m_per_frame) for t in trees]
-            for side in (0, 1):
-                d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
-                trees[side].d_node = list(d)
+            d_node = [_update_d_node(d_node[s], pts[s], pts[1 - s], seen[1 - s], stop_event)
+                      for s in (0, 1)]
+            seen = [len(trees[0]), len(trees[1])]
             for side in (0, 1):
                 _check(stop_event)
                 tree = trees[side]
-                t_arr = np.asarray(tree.time)
                 cand = np.flatnonzero(
-                    ~np.asarray(tree.expanded, bool) & (t_arr < max_time - params.min_segment)
+                    ~np.asarray(tree.expanded, bool)
+                    & (tree.time_array() < max_time - params.min_segment)
                 ).astype(np.int64)
                 room = cap - len(trees[0]) - len(trees[1])
                 if cand.size == 0 or room <= 0:
                     continue
-                dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
+                dn = d_node[side][cand] + 1e-6 * rng.random(cand.size)
                 # Never more leaves than the node cap leaves room for (k nodes each at most):
                 # the default request is far below it, so its leaves are unchanged.
                 n_leaves = min(params.b, max(1, -(-room // params.k)))
@@ -439,10 +444,38 @@ def _loosen(params: SearchParams, it: int) -> float:
     return min(1.0 + params.loosen_per_iteration * late, params.max_loosen)
 
 
+def _min_dist(
+    a: NDArray[np.float64], b: NDArray[np.float64], stop_event: threading.Event | None
+) -> NDArray[np.float64]:
+    """``(len(a),)`` distance of each row of ``a`` to its nearest row of ``b`` (inf if ``b``
+    is empty), brute force in blocks of about 2**21 pairs (a few ms each)."""
+    out = np.full(a.shape[0], np.inf)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return out
+    rows = max(1, (1 << 21) // b.shape[0])
+    for r0 in range(0, a.shape[0], rows):
+        _check(stop_event)
+        out[r0 : r0 + rows] = cdist(a[r0 : r0 + rows], b).min(axis=1)
+    return out
+
+
+def _update_d_node(
+    d: NDArray[np.float64],
+    pts: NDArray[np.float64],
+    other: NDArray[np.float64],
+    other_seen: int,
+    stop_event: threading.Event | None,
+) -> NDArray[np.float64]:
+    """D_node of one tree's nodes ``pts`` against all of ``other``, given ``d`` for its
+    first ``len(d)`` nodes against the other's first ``other_seen`` nodes."""
+    old = np.minimum(d, _min_dist(pts[: d.size], other[other_seen:], stop_event))
+    return np.concatenate([old, _min_dist(pts[d.size :], other, stop_event)])
+
+
 def _spacetime(tree: Tree, target: int, m_per_frame: float) -> NDArray[np.float64]:
     """``(n, 16)``: each node's 15 world point coordinates and its time on the pair's
     timeline (frames after key a) in metres (``m_per_frame``)."""
-    t = np.asarray(tree.time, np.float64)
+    t = tree.time_array().astype(np.float64)
     if not tree.forward:
         t = target - t
     return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None]], axis=1)
