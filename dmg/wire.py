@@ -211,6 +211,8 @@ def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
             setattr(out, name, int(getattr(opts, name)))
     if opts.HasField("seed"):
         out.seed = int(opts.seed)
+    if opts.HasField("budget_ms"):
+        out.budget_ms = float(opts.budget_ms)  # range checked by validate
     for key in sorted(opts.labels):
         values = list(opts.labels[key].values)
         if not values:
@@ -315,6 +317,8 @@ def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
         return msg
     msg.k, msg.b, msg.max_iterations = int(options.k), int(options.b), int(options.max_iterations)
     msg.seed = int(options.seed)
+    if options.budget_ms is not None:
+        msg.budget_ms = float(options.budget_ms)
     for key, values in options.labels.items():
         msg.labels[key].values.extend(values)
     msg.exclude_clips.extend(options.exclude_clips)
@@ -344,6 +348,8 @@ def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
         blend_distance_m=float(d.blend_distance_m),
         clips_used=list(d.clips_used),
         stop_reason=d.stop_reason,
+        budget_ms=float(d.budget_ms),
+        reason=d.reason,
     )
 
 
@@ -366,6 +372,8 @@ def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
         blend_distance_m=msg.blend_distance_m,
         clips_used=tuple(msg.clips_used),
         stop_reason=msg.stop_reason,
+        budget_ms=msg.budget_ms,
+        reason=msg.reason,
     )
 
 

@@ -99,6 +99,7 @@ def options_from_args(args: argparse.Namespace, base: SynthesisOptions) -> Synth
         k=base.k if args.k is None else int(args.k),
         b=base.b if args.b is None else int(args.b),
         max_iterations=base.max_iterations if args.iterations is None else int(args.iterations),
+        budget_ms=base.budget_ms if args.budget_ms is None else float(args.budget_ms),
         seed=base.seed if args.seed is None else int(args.seed),
         labels=parse_labels(args.label) or base.labels,
     )
@@ -208,12 +209,17 @@ class Progress:
                 "received_at": received_at,
             })
             return
-        mark = "ok " if d.connected else f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+        # "ok" only for a connected pair at natural speed; else what is wrong, and why.
+        if not d.connected:
+            mark = f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+        else:
+            mark = d.warp_flag or "ok "
         print(
             f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {frame_count:4d} "
             f"warp {d.time_warp:.3f} iter {d.iterations:2d} "
             f"nodes {d.out_tree_nodes}+{d.in_tree_nodes} "
-            f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms",
+            f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms"
+            + (f"  [{d.reason}]" if d.reason else ""),
             flush=True,
         )
 
@@ -467,6 +473,11 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--iterations", type=int,
         help=f"search iterations per pair (default {defaults.max_iterations})",
+    )
+    p.add_argument(
+        "--budget-ms", type=float, metavar="MS",
+        help="wall-clock search budget per pair, milliseconds (default: sized to the gap, "
+        "250 ms + 100 ms per second)",
     )
     p.add_argument(
         "--seed", type=int, help=f"seed (same seed, same frames; default {defaults.seed})"

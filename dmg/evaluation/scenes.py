@@ -215,7 +215,7 @@ def run_scenes(
                 turn_deg=turn, connected=d.connected, time_warp=d.time_warp,
                 foot_skate_cm_s=d.foot_skate_cm_s,
                 skate_ratio=d.foot_skate_cm_s / ref[sc.kinds[i]], ms=d.ms,
-                stop_reason=d.stop_reason, reason=getattr(d, "reason", ""), snap_frames=snaps,
+                stop_reason=d.stop_reason, reason=d.reason, snap_frames=snaps,
             )
             failed |= (not score.connected) or (not score.warp_ok) or score.snap_frames > 0
             run.pairs.append(score)

@@ -38,15 +38,39 @@ class PairDiagnostics:
     # "node_limit" (the per-call node cap, from the memory budget, ended it: best effort) or
     # "cancelled".
     stop_reason: str = ""
+    # The wall-clock budget the pair's search had, ms (options.budget_ms, or sized to the gap).
+    budget_ms: float = math.nan
+    # Why the pair is best effort or plays off its recorded speed, in words (what was
+    # impossible: keys farther apart than the database's fastest motion, a label filter that
+    # leaves no such motion, a budget too small); empty for a pair connected at 0.8-1.25x.
+    reason: str = ""
 
     @property
     def best_effort(self) -> bool:
         """The pair could not be connected within the budget: its frames are a fallback."""
         return not self.connected
 
+    @property
+    def warp_flag(self) -> str:
+        """``""`` when the pair plays at 0.8-1.25x its recorded speed, else ``"slow 0.52x"``
+        (path shorter than the gap, stretched) or ``"fast 1.60x"``."""
+        return warp_flag(self.time_warp)
+
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: every field plus ``best_effort``; ``clips_used`` as a list."""
+        """JSON-ready: every field plus ``best_effort`` and ``warp_flag``; ``clips_used`` as a
+        list."""
         d = dataclasses.asdict(self)
         d["clips_used"] = list(self.clips_used)
         d["best_effort"] = self.best_effort
+        d["warp_flag"] = self.warp_flag
         return d
+
+
+WARP_RANGE = (0.8, 1.25)  # time warps played at natural speed (recorded speed x 0.8-1.25)
+
+
+def warp_flag(time_warp: float) -> str:
+    """See :attr:`PairDiagnostics.warp_flag`."""
+    if not math.isfinite(time_warp) or WARP_RANGE[0] <= time_warp <= WARP_RANGE[1]:
+        return ""
+    return f"{'slow' if time_warp < WARP_RANGE[0] else 'fast'} {time_warp:.2f}x"

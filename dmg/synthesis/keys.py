@@ -44,7 +44,7 @@ from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestErro
 
 # The keys each level of a keys file may hold.
 TOP_KEYS = ("keyframes", "options")
-OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips")
+OPTION_KEYS = ("k", "b", "max_iterations", "budget_ms", "seed", "labels", "exclude_clips")
 KEYFRAME_KEYS = ("time_s", "clip", "frame", "pose", "placement")
 PLACEMENT_KEYS = ("x_m", "z_m", "heading_deg", "heading_rad")
 POSE_KEYS = ("root_position_m", "local_rotations_wxyz")
@@ -163,6 +163,17 @@ def _keyframe(k: Any, where: str) -> Keyframe:
     return Keyframe(time_s=t, clip=clip, frame=frame, pose=pose, placement=pl)
 
 
+def _budget(o: dict[str, Any]) -> float | None:
+    """``options.budget_ms``: a number (ms) or absent/null (sized to the gap); the range is
+    checked by ``validate``."""
+    v = o.get("budget_ms")
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise RequestError("options.budget_ms", f"must be a number of milliseconds, got {v!r}")
+    return float(v)
+
+
 def _options(o: dict[str, Any]) -> SynthesisOptions:
     _check_keys(o, OPTION_KEYS, "options")
     defaults = SynthesisOptions()
@@ -177,6 +188,7 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
         k=_integer(o, "k", "options", defaults.k),
         b=_integer(o, "b", "options", defaults.b),
         max_iterations=_integer(o, "max_iterations", "options", defaults.max_iterations),
+        budget_ms=_budget(o),
         seed=_integer(o, "seed", "options", defaults.seed),
         labels={str(a): [str(v) for v in vs] for a, vs in labels.items()},
         exclude_clips=[str(c) for c in exclude],
@@ -230,6 +242,7 @@ def keyframes_to_json(
             "k": options.k,
             "b": options.b,
             "max_iterations": options.max_iterations,
+            **({} if options.budget_ms is None else {"budget_ms": options.budget_ms}),
             "seed": options.seed,
             "labels": options.labels,
             "exclude_clips": options.exclude_clips,

@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from dmg.index import Database
+from dmg.index.labels import clip_mask
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import contact_changes
@@ -268,6 +269,26 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
         v[last] = np.where(last > np.asarray(db.clip_starts), v[np.maximum(last - 1, 0)], 0.0)
     db._root_speed = v  # type: ignore[attr-defined]
     return v
+
+
+FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed
+
+
+def fastest_speed_m_s(
+    db: Database,
+    labels: dict[str, list[str]] | None = None,
+    allowed: NDArray[np.bool_] | None = None,
+) -> float:
+    """The fastest horizontal root speed (m/s) the search can play at recorded speed: the
+    99th percentile over the database frames the label filter and ``allowed`` leave (0 when
+    they leave none). A pair whose keys are farther apart than this times the largest warp
+    cannot be met at natural speed."""
+    mask = np.ones(db.num_frames, bool) if allowed is None else np.asarray(allowed, bool).copy()
+    if labels:
+        clips = clip_mask(db.clip_labels, db.label_values(), labels)
+        mask &= clips[np.asarray(db.clip_ids)]
+    v = _root_speeds(db)[mask]
+    return float(np.percentile(v, FASTEST_PERCENTILE)) if v.size else 0.0
 
 
 def alignment(

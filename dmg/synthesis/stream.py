@@ -38,7 +38,7 @@ from dmg.synthesis.blend import (
     splice_forward,
     time_warp,
 )
-from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.diagnostics import WARP_RANGE, PairDiagnostics, warp_flag
 from dmg.synthesis.refine import clean_foot_skate
 from dmg.synthesis.request import (
     Keyframe,
@@ -47,7 +47,15 @@ from dmg.synthesis.request import (
     iteration_cap,
     validate,
 )
-from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
+from dmg.synthesis.search import (
+    KeyPose,
+    SearchParams,
+    SearchResult,
+    alignment,
+    fastest_speed_m_s,
+    place,
+    search_pair,
+)
 
 log = logging.getLogger(__name__)
 
@@ -378,6 +386,55 @@ def _pair_frames(plan: _Plan, i: int) -> int:
     return int(plan.key_frames[i + 1] - plan.key_frames[i])
 
 
+def _pair_budget_ms(db: Database, plan: _Plan, i: int) -> float:
+    """Pair ``i``'s wall-clock search budget: the request's, or sized to its gap."""
+    if plan.budget_ms is not None:
+        return float(plan.budget_ms)
+    return default_budget_ms(_pair_frames(plan, i) / db.fps)
+
+
+def _pair_reason(
+    db: Database, plan: _Plan, i: int, res: SearchResult, time_warp: float
+) -> str:
+    """Why pair ``i`` is best effort or off its recorded speed (empty when neither): what was
+    impossible about the request, else what ended the search."""
+    flag = warp_flag(time_warp)
+    if res.connected and not flag:
+        return ""
+    gap_s = _pair_frames(plan, i) / db.fps
+    ra, rb = plan.keys[i].root, plan.keys[i + 1].root
+    dist = float(np.hypot(*(rb - ra)[[0, 2]]))
+    pace = dist / gap_s
+    fastest = fastest_speed_m_s(db, plan.labels, plan.allowed)
+    within = "the label filter " + ", ".join(
+        f"{k}={'/'.join(v)}" for k, v in (plan.labels or {}).items()
+    ) if plan.labels else "the database"
+    parts = []
+    if pace > fastest * WARP_RANGE[1]:
+        parts.append(
+            f"impossible at natural speed: the keys are {dist:.1f} m apart in {gap_s:.1f} s "
+            f"({pace:.1f} m/s), faster than anything {within} holds "
+            f"({fastest:.1f} m/s, {fastest * WARP_RANGE[1]:.1f} m/s at 1.25x)"
+        )
+    elif plan.labels and fastest < 0.2 and pace > 0.5:
+        parts.append(f"{within} leaves no locomotion (fastest {fastest:.2f} m/s) for keys "
+                     f"{dist:.1f} m apart")
+    if not res.connected:
+        ended = {
+            "budget_ms": f"the {_pair_budget_ms(db, plan, i):.0f}-ms budget ran out",
+            "max_iterations": f"the iteration cap ran out ({res.iterations})",
+            "node_limit": "the node cap (memory budget) was reached",
+            "cancelled": "the call was cancelled",
+        }.get(res.stop_reason, res.stop_reason)
+        parts.append(f"best effort: the trees did not meet ({ended}, "
+                     f"{len(res.out_tree)}+{len(res.in_tree)} nodes)")
+    elif flag:
+        ended = "the budget ran out" if res.stop_reason == "budget_ms" else "the search ended"
+        parts.append(f"{flag}: no connection lasting 0.8-1.25x the gap was found before "
+                     f"{ended}; the closest one is played at this warp")
+    return "; ".join(parts)
+
+
 def _solve_pair(
     db: Database, plan: _Plan, i: int, stop_event: threading.Event | None
 ) -> SearchResult:
@@ -385,11 +442,10 @@ def _solve_pair(
     its wall-clock budget (``options.budget_ms``, by default sized to the gap) and an
     iteration cap that grows with the gap (``max_iterations`` per 2 s of gap)."""
     n = _pair_frames(plan, i)
-    gap_s = n / db.fps
     params = replace(
         plan.params,
-        budget_ms=plan.budget_ms if plan.budget_ms is not None else default_budget_ms(gap_s),
-        max_iterations=iteration_cap(plan.params.max_iterations, gap_s),
+        budget_ms=_pair_budget_ms(db, plan, i),
+        max_iterations=iteration_cap(plan.params.max_iterations, n / db.fps),
     )
     return search_pair(
         db,
@@ -471,6 +527,8 @@ def _diagnose(
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
         stop_reason=res.stop_reason,
+        budget_ms=round(_pair_budget_ms(db, plan, i), 1),
+        reason=_pair_reason(db, plan, i, res, m / n if n else 1.0),
     )
 
 
