@@ -109,7 +109,7 @@ def test_unknown_keys_are_errors_naming_the_nearest_valid_key(
 def test_unknown_key_without_a_near_one_lists_the_valid_keys(tmp_path: Path) -> None:
     e = _load_error(tmp_path, {"keyframes": [], "options": {"zzzz": 1}})
     assert e.field == "options.zzzz"
-    assert "valid keys: k, b, max_iterations, seed, labels, exclude_clips" in e.problem
+    assert "valid keys: k, b, max_iterations, budget_ms, seed, labels, exclude_clips" in e.problem
 
 
 @pytest.mark.parametrize(
