@@ -38,8 +38,9 @@ class PairDiagnostics:
     # "node_limit" (the per-call node cap, from the memory budget, ended it: best effort) or
     # "cancelled".
     stop_reason: str = ""
-    # The wall-clock budget the pair's search had, ms (options.budget_ms, or sized to the gap).
-    budget_ms: float = math.nan
+    # The wall-clock budget the pair's search had, ms (options.budget_ms, or sized to the gap;
+    # 0 in records made without one).
+    budget_ms: float = 0.0
     # Why the pair is best effort or plays off its recorded speed, in words (what was
     # impossible: keys farther apart than the database's fastest motion, a label filter that
     # leaves no such motion, a budget too small); empty for a pair connected at 0.8-1.25x.
