@@ -36,7 +36,7 @@ BUDGET_MS_RANGE = (1.0, 600_000.0)
 BUDGET_FLOOR_MS = 250.0
 BUDGET_MS_PER_S = 100.0
 # max_iterations counts iterations per this many seconds of gap (the paper's key spacing).
-ITERATIONS_PER_S = 2.0
+ITERATIONS_PER_S = 1.0
 
 
 def default_budget_ms(gap_s: float) -> float:

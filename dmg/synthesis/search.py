@@ -89,7 +89,7 @@ class SearchParams:
     min_segment: int = 6
     max_segment: int = 30
     window: int = 6
-    connect_distance_m: float = 0.12
+    connect_distance_m: float = 0.16
     duration_weight: float = 0.6
     max_warp: float = 1.25
     fallback_warp: float = 2.0
@@ -97,7 +97,7 @@ class SearchParams:
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
-    max_loosen: float = 2.0
+    max_loosen: float = 3.0
     budget_ms: float = 0.0
     time_weight: float = 1.0
     speed_weight: float = 0.05

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from dmg.index import Database
 from dmg.motion import features as feat
@@ -220,22 +221,25 @@ def _closest_nodes(
     stop_event: threading.Event | None = None,
 ) -> tuple[int, int, float]:
     """The (out node, in node) pair with the smallest mean distance (m) of their five feature
-    points, and that distance; the first such pair in row-major order on ties.
+    points, and that distance; the first out node on ties.
 
-    In blocks of out nodes: the whole ``(N_out, N_in, 15)`` difference of two large
-    unconnected trees (thousands of nodes each after 200 iterations) would need gigabytes.
-    Each block computes the same values, so the result is that of the whole matrix."""
+    An exact kd-tree query of every out node against the in nodes, in blocks of out nodes
+    with a look at the stop event between them: the whole ``(N_out, N_in, 15)`` difference
+    of two large unconnected trees (thousands of nodes each) took a second or more."""
+    kd = cKDTree(in_points)
+    best_out, best_d = 0, np.inf
     rows = max(1, _CLOSEST_CHUNK // max(1, in_points.shape[0] * in_points.shape[1]))
-    best = (0, 0, np.inf)
     for start in range(0, out_points.shape[0], rows):
-        if stop_event is not None and stop_event.is_set():  # each block takes ~10 ms
+        if stop_event is not None and stop_event.is_set():
             raise _Cancelled
-        block = out_points[start : start + rows]
-        d = np.linalg.norm(block[:, None] - in_points[None], axis=-1) / np.sqrt(5)
-        io, ii = np.unravel_index(np.argmin(d), d.shape)
-        if d[io, ii] < best[2]:  # strictly: an earlier block keeps a tie
-            best = (start + int(io), int(ii), float(d[io, ii]))
-    return best
+        d, _ = kd.query(out_points[start : start + rows], k=1)
+        io = int(np.argmin(d))
+        if d[io] < best_d:  # strictly: an earlier block keeps a tie
+            best_out, best_d = start + io, float(d[io])
+    # The winner's distances once more, exactly as a whole matrix row: first in node on ties.
+    row = np.linalg.norm(out_points[best_out][None] - in_points, axis=-1) / np.sqrt(5)
+    ii = int(np.argmin(row))
+    return best_out, ii, float(row[ii])
 
 
 def _assemble(
