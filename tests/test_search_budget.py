@@ -52,7 +52,7 @@ def test_budget_ms_bounds_the_wall_clock_of_a_pair(db: Database) -> None:
 
 def test_default_budget_grows_with_the_gap() -> None:
     assert default_budget_ms(10.0) > default_budget_ms(2.0) >= 250
-    assert iteration_cap(12, 2.0) == 12 and iteration_cap(12, 10.0) == 60
+    assert iteration_cap(12, 0.5) == 12 and iteration_cap(12, 10.0) == 120
 
 
 def test_long_gap_connects_at_natural_speed(db: Database) -> None:

@@ -35,7 +35,7 @@ OPTION_RANGES: dict[str, tuple[int, int]] = {
 BUDGET_MS_RANGE = (1.0, 600_000.0)
 BUDGET_FLOOR_MS = 250.0
 BUDGET_MS_PER_S = 100.0
-# max_iterations counts iterations per this many seconds of gap (the paper's key spacing).
+# max_iterations counts iterations per this many seconds of gap.
 ITERATIONS_PER_S = 1.0
 
 
@@ -46,8 +46,9 @@ def default_budget_ms(gap_s: float) -> float:
 
 
 def iteration_cap(max_iterations: int, gap_s: float) -> int:
-    """Iterations a pair ``gap_s`` long may run: ``max_iterations`` per 2 s of gap (at least
-    ``max_iterations``), so a 2-s gap keeps its old cap and longer gaps grow deeper trees."""
+    """Iterations a pair ``gap_s`` long may run: ``max_iterations`` per second of gap (at
+    least ``max_iterations``), so longer gaps may grow deeper trees. The wall-clock budget
+    usually ends an unconnected search first; a connected one stops on its own."""
     return int(max_iterations * max(1.0, np.ceil(float(gap_s) / ITERATIONS_PER_S)))
 
 
@@ -85,8 +86,8 @@ class Keyframe:
 @dataclass
 class SynthesisOptions:
     """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
-    (1-64). max_iterations: iteration cap per 2 s of gap (1-200; a 10-s pair may run 5x as
-    many, :func:`iteration_cap`); ranges in ``OPTION_RANGES``, and these defaults are the only
+    (1-64). max_iterations: iteration cap per second of gap (1-200; a 10-s pair may run
+    10x as many, :func:`iteration_cap`); ranges in ``OPTION_RANGES``, and these defaults are the only
     ones (keys files, wire and CLI take theirs from here). budget_ms: wall-clock budget of
     each pair's search in milliseconds (``BUDGET_MS_RANGE``; None: sized to the gap,
     :func:`default_budget_ms`): the trees grow until they connect, the budget or the

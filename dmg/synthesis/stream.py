@@ -444,7 +444,7 @@ def _solve_pair(
 ) -> SearchResult:
     """The bidirectional search of pair ``i``, seeded by the request seed and the pair, within
     its wall-clock budget (``options.budget_ms``, by default sized to the gap) and an
-    iteration cap that grows with the gap (``max_iterations`` per 2 s of gap)."""
+    iteration cap that grows with the gap (``max_iterations`` per second of gap)."""
     n = _pair_frames(plan, i)
     params = replace(
         plan.params,
