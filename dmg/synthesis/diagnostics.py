@@ -45,6 +45,16 @@ class PairDiagnostics:
     # impossible: keys farther apart than the database's fastest motion, a label filter that
     # leaves no such motion, a budget too small); empty for a pair connected at 0.8-1.25x.
     reason: str = ""
+    # Snaps (dmg.motion.snaps): frames where some joint accelerates beyond 1.5x the 99.9th
+    # percentile of that joint over the database's clips of the labels the path used. Counted
+    # on the frames whose acceleration this pair settles: from its first key (measured with
+    # the previous pair's frames) to the frame before its last key, so the counts of all
+    # pairs add up to the whole output's. snap_at: those frames on the output timeline;
+    # snap_joint / snap_ratio: the joint and acceleration / threshold of the worst one.
+    snap_frames: int = 0
+    snap_joint: str = ""
+    snap_ratio: float = 0.0
+    snap_at: tuple[int, ...] = field(default_factory=tuple)
 
     @property
     def best_effort(self) -> bool:
@@ -58,10 +68,11 @@ class PairDiagnostics:
         return warp_flag(self.time_warp)
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: every field plus ``best_effort`` and ``warp_flag``; ``clips_used`` as a
-        list."""
+        """JSON-ready: every field plus ``best_effort`` and ``warp_flag``; ``clips_used`` and
+        ``snap_at`` as lists."""
         d = dataclasses.asdict(self)
         d["clips_used"] = list(self.clips_used)
+        d["snap_at"] = list(self.snap_at)
         d["best_effort"] = self.best_effort
         d["warp_flag"] = self.warp_flag
         return d

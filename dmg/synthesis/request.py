@@ -87,8 +87,8 @@ class Keyframe:
 class SynthesisOptions:
     """k: neighbours per expanded node (1-256). b: nodes expanded per tree and iteration
     (1-64). max_iterations: iteration cap per second of gap (1-200; a 10-s pair may run
-    10x as many, :func:`iteration_cap`); ranges in ``OPTION_RANGES``, and these defaults are the only
-    ones (keys files, wire and CLI take theirs from here). budget_ms: wall-clock budget of
+    10x as many, :func:`iteration_cap`); ranges in ``OPTION_RANGES``, and these defaults are
+    the only ones (keys files, wire and CLI take theirs from here). budget_ms: wall-clock budget of
     each pair's search in milliseconds (``BUDGET_MS_RANGE``; None: sized to the gap,
     :func:`default_budget_ms`): the trees grow until they connect, the budget or the
     iteration cap is spent, or the node cap is reached.
