@@ -11,6 +11,7 @@ from typing import Any
 
 from dmg.cli.synth import parse_labels
 from dmg.evaluation import protocol as ev
+from dmg.evaluation import scenes
 from dmg.index import Database, DatabaseError
 from dmg.io.atomic import atomic_write
 from dmg.synthesis import RequestError, SynthesisOptions
@@ -33,11 +34,36 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _cmd_scenes(args: argparse.Namespace, db: Database) -> int:
+    """``dmg eval --scenes N``: random scenes on the index (:mod:`dmg.evaluation.scenes`)."""
+    if args.scenes < 1:
+        print("dmg eval: error: --scenes must be at least 1", file=sys.stderr)
+        return 2
+    opts = SynthesisOptions(seed=args.seed, budget_ms=args.budget_ms)
+    try:
+        report = scenes.evaluate_scenes(db, args.scenes, args.seed, opts, args.scenes_out,
+                                        plot_path=args.plot)
+    except (RequestError, ValueError) as e:
+        print(f"dmg eval: error: {e}", file=sys.stderr)
+        return 2
+    report["index"] = str(Path(args.index).resolve())
+    if args.json:
+        with atomic_write(args.json) as f:
+            json.dump(_jsonable(report), f, indent=1)
+            f.write("\n")
+    return 0
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     try:
         db = Database.load(args.index)
     except (DatabaseError, OSError) as e:
         print(f"dmg eval: error: {e}", file=sys.stderr)
+        return 2
+    if args.scenes is not None:
+        return _cmd_scenes(args, db)
+    if args.holdout is None:
+        print("dmg eval: error: give --holdout DIR (or --scenes N)", file=sys.stderr)
         return 2
     try:
         files = ev.holdout_files(args.holdout)
@@ -51,7 +77,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if any(g * db.fps < 1 for g in gaps):
         print("dmg eval: error: every --gap must be at least one frame", file=sys.stderr)
         return 2
-    opts = SynthesisOptions(labels=_labels("--search-label", args.search_label), seed=args.seed)
+    opts = SynthesisOptions(labels=_labels("--search-label", args.search_label), seed=args.seed,
+                            budget_ms=args.budget_ms)
     if args.k is not None:
         opts.k = args.k
     if args.b is not None:
@@ -146,7 +173,16 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         epilog="Table columns (means over the clips of a row):\n" + ev.columns_help(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--index", required=True, metavar="INDEX", help="index from 'dmg index build'")
-    p.add_argument("--holdout", required=True, metavar="DIR", help="folder of held-out clips")
+    p.add_argument("--holdout", metavar="DIR", help="folder of held-out clips")
+    p.add_argument("--scenes", type=int, metavar="N",
+                   help="instead of held-out clips: N random scenes of 4 keys (walk/run frames "
+                   "of the index placed 2-10 s apart at walking or running spacing, turns up "
+                   "to 60 degrees) from --seed; a table by gap, a plot (--plot, default "
+                   "SCENES_OUT/scenes.png) and a keys file per failing scene")
+    p.add_argument("--scenes-out", default="scenes", metavar="DIR",
+                   help="folder for the scenes' plot and keys files (default ./scenes)")
+    p.add_argument("--budget-ms", type=float, metavar="MS",
+                   help="wall-clock search budget per pair (default: sized to the gap)")
     p.add_argument("--gap", type=float, action="append", metavar="SECONDS",
                    help="key spacing in seconds (repeatable; default 2.0)")
     p.add_argument("--json", metavar="OUT.json", help="write the full report")

@@ -8,8 +8,9 @@ skate against the database's own skate for the pair's kind of motion, snap frame
 latency, all by gap length. The scenes come from one seed, and each can be written as a keys
 file (:func:`scene_keys_json`) to replay it with ``dmg synth --keys``.
 
-API: :func:`make_scenes`, :func:`run_scenes` -> :class:`PairScore` rows,
-:func:`summarize` (per gap), :func:`format_table`, :func:`plot`.
+API: :func:`evaluate_scenes` (all of it: ``dmg eval --scenes N``, ``bench/scenes.py``);
+:func:`make_scenes`, :func:`run_scenes` -> :class:`PairScore` rows, :func:`summarize` (per
+gap), :func:`format_table`, :func:`plot`.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +26,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
-from dmg.io.atomic import atomic_path
+from dmg.index.reference import label_thresholds
+from dmg.io.atomic import atomic_path, atomic_write
 from dmg.motion.contacts import foot_skate_cm_s
 from dmg.synthesis import Keyframe, SynthesisOptions, synthesize
-from dmg.synthesis.keys import keyframes_to_json
+from dmg.synthesis.diagnostics import warp_flag
+from dmg.synthesis.keys import dumps_keys, keyframes_to_json
+from dmg.synthesis.search import prepare_search
 from dmg.synthesis.request import Placement
 
 log = logging.getLogger(__name__)
@@ -58,7 +62,7 @@ class Scene:
 @dataclass
 class PairScore:
     """One synthesized pair of a scene. ``skate_ratio``: its foot skate over the database's
-    own for its kind; ``snap_frames``: -1 when the snap metric is unavailable."""
+    own for its kind; ``snap_frames``: its snap frames (PairDiagnostics.snap_frames)."""
 
     scene: int
     pair: int
@@ -176,20 +180,15 @@ def database_skate(db: Database, kinds: Sequence[str], clips_per_kind: int = 40,
     return out
 
 
-SnapCounter = Callable[[Database, NDArray[np.floating], NDArray[np.floating], Sequence[str]],
-                       int]
-
-
 def run_scenes(
     db: Database,
     scenes: Sequence[Scene],
     options: SynthesisOptions,
     *,
-    snap_counter: SnapCounter | None = None,
     on_pair: Callable[[PairScore], None] | None = None,
 ) -> SceneRun:
-    """Synthesize every scene; one :class:`PairScore` per pair. ``snap_counter(db, lrot,
-    root, kinds)`` counts a pair's snap frames (None: not measured)."""
+    """Synthesize every scene; one :class:`PairScore` per pair (snap frames from the pair's
+    diagnostics: thresholds of the database's clips of the labels its path used)."""
     ref = database_skate(db, list(SPEEDS_M_S))
     run = SceneRun()
     for sc in scenes:
@@ -206,16 +205,12 @@ def run_scenes(
             assert ka is not None and kb is not None
             dist = float(np.hypot(kb.x_m - ka.x_m, kb.z_m - ka.z_m))
             turn = float(np.degrees(np.angle(np.exp(1j * (kb.heading_rad - ka.heading_rad)))))
-            snaps = -1
-            if snap_counter is not None:
-                snaps = snap_counter(db, seg.motion.local_rotations, seg.motion.root_positions,
-                                     [sc.kinds[i]])
             score = PairScore(
                 scene=sc.index, pair=i, gap_s=sc.gaps_s[i], kind=sc.kinds[i], distance_m=dist,
                 turn_deg=turn, connected=d.connected, time_warp=d.time_warp,
                 foot_skate_cm_s=d.foot_skate_cm_s,
                 skate_ratio=d.foot_skate_cm_s / ref[sc.kinds[i]], ms=d.ms,
-                stop_reason=d.stop_reason, reason=d.reason, snap_frames=snaps,
+                stop_reason=d.stop_reason, reason=d.reason, snap_frames=d.snap_frames,
             )
             failed |= (not score.connected) or (not score.warp_ok) or score.snap_frames > 0
             run.pairs.append(score)
@@ -314,3 +309,62 @@ def plot(run: SceneRun, path: str | Path, title: str = "") -> None:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
 
+
+
+def _pair_line(p: PairScore) -> str:
+    if not p.connected:
+        flag = "BEST-EFFORT"
+    elif not p.warp_ok:
+        flag = warp_flag(p.time_warp)
+    elif p.snap_frames > 0:
+        flag = f"{p.snap_frames} snap(s)"
+    else:
+        flag = "ok"
+    return (f"scene {p.scene:3d} pair {p.pair} {p.kind:4s} gap {p.gap_s:4.0f} s "
+            f"{p.distance_m:5.1f} m turn {p.turn_deg:+4.0f}: {flag:12s} warp {p.time_warp:.2f} "
+            f"skate {p.skate_ratio:.2f}x snaps {p.snap_frames} {p.ms:6.0f} ms {p.stop_reason}"
+            + (f"  [{p.reason}]" if p.reason else ""))
+
+
+def evaluate_scenes(
+    db: Database,
+    count: int,
+    seed: int,
+    options: SynthesisOptions,
+    out_dir: str | Path,
+    *,
+    plot_path: str | Path | None = None,
+    echo: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """The whole scenes evaluation: ``count`` scenes from ``seed``, a line per pair and the
+    table by gap through ``echo``, the plot (``plot_path``, default ``out_dir/scenes.png``)
+    and a keys file ``out_dir/sceneNNN.keys.json`` for every scene with a best-effort,
+    off-speed or snapping pair. Returns the JSON-ready report."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    echo(f"scenes: {count} from seed {seed} (replay one: dmg synth --keys "
+         f"{out}/sceneNNN.keys.json)")
+    scenes = make_scenes(db, count, seed)
+    options = replace(options, seed=seed)
+    # A warm server: the one-time tables (kd-tree, contact changes, snap thresholds of every
+    # content label) are built before the clock of the first pair starts.
+    prepare_search(db, options.labels or None)
+    for value in db.label_values().get("content", []):
+        label_thresholds(db, value)
+    run = run_scenes(db, scenes, options, on_pair=lambda p: echo(_pair_line(p)))
+    rows = summarize(run)
+    echo("")
+    echo(format_table(rows, run))
+    png = Path(plot_path) if plot_path else out / "scenes.png"
+    plot(run, png, f"{count} random scenes, seed {seed}")
+    echo(f"wrote {png}")
+    written = []
+    for i in run.failed_scenes:
+        path = out / f"scene{i:03d}.keys.json"
+        with atomic_write(path, "w") as f:
+            f.write(dumps_keys(scene_keys_json(scenes[i], options)))
+        written.append(str(path))
+        echo(f"wrote {path} (a scene with a best-effort, off-speed or snapping pair)")
+    return {"seed": seed, "scenes": count, "rows": rows, "first_pair_ms": run.first_pair_ms,
+            "pairs": [asdict(p) for p in run.pairs], "failed_scene_keys": written,
+            "plot": str(png)}

@@ -89,7 +89,7 @@ class SearchParams:
     min_segment: int = 6
     max_segment: int = 30
     window: int = 6
-    connect_distance_m: float = 0.16
+    connect_distance_m: float = 0.12
     duration_weight: float = 0.6
     max_warp: float = 1.25
     fallback_warp: float = 2.0
@@ -97,9 +97,9 @@ class SearchParams:
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
-    max_loosen: float = 3.0
+    max_loosen: float = 4.0
     budget_ms: float = 0.0
-    time_weight: float = 1.0
+    time_weight: float = 0.5
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -271,6 +271,14 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
     return v
 
 
+def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
+    """Build now what the first search would otherwise build on the database inside its
+    budget: the kd-tree for ``labels``, the contact-change tables and root speeds."""
+    db.prepare(labels)
+    _contact_change_tables(db)
+    _root_speeds(db)
+
+
 FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed
 
 
@@ -336,8 +344,10 @@ def search_pair(
     the pace between the keys. So a long gap grows deep trees that meet in time too, instead
     of shallow ones that meet in space at a fraction of the duration.
     """
-    t_start = time.perf_counter()
     nxt, prv = _contact_change_tables(db)
+    _root_speeds(db)
+    # The budget counts the search itself, not the database's one-time tables above.
+    t_start = time.perf_counter()
     rng = rng or np.random.default_rng(0)
     T = max(int(target_frames), 1)
     max_time = int(np.ceil(T * params.max_warp))
