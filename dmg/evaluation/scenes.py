@@ -32,8 +32,8 @@ from dmg.motion.contacts import foot_skate_cm_s
 from dmg.synthesis import Keyframe, SynthesisOptions, synthesize
 from dmg.synthesis.diagnostics import warp_flag
 from dmg.synthesis.keys import dumps_keys, keyframes_to_json
-from dmg.synthesis.search import prepare_search
 from dmg.synthesis.request import Placement
+from dmg.synthesis.search import prepare_search
 
 log = logging.getLogger(__name__)
 
