@@ -152,17 +152,18 @@ def test_search_grows_both_trees_and_connects(walk_result) -> None:  # type: ign
 
 def test_search_falls_back_to_a_slower_warp_before_best_effort(db: Database, holdout) -> None:  # type: ignore[no-untyped-def]
     # 40 recorded frames of walk asked to last 60: a 1.5x warp. With the regular limit at
-    # 1.1 no connection is allowed during the budget; the last pass accepts up to 2x.
+    # 1.02 no connection is allowed during the budget (the search would have to find a path
+    # slowing down to within 2% of the gap in 3 iterations); the last pass accepts up to 2x.
     s, _ = holdout
     a, b = _key_pose(db, s + 30), _key_pose(db, s + 70)
-    strict = SearchParams(max_warp=1.1, fallback_warp=1.1, max_iterations=6)
+    strict = SearchParams(max_warp=1.02, fallback_warp=1.02, max_iterations=3)
     r0 = search_pair(db, a, b, 60, strict, allowed=_allowed(db), rng=np.random.default_rng(0))
     assert not r0.connected and r0.connection is None
-    relaxed = SearchParams(max_warp=1.1, fallback_warp=2.0, max_iterations=6)
+    relaxed = SearchParams(max_warp=1.02, fallback_warp=2.0, max_iterations=3)
     r1 = search_pair(db, a, b, 60, relaxed, allowed=_allowed(db), rng=np.random.default_rng(0))
     assert r1.connected and r1.connection is not None
     c = r1.connection
-    assert 60 / 2.0 <= c.duration < 60 / 1.1  # shorter than the regular limit allows
+    assert 60 / 2.0 <= c.duration < 60 / 1.02  # shorter than the regular limit allows
     # The same trees were grown: the fallback only looks again at what the budget built.
     assert len(r1.out_tree) == len(r0.out_tree) and len(r1.in_tree) == len(r0.in_tree)
 
