@@ -480,7 +480,7 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--budget-ms", type=float, metavar="MS",
         help="wall-clock search budget per pair, milliseconds (default: sized to the gap, "
-        "250 ms + 100 ms per second)",
+        "400 ms + 200 ms per second)",
     )
     p.add_argument(
         "--seed", type=int, help=f"seed (same seed, same frames; default {defaults.seed})"

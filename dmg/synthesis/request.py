@@ -33,15 +33,15 @@ OPTION_RANGES: dict[str, tuple[int, int]] = {
 # Wall-clock budget of one pair's search, ms: the range of options.budget_ms, and the
 # default sized to the gap (a floor, plus a share per second of gap).
 BUDGET_MS_RANGE = (1.0, 600_000.0)
-BUDGET_FLOOR_MS = 250.0
-BUDGET_MS_PER_S = 100.0
+BUDGET_FLOOR_MS = 400.0
+BUDGET_MS_PER_S = 200.0
 # max_iterations counts iterations per this many seconds of gap.
 ITERATIONS_PER_S = 1.0
 
 
 def default_budget_ms(gap_s: float) -> float:
     """The default wall-clock budget (ms) of a pair whose keys are ``gap_s`` apart: long gaps
-    need deeper trees, so the budget grows with the gap (250 ms + 100 ms per second)."""
+    need deeper trees, so the budget grows with the gap (400 ms + 200 ms per second)."""
     return BUDGET_FLOOR_MS + BUDGET_MS_PER_S * float(gap_s)
 
 
