@@ -212,6 +212,7 @@ class Progress:
         # "ok" only for a connected pair at natural speed; else what is wrong, and why.
         if not d.connected:
             mark = f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+            mark += f" {d.warp_flag}" if d.warp_flag else ""
         else:
             mark = d.warp_flag or "ok "
         worst = f" ({d.snap_joint} {d.snap_ratio:.1f}x)" if d.snap_frames else ""
