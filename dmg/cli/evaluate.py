@@ -206,7 +206,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="restrict the search to index clips with these labels (as --labels)")
     p.add_argument("--k", type=int, help="neighbours per expanded node")
     p.add_argument("--b", type=int, help="nodes expanded per tree and iteration")
-    p.add_argument("--iterations", type=int, help="search iterations per pair")
+    p.add_argument("--iterations", type=int, help="search iteration cap per second of gap")
     p.add_argument("--seed", type=int, default=0, help="seed")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_eval)

@@ -476,7 +476,8 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--iterations", type=int,
-        help=f"search iterations per pair (default {defaults.max_iterations})",
+        help=f"search iteration cap per second of gap (default {defaults.max_iterations}; "
+        "--budget-ms usually ends an unconnected search first)",
     )
     p.add_argument(
         "--budget-ms", type=float, metavar="MS",
