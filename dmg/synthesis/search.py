@@ -170,17 +170,23 @@ class _SegmentFrames:
 
 
 class _Segments:
-    """All frames of one tree's segments in world space, for connection queries."""
+    """All frames of one tree's segments in world space, for connection queries.
+
+    The kd-trees over them form a forest of contiguous row ranges, merged like a binary
+    counter (a new range is merged with the last one while that is at most twice its size),
+    so each growth indexes only its own rows and every row is re-indexed O(log n) times: one
+    kd-tree rebuilt over everything after every growth was a sixth of a long pair's search.
+    """
 
     def __init__(self) -> None:
         self.parts: list[_SegmentFrames] = []
-        self._tree: cKDTree | None = None
         self._cat: _SegmentFrames | None = None
+        self._forest: list[tuple[int, cKDTree]] = []  # (first row, tree over its rows)
+        self._indexed = 0
 
     def add(self, part: _SegmentFrames) -> None:
         self.parts.append(part)
-        self._tree = None
-        self._cat = None
+        self._cat = None if self._cat is None else _SegmentFrames.concat([self._cat, part])
 
     def arrays(self) -> _SegmentFrames | None:
         """All segment frames so far (None if none)."""
@@ -188,12 +194,50 @@ class _Segments:
             self._cat = _SegmentFrames.concat(self.parts)
         return self._cat
 
-    def index(self) -> cKDTree | None:
-        """kd-tree over the points of :meth:`arrays`, rebuilt only after :meth:`add`."""
+    def _update(self) -> None:
         cat = self.arrays()
-        if self._tree is None and cat is not None:
-            self._tree = cKDTree(cat.points, leafsize=32, balanced_tree=False, compact_nodes=False)
-        return self._tree
+        if cat is None or self._indexed == cat.points.shape[0]:
+            return
+        start, stop = self._indexed, cat.points.shape[0]
+        while self._forest and self._forest[-1][1].n <= 2 * (stop - start):
+            start = self._forest.pop()[0]
+        self._forest.append((start, _kd(cat.points[start:stop])))
+        self._indexed = stop
+
+    def query(
+        self,
+        points: NDArray[np.float64],
+        k: int,
+        radius: float,
+        stop_event: threading.Event | None,
+    ) -> NDArray[np.int64]:
+        """``(n, k)`` rows of :meth:`arrays` among the ``k`` nearest to each point within
+        ``radius`` (approximate, eps=1), ``len(arrays)`` where fewer: as ``cKDTree.query``.
+        In chunks of rows with a look at the stop event between them (rows are independent
+        queries, so the result is the one of a single call)."""
+        self._update()
+        total = self._indexed
+        out = []
+        for c0 in range(0, points.shape[0], _STOP_ROWS):
+            _check(stop_event)
+            q = points[c0 : c0 + _STOP_ROWS]
+            dists, rows = [], []
+            for start, kd in self._forest:
+                kk = min(k, kd.n)
+                d, nc = kd.query(q, k=kk, distance_upper_bound=radius, eps=1.0)
+                d, nc = np.asarray(d).reshape(-1, kk), np.asarray(nc).reshape(-1, kk)
+                dists.append(d)
+                rows.append(np.where(nc < kd.n, nc + start, total))
+            d_all, r_all = np.concatenate(dists, axis=1), np.concatenate(rows, axis=1)
+            if d_all.shape[1] > k:
+                best = np.argsort(d_all, axis=1, kind="stable")[:, :k]
+                r_all = np.take_along_axis(r_all, best, axis=1)
+            out.append(r_all)
+        return np.concatenate(out) if out else np.zeros((0, k), np.int64)
+
+
+def _kd(points: NDArray[np.float64]) -> cKDTree:
+    return cKDTree(points, leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 @dataclass(frozen=True)
@@ -681,24 +725,12 @@ def _connect(
     if live.size == 0:
         return None, 0
     _check(limits.stop_event)
-    kd = other.index()
-    assert kd is not None
-    _check(limits.stop_event)
     radius = connect_distance_m * np.sqrt(5)
     kq = min(4, len(o_pts))
     # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
     # and exact 15-d queries against a tree the query points are far from cost seconds on
     # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
-    # In chunks, looking at the stop event between them (rows are independent queries, so
-    # the result is the one of a single call).
-    parts = []
-    for c0 in range(0, live.size, _STOP_ROWS):
-        _check(limits.stop_event)
-        _, nc = kd.query(
-            pts[live[c0 : c0 + _STOP_ROWS]], k=kq, distance_upper_bound=radius, eps=1.0
-        )
-        parts.append(np.asarray(nc).reshape(-1, kq))
-    near = np.concatenate(parts)
+    near = other.query(pts[live], kq, radius, limits.stop_event)
     i, jj = np.nonzero(near < len(o_pts))
     if i.size == 0:
         return None, 0
