@@ -76,6 +76,7 @@ class PairScore:
     skate_ratio: float
     ms: float
     stop_reason: str
+    cpu_ms: float = float("nan")  # this thread's CPU time for the pair (load-independent)
     reason: str = ""
     snap_frames: int = -1
 
@@ -90,6 +91,7 @@ class SceneRun:
 
     pairs: list[PairScore] = field(default_factory=list)
     first_pair_ms: list[float] = field(default_factory=list)
+    first_pair_cpu_ms: list[float] = field(default_factory=list)
     failed_scenes: list[int] = field(default_factory=list)
 
 
@@ -192,12 +194,14 @@ def run_scenes(
     ref = database_skate(db, list(SPEEDS_M_S))
     run = SceneRun()
     for sc in scenes:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         first = True
         failed = False
         for seg in synthesize(db, sc.keyframes, options):
+            cpu_ms = (time.thread_time() - c0) * 1e3
             if first:
                 run.first_pair_ms.append((time.perf_counter() - t0) * 1e3)
+                run.first_pair_cpu_ms.append(cpu_ms)
                 first = False
             d = seg.diagnostics
             i = seg.pair_index
@@ -211,11 +215,13 @@ def run_scenes(
                 foot_skate_cm_s=d.foot_skate_cm_s,
                 skate_ratio=d.foot_skate_cm_s / ref[sc.kinds[i]], ms=d.ms,
                 stop_reason=d.stop_reason, reason=d.reason, snap_frames=d.snap_frames,
+                cpu_ms=cpu_ms,
             )
             failed |= (not score.connected) or (not score.warp_ok) or score.snap_frames > 0
             run.pairs.append(score)
             if on_pair is not None:
                 on_pair(score)
+            c0 = time.thread_time()
         if failed:
             run.failed_scenes.append(sc.index)
     return run
@@ -244,6 +250,7 @@ def summarize(run: SceneRun) -> list[dict[str, Any]]:
             "skate_ratio": float(np.mean([p.skate_ratio for p in ps])),
             "snap_frames": int(sum(snaps)) if snaps else -1,
             "ms_per_s": float(np.median([p.ms / p.gap_s for p in ps])),
+            "cpu_ms_per_s": float(np.median([p.cpu_ms / p.gap_s for p in ps])),
             "ms_max": float(max(p.ms for p in ps)),
         })
     return rows
@@ -251,7 +258,8 @@ def summarize(run: SceneRun) -> list[dict[str, Any]]:
 
 def format_table(rows: Sequence[dict[str, Any]], run: SceneRun) -> str:
     head = (f"{'gap s':>6} {'pairs':>5} {'best-eff':>8} {'warp ok':>7} {'warp p5':>7} "
-            f"{'p50':>5} {'p95':>5} {'skate x':>7} {'snaps':>5} {'ms/s':>6} {'ms max':>7}")
+            f"{'p50':>5} {'p95':>5} {'skate x':>7} {'snaps':>5} {'ms/s':>6} {'cpu/s':>6} "
+            f"{'ms max':>7}")
     lines = [head]
     for r in rows:
         g = r["gap_s"] if isinstance(r["gap_s"], str) else f"{r['gap_s']:g}"
@@ -259,12 +267,16 @@ def format_table(rows: Sequence[dict[str, Any]], run: SceneRun) -> str:
         lines.append(
             f"{g:>6} {r['pairs']:5d} {r['best_effort']:8d} {100 * r['warp_in_range']:6.0f}% "
             f"{r['warp_p5']:7.2f} {r['warp_p50']:5.2f} {r['warp_p95']:5.2f} "
-            f"{r['skate_ratio']:7.2f} {snaps:>5} {r['ms_per_s']:6.1f} {r['ms_max']:7.0f}"
+            f"{r['skate_ratio']:7.2f} {snaps:>5} {r['ms_per_s']:6.1f} {r['cpu_ms_per_s']:6.1f} "
+            f"{r['ms_max']:7.0f}"
         )
     if run.first_pair_ms:
         fp = np.array(run.first_pair_ms)
+        cp = np.array(run.first_pair_cpu_ms)
         lines.append(f"time to first pair: median {np.median(fp):.0f} ms, max {fp.max():.0f} ms "
-                     f"over {fp.size} scenes")
+                     f"over {fp.size} scenes (CPU time: median {np.median(cp):.0f} ms)")
+    lines.append("ms/s: median wall-clock ms per second of gap; cpu/s: the same in this "
+                 "thread's CPU time (what an unloaded core would take)")
     return "\n".join(lines)
 
 
@@ -366,5 +378,6 @@ def evaluate_scenes(
         written.append(str(path))
         echo(f"wrote {path} (a scene with a best-effort, off-speed or snapping pair)")
     return {"seed": seed, "scenes": count, "rows": rows, "first_pair_ms": run.first_pair_ms,
+            "first_pair_cpu_ms": run.first_pair_cpu_ms,
             "pairs": [asdict(p) for p in run.pairs], "failed_scene_keys": written,
             "plot": str(png)}
