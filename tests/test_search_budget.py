@@ -125,3 +125,30 @@ def test_diagnostics_fields_round_trip_the_wire() -> None:
               blend_distance_m=0.05)
     back = wire.pair_diagnostics_from_proto(wire.pair_diagnostics_to_proto(d))
     assert back == d and back.warp_flag == "slow 0.60x"
+
+
+def test_scenes_are_replayable_and_spaced_as_asked(db: Database, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    a, b = sc.make_scenes(db, 3, seed=4), sc.make_scenes(db, 3, seed=4)
+    assert [s.keyframes for s in a] == [s.keyframes for s in b]  # same seed, same scenes
+    for s in a:
+        assert len(s.keyframes) == sc.KEYS_PER_SCENE
+        for i, (gap, kind) in enumerate(zip(s.gaps_s, s.kinds, strict=True)):
+            ka, kb = s.keyframes[i], s.keyframes[i + 1]
+            assert ka.placement is not None and kb.placement is not None
+            assert gap in sc.GAPS_S and kb.time_s - ka.time_s == pytest.approx(gap)
+            speed = np.hypot(kb.placement.x_m - ka.placement.x_m,
+                             kb.placement.z_m - ka.placement.z_m) / gap
+            lo, hi = sc.SPEEDS_M_S[kind]
+            assert lo - 1e-9 <= speed <= hi + 1e-9
+            turn = np.degrees(np.angle(np.exp(1j * (kb.placement.heading_rad
+                                                    - ka.placement.heading_rad))))
+            assert abs(turn) <= sc.MAX_TURN_DEG + 1e-9
+            assert db.clip_labels[db.clip_index(str(kb.clip))]["content"] == kind
+    lines: list[str] = []
+    report = sc.evaluate_scenes(db, 1, 4, SynthesisOptions(budget_ms=300), tmp_path,
+                                echo=lines.append)
+    assert len(report["pairs"]) == 3 and (tmp_path / "scenes.png").stat().st_size > 0
+    assert any("time to first pair" in line for line in lines)
+    for path in report["failed_scene_keys"]:  # each replays as a keys file
+        keys, opts = keyframes_from_json(json.loads(open(path).read()))
+        assert len(keys) == sc.KEYS_PER_SCENE and opts.seed == 4
