@@ -438,8 +438,13 @@ def _pair_reason(
                      f"{len(res.out_tree)}+{len(res.in_tree)} nodes)")
     elif flag:
         ended = "the budget ran out" if res.stop_reason == "budget_ms" else "the search ended"
+        ya = feat.root_frames(plan.keys[i].gpos, db.roles)[1]
+        yb = feat.root_frames(plan.keys[i + 1].gpos, db.roles)[1]
+        turn = abs(float(np.degrees(np.angle(np.exp(1j * (yb - ya))))))
         parts.append(f"{flag}: no connection lasting 0.8-1.25x the gap was found before "
-                     f"{ended}; the closest one is played at this warp")
+                     f"{ended} (the keys ask for {pace:.1f} m/s over {dist:.1f} m with a "
+                     f"{turn:.0f} deg turn in {gap_s:.1f} s); the closest one is played at "
+                     "this warp")
     return "; ".join(parts)
 
 
