@@ -282,7 +282,8 @@ def format_table(rows: Sequence[dict[str, Any]], run: SceneRun) -> str:
 
 def plot(run: SceneRun, path: str | Path, title: str = "") -> None:
     """A PNG: per gap, time warp of every pair (walk/run, best effort marked) with the
-    0.8-1.25 band, foot skate ratio, and latency in ms per second of gap."""
+    0.8-1.25 band, foot skate ratio, and latency in CPU ms per second of gap (wall clock
+    faint beside it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -296,8 +297,9 @@ def plot(run: SceneRun, path: str | Path, title: str = "") -> None:
             continue
         g = np.array([p.gap_s for p in ps]) + jitter.uniform(-0.35, 0.35, len(ps))
         be = np.array([not p.connected for p in ps])
+        axes[2].scatter(g, [p.ms / p.gap_s for p in ps], s=10, color=color, alpha=0.25)
         for ax, vals in zip(axes, ([p.time_warp for p in ps], [p.skate_ratio for p in ps],
-                                   [p.ms / p.gap_s for p in ps]), strict=True):
+                                   [p.cpu_ms / p.gap_s for p in ps]), strict=True):
             v = np.asarray(vals)
             ax.scatter(g[~be], v[~be], s=18, color=color, label=kind, alpha=0.8)
             if be.any():
@@ -308,7 +310,8 @@ def plot(run: SceneRun, path: str | Path, title: str = "") -> None:
     axes[1].axhline(1.2, color="green", ls="--", lw=1)
     axes[1].set_ylabel("foot skate / database's own")
     axes[2].axhline(25, color="green", ls="--", lw=1)
-    axes[2].set_ylabel("ms per second of gap")
+    axes[2].set_ylabel("CPU ms per second of gap (faint: wall clock)")
+    axes[2].set_yscale("log")
     for ax in axes:
         ax.set_xlabel("gap (s)")
         ax.set_xticks(list(GAPS_S))
