@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dmg import wire
+from dmg.cli import main as cli_main
 from dmg.cli.synth import Progress
 from dmg.evaluation import scenes as sc
 from dmg.index import Database
@@ -152,3 +153,22 @@ def test_scenes_are_replayable_and_spaced_as_asked(db: Database, tmp_path) -> No
     for path in report["failed_scene_keys"]:  # each replays as a keys file
         keys, opts = keyframes_from_json(json.loads(open(path).read()))
         assert len(keys) == sc.KEYS_PER_SCENE and opts.seed == 4
+
+
+def test_dmg_eval_scenes_cli(small_index, tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "sc"
+    rc = cli_main(["eval", "--index", str(small_index), "--scenes", "1", "--seed", "2",
+                   "--scenes-out", str(out), "--json", str(tmp_path / "r.json"),
+                   "--budget-ms", "300"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "scenes: 1 from seed 2" in text and "time to first pair" in text
+    assert (out / "scenes.png").is_file()
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["seed"] == 2 and len(report["pairs"]) == 3
+    # Neither held-out clips nor scenes: a clear error; a bad budget names its field.
+    assert cli_main(["eval", "--index", str(small_index)]) == 2
+    assert "--holdout" in capsys.readouterr().err
+    assert cli_main(["eval", "--index", str(small_index), "--scenes", "1",
+                     "--scenes-out", str(out), "--budget-ms", "0"]) == 2
+    assert "options.budget_ms" in capsys.readouterr().err
