@@ -8,6 +8,11 @@ database frame's feature), and appends the segments that follow (T_out) or prece
 them up to the next ground-contact change, rigidly aligned (yaw + horizontal shift) to the
 node. New segments are checked for a window of frames close, in world space, to a segment of
 the other tree; the best connection over the whole graph is kept.
+
+Beyond the paper: D_node also counts time (a node's place on the pair's timeline, as the
+distance covered at the keys' pace), so long gaps grow trees that meet in time as well as in
+space; a connection must last 0.8-1.25x the gap (natural speed once warped); and the trees
+grow until they connect or a wall-clock budget, an iteration cap or the node cap ends them.
 """
 
 from __future__ import annotations
