@@ -8,19 +8,27 @@ database frame's feature), and appends the segments that follow (T_out) or prece
 them up to the next ground-contact change, rigidly aligned (yaw + horizontal shift) to the
 node. New segments are checked for a window of frames close, in world space, to a segment of
 the other tree; the best connection over the whole graph is kept.
+
+Beyond the paper: D_node also counts time (a node's place on the pair's timeline, as the
+distance covered at the keys' pace), so long gaps grow trees that meet in time as well as in
+space; a connection must last 0.8-1.25x the gap (natural speed once warped); and the trees
+grow until they connect or a wall-clock budget, an iteration cap or the node cap ends them.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from dmg.index import Database
+from dmg.index.labels import clip_mask
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import contact_changes
@@ -43,7 +51,8 @@ _STOP_NODES = 1024
 
 # Why a pair's search ended (``SearchResult.stop_reason``).
 STOP_CONNECTED = "connected"  # connected, and the extra iterations after it ran
-STOP_BUDGET = "max_iterations"  # the iteration budget ran out
+STOP_BUDGET = "max_iterations"  # the iteration cap ran out
+STOP_TIME = "budget_ms"  # the wall-clock budget ran out
 STOP_NODE_LIMIT = "node_limit"  # the node cap (memory budget) was reached: best effort
 STOP_CANCELLED = "cancelled"  # the stop event (cancel, deadline) was set
 
@@ -69,8 +78,14 @@ class SearchParams:
     speed_weight: metres-equivalent cost per m/s of root-speed difference between a node and
     a neighbour (F_E^15 is a pose, blind to speed: without it a walk's key matches runs).
     extra_iterations: iterations run after the first connection (better paths are cheap
-    then). strict_iterations / loosen_per_iteration: after that many iterations without a
-    connection, the distance threshold grows by this fraction per iteration.
+    then). strict_iterations / loosen_per_iteration / max_loosen: after that many iterations
+    without a connection, the distance threshold grows by this fraction per iteration, up
+    to ``max_loosen`` times the strict one.
+    budget_ms: wall-clock budget of the pair's search (0: none): the trees grow until they
+    connect, the budget is spent, ``max_iterations`` ran or the node cap is reached.
+    time_weight: how far apart in time two nodes of the trees count, as a multiple of the
+    pace between the keys (m/s): D_node measures space-time, so the trees grow to cover
+    the gap's duration as well as its distance.
     """
 
     k: int = _DEFAULTS.k
@@ -81,12 +96,15 @@ class SearchParams:
     window: int = 6
     connect_distance_m: float = 0.12
     duration_weight: float = 0.6
-    max_warp: float = 1.45
+    max_warp: float = 1.25
     fallback_warp: float = 2.0
     fallback_loosen: float = 1.5
     extra_iterations: int = 1
     strict_iterations: int = 4
     loosen_per_iteration: float = 0.2
+    max_loosen: float = 4.0
+    budget_ms: float = 0.0
+    time_weight: float = 0.5
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -157,17 +175,23 @@ class _SegmentFrames:
 
 
 class _Segments:
-    """All frames of one tree's segments in world space, for connection queries."""
+    """All frames of one tree's segments in world space, for connection queries.
+
+    The kd-trees over them form a forest of contiguous row ranges, merged like a binary
+    counter (a new range is merged with the last one while that is at most twice its size),
+    so each growth indexes only its own rows and every row is re-indexed O(log n) times: one
+    kd-tree rebuilt over everything after every growth was a sixth of a long pair's search.
+    """
 
     def __init__(self) -> None:
         self.parts: list[_SegmentFrames] = []
-        self._tree: cKDTree | None = None
         self._cat: _SegmentFrames | None = None
+        self._forest: list[tuple[int, cKDTree]] = []  # (first row, tree over its rows)
+        self._indexed = 0
 
     def add(self, part: _SegmentFrames) -> None:
         self.parts.append(part)
-        self._tree = None
-        self._cat = None
+        self._cat = None if self._cat is None else _SegmentFrames.concat([self._cat, part])
 
     def arrays(self) -> _SegmentFrames | None:
         """All segment frames so far (None if none)."""
@@ -175,12 +199,50 @@ class _Segments:
             self._cat = _SegmentFrames.concat(self.parts)
         return self._cat
 
-    def index(self) -> cKDTree | None:
-        """kd-tree over the points of :meth:`arrays`, rebuilt only after :meth:`add`."""
+    def _update(self) -> None:
         cat = self.arrays()
-        if self._tree is None and cat is not None:
-            self._tree = cKDTree(cat.points, leafsize=32, balanced_tree=False, compact_nodes=False)
-        return self._tree
+        if cat is None or self._indexed == cat.points.shape[0]:
+            return
+        start, stop = self._indexed, cat.points.shape[0]
+        while self._forest and self._forest[-1][1].n <= 2 * (stop - start):
+            start = self._forest.pop()[0]
+        self._forest.append((start, _kd(cat.points[start:stop])))
+        self._indexed = stop
+
+    def query(
+        self,
+        points: NDArray[np.float64],
+        k: int,
+        radius: float,
+        stop_event: threading.Event | None,
+    ) -> NDArray[np.int64]:
+        """``(n, k)`` rows of :meth:`arrays` among the ``k`` nearest to each point within
+        ``radius`` (approximate, eps=1), ``len(arrays)`` where fewer: as ``cKDTree.query``.
+        In chunks of rows with a look at the stop event between them (rows are independent
+        queries, so the result is the one of a single call)."""
+        self._update()
+        total = self._indexed
+        out = []
+        for c0 in range(0, points.shape[0], _STOP_ROWS):
+            _check(stop_event)
+            q = points[c0 : c0 + _STOP_ROWS]
+            dists, rows = [], []
+            for start, kd in self._forest:
+                kk = min(k, kd.n)
+                d, nc = kd.query(q, k=kk, distance_upper_bound=radius, eps=1.0)
+                d, nc = np.asarray(d).reshape(-1, kk), np.asarray(nc).reshape(-1, kk)
+                dists.append(d)
+                rows.append(np.where(nc < kd.n, nc + start, total))
+            d_all, r_all = np.concatenate(dists, axis=1), np.concatenate(rows, axis=1)
+            if d_all.shape[1] > k:
+                best = np.argsort(d_all, axis=1, kind="stable")[:, :k]
+                r_all = np.take_along_axis(r_all, best, axis=1)
+            out.append(r_all)
+        return np.concatenate(out) if out else np.zeros((0, k), np.int64)
+
+
+def _kd(points: NDArray[np.float64]) -> cKDTree:
+    return cKDTree(points, leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 @dataclass(frozen=True)
@@ -258,6 +320,34 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
     return v
 
 
+def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
+    """Build now what the first search would otherwise build on the database inside its
+    budget: the kd-tree for ``labels``, the contact-change tables and root speeds."""
+    db.prepare(labels)
+    _contact_change_tables(db)
+    _root_speeds(db)
+
+
+FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed
+
+
+def fastest_speed_m_s(
+    db: Database,
+    labels: dict[str, list[str]] | None = None,
+    allowed: NDArray[np.bool_] | None = None,
+) -> float:
+    """The fastest horizontal root speed (m/s) the search can play at recorded speed: the
+    99th percentile over the database frames the label filter and ``allowed`` leave (0 when
+    they leave none). A pair whose keys are farther apart than this times the largest warp
+    cannot be met at natural speed."""
+    mask = np.ones(db.num_frames, bool) if allowed is None else np.asarray(allowed, bool).copy()
+    if labels:
+        clips = clip_mask(db.clip_labels, db.label_values(), labels)
+        mask &= clips[np.asarray(db.clip_ids)]
+    v = _root_speeds(db)[mask]
+    return float(np.percentile(v, FASTEST_PERCENTILE)) if v.size else 0.0
+
+
 def alignment(
     db_gpos: NDArray[np.floating],
     target_origin: NDArray[np.floating],
@@ -293,13 +383,26 @@ def search_pair(
     stop_event: threading.Event | None = None,
     rng: np.random.Generator | None = None,
 ) -> SearchResult:
-    """Grow T_out from ``key_a`` and T_in from ``key_b`` until they connect (see module doc)."""
+    """Grow T_out from ``key_a`` and T_in from ``key_b`` until they connect (see module doc).
+
+    The search stops at the first of: connected (plus ``extra_iterations``), the wall-clock
+    ``params.budget_ms``, ``params.max_iterations``, the node cap, or ``stop_event``.
+    Leaves are chosen by space-time D_node: a node's distance to the other tree counts its
+    hands, feet and head in the world and its time on the pair's timeline (frames from key a;
+    a T_in node sits at ``target - time``), the time measured as the distance covered at
+    the pace between the keys. So a long gap grows deep trees that meet in time too, instead
+    of shallow ones that meet in space at a fraction of the duration.
+    """
     nxt, prv = _contact_change_tables(db)
+    _root_speeds(db)
+    # The budget counts the search itself, not the database's one-time tables above.
+    t_start = time.perf_counter()
     rng = rng or np.random.default_rng(0)
     T = max(int(target_frames), 1)
     max_time = int(np.ceil(T * params.max_warp))
     # The keys' own speed is unknown (single poses): the pace between them stands in for it.
     ra, rb = key_a.gpos[db.skeleton.root], key_b.gpos[db.skeleton.root]
+    pace = float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T
     ctx = _GrowContext(
         db=db,
         params=params,
@@ -308,9 +411,12 @@ def search_pair(
         next_change=nxt,
         prev_change=prv,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
-        pace=float(np.hypot(*(rb - ra)[[0, 2]])) * db.fps / T,
+        pace=pace,
         stop_event=stop_event,
     )
+    # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
+    # a slow walk's pace, so that keys placed on one spot still grow to the gap's duration.
+    m_per_frame = params.time_weight * max(pace, 0.5) / db.fps * np.sqrt(5)
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -331,34 +437,37 @@ def search_pair(
     stop_after: int | None = None
     cap = params.node_cap()
     reason = STOP_BUDGET
+    budget_s = params.budget_ms / 1e3 if params.budget_ms > 0 else np.inf
+    d_node = [np.zeros(0), np.zeros(0)]  # per tree: space-time distance to the other tree
+    seen = [0, 0]  # nodes of each tree that d_node of the other already accounts for
     try:
         for it in range(params.max_iterations):
             _check(stop_event)
             if len(trees[0]) + len(trees[1]) >= cap:
                 reason = STOP_NODE_LIMIT
                 break
+            if it and time.perf_counter() - t_start >= budget_s:
+                reason = STOP_CONNECTED if best is not None else STOP_TIME
+                break
             iterations = it + 1
-            # D_node: world-space distance of every node to the closest node of the other
-            # tree.
-            pts = [t.points_array() for t in trees]
-            for side in (0, 1):
-                d = cKDTree(pts[1 - side]).query(pts[side], k=1)[0]
-                trees[side].d_node = list(d)
+            # D_node: space-time distance of every node to the closest node of the other tree.
+            # Trees only grow, so each node's distance only shrinks: update it with the
+            # nodes added since the last iteration instead of querying everything again.
+            pts = [_spacetime(t, T, m_per_frame) for t in trees]
+            d_node = [_update_d_node(d_node[s], pts[s], pts[1 - s], seen[1 - s], stop_event)
+                      for s in (0, 1)]
+            seen = [len(trees[0]), len(trees[1])]
             for side in (0, 1):
                 _check(stop_event)
                 tree = trees[side]
-                cand = np.array(
-                    [
-                        n
-                        for n in range(len(tree))
-                        if not tree.expanded[n] and tree.time[n] < max_time - params.min_segment
-                    ],
-                    dtype=np.int64,
-                )
+                cand = np.flatnonzero(
+                    ~np.asarray(tree.expanded, bool)
+                    & (tree.time_array() < max_time - params.min_segment)
+                ).astype(np.int64)
                 room = cap - len(trees[0]) - len(trees[1])
                 if cand.size == 0 or room <= 0:
                     continue
-                dn = np.asarray(tree.d_node)[cand] + 1e-6 * rng.random(cand.size)
+                dn = d_node[side][cand] + 1e-6 * rng.random(cand.size)
                 # Never more leaves than the node cap leaves room for (k nodes each at most):
                 # the default request is far below it, so its leaves are unchanged.
                 n_leaves = min(params.b, max(1, -(-room // params.k)))
@@ -369,9 +478,9 @@ def search_pair(
                 segs[side].add(new)
                 # Fast motions (runs) move the feature points far between frames; when the
                 # strict threshold has found nothing for a while, accept looser windows.
-                loosen = 1.0 + params.loosen_per_iteration * max(0, it - params.strict_iterations)
                 limits = _ConnectLimits(
-                    T, params.connect_distance_m * loosen, params.max_warp, stop_event
+                    T, params.connect_distance_m * _loosen(params, it), params.max_warp,
+                    stop_event,
                 )
                 c, n_found = _connect(trees, segs, side, new, limits, params)
                 found += n_found
@@ -390,12 +499,11 @@ def search_pair(
             # the warp limit rejects (the database moves faster than the keys ask for) or
             # just beyond the last distance threshold. One pass over everything grown,
             # accepting a larger warp and a wider distance, still beats the best-effort
-            # long blend.
+            # long blend (the pair's diagnostics flag the warp).
             _check(stop_event)
             everything = segs[0].arrays()
             assert everything is not None
-            late = max(0, iterations - 1 - params.strict_iterations)
-            loosen = (1.0 + params.loosen_per_iteration * late) * params.fallback_loosen
+            loosen = _loosen(params, iterations - 1) * params.fallback_loosen
             limits = _ConnectLimits(
                 T, params.connect_distance_m * loosen, params.fallback_warp, stop_event
             )
@@ -408,6 +516,49 @@ def search_pair(
     return SearchResult(
         trees[0], trees[1], best, best is not None, iterations, found, reason
     )
+
+
+def _loosen(params: SearchParams, it: int) -> float:
+    """Factor on the connection distance after ``it`` iterations (see :class:`SearchParams`)."""
+    late = max(0, it - params.strict_iterations)
+    return min(1.0 + params.loosen_per_iteration * late, params.max_loosen)
+
+
+def _min_dist(
+    a: NDArray[np.float64], b: NDArray[np.float64], stop_event: threading.Event | None
+) -> NDArray[np.float64]:
+    """``(len(a),)`` distance of each row of ``a`` to its nearest row of ``b`` (inf if ``b``
+    is empty), brute force in blocks of about 2**21 pairs (a few ms each)."""
+    out = np.full(a.shape[0], np.inf)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return out
+    rows = max(1, (1 << 21) // b.shape[0])
+    for r0 in range(0, a.shape[0], rows):
+        _check(stop_event)
+        out[r0 : r0 + rows] = cdist(a[r0 : r0 + rows], b).min(axis=1)
+    return out
+
+
+def _update_d_node(
+    d: NDArray[np.float64],
+    pts: NDArray[np.float64],
+    other: NDArray[np.float64],
+    other_seen: int,
+    stop_event: threading.Event | None,
+) -> NDArray[np.float64]:
+    """D_node of one tree's nodes ``pts`` against all of ``other``, given ``d`` for its
+    first ``len(d)`` nodes against the other's first ``other_seen`` nodes."""
+    old = np.minimum(d, _min_dist(pts[: d.size], other[other_seen:], stop_event))
+    return np.concatenate([old, _min_dist(pts[d.size :], other, stop_event)])
+
+
+def _spacetime(tree: Tree, target: int, m_per_frame: float) -> NDArray[np.float64]:
+    """``(n, 16)``: each node's 15 world point coordinates and its time on the pair's
+    timeline (frames after key a) in metres (``m_per_frame``)."""
+    t = tree.time_array().astype(np.float64)
+    if not tree.forward:
+        t = target - t
+    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None]], axis=1)
 
 
 def _grow(
@@ -579,24 +730,12 @@ def _connect(
     if live.size == 0:
         return None, 0
     _check(limits.stop_event)
-    kd = other.index()
-    assert kd is not None
-    _check(limits.stop_event)
     radius = connect_distance_m * np.sqrt(5)
     kq = min(4, len(o_pts))
     # Approximate (eps=1): the candidates are only starts of windows checked exactly below,
     # and exact 15-d queries against a tree the query points are far from cost seconds on
     # large unconnected trees (measured: nearest found within 1.5% median, 4% p99, 30x faster).
-    # In chunks, looking at the stop event between them (rows are independent queries, so
-    # the result is the one of a single call).
-    parts = []
-    for c0 in range(0, live.size, _STOP_ROWS):
-        _check(limits.stop_event)
-        _, nc = kd.query(
-            pts[live[c0 : c0 + _STOP_ROWS]], k=kq, distance_upper_bound=radius, eps=1.0
-        )
-        parts.append(np.asarray(nc).reshape(-1, kq))
-    near = np.concatenate(parts)
+    near = other.query(pts[live], kq, radius, limits.stop_event)
     i, jj = np.nonzero(near < len(o_pts))
     if i.size == 0:
         return None, 0

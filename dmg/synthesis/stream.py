@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from dmg.index import Database
 from dmg.index.reference import clip_thresholds
@@ -43,11 +44,25 @@ from dmg.synthesis.blend import (
     spread_connection,
     time_warp,
 )
-from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.diagnostics import WARP_RANGE, PairDiagnostics, warp_flag
 from dmg.synthesis.refine import clean_foot_skate
-from dmg.synthesis.request import Keyframe, SynthesisOptions, validate
+from dmg.synthesis.request import (
+    Keyframe,
+    SynthesisOptions,
+    default_budget_ms,
+    iteration_cap,
+    validate,
+)
 from dmg.synthesis.rig import needs_rig, synthesize_on_rig
-from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
+from dmg.synthesis.search import (
+    KeyPose,
+    SearchParams,
+    SearchResult,
+    alignment,
+    fastest_speed_m_s,
+    place,
+    search_pair,
+)
 
 log = logging.getLogger(__name__)
 
@@ -212,22 +227,25 @@ def _closest_nodes(
     stop_event: threading.Event | None = None,
 ) -> tuple[int, int, float]:
     """The (out node, in node) pair with the smallest mean distance (m) of their five feature
-    points, and that distance; the first such pair in row-major order on ties.
+    points, and that distance; the first out node on ties.
 
-    In blocks of out nodes: the whole ``(N_out, N_in, 15)`` difference of two large
-    unconnected trees (thousands of nodes each after 200 iterations) would need gigabytes.
-    Each block computes the same values, so the result is that of the whole matrix."""
+    An exact kd-tree query of every out node against the in nodes, in blocks of out nodes
+    with a look at the stop event between them: the whole ``(N_out, N_in, 15)`` difference
+    of two large unconnected trees (thousands of nodes each) took a second or more."""
+    kd = cKDTree(in_points)
+    best_out, best_d = 0, np.inf
     rows = max(1, _CLOSEST_CHUNK // max(1, in_points.shape[0] * in_points.shape[1]))
-    best = (0, 0, np.inf)
     for start in range(0, out_points.shape[0], rows):
-        if stop_event is not None and stop_event.is_set():  # each block takes ~10 ms
+        if stop_event is not None and stop_event.is_set():
             raise _Cancelled
-        block = out_points[start : start + rows]
-        d = np.linalg.norm(block[:, None] - in_points[None], axis=-1) / np.sqrt(5)
-        io, ii = np.unravel_index(np.argmin(d), d.shape)
-        if d[io, ii] < best[2]:  # strictly: an earlier block keeps a tie
-            best = (start + int(io), int(ii), float(d[io, ii]))
-    return best
+        d, _ = kd.query(out_points[start : start + rows], k=1)
+        io = int(np.argmin(d))
+        if d[io] < best_d:  # strictly: an earlier block keeps a tie
+            best_out, best_d = start + io, float(d[io])
+    # The winner's distances once more, exactly as a whole matrix row: first in node on ties.
+    row = np.linalg.norm(out_points[best_out][None] - in_points, axis=-1) / np.sqrt(5)
+    ii = int(np.argmin(row))
+    return best_out, ii, float(row[ii])
 
 
 def _assemble(
@@ -330,6 +348,7 @@ class _Plan:
     labels: dict[str, list[str]] | None
     allowed: NDArray[np.bool_] | None
     seed: int
+    budget_ms: float | None = None  # per pair; None: default_budget_ms(gap)
 
 
 @dataclass(frozen=True)
@@ -369,6 +388,7 @@ def _resolve(
         labels={k: list(v) for k, v in options.labels.items()} or None,
         allowed=allowed,
         seed=options.seed,
+        budget_ms=options.budget_ms,
     )
 
 
@@ -377,16 +397,78 @@ def _pair_frames(plan: _Plan, i: int) -> int:
     return int(plan.key_frames[i + 1] - plan.key_frames[i])
 
 
+def _pair_budget_ms(db: Database, plan: _Plan, i: int) -> float:
+    """Pair ``i``'s wall-clock search budget: the request's, or sized to its gap."""
+    if plan.budget_ms is not None:
+        return float(plan.budget_ms)
+    return default_budget_ms(_pair_frames(plan, i) / db.fps)
+
+
+def _pair_reason(
+    db: Database, plan: _Plan, i: int, res: SearchResult, time_warp: float
+) -> str:
+    """Why pair ``i`` is best effort or off its recorded speed (empty when neither): what was
+    impossible about the request, else what ended the search."""
+    flag = warp_flag(time_warp)
+    if res.connected and not flag:
+        return ""
+    gap_s = _pair_frames(plan, i) / db.fps
+    ra, rb = plan.keys[i].root, plan.keys[i + 1].root
+    dist = float(np.hypot(*(rb - ra)[[0, 2]]))
+    pace = dist / gap_s
+    fastest = fastest_speed_m_s(db, plan.labels, plan.allowed)
+    within = "the label filter " + ", ".join(
+        f"{k}={'/'.join(v)}" for k, v in (plan.labels or {}).items()
+    ) if plan.labels else "the database"
+    parts = []
+    if pace > fastest * WARP_RANGE[1]:
+        parts.append(
+            f"impossible at natural speed: the keys are {dist:.1f} m apart in {gap_s:.1f} s "
+            f"({pace:.1f} m/s), faster than anything {within} holds "
+            f"({fastest:.1f} m/s, {fastest * WARP_RANGE[1]:.1f} m/s at 1.25x)"
+        )
+    elif plan.labels and fastest < 0.2 and pace > 0.5:
+        parts.append(f"{within} leaves no locomotion (fastest {fastest:.2f} m/s) for keys "
+                     f"{dist:.1f} m apart")
+    if not res.connected:
+        ended = {
+            "budget_ms": f"the {_pair_budget_ms(db, plan, i):.0f}-ms budget ran out",
+            "max_iterations": f"the iteration cap ran out ({res.iterations})",
+            "node_limit": "the node cap (memory budget) was reached",
+            "cancelled": "the call was cancelled",
+        }.get(res.stop_reason, res.stop_reason)
+        parts.append(f"best effort: the trees did not meet ({ended}, "
+                     f"{len(res.out_tree)}+{len(res.in_tree)} nodes)")
+    elif flag:
+        ended = "the budget ran out" if res.stop_reason == "budget_ms" else "the search ended"
+        ya = feat.root_frames(plan.keys[i].gpos, db.roles)[1]
+        yb = feat.root_frames(plan.keys[i + 1].gpos, db.roles)[1]
+        turn = abs(float(np.degrees(np.angle(np.exp(1j * (yb - ya))))))
+        parts.append(f"{flag}: no connection lasting 0.8-1.25x the gap was found before "
+                     f"{ended} (the keys ask for {pace:.1f} m/s over {dist:.1f} m with a "
+                     f"{turn:.0f} deg turn in {gap_s:.1f} s); the closest one is played at "
+                     "this warp")
+    return "; ".join(parts)
+
+
 def _solve_pair(
     db: Database, plan: _Plan, i: int, stop_event: threading.Event | None
 ) -> SearchResult:
-    """The bidirectional search of pair ``i``, seeded by the request seed and the pair."""
+    """The bidirectional search of pair ``i``, seeded by the request seed and the pair, within
+    its wall-clock budget (``options.budget_ms``, by default sized to the gap) and an
+    iteration cap that grows with the gap (``max_iterations`` per second of gap)."""
+    n = _pair_frames(plan, i)
+    params = replace(
+        plan.params,
+        budget_ms=_pair_budget_ms(db, plan, i),
+        max_iterations=iteration_cap(plan.params.max_iterations, n / db.fps),
+    )
     return search_pair(
         db,
         plan.keys[i].pose,
         plan.keys[i + 1].pose,
-        _pair_frames(plan, i),
-        plan.params,
+        n,
+        params,
         labels=plan.labels,
         allowed=plan.allowed,
         stop_event=stop_event,
@@ -491,6 +573,8 @@ def _diagnose(
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
         stop_reason=res.stop_reason,
+        budget_ms=round(_pair_budget_ms(db, plan, i), 1),
+        reason=_pair_reason(db, plan, i, res, m / n if n else 1.0),
         snap_frames=snapped.count,
         snap_joint=skel.names[snapped.worst_joint] if snapped.count else "",
         snap_ratio=round(snapped.worst_ratio, 3),
