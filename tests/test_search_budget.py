@@ -41,6 +41,8 @@ def _keys(db: Database, gap_s: float, dist_m: float, turn_deg: float = 0.0) -> l
 def test_budget_ms_bounds_the_wall_clock_of_a_pair(db: Database) -> None:
     # Unreachable keys (40 m in 2 s) and the largest iteration cap: only the budget stops it.
     keys = _keys(db, 2.0, 40.0)
+    # One-off costs (snap thresholds of the labels, first-use caches) are not the search's.
+    list(synthesize(db, keys, SynthesisOptions(max_iterations=1, budget_ms=1)))
     t0 = time.perf_counter()
     (seg,) = synthesize(db, keys, SynthesisOptions(max_iterations=200, budget_ms=50))
     wall = time.perf_counter() - t0
