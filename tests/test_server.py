@@ -195,7 +195,7 @@ def test_pair_results_carry_typed_and_legacy_diagnostics(server, db) -> None:
         assert typed.pair_index == p.pair_index and typed.connected == p.connected
         assert typed.clips_used, "a pair's frames come from at least one clip"
         legacy = wire.legacy_diagnostics_from_proto(p.diagnostics)
-        want = {k: v for k, v in typed.as_dict().items() if k != "clips_used"}
+        want = {k: v for k, v in typed.as_dict().items() if k not in ("clips_used", "snap_at")}
         assert legacy.keys() == want.keys()
         assert json.dumps(legacy, sort_keys=True) == json.dumps(want, sort_keys=True)
 
