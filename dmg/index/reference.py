@@ -5,8 +5,8 @@ thresholds of :mod:`dmg.motion.snaps` for the clips of each content label.
 first time a label is asked for, on an evenly spaced sample of at most
 :data:`SAMPLE_FRAMES` of the label's frames (each measured with its own neighbours, never
 across a clip boundary), and cached per database and label for the life of the
-:class:`~dmg.index.store.ClipStore` object. Sampling reads ~3 x 30,000 rows of the
-memory-mapped ``global_positions``, a few milliseconds, instead of paging in all of them.
+:class:`~dmg.index.store.ClipStore` object. Sampling reads ~3 x 20,000 rows of the
+memory-mapped ``global_positions``, instead of paging in all of them.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from numpy.typing import NDArray
 from dmg.index.store import ClipStore
 from dmg.motion import snaps
 
-# At most this many frames per label are measured: the 99.9th percentile of 30,000 samples
-# rests on the 30 largest, which is stable to a few percent.
-SAMPLE_FRAMES = 30_000
+# At most this many frames per label are measured: the 99.9th percentile of 20,000 samples
+# rests on the 20 largest.
+SAMPLE_FRAMES = 20_000
 LABEL_KEY = "content"  # the label whose clips are "real motion of the same label"
 
 _cache: weakref.WeakKeyDictionary[ClipStore, dict[str | None, NDArray[np.float64]]] = (
@@ -40,22 +40,29 @@ def _label_clips(db: ClipStore, value: str | None) -> NDArray[np.bool_]:
 
 
 def _measure(db: ClipStore, clips: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Thresholds ``(J,)`` m/s^2 from a sample of the frames of ``clips``."""
+    """Thresholds ``(J,)`` m/s^2 from a sample of the frames of ``clips``: evenly spaced over
+    the frames that have ``stride`` neighbours in their own clip on both sides (only the
+    chosen clips' ranges are enumerated, and only the sampled rows are read)."""
     s = snaps.stride(db.fps)
-    f = np.arange(db.num_frames)
-    ids = np.asarray(db.clip_ids)
-    since_start = f - np.asarray(db.clip_starts)[ids]
-    ok = clips[ids] & (since_start >= s) & (np.asarray(db.frames_to_end) >= s)
-    centres = np.flatnonzero(ok)
-    if centres.size == 0:
+    idx = np.flatnonzero(clips)
+    lo = np.asarray(db.clip_starts)[idx] + s
+    hi = np.asarray(db.clip_stops)[idx] - s
+    keep = hi > lo
+    lo, hi = lo[keep], hi[keep]
+    if lo.size == 0:
         raise ValueError("no clip of the label is long enough for an acceleration")
-    if centres.size > SAMPLE_FRAMES:
-        centres = centres[np.linspace(0, centres.size - 1, SAMPLE_FRAMES).astype(np.int64)]
+    sizes = hi - lo
+    total = int(sizes.sum())
+    # The k-th candidate frame, k in [0, total): clip c = searchsorted over cumulative sizes.
+    k = np.linspace(0, total - 1, min(total, SAMPLE_FRAMES)).astype(np.int64)
+    ends = np.cumsum(sizes)
+    c = np.searchsorted(ends, k, side="right")
+    centres = lo[c] + (k - (ends[c] - sizes[c]))
     g = db.global_positions
-    p0 = np.asarray(g[centres - s], np.float64)
-    p1 = np.asarray(g[centres], np.float64)
-    p2 = np.asarray(g[centres + s], np.float64)
-    acc = np.linalg.norm(p2 - 2.0 * p1 + p0, axis=-1) * (db.fps / s) ** 2
+    p0 = np.asarray(g[centres - s], np.float32)
+    p1 = np.asarray(g[centres], np.float32)
+    p2 = np.asarray(g[centres + s], np.float32)
+    acc = np.linalg.norm(p2 - 2.0 * p1 + p0, axis=-1).astype(np.float64) * (db.fps / s) ** 2
     return snaps.thresholds_from_accelerations(acc)
 
 

@@ -134,7 +134,7 @@ def spread_connection(o: Piece, i: Piece, window: int,
     it. The cross-fade of the window then blends two nearly equal poses. Neither ramp
     reaches the keys (they lie outside ``o`` and ``i``)."""
     w = window
-    if w < 1 or len(o) < w or len(i) < w:
+    if w < 1 or length < 1 or len(o) < w or len(i) < w:
         return
     j = w // 2
     drot, droot = pose_offset(i.lrot[j], i.root[j], o.lrot[len(o) - w + j],
