@@ -127,11 +127,12 @@ def ramp_up(n: int, tail: int, length: int) -> NDArray[np.float64]:
 
 def spread_connection(o: Piece, i: Piece, window: int,
                       length: int = CONNECT_SPREAD_FRAMES) -> None:
-    """Meet halfway at a connection, in place: ``o`` (the T_out side, its last ``window``
-    frames matched with the first ``window`` of the T_in side ``i``) takes half of the
-    offset from its window's middle frame onto ``i``'s, ramped in over up to ``length``
-    frames before the window; ``i`` takes the other half the other way, ramped out after
-    it. The cross-fade of the window then blends two nearly equal poses. Neither ramp
+    """Meet at a connection, in place: ``o`` (the T_out side, its last ``window`` frames
+    matched with the first ``window`` of the T_in side ``i``) takes a share of the offset
+    from its window's middle frame onto ``i``'s, ramped in over up to ``length`` frames
+    before the window; ``i`` takes the rest the other way, ramped out after it. The shares
+    are in proportion to those ramps' lengths (halves when both sides have ``length``
+    frames to spare). The cross-fade of the window then blends two nearly equal poses. Neither ramp
     reaches the keys (they lie outside ``o`` and ``i``)."""
     w = window
     if w < 1 or length < 1 or len(o) < w or len(i) < w:
@@ -141,9 +142,14 @@ def spread_connection(o: Piece, i: Piece, window: int,
                               o.root[len(o) - w + j])
     lo = min(length, len(o) - w)
     li = min(length, len(i) - w)
-    o.lrot, o.root = apply_offset(o.lrot, o.root, 0.5 * drot, 0.5 * droot,
+    if lo + li == 0:
+        return
+    # Shares by the room each side has to ramp in: a side that ends at its key after the
+    # window (a connection at a tree's root) cannot take any without a jump at that key.
+    share = lo / (lo + li)
+    o.lrot, o.root = apply_offset(o.lrot, o.root, share * drot, share * droot,
                                   ramp_up(len(o), w, lo))
-    i.lrot, i.root = apply_offset(i.lrot, i.root, -0.5 * drot, -0.5 * droot,
+    i.lrot, i.root = apply_offset(i.lrot, i.root, (share - 1.0) * drot, (share - 1.0) * droot,
                                   ramp_up(len(i), w, li)[::-1].copy())
 
 
