@@ -12,6 +12,25 @@
         motion = client.synthesize_motion(keys).motion   # the whole result as a dmg Motion
         usd = client.export_usd(keys, fmt="usda")         # file bytes
 
+Secure servers and several replicas (README "Deployment")::
+
+    DmgClient("dmg.studio.svc.cluster.local:50051", tls_ca="ca.pem", token_file="token")
+    DmgClient("dns:///dmg.anim.svc.cluster.local:50051", tls_ca="ca.pem")   # every replica
+    DmgClient("10.0.0.5:50051,10.0.0.6:50051")                              # several addresses
+
+``tls_ca`` (a CA bundle; ``tls=True`` for the system's roots) turns TLS on, ``client_cert`` /
+``client_key`` add a client certificate (mTLS); the token comes from ``token``, else
+``token_file``, else the ``DMG_TOKEN`` environment variable, and is sent as
+``authorization: Bearer``. The channel balances calls over every address the target names
+with gRPC's own ``round_robin`` policy, and its service config (:func:`service_config`) makes
+gRPC retry a call refused UNAVAILABLE or RESOURCE_EXHAUSTED (honouring the server's
+``grpc-retry-pushback-ms``) on another replica. gRPC retries a server-streaming call only
+until its first response arrives; a ``Synthesize`` stream that breaks later with UNAVAILABLE
+(its replica died) is resumed by this client: it sends the same request again, checks the
+new header against the first and skips the pairs it already delivered. Same request and
+seed give the same frames on every replica of the same index, so the caller sees each pair
+once and bit-exact; the cost is that the new replica computes the delivered pairs again.
+
 Calls raise :class:`DmgRpcError` (``code``, ``field``, ``details``) instead of bare
 ``grpc.RpcError``; ``field`` comes from the status's ``google.rpc.BadRequest`` (or, from older
 servers, the ``dmg-field`` trailer) and is spelt as in a keys file (``keyframes[2].clip``).
@@ -20,10 +39,16 @@ Arrays follow the library's conventions: metres, Y-up, quaternions w-first.
 
 from __future__ import annotations
 
+import ipaddress
+import json
+import logging
+import os
+import socket
 import time
 from collections.abc import AsyncIterator, Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from pathlib import Path
+from typing import Any, Protocol
 
 import grpc
 import numpy as np
@@ -40,7 +65,13 @@ from dmg.v1 import dmg_pb2 as pb
 from dmg.v1 import dmg_pb2_grpc as pb_grpc
 from dmg.wire import keyframe_to_proto, options_to_proto
 
+log = logging.getLogger(__name__)
+
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+TOKEN_ENV = "DMG_TOKEN"
+SERVICE = "dmg.v1.DmgService"
+#: Resumes of one broken ``Synthesize`` stream before its UNAVAILABLE reaches the caller.
+MAX_RESUMES = 3
 FIELD_METADATA_KEY = "dmg-field"
 _USD_FORMATS = {"usdc": pb.USD_FORMAT_USDC, "usda": pb.USD_FORMAT_USDA}
 
@@ -207,25 +238,46 @@ class _StreamingCall(Protocol):
 
 
 class SynthesisStream:
-    """Iterator over the events of one ``Synthesize`` call; :meth:`cancel` ends it early."""
+    """Iterator over the events of one ``Synthesize`` request; :meth:`cancel` ends it early.
 
-    def __init__(self, call: _StreamingCall) -> None:
-        self._call = call
+    A call that breaks with UNAVAILABLE after it delivered something is resumed (module doc):
+    ``resumes`` counts how often."""
+
+    def __init__(
+        self, start: Callable[[float | None], _StreamingCall], timeout: float | None = None,
+        max_resumes: int = MAX_RESUMES,
+    ) -> None:
+        self._start = start
+        self._state = _Resume(timeout, max_resumes)
+        self._call = start(self._state.remaining())
         self.header: StreamHeader | None = None
 
+    @property
+    def resumes(self) -> int:
+        return self._state.resumes
+
     def cancel(self) -> None:
+        self._state.cancelled = True
         self._call.cancel()
 
     def __iter__(self) -> Iterator[StreamEvent]:
-        try:
-            for msg in self._call:
-                event = _event(msg, time.time())
-                if isinstance(event, StreamHeader):
-                    self.header = event
-                if event is not None:
+        st = self._state
+        while True:
+            got = False
+            try:
+                for msg in self._call:
+                    got = True
+                    event = _event(msg, time.time())
+                    if event is None or not st.accept(event):
+                        continue
+                    if isinstance(event, StreamHeader):
+                        self.header = event
                     yield event
-        except grpc.RpcError as e:
-            raise DmgRpcError.from_rpc_error(e) from None
+                return
+            except grpc.RpcError as e:
+                if not st.may_resume(e, got or st.header is not None):
+                    raise DmgRpcError.from_rpc_error(e) from None
+            self._call = self._start(st.remaining())
 
 
 def _event(msg: pb.SynthesizeResponse, now: float) -> StreamEvent | None:
@@ -315,21 +367,251 @@ class _Collector:
         )
 
 
-def _channel_options() -> list[tuple[str, int]]:
-    return [
+def service_config(max_attempts: int = 5) -> dict[str, Any]:
+    """The channel's gRPC service config: ``round_robin`` over every address of the target,
+    and a retry policy for UNAVAILABLE (a replica down or draining) and RESOURCE_EXHAUSTED
+    (a replica full; it sends ``grpc-retry-pushback-ms``, which gRPC waits instead of the
+    backoff). gRPC caps ``max_attempts`` at 5 and retries a call only before it has received
+    a response (for a stream: before its first message), within the call's deadline; retry
+    throttling stops retries when most calls fail (every replica down or full)."""
+    return {
+        "loadBalancingConfig": [{"round_robin": {}}],
+        "methodConfig": [{
+            "name": [{"service": SERVICE}],
+            "retryPolicy": {
+                "maxAttempts": max_attempts,
+                "initialBackoff": "0.1s",
+                "maxBackoff": "2s",
+                "backoffMultiplier": 2,
+                "retryableStatusCodes": ["UNAVAILABLE", "RESOURCE_EXHAUSTED"],
+            },
+        }],
+        "retryThrottling": {"maxTokens": 20, "tokenRatio": 0.2},
+    }
+
+
+def _split_host_port(address: str) -> tuple[str, str]:
+    host, sep, port = address.strip().rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        raise ValueError(f"address {address!r} is not HOST:PORT")
+    return (host[1:-1] if host.startswith("[") and host.endswith("]") else host), port
+
+
+def channel_target(target: str | Sequence[str]) -> tuple[str, str | None]:
+    """``(gRPC target, TLS name)`` for ``target``: one ``host:port`` or a gRPC target URI
+    (``dns:///name:port``, ``ipv4:...``) as is; several addresses (a sequence, or one string
+    with commas) as one ``ipv4:``/``ipv6:`` target that ``round_robin`` spreads calls over.
+    Names among several addresses are resolved once, here (use ``dns:///`` for a name whose
+    addresses change); the TLS name is then the first name given (the servers' certificates
+    must carry it), None when the addresses were given as IP literals or the target is one."""
+    items = [target] if isinstance(target, str) else list(target)
+    if len(items) == 1 and "," not in items[0]:
+        return items[0].strip(), None
+    addresses = [a for item in items for a in item.split(",") if a.strip()]
+    if not addresses:
+        raise ValueError("no server address given")
+    v4: list[str] = []
+    v6: list[str] = []
+    tls_name = None
+    for a in addresses:
+        host, port = _split_host_port(a)
+        try:
+            ip = ipaddress.ip_address(host)
+            found = {ip.version: str(ip)}
+        except ValueError:
+            tls_name = tls_name or host
+            try:
+                infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+            except socket.gaierror as e:
+                raise ValueError(f"cannot resolve {host}: {e}") from None
+            found = {}
+            for info in infos:
+                found.setdefault(6 if info[0] == socket.AF_INET6 else 4, str(info[4][0]))
+        if 4 in found:
+            v4.append(f"{found[4]}:{port}")
+        if 6 in found:
+            v6.append(f"[{found[6]}]:{port}")
+    # One target holds one address family: IPv4 when every server has an IPv4 address.
+    if len(v4) == len(addresses):
+        return "ipv4:" + ",".join(v4), tls_name
+    if len(v6) == len(addresses):
+        return "ipv6:" + ",".join(v6), tls_name
+    raise ValueError("several addresses must all be IPv4 or all be IPv6")
+
+
+def load_token(token: str | None = None, token_file: str | os.PathLike[str] | None = None) -> str:
+    """The bearer token: ``token``, else the first line of ``token_file``, else the
+    ``DMG_TOKEN`` environment variable, else "" (no token)."""
+    if token:
+        return token.strip()
+    if token_file:
+        try:
+            text = Path(token_file).read_text(encoding="utf-8")
+        except OSError as e:
+            raise ValueError(f"cannot read the token file {token_file}: {e.strerror}") from None
+        first = text.strip().splitlines()[0].strip() if text.strip() else ""
+        if not first:
+            raise ValueError(f"the token file {token_file} is empty")
+        return first
+    return os.environ.get(TOKEN_ENV, "").strip()
+
+
+def _read_pem(path: str | os.PathLike[str] | bytes | None, what: str) -> bytes | None:
+    if path is None or isinstance(path, bytes):
+        return path
+    try:
+        return Path(path).read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read the {what} {path}: {e.strerror}") from None
+
+
+@dataclass(frozen=True)
+class _ChannelSpec:
+    """Everything a channel needs, shared by the sync and the asyncio client."""
+
+    target: str
+    options: list[tuple[str, Any]]
+    credentials: grpc.ChannelCredentials | None
+    metadata: tuple[tuple[str, str], ...]
+
+
+def _channel_spec(
+    target: str | Sequence[str], *, tls: bool, tls_ca: Any, client_cert: Any, client_key: Any,
+    tls_server_name: str | None, token: str | None, token_file: Any, retries: bool,
+) -> _ChannelSpec:
+    grpc_target, name = channel_target(target)
+    options: list[tuple[str, Any]] = [
         ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
         ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.enable_retries", 1 if retries else 0),
+        ("grpc.service_config", json.dumps(service_config() if retries else {
+            "loadBalancingConfig": [{"round_robin": {}}]})),
+        # Ours is the config: a DNS TXT record must not replace it.
+        ("grpc.service_config_disable_resolution", 1),
     ]
+    if bool(client_cert) != bool(client_key):
+        raise ValueError("client_cert and client_key go together (mTLS)")
+    creds = None
+    if tls or tls_ca is not None or client_cert is not None:
+        creds = grpc.ssl_channel_credentials(
+            root_certificates=_read_pem(tls_ca, "CA bundle"),
+            private_key=_read_pem(client_key, "client key"),
+            certificate_chain=_read_pem(client_cert, "client certificate"),
+        )
+        if tls_server_name or name:
+            options.append(("grpc.ssl_target_name_override", tls_server_name or name))
+    bearer = load_token(token, token_file)
+    if bearer and creds is None and not _is_local(grpc_target):
+        log.warning("sending a token to %s without TLS: anyone on the way can read it",
+                    grpc_target)
+    metadata = (("authorization", f"Bearer {bearer}"),) if bearer else ()
+    return _ChannelSpec(grpc_target, options, creds, metadata)
+
+
+def _is_local(target: str) -> bool:
+    """Whether the (first) host of a gRPC target is this machine."""
+    t = target.split("///")[-1].removeprefix("ipv4:").removeprefix("ipv6:").split(",")[0]
+    host = t.rpartition(":")[0].strip("[]") if ":" in t else t
+    return host == "localhost" or _loopback_literal(host)
+
+
+def _loopback_literal(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class _Resume:
+    """The state of one ``Synthesize`` request across its resumed calls: the first header,
+    the next pair the caller expects, and the absolute deadline."""
+
+    def __init__(self, timeout: float | None, max_resumes: int) -> None:
+        self.deadline = None if timeout is None else time.monotonic() + timeout
+        self.header: StreamHeader | None = None
+        self.next_pair = 0
+        self.resumes = 0
+        self.max_resumes = max_resumes
+        self.cancelled = False
+
+    def remaining(self) -> float | None:
+        return None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
+
+    def may_resume(self, err: grpc.RpcError, got_message: bool) -> bool:
+        """Whether to resume after ``err``: the stream had delivered something (gRPC retries
+        calls that had not), the replica went away (UNAVAILABLE), time and resumes are left."""
+        code = err.code() if hasattr(err, "code") else None
+        ok = (got_message and code == grpc.StatusCode.UNAVAILABLE and not self.cancelled
+              and self.resumes < self.max_resumes
+              and (self.deadline is None or self.remaining() or 0) > 0)
+        if ok:
+            self.resumes += 1
+            log.warning("the stream broke after pair %d (%s); resuming on another replica "
+                        "(%d of %d)", self.next_pair - 1, err.details() if hasattr(
+                            err, "details") else code, self.resumes, self.max_resumes)
+        return ok
+
+    def accept(self, event: StreamEvent) -> bool:
+        """Whether ``event`` goes to the caller (not a repeat of what a broken call sent)."""
+        if isinstance(event, StreamHeader):
+            if self.header is None:
+                self.header = event
+                return True
+            h = self.header
+            if (event.pair_count, event.keyframe_count, event.fps,
+                    event.skeleton.names) != (h.pair_count, h.keyframe_count, h.fps,
+                                              h.skeleton.names):
+                raise DmgRpcError(grpc.StatusCode.FAILED_PRECONDITION,
+                                  "the replica that resumed the stream serves another database "
+                                  "(its header differs); the replicas must serve one index")
+            return False
+        if isinstance(event, PairEvent):
+            if event.pair_index < self.next_pair:
+                return False
+            self.next_pair = event.pair_index + 1
+        return True
 
 
 class DmgClient:
     """Connection to a ``dmg-server``. Use as a context manager (closes the channel)."""
 
-    def __init__(self, target: str, *, timeout: float | None = None) -> None:
-        """``target``: ``host:port``. ``timeout``: default deadline of every call, seconds."""
-        self.target = target
+    def __init__(
+        self,
+        target: str | Sequence[str],
+        *,
+        timeout: float | None = None,
+        tls: bool = False,
+        tls_ca: str | os.PathLike[str] | bytes | None = None,
+        client_cert: str | os.PathLike[str] | bytes | None = None,
+        client_key: str | os.PathLike[str] | bytes | None = None,
+        tls_server_name: str | None = None,
+        token: str | None = None,
+        token_file: str | os.PathLike[str] | None = None,
+        retries: bool = True,
+        max_resumes: int = MAX_RESUMES,
+    ) -> None:
+        """``target``: ``host:port``, a gRPC target (``dns:///name:port``) or several
+        addresses (module doc). ``timeout``: default deadline of every call, seconds (a
+        resumed stream keeps the first call's deadline). TLS with ``tls_ca`` (PEM path or
+        bytes; ``tls=True``: the system's CAs), mTLS with ``client_cert``/``client_key``,
+        ``tls_server_name`` the name to check the server certificate against (default: the
+        target's host). Token: ``token``, ``token_file`` or ``$DMG_TOKEN``. ``retries``:
+        the retry policy of :func:`service_config`; ``max_resumes``: resumes of a broken
+        stream (0: none)."""
+        self.target = target if isinstance(target, str) else ",".join(target)
         self.timeout = timeout
-        self.channel = grpc.insecure_channel(target, options=_channel_options())
+        self.max_resumes = max_resumes
+        spec = _channel_spec(
+            target, tls=tls, tls_ca=tls_ca, client_cert=client_cert, client_key=client_key,
+            tls_server_name=tls_server_name, token=token, token_file=token_file,
+            retries=retries,
+        )
+        self.metadata = spec.metadata
+        self.channel = (
+            grpc.secure_channel(spec.target, spec.credentials, options=spec.options)
+            if spec.credentials is not None
+            else grpc.insecure_channel(spec.target, options=spec.options)
+        )
         self.stub = pb_grpc.DmgServiceStub(self.channel)
 
     def __enter__(self) -> DmgClient:
@@ -363,7 +645,8 @@ class DmgClient:
     def describe(self, omit_clips: bool = False, timeout: float | None = None) -> DatabaseInfo:
         try:
             r = self.stub.DescribeDatabase(
-                pb.DescribeDatabaseRequest(omit_clips=omit_clips), timeout=self._timeout(timeout)
+                pb.DescribeDatabaseRequest(omit_clips=omit_clips), timeout=self._timeout(timeout),
+                metadata=self.metadata,
             )
         except grpc.RpcError as e:
             raise DmgRpcError.from_rpc_error(e) from None
@@ -385,7 +668,11 @@ class DmgClient:
         self, request: pb.SynthesizeRequest, timeout: float | None = None
     ) -> SynthesisStream:
         """``Synthesize`` with a request message built by hand (tests, other front ends)."""
-        return SynthesisStream(self.stub.Synthesize(request, timeout=self._timeout(timeout)))
+
+        def start(remaining: float | None) -> _StreamingCall:
+            return self.stub.Synthesize(request, timeout=remaining, metadata=self.metadata)
+
+        return SynthesisStream(start, self._timeout(timeout), self.max_resumes)
 
     def synthesize_motion(
         self,
@@ -420,22 +707,32 @@ class DmgClient:
         )
         if skeleton is not None:
             req.pose_skeleton.CopyFrom(wire.skeleton_to_proto(skeleton))
-        chunks: list[bytes] = []
-        try:
-            for msg in self.stub.ExportUsd(req, timeout=self._timeout(timeout)):
-                which = msg.WhichOneof("message")
-                if which == "chunk":
-                    chunks.append(msg.chunk)
-                elif which == "progress" and on_progress is not None:
-                    p = msg.progress
-                    on_progress(ExportProgress(
-                        p.pair_index, p.pair_count, p.connected, p.frame_count,
-                        wire.pair_diagnostics_from_proto(p.pair_diagnostics), p.compute_time_s,
-                        time.time(),
-                    ))
-        except grpc.RpcError as e:
-            raise DmgRpcError.from_rpc_error(e) from None
-        return b"".join(chunks)
+        state = _Resume(self._timeout(timeout), self.max_resumes)
+        while True:
+            # A broken export is run again from the start (the file comes after every pair);
+            # progress of pairs already reported is not repeated.
+            chunks: list[bytes] = []
+            got = False
+            try:
+                for msg in self.stub.ExportUsd(req, timeout=state.remaining(),
+                                               metadata=self.metadata):
+                    got = True
+                    which = msg.WhichOneof("message")
+                    if which == "chunk":
+                        chunks.append(msg.chunk)
+                    elif which == "progress" and msg.progress.pair_index >= state.next_pair:
+                        p = msg.progress
+                        state.next_pair = p.pair_index + 1
+                        if on_progress is not None:
+                            on_progress(ExportProgress(
+                                p.pair_index, p.pair_count, p.connected, p.frame_count,
+                                wire.pair_diagnostics_from_proto(p.pair_diagnostics),
+                                p.compute_time_s, time.time(),
+                            ))
+                return b"".join(chunks)
+            except grpc.RpcError as e:
+                if not state.may_resume(e, got):
+                    raise DmgRpcError.from_rpc_error(e) from None
 
 
 def assemble_motion(header: StreamHeader, pairs: Sequence[PairEvent]) -> Motion:
@@ -447,7 +744,8 @@ def assemble_motion(header: StreamHeader, pairs: Sequence[PairEvent]) -> Motion:
 __all__ = [
     "ClipInfo", "DatabaseInfo", "DmgClient", "DmgRpcError", "ExportProgress", "PairEvent",
     "StreamEvent", "StreamHeader", "StreamSummary", "SynthesisResult", "SynthesisStream",
-    "assemble_motion", "keyframe_to_proto", "options_to_proto",
+    "assemble_motion", "channel_target", "keyframe_to_proto", "load_token", "options_to_proto",
+    "service_config",
 ]
 
 
@@ -459,11 +757,36 @@ class AsyncDmgClient:
     and the server stops its work); ``await synthesize_motion(...)`` runs one to the end.
     """
 
-    def __init__(self, target: str, *, timeout: float | None = None) -> None:
-        """``target``: ``host:port``. ``timeout``: default deadline of every call, seconds."""
-        self.target = target
+    def __init__(
+        self,
+        target: str | Sequence[str],
+        *,
+        timeout: float | None = None,
+        tls: bool = False,
+        tls_ca: str | os.PathLike[str] | bytes | None = None,
+        client_cert: str | os.PathLike[str] | bytes | None = None,
+        client_key: str | os.PathLike[str] | bytes | None = None,
+        tls_server_name: str | None = None,
+        token: str | None = None,
+        token_file: str | os.PathLike[str] | None = None,
+        retries: bool = True,
+        max_resumes: int = MAX_RESUMES,
+    ) -> None:
+        """The arguments of :class:`DmgClient`."""
+        self.target = target if isinstance(target, str) else ",".join(target)
         self.timeout = timeout
-        self.channel = grpc.aio.insecure_channel(target, options=_channel_options())
+        self.max_resumes = max_resumes
+        spec = _channel_spec(
+            target, tls=tls, tls_ca=tls_ca, client_cert=client_cert, client_key=client_key,
+            tls_server_name=tls_server_name, token=token, token_file=token_file,
+            retries=retries,
+        )
+        self.metadata = spec.metadata
+        self.channel = (
+            grpc.aio.secure_channel(spec.target, spec.credentials, options=spec.options)
+            if spec.credentials is not None
+            else grpc.aio.insecure_channel(spec.target, options=spec.options)
+        )
         self.stub = pb_grpc.DmgServiceStub(self.channel)
 
     async def __aenter__(self) -> AsyncDmgClient:
@@ -483,7 +806,8 @@ class AsyncDmgClient:
     ) -> DatabaseInfo:
         try:
             r = await self.stub.DescribeDatabase(
-                pb.DescribeDatabaseRequest(omit_clips=omit_clips), timeout=self._timeout(timeout)
+                pb.DescribeDatabaseRequest(omit_clips=omit_clips), timeout=self._timeout(timeout),
+                metadata=self.metadata,
             )
         except grpc.RpcError as e:
             raise DmgRpcError.from_rpc_error(e) from None
@@ -497,18 +821,24 @@ class AsyncDmgClient:
         skeleton: Skeleton | None = None,
     ) -> AsyncIterator[StreamEvent]:
         """Events of one ``Synthesize`` call as they arrive (see :meth:`DmgClient.synthesize`)."""
-        call = self.stub.Synthesize(
-            _request(keyframes, options, skeleton), timeout=self._timeout(timeout)
-        )
-        try:
-            async for msg in call:
-                event = _event(msg, time.time())
-                if event is not None:
-                    yield event
-        except grpc.RpcError as e:
-            raise DmgRpcError.from_rpc_error(e) from None
-        finally:
-            call.cancel()  # a no-op once the stream has ended
+        request = _request(keyframes, options, skeleton)
+        state = _Resume(self._timeout(timeout), self.max_resumes)
+        while True:  # resumed like DmgClient.synthesize (module doc)
+            call = self.stub.Synthesize(request, timeout=state.remaining(),
+                                        metadata=self.metadata)
+            got = False
+            try:
+                async for msg in call:
+                    got = True
+                    event = _event(msg, time.time())
+                    if event is not None and state.accept(event):
+                        yield event
+                return
+            except grpc.RpcError as e:
+                if not state.may_resume(e, got or state.header is not None):
+                    raise DmgRpcError.from_rpc_error(e) from None
+            finally:
+                call.cancel()  # a no-op once the stream has ended
 
     async def synthesize_motion(
         self,

@@ -25,6 +25,7 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from dmg.cli.remote import add_connection_flags, connect
 from dmg.cli.synth import parse_labels
 from dmg.index import Database, DatabaseError
 from dmg.index.labels import matches
@@ -78,7 +79,7 @@ def _cmd_clips(args: argparse.Namespace) -> int:
         return _fail(cmd, str(e))
     if args.server:
         try:
-            with DmgClient(args.server, timeout=30) as client:
+            with connect(args, timeout=30) as client:
                 rows = _rows_of_server(client.describe())
         except DmgRpcError as e:
             return _fail(cmd, f"{args.server}: {e.code.name}: {e.details}", 1)
@@ -114,6 +115,7 @@ def add_clips_parser(isub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     )
     c.add_argument("index", nargs="?", metavar="INDEX", help="index file (or give --server)")
     c.add_argument("--server", metavar="HOST:PORT", help="list the clips a dmg-server serves")
+    add_connection_flags(c)
     c.add_argument("--label", action="append", metavar="KEY=VALUE[,VALUE]",
                    help="only clips with these labels, e.g. content=walk,run (repeatable)")
     c.add_argument("--json", action="store_true",
@@ -134,7 +136,7 @@ def _health(client: DmgClient, timeout: float) -> str:
 
 def _cmd_status(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {"server": args.server}
-    with DmgClient(args.server) as client:
+    with connect(args) as client:
         try:
             out["health"] = _health(client, args.timeout)
         except grpc.RpcError as e:
@@ -180,6 +182,7 @@ def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         "when it is SERVING, 1 when it is loading, shutting down or unreachable.",
     )
     p.add_argument("--server", required=True, metavar="HOST:PORT", help="e.g. localhost:50051")
+    add_connection_flags(p)
     p.add_argument("--timeout", type=float, default=5.0, metavar="SECONDS",
                    help="give up after this long (default 5)")
     p.add_argument("--json", action="store_true", help="one JSON object")

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dmg.cli.remote import add_connection_flags, connect
 from dmg.index import Database, DatabaseError
 from dmg.io import MotionFormatError, load_motion
 from dmg.io.atomic import atomic_write
@@ -61,13 +62,17 @@ def parse_floats(text: str, flag: str) -> list[float]:
     return out
 
 
-def database_clips(index: str | None, server: str | None) -> tuple[dict[str, int], float]:
-    """``(clip name -> frame count, frame rate)`` of the database given."""
+def database_clips(
+    index: str | None, server: str | None, args: argparse.Namespace | None = None
+) -> tuple[dict[str, int], float]:
+    """``(clip name -> frame count, frame rate)`` of the database given (``args``: the
+    command's connection flags, :func:`dmg.cli.remote.connect`)."""
     if index:
         db = Database.load(index)
         return ({n: int(db.clip_stops[c] - db.clip_starts[c])
                  for c, n in enumerate(db.clip_names)}, float(db.fps))
-    with DmgClient(str(server), timeout=30) as client:
+    with connect(args, timeout=30) if args is not None else DmgClient(
+            str(server), timeout=30) as client:
         info = client.describe()
         return {c.name: int(c.frame_count) for c in info.clips}, float(info.fps)
 
@@ -102,8 +107,8 @@ def _cmd_keys_from(args: argparse.Namespace) -> int:
         times = parse_floats(args.times, "--times") if args.times else None
         source = str(args.motion)
         is_file = Path(source).is_file()
-        clips, db_fps = (database_clips(args.index, args.server) if (args.index or args.server)
-                         else (None, 0.0))
+        clips, db_fps = (database_clips(args.index, args.server, args)
+                         if (args.index or args.server) else (None, 0.0))
         if not is_file and (clips is None or source not in clips):
             raise KeysUsageError(
                 f"{source}: no such file" + ("" if clips is None else " nor database clip")
@@ -192,5 +197,6 @@ def register_cli(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
                    help="always write explicit poses, even for a database clip")
     f.add_argument("--index", metavar="INDEX", help="the database, to write frame references")
     f.add_argument("--server", metavar="HOST:PORT", help="the database of a running server")
+    add_connection_flags(f)
     f.add_argument("-o", "--output", required=True, metavar="KEYS.json", help="file to write")
     p.set_defaults(func=_cmd_keys, keys_parser=p)

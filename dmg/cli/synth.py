@@ -37,7 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dmg.cli.remote import refusal, remote_export, remote_segments
+from dmg.cli.remote import (
+    add_connection_flags,
+    connect,
+    refusal,
+    remote_export,
+    remote_segments,
+)
 from dmg.evaluation.preview import render_preview
 from dmg.index import Database, DatabaseError
 from dmg.io import MotionFormatError, load_motion, save_motion
@@ -55,7 +61,6 @@ from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.keys import frames_every, keyframes_at, load_keys
 from dmg.synthesis.request import validate
 from dmg_clients.client import (
-    DmgClient,
     DmgRpcError,
     ExportProgress,
     PairEvent,
@@ -347,7 +352,7 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
         raise SynthFailure(f"output must be .bvh, .usda or .usdc, got {out.name!r}",
                            field="--output")
     where = f"server {args.server}"
-    with DmgClient(args.server) as client:
+    with connect(args) as client:
         info = client.describe()
         req = request_from_args(args, {c.name: c.frame_count for c in info.clips}, info.fps)
         progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
@@ -446,7 +451,8 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--index", metavar="INDEX", help="index file from 'dmg index build'")
     p.add_argument("--server", metavar="HOST:PORT",
                    help="synthesize on a dmg-server instead (not with --index: the server "
-                   "has its own database)")
+                   "has its own database); dns:///NAME:PORT or A:P,B:P for several replicas")
+    add_connection_flags(p)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keys", metavar="KEYS.json", help="keyframes file")
     src.add_argument(

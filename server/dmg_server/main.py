@@ -13,6 +13,12 @@ while the port still answers (so probes see the drain), in-flight streams get ``
 seconds to finish, then the process exits 0. A port that is taken (on any address ``--host``
 names) is an error message and exit status 2, never a traceback or a half-bound server.
 
+Security (README "Deployment"): the server listens on 127.0.0.1 unless ``--host`` says
+otherwise; a non-loopback address needs TLS (``--tls-cert``/``--tls-key``, ``--tls-client-ca``
+to require client certificates) or ``--insecure``, which logs a warning at every start.
+``--tokens FILE`` requires ``authorization: Bearer TOKEN`` on every call but health;
+``dmg-server tokens add NAME --tokens FILE`` issues a token (:mod:`dmg_server.auth`).
+
 Limits (README "Limits"): ``--max-call-s``, ``--idle-timeout-s``, ``--stall-s``,
 ``--max-frames``, ``--max-call-mb``, ``--max-per-peer``, ``--max-heavy``, ``--heavy-budget``,
 ``--kill-after-s``, ``--express-workers``, ``--express-budget``, ``--express-frames``,
@@ -22,18 +28,24 @@ Limits (README "Limits"): ``--max-call-s``, ``--idle-timeout-s``, ``--stall-s``,
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
 import os
 import signal
+import socket
 import sys
 import tempfile
 import threading
 from pathlib import Path
 from types import FrameType
+from typing import Any
+
+import grpc
 
 from dmg import __version__
 from dmg.index import Database
 from dmg.io import datasets
+from dmg_server import auth
 from dmg_server.limits import Limits
 from dmg_server.service import start_server
 
@@ -79,8 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--data",
         help=f"registered dataset name or a folder of motion files (default {DEFAULT_DATASET})",
     )
-    p.add_argument("--host", default="[::]", help="address to bind (default all interfaces)")
     p.add_argument("--port", type=int, default=50051, help="port (default 50051; 0 = any free)")
+    add_security_flags(p)
     p.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1,
         help="synthesis worker processes (default: one per core)",
@@ -147,6 +159,98 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def add_security_flags(p: argparse.ArgumentParser) -> None:
+    """Binding, TLS and tokens (README "Deployment")."""
+    sec = p.add_argument_group("security (README \"Deployment\")")
+    sec.add_argument("--host", default="127.0.0.1",
+                     help="address to bind (default 127.0.0.1, this machine only; '[::]' or "
+                          "'0.0.0.0' for every interface needs TLS or --insecure)")
+    sec.add_argument("--tls-cert", metavar="PEM", help="server certificate chain (TLS)")
+    sec.add_argument("--tls-key", metavar="PEM", help="private key of --tls-cert")
+    sec.add_argument("--tls-client-ca", metavar="PEM",
+                     help="CA bundle of client certificates; given, every client must present "
+                          "one it signed (mTLS)")
+    sec.add_argument("--tokens", metavar="FILE",
+                     help="token file (hashes and names; 'dmg-server tokens add NAME --tokens "
+                          "FILE'): calls need 'authorization: Bearer TOKEN', health excepted")
+    sec.add_argument("--insecure", action="store_true",
+                     help="allow plaintext on a non-loopback --host (a warning at every start)")
+    sec.add_argument("--max-connection-age-s", type=float, default=0.0,
+                     help="close client connections after this long (calls in flight finish), "
+                          "so clients balancing over a DNS name re-resolve it and find replicas "
+                          "an autoscaler added; 0 never (default)")
+
+
+class SecurityError(ValueError):
+    """The security flags do not make a safe (or complete) configuration."""
+
+
+def is_loopback(host: str) -> bool:
+    """Whether every address ``host`` names is a loopback address (False when it names none)."""
+    bare = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        infos = socket.getaddrinfo(bare, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError):
+        return False
+    addrs = {str(i[4][0]).split("%")[0] for i in infos}
+    return bool(addrs) and all(ipaddress.ip_address(a).is_loopback for a in addrs)
+
+
+def _read(path: str, flag: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as e:
+        raise SecurityError(f"{flag} {path}: {e.strerror}") from None
+
+
+def server_security(
+    args: argparse.Namespace,
+) -> tuple[grpc.ServerCredentials | None, list[grpc.ServerInterceptor], list[tuple[str, Any]]]:
+    """``(credentials, interceptors, server options)`` for the security flags; refuses (with
+    :class:`SecurityError`) plaintext on a non-loopback address without ``--insecure``."""
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise SecurityError("--tls-cert and --tls-key go together")
+    if args.tls_client_ca and not args.tls_cert:
+        raise SecurityError("--tls-client-ca (mTLS) needs --tls-cert and --tls-key")
+    creds = None
+    if args.tls_cert:
+        ca = _read(args.tls_client_ca, "--tls-client-ca") if args.tls_client_ca else None
+        creds = grpc.ssl_server_credentials(
+            [(_read(args.tls_key, "--tls-key"), _read(args.tls_cert, "--tls-cert"))],
+            root_certificates=ca, require_client_auth=ca is not None,
+        )
+    local = is_loopback(args.host)
+    if creds is None and not local and not args.insecure:
+        raise SecurityError(
+            f"refusing to serve plaintext on {args.host}, which is reachable from other "
+            "machines: give --tls-cert and --tls-key (and --tokens), or --insecure to serve "
+            "plaintext anyway on a network you trust"
+        )
+    interceptors: list[grpc.ServerInterceptor] = []
+    if args.tokens:
+        try:
+            interceptors.append(auth.TokenInterceptor(auth.TokenStore(args.tokens)))
+        except auth.TokenFileError as e:
+            raise SecurityError(str(e)) from None
+    if args.insecure and creds is None:
+        log.warning("--insecure: serving plaintext on %s; anyone on the network can read the "
+                    "traffic%s", args.host,
+                    " and the tokens" if args.tokens else " and call the server (no --tokens)")
+    elif creds is not None and not args.tokens and not args.tls_client_ca and not local:
+        log.warning("TLS without --tokens or --tls-client-ca: anyone who reaches %s can call it",
+                    args.host)
+    log.info("security: %s, %s", (
+        "TLS, client certificates required" if args.tls_client_ca else
+        "TLS" if creds is not None else "plaintext"),
+        f"{len(interceptors[0].store)} token(s) in {args.tokens}" if interceptors else "no tokens")
+    options: list[tuple[str, Any]] = []
+    if args.max_connection_age_s > 0:
+        # The grace is the longest a call may run, so an aged connection never cuts one off.
+        options += [("grpc.max_connection_age_ms", int(args.max_connection_age_s * 1000)),
+                    ("grpc.max_connection_age_grace_ms", int((args.max_call_s + 1) * 1000))]
+    return creds, interceptors, options
+
+
 def limits_of(args: argparse.Namespace) -> Limits:
     return Limits(
         max_concurrent=args.max_concurrent or 0, max_per_peer=args.max_per_peer,
@@ -179,6 +283,9 @@ def install_signal_handlers(stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["tokens"]:
+        return auth.main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
@@ -187,8 +294,14 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     install_signal_handlers(stop)
     try:
+        creds, interceptors, options = server_security(args)
+    except SecurityError as e:
+        log.error("%s", e)
+        return 2
+    try:
         rs = start_server(
             args.port, host=args.host, workers=max(1, args.workers), limits=limits_of(args),
+            credentials=creds, interceptors=interceptors, options=options,
         )
     except OSError as e:
         log.error("%s", e)

@@ -26,7 +26,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -126,6 +126,18 @@ def _abort(context: grpc.ServicerContext, p: RequestProblem) -> NoReturn:
 def _abort_code(context: grpc.ServicerContext, code: grpc.StatusCode, message: str) -> NoReturn:
     context.abort(code, bounded(message, 2 * MAX_ECHO_CHARS))
     raise AssertionError("context.abort returned")
+
+
+RETRY_PUSHBACK_MS = 250  # when a refused client may retry (gRPC retry pushback); see _refuse
+
+
+def _refuse(context: grpc.ServicerContext, r: Refused) -> NoReturn:
+    """End a call admission refused. RESOURCE_EXHAUSTED carries ``grpc-retry-pushback-ms``,
+    so a client whose service config retries it (``dmg_clients``) waits that long, on
+    another replica when it balances over several, instead of its own backoff."""
+    if r.code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+        context.set_trailing_metadata((("grpc-retry-pushback-ms", str(RETRY_PUSHBACK_MS)),))
+    _abort_code(context, r.code, r.message)
 
 
 def _end_rpc(context: grpc.ServicerContext) -> Callable[[grpc.StatusCode, str], None]:
@@ -269,7 +281,7 @@ class DmgServicer:
         try:
             call = self.admission.admit(context.peer(), _end_rpc(context))
         except Refused as r:
-            _abort_code(context, r.code, r.message)
+            _refuse(context, r)
         # Released also when grpc ends the call without closing this generator soon.
         context.add_callback(lambda: self.admission.release(call))
         try:
@@ -283,7 +295,7 @@ class DmgServicer:
             try:
                 self.admission.classify(call, budget, express, is_active=context.is_active)
             except Refused as r:
-                _abort_code(context, r.code, r.message)
+                _refuse(context, r)
             spec: JobSpec
             if isinstance(request, pb.ExportUsdRequest):
                 spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt)
@@ -494,7 +506,10 @@ class RunningServer:
             self.pool.close()
 
 
-def _bind(server: grpc.Server, host: str, port: int) -> int:
+def _bind(
+    server: grpc.Server, host: str, port: int,
+    credentials: grpc.ServerCredentials | None = None,
+) -> int:
     """Listen on ``host:port`` on every address the host names, or raise :class:`OSError`.
 
     grpcio binds a name such as ``localhost`` to whichever of its addresses are free and
@@ -517,7 +532,8 @@ def _bind(server: grpc.Server, host: str, port: int) -> int:
     bound = port
     for addr in addresses:
         try:
-            got = server.add_insecure_port(f"{addr}:{bound}")
+            got = (server.add_secure_port(f"{addr}:{bound}", credentials) if credentials
+                   else server.add_insecure_port(f"{addr}:{bound}"))
         except RuntimeError:
             got = 0
         if got == 0:
@@ -538,10 +554,15 @@ def start_server(
     max_concurrent: int | None = None,
     threads: int | None = None,
     limits: Limits | None = None,
+    credentials: grpc.ServerCredentials | None = None,
+    interceptors: Sequence[grpc.ServerInterceptor] = (),
+    options: Sequence[tuple[str, Any]] = (),
 ) -> RunningServer:
     """Start listening (health NOT_SERVING, calls UNAVAILABLE) before anything is loaded;
     call :meth:`RunningServer.load` next. ``port=0`` picks a free port. ``limits`` bound the
-    calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry."""
+    calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry.
+    ``credentials``: TLS (plaintext without); ``interceptors`` (token auth, :mod:`dmg_server.auth`)
+    and extra grpc server ``options`` (e.g. ``grpc.max_connection_age_ms``)."""
     limits = limits or Limits(max_concurrent=0)
     mc = max_concurrent or limits.max_concurrent or 2 * workers
     limits = replace(limits, max_concurrent=mc).resolved(workers)
@@ -555,11 +576,13 @@ def start_server(
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.so_reuseport", 0),
+            *options,
         ],
         maximum_concurrent_rpcs=threads,
+        interceptors=tuple(interceptors),
     )
     try:
-        bound = _bind(server, host, port)
+        bound = _bind(server, host, port, credentials)
     except OSError:
         server.stop(None)
         raise
