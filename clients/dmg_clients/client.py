@@ -216,6 +216,7 @@ class SynthesisResult:
     pairs: list[PairEvent]
     header: StreamHeader
     summary: StreamSummary | None = None
+    resumes: int = 0  # times the stream broke (a replica died) and resumed on another
 
     @property
     def unconnected(self) -> list[int]:
@@ -684,9 +685,12 @@ class DmgClient:
     ) -> SynthesisResult:
         """Run ``Synthesize`` to the end and assemble the frames into one :class:`Motion`."""
         events = _Collector(on_event)
-        for ev in self.synthesize(keyframes, options, timeout, skeleton):
+        stream = self.synthesize(keyframes, options, timeout, skeleton)
+        for ev in stream:
             events.add(ev)
-        return events.result()
+        result = events.result()
+        result.resumes = stream.resumes
+        return result
 
     def export_usd(
         self,
