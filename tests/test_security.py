@@ -12,6 +12,8 @@ from __future__ import annotations
 import logging
 import os
 import re
+import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -315,3 +317,49 @@ def test_the_server_process_refuses_a_plaintext_public_bind(small_index: Path) -
     assert r.returncode == 2
     assert "refusing to serve plaintext on 0.0.0.0" in r.stderr and "--insecure" in r.stderr
     assert "listening" not in r.stderr  # refused before binding anything
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_probe_port_serves_plaintext_health_only(small_index: Path, pki, tokens) -> None:
+    """``--health-port``: what Kubernetes' grpc probe (no TLS, no token) can ask, and nothing
+    else; it follows the main port's health, drain included."""
+    hp = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dmg_server.main", "--index", str(small_index), "--port", "0",
+         "--workers", "1", "--express-workers", "0", "--tls-cert", str(pki.server_cert),
+         "--tls-key", str(pki.server_key), "--tokens", str(tokens[0]),
+         "--health-port", str(hp), "--grace", "1"],
+        cwd=REPO, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": os.pathsep.join(
+            [str(REPO), str(REPO / "server"), str(REPO / "clients"), str(REPO / "proto")])},
+    )
+    try:
+        assert proc.stderr is not None
+        lines = []
+        for line in proc.stderr:
+            lines.append(line)
+            if "ready:" in line:
+                break
+        assert any(f"health (plaintext, no token) on 127.0.0.1:{hp}" in ln for ln in lines)
+        assert any("security: TLS, 1 token(s)" in ln or "security: TLS, 2 token(s)" in ln
+                   for ln in lines), lines
+        with grpc.insecure_channel(f"127.0.0.1:{hp}") as chan:
+            stub = health_pb2_grpc.HealthStub(chan)
+            for service in ("", SERVICE_NAME):
+                r = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=10)
+                assert r.status == health_pb2.HealthCheckResponse.SERVING
+            describe = chan.unary_unary(f"/{SERVICE_NAME}/DescribeDatabase")
+            with pytest.raises(grpc.RpcError) as e:
+                describe(b"", timeout=10)
+            assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED  # no data on this port
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -36,11 +36,13 @@ import socket
 import sys
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
 import grpc
+from grpc_health.v1 import health_pb2_grpc
 
 from dmg import __version__
 from dmg.index import Database
@@ -175,6 +177,10 @@ def add_security_flags(p: argparse.ArgumentParser) -> None:
                           "FILE'): calls need 'authorization: Bearer TOKEN', health excepted")
     sec.add_argument("--insecure", action="store_true",
                      help="allow plaintext on a non-loopback --host (a warning at every start)")
+    sec.add_argument("--health-port", type=int, default=0,
+                     help="also serve the gRPC health service alone, in plaintext without "
+                          "tokens, on this port of --host: for probes that speak neither TLS "
+                          "nor tokens (Kubernetes' grpc probe); 0 none (default)")
     sec.add_argument("--max-connection-age-s", type=float, default=0.0,
                      help="close client connections after this long (calls in flight finish), "
                           "so clients balancing over a DNS name re-resolve it and find replicas "
@@ -251,6 +257,24 @@ def server_security(
     return creds, interceptors, options
 
 
+def start_health_server(health: Any, host: str, port: int) -> grpc.Server:
+    """A second listener with only the health service (the state ``health`` holds, so it
+    drains with the main port). It carries no data, so plaintext on any address is fine."""
+    server = grpc.server(ThreadPoolExecutor(max_workers=4, thread_name_prefix="dmg-health"))
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
+    try:
+        got = server.add_insecure_port(f"{host}:{port}")
+    except RuntimeError:
+        got = 0
+    if got == 0:
+        server.stop(None)
+        raise OSError(f"cannot listen on {host}:{port} (--health-port): the address is in use "
+                      "or not available")
+    server.start()
+    log.info("health (plaintext, no token) on %s:%d", host, got)
+    return server
+
+
 def limits_of(args: argparse.Namespace) -> Limits:
     return Limits(
         max_concurrent=args.max_concurrent or 0, max_per_peer=args.max_per_peer,
@@ -306,12 +330,22 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         log.error("%s", e)
         return 2
+    probes = None
+    try:
+        if args.health_port:
+            probes = start_health_server(rs.health, args.host, args.health_port)
+    except OSError as e:
+        log.error("%s", e)
+        rs.stop(grace=0)
+        return 2
     try:
         db, index_path = open_database(args.index, args.data)
         rs.load(index_path, db)
     except Exception as e:  # noqa: BLE001 - report and exit non-zero, never a traceback wall
         log.error("cannot load the database: %s", e)
         rs.stop(grace=0)
+        if probes is not None:
+            probes.stop(None)
         return 1
     log.info(
         "ready: dmg.v1.DmgService on %s:%d (%d workers, at most %d concurrent synthesis calls)",
@@ -320,6 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     while not stop.wait(1.0):
         pass
     rs.stop(grace=args.grace)
+    if probes is not None:
+        probes.stop(None)
     log.info("stopped")
     return 0
 
