@@ -547,8 +547,8 @@ class _Resume:
               and (self.deadline is None or self.remaining() or 0) > 0)
         if ok:
             self.resumes += 1
-            log.warning("the stream broke after pair %d (%s); resuming on another replica "
-                        "(%d of %d)", self.next_pair - 1, err.details() if hasattr(
+            log.warning("the stream broke after %d pair(s) (%s); resuming on another replica "
+                        "(%d of %d)", self.next_pair, err.details() if hasattr(
                             err, "details") else code, self.resumes, self.max_resumes)
         return ok
 

@@ -1,0 +1,247 @@
+"""What security and replicas cost, and what a dying replica does to callers.
+
+1. **TLS + token overhead.** Two ``dmg-server`` subprocesses over the same index, one
+   plaintext, one with TLS and ``--tokens``; the same Synthesize calls alternate between
+   them, one at a time (so machine noise hits both alike). Per call: wall time per pair and
+   time to the first pair; per side: medians, and the ratio secure / plaintext (target
+   <= 1.05). ``DescribeDatabase`` (one large message) shows the transport's own share.
+2. **Killing one of three replicas.** Three TLS + token servers, ONE client over all three
+   (``round_robin``), ``--calls`` calls ``--concurrency`` at a time; halfway, one server gets
+   SIGKILL. Reported: failed calls (target 0), streams resumed, calls per server (each
+   server's per-call log line), and call latency before and after the kill.
+
+Loopback only, bounded by ``--calls``. Certificates are made at start (tests/pki.py).
+
+    python bench/security.py [--index /tmp/split3/d2_train.dmgidx] [--calls 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # `bench._machine` when run as `python bench/security.py`
+sys.path.insert(0, str(REPO / "tests"))  # the test PKI helper
+
+from pki import make_pki  # noqa: E402
+
+from bench._machine import print_machine  # noqa: E402
+from dmg.synthesis import Keyframe, SynthesisOptions  # noqa: E402
+from dmg_clients.client import DmgClient, DmgRpcError, PairEvent  # noqa: E402
+from dmg_server import auth  # noqa: E402
+
+CALL_LINE = re.compile(r"call /dmg\.v1\.DmgService/Synthesize by ")
+
+
+class Server:
+    """A ``dmg-server`` subprocess on 127.0.0.1; stderr lines collected by a thread."""
+
+    def __init__(self, args: Sequence[str]) -> None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            [str(REPO), str(REPO / "server"), str(REPO / "clients"), str(REPO / "proto")])}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "dmg_server.main", "--host", "127.0.0.1", "--port", "0",
+             *args], stderr=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+        self.port = 0
+        self.ready = threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stderr is not None
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            m = re.search(r"ready: .* on \S+:(\d+)", line)
+            if m:
+                self.port = int(m.group(1))
+                self.ready.set()
+
+    def wait(self) -> None:
+        if not self.ready.wait(300):
+            raise SystemExit("a server never got ready:\n" + "".join(self.lines[-20:]))
+
+    def calls(self) -> int:
+        return sum(bool(CALL_LINE.search(ln)) for ln in list(self.lines))
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def _keys(client: DmgClient, pairs: int, gap_s: float) -> list[Keyframe]:
+    info = client.describe()
+    clip = max(info.clips, key=lambda c: c.frame_count)
+    step = int(round(gap_s * info.fps))
+    return [Keyframe(gap_s * i, clip=clip.name, frame=(i * step) % (clip.frame_count - 1))
+            for i in range(pairs + 1)]
+
+
+def _timed_call(client: DmgClient, keys: list[Keyframe], seed: int) -> tuple[float, float, int]:
+    """``(wall s, time to first pair s, resumes)`` of one Synthesize call."""
+    t0 = time.perf_counter()
+    first = None
+    stream = client.synthesize(keys, SynthesisOptions(seed=seed))
+    for ev in stream:
+        if first is None and isinstance(ev, PairEvent):
+            first = time.perf_counter() - t0
+    return time.perf_counter() - t0, first or float("nan"), stream.resumes
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(xs, q)) if xs else float("nan")
+
+
+def overhead(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]
+    print("\n== 1. TLS + token against plaintext, same index, calls alternating ==")
+    base = ["--index", args.index, "--workers", "1", "--express-workers", "0",
+            "--log-level", "INFO"]
+    plain = Server(base)
+    secure = Server([*base, "--tls-cert", str(pki.server_cert), "--tls-key",
+                     str(pki.server_key), "--tokens", str(tokens)])
+    try:
+        plain.wait()
+        secure.wait()
+        with DmgClient(f"127.0.0.1:{plain.port}", timeout=300) as pc, \
+                DmgClient(f"localhost:{secure.port}", tls_ca=pki.ca, token=token,
+                          timeout=300) as sc:
+            keys = _keys(pc, args.pairs, 2.0)
+            for c in (pc, sc):  # warm both: first calls pay one-off costs
+                for s in range(2):
+                    _timed_call(c, keys, s)
+            per_pair: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
+            first: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
+            describe: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
+            n = max(4, args.calls // 2)
+            for i in range(n):
+                order = [("plaintext", pc), ("TLS+token", sc)]
+                if i % 2:
+                    order.reverse()
+                for name, c in order:
+                    wall, ttfp, _ = _timed_call(c, keys, i)
+                    per_pair[name].append(wall / args.pairs)
+                    first[name].append(ttfp)
+                    t0 = time.perf_counter()
+                    c.describe()
+                    describe[name].append(time.perf_counter() - t0)
+                if (i + 1) % max(1, n // 5) == 0:
+                    print(f"  {i + 1}/{n} rounds", flush=True)
+        print(f"\n  {n} calls per side, {args.pairs} pairs of 2 s each (default options, seed = "
+              "round)")
+        print(f"  {'':12} {'per pair ms (median)':>22} {'first pair ms':>15} "
+              f"{'describe ms':>12}")
+        for name in per_pair:
+            print(f"  {name:12} {1000 * statistics.median(per_pair[name]):22.1f} "
+                  f"{1000 * statistics.median(first[name]):15.1f} "
+                  f"{1000 * statistics.median(describe[name]):12.2f}")
+        ratio = statistics.median(per_pair["TLS+token"]) / statistics.median(per_pair["plaintext"])
+        paired = [s / p for s, p in zip(per_pair["TLS+token"], per_pair["plaintext"], strict=True)]
+        print(f"  per-pair ratio TLS+token / plaintext: {ratio:.3f} (median of per-round "
+              f"ratios {statistics.median(paired):.3f}; target <= 1.05)")
+        dr = statistics.median(describe["TLS+token"]) / statistics.median(describe["plaintext"])
+        print(f"  DescribeDatabase (one message, the transport alone): ratio {dr:.2f}")
+    finally:
+        plain.stop()
+        secure.stop()
+
+
+def kill_one(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]
+    print("\n== 2. three replicas behind one client, one killed (SIGKILL) halfway ==")
+    flags = ["--index", args.index, "--workers", "1", "--express-workers", "0",
+             "--max-concurrent", "6", "--max-per-peer", "6", "--log-level", "DEBUG",
+             "--tls-cert", str(pki.server_cert), "--tls-key", str(pki.server_key),
+             "--tokens", str(tokens)]
+    reps = [Server(flags) for _ in range(3)]
+    try:
+        for r in reps:
+            r.wait()
+        base = [r.calls() for r in reps]
+        target = ",".join(f"localhost:{r.port}" for r in reps)
+        victim = reps[1]
+        lock = threading.Lock()
+        done = 0
+        kill_time: list[float] = []
+        results: list[tuple[float, float, float, int]] = []  # (end, wall, first, resumes)
+        failures: list[str] = []
+        with DmgClient(target, tls_ca=pki.ca, token=token, timeout=300) as client:
+            keys = _keys(client, args.pairs, 2.0)
+
+            def one(i: int) -> None:
+                nonlocal done
+                try:
+                    wall, ttfp, resumes = _timed_call(client, keys, i)
+                except DmgRpcError as e:
+                    with lock:
+                        failures.append(f"{e.code.name}: {e.details}")
+                    return
+                with lock:
+                    results.append((time.monotonic(), wall, ttfp, resumes))
+                    done += 1
+                    if done == args.calls // 2 and not kill_time:
+                        victim.proc.send_signal(signal.SIGKILL)
+                        kill_time.append(time.monotonic())
+                        print(f"  killed replica 2 (pid {victim.proc.pid}) after {done} calls",
+                              flush=True)
+
+            t0 = time.monotonic()
+            with ThreadPoolExecutor(args.concurrency) as ex:
+                list(ex.map(one, range(args.calls)))
+            elapsed = time.monotonic() - t0
+        per = [r.calls() - b for r, b in zip(reps, base, strict=True)]
+        k = kill_time[0] if kill_time else float("inf")
+        before = [w for end, w, _, _ in results if end <= k]
+        after = [w for end, w, _, _ in results if end > k]
+        resumed = [w for _, w, _, n in results if n]
+        print(f"\n  {args.calls} calls of {args.pairs} pairs, {args.concurrency} at a time, "
+              f"in {elapsed:.1f} s")
+        print(f"  failed calls: {len(failures)} (target 0){'; ' if failures else ''}"
+              f"{'; '.join(failures[:3])}")
+        print(f"  streams resumed on another replica: {sum(n for *_, n in results)} "
+              f"(in {len(resumed)} calls)")
+        print(f"  Synthesize calls per server (a resumed call counts where it ran): {per}")
+        print(f"  call wall time s: before the kill p50 {_pct(before, 50):.2f} p95 "
+              f"{_pct(before, 95):.2f}; after p50 {_pct(after, 50):.2f} p95 {_pct(after, 95):.2f}"
+              f"; resumed calls max {max(resumed) if resumed else float('nan'):.2f}")
+    finally:
+        for r in reps:
+            r.stop()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--index", default="/tmp/split3/d2_train.dmgidx")
+    ap.add_argument("--calls", type=int, default=40, help="calls per part (default 40)")
+    ap.add_argument("--pairs", type=int, default=4, help="pairs per call (default 4)")
+    ap.add_argument("--concurrency", type=int, default=6)
+    args = ap.parse_args()
+    print_machine()
+    print(f"index: {args.index}")
+    with tempfile.TemporaryDirectory(prefix="dmg-bench-security-") as tmp:
+        pki = make_pki(Path(tmp))
+        tokens = Path(tmp) / "tokens.txt"
+        token = auth.add_token(tokens, "bench")
+        overhead(args, pki, tokens, token)
+        kill_one(args, pki, tokens, token)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
