@@ -1,10 +1,11 @@
 """What security and replicas cost, and what a dying replica does to callers.
 
-1. **TLS + token overhead.** Two ``dmg-server`` subprocesses over the same index, one
-   plaintext, one with TLS and ``--tokens``; the same Synthesize calls alternate between
-   them, one at a time (so machine noise hits both alike). Per call: wall time per pair and
-   time to the first pair; per side: medians, and the ratio secure / plaintext (target
-   <= 1.05). ``DescribeDatabase`` (one large message) shows the transport's own share.
+1. **TLS + token overhead.** Three ``dmg-server`` subprocesses over the same index: two
+   plaintext (A and B; their difference is the noise floor between server processes) and
+   one with TLS and ``--tokens``; the same Synthesize calls rotate between them, one at a
+   time (so machine noise hits all alike). Per call: wall time per pair and time to the
+   first pair; per side: medians, and the ratio secure / plaintext (target <= 1.05).
+   ``DescribeDatabase`` (one large message) shows the transport's own share.
 2. **Killing one of three replicas.** Three TLS + token servers, ONE client over all three
    (``round_robin``), ``--calls`` calls ``--concurrency`` at a time; halfway, one server gets
    SIGKILL. Reported: failed calls (target 0), streams resumed, calls per server (each
@@ -111,55 +112,66 @@ def _pct(xs: list[float], q: float) -> float:
 
 def overhead(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]
     print("\n== 1. TLS + token against plaintext, same index, calls alternating ==")
+    print("  two plaintext servers (A, B: their difference is the noise floor between two "
+          "server processes) and one TLS + token server")
     base = ["--index", args.index, "--workers", "1", "--express-workers", "0",
             "--log-level", "INFO"]
-    plain = Server(base)
-    secure = Server([*base, "--tls-cert", str(pki.server_cert), "--tls-key",
-                     str(pki.server_key), "--tokens", str(tokens)])
+    servers = {
+        "plaintext A": Server(base),
+        "plaintext B": Server(base),
+        "TLS+token": Server([*base, "--tls-cert", str(pki.server_cert), "--tls-key",
+                             str(pki.server_key), "--tokens", str(tokens)]),
+    }
+    clients: dict[str, DmgClient] = {}
     try:
-        plain.wait()
-        secure.wait()
-        with DmgClient(f"127.0.0.1:{plain.port}", timeout=300) as pc, \
-                DmgClient(f"localhost:{secure.port}", tls_ca=pki.ca, token=token,
-                          timeout=300) as sc:
-            keys = _keys(pc, args.pairs, 2.0)
-            for c in (pc, sc):  # warm both: first calls pay one-off costs
-                for s in range(2):
-                    _timed_call(c, keys, s)
-            per_pair: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
-            first: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
-            describe: dict[str, list[float]] = {"plaintext": [], "TLS+token": []}
-            n = max(4, args.calls // 2)
-            for i in range(n):
-                order = [("plaintext", pc), ("TLS+token", sc)]
-                if i % 2:
-                    order.reverse()
-                for name, c in order:
-                    wall, ttfp, _ = _timed_call(c, keys, i)
-                    per_pair[name].append(wall / args.pairs)
-                    first[name].append(ttfp)
-                    t0 = time.perf_counter()
-                    c.describe()
-                    describe[name].append(time.perf_counter() - t0)
-                if (i + 1) % max(1, n // 5) == 0:
-                    print(f"  {i + 1}/{n} rounds", flush=True)
+        for srv in servers.values():
+            srv.wait()
+        for name, srv in servers.items():
+            clients[name] = (
+                DmgClient(f"localhost:{srv.port}", tls_ca=pki.ca, token=token, timeout=300)
+                if name == "TLS+token" else DmgClient(f"127.0.0.1:{srv.port}", timeout=300))
+        names = list(servers)
+        keys = _keys(clients[names[0]], args.pairs, 2.0)
+        for c in clients.values():  # warm every side: first calls pay one-off costs
+            for s in range(2):
+                _timed_call(c, keys, s)
+        per_pair: dict[str, list[float]] = {n: [] for n in names}
+        first: dict[str, list[float]] = {n: [] for n in names}
+        describe: dict[str, list[float]] = {n: [] for n in names}
+        n = max(4, args.calls // 2)
+        for i in range(n):
+            for name in names[i % 3:] + names[: i % 3]:  # every side first as often
+                c = clients[name]
+                wall, ttfp, _ = _timed_call(c, keys, i)  # same seed, same work, each side
+                per_pair[name].append(wall / args.pairs)
+                first[name].append(ttfp)
+                t0 = time.perf_counter()
+                c.describe()
+                describe[name].append(time.perf_counter() - t0)
+            if (i + 1) % max(1, n // 5) == 0:
+                print(f"  {i + 1}/{n} rounds", flush=True)
         print(f"\n  {n} calls per side, {args.pairs} pairs of 2 s each (default options, seed = "
               "round)")
         print(f"  {'':12} {'per pair ms (median)':>22} {'first pair ms':>15} "
               f"{'describe ms':>12}")
-        for name in per_pair:
+        for name in names:
             print(f"  {name:12} {1000 * statistics.median(per_pair[name]):22.1f} "
                   f"{1000 * statistics.median(first[name]):15.1f} "
                   f"{1000 * statistics.median(describe[name]):12.2f}")
-        ratio = statistics.median(per_pair["TLS+token"]) / statistics.median(per_pair["plaintext"])
-        paired = [s / p for s, p in zip(per_pair["TLS+token"], per_pair["plaintext"], strict=True)]
-        print(f"  per-pair ratio TLS+token / plaintext: {ratio:.3f} (median of per-round "
-              f"ratios {statistics.median(paired):.3f}; target <= 1.05)")
-        dr = statistics.median(describe["TLS+token"]) / statistics.median(describe["plaintext"])
+        plain = per_pair["plaintext A"] + per_pair["plaintext B"]
+        ratio = statistics.median(per_pair["TLS+token"]) / statistics.median(plain)
+        floor = (statistics.median(per_pair["plaintext B"])
+                 / statistics.median(per_pair["plaintext A"]))
+        print(f"  per-pair ratio TLS+token / plaintext (A and B pooled): {ratio:.3f} "
+              f"(target <= 1.05); noise floor plaintext B / A: {floor:.3f}")
+        dplain = describe["plaintext A"] + describe["plaintext B"]
+        dr = statistics.median(describe["TLS+token"]) / statistics.median(dplain)
         print(f"  DescribeDatabase (one message, the transport alone): ratio {dr:.2f}")
     finally:
-        plain.stop()
-        secure.stop()
+        for c in clients.values():
+            c.close()
+        for srv in servers.values():
+            srv.stop()
 
 
 def kill_one(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]

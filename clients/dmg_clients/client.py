@@ -447,7 +447,7 @@ def load_token(token: str | None = None, token_file: str | os.PathLike[str] | No
         return token.strip()
     if token_file:
         try:
-            text = Path(token_file).read_text(encoding="utf-8")
+            text = Path(token_file).expanduser().read_text(encoding="utf-8")
         except OSError as e:
             raise ValueError(f"cannot read the token file {token_file}: {e.strerror}") from None
         first = text.strip().splitlines()[0].strip() if text.strip() else ""
@@ -461,7 +461,7 @@ def _read_pem(path: str | os.PathLike[str] | bytes | None, what: str) -> bytes |
     if path is None or isinstance(path, bytes):
         return path
     try:
-        return Path(path).read_bytes()
+        return Path(path).expanduser().read_bytes()
     except OSError as e:
         raise ValueError(f"cannot read the {what} {path}: {e.strerror}") from None
 
