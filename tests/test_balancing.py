@@ -24,13 +24,23 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 from pki import make_pki
 
 from dmg import synthesis
 from dmg.index import Database
-from dmg_clients.client import DmgClient, SynthesisResult
+from dmg_clients.client import (
+    DmgClient,
+    DmgRpcError,
+    StreamHeader,
+    SynthesisResult,
+    _Resume,
+    channel_target,
+    load_token,
+    service_config,
+)
 from dmg_server import auth
 
 REPO = Path(__file__).resolve().parents[1]
@@ -158,3 +168,58 @@ def test_one_client_spreads_calls_and_rides_out_a_killed_replica(replicas, db) -
     # After the kill the survivors served the rest (and whatever was resumed).
     assert per_server[0] + per_server[2] >= CALLS - killed_at[0]
     assert sum(resumes) >= 1, "no stream was in flight on the killed replica"
+
+
+# --------------------------------------------------------------------------------------------
+# The client's pieces: targets, service config, tokens, the resume's header check
+
+
+def test_several_addresses_become_one_round_robin_target() -> None:
+    assert channel_target("localhost:50051") == ("localhost:50051", None)
+    assert channel_target("dns:///dmg.anim.svc.cluster.local:50051") == (
+        "dns:///dmg.anim.svc.cluster.local:50051", None)
+    assert channel_target("10.0.0.5:1,10.0.0.6:2") == ("ipv4:10.0.0.5:1,10.0.0.6:2", None)
+    assert channel_target(["[::1]:1", "[::1]:2"]) == ("ipv6:[::1]:1,[::1]:2", None)
+    # Names are resolved once; TLS checks the servers' certificates against the first name.
+    target, name = channel_target("localhost:7001,127.0.0.1:7002")
+    assert target == "ipv4:127.0.0.1:7001,127.0.0.1:7002" and name == "localhost"
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        channel_target("localhost:7001,localhost")
+    with pytest.raises(ValueError, match="all be IPv4 or all be IPv6"):
+        channel_target("127.0.0.1:1,[::1]:2")
+
+
+def test_service_config_balances_and_retries_what_it_should() -> None:
+    cfg = service_config()
+    assert cfg["loadBalancingConfig"] == [{"round_robin": {}}]
+    (method,) = cfg["methodConfig"]
+    assert method["name"] == [{"service": "dmg.v1.DmgService"}]
+    assert set(method["retryPolicy"]["retryableStatusCodes"]) == {"UNAVAILABLE",
+                                                                 "RESOURCE_EXHAUSTED"}
+    assert 2 <= method["retryPolicy"]["maxAttempts"] <= 5  # gRPC caps attempts at 5
+
+
+def test_token_comes_from_argument_then_file_then_environment(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DMG_TOKEN", "from-env")
+    f = tmp_path / "token"
+    f.write_text("\n  from-file  \nsecond line ignored\n")
+    assert load_token("given", f) == "given"
+    assert load_token(None, f) == "from-file"
+    assert load_token() == "from-env"
+    monkeypatch.delenv("DMG_TOKEN")
+    assert load_token() == ""
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError, match="empty"):
+        load_token(None, tmp_path / "empty")
+
+
+def test_a_resume_on_another_database_is_refused(db) -> None:
+    """The replica that resumes a stream must serve the same database: its header is
+    checked against the first one's, and repeated pairs are dropped."""
+    state = _Resume(timeout=None, max_resumes=3)
+    first = StreamHeader(db.skeleton, 30.0, 4, 5, 0.0)
+    assert state.accept(first)
+    assert not state.accept(StreamHeader(db.skeleton, 30.0, 4, 5, 1.0))  # same: dropped
+    with pytest.raises(DmgRpcError) as e:
+        state.accept(StreamHeader(db.skeleton, 120.0, 4, 5, 1.0))
+    assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION
