@@ -6,6 +6,10 @@
    time (so machine noise hits all alike). Per call: wall time per pair and time to the
    first pair; per side: medians, and the ratio secure / plaintext (target <= 1.05).
    ``DescribeDatabase`` (one large message) shows the transport's own share.
+   1b. Because two identical server processes differ by more than 5 % on this shared
+   machine, the cost itself is measured apart: a recorded real stream replayed from one
+   process over plaintext and over TLS + token (the real interceptor), read by DmgClient;
+   the extra milliseconds per pair, as a share of part 1's per-pair latency.
 2. **Killing one of three replicas.** Three TLS + token servers, ONE client over all three
    (``round_robin``), ``--calls`` calls ``--concurrency`` at a time; halfway, one server gets
    SIGKILL. Reported: failed calls (target 0), streams resumed, calls per server (each
@@ -28,10 +32,11 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import grpc
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,6 +47,8 @@ from pki import make_pki  # noqa: E402
 
 from bench._machine import print_machine  # noqa: E402
 from dmg.synthesis import Keyframe, SynthesisOptions  # noqa: E402
+from dmg.v1 import dmg_pb2 as pb  # noqa: E402
+from dmg.wire import keyframe_to_proto, options_to_proto  # noqa: E402
 from dmg_clients.client import DmgClient, DmgRpcError, PairEvent  # noqa: E402
 from dmg_server import auth  # noqa: E402
 
@@ -110,7 +117,8 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def overhead(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]
+def overhead(args: argparse.Namespace, pki, tokens: Path, token: str) -> float:  # type: ignore[no-untyped-def]
+    """Part 1; returns the plaintext per-pair median (s), after part 1b ran on its server."""
     print("\n== 1. TLS + token against plaintext, same index, calls alternating ==")
     print("  two plaintext servers (A, B: their difference is the noise floor between two "
           "server processes) and one TLS + token server")
@@ -167,11 +175,79 @@ def overhead(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  
         dplain = describe["plaintext A"] + describe["plaintext B"]
         dr = statistics.median(describe["TLS+token"]) / statistics.median(dplain)
         print(f"  DescribeDatabase (one message, the transport alone): ratio {dr:.2f}")
+        args._plain_port = servers["plaintext A"].port
+        transport(args, pki, tokens, token, statistics.median(plain))
+        return statistics.median(plain)
     finally:
         for c in clients.values():
             c.close()
         for srv in servers.values():
             srv.stop()
+
+
+def transport(args: argparse.Namespace, pki, tokens: Path, token: str,  # type: ignore[no-untyped-def]
+              per_pair_s: float) -> None:
+    print("\n== 1b. what TLS + token add per pair, without the synthesis noise ==")
+    print("  one process serves a recorded Synthesize stream (the real header, pair and summary "
+          "messages of a dataset call) over plaintext and over TLS + token (the real "
+          "interceptor); DmgClient reads it, parsing every pair, rotating sides")
+    with DmgClient(f"127.0.0.1:{args._plain_port}", timeout=300) as c:
+        keys = _keys(c, args.pairs, 2.0)
+        req = _request_of(keys)
+        call = c.stub.Synthesize(req, timeout=300)
+        recorded = [m.SerializeToString() for m in call]
+    pair_bytes = [len(b) for b in recorded[1:-1]]
+
+    def replay(_request: bytes, _context: grpc.ServicerContext) -> Iterator[bytes]:
+        yield from recorded
+
+    def server(creds: grpc.ServerCredentials | None,
+               interceptors: list[grpc.ServerInterceptor]) -> tuple[grpc.Server, int]:
+        srv = grpc.server(ThreadPoolExecutor(4), interceptors=interceptors)
+        srv.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+            "dmg.v1.DmgService", {"Synthesize": grpc.unary_stream_rpc_method_handler(
+                replay, response_serializer=lambda b: b)}),))
+        port = (srv.add_secure_port("127.0.0.1:0", creds) if creds
+                else srv.add_insecure_port("127.0.0.1:0"))
+        srv.start()
+        return srv, port
+
+    creds = grpc.ssl_server_credentials([(pki.server_key.read_bytes(),
+                                          pki.server_cert.read_bytes())])
+    plain, pport = server(None, [])
+    secure, sport = server(creds, [auth.TokenInterceptor(auth.TokenStore(tokens))])
+    try:
+        with DmgClient(f"127.0.0.1:{pport}", timeout=60) as pc, \
+                DmgClient(f"localhost:{sport}", tls_ca=pki.ca, token=token, timeout=60) as sc:
+            sides = {"plaintext": pc, "TLS+token": sc}
+            times: dict[str, list[float]] = {n: [] for n in sides}
+            for c in sides.values():  # connect and warm
+                for _ in range(5):
+                    list(c.synthesize_request(req))
+            reps = 400
+            for i in range(reps):
+                for name in (list(sides) if i % 2 else list(sides)[::-1]):
+                    t0 = time.perf_counter()
+                    list(sides[name].synthesize_request(req))
+                    times[name].append((time.perf_counter() - t0) / args.pairs)
+        med = {n: statistics.median(v) for n, v in times.items()}
+        extra = med["TLS+token"] - med["plaintext"]
+        print(f"  {reps} replays per side of {args.pairs} pairs "
+              f"({statistics.mean(pair_bytes) / 1024:.0f} KiB per pair message)")
+        for n, v in med.items():
+            print(f"  {n:12} {1000 * v:8.3f} ms per pair (median; the transport and the "
+                  "client's parsing, no synthesis)")
+        share = 100 * extra / per_pair_s
+        print(f"  TLS + token add {1000 * extra:.3f} ms per pair = {share:.2f} % of the "
+              f"plaintext per-pair latency of part 1 ({1000 * per_pair_s:.1f} ms); target <= 5 %")
+    finally:
+        plain.stop(None)
+        secure.stop(None)
+
+
+def _request_of(keys: list[Keyframe]) -> pb.SynthesizeRequest:
+    return pb.SynthesizeRequest(keyframes=[keyframe_to_proto(k) for k in keys],
+                                options=options_to_proto(SynthesisOptions(seed=1)))
 
 
 def kill_one(args: argparse.Namespace, pki, tokens: Path, token: str) -> None:  # type: ignore[no-untyped-def]
