@@ -47,6 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 CALLS = 24
 CONCURRENCY = 6
 CALL_LINE = re.compile(r"call /dmg\.v1\.DmgService/Synthesize by ")
+DESCRIBE_LINE = re.compile(r"call /dmg\.v1\.DmgService/DescribeDatabase by ")
 
 
 class Replica:
@@ -72,8 +73,8 @@ class Replica:
                 self.port = int(m.group(1))
                 self.ready.set()
 
-    def calls(self) -> int:
-        return sum(bool(CALL_LINE.search(ln)) for ln in list(self.lines))
+    def calls(self, line: re.Pattern[str] = CALL_LINE) -> int:
+        return sum(bool(line.search(ln)) for ln in list(self.lines))
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -107,6 +108,17 @@ def replicas(small_index: Path, tmp_path_factory: pytest.TempPathFactory
             r.stop()
 
 
+def _all_connected(client: DmgClient, reps: list[Replica]) -> None:
+    """Describe calls until every replica answered one: round_robin then has them all in its
+    rotation (it starts with whichever connection is ready first)."""
+    base = [r.calls(DESCRIBE_LINE) for r in reps]
+    t_end = time.monotonic() + 30
+    while any(r.calls(DESCRIBE_LINE) == b for r, b in zip(reps, base, strict=True)):
+        assert time.monotonic() < t_end, "a replica never joined the client's rotation"
+        client.describe(omit_clips=True)
+        time.sleep(0.02)
+
+
 def _keys(db: Database) -> list[synthesis.Keyframe]:
     """Five keys 1 s apart through the longest walk clip: four pairs per call."""
     best = max(range(db.num_clips), key=lambda c: db.clip_stops[c] - db.clip_starts[c])
@@ -131,6 +143,7 @@ def test_one_client_spreads_calls_and_rides_out_a_killed_replica(replicas, db) -
     resumes: list[int] = []
 
     with DmgClient(target, tls_ca=pki.ca, token=token, timeout=120) as client:
+        _all_connected(client, reps)
 
         def one_call(_i: int) -> SynthesisResult:
             nonlocal finished
@@ -168,6 +181,56 @@ def test_one_client_spreads_calls_and_rides_out_a_killed_replica(replicas, db) -
     # After the kill the survivors served the rest (and whatever was resumed).
     assert per_server[0] + per_server[2] >= CALLS - killed_at[0]
     assert sum(resumes) >= 1, "no stream was in flight on the killed replica"
+
+
+def test_a_hung_replica_is_noticed_by_keepalive_and_its_stream_resumed(replicas, db) -> None:
+    """A replica that stops answering without closing its connections (a lost node, a
+    frozen process: here SIGSTOP) breaks its streams within about twice the keepalive, and
+    they resume on a live replica: no call waits for its deadline."""
+    reps, pki, token = replicas
+    live, hung = reps[0], reps[2]
+    keys = _keys(db) + [synthesis.Keyframe(float(t), clip=_keys(db)[0].clip, frame=30 * (t - 5))
+                        for t in range(5, 9)]
+    opts = synthesis.SynthesisOptions(max_iterations=6, seed=5)
+    with DmgClient(f"localhost:{live.port}", tls_ca=pki.ca, token=token, timeout=60) as one:
+        want = one.synthesize_motion(keys, opts).motion
+    before = hung.calls()
+    paused = threading.Event()
+    arrived = threading.Semaphore(0)
+    target = [f"localhost:{live.port}", f"localhost:{hung.port}"]
+    with DmgClient(target, tls_ca=pki.ca, token=token, timeout=60, keepalive_s=1.0) as client:
+        _all_connected(client, [live, hung])
+        seen: set[int] = set()
+
+        def call(i: int) -> SynthesisResult:
+            def on_event(ev: object) -> None:
+                if i not in seen and type(ev).__name__ == "PairEvent":
+                    seen.add(i)
+                    arrived.release()
+                    paused.wait(30)  # stop reading until the replica is frozen
+
+            return client.synthesize_motion(keys, opts, on_event=on_event)
+
+        with ThreadPoolExecutor(2) as ex:
+            futs = [ex.submit(call, i) for i in range(2)]
+            for _ in range(2):
+                assert arrived.acquire(timeout=60), "a call never got its first pair"
+            assert hung.calls() > before, "no call went to the replica about to hang"
+            hung.proc.send_signal(signal.SIGSTOP)
+            t0 = time.monotonic()
+            try:
+                paused.set()
+                results = [f.result(timeout=60) for f in futs]
+                waited = time.monotonic() - t0
+            finally:
+                hung.proc.send_signal(signal.SIGCONT)
+    for res in results:
+        np.testing.assert_array_equal(res.motion.local_rotations, want.local_rotations)
+        np.testing.assert_array_equal(res.motion.root_positions, want.root_positions)
+    assert sum(r.resumes for r in results) >= 1
+    print(f"\nfrozen replica noticed and its stream finished elsewhere {waited:.1f} s after the "
+          "freeze (keepalive 1 s)")
+    assert waited < 20
 
 
 # --------------------------------------------------------------------------------------------

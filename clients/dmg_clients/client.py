@@ -72,6 +72,7 @@ TOKEN_ENV = "DMG_TOKEN"
 SERVICE = "dmg.v1.DmgService"
 #: Resumes of one broken ``Synthesize`` stream before its UNAVAILABLE reaches the caller.
 MAX_RESUMES = 3
+KEEPALIVE_S = 10.0  # ping interval and timeout while a call is open (a hung replica)
 FIELD_METADATA_KEY = "dmg-field"
 _USD_FORMATS = {"usdc": pb.USD_FORMAT_USDC, "usda": pb.USD_FORMAT_USDA}
 
@@ -479,11 +480,23 @@ class _ChannelSpec:
 def _channel_spec(
     target: str | Sequence[str], *, tls: bool, tls_ca: Any, client_cert: Any, client_key: Any,
     tls_server_name: str | None, token: str | None, token_file: Any, retries: bool,
+    keepalive_s: float,
 ) -> _ChannelSpec:
     grpc_target, name = channel_target(target)
     options: list[tuple[str, Any]] = [
         ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
         ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        # While a call is open, ping the server every keepalive_s and drop the connection if
+        # no answer comes within as long: a hung replica (a lost node, a frozen process)
+        # then breaks the stream with UNAVAILABLE, which is resumed elsewhere, instead of
+        # the caller waiting for its deadline. Servers accept pings every second.
+        ("grpc.keepalive_time_ms", int(keepalive_s * 1000)),
+        ("grpc.keepalive_timeout_ms", int(keepalive_s * 1000)),
+        ("grpc.http2.max_pings_without_data", 0),
+        ("grpc.http2.min_time_between_pings_ms", int(keepalive_s * 1000)),
+        # An unanswered ping of any kind ends the transport too (keepalive_timeout_ms alone
+        # does not fire once a flow-control ping is outstanding, checked on grpcio 1.86).
+        ("grpc.http2.ping_timeout_ms", int(keepalive_s * 1000)),
         ("grpc.enable_retries", 1 if retries else 0),
         ("grpc.service_config", json.dumps(service_config() if retries else {
             "loadBalancingConfig": [{"round_robin": {}}]})),
@@ -590,6 +603,7 @@ class DmgClient:
         token_file: str | os.PathLike[str] | None = None,
         retries: bool = True,
         max_resumes: int = MAX_RESUMES,
+        keepalive_s: float = KEEPALIVE_S,
     ) -> None:
         """``target``: ``host:port``, a gRPC target (``dns:///name:port``) or several
         addresses (module doc). ``timeout``: default deadline of every call, seconds (a
@@ -598,14 +612,15 @@ class DmgClient:
         ``tls_server_name`` the name to check the server certificate against (default: the
         target's host). Token: ``token``, ``token_file`` or ``$DMG_TOKEN``. ``retries``:
         the retry policy of :func:`service_config`; ``max_resumes``: resumes of a broken
-        stream (0: none)."""
+        stream (0: none); ``keepalive_s``: ping interval and timeout while a call is open,
+        so a hung replica is noticed within about twice that."""
         self.target = target if isinstance(target, str) else ",".join(target)
         self.timeout = timeout
         self.max_resumes = max_resumes
         spec = _channel_spec(
             target, tls=tls, tls_ca=tls_ca, client_cert=client_cert, client_key=client_key,
             tls_server_name=tls_server_name, token=token, token_file=token_file,
-            retries=retries,
+            retries=retries, keepalive_s=keepalive_s,
         )
         self.metadata = spec.metadata
         self.channel = (
@@ -775,6 +790,7 @@ class AsyncDmgClient:
         token_file: str | os.PathLike[str] | None = None,
         retries: bool = True,
         max_resumes: int = MAX_RESUMES,
+        keepalive_s: float = KEEPALIVE_S,
     ) -> None:
         """The arguments of :class:`DmgClient`."""
         self.target = target if isinstance(target, str) else ",".join(target)
@@ -783,7 +799,7 @@ class AsyncDmgClient:
         spec = _channel_spec(
             target, tls=tls, tls_ca=tls_ca, client_cert=client_cert, client_key=client_key,
             tls_server_name=tls_server_name, token=token, token_file=token_file,
-            retries=retries,
+            retries=retries, keepalive_s=keepalive_s,
         )
         self.metadata = spec.metadata
         self.channel = (

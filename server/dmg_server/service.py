@@ -128,6 +128,7 @@ def _abort_code(context: grpc.ServicerContext, code: grpc.StatusCode, message: s
     raise AssertionError("context.abort returned")
 
 
+MIN_CLIENT_PING_MS = 1000  # keepalive pings accepted this often (see start_server)
 RETRY_PUSHBACK_MS = 250  # when a refused client may retry (gRPC retry pushback); see _refuse
 
 
@@ -576,6 +577,10 @@ def start_server(
             ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
             ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
             ("grpc.so_reuseport", 0),
+            # Clients ping during long searches to notice a hung replica (dmg_clients: every
+            # 10 s); without this a ping while no data flows counts as abuse after 5 minutes'
+            # default and the connection is closed.
+            ("grpc.http2.min_ping_interval_without_data_ms", MIN_CLIENT_PING_MS),
             *options,
         ],
         maximum_concurrent_rpcs=threads,
