@@ -47,6 +47,7 @@ REPO = Path(__file__).resolve().parents[1]
 CALLS = 24
 CONCURRENCY = 6
 CALL_LINE = re.compile(r"call /dmg\.v1\.DmgService/Synthesize by ")
+END_LINE = re.compile(r"ended /dmg\.v1\.DmgService/Synthesize by ")
 DESCRIBE_LINE = re.compile(r"call /dmg\.v1\.DmgService/DescribeDatabase by ")
 
 
@@ -75,6 +76,10 @@ class Replica:
 
     def calls(self, line: re.Pattern[str] = CALL_LINE) -> int:
         return sum(bool(line.search(ln)) for ln in list(self.lines))
+
+    def in_flight(self) -> int:
+        """Synthesize calls started and not ended, by this server's own log."""
+        return self.calls() - self.calls(END_LINE)
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -151,10 +156,21 @@ def test_one_client_spreads_calls_and_rides_out_a_killed_replica(replicas, db) -
             resumes.append(result.resumes)
             with lock:
                 finished += 1
-                if finished == CALLS // 2 and not killed_at:
-                    # Halfway, with calls in flight on every replica: kill one, no drain.
-                    victim.proc.send_signal(signal.SIGKILL)
-                    killed_at.append(victim.calls() - base[1])
+                halfway = finished == CALLS // 2 and not killed_at
+                if halfway:
+                    killed_at.append(-1)
+            if halfway:
+                # Halfway, at a moment the victim has a call in flight for a while (its own
+                # log says so): kill it, no drain.
+                t_end = time.monotonic() + 10.0
+                while time.monotonic() < t_end:
+                    if victim.in_flight() > 0:
+                        time.sleep(0.05)  # its header (sent at once) and maybe a pair out
+                        if victim.in_flight() > 0:
+                            break
+                    time.sleep(0.005)
+                victim.proc.send_signal(signal.SIGKILL)
+                killed_at[0] = victim.calls() - base[1]
             return result
 
         t0 = time.monotonic()

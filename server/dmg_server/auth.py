@@ -220,8 +220,23 @@ class TokenInterceptor(grpc.ServerInterceptor):
             return _refusal(handler, grpc.StatusCode.PERMISSION_DENIED,
                             "the token is not known to this server")
         _caller.set(name)
-        log.debug("call %s by %s", method, name)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("call %s by %s", method, name)
+            return _log_end(handler, method, name)
         return handler
+
+
+def _log_end(handler: grpc.RpcMethodHandler, method: str, name: str) -> grpc.RpcMethodHandler:
+    """``handler`` logging (DEBUG) when its call ends, however it ends."""
+    kind = next(k for k in ("unary_unary", "unary_stream", "stream_unary", "stream_stream")
+                if getattr(handler, k))
+    inner = getattr(handler, kind)
+
+    def behavior(request: Any, context: grpc.ServicerContext) -> Any:
+        context.add_callback(lambda: log.debug("ended %s by %s", method, name))
+        return inner(request, context)
+
+    return handler._replace(**{kind: behavior})
 
 
 # --------------------------------------------------------------------------------------------
