@@ -24,7 +24,9 @@ from dmg_server.main import build_parser
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
-MANIFESTS = sorted((DEPLOY / "kubernetes").glob("*.yaml"))
+# What `kubectl apply -f deploy/kubernetes/` applies, and the example secrets beside it.
+APPLIED = sorted((DEPLOY / "kubernetes").glob("*.yaml"))
+MANIFESTS = [*APPLIED, DEPLOY / "kubernetes" / "examples" / "secrets.yaml"]
 # The grpc probe is GA from 1.27; check the oldest release we claim and the newest known.
 VERSIONS = ("1.27.0", kubernetes_validate.latest_version())
 
@@ -65,6 +67,8 @@ def test_manifests_validate_against_the_kubernetes_schemas(offline, version: str
             kinds.add(doc["kind"])
     assert {"Deployment", "Service", "PodDisruptionBudget", "HorizontalPodAutoscaler",
             "Secret"} <= kinds
+    # Placeholder secrets are never applied over real ones.
+    assert all(d["kind"] != "Secret" for p in APPLIED for d in _docs(p))
 
 
 def test_schema_validation_catches_a_broken_manifest(offline) -> None:

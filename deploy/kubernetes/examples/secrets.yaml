@@ -2,8 +2,8 @@
 #   kubectl -n NAMESPACE create secret generic dmg-tls \
 #     --from-file=tls.crt=server.pem --from-file=tls.key=server.key --from-file=ca.crt=ca.pem
 #   kubectl -n NAMESPACE create secret generic dmg-tokens --from-file=tokens.txt
-# (cert-manager can write dmg-tls instead.) This file shows their shape; it is not applied
-# by `kubectl apply -f deploy/kubernetes/` unless renamed.
+# (cert-manager can write dmg-tls instead.) This file only shows their shape: it sits in a
+# subfolder, so `kubectl apply -f deploy/kubernetes/` (not recursive) never applies it.
 apiVersion: v1
 kind: Secret
 metadata:
