@@ -56,6 +56,9 @@ def _build() -> Path:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
         if r.returncode != 0:
             tail = (r.stdout + r.stderr).strip().splitlines()[-15:]
+            missing_pkg = [line for line in tail if "Could not find" in line or "Could NOT" in line]
+            if missing_pkg and "--build" not in cmd:
+                pytest.skip(f"C++ client not buildable here: {missing_pkg[0].strip()}")
             pytest.fail(f"{' '.join(cmd)} failed:\n" + "\n".join(tail))
     return CLI
 
