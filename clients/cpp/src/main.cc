@@ -19,7 +19,7 @@
 
 namespace {
 
-using nlohmann::json;
+using json = nlohmann::ordered_json;  // keys in the order written: "type" first
 
 const char* kUsage =
     "usage: dmg_cpp --server HOST:PORT --keys KEYS.json [--frames-out FILE] [--timeout-s S]\n"
