@@ -94,10 +94,15 @@ int main() {
       }
     }
   });
+  std::atomic<bool> woke{false};
+  std::thread waiter([&] { woke.store(buffer.wait_for_pairs(pairs, std::chrono::seconds(10))); });
   for (int i = 2; i < pairs; ++i) buffer.add_pair(make_pair(i, int64_t(i) * per_pair, per_pair, joints));
   buffer.finish();
   stop.store(true);
   reader.join();
+  waiter.join();
+  check(woke.load(), "wait_for_pairs wakes when the last pair arrives");
+  check(!buffer.wait_for_pairs(pairs + 1, std::chrono::milliseconds(1)), "finished: no wait");
   check(bad.load() == 0, "concurrent reads consistent");
   check(buffer.frames_available() == int64_t(pairs) * per_pair, "all frames available");
   check(buffer.pairs_received() == pairs && buffer.finished(), "pairs counted, finished");

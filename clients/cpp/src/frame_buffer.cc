@@ -72,6 +72,8 @@ void FrameBuffer::add_pair(const v1::PairResult& pair) {
   pending_[pair.start_frame()] = {std::move(rot), std::move(pos)};
   ++pairs_received_;
   absorb_pending_locked();
+  lock.unlock();
+  arrived_.notify_all();
 }
 
 void FrameBuffer::absorb_pending_locked() {
@@ -87,8 +89,17 @@ void FrameBuffer::absorb_pending_locked() {
 }
 
 void FrameBuffer::finish() {
-  std::unique_lock lock(mutex_);
-  finished_ = true;
+  {
+    std::unique_lock lock(mutex_);
+    finished_ = true;
+  }
+  arrived_.notify_all();
+}
+
+bool FrameBuffer::wait_for_pairs(int n, std::chrono::milliseconds timeout) const {
+  std::shared_lock lock(mutex_);
+  arrived_.wait_for(lock, timeout, [&] { return pairs_received_ >= n || finished_; });
+  return pairs_received_ >= n;
 }
 
 bool FrameBuffer::has_header() const { std::shared_lock l(mutex_); return has_header_; }

@@ -130,8 +130,6 @@ int main(int argc, char** argv) {
   }
 
   dmg::FrameBuffer buffer;
-  dmg::CallControl control;
-  int pairs = 0;
   const auto t0 = std::chrono::steady_clock::now();
   auto elapsed_s = [&] {
     return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -150,7 +148,6 @@ int main(int argc, char** argv) {
               {"compute_time_s", p.compute_time_s()},
               {"stop_reason", p.pair_diagnostics().stop_reason()},
               {"frames_available", buffer.frames_available()}};
-      ++pairs;
     } else if (msg.has_summary()) {
       const auto& s = msg.summary();
       line = {{"type", "summary"}, {"pair_count", s.pair_count()},
@@ -165,13 +162,19 @@ int main(int argc, char** argv) {
     line["received_at"] = unix_time_s();
     line["elapsed_s"] = elapsed_s();
     emit(line);
-    if (cancel_after >= 0 && pairs >= cancel_after) control.cancel();
   };
 
-  std::string field;
-  const grpc::Status status =
-      client->synthesize(request, buffer, on_message, &control, timeout_s, &field);
+  // The call runs on its own thread, as in an engine; this thread plays the game thread that
+  // cancels it on demand.
+  dmg::SynthesisJob job(*client, std::move(request), buffer, on_message, timeout_s);
+  if (cancel_after >= 0) {
+    while (!job.done() && !buffer.wait_for_pairs(cancel_after, std::chrono::milliseconds(100))) {
+    }
+    if (buffer.pairs_received() >= cancel_after) job.cancel();
+  }
+  const grpc::Status status = job.wait();
   if (!status.ok()) {
+    const std::string& field = job.field();
     std::string message = status.error_message();
     if (!field.empty() && message.rfind(field + ":", 0) != 0) message = field + ": " + message;
     fail(1, conn.target + ": " + dmg::status_code_name(status.error_code()) + ": " + message);

@@ -8,6 +8,8 @@
 #pragma once
 
 #include <array>
+#include <chrono>
+#include <condition_variable>
 #include <cstdint>
 #include <map>
 #include <mutex>
@@ -45,6 +47,8 @@ class FrameBuffer {
   int joint_count() const;
   int pair_count() const;        // pairs the header announced
   int pairs_received() const;
+  // Blocks until `n` pairs arrived or the stream ended, at most `timeout`; true if `n` arrived.
+  bool wait_for_pairs(int n, std::chrono::milliseconds timeout) const;
   std::vector<std::string> joint_names() const;
   // Frames 0 .. frames_available()-1 are final and contiguous.
   int64_t frames_available() const;
@@ -63,6 +67,7 @@ class FrameBuffer {
   void absorb_pending_locked();
 
   mutable std::shared_mutex mutex_;
+  mutable std::condition_variable_any arrived_;  // a pair came in or the stream ended
   bool has_header_ = false;
   bool finished_ = false;
   double start_time_s_ = 0.0;
