@@ -1,0 +1,868 @@
+"""The add-on's core, without any UI: armature <-> wire conversion, the request, the stream
+and the writes into the action. The operator (``__init__.py``) and the tests call this.
+
+Conventions. The wire is metres, Y-up, quaternions w-first, each joint's local rotation
+relative to its parent with every joint's rest frame aligned to the world axes (BVH style:
+identity rotations are the rest pose, offsets are rest positions). A Blender armature has a
+rest rotation per bone (``bone.matrix_local``) and poses each bone relative to it
+(``pose_bone.matrix_basis``), Z-up, in scene units times the object's scale. For bone ``j``
+with rest rotation ``R_j`` (armature space), the object's rotation ``M`` and the change of
+basis ``C`` (Blender Z-up -> wire Y-up), ``A_j = C M R_j`` maps one to the other::
+
+    wire local rotation  q_j = A_j  B_j  A_j^-1        (B_j: the bone's basis rotation)
+    basis rotation       B_j = A_j^-1 q_j A_j
+
+(derivation: the bone's armature-space delta from rest is ``G_j R_j^-1``, and between a
+parent and its child it reduces to ``R_j B_j R_j^-1``). Offsets are rest-head differences
+mapped by ``C M`` and scaled to metres; the motion root's position is its posed head in its
+parent's frame. Bones are assumed to inherit rotation and to carry no constraints.
+
+Everything here runs on Blender's main thread except :meth:`InbetweenJob._read`, the
+background thread that only reads the gRPC stream into a queue.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import bpy
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from mathutils import Euler, Quaternion
+
+from ._vendor import dmg_pb2 as pb
+from ._vendor import dmg_pb2_grpc as pb_grpc
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = "dmg.v1.DmgService"
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+FIELD_METADATA_KEY = "dmg-field"
+# Blender Z-up -> wire Y-up: -90 degrees about X, (x, y, z) -> (x, z, -y).
+C_ZUP_TO_YUP = np.array([np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0])
+ACTION_FINGERPRINTS = "dmg_inbetween_pairs"  # action custom property: last run's pairs
+# A pair is shown as bad when the server says so (not connected) or its time warp is this far
+# from 1 (the search accepts 1/1.45 .. 1.45 when connected, up to 2 in the last pass).
+WARP_BAD = 1.45
+
+
+class AddonError(RuntimeError):
+    """An error the user caused or can fix; shown in the status bar and reports as is."""
+
+
+# --------------------------------------------------------------------------------------------
+# Quaternions, w-first, broadcasting over leading axes
+
+
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a b`` of ``(..., 4)`` w-first quaternions."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def qconj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def qrotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Vectors ``v (..., 3)`` rotated by unit quaternions ``q (..., 4)``."""
+    qv = np.concatenate([np.zeros(v.shape[:-1] + (1,)), v], axis=-1)
+    return qmul(qmul(q, qv), qconj(q))[..., 1:]
+
+
+def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Slerp between ``(..., 4)`` quaternions, ``t (...)`` in [0, 1], shortest arc."""
+    dot = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(dot < 0.0, -b, b)
+    dot = np.clip(np.abs(dot), -1.0, 1.0)
+    theta = np.arccos(dot)
+    s = np.sin(theta)
+    t = t[..., None]
+    small = s < 1e-6
+    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / np.where(small, 1.0, s))
+    wb = np.where(small, t, np.sin(t * theta) / np.where(small, 1.0, s))
+    out = wa * a + wb * b
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+# --------------------------------------------------------------------------------------------
+# The armature as a wire skeleton
+
+
+@dataclass
+class Rig:
+    """An armature's joints in wire order and the maps between its bones and the wire.
+
+    ``names``/``parents`` (J,) in topological order; ``root`` the motion root (the bone whose
+    location is animated); ``a`` (J, 4) the per-bone map ``A_j = C M R_j``; ``rest_rot`` (J, 4)
+    the bones' rest rotations ``R_j`` (armature space); ``heads`` (J, 3) rest heads (armature
+    units); ``offsets_m`` (J, 3) wire rest offsets (metres, Y-up); ``unit_m`` metres per
+    armature unit (object scale x scene unit scale); ``obj_rot`` (4,) and ``obj_loc_m`` (3,)
+    the object's world rotation and location (metres, Y-up)."""
+
+    obj_name: str
+    names: list[str]
+    parents: np.ndarray
+    root: int
+    rotation_modes: list[str]
+    rest_rot: np.ndarray
+    heads: np.ndarray
+    a: np.ndarray
+    offsets_m: np.ndarray
+    unit_m: float
+    obj_rot: np.ndarray
+    obj_loc_m: np.ndarray
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.names)
+
+    def skeleton_proto(self) -> pb.Skeleton:
+        return pb.Skeleton(
+            joint_names=self.names,
+            parent_indices=[int(p) for p in self.parents],
+            rest_offsets=self.offsets_m.ravel().tolist(),
+            root_joint_index=self.root,
+            up_axis=pb.UP_AXIS_Y,
+            metres_per_unit=1.0,
+        )
+
+
+def _topological_bones(arm: bpy.types.Armature) -> list[bpy.types.Bone]:
+    """Bones parents-first: depth-first from the top bones, children in the armature's own
+    order (a BVH import keeps the file's joint order this way)."""
+    index = {b.name: i for i, b in enumerate(arm.bones)}
+    out: list[bpy.types.Bone] = []
+    stack = sorted((b for b in arm.bones if b.parent is None), key=lambda b: -index[b.name])
+    while stack:
+        b = stack.pop()
+        out.append(b)
+        stack.extend(sorted(b.children, key=lambda c: -index[c.name]))
+    return out
+
+
+def _object_transform(obj: bpy.types.Object) -> tuple[np.ndarray, float, np.ndarray]:
+    """The object's world rotation (4,), uniform scale and location (3,), Blender axes."""
+    loc, rot, scale = obj.matrix_world.decompose()
+    s = np.array(scale, dtype=np.float64)
+    if np.ptp(s) > 1e-6 * max(1.0, float(np.abs(s).max())):
+        raise AddonError(f"{obj.name}: the armature's scale must be uniform, got "
+                         f"{tuple(round(float(x), 6) for x in s)} (apply the scale first)")
+    if s[0] <= 0:
+        raise AddonError(f"{obj.name}: the armature's scale must be positive")
+    return np.array(rot, dtype=np.float64), float(s[0]), np.array(loc, dtype=np.float64)
+
+
+def rig_from_armature(obj: bpy.types.Object, root: int | None = None) -> Rig:
+    """The armature ``obj`` as wire joints. ``root``: motion-root joint index (default: the
+    first bone, parents first, whose location is keyed with changing values; else joint 0)."""
+    if obj is None or obj.type != "ARMATURE":
+        raise AddonError("select an armature (the active object is "
+                         f"{'nothing' if obj is None else obj.type.lower()})")
+    bones = _topological_bones(obj.data)
+    if not bones:
+        raise AddonError(f"{obj.name}: the armature has no bones")
+    names = [b.name for b in bones]
+    index = {n: i for i, n in enumerate(names)}
+    parents = np.array([index[b.parent.name] if b.parent else -1 for b in bones], np.int32)
+    if (parents[1:] < 0).any():
+        extra = [names[i] for i in np.flatnonzero(parents < 0) if i > 0]
+        raise AddonError(f"{obj.name}: the armature must have one top bone, it has "
+                         f"{1 + len(extra)} ({', '.join([names[0], *extra][:5])})")
+    rest_rot = np.array([b.matrix_local.to_quaternion() for b in bones], np.float64)
+    heads = np.array([b.head_local for b in bones], np.float64)
+    obj_rot, obj_scale, obj_loc = _object_transform(obj)
+    unit_m = obj_scale * float(bpy.context.scene.unit_settings.scale_length or 1.0)
+    cm = qmul(C_ZUP_TO_YUP, obj_rot)
+    a = qmul(cm[None], rest_rot)
+    d = heads.copy()
+    d[1:] -= heads[parents[1:]]
+    offsets = qrotate(np.broadcast_to(cm, (len(bones), 4)), d) * unit_m
+    obj_loc_m = qrotate(C_ZUP_TO_YUP, obj_loc) * float(
+        bpy.context.scene.unit_settings.scale_length or 1.0)
+    offsets[0] += obj_loc_m
+    modes = [obj.pose.bones[n].rotation_mode for n in names]
+    if root is None:
+        root = _animated_root(obj, names)
+    return Rig(obj.name, names, parents, int(root), modes, rest_rot, heads, a, offsets,
+               unit_m, obj_rot, obj_loc_m)
+
+
+def _animated_root(obj: bpy.types.Object, names: Sequence[str]) -> int:
+    curves = fcurve_map(obj)
+    for j, n in enumerate(names):
+        for i in range(3):
+            fc = curves.get((bone_path(n, "location"), i))
+            if fc is None or len(fc.keyframe_points) < 2:
+                continue
+            co = np.empty(2 * len(fc.keyframe_points), np.float32)
+            fc.keyframe_points.foreach_get("co", co)
+            if np.ptp(co[1::2]) > 1e-6:
+                return j
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Actions and F-curves (Blender 4.2-4.3 action.fcurves; 4.4+ slotted actions)
+
+
+def bone_path(name: str, prop: str) -> str:
+    return f'pose.bones["{bpy.utils.escape_identifier(name)}"].{prop}'
+
+
+def _channelbag(obj: bpy.types.Object, create: bool = False) -> Any:
+    ad = obj.animation_data
+    action = ad.action if ad is not None else None
+    if action is None:
+        raise AddonError(f"{obj.name}: the armature has no action; key some poses first")
+    if not hasattr(ad, "action_slot"):  # Blender before 4.4: the action holds the curves
+        return action
+    from bpy_extras import anim_utils  # Blender's own helper module (not project code)
+
+    slot = ad.action_slot
+    if slot is None:
+        raise AddonError(f"{obj.name}: the action has no slot for this armature")
+    if create:
+        return anim_utils.action_ensure_channelbag_for_slot(action, slot)
+    bag = anim_utils.action_get_channelbag_for_slot(action, slot)
+    if bag is None:
+        raise AddonError(f"{obj.name}: the action has no animation for this armature")
+    return bag
+
+
+def fcurve_map(obj: bpy.types.Object) -> dict[tuple[str, int], bpy.types.FCurve]:
+    """The armature's F-curves by ``(data_path, array_index)``."""
+    return {(fc.data_path, fc.array_index): fc for fc in _channelbag(obj).fcurves}
+
+
+def _enum_value(struct: Any, prop: str, item: str) -> int:
+    return int(struct.bl_rna.properties[prop].enum_items[item].value)
+
+
+GENERATED = _enum_value(bpy.types.Keyframe, "type", "GENERATED")
+LINEAR = _enum_value(bpy.types.Keyframe, "interpolation", "LINEAR")
+
+
+def _rotation_channels(mode: str) -> tuple[str, int]:
+    if mode == "QUATERNION":
+        return "rotation_quaternion", 4
+    if mode == "AXIS_ANGLE":
+        return "rotation_axis_angle", 4
+    return "rotation_euler", 3
+
+
+def key_frames(obj: bpy.types.Object, rig: Rig, selected_only: bool = False) -> list[float]:
+    """The animator's keyed frames on the rig's bones, sorted: every frame with a keyframe
+    that is not GENERATED (ours) on a rotation or location channel; with ``selected_only``,
+    only selected keyframes count."""
+    frames: set[float] = set()
+    for (path, _), fc in fcurve_map(obj).items():
+        if not path.startswith("pose.bones[") or not path.endswith(
+            ("rotation_quaternion", "rotation_euler", "rotation_axis_angle", "location")
+        ):
+            continue
+        n = len(fc.keyframe_points)
+        if n == 0:
+            continue
+        co = np.empty(2 * n, np.float32)
+        types = np.empty(n, np.int32)
+        sel = np.empty(n, bool)
+        fc.keyframe_points.foreach_get("co", co)
+        fc.keyframe_points.foreach_get("type", types)
+        fc.keyframe_points.foreach_get("select_control_point", sel)
+        keep = types != GENERATED
+        if selected_only:
+            keep &= sel
+        frames.update(float(f) for f in co[0::2][keep])
+    return sorted(frames)
+
+
+def _channel_values(obj: bpy.types.Object, curves: dict, name: str, prop: str, n: int,
+                    frames: Sequence[float]) -> np.ndarray:
+    """``(len(frames), n)`` values of a bone property at ``frames``: its F-curves where keyed
+    (exact at keys), else the pose bone's current value."""
+    current = np.array(getattr(obj.pose.bones[name], prop), np.float64)
+    out = np.repeat(current[None], len(frames), axis=0)
+    for i in range(n):
+        fc = curves.get((bone_path(name, prop), i))
+        if fc is not None:
+            out[:, i] = [fc.evaluate(f) for f in frames]
+    return out
+
+
+def basis_rotations(obj: bpy.types.Object, rig: Rig, frames: Sequence[float]) -> np.ndarray:
+    """``(F, J, 4)`` bones' basis rotations (w-first quaternions) at ``frames``."""
+    curves = fcurve_map(obj)
+    out = np.empty((len(frames), rig.num_joints, 4))
+    for j, name in enumerate(rig.names):
+        mode = rig.rotation_modes[j]
+        prop, n = _rotation_channels(mode)
+        vals = _channel_values(obj, curves, name, prop, n, frames)
+        if mode == "QUATERNION":
+            out[:, j] = vals / np.linalg.norm(vals, axis=-1, keepdims=True)
+        elif mode == "AXIS_ANGLE":
+            out[:, j] = [Quaternion(v[1:], v[0]) for v in vals]
+        else:
+            out[:, j] = [Euler(v, mode).to_quaternion() for v in vals]
+    return out
+
+
+def root_locations(obj: bpy.types.Object, rig: Rig, frames: Sequence[float]) -> np.ndarray:
+    """``(F, 3)`` the motion root bone's basis location at ``frames`` (armature units)."""
+    return _channel_values(obj, fcurve_map(obj), rig.names[rig.root], "location", 3, frames)
+
+
+def wire_pose(rig: Rig, basis: np.ndarray, root_loc: np.ndarray) -> tuple[np.ndarray,
+                                                                            np.ndarray]:
+    """Basis rotations ``(F, J, 4)`` and root locations ``(F, 3)`` as wire local rotations
+    ``(F, J, 4)`` and root positions ``(F, 3)`` (metres, Y-up, in the root's parent frame)."""
+    a = rig.a[None]
+    lrot = qmul(qmul(a, basis), qconj(a))
+    r = rig.root
+    local = rig.heads[r] + qrotate(np.broadcast_to(rig.rest_rot[r], root_loc.shape[:-1] + (4,)),
+                                   root_loc)
+    if rig.parents[r] >= 0:
+        local = local - rig.heads[rig.parents[r]]
+    cm = qmul(C_ZUP_TO_YUP, rig.obj_rot)
+    pos = qrotate(np.broadcast_to(cm, local.shape[:-1] + (4,)), local) * rig.unit_m
+    if rig.parents[r] < 0:
+        pos = pos + rig.obj_loc_m
+    return lrot, pos
+
+
+def basis_pose(rig: Rig, lrot: np.ndarray, root_pos: np.ndarray) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+    """The inverse of :func:`wire_pose`: wire rotations ``(F, J, 4)`` and root positions
+    ``(F, 3)`` metres as basis rotations ``(F, J, 4)`` and root locations ``(F, 3)``."""
+    a = rig.a[None]
+    basis = qmul(qmul(qconj(a), lrot), a)
+    r = rig.root
+    pos = root_pos - (rig.obj_loc_m if rig.parents[r] < 0 else 0.0)
+    cm_inv = qconj(qmul(C_ZUP_TO_YUP, rig.obj_rot))
+    local = qrotate(np.broadcast_to(cm_inv, pos.shape[:-1] + (4,)), pos) / rig.unit_m
+    if rig.parents[r] >= 0:
+        local = local + rig.heads[rig.parents[r]]
+    loc = qrotate(np.broadcast_to(qconj(rig.rest_rot[r]), local.shape[:-1] + (4,)),
+                  local - rig.heads[r])
+    return basis, loc
+
+
+# --------------------------------------------------------------------------------------------
+# The request
+
+
+@dataclass
+class Settings:
+    """What the panel (or a script) sets: server, search options, keys, security."""
+
+    server: str = "localhost:50051"
+    k: int = 16
+    b: int = 4
+    max_iterations: int = 12
+    seed: int = 0
+    labels: dict[str, list[str]] = field(default_factory=dict)
+    selected_only: bool = False
+    ca_file: str = ""
+    token: str = ""
+    timeout_s: float = 300.0
+
+
+@dataclass
+class Plan:
+    """One in-between: the rig, the keys (scene frames), the request and, per pair, a
+    fingerprint of everything that decides its frames."""
+
+    rig: Rig
+    frames: list[float]
+    scene_fps: float
+    request: pb.SynthesizeRequest
+    key_rotations: np.ndarray  # (K, J, 4) wire
+    key_positions: np.ndarray  # (K, 3) metres
+    fingerprints: list[str]
+
+    @property
+    def pair_count(self) -> int:
+        return len(self.frames) - 1
+
+
+def scene_fps(scene: bpy.types.Scene) -> float:
+    return float(scene.render.fps) / float(scene.render.fps_base)
+
+
+def options_proto(s: Settings) -> pb.SynthesisOptions:
+    opts = pb.SynthesisOptions(k=s.k, b=s.b, max_iterations=s.max_iterations, seed=s.seed)
+    for key in sorted(s.labels):
+        if s.labels[key]:
+            opts.labels[key].values.extend(sorted(s.labels[key]))
+    return opts
+
+
+def plan(obj: bpy.types.Object, settings: Settings, scene: bpy.types.Scene | None = None,
+         rig: Rig | None = None) -> Plan:
+    """The request for the active armature's keys; raises :class:`AddonError` when there is
+    nothing to in-between."""
+    scene = scene or bpy.context.scene
+    rig = rig or rig_from_armature(obj)
+    frames = key_frames(obj, rig, settings.selected_only)
+    if len(frames) < 2:
+        what = "selected keyframes" if settings.selected_only else "keyed frames"
+        raise AddonError(f"{obj.name}: in-betweening needs at least 2 {what}, found "
+                         f"{len(frames)}")
+    fps = scene_fps(scene)
+    basis = basis_rotations(obj, rig, frames)
+    lrot, pos = wire_pose(rig, basis, root_locations(obj, rig, frames))
+    lrot32 = lrot.astype(np.float32)
+    req = pb.SynthesizeRequest(options=options_proto(settings))
+    req.pose_skeleton.CopyFrom(rig.skeleton_proto())
+    for f, q, p in zip(frames, lrot32, pos, strict=True):
+        key = req.keyframes.add()
+        key.time_s = (f - frames[0]) / fps
+        key.explicit_pose.root_position.extend(p.tolist())
+        key.explicit_pose.local_rotations.extend(q.ravel().tolist())
+    common = req.options.SerializeToString(deterministic=True) + \
+        req.pose_skeleton.SerializeToString(deterministic=True) + repr(fps).encode()
+    prints = []
+    for i in range(len(frames) - 1):
+        h = hashlib.sha256(common)
+        for key in (req.keyframes[i], req.keyframes[i + 1]):
+            h.update(key.explicit_pose.SerializeToString(deterministic=True))
+        h.update(repr(frames[i + 1] - frames[i]).encode())
+        prints.append(h.hexdigest()[:32])
+    return Plan(rig, frames, fps, req, lrot32.astype(np.float64), pos, prints)
+
+
+# --------------------------------------------------------------------------------------------
+# Connection
+
+
+def channel(settings: Settings) -> grpc.Channel:
+    options = [("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+               ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES)]
+    if settings.ca_file:
+        try:
+            with open(bpy.path.abspath(settings.ca_file), "rb") as fh:
+                ca = fh.read()
+        except OSError as e:
+            raise AddonError(f"CA file {settings.ca_file}: {e.strerror}") from None
+        return grpc.secure_channel(settings.server, grpc.ssl_channel_credentials(ca), options)
+    return grpc.insecure_channel(settings.server, options)
+
+
+def metadata(settings: Settings) -> list[tuple[str, str]]:
+    return [("authorization", f"Bearer {settings.token}")] if settings.token else []
+
+
+def rpc_message(err: grpc.RpcError) -> str:
+    """A failed call in one line: status, the server's message and the field it names."""
+    code = err.code() if hasattr(err, "code") else None
+    details = (err.details() if hasattr(err, "details") else "") or ""
+    fld = ""
+    for key, value in (err.trailing_metadata() if hasattr(err, "trailing_metadata") else None
+                       ) or ():
+        if key == FIELD_METADATA_KEY:
+            fld = str(value)
+    if code == grpc.StatusCode.UNAVAILABLE and ("connect" in details.lower()
+                                                or "unavailable" in details.lower()):
+        return f"server unreachable ({details})"
+    name = code.name if code is not None else "ERROR"
+    return f"{name}: {details}" + (f" [{fld}]" if fld and fld not in details else "")
+
+
+def health(settings: Settings, timeout_s: float = 1.0) -> str:
+    """The server's health for the service: ``SERVING``, ``NOT_SERVING``, ... or
+    ``UNREACHABLE`` (any failure to ask)."""
+    try:
+        with channel(settings) as ch:
+            r = health_pb2_grpc.HealthStub(ch).Check(
+                health_pb2.HealthCheckRequest(service=SERVICE_NAME), timeout=timeout_s,
+                metadata=metadata(settings))
+        return str(health_pb2.HealthCheckResponse.ServingStatus.Name(r.status))
+    except (grpc.RpcError, AddonError, ValueError):
+        return "UNREACHABLE"
+
+
+def describe(settings: Settings, timeout_s: float = 10.0) -> pb.DescribeDatabaseResponse:
+    try:
+        with channel(settings) as ch:
+            return pb_grpc.DmgServiceStub(ch).DescribeDatabase(
+                pb.DescribeDatabaseRequest(omit_clips=True), timeout=timeout_s,
+                metadata=metadata(settings))
+    except grpc.RpcError as e:
+        raise AddonError(rpc_message(e)) from None
+
+
+# --------------------------------------------------------------------------------------------
+# Writing frames
+
+
+def _frames_between(plan_: Plan, i: int) -> np.ndarray:
+    """Scene frames strictly between keys ``i`` and ``i + 1`` (integers)."""
+    a, b = plan_.frames[i], plan_.frames[i + 1]
+    return np.arange(np.floor(a) + 1, np.ceil(b), dtype=np.float64)
+
+
+def pair_frames_on_scene(plan_: Plan, pair: pb.PairResult, header_fps: float
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pair's streamed frames at the scene frames strictly between its keys: ``(frames
+    (N,), local rotations (N, J, 4), root positions (N, 3))``. Same rate: the streamed frames
+    one to one; another rate: slerp/lerp between streamed frames (the pair's start key, which
+    the previous pair holds, taken from the request)."""
+    i = pair.pair_index
+    j = plan_.rig.num_joints
+    lrot = np.asarray(pair.local_rotations, np.float64).reshape(-1, j, 4)
+    pos = np.asarray(pair.root_positions, np.float64).reshape(-1, 3)
+    if i > 0:  # prepend the start key, so stream frame start_frame - 1 is row 0
+        lrot = np.concatenate([plan_.key_rotations[i][None], lrot])
+        pos = np.concatenate([plan_.key_positions[i][None], pos])
+        first = pair.start_frame - 1
+    else:
+        first = pair.start_frame
+    frames = _frames_between(plan_, i)
+    # Stream index of each scene frame (the stream's frame 0 is the first key).
+    u = (frames - plan_.frames[0]) * header_fps / plan_.scene_fps - first
+    if abs(header_fps - plan_.scene_fps) <= 1e-4 * header_fps:
+        idx = np.clip(np.rint(u).astype(np.int64), 0, len(lrot) - 1)
+        return frames, lrot[idx], pos[idx]
+    u = np.clip(u, 0.0, len(lrot) - 1.0)
+    lo = np.floor(u).astype(np.int64)
+    hi = np.minimum(lo + 1, len(lrot) - 1)
+    t = u - lo
+    rot = qslerp(lrot[lo], lrot[hi], np.broadcast_to(t[:, None], (len(t), j)))
+    return frames, rot, pos[lo] + (pos[hi] - pos[lo]) * t[:, None]
+
+
+def _continuous_quaternions(q: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` with signs flipped so each is in the previous one's hemisphere (from
+    ``start``), so F-curves do not jump between q and -q."""
+    out = q.copy()
+    prev = start
+    for n in range(len(out)):
+        if np.dot(out[n], prev) < 0:
+            out[n] = -out[n]
+        prev = out[n]
+    return out
+
+
+def channel_values(mode: str, basis: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` basis quaternions of one bone as its F-curve values ``(N, n)`` in its
+    rotation mode, continuous from the key's basis ``start (4,)``."""
+    if mode == "QUATERNION":
+        return _continuous_quaternions(basis, start)
+    if mode == "AXIS_ANGLE":
+        out = []
+        for q in _continuous_quaternions(basis, start):
+            axis, angle = Quaternion(q).to_axis_angle()
+            out.append([angle, *axis])
+        return np.array(out)
+    prev = Quaternion(start).to_euler(mode)
+    out = np.empty((len(basis), 3))
+    for n, q in enumerate(basis):
+        prev = Quaternion(q).to_euler(mode, prev)
+        out[n] = prev
+    return out
+
+
+def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
+                 span: tuple[float, float]) -> int:
+    """Write ``values`` at ``frames`` into ``fc`` as GENERATED keys, leaving every other key
+    alone: GENERATED keys in the open ``span`` are overwritten in place (same frame), added
+    or removed; frames holding an animator's key are skipped. Returns keys written."""
+    kps = fc.keyframe_points
+    n = len(kps)
+    co = np.empty(2 * n, np.float32)
+    types = np.empty(n, np.int32)
+    if n:
+        kps.foreach_get("co", co)
+        kps.foreach_get("type", types)
+    kf = co[0::2].astype(np.float64)
+    inside = (kf > span[0]) & (kf < span[1])
+    ours = inside & (types == GENERATED)
+    theirs_frames = set(kf[inside & ~ours].tolist())
+    wanted = np.array([f not in theirs_frames for f in frames], bool)
+    frames, values = frames[wanted], values[wanted]
+    old = {float(kf[i]): int(i) for i in np.flatnonzero(ours)}
+    reuse = np.array([f in old for f in frames], bool)
+    stale = sorted((i for f, i in old.items() if f not in set(frames.tolist())), reverse=True)
+    for i in stale:  # rare: a key moved in time; highest index first keeps indices valid
+        kps.remove(kps[i], fast=True)
+    if stale:
+        n = len(kps)
+        co = np.empty(2 * n, np.float32)
+        kps.foreach_get("co", co)
+        kf = co[0::2].astype(np.float64)
+        old = {float(f): int(i) for i, f in enumerate(kf) if span[0] < f < span[1]}
+    vals = co.reshape(-1, 2)
+    for f, v in zip(frames[reuse], values[reuse], strict=True):
+        vals[old[float(f)], 1] = v
+    add_f, add_v = frames[~reuse], values[~reuse]
+    if len(add_f):
+        kps.add(len(add_f))
+        co = np.concatenate([vals.ravel(), np.stack([add_f, add_v], -1).ravel()]).astype(
+            np.float32)
+        kps.foreach_set("co", co)
+        m = len(kps)
+        for prop, value in (("type", GENERATED), ("interpolation", LINEAR)):
+            arr = np.empty(m, np.int32)
+            kps.foreach_get(prop, arr)
+            arr[n:] = value
+            kps.foreach_set(prop, arr)
+        sel = np.empty(m, bool)
+        kps.foreach_get("select_control_point", sel)
+        sel[n:] = False
+        kps.foreach_set("select_control_point", sel)
+        for side in ("select_left_handle", "select_right_handle"):
+            kps.foreach_get(side, sel)
+            sel[n:] = False
+            kps.foreach_set(side, sel)
+    elif len(frames):
+        kps.foreach_set("co", vals.ravel())
+    fc.update()  # sorts the added keys into place, recomputes auto handles
+    return len(frames)
+
+
+def write_pair(obj: bpy.types.Object, plan_: Plan, pair: pb.PairResult, header_fps: float
+               ) -> int:
+    """Write one streamed pair into the armature's action (GENERATED keys strictly between
+    its keys, the animator's keys untouched). Returns the number of keys written."""
+    rig = plan_.rig
+    frames, lrot, pos = pair_frames_on_scene(plan_, pair, header_fps)
+    if not len(frames):
+        return 0
+    basis, loc = basis_pose(rig, lrot, pos)
+    i = pair.pair_index
+    start_basis, _ = basis_pose(rig, plan_.key_rotations[i][None], plan_.key_positions[i][None])
+    bag = _channelbag(obj, create=True)
+    curves = {(fc.data_path, fc.array_index): fc for fc in bag.fcurves}
+    span = (plan_.frames[i], plan_.frames[i + 1])
+    written = 0
+    for j, name in enumerate(rig.names):
+        mode = rig.rotation_modes[j]
+        prop, n = _rotation_channels(mode)
+        values = channel_values(mode, basis[:, j], start_basis[0, j])
+        channels: list[tuple[str, int, np.ndarray]] = [
+            (prop, c, values[:, c]) for c in range(n)]
+        if j == rig.root:
+            channels += [("location", c, loc[:, c]) for c in range(3)]
+        for p, c, v in channels:
+            path = bone_path(name, p)
+            fc = curves.get((path, c))
+            if fc is None:
+                fc = bag.fcurves.new(path, index=c, group_name=name) if hasattr(
+                    bag, "fcurves") else None
+                curves[(path, c)] = fc
+            written += _write_curve(fc, frames, v, span)
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# The job: stream on a background thread, write on the main thread
+
+
+@dataclass
+class PairReport:
+    """What the panel shows for one pair (whatever the server sends)."""
+
+    index: int
+    connected: bool
+    time_warp: float
+    foot_skate_cm_s: float
+    ms: float
+    stop_reason: str
+    written: bool
+    extra: dict[str, str]
+
+    @property
+    def bad(self) -> bool:
+        w = self.time_warp
+        snaps = self.extra.get("snap_frames") or self.extra.get("snaps") or "0"
+        return (not self.connected or not (1 / WARP_BAD <= w <= WARP_BAD)
+                or snaps not in ("0", "", "0.0"))
+
+
+_SHOWN = {"pair_index", "connected", "time_warp", "foot_skate_cm_s", "ms", "stop_reason"}
+
+
+def pair_report(pair: pb.PairResult, written: bool) -> PairReport:
+    d = pair.pair_diagnostics
+    extra = {f.name: (f"{v:.3g}" if isinstance(v, float) else str(v))
+             for f, v in d.ListFields() if f.name not in _SHOWN and f.name != "clips_used"}
+    return PairReport(d.pair_index, pair.connected, d.time_warp, d.foot_skate_cm_s, d.ms,
+                      d.stop_reason, written, extra)
+
+
+class InbetweenJob:
+    """One in-between run: :meth:`start` sends the request and reads the stream on a
+    background thread; :meth:`step` (main thread: the modal operator's timer, or a loop)
+    writes the pairs that arrived, within a time budget; :meth:`cancel` cancels the call on
+    the server. Pairs whose fingerprint equals the last run's (stored on the action) and
+    whose frames are in the action are not rewritten."""
+
+    def __init__(self, obj: bpy.types.Object, settings: Settings, plan_: Plan) -> None:
+        self.obj = obj
+        self.settings = settings
+        self.plan = plan_
+        self.events: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self.header_fps = 0.0
+        self.reports: list[PairReport] = []
+        self.written_pairs: list[int] = []
+        self.error = ""
+        self.cancelled = False
+        self.done = False
+        self.summary: pb.SynthesisSummary | None = None
+        self.longest_step_s = 0.0
+        self.t_start = 0.0
+        self.t_done = 0.0
+        self._call: Any = None
+        self._channel: grpc.Channel | None = None
+        self._thread: threading.Thread | None = None
+        self._previous = self._previous_fingerprints()
+
+    def _previous_fingerprints(self) -> dict[str, Any]:
+        action = self.obj.animation_data.action
+        try:
+            return dict(json.loads(action.get(ACTION_FINGERPRINTS, "{}")))
+        except (TypeError, ValueError):
+            return {}
+
+    def start(self) -> None:
+        self.t_start = time.perf_counter()
+        self._channel = channel(self.settings)
+        stub = pb_grpc.DmgServiceStub(self._channel)
+        self._call = stub.Synthesize(self.plan.request, timeout=self.settings.timeout_s,
+                                     metadata=metadata(self.settings))
+        self._thread = threading.Thread(target=self._read, name="dmg-stream", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:  # background thread: no bpy here
+        try:
+            for msg in self._call:
+                self.events.put(("msg", msg))
+            self.events.put(("end", None))
+        except grpc.RpcError as e:
+            if e.code() == grpc.StatusCode.CANCELLED and self.cancelled:
+                self.events.put(("end", None))
+            else:
+                self.events.put(("error", rpc_message(e)))
+        except Exception as e:  # noqa: BLE001 - shown to the user, never a traceback
+            self.events.put(("error", f"{type(e).__name__}: {e}"))
+
+    def cancel(self) -> None:
+        """Cancel the call (the server stops the job); pairs written so far stay."""
+        self.cancelled = True
+        if self._call is not None:
+            self._call.cancel()
+
+    def step(self, budget_s: float = 0.02, wait_s: float = 0.0) -> bool:
+        """Handle what arrived, for at most about ``budget_s`` (a pair is written whole).
+        ``wait_s``: block that long for the first event. Returns :attr:`done`."""
+        t0 = time.perf_counter()
+        first = True
+        try:
+            while not self.done:
+                try:
+                    if first and wait_s > 0:
+                        kind, value = self.events.get(timeout=wait_s)
+                    else:
+                        kind, value = self.events.get_nowait()
+                except queue.Empty:
+                    break
+                first = False
+                self._handle(kind, value)
+                if time.perf_counter() - t0 >= budget_s:
+                    break
+        finally:
+            self.longest_step_s = max(self.longest_step_s, time.perf_counter() - t0)
+        return self.done
+
+    def _handle(self, kind: str, value: Any) -> None:
+        if kind == "error":
+            self.error = value
+            self._finish()
+        elif kind == "end":
+            self._finish()
+        else:
+            which = value.WhichOneof("message")
+            if which == "header":
+                self.header_fps = value.header.fps
+                if value.header.pair_count != self.plan.pair_count:
+                    self.error = (f"the server answered {value.header.pair_count} pairs for "
+                                  f"{self.plan.pair_count}")
+                    self.cancel()
+                    self._finish()
+            elif which == "pair":
+                self._pair(value.pair)
+            elif which == "summary":
+                self.summary = value.summary
+
+    def _pair(self, pair: pb.PairResult) -> None:
+        i = pair.pair_index
+        fp = self.plan.fingerprints[i]
+        same = self._previous.get(str(i)) == [fp, self.plan.frames[i], self.plan.frames[i + 1]]
+        write = not same or not self._pair_present(i)
+        if write:
+            write_pair(self.obj, self.plan, pair, self.header_fps)
+            self.written_pairs.append(i)
+        self.reports.append(pair_report(pair, write))
+
+    def _pair_present(self, i: int) -> bool:
+        """Whether the pair's in-between frames are still in the action (not deleted)."""
+        frames = _frames_between(self.plan, i)
+        if not len(frames):
+            return True
+        curves = fcurve_map(self.obj)
+        prop, _ = _rotation_channels(self.plan.rig.rotation_modes[self.plan.rig.root])
+        fc = curves.get((bone_path(self.plan.rig.names[self.plan.rig.root], prop), 0))
+        if fc is None:
+            return False
+        n = len(fc.keyframe_points)
+        co = np.empty(2 * n, np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        return bool(np.isin(frames.astype(np.float32), co[0::2]).all())
+
+    def _finish(self) -> None:
+        if self.done:
+            return
+        self.done = True
+        self.t_done = time.perf_counter()
+        if self._channel is not None:
+            self._channel.close()
+        if not self.error and not self.cancelled:
+            action = self.obj.animation_data.action
+            action[ACTION_FINGERPRINTS] = json.dumps({
+                str(i): [fp, self.plan.frames[i], self.plan.frames[i + 1]]
+                for i, fp in enumerate(self.plan.fingerprints)})
+        self.obj.update_tag(refresh={"TIME"})
+
+    def run(self, on_step: Callable[[InbetweenJob], None] | None = None) -> None:
+        """Run to the end on the calling (main) thread: scripts and the operator's execute."""
+        self.start()
+        while not self.step(budget_s=0.05, wait_s=0.05):
+            if on_step is not None:
+                on_step(self)
+
+    def message(self) -> str:
+        """One line for the status bar."""
+        n = self.plan.pair_count
+        conn = sum(r.connected for r in self.reports)
+        what = (f"{len(self.reports)}/{n} pairs, {conn} connected, "
+                f"{len(self.written_pairs)} written")
+        if self.error:
+            return f"In-between failed: {self.error} ({what})"
+        if self.cancelled:
+            return f"In-between cancelled ({what})"
+        return f"In-between done: {what} in {self.t_done - self.t_start:.2f} s"

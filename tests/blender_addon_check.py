@@ -1,0 +1,163 @@
+"""Drive the DMG In-between add-on in Blender (``bpy`` as a module) for
+``tests/test_blender_addon.py`` and ``bench/blender.py``; run in a subprocess::
+
+    python tests/blender_addon_check.py CONFIG.json OUT.json
+
+CONFIG: ``addon_parent`` (folder holding the staged ``dmg_inbetween`` package), ``bvh``,
+``every`` (keep every Nth frame as a key), ``keys`` (how many keys), ``server``, ``steps``
+(any of ``inbetween``, ``move_key``, ``cancel``, ``modal``, ``render``), ``out_dir``.
+
+Writes OUT.json (what happened) and, per in-between run, ``<out_dir>/<run>.npz``: the wire
+pose Blender's action gives at every frame from the first key to the last (``frames``,
+``lrot`` (F, J, 4), ``pos`` (F, 3)) and the request the add-on sent (``<run>.request.bin``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import bpy
+import numpy as np
+
+
+def import_keys(bvh: str, every: int, keys: int) -> bpy.types.Object:
+    """Import a BVH (cm -> m) with Blender's own importer and keep every ``every``-th frame,
+    the first ``keys`` of them, as the animator's keys."""
+    bpy.ops.import_anim.bvh(filepath=bvh, global_scale=0.01, update_scene_fps=True,
+                            update_scene_duration=True)
+    obj = bpy.context.view_layer.objects.active
+    assert obj is not None and obj.type == "ARMATURE"
+    from dmg_inbetween import core
+
+    for fc in core._channelbag(obj).fcurves:
+        kps = fc.keyframe_points
+        n = len(kps)
+        co = np.empty(2 * n, np.float32)
+        kps.foreach_get("co", co)
+        first = co[0]
+        keep = ((co[0::2] - first) % every == 0) & ((co[0::2] - first) < every * keys)
+        kept = co.reshape(-1, 2)[keep].ravel()
+        kps.clear()
+        kps.add(len(kept) // 2)
+        kps.foreach_set("co", kept)
+        if len(kps) > 1:  # one key of each kind the animator may use
+            kps[1].type = "BREAKDOWN"
+            kps[-1].handle_left_type = kps[-1].handle_right_type = "FREE"
+            kps[-1].handle_left[1] += 0.01
+        fc.update()
+    return obj
+
+
+def snapshot(obj: bpy.types.Object) -> dict[str, list]:
+    """Every non-generated key of every F-curve, all attributes, as plain values."""
+    from dmg_inbetween import core
+
+    out: dict[str, list] = {}
+    for fc in core._channelbag(obj).fcurves:
+        rows = []
+        for kp in fc.keyframe_points:
+            if kp.type == "GENERATED":
+                continue
+            # Auto handles follow their neighbours (Blender recomputes them); set ones must
+            # stay as the animator left them.
+            free = {"FREE", "ALIGNED"}
+            rows.append([list(kp.co), kp.type, kp.interpolation, kp.handle_left_type,
+                         kp.handle_right_type,
+                         list(kp.handle_left) if kp.handle_left_type in free else None,
+                         list(kp.handle_right) if kp.handle_right_type in free else None])
+        out[f"{fc.data_path}[{fc.array_index}]"] = rows
+    return out
+
+
+def dump(obj: bpy.types.Object, rig: Any, keys: list[float], path: Path) -> dict[str, Any]:
+    """The action's wire pose at every frame from the first key to the last."""
+    from dmg_inbetween import core
+
+    frames = np.arange(keys[0], keys[-1] + 1)
+    basis = core.basis_rotations(obj, rig, frames.tolist())
+    lrot, pos = core.wire_pose(rig, basis, core.root_locations(obj, rig, frames.tolist()))
+    np.savez(path, frames=frames, lrot=lrot, pos=pos)
+    generated = 0
+    for fc in core._channelbag(obj).fcurves:
+        types = np.empty(len(fc.keyframe_points), np.int32)
+        fc.keyframe_points.foreach_get("type", types)
+        generated += int((types == core.GENERATED).sum())
+    return {"frames": len(frames), "generated_keys": generated}
+
+
+def main(argv: list[str]) -> int:
+    cfg = json.loads(Path(argv[0]).read_text())
+    out_dir = Path(cfg["out_dir"])
+    sys.path.insert(0, cfg["addon_parent"])
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    import dmg_inbetween
+    from dmg_inbetween import core
+
+    dmg_inbetween.register()
+    report: dict[str, Any] = {"steps": {}}
+    obj = import_keys(cfg["bvh"], cfg["every"], cfg["keys"])
+    scene = bpy.context.scene
+    report["scene_fps"] = core.scene_fps(scene)
+    before = snapshot(obj)
+    settings = core.Settings(server=cfg["server"])
+    rig = core.rig_from_armature(obj)
+    report["rig"] = {"joints": rig.names, "root": rig.root}
+
+    def inbetween(run: str) -> dict[str, Any]:
+        p = core.plan(obj, settings, scene)
+        (out_dir / f"{run}.request.bin").write_bytes(p.request.SerializeToString())
+        t0 = time.perf_counter()
+        result = bpy.ops.dmg.inbetween(server=cfg["server"])
+        s = scene.dmg_inbetween
+        info = {"result": sorted(result), "s": time.perf_counter() - t0, "keys": p.frames,
+                "written": [i.index for i in s.pairs if i.written],
+                "pairs": [i.text for i in s.pairs], "message": s.last_message}
+        info.update(dump(obj, rig, p.frames, out_dir / f"{run}.npz"))
+        return info
+
+    for step in cfg["steps"]:
+        if step == "inbetween":
+            report["steps"]["run1"] = inbetween("run1")
+            report["keys_unchanged"] = snapshot(obj) == before
+        elif step == "move_key":
+            # Move the root of key 2 by 10 cm along the bone's X: a key's pose changes.
+            keys = core.key_frames(obj, rig)
+            curves = core.fcurve_map(obj)
+            fc = curves[(core.bone_path(rig.names[rig.root], "location"), 0)]
+            for kp in fc.keyframe_points:
+                if kp.co[0] == keys[2] and kp.type != "GENERATED":
+                    kp.co[1] += 0.1
+                    kp.handle_left[1] += 0.1
+                    kp.handle_right[1] += 0.1
+            fc.update()
+            moved = snapshot(obj)
+            report["steps"]["run2"] = inbetween("run2")
+            report["keys_unchanged_after_move"] = snapshot(obj) == moved
+        elif step == "cancel":
+            settings_long = core.Settings(server=cfg["server"], max_iterations=12)
+            other = import_keys(cfg["bvh"], cfg.get("cancel_every", 5), 10_000)
+            p = core.plan(other, settings_long, scene)
+            job = core.InbetweenJob(other, settings_long, p)
+            job.start()
+            while not job.reports and not job.done:
+                job.step(0.05, wait_s=0.05)
+            t_cancel = time.perf_counter()
+            job.cancel()
+            while not job.done:
+                job.step(0.05, wait_s=0.05)
+            report["steps"]["cancel"] = {
+                "pairs": p.pair_count, "received": len(job.reports), "error": job.error,
+                "cancelled": job.cancelled, "end_after_cancel_s": time.perf_counter() - t_cancel,
+                "message": job.message()}
+    report["before"] = before
+    report["after"] = snapshot(obj)
+    Path(argv[1]).write_text(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
