@@ -89,6 +89,26 @@ def dump(obj: bpy.types.Object, rig: Any, keys: list[float], path: Path) -> dict
     return {"frames": len(frames), "generated_keys": generated}
 
 
+def _op_error(**kw: Any) -> str:
+    """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
+    try:
+        bpy.ops.dmg.inbetween(**kw)
+    except RuntimeError as e:
+        return str(e)
+    return ""
+
+
+def errors(cfg: dict[str, Any]) -> dict[str, str]:
+    """What the user is told when the server is down, the keys are bad, joints unmapped."""
+    out = {"server_down": _op_error(server="127.0.0.1:9")}
+    obj = import_keys(cfg["bvh"], 10_000, 1)  # one key only
+    out["one_key"] = _op_error(server=cfg["server"])
+    obj = import_keys(cfg["bvh"], cfg["every"], 3)
+    obj.data.bones[3].name = "not_a_database_joint"
+    out["unmapped_joint"] = _op_error(server=cfg["server"])
+    return out
+
+
 def main(argv: list[str]) -> int:
     cfg = json.loads(Path(argv[0]).read_text())
     out_dir = Path(cfg["out_dir"])
@@ -153,6 +173,8 @@ def main(argv: list[str]) -> int:
                 "pairs": p.pair_count, "received": len(job.reports), "error": job.error,
                 "cancelled": job.cancelled, "end_after_cancel_s": time.perf_counter() - t_cancel,
                 "message": job.message()}
+        elif step == "errors":
+            report["steps"]["errors"] = errors(cfg)
     report["before"] = before
     report["after"] = snapshot(obj)
     Path(argv[1]).write_text(json.dumps(report))

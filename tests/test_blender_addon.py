@@ -1,0 +1,205 @@
+"""The Blender add-on (``clients/blender``) against a live ``dmg-server`` on loopback.
+
+Blender (``bpy`` as a module) runs the add-on in a subprocess (``tests/blender_addon_check.py``)
+so its global state stays out of this process; the server runs here (real worker processes)
+so the tests can watch its work. One Blender session imports a Bandai BVH with Blender's own
+importer, keeps every 60th frame as keys, in-betweens with ``bpy.ops.dmg.inbetween``, moves
+one key and re-runs, cancels a long call, and provokes the errors a user meets. The tests
+compare what Blender's action holds with what the Python client receives for the same
+request.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from dmg.v1 import dmg_pb2 as pb
+from dmg_clients.client import DmgClient, PairEvent, StreamHeader
+from dmg_server.service import _running_server
+
+pytestmark = pytest.mark.blender
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+CLIP = "bandai-namco-1/data/dataset-1_walk_normal_001.bvh"
+EVERY, KEYS = 60, 4  # keys every 2 s: 3 pairs, 180 frames
+
+
+def _build_module() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("dmg_blender_build",
+                                                  REPO / "clients" / "blender" / "build.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def blender_python() -> str:
+    r = subprocess.run([sys.executable, "-c", "import bpy"], capture_output=True, text=True,
+                       timeout=120)
+    if r.returncode != 0:
+        pytest.skip("bpy (Blender as a Python module) is not importable: "
+                    + (r.stderr.strip().splitlines() or ["?"])[-1])
+    return sys.executable
+
+
+@pytest.fixture(scope="module")
+def server(small_index: Path):
+    with _running_server(small_index, workers=2) as rs:
+        yield rs
+
+
+def _idle(server) -> bool:  # type: ignore[no-untyped-def]
+    return bool(server.pool.stats()["busy"] == 0)
+
+
+@pytest.fixture(scope="module")
+def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-untyped-def]
+            tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One Blender session through every step; returns its report, the output folder and
+    the server's stop count before and after."""
+    out = tmp_path_factory.mktemp("addon")
+    _build_module().stage(out / "addon")
+    cfg = {"addon_parent": str(out / "addon"), "bvh": str(shared_data / CLIP), "every": EVERY,
+           "keys": KEYS, "server": f"127.0.0.1:{server.port}", "out_dir": str(out),
+           "steps": ["inbetween", "move_key", "cancel", "errors"]}
+    (out / "cfg.json").write_text(json.dumps(cfg))
+    stops_before = len(server.pool.stats()["stop_latencies_s"])
+    r = subprocess.run([blender_python, str(HERE / "blender_addon_check.py"),
+                        str(out / "cfg.json"), str(out / "report.json")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, f"Blender failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}"
+    deadline = time.monotonic() + 3.0
+    while len(server.pool.stats()["stop_latencies_s"]) <= stops_before and \
+            time.monotonic() < deadline:
+        time.sleep(0.02)
+    return {"report": json.loads((out / "report.json").read_text()), "dir": out,
+            "stops_before": stops_before,
+            "stops_after": len(server.pool.stats()["stop_latencies_s"]),
+            "stderr": r.stderr}
+
+
+def _stream(server, request_path: Path) -> tuple[np.ndarray, np.ndarray, list[PairEvent]]:  # type: ignore[no-untyped-def]
+    """What the Python client receives for the add-on's request: all frames, in order."""
+    req = pb.SynthesizeRequest.FromString(request_path.read_bytes())
+    with DmgClient(f"127.0.0.1:{server.port}", timeout=120) as c:
+        events = list(c.synthesize_request(req))
+    assert isinstance(events[0], StreamHeader)
+    pairs = sorted((e for e in events if isinstance(e, PairEvent)), key=lambda p: p.pair_index)
+    lrot = np.concatenate([p.local_rotations for p in pairs]).astype(np.float64)
+    pos = np.concatenate([p.root_positions for p in pairs]).astype(np.float64)
+    return lrot, pos, pairs
+
+
+def _rotation_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-frame max component difference of quaternions, q and -q being the same."""
+    same = np.abs(a - b).max(axis=-1)
+    flipped = np.abs(a + b).max(axis=-1)
+    return np.minimum(same, flipped).max(axis=-1)
+
+
+def test_bvh_armature_inbetween_fills_every_frame_like_the_stream(session, server) -> None:  # type: ignore[no-untyped-def]
+    rep, out = session["report"], session["dir"]
+    run = rep["steps"]["run1"]
+    assert run["result"] == ["FINISHED"], run
+    assert rep["rig"]["root"] == 1 and rep["rig"]["joints"][1] == "Hips"
+    keys = run["keys"]
+    assert len(keys) == KEYS and np.allclose(np.diff(keys), EVERY)
+    # Every frame strictly between keys carries a GENERATED key on each written channel:
+    # 22 bones x 3 Euler angles (the importer's ZXY) + the root's 3 location channels.
+    between = int(keys[-1] - keys[0] + 1) - KEYS
+    assert run["generated_keys"] == between * (22 * 3 + 3)
+    got = np.load(out / "run1.npz")
+    lrot, pos, pairs = _stream(server, out / "run1.request.bin")
+    assert len(pairs) == KEYS - 1
+    assert lrot.shape == got["lrot"].shape, "the action does not span the streamed frames"
+    assert _rotation_error(got["lrot"], lrot).max() < 1e-5
+    assert np.abs(got["pos"] - pos).max() < 1e-5
+    # The motion moves (guards against comparing two rest poses).
+    assert np.abs(pos[-1] - pos[0]).max() > 0.5
+
+
+def test_animator_keys_stay_bit_exact_with_their_type(session) -> None:  # type: ignore[no-untyped-def]
+    rep = session["report"]
+    assert rep["keys_unchanged"], "the first in-between changed an animator key"
+    assert rep["keys_unchanged_after_move"], "the re-run changed an animator key"
+    kinds = {row[1] for rows in rep["after"].values() for row in rows}
+    assert kinds == {"KEYFRAME", "BREAKDOWN"}
+
+
+def test_rerun_after_moving_one_key_rewrites_only_its_two_pairs(session, server) -> None:  # type: ignore[no-untyped-def]
+    rep, out = session["report"], session["dir"]
+    run2 = rep["steps"]["run2"]
+    assert run2["written"] == [1, 2], run2  # key 2 is the end of pair 1, start of pair 2
+    first, second = np.load(out / "run1.npz"), np.load(out / "run2.npz")
+    span0 = int(rep["steps"]["run1"]["keys"][1] - rep["steps"]["run1"]["keys"][0])
+    assert np.array_equal(first["lrot"][:span0], second["lrot"][:span0])  # pair 0 untouched
+    assert not np.allclose(first["pos"][span0:], second["pos"][span0:])
+    lrot, pos, _ = _stream(server, out / "run2.request.bin")
+    assert _rotation_error(second["lrot"], lrot).max() < 1e-5
+    assert np.abs(second["pos"] - pos).max() < 1e-5
+
+
+def test_cancel_stops_the_servers_work(session, server) -> None:  # type: ignore[no-untyped-def]
+    c = session["report"]["steps"]["cancel"]
+    assert c["cancelled"] and not c["error"], c
+    assert 1 <= c["received"] < c["pairs"]
+    assert session["stops_after"] > session["stops_before"], "the server's job never stopped"
+    deadline = time.monotonic() + 2.0
+    while not _idle(server) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert _idle(server)
+
+
+def test_errors_are_one_line_reports(session) -> None:  # type: ignore[no-untyped-def]
+    e = session["report"]["steps"]["errors"]
+    assert "unreachable" in e["server_down"]
+    assert "at least 2" in e["one_key"]
+    assert "INVALID_ARGUMENT" in e["unmapped_joint"] and "skeleton" in e["unmapped_joint"]
+    for msg in e.values():
+        assert "Traceback" not in msg and msg.count("\n") <= 1
+    assert "Traceback" not in session["stderr"]
+
+
+@pytest.mark.slow
+def test_zip_builds_installs_and_enables(blender_python: str, tmp_path: Path) -> None:
+    build = _build_module()
+    try:
+        zip_path = build.build(tmp_path / "dist", ["linux-x64"], work=tmp_path / "work")
+    except subprocess.CalledProcessError as e:
+        pytest.fail(f"build failed (wheels need the package index): {e}")
+    tool = build.blender_ext_command()
+    r = subprocess.run([*tool, "validate", str(zip_path)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    user = tmp_path / "user"
+    script = (
+        "import bpy, sys, json\n"
+        "r = bpy.ops.extensions.package_install_files(filepath=sys.argv[1], "
+        "repo='user_default', enable_on_install=True)\n"
+        "mods = [a.module for a in bpy.context.preferences.addons]\n"
+        "json.dump({'result': sorted(r), 'addons': mods, "
+        "'op': hasattr(bpy.ops.dmg, 'inbetween')}, open(sys.argv[2], 'w'))\n"
+    )
+    out = tmp_path / "install.json"
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user))
+    r = subprocess.run([blender_python, "-c", script, str(zip_path), str(out)], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    assert rep["result"] == ["FINISHED"] and rep["op"]
+    assert "bl_ext.user_default.dmg_inbetween" in rep["addons"]
+    site = user / "extensions" / ".local" / "lib" / "python3.11" / "site-packages"
+    assert (site / "grpc").is_dir() and (site / "google" / "protobuf").is_dir()
+    assert (site / "grpc_health").is_dir()
