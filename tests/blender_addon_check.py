@@ -89,6 +89,41 @@ def dump(obj: bpy.types.Object, rig: Any, keys: list[float], path: Path) -> dict
     return {"frames": len(frames), "generated_keys": generated}
 
 
+def modal(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[str, Any]:
+    """The modal operator's loop without a window: a timer tick every TIMER_PERIOD_S runs
+    one ``step(STEP_BUDGET_S)``, as ``DMG_OT_inbetween.modal`` does. Measures the time to
+    fill the timeline and the longest main-thread step (how long the UI would block)."""
+    import dmg_inbetween
+    from dmg_inbetween import core
+
+    obj = import_keys(cfg["bvh"], cfg["every"], cfg["keys"])
+    settings = core.Settings(server=cfg["server"])
+    p = core.plan(obj, settings, scene)
+    n = len(list(out_dir.glob("modal*.npz")))
+    run = f"modal{n}"
+    (out_dir / f"{run}.request.bin").write_bytes(p.request.SerializeToString())
+    job = core.InbetweenJob(obj, settings, p)
+    steps: list[float] = []
+    arrivals: list[float] = []
+    job.start()
+    next_tick = time.perf_counter()
+    while not job.done:
+        next_tick += dmg_inbetween.TIMER_PERIOD_S
+        time.sleep(max(0.0, next_tick - time.perf_counter()))
+        t0 = time.perf_counter()
+        before = len(job.reports)
+        job.step(dmg_inbetween.STEP_BUDGET_S)
+        steps.append(time.perf_counter() - t0)
+        arrivals += [time.perf_counter() - job.t_start] * (len(job.reports) - before)
+    info = {"fill_s": job.t_done - job.t_start, "longest_step_s": max(steps),
+            "busy_s": sum(steps),
+            "ticks": len(steps), "pairs": p.pair_count, "written": job.written_pairs,
+            "pair_done_s": arrivals, "error": job.error,
+            "server_compute_s": job.summary.compute_time_s if job.summary else None}
+    info.update(dump(obj, p.rig, p.frames, out_dir / f"{run}.npz"))
+    return info
+
+
 def _op_error(**kw: Any) -> str:
     """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
     try:
@@ -173,6 +208,8 @@ def main(argv: list[str]) -> int:
                 "pairs": p.pair_count, "received": len(job.reports), "error": job.error,
                 "cancelled": job.cancelled, "end_after_cancel_s": time.perf_counter() - t_cancel,
                 "message": job.message()}
+        elif step == "modal":
+            report["steps"].setdefault("modal", []).append(modal(cfg, scene, out_dir))
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 HEALTH_PERIOD_S = 2.0
 TIMER_PERIOD_S = 0.01  # modal timer: a pair is written within ~10 ms of its arrival
-STEP_BUDGET_S = 0.02  # main-thread work per timer tick (the UI stays responsive)
+STEP_BUDGET_S = 0.03  # main-thread work per timer tick (a step ends within one bone of it)
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,13 +23,14 @@ background thread that only reads the gRPC stream into a queue.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -255,7 +256,6 @@ def _enum_value(struct: Any, prop: str, item: str) -> int:
 
 
 GENERATED = _enum_value(bpy.types.Keyframe, "type", "GENERATED")
-LINEAR = _enum_value(bpy.types.Keyframe, "interpolation", "LINEAR")
 
 
 def _rotation_channels(mode: str) -> tuple[str, int]:
@@ -546,42 +546,127 @@ def pair_frames_on_scene(plan_: Plan, pair: pb.PairResult, header_fps: float
     return frames, rot, pos[lo] + (pos[hi] - pos[lo]) * t[:, None]
 
 
-def _continuous_quaternions(q: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` with signs flipped so each is in the previous one's hemisphere (from
-    ``start``), so F-curves do not jump between q and -q."""
-    out = q.copy()
+# Blender's Euler orders: (i, j, k) axes and parity (BLI_math_rotation's rotOrders).
+_EULER_ORDERS = {"XYZ": ((0, 1, 2), False), "XZY": ((0, 2, 1), True),
+                 "YXZ": ((1, 0, 2), True), "YZX": ((1, 2, 0), False),
+                 "ZXY": ((2, 0, 1), False), "ZYX": ((2, 1, 0), True)}
+
+
+def _euler_pair(q: np.ndarray, order: str) -> tuple[np.ndarray, np.ndarray]:
+    """The two Euler solutions ``(..., 3)`` radians of unit quaternions ``q (..., 4)`` in
+    Blender's ``order``, as ``mathutils`` computes them (``mat3_normalized_to_eulo2``)."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    # Blender's matrices are column-major: m[c][r] is row r, column c.
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y + w * z)
+    m[..., 0, 2] = 2 * (x * z - w * y)
+    m[..., 1, 0] = 2 * (x * y - w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z + w * x)
+    m[..., 2, 0] = 2 * (x * z + w * y)
+    m[..., 2, 1] = 2 * (y * z - w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    (i, j, k), parity = _EULER_ORDERS[order]
+    cy = np.hypot(m[..., i, i], m[..., i, j])
+    e1 = np.empty(q.shape[:-1] + (3,))
+    e2 = np.empty_like(e1)
+    e1[..., i] = np.arctan2(m[..., j, k], m[..., k, k])
+    e1[..., j] = np.arctan2(-m[..., i, k], cy)
+    e1[..., k] = np.arctan2(m[..., i, j], m[..., i, i])
+    e2[..., i] = np.arctan2(-m[..., j, k], -m[..., k, k])
+    e2[..., j] = np.arctan2(-m[..., i, k], -cy)
+    e2[..., k] = np.arctan2(-m[..., i, j], -m[..., i, i])
+    lock = cy <= 16 * np.finfo(np.float32).eps  # gimbal lock: one solution
+    if lock.any():
+        e1[lock, i] = np.arctan2(-m[..., k, j], m[..., j, j])[lock]
+        e1[lock, k] = 0.0
+        e2[lock] = e1[lock]
+    return (-e1, -e2) if parity else (e1, e2)
+
+
+def _compatible(e: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """Blender's ``compatible_eul`` (4.x): ``e (J, 3)`` moved by whole turns next to
+    ``old (J, 3)``."""
+    e = e.copy()
+    d = e - old
+    big = np.abs(d) > np.pi
+    e[big] -= np.sign(d[big]) * np.floor(np.abs(d[big]) / (2 * np.pi) + 0.5) * (2 * np.pi)
+    d = e - old
+    small = np.abs(d) < np.pi / 2
+    for a in range(3):  # one axis over 180 degrees while the others are under 90
+        one = (np.abs(d[:, a]) > np.pi) & small[:, (a + 1) % 3] & small[:, (a + 2) % 3]
+        e[one, a] -= np.sign(d[one, a]) * 2 * np.pi
+    return e
+
+
+def euler_values(q: np.ndarray, order: str, start: np.ndarray) -> np.ndarray:
+    """Quaternions ``(N, J, 4)`` as Euler angles ``(N, J, 3)`` radians in ``order``, each
+    frame compatible with the previous one (from ``start (J, 3)``), as ``mathutils``'
+    ``to_euler(order, compat)`` does frame by frame; the loop runs over frames, each step
+    over all joints."""
+    e1, e2 = _euler_pair(q, order)
+    out = np.empty_like(e1)
     prev = start
-    for n in range(len(out)):
-        if np.dot(out[n], prev) < 0:
-            out[n] = -out[n]
-        prev = out[n]
-    return out
-
-
-def channel_values(mode: str, basis: np.ndarray, start: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` basis quaternions of one bone as its F-curve values ``(N, n)`` in its
-    rotation mode, continuous from the key's basis ``start (4,)``."""
-    if mode == "QUATERNION":
-        return _continuous_quaternions(basis, start)
-    if mode == "AXIS_ANGLE":
-        out = []
-        for q in _continuous_quaternions(basis, start):
-            axis, angle = Quaternion(q).to_axis_angle()
-            out.append([angle, *axis])
-        return np.array(out)
-    prev = Quaternion(start).to_euler(mode)
-    out = np.empty((len(basis), 3))
-    for n, q in enumerate(basis):
-        prev = Quaternion(q).to_euler(mode, prev)
+    for n in range(len(q)):
+        a = _compatible(e1[n], prev)
+        b = _compatible(e2[n], prev)
+        pick_b = np.abs(a - prev).sum(-1) > np.abs(b - prev).sum(-1)
+        prev = np.where(pick_b[:, None], b, a)
         out[n] = prev
     return out
 
 
+def rotation_values(modes: Sequence[str], basis: np.ndarray, start: np.ndarray
+                    ) -> list[np.ndarray]:
+    """Basis quaternions ``(N, J, 4)`` as each bone's F-curve values ``(N, n)`` in its
+    rotation mode, continuous from the key's basis ``start (J, 4)`` (quaternions in the
+    previous one's hemisphere, Euler angles compatible with the previous frame)."""
+    out: list[np.ndarray] = [np.empty(0)] * len(modes)
+    groups: dict[str, list[int]] = {}
+    for j, mode in enumerate(modes):
+        groups.setdefault(mode, []).append(j)
+    for mode, joints in groups.items():
+        q = basis[:, joints]
+        s = start[joints]
+        if mode in ("QUATERNION", "AXIS_ANGLE"):
+            q = q.copy()
+            prev = s
+            for n in range(len(q)):  # sign continuity, frame by frame over all joints
+                flip = np.sum(q[n] * prev, axis=-1) < 0
+                q[n, flip] *= -1
+                prev = q[n]
+            if mode == "QUATERNION":
+                vals = q
+            else:  # angle, axis
+                angle = 2 * np.arccos(np.clip(q[..., 0], -1.0, 1.0))
+                sin = np.sqrt(np.maximum(1 - q[..., 0] ** 2, 0.0))
+                axis = np.where(sin[..., None] > 1e-8, q[..., 1:] / np.maximum(
+                    sin[..., None], 1e-8), np.array([0.0, 1.0, 0.0]))
+                vals = np.concatenate([angle[..., None], axis], -1)
+        else:
+            start_e = np.array([Quaternion(x).to_euler(mode) for x in s])
+            vals = euler_values(q, mode, start_e)
+        for c, j in enumerate(joints):
+            out[j] = vals[:, c]
+    return out
+
+
+def _inside(kf: np.ndarray, spans: Sequence[tuple[float, float]]) -> np.ndarray:
+    out = np.zeros(len(kf), bool)
+    for a, b in spans:
+        out |= (kf > a) & (kf < b)
+    return out
+
+
 def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
-                 span: tuple[float, float]) -> int:
+                 spans: Sequence[tuple[float, float]]) -> int:
     """Write ``values`` at ``frames`` into ``fc`` as GENERATED keys, leaving every other key
-    alone: GENERATED keys in the open ``span`` are overwritten in place (same frame), added
-    or removed; frames holding an animator's key are skipped. Returns keys written."""
+    alone: GENERATED keys in the open ``spans`` are overwritten in place (same frame), added
+    or removed; frames holding an animator's key are skipped. Returns keys written.
+
+    Whole-array ``foreach_get``/``foreach_set`` calls (about 15 us each) rather than one call
+    per key (about 20 us each): a pair is ~70 curves x ~60 keys."""
     kps = fc.keyframe_points
     n = len(kps)
     co = np.empty(2 * n, np.float32)
@@ -589,84 +674,102 @@ def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
     if n:
         kps.foreach_get("co", co)
         kps.foreach_get("type", types)
-    kf = co[0::2].astype(np.float64)
-    inside = (kf > span[0]) & (kf < span[1])
-    ours = inside & (types == GENERATED)
-    theirs_frames = set(kf[inside & ~ours].tolist())
-    wanted = np.array([f not in theirs_frames for f in frames], bool)
-    frames, values = frames[wanted], values[wanted]
-    old = {float(kf[i]): int(i) for i in np.flatnonzero(ours)}
-    reuse = np.array([f in old for f in frames], bool)
-    stale = sorted((i for f, i in old.items() if f not in set(frames.tolist())), reverse=True)
-    for i in stale:  # rare: a key moved in time; highest index first keeps indices valid
-        kps.remove(kps[i], fast=True)
-    if stale:
-        n = len(kps)
-        co = np.empty(2 * n, np.float32)
-        kps.foreach_get("co", co)
-        kf = co[0::2].astype(np.float64)
-        old = {float(f): int(i) for i, f in enumerate(kf) if span[0] < f < span[1]}
-    vals = co.reshape(-1, 2)
-    for f, v in zip(frames[reuse], values[reuse], strict=True):
-        vals[old[float(f)], 1] = v
-    add_f, add_v = frames[~reuse], values[~reuse]
-    if len(add_f):
-        kps.add(len(add_f))
-        co = np.concatenate([vals.ravel(), np.stack([add_f, add_v], -1).ravel()]).astype(
-            np.float32)
-        kps.foreach_set("co", co)
-        m = len(kps)
-        for prop, value in (("type", GENERATED), ("interpolation", LINEAR)):
-            arr = np.empty(m, np.int32)
-            kps.foreach_get(prop, arr)
-            arr[n:] = value
-            kps.foreach_set(prop, arr)
+    kf = co[0::2]
+    f32 = frames.astype(np.float32)
+    inside = _inside(kf, spans)
+    hit = np.zeros(len(f32), bool)
+    if inside.any():  # a re-run, or animator keys between the keys (selected-keys mode)
+        ours = inside & (types == GENERATED)
+        theirs = kf[inside & ~ours]
+        if len(theirs):  # never write over an animator's key
+            keep = ~np.isin(f32, theirs)
+            f32, values, hit = f32[keep], values[keep], hit[keep]
+        stale = np.flatnonzero(ours & ~np.isin(kf, f32))
+        if len(stale):  # rare: a key moved in time; highest index first keeps indices valid
+            for i in stale[::-1]:
+                kps.remove(kps[int(i)], fast=True)
+            n = len(kps)
+            co = np.empty(2 * n, np.float32)
+            types = np.empty(n, np.int32)
+            kps.foreach_get("co", co)
+            kps.foreach_get("type", types)
+            kf = co[0::2]
+            ours = _inside(kf, spans) & (types == GENERATED)
+        idx_ours = np.flatnonzero(ours)  # sorted by frame, as the curve is
+        if len(idx_ours):
+            pos = np.minimum(np.searchsorted(kf[idx_ours], f32), len(idx_ours) - 1)
+            hit = kf[idx_ours[pos]] == f32
+            co[2 * idx_ours[pos[hit]] + 1] = values[hit]  # overwrite our keys in place
+    add = ~hit
+    n_add = int(add.sum())
+    if n_add:
+        kps.add(n_add)
+        m = n + n_add
+        new = np.empty(2 * n_add, np.float32)
+        new[0::2] = f32[add]
+        new[1::2] = values[add]
+        kps.foreach_set("co", np.concatenate([co, new]))
+        kps.foreach_set("type", np.concatenate([types, np.full(n_add, GENERATED, np.int32)]))
+        # Deselect the new keys (add() selects them), keeping the animator's selection.
         sel = np.empty(m, bool)
-        kps.foreach_get("select_control_point", sel)
-        sel[n:] = False
-        kps.foreach_set("select_control_point", sel)
-        for side in ("select_left_handle", "select_right_handle"):
-            kps.foreach_get(side, sel)
+        for flag in ("select_control_point", "select_left_handle", "select_right_handle"):
+            kps.foreach_get(flag, sel)
             sel[n:] = False
-            kps.foreach_set(side, sel)
-    elif len(frames):
-        kps.foreach_set("co", vals.ravel())
+            kps.foreach_set(flag, sel)
+    elif len(f32):
+        kps.foreach_set("co", co)
     fc.update()  # sorts the added keys into place, recomputes auto handles
-    return len(frames)
+    return len(f32)
 
 
-def write_pair(obj: bpy.types.Object, plan_: Plan, pair: pb.PairResult, header_fps: float
-               ) -> int:
-    """Write one streamed pair into the armature's action (GENERATED keys strictly between
-    its keys, the animator's keys untouched). Returns the number of keys written."""
+def pairs_writer(obj: bpy.types.Object, plan_: Plan, pairs: Sequence[pb.PairResult],
+                 header_fps: float) -> Iterator[int]:
+    """Write streamed pairs into the armature's action (GENERATED keys strictly between each
+    pair's keys, the animator's keys untouched), one bone per iteration so the main thread
+    can stop between bones; yields the keys written for each bone. Pairs that arrived
+    together are written in one pass over the curves (a curve costs about the same for one
+    pair or several)."""
     rig = plan_.rig
-    frames, lrot, pos = pair_frames_on_scene(plan_, pair, header_fps)
-    if not len(frames):
-        return 0
-    basis, loc = basis_pose(rig, lrot, pos)
-    i = pair.pair_index
-    start_basis, _ = basis_pose(rig, plan_.key_rotations[i][None], plan_.key_positions[i][None])
+    parts = []
+    for pair in pairs:
+        frames, lrot, pos = pair_frames_on_scene(plan_, pair, header_fps)
+        if not len(frames):
+            continue
+        basis, loc = basis_pose(rig, lrot, pos)
+        i = pair.pair_index
+        start, _ = basis_pose(rig, plan_.key_rotations[i][None], plan_.key_positions[i][None])
+        values = rotation_values(rig.rotation_modes, basis, start[0])
+        parts.append((frames, values, loc, (plan_.frames[i], plan_.frames[i + 1])))
+    if not parts:
+        return
+    frames = np.concatenate([p[0] for p in parts])
+    loc = np.concatenate([p[2] for p in parts])
+    spans = [p[3] for p in parts]
     bag = _channelbag(obj, create=True)
     curves = {(fc.data_path, fc.array_index): fc for fc in bag.fcurves}
-    span = (plan_.frames[i], plan_.frames[i + 1])
-    written = 0
     for j, name in enumerate(rig.names):
         mode = rig.rotation_modes[j]
         prop, n = _rotation_channels(mode)
-        values = channel_values(mode, basis[:, j], start_basis[0, j])
+        values = np.concatenate([p[1][j] for p in parts])
         channels: list[tuple[str, int, np.ndarray]] = [
             (prop, c, values[:, c]) for c in range(n)]
         if j == rig.root:
             channels += [("location", c, loc[:, c]) for c in range(3)]
+        written = 0
         for p, c, v in channels:
             path = bone_path(name, p)
             fc = curves.get((path, c))
             if fc is None:
-                fc = bag.fcurves.new(path, index=c, group_name=name) if hasattr(
-                    bag, "fcurves") else None
+                fc = bag.fcurves.new(path, index=c, group_name=name)
                 curves[(path, c)] = fc
-            written += _write_curve(fc, frames, v, span)
-    return written
+            written += _write_curve(fc, frames, v, spans)
+        yield written
+
+
+def write_pair(obj: bpy.types.Object, plan_: Plan, pair: pb.PairResult, header_fps: float
+               ) -> int:
+    """:func:`pairs_writer` for one pair in one go; returns the number of keys written."""
+    return sum(pairs_writer(obj, plan_, [pair], header_fps))
 
 
 # --------------------------------------------------------------------------------------------
@@ -730,6 +833,8 @@ class InbetweenJob:
         self._call: Any = None
         self._channel: grpc.Channel | None = None
         self._thread: threading.Thread | None = None
+        self._writing: tuple[list[pb.PairResult], Iterator[int]] | None = None
+        self._inbox: collections.deque[tuple[str, Any]] = collections.deque()
         self._previous = self._previous_fingerprints()
 
     def _previous_fingerprints(self) -> dict[str, Any]:
@@ -767,22 +872,53 @@ class InbetweenJob:
         if self._call is not None:
             self._call.cancel()
 
-    def step(self, budget_s: float = 0.02, wait_s: float = 0.0) -> bool:
-        """Handle what arrived, for at most about ``budget_s`` (a pair is written whole).
-        ``wait_s``: block that long for the first event. Returns :attr:`done`."""
+    def _pull(self, wait_s: float) -> None:
+        """Move what the stream thread queued into the inbox (waiting ``wait_s`` for it)."""
+        try:
+            if wait_s > 0 and not self._inbox:
+                self._inbox.append(self.events.get(timeout=wait_s))
+            while True:
+                self._inbox.append(self.events.get_nowait())
+        except queue.Empty:
+            pass
+
+    def _next_pair(self) -> pb.PairResult | None:
+        if self._inbox and self._inbox[0][0] == "msg" and \
+                self._inbox[0][1].WhichOneof("message") == "pair":
+            return self._inbox.popleft()[1].pair
+        return None
+
+    def step(self, budget_s: float = 0.03, wait_s: float = 0.0) -> bool:
+        """Handle what arrived for about ``budget_s`` at most: pairs are written bone by bone
+        and continued at the next step when the budget runs out. ``wait_s``: block that long
+        for an event when there is nothing to do. Returns :attr:`done`."""
         t0 = time.perf_counter()
         first = True
         try:
             while not self.done:
-                try:
-                    if first and wait_s > 0:
-                        kind, value = self.events.get(timeout=wait_s)
+                if self._writing is not None:
+                    pairs, writer = self._writing
+                    if next(writer, None) is None:
+                        self._writing = None
+                        for pair in pairs:
+                            self.written_pairs.append(pair.pair_index)
+                            self.reports.append(pair_report(pair, True))
+                else:
+                    self._pull(wait_s if first else 0.0)
+                    first = False
+                    batch = []
+                    while (pair := self._next_pair()) is not None:
+                        if self._needs_write(pair):
+                            batch.append(pair)
+                        else:
+                            self.reports.append(pair_report(pair, False))
+                    if batch:
+                        self._writing = (batch, pairs_writer(self.obj, self.plan, batch,
+                                                             self.header_fps))
+                    elif self._inbox:
+                        self._handle(*self._inbox.popleft())
                     else:
-                        kind, value = self.events.get_nowait()
-                except queue.Empty:
-                    break
-                first = False
-                self._handle(kind, value)
+                        break
                 if time.perf_counter() - t0 >= budget_s:
                     break
         finally:
@@ -804,20 +940,16 @@ class InbetweenJob:
                                   f"{self.plan.pair_count}")
                     self.cancel()
                     self._finish()
-            elif which == "pair":
-                self._pair(value.pair)
             elif which == "summary":
                 self.summary = value.summary
 
-    def _pair(self, pair: pb.PairResult) -> None:
+    def _needs_write(self, pair: pb.PairResult) -> bool:
+        """False when the pair's fingerprint equals the last run's and its frames are still
+        in the action (the re-run after editing one key rewrites only that key's pairs)."""
         i = pair.pair_index
-        fp = self.plan.fingerprints[i]
-        same = self._previous.get(str(i)) == [fp, self.plan.frames[i], self.plan.frames[i + 1]]
-        write = not same or not self._pair_present(i)
-        if write:
-            write_pair(self.obj, self.plan, pair, self.header_fps)
-            self.written_pairs.append(i)
-        self.reports.append(pair_report(pair, write))
+        same = self._previous.get(str(i)) == [self.plan.fingerprints[i], self.plan.frames[i],
+                                              self.plan.frames[i + 1]]
+        return not same or not self._pair_present(i)
 
     def _pair_present(self, i: int) -> bool:
         """Whether the pair's in-between frames are still in the action (not deleted)."""
