@@ -38,8 +38,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # `bench._machine` when run as `python bench/blender.py`
 
+from PIL import Image  # noqa: E402
+
 from bench._machine import print_machine  # noqa: E402
 from dmg.io import read_bvh  # noqa: E402
+from dmg.io.atomic import atomic_path  # noqa: E402
 from dmg.v1 import dmg_pb2 as pb  # noqa: E402
 from dmg_clients.client import DmgClient, PairEvent  # noqa: E402
 from dmg_server.service import _running_server  # noqa: E402
@@ -82,11 +85,33 @@ def _client_time(port: int, request: pb.SynthesizeRequest) -> float:
     return last - t0
 
 
+def _picture(cfg: dict, out: Path, path: Path) -> None:
+    """Render the README's picture with Blender's Workbench engine, saved as a small
+    palette PNG (written atomically)."""
+    cfg = dict(cfg, every=60, keys=5, steps=["inbetween", "render"],
+               picture=str(out / "picture.png"))
+    (out / "picture.json").write_text(json.dumps(cfg))
+    r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_addon_check.py"),
+                        str(out / "picture.json"), str(out / "picture_report.json")],
+                       capture_output=True, text=True, timeout=900)
+    if r.returncode != 0:
+        raise SystemExit(f"Blender render failed:\n{r.stderr[-3000:]}")
+    rendered = Image.open(out / "picture.png").convert("RGBA")
+    img = Image.new("RGBA", rendered.size, "white")  # the render's background is transparent
+    img.alpha_composite(rendered)
+    img = img.convert("RGB").quantize(colors=64)
+    with atomic_path(path) as tmp:
+        img.save(tmp, format="PNG", optimize=True)
+    print(f"picture: {path} ({path.stat().st_size // 1024} KiB)")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--index", type=Path, default=DEFAULT_INDEX)
     p.add_argument("--repeats", type=int, default=5, help="timed runs after one warm-up")
     p.add_argument("--keys", type=int, default=10)
+    p.add_argument("--picture", type=Path, default=None,
+                   help="also render the in-betweened armature (5 keys, 2 s apart) to this PNG")
     args = p.parse_args(argv)
     if not args.index.is_file():
         raise SystemExit(f"index not found: {args.index} (dmg index build "
@@ -113,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         runs = json.loads((out / "report.json").read_text())["steps"]["modal"]
         clients = [_client_time(rs.port, pb.SynthesizeRequest.FromString(
             (out / f"modal{i}.request.bin").read_bytes())) for i in range(len(runs))]
+        if args.picture is not None:
+            _picture(cfg, out, args.picture.resolve())
     print(f"Blender session: {wall:.1f} s for {len(runs)} runs (import, keys, in-betweens)")
     print(f"{'run':>8} {'pairs':>5} {'fill s':>7} {'longest step ms':>15} {'ticks':>5} "
           f"{'client s':>8} {'fill-client ms':>14}")

@@ -124,6 +124,76 @@ def modal(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[st
     return info
 
 
+def render(obj: bpy.types.Object, rig: Any, keys: list[float], path: str) -> None:
+    """A picture of the in-betweened armature: its bones as tubes every few frames from the
+    first key to the last (keys gold, in-betweens grey-blue), side view, Workbench engine."""
+    scene = bpy.context.scene
+    mats = {}
+    for name, rgba in (("key", (0.95, 0.65, 0.05, 1)), ("gen", (0.35, 0.45, 0.6, 1))):
+        m = bpy.data.materials.new(name)
+        m.diffuse_color = rgba
+        mats[name] = m
+    frames = sorted(set(np.arange(keys[0], keys[-1] + 1, 10).tolist()) | set(keys))
+    helpers = set(rig.names[:rig.root])  # static joints above the motion root
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for f in frames:
+        scene.frame_set(int(f))
+        curve = bpy.data.curves.new(f"pose{int(f)}", "CURVE")
+        curve.dimensions = "3D"
+        is_key = f in keys
+        curve.bevel_depth = 0.022 if is_key else 0.012
+        mw = obj.matrix_world
+        # Sticks from each joint to its parent's joint (bone heads: the joints the wire
+        # carries; BVH-imported bone tails point anywhere at a branching joint).
+        for pb in obj.pose.bones:
+            if pb.parent is None or pb.parent.name in helpers or pb.name in helpers:
+                continue
+            head, tail = mw @ pb.parent.head, mw @ pb.head
+            if (tail - head).length < 1e-4:
+                continue
+            spline = curve.splines.new("POLY")
+            spline.points.add(1)
+            spline.points[0].co = (*head, 1)
+            spline.points[1].co = (*tail, 1)
+            lo = np.minimum(lo, np.minimum(head, tail))
+            hi = np.maximum(hi, np.maximum(head, tail))
+        ob = bpy.data.objects.new(curve.name, curve)
+        ob.data.materials.append(mats["key" if is_key else "gen"])
+        scene.collection.objects.link(ob)
+    obj.hide_render = True
+    bpy.ops.mesh.primitive_plane_add(size=60, location=(0, 0, 0))
+    ground = bpy.context.active_object
+    gm = bpy.data.materials.new("ground")
+    gm.diffuse_color = (0.9, 0.9, 0.88, 1)
+    ground.data.materials.append(gm)
+    centre = (lo + hi) / 2
+    extent = hi - lo
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    scene.collection.objects.link(cam)
+    cam.data.type = "ORTHO"
+    width, height = 1600, 560
+    # A level side view across the axis the walk spreads most along, everything in frame.
+    along_x = extent[0] >= extent[1]
+    span = float(max(extent[0], extent[1]))
+    cam.data.ortho_scale = max(span + 0.6, (extent[2] + 0.4) * width / height)
+    z = float(centre[2])
+    if along_x:
+        cam.location = (float(centre[0]), float(centre[1]) - 20, z)
+        cam.rotation_euler = (np.pi / 2, 0, 0)
+    else:
+        cam.location = (float(centre[0]) + 20, float(centre[1]), z)
+        cam.rotation_euler = (np.pi / 2, 0, np.pi / 2)
+    scene.camera = cam
+    scene.render.engine = "BLENDER_WORKBENCH"
+    scene.display.shading.color_type = "MATERIAL"
+    scene.display.shading.light = "STUDIO"
+    scene.display.shading.show_shadows = True
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.filepath = path
+    bpy.ops.render.render(write_still=True)
+
+
 def _op_error(**kw: Any) -> str:
     """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
     try:
@@ -210,6 +280,8 @@ def main(argv: list[str]) -> int:
                 "message": job.message()}
         elif step == "modal":
             report["steps"].setdefault("modal", []).append(modal(cfg, scene, out_dir))
+        elif step == "render":
+            render(obj, rig, core.key_frames(obj, rig), cfg["picture"])
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

@@ -290,6 +290,7 @@ class DMG_OT_refresh_labels(bpy.types.Operator):
 
 
 class _DmgPanel:
+    layout: Any  # bpy.types.Panel's, for the type checker
     bl_region_type = "UI"
     bl_category = "DMG"
     bl_label = "In-between"

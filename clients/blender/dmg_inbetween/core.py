@@ -704,18 +704,13 @@ def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
     n_add = int(add.sum())
     if n_add:
         kps.add(n_add)
-        m = n + n_add
         new = np.empty(2 * n_add, np.float32)
         new[0::2] = f32[add]
         new[1::2] = values[add]
         kps.foreach_set("co", np.concatenate([co, new]))
         kps.foreach_set("type", np.concatenate([types, np.full(n_add, GENERATED, np.int32)]))
-        # Deselect the new keys (add() selects them), keeping the animator's selection.
-        sel = np.empty(m, bool)
-        for flag in ("select_control_point", "select_left_handle", "select_right_handle"):
-            kps.foreach_get(flag, sel)
-            sel[n:] = False
-            kps.foreach_set(flag, sel)
+        # The new keys stay selected, as add() (and Blender's own baking) leaves them: the
+        # animator sees what was generated; their own keys keep their selection.
     elif len(f32):
         kps.foreach_set("co", co)
     fc.update()  # sorts the added keys into place, recomputes auto handles
