@@ -206,12 +206,64 @@ def _op_error(**kw: Any) -> str:
 def errors(cfg: dict[str, Any]) -> dict[str, str]:
     """What the user is told when the server is down, the keys are bad, joints unmapped."""
     out = {"server_down": _op_error(server="127.0.0.1:9")}
-    obj = import_keys(cfg["bvh"], 10_000, 1)  # one key only
+    import_keys(cfg["bvh"], 10_000, 1)  # one key only
     out["one_key"] = _op_error(server=cfg["server"])
-    obj = import_keys(cfg["bvh"], cfg["every"], 3)
-    obj.data.bones[3].name = "not_a_database_joint"
+    stick = _armature("stick", [("a", None, (0, 0, 0), (0, 0, 1)),
+                                ("b", "a", (0, 0, 1), (0, 0, 2)),
+                                ("c", "b", (0, 0, 2), (0, 0, 3))])
+    for f in (1, 31):
+        stick.pose.bones["a"].keyframe_insert("location", frame=f)
+        stick.pose.bones["b"].keyframe_insert("rotation_quaternion", frame=f)
     out["unmapped_joint"] = _op_error(server=cfg["server"])
     return out
+
+
+def _armature(name: str, bones: list[tuple[str, str | None, tuple, tuple]]
+              ) -> bpy.types.Object:
+    """A new armature, ``(name, parent, head, tail)`` per bone, made the active object."""
+    arm = bpy.data.armatures.new(name)
+    obj = bpy.data.objects.new(name, arm)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    for bname, parent, head, tail in bones:
+        eb = arm.edit_bones.new(bname)
+        eb.head, eb.tail = head, tail
+        if parent:
+            eb.parent = arm.edit_bones[parent]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    return obj
+
+
+RIGIFY_NAMES = {
+    "joint_Root": "root", "Hips": "spine", "Spine": "spine.001", "Chest": "spine.002",
+    "Neck": "spine.004", "Head": "spine.006",
+    **{f"{a}_{s}": f"{b}.{s}" for s in "LR" for a, b in (
+        ("Shoulder", "shoulder"), ("UpperArm", "upper_arm"), ("LowerArm", "forearm"),
+        ("Hand", "hand"), ("UpperLeg", "thigh"), ("LowerLeg", "shin"), ("Foot", "foot"),
+        ("Toes", "toe"))},
+}
+
+
+def renamed_rig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[str, Any]:
+    """Any rig: the BVH armature with Blender metarig (Rigify) bone names, the scene at 24 fps
+    (the keys every 60 frames are then 2.5 s apart), in-betweened by the operator."""
+    from dmg_inbetween import core
+
+    obj = import_keys(cfg["bvh"], cfg["every"], cfg["keys"])
+    for bone in obj.data.bones:
+        bone.name = RIGIFY_NAMES[bone.name]  # Blender renames the F-curve paths too
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    before = snapshot(obj)
+    rig = core.rig_from_armature(obj)
+    p = core.plan(obj, core.Settings(server=cfg["server"]), scene)
+    (out_dir / "rig.request.bin").write_bytes(p.request.SerializeToString())
+    result = bpy.ops.dmg.inbetween(server=cfg["server"])
+    info = {"result": sorted(result), "keys": p.frames, "joints": rig.names,
+            "keys_unchanged": snapshot(obj) == before, "scene_fps": core.scene_fps(scene),
+            "message": scene.dmg_inbetween.last_message}
+    info.update(dump(obj, rig, p.frames, out_dir / "rig.npz"))
+    return info
 
 
 def main(argv: list[str]) -> int:
@@ -282,6 +334,8 @@ def main(argv: list[str]) -> int:
             report["steps"].setdefault("modal", []).append(modal(cfg, scene, out_dir))
         elif step == "render":
             render(obj, rig, core.key_frames(obj, rig), cfg["picture"])
+        elif step == "rig":
+            report["steps"]["rig"] = renamed_rig(cfg, scene, out_dir)
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

@@ -73,7 +73,7 @@ def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-u
     _build_module().stage(out / "addon")
     cfg = {"addon_parent": str(out / "addon"), "bvh": str(shared_data / CLIP), "every": EVERY,
            "keys": KEYS, "server": f"127.0.0.1:{server.port}", "out_dir": str(out),
-           "steps": ["inbetween", "move_key", "cancel", "errors"]}
+           "steps": ["inbetween", "move_key", "cancel", "errors", "rig"]}
     (out / "cfg.json").write_text(json.dumps(cfg))
     stops_before = len(server.pool.stats()["stop_latencies_s"])
     r = subprocess.run([blender_python, str(HERE / "blender_addon_check.py"),
@@ -166,10 +166,26 @@ def test_errors_are_one_line_reports(session) -> None:  # type: ignore[no-untype
     e = session["report"]["steps"]["errors"]
     assert "unreachable" in e["server_down"]
     assert "at least 2" in e["one_key"]
-    assert "INVALID_ARGUMENT" in e["unmapped_joint"] and "skeleton" in e["unmapped_joint"]
+    assert "INVALID_ARGUMENT" in e["unmapped_joint"] and "pose_skeleton" in e["unmapped_joint"]
     for msg in e.values():
         assert "Traceback" not in msg and msg.count("\n") <= 1
     assert "Traceback" not in session["stderr"]
+
+
+def test_rigify_named_armature_at_24_fps(session, server) -> None:  # type: ignore[no-untyped-def]
+    """Any rig (#15): Blender metarig bone names (thigh.L, spine.006, ...) and a 24 fps scene;
+    the frames come back at 24 fps on the armature's own joints."""
+    rig, out = session["report"]["steps"]["rig"], session["dir"]
+    assert rig["result"] == ["FINISHED"], rig
+    assert rig["keys_unchanged"] and rig["scene_fps"] == 24.0
+    assert "thigh.L" in rig["joints"] and "Hips" not in rig["joints"]
+    between = int(rig["keys"][-1] - rig["keys"][0] + 1) - len(rig["keys"])
+    assert rig["generated_keys"] == between * (22 * 3 + 3)
+    got = np.load(out / "rig.npz")
+    lrot, pos, pairs = _stream(server, out / "rig.request.bin")
+    assert lrot.shape == got["lrot"].shape
+    assert _rotation_error(got["lrot"], lrot).max() < 1e-5
+    assert np.abs(got["pos"] - pos).max() < 1e-5
 
 
 @pytest.mark.slow

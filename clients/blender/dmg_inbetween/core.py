@@ -428,6 +428,7 @@ def plan(obj: bpy.types.Object, settings: Settings, scene: bpy.types.Scene | Non
     lrot, pos = wire_pose(rig, basis, root_locations(obj, rig, frames))
     lrot32 = lrot.astype(np.float32)
     req = pb.SynthesizeRequest(options=options_proto(settings))
+    req.options.fps = fps  # frames come back at the scene's rate, keys on frames
     req.pose_skeleton.CopyFrom(rig.skeleton_proto())
     for f, q, p in zip(frames, lrot32, pos, strict=True):
         key = req.keyframes.add()
