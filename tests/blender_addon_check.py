@@ -53,7 +53,7 @@ def import_keys(bvh: str, every: int, keys: int) -> bpy.types.Object:
 
 
 def snapshot(obj: bpy.types.Object) -> dict[str, list]:
-    """Every non-generated key of every F-curve, all attributes, as plain values."""
+    """Every non-generated key of every F-curve, as plain values (auto handles excepted)."""
     from dmg_inbetween import core
 
     out: dict[str, list] = {}
@@ -69,7 +69,8 @@ def snapshot(obj: bpy.types.Object) -> dict[str, list]:
                          kp.handle_right_type,
                          list(kp.handle_left) if kp.handle_left_type in free else None,
                          list(kp.handle_right) if kp.handle_right_type in free else None])
-        out[f"{fc.data_path}[{fc.array_index}]"] = rows
+        if rows:  # curves the add-on created hold only GENERATED keys
+            out[f"{fc.data_path}[{fc.array_index}]"] = rows
     return out
 
 
@@ -192,6 +193,42 @@ def render(obj: bpy.types.Object, rig: Any, keys: list[float], path: str) -> Non
     scene.render.image_settings.file_format = "PNG"
     scene.render.filepath = path
     bpy.ops.render.render(write_still=True)
+
+
+def metarig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[str, Any]:
+    """Any rig: Rigify's human metarig (159 bones: face, fingers; its own rest pose and bone
+    rolls), four keys the way an animator sets them (legs swung, the torso moved forward),
+    24 fps, in-betweened by the operator."""
+    import addon_utils
+    from dmg_inbetween import core
+    from mathutils import Euler
+
+    addon_utils.enable("rigify")
+    bpy.ops.object.armature_human_metarig_add()
+    obj = bpy.context.view_layer.objects.active
+    scene.render.fps, scene.render.fps_base = 24, 1.0
+    for f, swing in ((1, 0.0), (25, 0.5), (49, -0.5), (73, 0.0)):
+        for side, sign in (("L", 1), ("R", -1)):
+            pb = obj.pose.bones[f"thigh.{side}"]
+            pb.rotation_mode = "QUATERNION"
+            pb.rotation_quaternion = Euler((sign * swing, 0, 0)).to_quaternion()
+            pb.keyframe_insert("rotation_quaternion", frame=f)
+        hips = obj.pose.bones["spine"]
+        hips.location = (0, 0.6 * (f - 1) / 24, 0)  # bone Y: up the spine, but moves it
+        hips.keyframe_insert("location", frame=f)
+    before = snapshot(obj)
+    rig = core.rig_from_armature(obj)
+    p = core.plan(obj, core.Settings(server=cfg["server"]), scene)
+    (out_dir / "metarig.request.bin").write_bytes(p.request.SerializeToString())
+    result = bpy.ops.dmg.inbetween(server=cfg["server"])
+    info = {"result": sorted(result), "keys": p.frames, "joints": len(rig.names),
+            "root": rig.names[rig.root], "keys_unchanged": snapshot(obj) == before,
+            "channels": 3 + sum(core._rotation_channels(m)[1] for m in rig.rotation_modes),
+            "keyed_curves": len(before),
+            "modes": sorted(set(rig.rotation_modes)),
+            "message": scene.dmg_inbetween.last_message}
+    info.update(dump(obj, rig, p.frames, out_dir / "metarig.npz"))
+    return info
 
 
 def _op_error(**kw: Any) -> str:
@@ -336,6 +373,8 @@ def main(argv: list[str]) -> int:
             render(obj, rig, core.key_frames(obj, rig), cfg["picture"])
         elif step == "rig":
             report["steps"]["rig"] = renamed_rig(cfg, scene, out_dir)
+        elif step == "metarig":
+            report["steps"]["metarig"] = metarig(cfg, scene, out_dir)
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

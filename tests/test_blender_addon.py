@@ -64,19 +64,14 @@ def _idle(server) -> bool:  # type: ignore[no-untyped-def]
     return bool(server.pool.stats()["busy"] == 0)
 
 
-@pytest.fixture(scope="module")
-def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-untyped-def]
-            tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """One Blender session through every step; returns its report, the output folder and
-    the server's stop count before and after."""
-    out = tmp_path_factory.mktemp("addon")
+def _run_session(py: str, server, bvh: Path, out: Path, steps: list[str]) -> dict:  # type: ignore[no-untyped-def]
     _build_module().stage(out / "addon")
-    cfg = {"addon_parent": str(out / "addon"), "bvh": str(shared_data / CLIP), "every": EVERY,
+    cfg = {"addon_parent": str(out / "addon"), "bvh": str(bvh), "every": EVERY,
            "keys": KEYS, "server": f"127.0.0.1:{server.port}", "out_dir": str(out),
-           "steps": ["inbetween", "move_key", "cancel", "errors", "rig"]}
+           "steps": steps}
     (out / "cfg.json").write_text(json.dumps(cfg))
     stops_before = len(server.pool.stats()["stop_latencies_s"])
-    r = subprocess.run([blender_python, str(HERE / "blender_addon_check.py"),
+    r = subprocess.run([py, str(HERE / "blender_addon_check.py"),
                         str(out / "cfg.json"), str(out / "report.json")],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, f"Blender failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}"
@@ -88,6 +83,16 @@ def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-u
             "stops_before": stops_before,
             "stops_after": len(server.pool.stats()["stop_latencies_s"]),
             "stderr": r.stderr}
+
+
+@pytest.fixture(scope="module")
+def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-untyped-def]
+            tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One Blender session through every step; returns its report, the output folder and
+    the server's stop count before and after."""
+    return _run_session(blender_python, server, shared_data / CLIP,
+                        tmp_path_factory.mktemp("addon"),
+                        ["inbetween", "move_key", "cancel", "errors", "rig"])
 
 
 def _stream(server, request_path: Path) -> tuple[np.ndarray, np.ndarray, list[PairEvent]]:  # type: ignore[no-untyped-def]
@@ -184,6 +189,27 @@ def test_rigify_named_armature_at_24_fps(session, server) -> None:  # type: igno
     got = np.load(out / "rig.npz")
     lrot, pos, pairs = _stream(server, out / "rig.request.bin")
     assert lrot.shape == got["lrot"].shape
+    assert _rotation_error(got["lrot"], lrot).max() < 1e-5
+    assert np.abs(got["pos"] - pos).max() < 1e-5
+
+
+@pytest.mark.slow
+def test_rigify_metarig(blender_python: str, server, shared_data: Path,  # type: ignore[no-untyped-def]
+                        tmp_path: Path) -> None:
+    """Rigify's human metarig (159 bones, its own rest pose and rolls), keyed by hand."""
+    s = _run_session(blender_python, server, shared_data / CLIP, tmp_path, ["metarig"])
+    m = s["report"]["steps"]["metarig"]
+    assert m["result"] == ["FINISHED"] and m["keys_unchanged"], m
+    assert m["joints"] == 159 and m["root"] == "spine"
+    between = int(m["keys"][-1] - m["keys"][0] + 1) - len(m["keys"])
+    # Every frame between keys on every channel (each bone in its rotation mode), and the key
+    # poses on the channels the animator never keyed (the curves the add-on adds).
+    keys = len(m["keys"])
+    assert m["generated_keys"] == between * m["channels"] + keys * (m["channels"]
+                                                                    - m["keyed_curves"])
+    assert len(m["modes"]) > 1, m["modes"]  # quaternion and Euler bones
+    got = np.load(tmp_path / "metarig.npz")
+    lrot, pos, _ = _stream(server, tmp_path / "metarig.request.bin")
     assert _rotation_error(got["lrot"], lrot).max() < 1e-5
     assert np.abs(got["pos"] - pos).max() < 1e-5
 

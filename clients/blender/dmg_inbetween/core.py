@@ -661,10 +661,14 @@ def _inside(kf: np.ndarray, spans: Sequence[tuple[float, float]]) -> np.ndarray:
 
 
 def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
-                 spans: Sequence[tuple[float, float]]) -> int:
+                 spans: Sequence[tuple[float, float]], end_frames: np.ndarray,
+                 end_values: np.ndarray) -> int:
     """Write ``values`` at ``frames`` into ``fc`` as GENERATED keys, leaving every other key
     alone: GENERATED keys in the open ``spans`` are overwritten in place (same frame), added
-    or removed; frames holding an animator's key are skipped. Returns keys written.
+    or removed; frames holding an animator's key are skipped. ``end_frames``/``end_values``:
+    the spans' keys, written (GENERATED) only where the curve has no key of the animator's
+    there, so a curve the add-on adds (a channel the animator never keyed) keeps the key
+    poses. Returns keys written.
 
     Whole-array ``foreach_get``/``foreach_set`` calls (about 15 us each) rather than one call
     per key (about 20 us each): a pair is ~70 curves x ~60 keys."""
@@ -702,17 +706,28 @@ def _write_curve(fc: bpy.types.FCurve, frames: np.ndarray, values: np.ndarray,
             hit = kf[idx_ours[pos]] == f32
             co[2 * idx_ours[pos[hit]] + 1] = values[hit]  # overwrite our keys in place
     add = ~hit
-    n_add = int(add.sum())
+    add_f, add_v = f32[add], values[add]
+    e32, first = np.unique(end_frames.astype(np.float32), return_index=True)
+    end_values = end_values[first]  # a key ends one pair and starts the next
+    at = np.searchsorted(kf, e32)
+    found = at < len(kf)
+    found[found] = kf[at[found]] == e32[found]
+    mine = np.zeros(len(e32), bool)
+    mine[found] = types[at[found]] == GENERATED
+    co[2 * at[mine] + 1] = end_values[mine]  # our own key at a key frame: the key's value
+    add_f = np.concatenate([add_f, e32[~found]])
+    add_v = np.concatenate([add_v, end_values[~found]])
+    n_add = len(add_f)
     if n_add:
         kps.add(n_add)
         new = np.empty(2 * n_add, np.float32)
-        new[0::2] = f32[add]
-        new[1::2] = values[add]
+        new[0::2] = add_f
+        new[1::2] = add_v
         kps.foreach_set("co", np.concatenate([co, new]))
         kps.foreach_set("type", np.concatenate([types, np.full(n_add, GENERATED, np.int32)]))
         # The new keys stay selected, as add() (and Blender's own baking) leaves them: the
         # animator sees what was generated; their own keys keep their selection.
-    elif len(f32):
+    elif len(f32) or mine.any():
         kps.foreach_set("co", co)
     fc.update()  # sorts the added keys into place, recomputes auto handles
     return len(f32)
@@ -735,30 +750,36 @@ def pairs_writer(obj: bpy.types.Object, plan_: Plan, pairs: Sequence[pb.PairResu
         i = pair.pair_index
         start, _ = basis_pose(rig, plan_.key_rotations[i][None], plan_.key_positions[i][None])
         values = rotation_values(rig.rotation_modes, basis, start[0])
-        parts.append((frames, values, loc, (plan_.frames[i], plan_.frames[i + 1])))
+        ends, end_loc = basis_pose(rig, plan_.key_rotations[i:i + 2], plan_.key_positions[i:i + 2])
+        end_values = rotation_values(rig.rotation_modes, ends, ends[0])
+        parts.append((frames, values, loc, (plan_.frames[i], plan_.frames[i + 1]), end_values,
+                      end_loc))
     if not parts:
         return
     frames = np.concatenate([p[0] for p in parts])
     loc = np.concatenate([p[2] for p in parts])
     spans = [p[3] for p in parts]
+    end_frames = np.array([f for p in parts for f in p[3]])
+    end_loc = np.concatenate([p[5] for p in parts])
     bag = _channelbag(obj, create=True)
     curves = {(fc.data_path, fc.array_index): fc for fc in bag.fcurves}
     for j, name in enumerate(rig.names):
         mode = rig.rotation_modes[j]
         prop, n = _rotation_channels(mode)
         values = np.concatenate([p[1][j] for p in parts])
-        channels: list[tuple[str, int, np.ndarray]] = [
-            (prop, c, values[:, c]) for c in range(n)]
+        end_values = np.concatenate([p[4][j] for p in parts])
+        channels: list[tuple[str, int, np.ndarray, np.ndarray]] = [
+            (prop, c, values[:, c], end_values[:, c]) for c in range(n)]
         if j == rig.root:
-            channels += [("location", c, loc[:, c]) for c in range(3)]
+            channels += [("location", c, loc[:, c], end_loc[:, c]) for c in range(3)]
         written = 0
-        for p, c, v in channels:
+        for p, c, v, ev in channels:
             path = bone_path(name, p)
             fc = curves.get((path, c))
             if fc is None:
                 fc = bag.fcurves.new(path, index=c, group_name=name)
                 curves[(path, c)] = fc
-            written += _write_curve(fc, frames, v, spans)
+            written += _write_curve(fc, frames, v, spans, end_frames, ev)
         yield written
 
 
