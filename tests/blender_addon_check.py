@@ -200,6 +200,7 @@ def metarig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[
     rolls), four keys the way an animator sets them (legs swung, the torso moved forward),
     24 fps, in-betweened by the operator."""
     import addon_utils
+    import dmg_inbetween
     from dmg_inbetween import core
     from mathutils import Euler
 
@@ -218,7 +219,8 @@ def metarig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[
         hips.keyframe_insert("location", frame=f)
     before = snapshot(obj)
     rig = core.rig_from_armature(obj)
-    p = core.plan(obj, core.Settings(server=cfg["server"]), scene)
+    # The operator's own settings (the panel's), so the saved request is the one it sends.
+    p = core.plan(obj, dmg_inbetween.settings_from(bpy.context, cfg["server"]), scene)
     (out_dir / "metarig.request.bin").write_bytes(p.request.SerializeToString())
     result = bpy.ops.dmg.inbetween(server=cfg["server"])
     info = {"result": sorted(result), "keys": p.frames, "joints": len(rig.names),
@@ -229,6 +231,32 @@ def metarig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[
             "message": scene.dmg_inbetween.last_message}
     info.update(dump(obj, rig, p.frames, out_dir / "metarig.npz"))
     return info
+
+
+def panel_data(cfg: dict[str, Any], scene: bpy.types.Scene) -> dict[str, Any]:
+    """What the panel shows and sends: live health, the label values from DescribeDatabase
+    (refresh operator), a chosen filter in the request, the last result's pair rows."""
+    import dmg_inbetween
+    from dmg_inbetween import core
+
+    s = scene.dmg_inbetween
+    s.server = cfg["server"]
+    out: dict[str, Any] = {
+        "health": core.health(core.Settings(server=cfg["server"])),
+        "health_down": core.health(core.Settings(server="127.0.0.1:9")),
+        "refresh": sorted(bpy.ops.dmg.refresh_labels()),
+    }
+    out["labels"] = sorted({(i.key, i.value) for i in s.labels})
+    for item in s.labels:
+        item.use = (item.key, item.value) == ("content", "walk")
+    settings = dmg_inbetween.settings_from(bpy.context)
+    out["settings_labels"] = settings.labels
+    obj = bpy.context.view_layer.objects.active
+    p = core.plan(obj, settings, scene)
+    out["request_labels"] = {k: list(v.values) for k, v in p.request.options.labels.items()}
+    out["request_fps"] = p.request.options.fps
+    out["pair_rows"] = [[i.text, i.bad] for i in s.pairs]
+    return out
 
 
 def _op_error(**kw: Any) -> str:
@@ -285,6 +313,7 @@ RIGIFY_NAMES = {
 def renamed_rig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[str, Any]:
     """Any rig: the BVH armature with Blender metarig (Rigify) bone names, the scene at 24 fps
     (the keys every 60 frames are then 2.5 s apart), in-betweened by the operator."""
+    import dmg_inbetween
     from dmg_inbetween import core
 
     obj = import_keys(cfg["bvh"], cfg["every"], cfg["keys"])
@@ -293,7 +322,8 @@ def renamed_rig(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> d
     scene.render.fps, scene.render.fps_base = 24, 1.0
     before = snapshot(obj)
     rig = core.rig_from_armature(obj)
-    p = core.plan(obj, core.Settings(server=cfg["server"]), scene)
+    # The operator's own settings (the panel's), so the saved request is the one it sends.
+    p = core.plan(obj, dmg_inbetween.settings_from(bpy.context, cfg["server"]), scene)
     (out_dir / "rig.request.bin").write_bytes(p.request.SerializeToString())
     result = bpy.ops.dmg.inbetween(server=cfg["server"])
     info = {"result": sorted(result), "keys": p.frames, "joints": rig.names,
@@ -317,7 +347,7 @@ def main(argv: list[str]) -> int:
     scene = bpy.context.scene
     report["scene_fps"] = core.scene_fps(scene)
     before = snapshot(obj)
-    settings = core.Settings(server=cfg["server"])
+    settings = dmg_inbetween.settings_from(bpy.context, cfg["server"])
     rig = core.rig_from_armature(obj)
     report["rig"] = {"joints": rig.names, "root": rig.root}
 
@@ -375,6 +405,8 @@ def main(argv: list[str]) -> int:
             report["steps"]["rig"] = renamed_rig(cfg, scene, out_dir)
         elif step == "metarig":
             report["steps"]["metarig"] = metarig(cfg, scene, out_dir)
+        elif step == "panel":
+            report["steps"]["panel"] = panel_data(cfg, scene)
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

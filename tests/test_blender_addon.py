@@ -92,7 +92,7 @@ def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-u
     the server's stop count before and after."""
     return _run_session(blender_python, server, shared_data / CLIP,
                         tmp_path_factory.mktemp("addon"),
-                        ["inbetween", "move_key", "cancel", "errors", "rig"])
+                        ["inbetween", "move_key", "panel", "cancel", "errors", "rig"])
 
 
 def _stream(server, request_path: Path) -> tuple[np.ndarray, np.ndarray, list[PairEvent]]:  # type: ignore[no-untyped-def]
@@ -165,6 +165,18 @@ def test_cancel_stops_the_servers_work(session, server) -> None:  # type: ignore
     while not _idle(server) and time.monotonic() < deadline:
         time.sleep(0.02)
     assert _idle(server)
+
+
+def test_panel_health_labels_and_pair_report(session, small_index: Path) -> None:  # type: ignore[no-untyped-def]
+    p = session["report"]["steps"]["panel"]
+    assert p["health"] == "SERVING" and p["health_down"] == "UNREACHABLE"
+    assert p["refresh"] == ["FINISHED"]
+    assert ["content", "walk"] in p["labels"] and ["content", "run"] in p["labels"]
+    assert p["settings_labels"] == {"content": ["walk"]}
+    assert p["request_labels"] == {"content": ["walk"]}
+    assert p["request_fps"] == pytest.approx(session["report"]["scene_fps"])
+    rows = p["pair_rows"]  # the re-run's report: pair 0 unchanged, pairs 1-2 rewritten
+    assert len(rows) == KEYS - 1 and "unchanged" in rows[0][0] and "warp" in rows[1][0]
 
 
 def test_errors_are_one_line_reports(session) -> None:  # type: ignore[no-untyped-def]

@@ -38,7 +38,7 @@ import bpy
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from mathutils import Euler, Quaternion
+from mathutils import Quaternion
 
 from ._vendor import dmg_pb2 as pb
 from ._vendor import dmg_pb2_grpc as pb_grpc
@@ -318,7 +318,23 @@ def basis_rotations(obj: bpy.types.Object, rig: Rig, frames: Sequence[float]) ->
         elif mode == "AXIS_ANGLE":
             out[:, j] = [Quaternion(v[1:], v[0]) for v in vals]
         else:
-            out[:, j] = [Euler(v, mode).to_quaternion() for v in vals]
+            out[:, j] = euler_to_quaternions(vals, mode)
+    return out
+
+
+def euler_to_quaternions(angles: np.ndarray, order: str) -> np.ndarray:
+    """Euler angles ``(..., 3)`` radians in Blender's ``order`` (``"ZXY"``: X applied last,
+    i.e. R = R_Y R_X R_Z) as unit quaternions ``(..., 4)``, in float64 (``mathutils`` works
+    in float32, about 1e-6 off for large angles)."""
+    out = np.zeros(angles.shape[:-1] + (4,))
+    out[..., 0] = 1.0
+    for axis in order:  # the first letter is applied first
+        a = "XYZ".index(axis)
+        half = angles[..., a] / 2
+        q = np.zeros_like(out)
+        q[..., 0] = np.cos(half)
+        q[..., 1 + a] = np.sin(half)
+        out = qmul(q, out)
     return out
 
 
@@ -555,7 +571,11 @@ _EULER_ORDERS = {"XYZ": ((0, 1, 2), False), "XZY": ((0, 2, 1), True),
 
 def _euler_pair(q: np.ndarray, order: str) -> tuple[np.ndarray, np.ndarray]:
     """The two Euler solutions ``(..., 3)`` radians of unit quaternions ``q (..., 4)`` in
-    Blender's ``order``, as ``mathutils`` computes them (``mat3_normalized_to_eulo2``)."""
+    Blender's ``order``, as ``mathutils`` computes them (``mat3_normalized_to_eulo2``).
+    Normalized first, as ``mathutils`` does: near gimbal lock the outer angles amplify the
+    matrix's error by 1 / cos(middle angle), and float32 wire quaternions are off unit by
+    ~1e-7."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
     # Blender's matrices are column-major: m[c][r] is row r, column c.
     m = np.empty(q.shape[:-1] + (3, 3))
