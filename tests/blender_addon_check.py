@@ -259,6 +259,27 @@ def panel_data(cfg: dict[str, Any], scene: bpy.types.Scene) -> dict[str, Any]:
     return out
 
 
+def tls(cfg: dict[str, Any]) -> dict[str, Any]:
+    """The preferences' CA file and token against a TLS server that wants a bearer token."""
+    from dmg_inbetween import core
+
+    target, ca, token = cfg["tls_server"], cfg["ca_file"], cfg["token"]
+
+    def describe(settings: core.Settings) -> str:
+        try:
+            return f"clips={core.describe(settings).clip_count}"
+        except core.AddonError as e:
+            return str(e)
+
+    return {
+        "health": core.health(core.Settings(server=target, ca_file=ca, token=token)),
+        "describe": describe(core.Settings(server=target, ca_file=ca, token=token)),
+        "describe_no_token": describe(core.Settings(server=target, ca_file=ca)),
+        "describe_plaintext": describe(core.Settings(server=target, token=token)),
+        "missing_ca": describe(core.Settings(server=target, ca_file="/nonexistent.pem")),
+    }
+
+
 def _op_error(**kw: Any) -> str:
     """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
     try:
@@ -407,6 +428,8 @@ def main(argv: list[str]) -> int:
             report["steps"]["metarig"] = metarig(cfg, scene, out_dir)
         elif step == "panel":
             report["steps"]["panel"] = panel_data(cfg, scene)
+        elif step == "tls":
+            report["steps"]["tls"] = tls(cfg)
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

@@ -17,13 +17,17 @@ import os
 import subprocess
 import sys
 import time
+from concurrent import futures
 from pathlib import Path
 from types import ModuleType
 
+import grpc
 import numpy as np
 import pytest
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from dmg.v1 import dmg_pb2 as pb
+from dmg.v1 import dmg_pb2_grpc as pb_grpc
 from dmg_clients.client import DmgClient, PairEvent, StreamHeader
 from dmg_server.service import _running_server
 
@@ -33,6 +37,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 CLIP = "bandai-namco-1/data/dataset-1_walk_normal_001.bvh"
 EVERY, KEYS = 60, 4  # keys every 2 s: 3 pairs, 180 frames
+TOKEN = "s3cret-token"
 
 
 def _build_module() -> ModuleType:
@@ -64,11 +69,12 @@ def _idle(server) -> bool:  # type: ignore[no-untyped-def]
     return bool(server.pool.stats()["busy"] == 0)
 
 
-def _run_session(py: str, server, bvh: Path, out: Path, steps: list[str]) -> dict:  # type: ignore[no-untyped-def]
+def _run_session(py: str, server, bvh: Path, out: Path, steps: list[str],  # type: ignore[no-untyped-def]
+                 **extra: str) -> dict:
     _build_module().stage(out / "addon")
     cfg = {"addon_parent": str(out / "addon"), "bvh": str(bvh), "every": EVERY,
            "keys": KEYS, "server": f"127.0.0.1:{server.port}", "out_dir": str(out),
-           "steps": steps}
+           "steps": steps, **extra}
     (out / "cfg.json").write_text(json.dumps(cfg))
     stops_before = len(server.pool.stats()["stop_latencies_s"])
     r = subprocess.run([py, str(HERE / "blender_addon_check.py"),
@@ -85,14 +91,79 @@ def _run_session(py: str, server, bvh: Path, out: Path, steps: list[str]) -> dic
             "stderr": r.stderr}
 
 
+def _self_signed(folder: Path) -> tuple[bytes, bytes, Path]:
+    """A throwaway certificate for ``localhost``: (key PEM, cert PEM, cert path)."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
+    now = datetime.datetime.now(datetime.UTC)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(hours=1))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), True)
+            .sign(key, hashes.SHA256()))
+    key_pem = key.private_bytes(serialization.Encoding.PEM,
+                                serialization.PrivateFormat.PKCS8,
+                                serialization.NoEncryption())
+    cert_pem = cert.public_bytes(serialization.Encoding.PEM)
+    path = folder / "ca.pem"
+    path.write_bytes(cert_pem)
+    return key_pem, cert_pem, path
+
+
 @pytest.fixture(scope="module")
-def session(blender_python: str, server, shared_data: Path,  # type: ignore[no-untyped-def]
+def tls_front(server, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """A TLS front for the add-on's CA-file and token settings: real gRPC TLS with a throwaway
+    certificate, a bearer-token check, health open like the server's, DescribeDatabase
+    forwarded to the live server. Yields ``(target, CA file)``, or None without the
+    ``cryptography`` package (the TLS test then skips, the others run)."""
+    if importlib.util.find_spec("cryptography") is None:
+        yield None
+        return
+    key_pem, cert_pem, ca = _self_signed(tmp_path_factory.mktemp("tls"))
+    upstream = grpc.insecure_channel(f"127.0.0.1:{server.port}")
+
+    class Describe(pb_grpc.DmgServiceServicer):
+        def DescribeDatabase(self, request, context):  # type: ignore[no-untyped-def]
+            if ("authorization", f"Bearer {TOKEN}") not in context.invocation_metadata():
+                context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or unknown token")
+            return pb_grpc.DmgServiceStub(upstream).DescribeDatabase(request, timeout=10)
+
+    front = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    pb_grpc.add_DmgServiceServicer_to_server(Describe(), front)
+    hs = health.HealthServicer()
+    hs.set("dmg.v1.DmgService", health_pb2.HealthCheckResponse.SERVING)
+    health_pb2_grpc.add_HealthServicer_to_server(hs, front)
+    port = front.add_secure_port("127.0.0.1:0",
+                                 grpc.ssl_server_credentials([(key_pem, cert_pem)]))
+    front.start()
+    try:
+        yield f"localhost:{port}", ca
+    finally:
+        front.stop(0)
+        upstream.close()
+
+
+@pytest.fixture(scope="module")
+def session(blender_python: str, server, tls_front, shared_data: Path,  # type: ignore[no-untyped-def]
             tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One Blender session through every step; returns its report, the output folder and
     the server's stop count before and after."""
+    steps = ["inbetween", "move_key", "panel", "cancel", "errors", "rig"]
+    tls = {}
+    if tls_front is not None:
+        steps.append("tls")
+        tls = {"tls_server": tls_front[0], "ca_file": str(tls_front[1]), "token": TOKEN}
     return _run_session(blender_python, server, shared_data / CLIP,
-                        tmp_path_factory.mktemp("addon"),
-                        ["inbetween", "move_key", "panel", "cancel", "errors", "rig"])
+                        tmp_path_factory.mktemp("addon"), steps, **tls)
 
 
 def _stream(server, request_path: Path) -> tuple[np.ndarray, np.ndarray, list[PairEvent]]:  # type: ignore[no-untyped-def]
@@ -177,6 +248,18 @@ def test_panel_health_labels_and_pair_report(session, small_index: Path) -> None
     assert p["request_fps"] == pytest.approx(session["report"]["scene_fps"])
     rows = p["pair_rows"]  # the re-run's report: pair 0 unchanged, pairs 1-2 rewritten
     assert len(rows) == KEYS - 1 and "unchanged" in rows[0][0] and "warp" in rows[1][0]
+
+
+def test_tls_and_bearer_token(session) -> None:  # type: ignore[no-untyped-def]
+    """The preferences' CA file and token, against :func:`tls_front`."""
+    if "tls" not in session["report"]["steps"]:
+        pytest.skip("the cryptography package (throwaway certificates) is not installed")
+    t = session["report"]["steps"]["tls"]
+    assert t["health"] == "SERVING"
+    assert t["describe"].startswith("clips=") and t["describe"] != "clips=0"
+    assert t["describe_no_token"].startswith("UNAUTHENTICATED"), t
+    assert "unreachable" in t["describe_plaintext"] or "UNAVAILABLE" in t["describe_plaintext"]
+    assert "CA file /nonexistent.pem" in t["missing_ca"]
 
 
 def test_errors_are_one_line_reports(session) -> None:  # type: ignore[no-untyped-def]

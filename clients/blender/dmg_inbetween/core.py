@@ -501,15 +501,21 @@ def rpc_message(err: grpc.RpcError) -> str:
 
 
 def health(settings: Settings, timeout_s: float = 1.0) -> str:
-    """The server's health for the service: ``SERVING``, ``NOT_SERVING``, ... or
-    ``UNREACHABLE`` (any failure to ask)."""
+    """The server's health for the service: ``SERVING``, ``NOT_SERVING``, ...,
+    ``UNREACHABLE`` (nothing answers, or TLS fails), or the status of a refusal
+    (``UNAUTHENTICATED``, ``PERMISSION_DENIED``)."""
     try:
         with channel(settings) as ch:
             r = health_pb2_grpc.HealthStub(ch).Check(
                 health_pb2.HealthCheckRequest(service=SERVICE_NAME), timeout=timeout_s,
                 metadata=metadata(settings))
         return str(health_pb2.HealthCheckResponse.ServingStatus.Name(r.status))
-    except (grpc.RpcError, AddonError, ValueError):
+    except grpc.RpcError as e:
+        code = e.code() if hasattr(e, "code") else None
+        if code in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+            return str(code.name)
+        return "UNREACHABLE"
+    except (AddonError, ValueError):
         return "UNREACHABLE"
 
 
