@@ -14,6 +14,8 @@ the modal operator's loop runs without a window (a timer tick every 10 ms runs o
   <= 0.5 s);
 - ``longest step``: the longest main-thread tick, i.e. the longest the UI is blocked
   (target <= 50 ms);
+- ``main thread``: the ticks' total work (writing the pairs into the action);
+- ``server``: the server's compute time for the call (its summary);
 - ``client``: the Python client's time to receive the same request's last pair, measured
   right after (the baseline: the server's work and the network); ``fill - client`` is the
   add-on's own cost.
@@ -142,12 +144,13 @@ def main(argv: list[str] | None = None) -> int:
             _picture(cfg, out, args.picture.resolve())
     print(f"Blender session: {wall:.1f} s for {len(runs)} runs (import, keys, in-betweens)")
     print(f"{'run':>8} {'pairs':>5} {'fill s':>7} {'longest step ms':>15} {'ticks':>5} "
-          f"{'client s':>8} {'fill-client ms':>14}")
+          f"{'main thread ms':>14} {'server s':>8} {'client s':>8} {'fill-client ms':>14}")
     for i, (run, cl) in enumerate(zip(runs, clients, strict=True)):
         tag = "warm-up" if i == 0 else str(i)
         assert not run["error"], run["error"]
         print(f"{tag:>8} {run['pairs']:>5} {run['fill_s']:>7.3f} "
-              f"{run['longest_step_s'] * 1e3:>15.1f} {run['ticks']:>5} {cl:>8.3f} "
+              f"{run['longest_step_s'] * 1e3:>15.1f} {run['ticks']:>5} "
+              f"{run['busy_s'] * 1e3:>14.1f} {run['server_compute_s'] or 0:>8.3f} {cl:>8.3f} "
               f"{(run['fill_s'] - cl) * 1e3:>14.1f}")
     timed = runs[1:]
     fill = [r["fill_s"] for r in timed]
@@ -158,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"longest main-thread step: max {max(step) * 1e3:.1f} ms over {len(timed)} runs, "
           f"warm-up included {max(r['longest_step_s'] for r in runs) * 1e3:.1f} ms "
           f"(target <= 50 ms): {'met' if max(step) <= 0.05 else 'NOT met'}")
-    print(f"add-on's own cost (fill - client): median {statistics.median(over) * 1e3:.1f} ms")
+    print(f"add-on's own cost (fill - client): median {statistics.median(over) * 1e3:.1f} ms; "
+          f"main-thread work per pair: median "
+          f"{statistics.median(r['busy_s'] / r['pairs'] for r in timed) * 1e3:.1f} ms")
     return 0
 
 
