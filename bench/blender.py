@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = {"addon_parent": str(out / "addon"), "bvh": str(clip), "every": every,
                "keys": args.keys, "server": f"127.0.0.1:{rs.port}", "out_dir": str(out),
                "steps": ["modal"] * (1 + args.repeats)}
+        # Replays: the whole stream received first, then written (the add-on's own cost).
+        cfg["steps"] += ["replay"] * 3
         (out / "cfg.json").write_text(json.dumps(cfg))
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, str(REPO / "tests" / "blender_addon_check.py"),
@@ -137,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
         if r.returncode != 0:
             raise SystemExit(f"Blender failed:\n{r.stderr[-3000:]}")
         wall = time.perf_counter() - t0
-        runs = json.loads((out / "report.json").read_text())["steps"]["modal"]
+        rep = json.loads((out / "report.json").read_text())
+        runs = rep["steps"]["modal"]
         clients = [_client_time(rs.port, pb.SynthesizeRequest.FromString(
             (out / f"modal{i}.request.bin").read_bytes())) for i in range(len(runs))]
         if args.picture is not None:
@@ -161,6 +164,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"longest main-thread step: max {max(step) * 1e3:.1f} ms over {len(timed)} runs, "
           f"warm-up included {max(r['longest_step_s'] for r in runs) * 1e3:.1f} ms "
           f"(target <= 50 ms): {'met' if max(step) <= 0.05 else 'NOT met'}")
+    for r in rep["steps"]["replay"]:
+        assert not r["error"], r["error"]
+    replays = rep["steps"]["replay"]
+    totals = ", ".join(f"{r['total_s'] * 1e3:.0f}" for r in replays)
+    per_pair = statistics.median(r["total_s"] for r in replays) / replays[0]["pairs"]
+    longest = max(r["longest_step_s"] for r in replays)
+    print(f"replay (whole stream queued, then written by the timer steps): {totals} ms for "
+          f"{replays[0]['pairs']} pairs, median {per_pair * 1e3:.1f} ms per pair; longest "
+          f"step {longest * 1e3:.1f} ms")
     print(f"add-on's own cost (fill - client): median {statistics.median(over) * 1e3:.1f} ms; "
           f"main-thread work per pair: median "
           f"{statistics.median(r['busy_s'] / r['pairs'] for r in timed) * 1e3:.1f} ms")

@@ -280,6 +280,32 @@ def tls(cfg: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def replay(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[str, Any]:
+    """The add-on's own main-thread cost without waiting for the server: the whole stream is
+    received first, queued at once, then written by the modal loop's steps."""
+    import dmg_inbetween
+    from dmg_inbetween import core
+    from dmg_inbetween._vendor import dmg_pb2_grpc as pb_grpc
+
+    obj = import_keys(cfg["bvh"], cfg["every"], cfg["keys"])
+    settings = core.Settings(server=cfg["server"])
+    p = core.plan(obj, settings, scene)
+    with core.channel(settings) as ch:
+        msgs = list(pb_grpc.DmgServiceStub(ch).Synthesize(p.request, timeout=120))
+    job = core.InbetweenJob(obj, settings, p)
+    for msg in msgs:
+        job.events.put(("msg", msg))
+    job.events.put(("end", None))
+    steps = []
+    t0 = time.perf_counter()
+    while not job.done:
+        s0 = time.perf_counter()
+        job.step(dmg_inbetween.STEP_BUDGET_S)
+        steps.append(time.perf_counter() - s0)
+    return {"total_s": time.perf_counter() - t0, "longest_step_s": max(steps),
+            "steps": len(steps), "pairs": len(job.written_pairs), "error": job.error}
+
+
 def _op_error(**kw: Any) -> str:
     """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
     try:
@@ -430,6 +456,8 @@ def main(argv: list[str]) -> int:
             report["steps"]["panel"] = panel_data(cfg, scene)
         elif step == "tls":
             report["steps"]["tls"] = tls(cfg)
+        elif step == "replay":
+            report["steps"].setdefault("replay", []).append(replay(cfg, scene, out_dir))
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

@@ -765,7 +765,7 @@ def pairs_writer(obj: bpy.types.Object, plan_: Plan, pairs: Sequence[pb.PairResu
     pair's keys, the animator's keys untouched), one bone per iteration so the main thread
     can stop between bones; yields the keys written for each bone. Pairs that arrived
     together are written in one pass over the curves (a curve costs about the same for one
-    pair or several)."""
+    pair or several). Yields 0 after converting each pair, then the keys written per bone."""
     rig = plan_.rig
     parts = []
     for pair in pairs:
@@ -780,6 +780,7 @@ def pairs_writer(obj: bpy.types.Object, plan_: Plan, pairs: Sequence[pb.PairResu
         end_values = rotation_values(rig.rotation_modes, ends, ends[0])
         parts.append((frames, values, loc, (plan_.frames[i], plan_.frames[i + 1]), end_values,
                       end_loc))
+        yield 0  # a pair's conversion done: the step may stop here too
     if not parts:
         return
     frames = np.concatenate([p[0] for p in parts])
