@@ -306,6 +306,38 @@ def replay(cfg: dict[str, Any], scene: bpy.types.Scene, out_dir: Path) -> dict[s
             "steps": len(steps), "pairs": len(job.written_pairs), "error": job.error}
 
 
+def euler_check() -> dict[str, float]:
+    """The add-on's vectorized Euler conversion against ``mathutils`` (``to_euler(order,
+    compat)`` frame by frame) on random rotation sequences, and Euler -> quaternion back:
+    the largest difference per order, radians and quaternion components."""
+    from dmg_inbetween import core
+    from mathutils import Euler, Quaternion
+
+    rng = np.random.default_rng(0)
+    out: dict[str, float] = {}
+    for order in core._EULER_ORDERS:
+        # Random rotations, and a slow walk near gimbal lock (middle angle about 90 degrees).
+        q = rng.normal(size=(120, 6, 4))
+        walk = np.stack([np.linspace(0, 9, 120), np.full(120, np.pi / 2 - 1e-3),
+                         np.linspace(0, -7, 120)], -1)
+        q[:, 0] = [Euler(w, order).to_quaternion() for w in walk]
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        start = np.array([Quaternion(x).to_euler(order) for x in q[0]])
+        got = core.euler_values(q, order, start)
+        ref = np.empty_like(got)
+        for j in range(q.shape[1]):
+            prev = Quaternion(q[0, j]).to_euler(order)
+            for n in range(len(q)):
+                prev = Quaternion(q[n, j]).to_euler(order, prev)
+                ref[n, j] = prev
+        back = core.euler_to_quaternions(got, order)
+        out[order] = float(np.abs(got - ref)[:, 1:].max())
+        # 1e-3 rad from gimbal lock the outer angles amplify mathutils' float32 by ~1000.
+        out[f"{order}_gimbal"] = float(np.abs(got - ref)[:, 0].max())
+        out[f"{order}_back"] = float(np.minimum(np.abs(back - q), np.abs(back + q)).max())
+    return out
+
+
 def _op_error(**kw: Any) -> str:
     """The operator's error report (bpy.ops raises it as RuntimeError for scripts)."""
     try:
@@ -458,6 +490,8 @@ def main(argv: list[str]) -> int:
             report["steps"]["tls"] = tls(cfg)
         elif step == "replay":
             report["steps"].setdefault("replay", []).append(replay(cfg, scene, out_dir))
+        elif step == "euler":
+            report["steps"]["euler"] = euler_check()
         elif step == "errors":
             report["steps"]["errors"] = errors(cfg)
     report["before"] = before

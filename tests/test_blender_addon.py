@@ -157,7 +157,7 @@ def session(blender_python: str, server, tls_front, shared_data: Path,  # type: 
             tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One Blender session through every step; returns its report, the output folder and
     the server's stop count before and after."""
-    steps = ["inbetween", "move_key", "panel", "cancel", "errors", "rig"]
+    steps = ["inbetween", "move_key", "panel", "cancel", "errors", "rig", "euler"]
     tls = {}
     if tls_front is not None:
         steps.append("tls")
@@ -260,6 +260,19 @@ def test_tls_and_bearer_token(session) -> None:  # type: ignore[no-untyped-def]
     assert t["describe_no_token"].startswith("UNAUTHENTICATED"), t
     assert "unreachable" in t["describe_plaintext"] or "UNAVAILABLE" in t["describe_plaintext"]
     assert "CA file /nonexistent.pem" in t["missing_ca"]
+
+
+def test_euler_conversion_equals_mathutils(session) -> None:  # type: ignore[no-untyped-def]
+    """The vectorized port of Blender's quaternion -> compatible Euler conversion gives what
+    ``mathutils`` gives frame by frame (float32 there: up to ~2e-5 rad near gimbal lock), and
+    converts back to the same rotations."""
+    e = session["report"]["steps"]["euler"]
+    for order in ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"):
+        assert e[order] < 1e-4, (order, e[order])
+        # Near gimbal lock mathutils' float32 is ill-conditioned; a wrong branch or turn
+        # would be off by radians.
+        assert e[f"{order}_gimbal"] < 5e-3, (order, e[f"{order}_gimbal"])
+        assert e[f"{order}_back"] < 1e-12, (order, e[f"{order}_back"])
 
 
 def test_errors_are_one_line_reports(session) -> None:  # type: ignore[no-untyped-def]

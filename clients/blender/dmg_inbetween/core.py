@@ -613,33 +613,32 @@ def _euler_pair(q: np.ndarray, order: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _compatible(e: np.ndarray, old: np.ndarray) -> np.ndarray:
-    """Blender's ``compatible_eul`` (4.x): ``e (J, 3)`` moved by whole turns next to
-    ``old (J, 3)``."""
-    e = e.copy()
+    """Blender's ``compatible_eul`` (4.x): ``e (..., 3)`` moved by whole turns next to
+    ``old`` (broadcast against ``e``)."""
+    d = e - old
+    turns = np.where(np.abs(d) > np.pi, np.sign(d) * np.floor(np.abs(d) / (2 * np.pi) + 0.5),
+                     0.0)
+    e = e - turns * (2 * np.pi)
     d = e - old
     big = np.abs(d) > np.pi
-    e[big] -= np.sign(d[big]) * np.floor(np.abs(d[big]) / (2 * np.pi) + 0.5) * (2 * np.pi)
-    d = e - old
     small = np.abs(d) < np.pi / 2
-    for a in range(3):  # one axis over 180 degrees while the others are under 90
-        one = (np.abs(d[:, a]) > np.pi) & small[:, (a + 1) % 3] & small[:, (a + 2) % 3]
-        e[one, a] -= np.sign(d[one, a]) * 2 * np.pi
-    return e
+    # One axis over 180 degrees while the other two are under 90: one more turn on it.
+    one = big & np.roll(small, 1, axis=-1) & np.roll(small, 2, axis=-1)
+    return e - np.where(one, np.sign(d) * 2 * np.pi, 0.0)
 
 
 def euler_values(q: np.ndarray, order: str, start: np.ndarray) -> np.ndarray:
     """Quaternions ``(N, J, 4)`` as Euler angles ``(N, J, 3)`` radians in ``order``, each
     frame compatible with the previous one (from ``start (J, 3)``), as ``mathutils``'
     ``to_euler(order, compat)`` does frame by frame; the loop runs over frames, each step
-    over all joints."""
-    e1, e2 = _euler_pair(q, order)
-    out = np.empty_like(e1)
+    over both solutions of all joints."""
+    both = np.stack(_euler_pair(q, order), axis=1)  # (N, 2, J, 3)
+    out = np.empty((len(q),) + both.shape[2:])
     prev = start
     for n in range(len(q)):
-        a = _compatible(e1[n], prev)
-        b = _compatible(e2[n], prev)
-        pick_b = np.abs(a - prev).sum(-1) > np.abs(b - prev).sum(-1)
-        prev = np.where(pick_b[:, None], b, a)
+        ab = _compatible(both[n], prev)
+        dist = np.abs(ab - prev).sum(-1)  # (2, J)
+        prev = np.where((dist[0] > dist[1])[:, None], ab[1], ab[0])
         out[n] = prev
     return out
 
