@@ -15,7 +15,9 @@ the modal operator's loop runs without a window (a timer tick every 10 ms runs o
 - ``longest step``: the longest main-thread tick, i.e. the longest the UI is blocked
   (target <= 50 ms);
 - ``main thread``: the ticks' total work (writing the pairs into the action);
-- ``server``: the server's compute time for the call (its summary);
+- ``server``: the server's compute time for the call (its summary); ``fill - server`` is
+  the add-on's latency beyond the server's work in the same call (the fill target depends on
+  the server's speed, which on a shared machine varies several-fold from run to run);
 - ``client``: the Python client's time to receive the same request's last pair, measured
   right after (the baseline: the server's work and the network); ``fill - client`` is the
   add-on's own cost.
@@ -173,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"replay (whole stream queued, then written by the timer steps): {totals} ms for "
           f"{replays[0]['pairs']} pairs, median {per_pair * 1e3:.1f} ms per pair; longest "
           f"step {longest * 1e3:.1f} ms")
+    late = [r["fill_s"] - (r["server_compute_s"] or 0.0) for r in timed]
+    print(f"fill - server compute (same call: the add-on's latency after the server's work): "
+          f"median {statistics.median(late) * 1e3:.1f} ms, max {max(late) * 1e3:.1f} ms")
     print(f"add-on's own cost (fill - client): median {statistics.median(over) * 1e3:.1f} ms; "
           f"main-thread work per pair: median "
           f"{statistics.median(r['busy_s'] / r['pairs'] for r in timed) * 1e3:.1f} ms")
