@@ -809,12 +809,6 @@ def pairs_writer(obj: bpy.types.Object, plan_: Plan, pairs: Sequence[pb.PairResu
         yield written
 
 
-def write_pair(obj: bpy.types.Object, plan_: Plan, pair: pb.PairResult, header_fps: float
-               ) -> int:
-    """:func:`pairs_writer` for one pair in one go; returns the number of keys written."""
-    return sum(pairs_writer(obj, plan_, [pair], header_fps))
-
-
 # --------------------------------------------------------------------------------------------
 # The job: stream on a background thread, write on the main thread
 
