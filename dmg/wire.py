@@ -217,6 +217,7 @@ def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
             raise invalid(f"options.labels[{key}]", "list at least one allowed value")
         out.labels[key] = values
     out.exclude_clips = list(opts.exclude_clips)
+    out.bypass_cache = bool(opts.bypass_cache)
     return out
 
 
@@ -318,6 +319,7 @@ def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
     for key, values in options.labels.items():
         msg.labels[key].values.extend(values)
     msg.exclude_clips.extend(options.exclude_clips)
+    msg.bypass_cache = bool(options.bypass_cache)
     return msg
 
 
@@ -344,6 +346,7 @@ def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
         blend_distance_m=float(d.blend_distance_m),
         clips_used=list(d.clips_used),
         stop_reason=d.stop_reason,
+        cached=bool(d.cached),
     )
 
 
@@ -366,6 +369,7 @@ def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
         blend_distance_m=msg.blend_distance_m,
         clips_used=tuple(msg.clips_used),
         stop_reason=msg.stop_reason,
+        cached=msg.cached,
     )
 
 

@@ -38,6 +38,9 @@ class PairDiagnostics:
     # "node_limit" (the per-call node cap, from the memory budget, ended it: best effort) or
     # "cancelled".
     stop_reason: str = ""
+    # Taken from a server's pair cache (dmg_server), not computed by this call: the frames are
+    # bit-identical to a computed pair's, the other fields those of the call that computed it.
+    cached: bool = False
 
     @property
     def best_effort(self) -> bool:

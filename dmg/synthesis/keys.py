@@ -44,7 +44,7 @@ from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestErro
 
 # The keys each level of a keys file may hold.
 TOP_KEYS = ("keyframes", "options")
-OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips")
+OPTION_KEYS = ("k", "b", "max_iterations", "seed", "labels", "exclude_clips", "bypass_cache")
 KEYFRAME_KEYS = ("time_s", "clip", "frame", "pose", "placement")
 PLACEMENT_KEYS = ("x_m", "z_m", "heading_deg", "heading_rad")
 POSE_KEYS = ("root_position_m", "local_rotations_wxyz")
@@ -173,6 +173,9 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
     exclude = o.get("exclude_clips", [])
     if not isinstance(exclude, list):
         raise RequestError("options.exclude_clips", "must be a list of clip names")
+    bypass = o.get("bypass_cache", False)
+    if not isinstance(bypass, bool):
+        raise RequestError("options.bypass_cache", "must be true or false")
     return SynthesisOptions(
         k=_integer(o, "k", "options", defaults.k),
         b=_integer(o, "b", "options", defaults.b),
@@ -180,6 +183,7 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
         seed=_integer(o, "seed", "options", defaults.seed),
         labels={str(a): [str(v) for v in vs] for a, vs in labels.items()},
         exclude_clips=[str(c) for c in exclude],
+        bypass_cache=bypass,
     )
 
 
@@ -234,6 +238,8 @@ def keyframes_to_json(
             "labels": options.labels,
             "exclude_clips": options.exclude_clips,
         }
+        if options.bypass_cache:
+            res["options"]["bypass_cache"] = True
     return res
 
 

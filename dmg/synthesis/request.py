@@ -70,7 +70,8 @@ class SynthesisOptions:
     these defaults are the only ones (keys files, wire and CLI take theirs from here).
     labels: restrict the search to clips with these label values, e.g.
     ``{"content": ["walk"]}``. seed: tie-breaking; the same request and seed give identical
-    frames. exclude_clips: clips not to use."""
+    frames. exclude_clips: clips not to use. bypass_cache: compute every pair even where a
+    server holds it in its pair cache (the frames are the same either way; for timing)."""
 
     k: int = 16
     b: int = 4
@@ -78,6 +79,7 @@ class SynthesisOptions:
     labels: dict[str, list[str]] = field(default_factory=dict)
     seed: int = 0
     exclude_clips: list[str] = field(default_factory=list)
+    bypass_cache: bool = False
 
 
 class RequestError(ValueError):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -464,6 +464,7 @@ def synthesize(
     stop_event: threading.Event | None = None,
     params: SearchParams | None = None,
     skeleton: Skeleton | None = None,
+    pairs: Collection[int] | None = None,
 ) -> Iterator[Segment]:
     """Yield one :class:`Segment` per keyframe pair, as each resolves (see module doc).
 
@@ -476,13 +477,22 @@ def synthesize(
 
     skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
     lengths; default the database's). The output is on the first key's skeleton.
+
+    pairs: compute only these pair indices (the others are skipped, not yielded); each is
+    bit-identical to the same pair of a full run, since a pair depends only on its own two
+    keys, the first key's skeleton, the options and its index (its random generator is
+    seeded by ``[seed, index]``). A server's pair cache relies on this
+    (:mod:`dmg.synthesis.cache`). Default: every pair.
     """
     options = options or SynthesisOptions()
     validate(db, keyframes, options, skeleton=skeleton)
     plan = _resolve(db, keyframes, options, params, skeleton)
+    wanted = None if pairs is None else frozenset(int(p) for p in pairs)
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
+        if wanted is not None and i not in wanted:
+            continue
         t0 = time.perf_counter()
         res = _solve_pair(db, plan, i, stop_event)
         if stop_event is not None and stop_event.is_set():

@@ -156,7 +156,7 @@ class LabelFilter(_message.Message):
     def __init__(self, values: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class SynthesisOptions(_message.Message):
-    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips")
+    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips", "bypass_cache")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -170,13 +170,15 @@ class SynthesisOptions(_message.Message):
     LABELS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     EXCLUDE_CLIPS_FIELD_NUMBER: _ClassVar[int]
+    BYPASS_CACHE_FIELD_NUMBER: _ClassVar[int]
     k: int
     b: int
     max_iterations: int
     labels: _containers.MessageMap[str, LabelFilter]
     seed: int
     exclude_clips: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ...) -> None: ...
+    bypass_cache: bool
+    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ..., bypass_cache: _Optional[bool] = ...) -> None: ...
 
 class SynthesizeRequest(_message.Message):
     __slots__ = ("keyframes", "options", "pose_skeleton")
@@ -189,7 +191,7 @@ class SynthesizeRequest(_message.Message):
     def __init__(self, keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., options: _Optional[_Union[SynthesisOptions, _Mapping]] = ..., pose_skeleton: _Optional[_Union[Skeleton, _Mapping]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
-    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason")
+    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason", "cached")
     PAIR_INDEX_FIELD_NUMBER: _ClassVar[int]
     CONNECTED_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -207,6 +209,7 @@ class PairDiagnostics(_message.Message):
     BLEND_DISTANCE_M_FIELD_NUMBER: _ClassVar[int]
     CLIPS_USED_FIELD_NUMBER: _ClassVar[int]
     STOP_REASON_FIELD_NUMBER: _ClassVar[int]
+    CACHED_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     connected: bool
     iterations: int
@@ -224,7 +227,8 @@ class PairDiagnostics(_message.Message):
     blend_distance_m: float
     clips_used: _containers.RepeatedScalarFieldContainer[str]
     stop_reason: str
-    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ...) -> None: ...
+    cached: bool
+    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ..., cached: _Optional[bool] = ...) -> None: ...
 
 class DiagnosticValue(_message.Message):
     __slots__ = ("number_value", "int_value", "bool_value", "string_value")

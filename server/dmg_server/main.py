@@ -35,7 +35,8 @@ from dmg import __version__
 from dmg.index import Database
 from dmg.io import datasets
 from dmg_server.limits import Limits
-from dmg_server.service import start_server
+from dmg_server.metrics import configure_logging, enable_otel
+from dmg_server.service import DEFAULT_CACHE_MB, start_server
 
 log = logging.getLogger("dmg.server")
 
@@ -144,6 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a worker keeping this much private memory over its start after a "
                           f"job is replaced by a fresh one; 0 never (default {d.recycle_mb:g})")
     p.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING (default INFO)")
+    obs = p.add_argument_group("observability and cache (README \"Observability\")")
+    obs.add_argument("--metrics-port", type=int, default=None,
+                     help="serve Prometheus metrics at http://HOST:PORT/metrics, HOST the "
+                          "--host address (default: off)")
+    obs.add_argument("--log-format", choices=("text", "json"), default="text",
+                     help="log lines as text or as one JSON object each (default text)")
+    obs.add_argument("--otel", action="store_true",
+                     help="trace calls with OpenTelemetry (needs opentelemetry-sdk and "
+                          "opentelemetry-instrumentation-grpc; configure with OTEL_* variables)")
+    obs.add_argument("--cache-mb", type=float, default=DEFAULT_CACHE_MB,
+                     help="bound of the pair cache, MiB; 0 turns it off "
+                          f"(default {DEFAULT_CACHE_MB:g})")
     return p
 
 
@@ -180,15 +193,19 @@ def install_signal_handlers(stop: threading.Event) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(args.log_level, args.log_format)
+    if args.otel:
+        try:
+            enable_otel()
+        except RuntimeError as e:
+            log.error("%s", e)
+            return 2
     stop = threading.Event()
     install_signal_handlers(stop)
     try:
         rs = start_server(
             args.port, host=args.host, workers=max(1, args.workers), limits=limits_of(args),
+            cache_mb=args.cache_mb, metrics_port=args.metrics_port,
         )
     except OSError as e:
         log.error("%s", e)

@@ -18,6 +18,7 @@ of 10 s at 30 fps on 21 joints is ~0.1 MiB, USD chunks are 1 MiB.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import functools
 import importlib.util
@@ -41,9 +42,11 @@ from grpc_status import rpc_status
 
 from dmg import wire
 from dmg.index import Database
+from dmg.synthesis.cache import CachedPair, PairCache, pair_keys
 from dmg.v1 import dmg_pb2 as pb
 from dmg.wire import ParsedRequest, RequestProblem
 from dmg_server.limits import Admission, Call, Limits, Refused
+from dmg_server.metrics import CallRecord, ServerMetrics
 from dmg_server.workers import (
     Done,
     ExportJob,
@@ -55,6 +58,7 @@ from dmg_server.workers import (
     WorkerCrashed,
     WorkerPool,
     trim_memory,
+    warmup_keys,
 )
 
 log = logging.getLogger(__name__)
@@ -65,6 +69,7 @@ FIELD_METADATA_KEY = "dmg-field"  # the field in trailing metadata, for clients 
 _USD_FORMATS = {pb.USD_FORMAT_UNSPECIFIED: "usdc", pb.USD_FORMAT_USDC: "usdc",
                 pb.USD_FORMAT_USDA: "usda"}
 
+DEFAULT_CACHE_MB = 128.0  # pair cache bound (dmg-server --cache-mb): ~5,000 pairs of 2 s
 WATCHDOG_S = 0.01  # how often time limits and worker backstops are checked
 TRIM_EVERY_S = 1.0  # at most this often the parent's heap is trimmed after large calls
 # Rough peak bytes per joint and frame of one call in its worker (segments, the concatenated
@@ -174,13 +179,16 @@ class DmgServicer:
     ``db`` and ``pool`` are set by :meth:`attach` once loading finishes; until then every call
     answers UNAVAILABLE (and health says NOT_SERVING). ``limits`` (:mod:`dmg_server.limits`)
     bound every call; a watchdog thread applies the time limits and the pool's backstops.
+    ``cache_mb``: the pair cache's bound (0: off); ``metrics`` counts and logs every call.
     """
 
-    def __init__(self, limits: Limits) -> None:
+    def __init__(self, limits: Limits, cache_mb: float = 0.0) -> None:
         self.db: Database | None = None
         self.pool: WorkerPool | None = None
         self.limits = limits
         self.admission = Admission(limits)
+        self.cache = PairCache(int(max(0.0, cache_mb) * 2**20))
+        self.metrics = ServerMetrics(self)
         self._describe: dict[bool, pb.DescribeDatabaseResponse] = {}
         self._stop = threading.Event()
         self._watchdog = threading.Thread(target=self._watch, name="dmg-watchdog", daemon=True)
@@ -199,6 +207,20 @@ class DmgServicer:
             omit: wire.describe_database(db, omit_clips=omit) for omit in (False, True)
         }
         self.db, self.pool = db, pool
+
+    def warm_up(self, db: Database) -> None:
+        """Run this process's part of a call once (the wire conversion and checks, the
+        header) on the workers' warm-up keys, so the first real call finds those code paths
+        warm too."""
+        try:
+            request = pb.SynthesizeRequest(
+                keyframes=[wire.keyframe_to_proto(k) for k in warmup_keys(db)]
+            )
+            parsed = wire.parse_request(db, request)
+            check_size(db, parsed, "", self.limits)
+            self._header(db, parsed).SerializeToString()
+        except Exception:  # noqa: BLE001 - only the first call's speed depends on it
+            log.exception("warm-up of the server process failed")
 
     def drain(self) -> None:
         """Refuse new calls (UNAVAILABLE); calls in flight go on."""
@@ -236,25 +258,28 @@ class DmgServicer:
     def DescribeDatabase(
         self, request: pb.DescribeDatabaseRequest, context: grpc.ServicerContext
     ) -> pb.DescribeDatabaseResponse:
-        self._ready(context)
-        return self._describe[bool(request.omit_clips)]
+        with self.metrics.call("DescribeDatabase", context):
+            self._ready(context)
+            return self._describe[bool(request.omit_clips)]
 
     def Synthesize(
         self, request: pb.SynthesizeRequest, context: grpc.ServicerContext
     ) -> Iterator[Response]:
-        yield from self._stream(request, context, "")
+        with self.metrics.call("Synthesize", context) as rec:
+            yield from self._stream(request, context, "", rec)
 
     def ExportUsd(
         self, request: pb.ExportUsdRequest, context: grpc.ServicerContext
     ) -> Iterator[Response]:
-        self._ready(context)
-        if importlib.util.find_spec("pxr") is None:
-            _abort_code(context, grpc.StatusCode.UNIMPLEMENTED,
-                        "USD export is not available: the usd-core package (pxr) is missing")
-        fmt = _USD_FORMATS.get(request.format)
-        if fmt is None:
-            _abort(context, wire.invalid("format", f"unknown UsdFormat {request.format}"))
-        yield from self._stream(request, context, fmt)
+        with self.metrics.call("ExportUsd", context) as rec:
+            self._ready(context)
+            if importlib.util.find_spec("pxr") is None:
+                _abort_code(context, grpc.StatusCode.UNIMPLEMENTED,
+                            "USD export is not available: the usd-core package (pxr) is missing")
+            fmt = _USD_FORMATS.get(request.format)
+            if fmt is None:
+                _abort(context, wire.invalid("format", f"unknown UsdFormat {request.format}"))
+            yield from self._stream(request, context, fmt, rec)
 
     # ---- streaming -------------------------------------------------------------------------
     def _stream(
@@ -262,14 +287,17 @@ class DmgServicer:
         request: pb.SynthesizeRequest | pb.ExportUsdRequest,
         context: grpc.ServicerContext,
         fmt: str,
+        rec: CallRecord,
     ) -> Iterator[Response]:
         # A generator, so that everything it takes is given back in its `finally`: grpc runs it
         # on first `next()` and closes it when the call ends. `fmt` is set for ExportUsd only.
         db, pool = self._ready(context)
+        rec.expired = lambda: (context.time_remaining() or 1.0) <= 0
         try:
             call = self.admission.admit(context.peer(), _end_rpc(context))
         except Refused as r:
             _abort_code(context, r.code, r.message)
+        rec.ended = lambda: call.ended[0] if call.ended is not None else None
         # Released also when grpc ends the call without closing this generator soon.
         context.add_callback(lambda: self.admission.release(call))
         try:
@@ -278,6 +306,11 @@ class DmgServicer:
                 budget, frames = check_size(db, parsed, fmt, self.limits)
             except RequestProblem as p:
                 _abort(context, p)
+            rec.keys, rec.pairs = len(parsed.keyframes), len(parsed.keyframes) - 1
+            cached = self._lookup(db, parsed) if not fmt else None
+            if cached is not None and cached.hits:
+                # Only the pairs to compute weigh on the worker (and on the express lane).
+                budget = budget * len(cached.missing) // max(1, rec.pairs)
             lim = self.limits
             express = not fmt and budget <= lim.express_budget and frames <= lim.express_frames
             try:
@@ -288,12 +321,62 @@ class DmgServicer:
             if isinstance(request, pb.ExportUsdRequest):
                 spec = ExportJob(parsed.keyframes, parsed.options, parsed.skeleton, fmt)
             else:
-                spec = SynthesizeJob(parsed.keyframes, parsed.options, parsed.skeleton)
+                spec = SynthesizeJob(
+                    parsed.keyframes, parsed.options, parsed.skeleton,
+                    pairs=cached.missing if cached is not None and cached.hits else None,
+                    cache=cached is not None,
+                )
                 yield from _hand_over(context, call,
                                       pb.SynthesizeResponse(header=self._header(db, parsed)))
-            yield from self._run(context, call, pool, spec)
+            if cached is not None and not cached.missing:
+                yield from self._serve_cached(context, call, spec, cached, rec)
+            else:
+                yield from self._run(context, call, pool, spec, rec, cached)
         finally:
             self.admission.release(call)
+
+    # ---- pair cache ------------------------------------------------------------------------
+    def _lookup(self, db: Database, parsed: ParsedRequest) -> _CacheLookup | None:
+        """The request's pairs in the cache; None when the cache is off or bypassed."""
+        n_pairs = len(parsed.keyframes) - 1
+        if not self.cache.enabled:
+            return None
+        if parsed.options.bypass_cache:
+            self.cache.count_bypassed(n_pairs)
+            return None
+        keys = pair_keys(db, parsed.keyframes, parsed.options, parsed.skeleton)
+        hits: dict[int, CachedPair] = {}
+        for i, key in enumerate(keys):
+            hit = self.cache.get(key)
+            if hit is not None:
+                hits[i] = hit
+        return _CacheLookup(keys, hits, tuple(i for i in range(n_pairs) if i not in hits))
+
+    def _serve_cached(
+        self, context: grpc.ServicerContext, call: Call, spec: JobSpec, cached: _CacheLookup,
+        rec: CallRecord,
+    ) -> Iterator[Response]:
+        """Every pair is cached: stream them and the summary without a worker."""
+        yield from self._cached_until(context, call, cached, len(cached.keys), rec)
+        summary = JobSummary(pair_count=0, unconnected=(), frame_count=0, compute_time_s=0.0,
+                             stopped=False)
+        yield from _hand_over(context, call, _summary(spec, cached.merged(summary), 0.0))
+
+    def _cached_until(
+        self, context: grpc.ServicerContext, call: Call, cached: _CacheLookup, stop: int,
+        rec: CallRecord,
+    ) -> Iterator[Response]:
+        """Stream the cached pairs before pair ``stop`` not streamed yet, in pair order."""
+        while cached.next_hit < stop:
+            i = cached.next_hit
+            cached.next_hit += 1
+            hit = cached.hits.get(i)
+            if hit is None:
+                continue
+            rec.cached += 1
+            rec.connected += int(hit.connected)
+            self.metrics.first_pair(rec)
+            yield from _hand_over(context, call, hit.data)
 
     @staticmethod
     def _header(db: Database, parsed: ParsedRequest) -> pb.SynthesisHeader:
@@ -306,7 +389,8 @@ class DmgServicer:
         )
 
     def _run(
-        self, context: grpc.ServicerContext, call: Call, pool: WorkerPool, spec: JobSpec
+        self, context: grpc.ServicerContext, call: Call, pool: WorkerPool, spec: JobSpec,
+        rec: CallRecord, cached: _CacheLookup | None = None,
     ) -> Iterator[Response]:
         job = None
         try:
@@ -317,20 +401,30 @@ class DmgServicer:
             if job is None:
                 _check_ended(context, call)
                 return  # the caller went away while queued
+            self.metrics.queued(rec)
             call.job = job
             context.add_callback(job.cancel)
             if call.ended is not None:
                 job.cancel()
+            if cached is not None:  # the cached pairs before the first one to compute
+                yield from self._cached_until(context, call, cached, cached.missing[0], rec)
             for ev in job.events(stop=lambda: call.ended is not None):
                 if isinstance(ev, Streamed):
+                    if ev.pair_index >= 0:
+                        self._computed_pair(ev, rec, cached)
+                        self.metrics.first_pair(rec)
                     yield from _hand_over(context, call, ev.data)  # serialized by the worker
+                    if cached is not None and ev.pair_index >= 0:
+                        nxt = cached.next_missing(ev.pair_index)
+                        yield from self._cached_until(context, call, cached, nxt, rec)
                 elif isinstance(ev, Failed):
                     _abort(context, RequestProblem(grpc.StatusCode[ev.code], ev.field, ev.problem))
                 elif isinstance(ev, Done):
                     if ev.summary.stopped:
                         break
+                    summary = ev.summary if cached is None else cached.merged(ev.summary)
                     yield from _hand_over(context, call,
-                                          _summary(spec, ev.summary, job.queue_time_s))
+                                          _summary(spec, summary, job.queue_time_s))
             _check_ended(context, call)
         except WorkerCrashed as e:
             if job is not None and job.cancel_time is not None and e.code == "INTERNAL":
@@ -348,6 +442,40 @@ class DmgServicer:
         finally:
             if job is not None:
                 job.cancel()  # no-op if it ended; stops the worker if the stream was abandoned
+
+
+    def _computed_pair(self, ev: Streamed, rec: CallRecord, cached: _CacheLookup | None) -> None:
+        rec.connected += int(ev.connected)
+        self.metrics.pair_seconds.observe(ev.compute_s)
+        if cached is not None and ev.cached is not None:
+            self.cache.put(cached.keys[ev.pair_index],
+                           CachedPair(ev.cached, ev.connected, ev.frames))
+
+
+@dataclass
+class _CacheLookup:
+    """A request's pairs in the pair cache: ``keys`` per pair, the ``hits`` by pair index and
+    the pairs to compute (``missing``, ascending); ``next_hit`` the first pair index not yet
+    streamed from the cache."""
+
+    keys: list[bytes]
+    hits: dict[int, CachedPair]
+    missing: tuple[int, ...]
+    next_hit: int = 0
+
+    def next_missing(self, after: int) -> int:
+        """The first pair to compute after pair ``after`` (the pair count if none)."""
+        j = bisect.bisect_right(self.missing, after)
+        return self.missing[j] if j < len(self.missing) else len(self.keys)
+
+    def merged(self, s: JobSummary) -> JobSummary:
+        """The job's summary with the cached pairs counted in."""
+        hits = self.hits.values()
+        unconnected = set(s.unconnected) | {i for i, h in self.hits.items() if not h.connected}
+        return replace(
+            s, pair_count=s.pair_count + len(self.hits), unconnected=tuple(sorted(unconnected)),
+            frame_count=s.frame_count + sum(h.frames for h in hits),
+        )
 
 
 def _hand_over(context: grpc.ServicerContext, call: Call, msg: Response) -> Iterator[Response]:
@@ -456,9 +584,13 @@ class RunningServer:
     health: health.HealthServicer
     workers: int
     pool: WorkerPool | None = None
+    metrics_port: int | None = None
 
-    def load(self, index_path: str | Path, db: Database | None = None) -> None:
-        """Open the index (in this process and in every worker), then report SERVING."""
+    def load(self, index_path: str | Path, db: Database | None = None, *,
+             warm: bool = True) -> None:
+        """Open the index (in this process and in every worker), let every worker run a
+        warm-up synthesis (``warm``; off only to measure what it saves, bench/warm.py), then
+        report SERVING."""
         t0 = time.perf_counter()
         db = db if db is not None else Database.load(index_path)
         lim = self.servicer.limits
@@ -467,10 +599,13 @@ class RunningServer:
             max_job_bytes=int(lim.max_call_mb * 2**20), express=lim.express_workers,
             bulk_nice=lim.bulk_nice,
             recycle_bytes=int(lim.recycle_mb * 2**20) if lim.recycle_mb > 0 else None,
+            warm=warm,
         )
         if not self.pool.wait_ready(timeout=600):
             raise RuntimeError("workers did not start within 600 s")
         self.servicer.attach(db, self.pool)
+        if warm:
+            self.servicer.warm_up(db)
         for name in ("", SERVICE_NAME):
             self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info(
@@ -490,6 +625,7 @@ class RunningServer:
             time.sleep(0.02)
         self.server.stop(max(0.0, t_end - time.monotonic())).wait()
         self.servicer.close()
+        self.servicer.metrics.close()
         if self.pool is not None:
             self.pool.close()
 
@@ -538,10 +674,15 @@ def start_server(
     max_concurrent: int | None = None,
     threads: int | None = None,
     limits: Limits | None = None,
+    cache_mb: float = DEFAULT_CACHE_MB,
+    metrics_port: int | None = None,
 ) -> RunningServer:
     """Start listening (health NOT_SERVING, calls UNAVAILABLE) before anything is loaded;
     call :meth:`RunningServer.load` next. ``port=0`` picks a free port. ``limits`` bound the
-    calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry."""
+    calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry.
+    ``cache_mb``: the pair cache's bound in MiB (0: off). ``metrics_port``: serve Prometheus
+    metrics over HTTP on ``host`` at that port (0: any free one; None: not served; the port
+    is :attr:`RunningServer.metrics_port`)."""
     limits = limits or Limits(max_concurrent=0)
     mc = max_concurrent or limits.max_concurrent or 2 * workers
     limits = replace(limits, max_concurrent=mc).resolved(workers)
@@ -563,7 +704,14 @@ def start_server(
     except OSError:
         server.stop(None)
         raise
-    servicer = DmgServicer(limits)
+    servicer = DmgServicer(limits, cache_mb)
+    bound_metrics = None
+    if metrics_port is not None:
+        try:
+            bound_metrics = servicer.metrics.serve(metrics_port, host)
+        except OSError as e:
+            server.stop(None)
+            raise OSError(f"cannot serve metrics on {host}:{metrics_port}: {e}") from None
     server.add_generic_rpc_handlers((_handlers(servicer),))
     health_servicer = health.HealthServicer(experimental_non_blocking=True)
     for name in ("", SERVICE_NAME):
@@ -574,7 +722,8 @@ def start_server(
     )
     server.start()
     log.info("listening on %s:%d (not serving until the database is loaded)", host, bound)
-    return RunningServer(server, bound, servicer, health_servicer, workers)
+    return RunningServer(server, bound, servicer, health_servicer, workers,
+                         metrics_port=bound_metrics)
 
 
 @contextlib.contextmanager
@@ -585,10 +734,12 @@ def _running_server(
     workers: int = 2,
     max_concurrent: int | None = None,
     limits: Limits | None = None,
+    cache_mb: float = DEFAULT_CACHE_MB,
+    metrics_port: int | None = None,
 ) -> Iterator[RunningServer]:
     """A loaded server on ``127.0.0.1:port`` for the duration of the block (tests, benches)."""
     rs = start_server(port, host="127.0.0.1", workers=workers, max_concurrent=max_concurrent,
-                      limits=limits)
+                      limits=limits, cache_mb=cache_mb, metrics_port=metrics_port)
     try:
         rs.load(index_path)
         yield rs

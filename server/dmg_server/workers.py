@@ -40,8 +40,11 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import NoReturn, TypedDict
 
+import numpy as np
+
 from dmg import wire
 from dmg.index import Database
+from dmg.index.store import STORE_ARRAYS
 from dmg.io.usd import export_usd_bytes
 from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import Keyframe, RequestError, Segment, SynthesisOptions, concatenate, synthesize
@@ -51,6 +54,10 @@ log = logging.getLogger(__name__)
 
 RECYCLE_IDLE_S = 2.0  # idle this long and still large: the worker is replaced (recycle_bytes)
 CHUNK_BYTES = 1 << 20  # USD export chunk size (1 MiB), well under the message size limit
+PAGE_BYTES = 4096
+# Index bytes a worker pages in at start (touch_index_pages): every array of dataset 2
+# (~220 MB); a 10 M-frame index beyond it is paged in by its jobs.
+WARM_TOUCH_BYTES = 1 << 30
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -60,11 +67,15 @@ _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 @dataclass(frozen=True)
 class SynthesizeJob:
-    """Stream the frames of every pair (``SynthesizeResponse.pair``)."""
+    """Stream the frames of every pair (``SynthesizeResponse.pair``), or of ``pairs`` only
+    (the others are in the server's pair cache). ``cache``: also send each pair's message
+    as the cache keeps it (:attr:`Streamed.cached`)."""
 
     keyframes: list[Keyframe]
     options: SynthesisOptions
     skeleton: Skeleton | None
+    pairs: tuple[int, ...] | None = None
+    cache: bool = False
 
 
 @dataclass(frozen=True)
@@ -102,18 +113,29 @@ class Cancel:
 
 @dataclass(frozen=True)
 class Ready:
-    """Worker -> parent: the index is mapped, jobs may come."""
+    """Worker -> parent: the index is mapped and a warm-up synthesis ran (``warmup_ms``
+    milliseconds, 0 if it failed), jobs may come."""
 
     pid: int
+    warmup_ms: float = 0.0
 
 
 @dataclass(frozen=True)
 class Streamed:
     """Worker -> parent: one response message of the job, already serialized (so the parent
-    does not spend its GIL re-encoding frames)."""
+    does not spend its GIL re-encoding frames). For a pair of a Synthesize job:
+    ``pair_index``, ``connected``, ``frames`` (frames it adds) and, when the job asked for it,
+    ``cached``: the same message as the pair cache serves it (``cached`` set, compute time 0),
+    and ``compute_s``, the seconds it took.
+    """
 
     job_id: int
     data: bytes
+    pair_index: int = -1
+    connected: bool = False
+    frames: int = 0
+    cached: bytes | None = None
+    compute_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -196,7 +218,8 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def _worker_main(
-    index_path: str, slot: int, conn: Connection, ctrl: Connection, nice: int = 0
+    index_path: str, slot: int, conn: Connection, ctrl: Connection, nice: int = 0,
+    warm: bool = True,
 ) -> None:
     # The parent decides when workers stop (after draining), not the terminal's signals.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -209,13 +232,10 @@ def _worker_main(
     # checks only the header sum and the invariants, instead of hashing (and paging in) the
     # whole index again at every start and every recycle.
     db = Database.load(index_path, verify=False)
-    try:
-        db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
-    except Exception:  # noqa: BLE001 - a worker without a warm tree still works
-        log.exception("prewarming the kd-tree failed")
+    warmup_ms = warm_up(db) if warm else 0.0
     state = _WorkerState()
     threading.Thread(target=_control_loop, args=(ctrl, state), daemon=True).start()
-    conn.send(Ready(os.getpid()))
+    conn.send(Ready(os.getpid(), warmup_ms))
     while True:
         try:
             msg: ToWorker = conn.recv()
@@ -238,6 +258,62 @@ def _worker_main(
             with state.lock:
                 state.job_id, state.stop = None, None
                 state.cancelled.discard(msg.job_id)
+
+
+def warmup_keys(db: Database) -> list[Keyframe]:
+    """Three keys about 1 s apart on the database's longest clip (fewer if it is shorter):
+    a small real request that every index has."""
+    lengths = db.clip_stops - db.clip_starts
+    c = int(lengths.argmax())
+    n = int(lengths[c])
+    step = max(1, min(round(float(db.fps)), (n - 1) // 2))
+    frames = sorted({min(n - 1, i * step) for i in range(3)})
+    return [Keyframe(time_s=f / float(db.fps), clip=db.clip_names[c], frame=f) for f in frames]
+
+
+def touch_index_pages(db: Database, budget_bytes: int = WARM_TOUCH_BYTES) -> int:
+    """Read one byte of every page of the memory-mapped per-frame arrays, up to
+    ``budget_bytes`` in all (larger arrays are left to fault in on use); bytes touched.
+
+    A fresh process maps the index but has none of its pages in its page table: each page a
+    search reads first costs a fault (the file is in the page cache, shared by the workers,
+    so this adds no memory, only the mapping). Touched here, sequentially, they cost about
+    one millisecond per 10 MB instead of stalling the first jobs."""
+    touched = 0
+    for name in STORE_ARRAYS:
+        a = getattr(db, name, None)
+        if not isinstance(a, np.memmap) or not a.flags.c_contiguous:
+            continue
+        if touched + a.nbytes > budget_bytes:
+            continue
+        flat = np.asarray(a).reshape(-1).view(np.uint8)
+        int(flat[::PAGE_BYTES].sum())  # the read is the point
+        touched += a.nbytes
+    return touched
+
+
+def warm_up(db: Database) -> float:
+    """Make a fresh worker as fast on its first job as on later ones; milliseconds spent.
+
+    The kd-tree alone is not enough: the first synthesis in a process also pays for numpy and
+    scipy code paths run for the first time, the index pages its search touches (mapped on
+    first access) and the wire conversion and protobuf encoding of a pair. So a real
+    request (:func:`warmup_keys`, default options) runs through the same code a job does,
+    its messages encoded and discarded. A failure is logged, never fatal: the worker still
+    serves, only slower on its first job."""
+    t0 = time.perf_counter()
+    try:
+        touch_index_pages(db)
+        db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
+        keys = warmup_keys(db)
+        spec = SynthesizeJob(keys, SynthesisOptions(), None)
+        if len(keys) >= 2:
+            for seg in synthesize(db, keys, spec.options):
+                _pair_message(spec, seg, 0.0)
+    except Exception:  # noqa: BLE001 - a cold worker still works
+        log.exception("warm-up failed; the first job on this worker will be slower")
+        return 0.0
+    return 1000 * (time.perf_counter() - t0)
 
 
 @dataclass
@@ -273,6 +349,27 @@ def _pair_message(spec: JobSpec, seg: Segment, dt_s: float) -> bytes:
     return out.SerializeToString()
 
 
+def cached_variant(data: bytes) -> bytes:
+    """A serialized ``SynthesizeResponse`` pair as the pair cache serves it: the same frames
+    and diagnostics, ``pair_diagnostics.cached`` (and its legacy map entry) set and
+    ``compute_time_s`` 0 (the serving call spent none)."""
+    msg = pb.SynthesizeResponse.FromString(data)
+    msg.pair.pair_diagnostics.cached = True
+    msg.pair.diagnostics["cached"].bool_value = True
+    msg.pair.compute_time_s = 0.0
+    return msg.SerializeToString()
+
+
+def _pair_streamed(job: StartJob, seg: Segment, dt_s: float) -> Streamed:
+    spec = job.spec
+    data = _pair_message(spec, seg, dt_s)
+    if not isinstance(spec, SynthesizeJob):
+        return Streamed(job.job_id, data)
+    return Streamed(job.job_id, data, int(seg.pair_index), bool(seg.connected),
+                    int(seg.motion.num_frames), cached_variant(data) if spec.cache else None,
+                    dt_s)
+
+
 def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Event) -> JobSummary:
     """Run one job, sending :class:`Streamed` / :class:`Failed` messages; its summary."""
     spec = job.spec
@@ -280,14 +377,15 @@ def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Even
     segments: list[Segment] = []
     byte_count = 0
     try:
+        pairs = spec.pairs if isinstance(spec, SynthesizeJob) else None
         for seg in synthesize(db, spec.keyframes, spec.options, stop_event=stop,
-                              skeleton=spec.skeleton):
+                              skeleton=spec.skeleton, pairs=pairs):
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             if stop.is_set():
                 break
             segments.append(seg)
-            conn.send(Streamed(job.job_id, _pair_message(spec, seg, dt)))
+            conn.send(_pair_streamed(job, seg, dt))
         if isinstance(spec, ExportJob) and not stop.is_set():
             data = export_usd_bytes(concatenate(segments), fmt=spec.fmt)
             for i in range(0, len(data), CHUNK_BYTES):
@@ -413,7 +511,7 @@ class _Worker:
         nice = 0 if self.express else pool.bulk_nice
         self.proc = ctx.Process(
             target=_worker_main,
-            args=(pool.index_path, slot, child_conn, child_ctrl, nice),
+            args=(pool.index_path, slot, child_conn, child_ctrl, nice, pool.warm),
             name=f"dmg-worker-{slot}",
             daemon=True,
         )
@@ -425,6 +523,8 @@ class _Worker:
         self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
         self.base_rss_bytes = 0  # all resident memory once ready (shared libraries, index pages)
         self.idle_since = 0.0
+        self.jobs = 0  # jobs this process finished (benchmarks tell workers apart by it)
+        self.warmup_ms = 0.0  # the warm-up synthesis before Ready, milliseconds
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
         self.reader = threading.Thread(
@@ -454,7 +554,9 @@ class _Worker:
             except (EOFError, OSError):
                 break
             if isinstance(msg, Ready):
-                log.info("worker %d ready (pid %d)", self.slot, msg.pid)
+                log.info("worker %d ready (pid %d, warm-up %.0f ms)", self.slot, msg.pid,
+                         msg.warmup_ms)
+                self.warmup_ms = msg.warmup_ms
                 self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
                 self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
                 self.ready.set()
@@ -472,6 +574,7 @@ class _Worker:
             if job is None or msg.job_id != job.id:
                 continue
             if isinstance(msg, Done):
+                self.jobs += 1
                 job.end_time = time.perf_counter()
                 self.job = None
                 self.pool._job_finished(job)
@@ -577,8 +680,10 @@ class WorkerPool:
         express: int = 0,
         bulk_nice: int = 0,
         recycle_bytes: int | None = None,
+        warm: bool = True,
     ) -> None:
         self.index_path = str(index_path)
+        self.warm = warm  # each worker runs warm_up() before it reports Ready
         self.n = max(1, int(n))
         self.n_express = max(0, int(express))
         self.bulk_nice = max(0, int(bulk_nice))
