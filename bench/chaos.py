@@ -118,7 +118,7 @@ def rss_breakdown(pid: int) -> str:
 class Server:
     def __init__(self, index: str, workers: int, extra: list[str]) -> None:
         cmd = [sys.executable, "-m", "dmg_server.main", "--index", index, "--host", "127.0.0.1",
-               "--port", "0", "--workers", str(workers), *extra]
+               "--port", "0", "--workers", str(workers), "--cache-mb", "0", *extra]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(
             [str(REPO), str(REPO / "server"), str(REPO / "clients"), env.get("PYTHONPATH", "")])

@@ -237,7 +237,8 @@ def _server_memory(pid: int) -> tuple[dict[int, int], int]:
 
 def bench_concurrency(db, index: Path, args) -> None:
     cmd = [sys.executable, "-m", "dmg_server.main", "--index", str(index), "--port", "0",
-           "--host", "127.0.0.1", "--workers", str(args.workers), "--log-level", "INFO"]
+           "--host", "127.0.0.1", "--workers", str(args.workers), "--log-level", "INFO",
+           "--cache-mb", "0"]  # repeated requests: measure their computation, not the cache
     if args.max_concurrent:
         cmd += ["--max-concurrent", str(args.max_concurrent)]
     proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE,

@@ -674,13 +674,15 @@ def start_server(
     max_concurrent: int | None = None,
     threads: int | None = None,
     limits: Limits | None = None,
-    cache_mb: float = DEFAULT_CACHE_MB,
+    cache_mb: float = 0.0,
     metrics_port: int | None = None,
 ) -> RunningServer:
     """Start listening (health NOT_SERVING, calls UNAVAILABLE) before anything is loaded;
     call :meth:`RunningServer.load` next. ``port=0`` picks a free port. ``limits`` bound the
     calls (:class:`dmg_server.limits.Limits`); ``max_concurrent`` overrides its entry.
-    ``cache_mb``: the pair cache's bound in MiB (0: off). ``metrics_port``: serve Prometheus
+    ``cache_mb``: the pair cache's bound in MiB (0, the default here: off; ``dmg-server``
+    turns it on with ``DEFAULT_CACHE_MB``, so tests and benchmarks that repeat a request
+    measure its computation unless they ask for the cache). ``metrics_port``: serve Prometheus
     metrics over HTTP on ``host`` at that port (0: any free one; None: not served; the port
     is :attr:`RunningServer.metrics_port`)."""
     limits = limits or Limits(max_concurrent=0)
@@ -734,7 +736,7 @@ def _running_server(
     workers: int = 2,
     max_concurrent: int | None = None,
     limits: Limits | None = None,
-    cache_mb: float = DEFAULT_CACHE_MB,
+    cache_mb: float = 0.0,
     metrics_port: int | None = None,
 ) -> Iterator[RunningServer]:
     """A loaded server on ``127.0.0.1:port`` for the duration of the block (tests, benches)."""
