@@ -525,6 +525,7 @@ class _Worker:
         self.idle_since = 0.0
         self.jobs = 0  # jobs this process finished (benchmarks tell workers apart by it)
         self.warmup_ms = 0.0  # the warm-up synthesis before Ready, milliseconds
+        self.ready_at: float | None = None  # time.monotonic() of its Ready
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
         self.reader = threading.Thread(
@@ -557,6 +558,7 @@ class _Worker:
                 log.info("worker %d ready (pid %d, warm-up %.0f ms)", self.slot, msg.pid,
                          msg.warmup_ms)
                 self.warmup_ms = msg.warmup_ms
+                self.ready_at = time.monotonic()
                 self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
                 self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
                 self.ready.set()

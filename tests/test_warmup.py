@@ -1,0 +1,70 @@
+"""Warm from the first call: every worker runs a real synthesis before health says SERVING,
+and a replacement worker does too before it takes a job (real server, small index)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from dmg.index import Database
+from dmg.synthesis import SynthesisOptions, synthesize
+from dmg.synthesis.request import validate
+from dmg_server.service import start_server
+from dmg_server.workers import warmup_keys
+
+SERVING = health_pb2.HealthCheckResponse.SERVING
+
+
+def test_warmup_keys_are_a_valid_request(db: Database) -> None:
+    keys = warmup_keys(db)
+    assert len(keys) == 3
+    validate(db, keys, SynthesisOptions())
+    assert len(list(synthesize(db, keys))) == 2
+
+
+def test_health_says_serving_only_after_every_worker_warmed_up(small_index: Path) -> None:
+    rs = start_server(0, host="127.0.0.1", workers=2)
+    seen: list[tuple[float, int]] = []
+    loaded = threading.Event()
+    try:
+        loader = threading.Thread(target=lambda: (rs.load(small_index), loaded.set()),
+                                  daemon=True)
+        with grpc.insecure_channel(f"127.0.0.1:{rs.port}") as ch:
+            stub = health_pb2_grpc.HealthStub(ch)
+            loader.start()
+            t_end = time.monotonic() + 120
+            while time.monotonic() < t_end:
+                status = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status
+                seen.append((time.monotonic(), status))
+                if status == SERVING:
+                    break
+                time.sleep(0.005)
+        loader.join(60)
+        assert loaded.is_set()
+        statuses = [s for _, s in seen]
+        assert statuses[0] != SERVING and statuses[-1] == SERVING
+        t_serving = seen[-1][0]
+        assert rs.pool is not None
+        for w in rs.pool.workers:  # two regular workers and one express worker
+            assert w.warmup_ms > 0, f"worker {w.slot} did not warm up"
+            assert w.ready_at is not None and w.ready_at <= t_serving
+        assert len(rs.pool.workers) == 3
+
+        # A worker that dies is replaced by one that warms up before it is handed a job.
+        old = rs.pool.workers[0]
+        assert old.pid is not None
+        os.kill(old.pid, signal.SIGKILL)
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and (rs.pool.workers[0] is old
+                                            or not rs.pool.workers[0].ready.is_set()):
+            time.sleep(0.02)
+        new = rs.pool.workers[0]
+        assert new is not old and new.ready.is_set() and new.warmup_ms > 0
+    finally:
+        rs.stop(grace=0.5)
