@@ -149,7 +149,14 @@ class ServerMetrics:
             raise
         else:
             code = _code_of(context)
-            rec.status = code.name if code is not None else "OK"
+            if code is not None:
+                rec.status = code.name
+            elif not context.is_active():  # the client left; the handler stopped quietly
+                ended = rec.ended()
+                rec.status = (ended.name if ended is not None else
+                              "DEADLINE_EXCEEDED" if rec.expired() else "CANCELLED")
+            else:
+                rec.status = "OK"
         finally:
             self.finish(rec)
 

@@ -306,10 +306,10 @@ def warm_up(db: Database) -> float:
         touch_index_pages(db)
         db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
         keys = warmup_keys(db)
-        spec = SynthesizeJob(keys, SynthesisOptions(), None)
+        job = StartJob(0, SynthesizeJob(keys, SynthesisOptions(), None, cache=True))
         if len(keys) >= 2:
-            for seg in synthesize(db, keys, spec.options):
-                _pair_message(spec, seg, 0.0)
+            for seg in synthesize(db, keys, job.spec.options):
+                _pair_streamed(job, seg, 0.0)  # encoded as a job's, then dropped
     except Exception:  # noqa: BLE001 - a cold worker still works
         log.exception("warm-up failed; the first job on this worker will be slower")
         return 0.0
@@ -337,37 +337,35 @@ def _control_loop(ctrl: Connection, state: _WorkerState) -> None:
                 state.cancelled.add(msg.job_id)
 
 
-def _pair_message(spec: JobSpec, seg: Segment, dt_s: float) -> bytes:
+def _pair_proto(spec: JobSpec, seg: Segment, dt_s: float
+                ) -> pb.SynthesizeResponse | pb.ExportUsdResponse:
     if isinstance(spec, SynthesizeJob):
-        out: pb.SynthesizeResponse | pb.ExportUsdResponse = pb.SynthesizeResponse(
-            pair=wire.pair_to_proto(seg, dt_s)
-        )
-    else:
-        out = pb.ExportUsdResponse(
-            progress=wire.export_progress_to_proto(seg, len(spec.keyframes) - 1, dt_s)
-        )
-    return out.SerializeToString()
+        return pb.SynthesizeResponse(pair=wire.pair_to_proto(seg, dt_s))
+    return pb.ExportUsdResponse(
+        progress=wire.export_progress_to_proto(seg, len(spec.keyframes) - 1, dt_s)
+    )
 
 
-def cached_variant(data: bytes) -> bytes:
-    """A serialized ``SynthesizeResponse`` pair as the pair cache serves it: the same frames
-    and diagnostics, ``pair_diagnostics.cached`` (and its legacy map entry) set and
+def mark_cached(msg: pb.SynthesizeResponse) -> pb.SynthesizeResponse:
+    """``msg`` (a pair) changed in place to what the pair cache serves: the same frames and
+    diagnostics, ``pair_diagnostics.cached`` (and its legacy map entry) set and
     ``compute_time_s`` 0 (the serving call spent none)."""
-    msg = pb.SynthesizeResponse.FromString(data)
     msg.pair.pair_diagnostics.cached = True
     msg.pair.diagnostics["cached"].bool_value = True
     msg.pair.compute_time_s = 0.0
-    return msg.SerializeToString()
+    return msg
 
 
 def _pair_streamed(job: StartJob, seg: Segment, dt_s: float) -> Streamed:
     spec = job.spec
-    data = _pair_message(spec, seg, dt_s)
-    if not isinstance(spec, SynthesizeJob):
+    msg = _pair_proto(spec, seg, dt_s)
+    data = msg.SerializeToString()
+    if not isinstance(msg, pb.SynthesizeResponse) or not isinstance(spec, SynthesizeJob):
         return Streamed(job.job_id, data)
+    # The cached form re-encodes the same message (no second conversion of the frames).
+    cached = mark_cached(msg).SerializeToString() if spec.cache else None
     return Streamed(job.job_id, data, int(seg.pair_index), bool(seg.connected),
-                    int(seg.motion.num_frames), cached_variant(data) if spec.cache else None,
-                    dt_s)
+                    int(seg.motion.num_frames), cached, dt_s)
 
 
 def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Event) -> JobSummary:
