@@ -6,8 +6,10 @@
 Per round it starts two fresh servers in this process, one after the other: one as shipped
 (every worker runs a warm-up synthesis before health says SERVING) and, as the baseline, one
 with the warm-up off (``RunningServer.load(warm=False)``: the kd-tree prewarm only). Each has
-``--workers`` regular workers plus ``--express-workers`` and never recycles workers (a
-recycled worker starts cold again in the baseline). Once SERVING, calls go one at a
+``--workers`` regular workers plus ``--express-workers``, never recycles workers (a
+recycled worker starts cold again in the baseline) and runs the regular workers at nice 0
+(at the default nice 10 their times measure the other load on a shared machine more than
+the worker). Once SERVING, calls go one at a
 time: a regular call (``--bulk-keys`` keys: over the express budget, so it runs on a regular
 worker; they take turns) and an express call (``--express-keys`` keys, on the express
 worker). The keys of a kind are the same in every call; each call has its own seed and
@@ -63,7 +65,7 @@ def one_server(args: argparse.Namespace, db: Database, warm: bool, seed0: int
     t0 = time.perf_counter()
     rs = start_server(0, host="127.0.0.1", workers=args.workers,
                       limits=Limits(express_workers=args.express_workers, max_concurrent=0,
-                                    recycle_mb=0))
+                                    recycle_mb=0, bulk_nice=0))
     try:
         rs.load(args.index, db, warm=warm)
         ready_s = time.perf_counter() - t0
