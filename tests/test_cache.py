@@ -16,7 +16,10 @@ from dmg.synthesis.cache import ENTRY_OVERHEAD_BYTES, CachedPair, PairCache, pai
 from dmg.synthesis.keys import keyframes_from_json, keyframes_to_json
 from dmg.synthesis.request import ExplicitPose, Placement
 from dmg_clients.client import DmgClient, PairEvent, StreamSummary
+from dmg_server.limits import Limits
 from dmg_server.service import _running_server
+
+ONE_WORKER = Limits(express_workers=0, max_concurrent=0)  # one worker process in all
 
 
 def _walk(db: Database) -> tuple[str, int]:
@@ -205,13 +208,13 @@ def test_bypass_neither_reads_nor_fills_the_cache(server, db: Database) -> None:
 
 
 def test_a_small_cache_stays_within_its_bound(small_index: Path, db: Database) -> None:
-    with _running_server(small_index, workers=1, cache_mb=0.1) as rs, \
+    with _running_server(small_index, workers=1, cache_mb=0.1, limits=ONE_WORKER) as rs, \
             DmgClient(f"127.0.0.1:{rs.port}") as client:
         for shift in range(0, 40, 8):
             _run(client, _keys(db, 4, shift=shift), SynthesisOptions())
         st = rs.servicer.cache.stats()
         assert 0 < st.bytes <= 0.1 * 2**20 and st.evictions > 0
-    with _running_server(small_index, workers=1, cache_mb=0) as rs, \
+    with _running_server(small_index, workers=1, cache_mb=0, limits=ONE_WORKER) as rs, \
             DmgClient(f"127.0.0.1:{rs.port}") as client:
         keys = _keys(db, 3)
         _run(client, keys, SynthesisOptions())

@@ -151,18 +151,63 @@ def test_json_log_format() -> None:
     assert out["time"].endswith("Z")
 
 
+_BLOCK_OTEL = """
+import sys
+class _NoOtel:
+    def find_spec(self, name, path=None, target=None):
+        if name == "opentelemetry" or name.startswith("opentelemetry."):
+            raise ImportError(f"No module named {name!r} (blocked by the test)")
+        return None
+sys.meta_path.insert(0, _NoOtel())
+from dmg_server.main import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def test_otel_without_the_packages_is_a_clear_error(small_index: Path) -> None:
-    try:
-        import opentelemetry.instrumentation.grpc  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("OpenTelemetry is installed here")
     r = subprocess.run(
-        [sys.executable, "-m", "dmg_server.main", "--index", str(small_index), "--port", "0",
+        [sys.executable, "-c", _BLOCK_OTEL, "--index", str(small_index), "--port", "0",
          "--host", "127.0.0.1", "--otel"],
         capture_output=True, text=True, timeout=60, cwd=REPO,
     )
     assert r.returncode == 2
     assert "--otel needs OpenTelemetry: pip install" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+_TRACED = """
+import sys
+from opentelemetry import trace
+from opentelemetry.sdk.trace import TracerProvider
+from opentelemetry.sdk.trace.export import SimpleSpanProcessor
+from opentelemetry.sdk.trace.export.in_memory_span_exporter import InMemorySpanExporter
+from dmg.synthesis import Keyframe
+from dmg_clients.client import DmgClient
+from dmg_server.limits import Limits
+from dmg_server.metrics import enable_otel
+from dmg_server.service import _running_server
+
+exporter = InMemorySpanExporter()
+provider = TracerProvider()
+provider.add_span_processor(SimpleSpanProcessor(exporter))
+trace.set_tracer_provider(provider)
+enable_otel()
+one = Limits(express_workers=0)
+with _running_server(sys.argv[1], workers=1, limits=one) as rs, \\
+        DmgClient(f"127.0.0.1:{rs.port}") as c:
+    info = c.describe(omit_clips=False)
+    clip = max(info.clips, key=lambda k: k.frame_count)
+    keys = [Keyframe(0.0, clip=clip.name, frame=0), Keyframe(1.0, clip=clip.name, frame=30)]
+    list(c.synthesize(keys))
+print(sorted({s.name for s in exporter.get_finished_spans()}))
+"""
+
+
+def test_otel_traces_the_calls(small_index: Path) -> None:
+    pytest.importorskip("opentelemetry.instrumentation.grpc")
+    pytest.importorskip("opentelemetry.sdk")
+    r = subprocess.run([sys.executable, "-c", _TRACED, str(small_index)], capture_output=True,
+                       text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    names = r.stdout.strip().splitlines()[-1]
+    assert "/dmg.v1.DmgService/Synthesize" in names and "DescribeDatabase" in names
