@@ -114,10 +114,12 @@ class Cancel:
 @dataclass(frozen=True)
 class Ready:
     """Worker -> parent: the index is mapped and a warm-up synthesis ran (``warmup_ms``
-    milliseconds, 0 if it failed), jobs may come."""
+    milliseconds, 0 if it failed or was off), jobs may come. ``base_anon_bytes``: its private
+    memory before the warm-up, what the memory a job keeps is measured from."""
 
     pid: int
     warmup_ms: float = 0.0
+    base_anon_bytes: int = 0  # private memory before the warm-up (0: not known)
 
 
 @dataclass(frozen=True)
@@ -232,10 +234,17 @@ def _worker_main(
     # checks only the header sum and the invariants, instead of hashing (and paging in) the
     # whole index again at every start and every recycle.
     db = Database.load(index_path, verify=False)
+    try:
+        db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
+    except Exception:  # noqa: BLE001 - a worker without a warm tree still works
+        log.exception("prewarming the kd-tree failed")
+    # What a job leaves behind is measured from here, before the warm-up synthesis, as it
+    # was before there was one: the heap a first synthesis keeps counts against --recycle-mb.
+    base_anon = anon_rss_bytes(os.getpid()) or 0
     warmup_ms = warm_up(db) if warm else 0.0
     state = _WorkerState()
     threading.Thread(target=_control_loop, args=(ctrl, state), daemon=True).start()
-    conn.send(Ready(os.getpid(), warmup_ms))
+    conn.send(Ready(os.getpid(), warmup_ms, base_anon))
     while True:
         try:
             msg: ToWorker = conn.recv()
@@ -304,7 +313,7 @@ def warm_up(db: Database) -> float:
     t0 = time.perf_counter()
     try:
         touch_index_pages(db)
-        db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
+        db.prepare()  # built already by the worker; a no-op then
         keys = warmup_keys(db)
         job = StartJob(0, SynthesizeJob(keys, SynthesisOptions(), None, cache=True))
         if len(keys) >= 2:
@@ -557,7 +566,7 @@ class _Worker:
                          msg.warmup_ms)
                 self.warmup_ms = msg.warmup_ms
                 self.ready_at = time.monotonic()
-                self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
+                self.base_anon_bytes = msg.base_anon_bytes or anon_rss_bytes(msg.pid) or 0
                 self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
                 self.ready.set()
                 self.pool._release(self)
