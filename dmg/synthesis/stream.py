@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Collection, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -306,6 +306,25 @@ def _direct_path(ka: _Key, kb: _Key) -> _Path:
 # The steps of one request: resolve keys, then per pair solve (search), finish, diagnose.
 
 
+class _LazyKeys:
+    """The request's keys in the world, each resolved on first use (forward kinematics, about
+    1 ms a key): a request computing only some of its pairs (``pairs``) pays for theirs."""
+
+    def __init__(self, resolve: Callable[[int], _Key], n: int) -> None:
+        self._resolve = resolve
+        self._keys: dict[int, _Key] = {}
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, j: int) -> _Key:
+        key = self._keys.get(j)
+        if key is None:
+            key = self._keys[j] = self._resolve(j)
+        return key
+
+
 @dataclass(frozen=True)
 class _Plan:
     """A validated request resolved against the database, shared by all its pairs.
@@ -315,7 +334,7 @@ class _Plan:
     labels / allowed: the search's label filter and allowed db frames (None: all).
     """
 
-    keys: tuple[_Key, ...]
+    keys: _LazyKeys
     key_frames: NDArray[np.int64]
     out_skel: Skeleton
     leg_out: float
@@ -350,7 +369,7 @@ def _resolve(
         for name in options.exclude_clips:
             c = db.clip_index(name)
             allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
-    keys = tuple(_resolve_key(db, k, skeleton) for k in keyframes)
+    keys = _LazyKeys(lambda j: _resolve_key(db, keyframes[j], skeleton), len(keyframes))
     times = np.array([k.time_s for k in keyframes])
     out_skel = keys[0].skeleton
     return _Plan(
