@@ -245,6 +245,7 @@ def options_from_proto(opts: pb.SynthesisOptions) -> SynthesisOptions:
     out.exclude_clips = list(opts.exclude_clips)
     if opts.HasField("fps"):
         out.fps = float(opts.fps)  # range checked by validate (options.fps)
+    out.bypass_cache = bool(opts.bypass_cache)
     return out
 
 
@@ -401,6 +402,7 @@ def options_to_proto(options: SynthesisOptions | None) -> pb.SynthesisOptions:
     msg.exclude_clips.extend(options.exclude_clips)
     if options.fps is not None:
         msg.fps = float(options.fps)
+    msg.bypass_cache = bool(options.bypass_cache)
     return msg
 
 
@@ -433,6 +435,7 @@ def pair_diagnostics_to_proto(d: PairDiagnostics) -> pb.PairDiagnostics:
         snap_joint=d.snap_joint,
         snap_ratio=float(d.snap_ratio),
         snap_at=[int(f) for f in d.snap_at],
+        cached=bool(d.cached),
     )
 
 
@@ -461,6 +464,7 @@ def pair_diagnostics_from_proto(msg: pb.PairDiagnostics) -> PairDiagnostics:
         snap_joint=msg.snap_joint,
         snap_ratio=msg.snap_ratio,
         snap_at=tuple(msg.snap_at),
+        cached=msg.cached,
     )
 
 

@@ -55,6 +55,9 @@ class PairDiagnostics:
     snap_joint: str = ""
     snap_ratio: float = 0.0
     snap_at: tuple[int, ...] = field(default_factory=tuple)
+    # Taken from a server's pair cache (dmg_server), not computed by this call: the frames are
+    # bit-identical to a computed pair's, the other fields those of the call that computed it.
+    cached: bool = False
 
     @property
     def best_effort(self) -> bool:

@@ -97,7 +97,8 @@ class SynthesisOptions:
     iteration cap is spent, or the node cap is reached.
     labels: restrict the search to clips with these label values, e.g.
     ``{"content": ["walk"]}``. seed: tie-breaking; the same request and seed give identical
-    frames. exclude_clips: clips not to use."""
+    frames. exclude_clips: clips not to use. bypass_cache: compute every pair even where a
+    server holds it in its pair cache (the frames are the same either way; for timing)."""
 
     k: int = 16
     b: int = 4
@@ -107,6 +108,7 @@ class SynthesisOptions:
     seed: int = 0
     exclude_clips: list[str] = field(default_factory=list)
     fps: float | None = None
+    bypass_cache: bool = False
 
 
 class RequestError(ValueError):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -37,7 +37,6 @@ from dmg.synthesis.blend import (
     apply_offset,
     blend_window,
     join_pieces,
-    match_entry_velocity,
     pose_offset,
     splice_backward,
     splice_forward,
@@ -331,6 +330,25 @@ def _direct_path(ka: _Key, kb: _Key) -> _Path:
 # The steps of one request: resolve keys, then per pair solve (search), finish, diagnose.
 
 
+class _LazyKeys:
+    """The request's keys in the world, each resolved on first use (forward kinematics, about
+    1 ms a key): a request computing only some of its pairs (``pairs``) pays for theirs."""
+
+    def __init__(self, resolve: Callable[[int], _Key], n: int) -> None:
+        self._resolve = resolve
+        self._keys: dict[int, _Key] = {}
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, j: int) -> _Key:
+        key = self._keys.get(j)
+        if key is None:
+            key = self._keys[j] = self._resolve(j)
+        return key
+
+
 @dataclass(frozen=True)
 class _Plan:
     """A validated request resolved against the database, shared by all its pairs.
@@ -340,7 +358,7 @@ class _Plan:
     labels / allowed: the search's label filter and allowed db frames (None: all).
     """
 
-    keys: tuple[_Key, ...]
+    keys: _LazyKeys
     key_frames: NDArray[np.int64]
     out_skel: Skeleton
     leg_out: float
@@ -376,7 +394,7 @@ def _resolve(
         for name in options.exclude_clips:
             c = db.clip_index(name)
             allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
-    keys = tuple(_resolve_key(db, k, skeleton) for k in keyframes)
+    keys = _LazyKeys(lambda j: _resolve_key(db, keyframes[j], skeleton), len(keyframes))
     times = np.array([k.time_s for k in keyframes])
     out_skel = keys[0].skeleton
     return _Plan(
@@ -482,10 +500,10 @@ def _finish_pair(
     i: int,
     res: SearchResult,
     stop_event: threading.Event | None = None,
-    before: _Finished | None = None,
 ) -> _Finished:
-    """Assemble the path, warp it to the gap, leave key a at the velocity the previous pair
-    (``before``) arrived with, clean foot skate, and restore the keys.
+    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys. A pair
+    depends on its own two keys only (never on its neighbours' frames), so any subset of the
+    pairs can be computed alone (``synthesize(pairs=...)``, the server's pair cache).
     Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
     best-effort pair (the one step that grows with the trees)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
@@ -497,8 +515,6 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
-    if before is not None:
-        lrot_w, root_w = match_entry_velocity(lrot_w, root_w, before.lrot[-2], before.root[-2])
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
     lrot_w = rot.normalize(lrot_w)
@@ -590,6 +606,7 @@ def synthesize(
     params: SearchParams | None = None,
     skeleton: Skeleton | None = None,
     joint_map: Mapping[str, Any] | None = None,
+    pairs: Collection[int] | None = None,
 ) -> Iterator[Segment]:
     """Yield one :class:`Segment` per keyframe pair, as each resolves (see module doc).
 
@@ -604,29 +621,44 @@ def synthesize(
     the first key's skeleton. Any humanoid topology (``joint_map``: role overrides, see
     :mod:`dmg.motion.rigmap`) or an ``options.fps`` other than the database's goes through
     :mod:`dmg.synthesis.rig` (retargeted both ways, resampled; still pair by pair).
+
+    pairs: compute only these pair indices (the others are skipped, not yielded); each is
+    bit-identical to the same pair of a full run, since a pair depends only on its own two
+    keys, the first key's skeleton, the options and its index (its random generator is
+    seeded by ``[seed, index]``). A server's pair cache relies on this
+    (:mod:`dmg.synthesis.cache`). Default: every pair.
     """
     options = options or SynthesisOptions()
     validate(db, keyframes, options, skeleton=skeleton, joint_map=joint_map)
     if needs_rig(db, skeleton, options):
-        yield from synthesize_on_rig(
+        # The rig's transfer is measured on all the keys (hinge axes, stance), so its pairs are
+        # not independent: all are computed, the wanted ones yielded (dmg.synthesis.cache keys
+        # such requests by all their keys).
+        for seg in synthesize_on_rig(
             db, keyframes, options, skeleton,
             lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel),
             joint_map,
-        )
+        ):
+            if pairs is None or seg.pair_index in pairs:
+                yield seg
         return
     plan = _resolve(db, keyframes, options, params, skeleton)
     done: _Finished | None = None  # the previous pair's, for the snaps at the shared key
+    done_i = -2
+    wanted = None if pairs is None else frozenset(int(p) for p in pairs)
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
+        if wanted is not None and i not in wanted:
+            continue
         t0 = time.perf_counter()
         res = _solve_pair(db, plan, i, stop_event)
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
-        before = done
+        before = done if done_i == i - 1 else None  # the snaps at key a need pair i - 1's frames
         try:
-            done = _finish_pair(db, plan, i, res, stop_event, before)
+            done, done_i = _finish_pair(db, plan, i, res, stop_event), i
         except _Cancelled:
             return
         if stop_event is not None and stop_event.is_set():

@@ -40,8 +40,11 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, NoReturn, TypedDict
 
+import numpy as np
+
 from dmg import wire
 from dmg.index import Database
+from dmg.index.store import STORE_ARRAYS
 from dmg.io.usd import export_usd_bytes
 from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import Keyframe, RequestError, Segment, SynthesisOptions, concatenate, synthesize
@@ -51,6 +54,10 @@ log = logging.getLogger(__name__)
 
 RECYCLE_IDLE_S = 2.0  # idle this long and still large: the worker is replaced (recycle_bytes)
 CHUNK_BYTES = 1 << 20  # USD export chunk size (1 MiB), well under the message size limit
+PAGE_BYTES = 4096
+# Index bytes a worker pages in at start (touch_index_pages): every array of dataset 2
+# (~220 MB); a 10 M-frame index beyond it is paged in by its jobs.
+WARM_TOUCH_BYTES = 1 << 30
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -60,12 +67,16 @@ _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 @dataclass(frozen=True)
 class SynthesizeJob:
-    """Stream the frames of every pair (``SynthesizeResponse.pair``)."""
+    """Stream the frames of every pair (``SynthesizeResponse.pair``), or of ``pairs`` only
+    (the others are in the server's pair cache). ``cache``: also send each pair's message
+    as the cache keeps it (:attr:`Streamed.cached`)."""
 
     keyframes: list[Keyframe]
     options: SynthesisOptions
     skeleton: Skeleton | None
     joint_map: dict[str, Any] | None = None  # role overrides of `skeleton` (rigmap)
+    pairs: tuple[int, ...] | None = None
+    cache: bool = False
 
 
 @dataclass(frozen=True)
@@ -104,18 +115,31 @@ class Cancel:
 
 @dataclass(frozen=True)
 class Ready:
-    """Worker -> parent: the index is mapped, jobs may come."""
+    """Worker -> parent: the index is mapped and a warm-up synthesis ran (``warmup_ms``
+    milliseconds, 0 if it failed or was off), jobs may come. ``base_anon_bytes``: its private
+    memory before the warm-up, what the memory a job keeps is measured from."""
 
     pid: int
+    warmup_ms: float = 0.0
+    base_anon_bytes: int = 0  # private memory before the warm-up (0: not known)
 
 
 @dataclass(frozen=True)
 class Streamed:
     """Worker -> parent: one response message of the job, already serialized (so the parent
-    does not spend its GIL re-encoding frames)."""
+    does not spend its GIL re-encoding frames). For a pair of a Synthesize job:
+    ``pair_index``, ``connected``, ``frames`` (frames it adds) and, when the job asked for it,
+    ``cached``: the same message as the pair cache serves it (``cached`` set, compute time 0),
+    and ``compute_s``, the seconds it took.
+    """
 
     job_id: int
     data: bytes
+    pair_index: int = -1
+    connected: bool = False
+    frames: int = 0
+    cached: bytes | None = None
+    compute_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -198,7 +222,8 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def _worker_main(
-    index_path: str, slot: int, conn: Connection, ctrl: Connection, nice: int = 0
+    index_path: str, slot: int, conn: Connection, ctrl: Connection, nice: int = 0,
+    warm: bool = True,
 ) -> None:
     # The parent decides when workers stop (after draining), not the terminal's signals.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -215,9 +240,13 @@ def _worker_main(
         db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
     except Exception:  # noqa: BLE001 - a worker without a warm tree still works
         log.exception("prewarming the kd-tree failed")
+    # What a job leaves behind is measured from here, before the warm-up synthesis, as it
+    # was before there was one: the heap a first synthesis keeps counts against --recycle-mb.
+    base_anon = anon_rss_bytes(os.getpid()) or 0
+    warmup_ms = warm_up(db) if warm else 0.0
     state = _WorkerState()
     threading.Thread(target=_control_loop, args=(ctrl, state), daemon=True).start()
-    conn.send(Ready(os.getpid()))
+    conn.send(Ready(os.getpid(), warmup_ms, base_anon))
     while True:
         try:
             msg: ToWorker = conn.recv()
@@ -242,6 +271,62 @@ def _worker_main(
                 state.cancelled.discard(msg.job_id)
 
 
+def warmup_keys(db: Database) -> list[Keyframe]:
+    """Three keys about 1 s apart on the database's longest clip (fewer if it is shorter):
+    a small real request that every index has."""
+    lengths = db.clip_stops - db.clip_starts
+    c = int(lengths.argmax())
+    n = int(lengths[c])
+    step = max(1, min(round(float(db.fps)), (n - 1) // 2))
+    frames = sorted({min(n - 1, i * step) for i in range(3)})
+    return [Keyframe(time_s=f / float(db.fps), clip=db.clip_names[c], frame=f) for f in frames]
+
+
+def touch_index_pages(db: Database, budget_bytes: int = WARM_TOUCH_BYTES) -> int:
+    """Read one byte of every page of the memory-mapped per-frame arrays, up to
+    ``budget_bytes`` in all (larger arrays are left to fault in on use); bytes touched.
+
+    A fresh process maps the index but has none of its pages in its page table: each page a
+    search reads first costs a fault (the file is in the page cache, shared by the workers,
+    so this adds no memory, only the mapping). Touched here, sequentially, they cost about
+    one millisecond per 10 MB instead of stalling the first jobs."""
+    touched = 0
+    for name in STORE_ARRAYS:
+        a = getattr(db, name, None)
+        if not isinstance(a, np.memmap) or not a.flags.c_contiguous:
+            continue
+        if touched + a.nbytes > budget_bytes:
+            continue
+        flat = np.asarray(a).reshape(-1).view(np.uint8)
+        int(flat[::PAGE_BYTES].sum())  # the read is the point
+        touched += a.nbytes
+    return touched
+
+
+def warm_up(db: Database) -> float:
+    """Make a fresh worker as fast on its first job as on later ones; milliseconds spent.
+
+    The kd-tree alone is not enough: the first synthesis in a process also pays for numpy and
+    scipy code paths run for the first time, the index pages its search touches (mapped on
+    first access) and the wire conversion and protobuf encoding of a pair. So a real
+    request (:func:`warmup_keys`, default options) runs through the same code a job does,
+    its messages encoded and discarded. A failure is logged, never fatal: the worker still
+    serves, only slower on its first job."""
+    t0 = time.perf_counter()
+    try:
+        touch_index_pages(db)
+        db.prepare()  # built already by the worker; a no-op then
+        keys = warmup_keys(db)
+        job = StartJob(0, SynthesizeJob(keys, SynthesisOptions(), None, cache=True))
+        if len(keys) >= 2:
+            for seg in synthesize(db, keys, job.spec.options):
+                _pair_streamed(job, seg, 0.0)  # encoded as a job's, then dropped
+    except Exception:  # noqa: BLE001 - a cold worker still works
+        log.exception("warm-up failed; the first job on this worker will be slower")
+        return 0.0
+    return 1000 * (time.perf_counter() - t0)
+
+
 @dataclass
 class _WorkerState:
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -263,16 +348,35 @@ def _control_loop(ctrl: Connection, state: _WorkerState) -> None:
                 state.cancelled.add(msg.job_id)
 
 
-def _pair_message(spec: JobSpec, seg: Segment, dt_s: float) -> bytes:
+def _pair_proto(spec: JobSpec, seg: Segment, dt_s: float
+                ) -> pb.SynthesizeResponse | pb.ExportUsdResponse:
     if isinstance(spec, SynthesizeJob):
-        out: pb.SynthesizeResponse | pb.ExportUsdResponse = pb.SynthesizeResponse(
-            pair=wire.pair_to_proto(seg, dt_s)
-        )
-    else:
-        out = pb.ExportUsdResponse(
-            progress=wire.export_progress_to_proto(seg, len(spec.keyframes) - 1, dt_s)
-        )
-    return out.SerializeToString()
+        return pb.SynthesizeResponse(pair=wire.pair_to_proto(seg, dt_s))
+    return pb.ExportUsdResponse(
+        progress=wire.export_progress_to_proto(seg, len(spec.keyframes) - 1, dt_s)
+    )
+
+
+def mark_cached(msg: pb.SynthesizeResponse) -> pb.SynthesizeResponse:
+    """``msg`` (a pair) changed in place to what the pair cache serves: the same frames and
+    diagnostics, ``pair_diagnostics.cached`` (and its legacy map entry) set and
+    ``compute_time_s`` 0 (the serving call spent none)."""
+    msg.pair.pair_diagnostics.cached = True
+    msg.pair.diagnostics["cached"].bool_value = True
+    msg.pair.compute_time_s = 0.0
+    return msg
+
+
+def _pair_streamed(job: StartJob, seg: Segment, dt_s: float) -> Streamed:
+    spec = job.spec
+    msg = _pair_proto(spec, seg, dt_s)
+    data = msg.SerializeToString()
+    if not isinstance(msg, pb.SynthesizeResponse) or not isinstance(spec, SynthesizeJob):
+        return Streamed(job.job_id, data)
+    # The cached form re-encodes the same message (no second conversion of the frames).
+    cached = mark_cached(msg).SerializeToString() if spec.cache else None
+    return Streamed(job.job_id, data, int(seg.pair_index), bool(seg.connected),
+                    int(seg.motion.num_frames), cached, dt_s)
 
 
 def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Event) -> JobSummary:
@@ -282,14 +386,16 @@ def _run_job(db: Database, conn: Connection, job: StartJob, stop: threading.Even
     segments: list[Segment] = []
     byte_count = 0
     try:
+        pairs = spec.pairs if isinstance(spec, SynthesizeJob) else None
         for seg in synthesize(db, spec.keyframes, spec.options, stop_event=stop,
-                              skeleton=spec.skeleton, joint_map=spec.joint_map):
+                              skeleton=spec.skeleton, joint_map=spec.joint_map,
+                              pairs=pairs):
             now = time.perf_counter()
             dt, t_last = now - t_last, now
             if stop.is_set():
                 break
             segments.append(seg)
-            conn.send(Streamed(job.job_id, _pair_message(spec, seg, dt)))
+            conn.send(_pair_streamed(job, seg, dt))
         if isinstance(spec, ExportJob) and not stop.is_set():
             data = export_usd_bytes(concatenate(segments), fmt=spec.fmt)
             for i in range(0, len(data), CHUNK_BYTES):
@@ -415,7 +521,7 @@ class _Worker:
         nice = 0 if self.express else pool.bulk_nice
         self.proc = ctx.Process(
             target=_worker_main,
-            args=(pool.index_path, slot, child_conn, child_ctrl, nice),
+            args=(pool.index_path, slot, child_conn, child_ctrl, nice, pool.warm),
             name=f"dmg-worker-{slot}",
             daemon=True,
         )
@@ -427,6 +533,9 @@ class _Worker:
         self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
         self.base_rss_bytes = 0  # all resident memory once ready (shared libraries, index pages)
         self.idle_since = 0.0
+        self.jobs = 0  # jobs this process finished (benchmarks tell workers apart by it)
+        self.warmup_ms = 0.0  # the warm-up synthesis before Ready, milliseconds
+        self.ready_at: float | None = None  # time.monotonic() of its Ready
         self.ready = threading.Event()
         self._send_lock = threading.Lock()
         self.reader = threading.Thread(
@@ -456,8 +565,11 @@ class _Worker:
             except (EOFError, OSError):
                 break
             if isinstance(msg, Ready):
-                log.info("worker %d ready (pid %d)", self.slot, msg.pid)
-                self.base_anon_bytes = anon_rss_bytes(msg.pid) or 0
+                log.info("worker %d ready (pid %d, warm-up %.0f ms)", self.slot, msg.pid,
+                         msg.warmup_ms)
+                self.warmup_ms = msg.warmup_ms
+                self.ready_at = time.monotonic()
+                self.base_anon_bytes = msg.base_anon_bytes or anon_rss_bytes(msg.pid) or 0
                 self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
                 self.ready.set()
                 self.pool._release(self)
@@ -474,6 +586,7 @@ class _Worker:
             if job is None or msg.job_id != job.id:
                 continue
             if isinstance(msg, Done):
+                self.jobs += 1
                 job.end_time = time.perf_counter()
                 self.job = None
                 self.pool._job_finished(job)
@@ -579,8 +692,10 @@ class WorkerPool:
         express: int = 0,
         bulk_nice: int = 0,
         recycle_bytes: int | None = None,
+        warm: bool = True,
     ) -> None:
         self.index_path = str(index_path)
+        self.warm = warm  # each worker runs warm_up() before it reports Ready
         self.n = max(1, int(n))
         self.n_express = max(0, int(express))
         self.bulk_nice = max(0, int(bulk_nice))
