@@ -289,7 +289,8 @@ def test_examples_keys_snaps_are_counted_and_few(example_index: Database) -> Non
     per_pair = [f for s in segs for f in s.diagnostics.snap_at]
     # Per pair, thresholds are those of that pair's clips (a subset of all used): never fewer.
     assert set(whole.frames.tolist()) <= set(per_pair)
-    assert len(per_pair) <= 4 and max(s.diagnostics.snap_ratio for s in segs) < 2.5
+    # (6 frames since pairs no longer take their entry velocity from the previous pair.)
+    assert len(per_pair) < 8 and max(s.diagnostics.snap_ratio for s in segs) < 2.5
 
 
 @pytest.mark.xfail(strict=True, reason="snaps remain at splices of path pieces (velocity "
