@@ -244,3 +244,22 @@ def test_placed_keys_and_database_frames_on_a_foreign_rig(db: Database,
     assert abs(float(heading_angles(g[k1], roles)) - 0.3) < 1e-3
     assert all(s.diagnostics.key_error_m <= KEY_ERROR_M for s in segs)
     assert out.skeleton is m.skeleton
+
+
+def test_joint_map_with_the_database_rig(db: Database) -> None:
+    """A map sent with the database's own topology is checked, not ignored: a joint the rig
+    lacks, or a role other than the one the database gives it, names ``joint_map``; a map
+    that agrees passes."""
+    from dmg.synthesis import Keyframe
+
+    m = db.clip_motion(0)
+    keys = [Keyframe(time_s=f / db.fps, pose=keyframes_at(m, [f])[0].pose) for f in (0, 30)]
+    own = find_joint_map(db.skeleton).as_names(db.skeleton)
+    for bad, what in (({"hand_l": "nosuch"}, "nosuch"),
+                      ({"hand_l": own["hand_r"], "hand_r": own["hand_l"]}, "hand_l")):
+        with pytest.raises(RequestError) as e:
+            list(synthesize(db, keys, SynthesisOptions(), skeleton=db.skeleton, joint_map=bad))
+        assert e.value.field == "joint_map" and what in str(e.value)
+    segs = list(synthesize(db, keys, SynthesisOptions(), skeleton=db.skeleton,
+                           joint_map={"hand_l": own["hand_l"]}))
+    assert len(segs) == 1

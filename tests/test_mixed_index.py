@@ -139,3 +139,19 @@ def test_a_rig_that_cannot_be_mapped_is_refused(db: Database) -> None:
                     name="upper", source="upper-body.bvh")
     with pytest.raises(DatabaseError, match="upper-body.bvh: .*head"):
         Database.from_motions([db.clip_motion(1), other])
+
+
+@pytest.mark.parametrize("rig", ["biped", "blender_def"])
+def test_a_rig_only_the_joint_map_knows_is_built(shared_data: Path, db: Database,
+                                                 rig: str) -> None:
+    """3ds Max Biped (``Bip001 L Calf``) and Rigify ``DEF-`` names: the older role finder
+    of :mod:`dmg.motion.roles` finds no head there; the build takes :mod:`dmg.motion.rigmap`'s
+    roles instead of skipping the clip, and stores it retargeted with the other rig."""
+    from tests import rigzoo
+
+    m, _ = rigzoo.zoo(shared_data, rig)
+    m = m.slice(0, 240)
+    out = Database.from_motions([db.clip_motion(0), m])
+    assert len(out.clip_names) == 2 and len(out.rigs) == 2
+    assert out.skeleton.topology_key() == db.skeleton.topology_key()
+    assert np.all(np.isfinite(out.clip_motion(1).global_positions()))

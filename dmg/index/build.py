@@ -33,6 +33,7 @@ from dmg.io import load_motion
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
+from dmg.motion.rigmap import joint_roles_of
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
@@ -84,7 +85,7 @@ def analyse(
 ) -> Clip:
     """Features and contacts of one clip (in the worker, so the parent only concatenates).
     ``roles``: the clip's joint roles if already found for its topology."""
-    roles = roles or JointRoles.from_skeleton(c.skeleton, role_overrides)
+    roles = roles or joint_roles_of(c.skeleton, role_overrides)
     leg = leg_length(c.skeleton.offsets, roles)
     c.features = feat.features(c.gpos, roles, leg)
     c.contacts = detect_contacts(c.gpos, c.fps, roles.contact_joints, leg_length_m=leg)
@@ -131,7 +132,7 @@ def read_clips(
     roles_of: dict[int, JointRoles] = {}
     for idx in list(by_topo.values()):
         try:
-            r = JointRoles.from_skeleton(motions[idx[0]].skeleton, role_overrides)
+            r = joint_roles_of(motions[idx[0]].skeleton, role_overrides)
         except ValueError as e:
             out.extend(Skipped(paths[i], f"{paths[i]}: joint roles: {e}") for i in idx)
             for k, v in list(by_topo.items()):
@@ -353,7 +354,7 @@ def assemble(
         # Same stem in different folders: qualify with the folder name.
         names = [f"{Path(c.source).parent.name}/{c.name}" for c in clips]
     try:
-        roles = JointRoles.from_skeleton(ref, role_overrides)
+        roles = joint_roles_of(ref, role_overrides)
     except ValueError as e:
         raise DatabaseError(f"{clips[0].source}: joint roles: {e}") from None
 

@@ -39,7 +39,7 @@ from dmg.index.errors import DatabaseError
 from dmg.motion import rotations as rot
 from dmg.motion.resample import resample
 from dmg.motion.retarget import Retargeter, Stance, stance_from_motion
-from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
+from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map, joint_roles_of
 from dmg.motion.roles import JointRoles
 from dmg.motion.skeleton import Motion, Skeleton
 
@@ -196,7 +196,7 @@ def unify(
     except RigMapError as e:
         raise DatabaseError(f"{clips[first].source}: the canonical rig {rigs[canon].name} "
                             f"cannot be mapped onto the roles: {e}") from None
-    target_roles = JointRoles.from_skeleton(target, role_overrides)
+    target_roles = joint_roles_of(target, role_overrides)
     target_stance = stance_of(target, target_map, [c for c, r in zip(clips, clip_rig,
                                                                      strict=True) if r == canon])
     maps: dict[int, JointMap | RigMapError] = {}

@@ -558,6 +558,25 @@ def find_joint_map(
                       "names or by topology)", gone, skeleton.names)
 
 
+def joint_roles_of(skeleton: Skeleton, overrides: Mapping[str, str] | None = None) -> JointRoles:
+    """The feature/contact roles of ``skeleton`` for an index build: the name finder of
+    :class:`dmg.motion.roles.JointRoles` first (with ``overrides``: role -> joint name in its
+    naming, e.g. ``left_hand``), so the roles of rigs it knows stay what they were, else, with
+    no overrides, those of :func:`find_joint_map` (names and hierarchy, or the topology) —
+    without it a rig only the joint map understands (``DEF-thigh.L``, ``Bip001 L Calf``…)
+    would be skipped before the mixed-rig step could retarget it. Raises ``ValueError``
+    (the name finder's message, the map's reason appended) when neither maps it."""
+    try:
+        return JointRoles.from_skeleton(skeleton, dict(overrides) if overrides else None)
+    except ValueError as e:
+        if overrides:
+            raise
+        try:
+            return find_joint_map(skeleton).joint_roles()
+        except RigMapError as e2:
+            raise ValueError(f"{e}; the joint map finder: {e2}") from None
+
+
 def load_joint_map_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The overrides of a joint-map JSON file (format in the module doc). Raises
     ``ValueError`` naming the file for a malformed one."""

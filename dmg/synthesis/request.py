@@ -262,6 +262,8 @@ def check_skeleton(
             roles = find_joint_map(skeleton, joint_map).joint_roles()
         except RigMapError as e:
             raise RequestError("joint_map" if joint_map else "skeleton", str(e)) from None
+    elif joint_map:
+        check_own_rig_map(skeleton, joint_map)
     off = np.asarray(skeleton.offsets, dtype=np.float64)
     if not np.all(np.isfinite(off)):
         raise RequestError("skeleton", "rest offsets contain NaN or Inf")
@@ -271,4 +273,23 @@ def check_skeleton(
     if not leg >= MIN_LEG_M:
         raise RequestError(
             "skeleton", f"rest offsets give a leg of {leg:.3g} m (at least 1 mm needed)"
+        )
+
+
+def check_own_rig_map(skeleton: Skeleton, joint_map: Mapping[str, Any]) -> None:
+    """:class:`RequestError` (field ``joint_map``) unless the overrides sent with a skeleton of
+    the database's own topology name joints it has and agree with the roles the database
+    already gives them: that rig is searched and blended with the database's own roles, so
+    a different map could not be honoured and is refused rather than ignored."""
+    try:
+        own = find_joint_map(skeleton).as_names(skeleton)
+        sent = find_joint_map(skeleton, joint_map).as_names(skeleton)
+    except RigMapError as e:
+        raise RequestError("joint_map", str(e)) from None
+    differ = [r for r in joint_map if sent.get(r) != own.get(r)]
+    if differ:
+        raise RequestError(
+            "joint_map",
+            "the skeleton has the database's own topology, whose roles are fixed; "
+            + "; ".join(f"{r} is {own.get(r)!r} there, not {sent.get(r)!r}" for r in differ),
         )
