@@ -133,7 +133,7 @@ def cost(db: Database, data: Path, gap: float) -> None:
                     [last[1][None], root])
             last = (lrot[-1], root[-1])
             t = time.perf_counter()
-            rigmod.pair_on_rig(req, s.pair_index, lrot, root)
+            rigmod.pair_on_rig(req, s.pair_index, lrot, root, s.contacts)
             ms = (time.perf_counter() - t) * 1000 + prep / len(segs)
             rig_ms.append(ms)
             core_ms.append(s.diagnostics.ms)

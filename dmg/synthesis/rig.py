@@ -297,13 +297,18 @@ def prepare(
 
 
 def pair_on_rig(
-    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64]
+    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
+    contacts_db: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pair ``i`` of the database-rig synthesis, ``lrot_db (n + 1, Jdb, 4)`` and ``root_db
     (n + 1, 3)`` m from key a to key b, on the keys' rig at the output rate: transferred
     (joints without a role slerped from key to key), the keys' residual spread, foot skate
     cleaned with IK on the rig's legs, resampled; the keys exact. Returns ``(lrot (m + 1,
-    J, 4), root (m + 1, 3))`` float64."""
+    J, 4), root (m + 1, 3))`` float64. ``contacts_db (n + 1, 4)``: the database path's foot
+    contacts (:attr:`Segment.contacts`); the feet are pinned on the rig where the path has
+    them down, whatever their height (CMU 03 walks on raised ground the database's flat
+    floor never has: a floor from the keys then misses its steps). None: detected on the
+    rig against the keys' floor."""
     skel, rig = req.skeleton, req.rig
     ka, kb = req.keys[i], req.keys[i + 1]
     n_db = lrot_db.shape[0] - 1
@@ -314,8 +319,11 @@ def pair_on_rig(
         fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
         lrot, root = _exact_keys(lrot, root, ka, kb)
-        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-        con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+        if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
+            con = np.asarray(contacts_db, bool)
+        else:
+            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+            con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
         lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
@@ -356,7 +364,7 @@ def synthesize_on_rig(
             root_db = np.concatenate([prev_last[1][None], root_db])
         prev_last = (lrot_db[-1], root_db[-1])
         ka, kb = req.keys[i], req.keys[i + 1]
-        lrot, root = pair_on_rig(req, i, lrot_db, root_db)
+        lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics

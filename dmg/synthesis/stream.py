@@ -80,6 +80,10 @@ class Segment:
     motion: Motion
     connected: bool
     diagnostics: PairDiagnostics
+    # (n + 1, 4) bool: the database path's foot contacts (left ankle, left toe, right ankle,
+    # right toe) on the pair's frames at the database rate, key a to key b both included, as
+    # the foot clean-up used them; the rig layer pins the feet on another rig with them.
+    contacts: NDArray[np.bool_] | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,6 +362,7 @@ class _Finished:
     lrot: NDArray[np.float64]  # (n + 1, J, 4)
     root: NDArray[np.float64]  # (n + 1, 3) m
     path: _Path  # what was warped onto them
+    contacts: NDArray[np.bool_] | None = None  # (n + 1, 4) the path's, warped likewise
 
 
 def _resolve(
@@ -505,7 +510,7 @@ def _finish_pair(
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root
     lrot_w[-1], root_w[-1] = kb.lrot, kb.root
-    return _Finished(lrot_w, root_w, path)
+    return _Finished(lrot_w, root_w, path, con_w)
 
 
 def _pair_snaps(
@@ -646,6 +651,7 @@ def synthesize(
             motion=motion,
             connected=res.connected,
             diagnostics=diag,
+            contacts=done.contacts,
         )
 
 
