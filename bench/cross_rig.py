@@ -16,8 +16,10 @@ transfer and of resampling, and a picture.
    pair_on_rig`: retarget, keys' residual, foot IK, resample) against the database-rig
    synthesis of the same pair (target <= 15% of the pair's latency); and resampling a 2-s
    pair (61 frames at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
-3. ``--png``: a result on the CMU rig over its ground truth and the interpolation, stick
-   figures over time (:func:`dmg.evaluation.preview.render_comparison`).
+3. ``--png X.png``: the first 2 s of a walk (02_01) and of a terrain walk (03_01) on the CMU
+   rig over ground truth and interpolation, stick figures over time
+   (:func:`dmg.evaluation.preview.render_comparison`), written to ``X_02_02_01.png`` and
+   ``X_03_03_01.png``.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ from dmg.synthesis import rig as rigmod  # noqa: E402
 from dmg.synthesis.keys import keyframes_at  # noqa: E402
 
 DATA = Path("/work/shared/data")
+# One walk and one uneven-terrain walk get a picture with --png.
+PNG_CLIPS = ("02/02_01", "03/03_01")
 CLIPS = ("02/02_01", "02/02_02", "02/02_03", "03/03_01", "03/03_02", "03/03_03", "03/03_04")
 
 
@@ -64,7 +68,7 @@ def holdout(db: Database, data: Path, gap: float, png: Path | None) -> None:
     print(f"{'clip':9s} {'s':>5s} {'pairs':>6s} {'conn':>5s} {'NPSS dmg':>9s} {'interp':>7s} "
           f"{'ratio':>6s} {'MPJPE':>6s} {'interp':>7s} {'skate':>6s} {'GT':>5s} {'x GT':>5s} "
           f"{'snaps':>5s} {'key mm':>7s} {'ms/pair':>8s}")
-    shown = None
+    shown = []
     for m in motions:
         t0 = time.perf_counter()
         r = ev.evaluate_clip(db, m, gap, SynthesisOptions(), keep_motions=png is not None,
@@ -84,32 +88,41 @@ def holdout(db: Database, data: Path, gap: float, png: Path | None) -> None:
               f"{row['skate_gt']:5.2f} {row['skate'] / row['skate_gt']:5.2f} "
               f"{int(row['snaps']):5d} {row['key_mm']:7.3f} {row['ms']:8.0f}"
               f"   ({time.perf_counter() - t0:.1f} s)")
-        if png is not None and shown is None and r.motions is not None:
-            shown = r
-    pairs = sum(r["pairs"] for r in rows)
-    conn = sum(r["connected"] * r["pairs"] for r in rows) / pairs
+        if png is not None and m.name in PNG_CLIPS and r.motions is not None:
+            shown.append(r)
+    groups = (("02 flat", [r for r in rows if r["clip"].startswith("02/")]),
+              ("03 terr", [r for r in rows if r["clip"].startswith("03/")]), ("mean", rows))
+    for label, sub in groups:
+        pairs = sum(r["pairs"] for r in sub)
+        conn = sum(r["connected"] * r["pairs"] for r in sub) / pairs
 
-    def mean(k: str) -> float:
-        return float(np.mean([r[k] for r in rows]))
+        def mean(k: str, sub: list[dict] = sub) -> float:
+            return float(np.mean([r[k] for r in sub]))
 
-    print(f"{'mean':9s} {'':5s} {pairs:6d} {conn:5.0%} {mean('npss'):9.3f} {mean('npss_i'):7.3f} "
-          f"{mean('npss') / mean('npss_i'):6.2f} {mean('mpjpe'):6.1f} {mean('mpjpe_i'):7.1f} "
-          f"{mean('skate'):6.2f} {mean('skate_gt'):5.2f} {mean('skate') / mean('skate_gt'):5.2f} "
-          f"{int(sum(r['snaps'] for r in rows)):5d} {max(r['key_mm'] for r in rows):7.3f} "
-          f"{mean('ms'):8.0f}")
-    print(f"targets: NPSS ratio <= 0.6 ({mean('npss') / mean('npss_i'):.2f}), foot skate <= "
-          f"1.3x GT ({mean('skate') / mean('skate_gt'):.2f}x), 0 snap frames "
-          f"({int(sum(r['snaps'] for r in rows))}), 100% connected ({conn:.0%})")
-    if png is not None and shown is not None and shown.motions is not None:
-        ms = shown.motions.motions
+        nsnap = int(sum(r["snaps"] for r in sub))
+        print(f"{label:9s} {'':5s} {pairs:6d} {conn:5.0%} {mean('npss'):9.3f} "
+              f"{mean('npss_i'):7.3f} {mean('npss') / mean('npss_i'):6.2f} {mean('mpjpe'):6.1f} "
+              f"{mean('mpjpe_i'):7.1f} {mean('skate'):6.2f} {mean('skate_gt'):5.2f} "
+              f"{mean('skate') / mean('skate_gt'):5.2f} {nsnap:5d} "
+              f"{max(r['key_mm'] for r in sub):7.3f} {mean('ms'):8.0f}")
+    print(f"targets (all clips): NPSS ratio <= 0.6 ({mean('npss') / mean('npss_i'):.2f}), foot "
+          f"skate <= 1.3x GT ({mean('skate') / mean('skate_gt'):.2f}x), 0 snap frames "
+          f"({nsnap}), 100% connected ({conn:.0%}); '02 flat' = subject 02's walks and run on "
+          "flat floor, '03 terr' = subject 03 walking on uneven terrain (raised ground the "
+          "flat-floor Bandai index never has)")
+    for r in shown if png is not None else []:
+        assert png is not None and r.motions is not None
+        ms = r.motions.motions
         names = ["ground truth", "dmg", "interpolation"]
         jm = find_joint_map(ms["ground truth"].skeleton)
-        render_comparison([ms[n] for n in names], png, labels=names,
-                          keyframes=[int(k) for k in shown.motions.keys],
-                          title=f"{shown.clip}: keys every {gap:g} s on the CMU rig, "
-                                f"Bandai index",
+        out = png.with_name(f"{png.stem}_{r.clip.replace('/', '_')}{png.suffix}")
+        keys = [int(k) for k in r.motions.keys]
+        # The first 2 s (three keys): a 38-s clip would not fit ten poses.
+        show = [ms[n].slice(0, keys[min(2, len(keys) - 1)] + 1) for n in names]
+        render_comparison(show, out, labels=names, keyframes=keys[:3],
+                          title=f"{r.clip}: keys every {gap:g} s on the CMU rig, Bandai index",
                           foot_joints=[jm.foot_l, jm.toe_l, jm.foot_r, jm.toe_r], poses=10)
-        print(f"wrote {png}")
+        print(f"wrote {out}")
 
 
 def cost(db: Database, data: Path, gap: float) -> None:
