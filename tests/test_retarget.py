@@ -4,6 +4,7 @@ hip-height scaling, and a database rig whose rest is no pose (Bandai)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,13 @@ import pytest
 
 from dmg.index import Database
 from dmg.motion import rotations as rot
-from dmg.motion.retarget import Retargeter, hinge_axes, stance_from_rest, with_hinges
+from dmg.motion.retarget import (
+    Retargeter,
+    hand_twists,
+    hinge_axes,
+    stance_from_rest,
+    with_hinges,
+)
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.skeleton import Motion
 from dmg.synthesis.rig import database_stance
@@ -131,3 +138,38 @@ def test_hinges_of_the_cmu_rig(shared_data: Path) -> None:
     h = hinge_axes(find_joint_map(src.skeleton), src.local_rotations)
     assert h["elbow_l"][1] < -0.7 and h["elbow_r"][1] > 0.7
     assert h["knee_l"][0] > 0.8 and h["knee_r"][0] > 0.8
+
+
+def test_usual_hand_twist_is_calibrated(shared_data: Path) -> None:
+    """A rig whose hands usually turn 40 degrees further about the forearm (the same walk,
+    the hand joints' local rotations twisted): with each rig's usual twist measured
+    (:func:`hand_twists` through :func:`with_hinges`), its hands come out on the other rig
+    as that rig's own; without it they stay 40 degrees turned."""
+    src = rigzoo.cmu_source(shared_data)
+    skel, jm = src.skeleton, find_joint_map(src.skeleton)
+    p = skel.rest_global_positions()
+    lrot = np.asarray(src.local_rotations, np.float64).copy()
+    phi = np.radians(40.0)
+    for s in ("l", "r"):
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        axis = (p[hand] - p[fore]) / np.linalg.norm(p[hand] - p[fore])
+        lrot[:, hand] = rot.mul(lrot[:, hand], rot.from_axis_angle(axis, phi))
+    tw0, tw1 = hand_twists(skel, jm, src.local_rotations), hand_twists(skel, jm, lrot)
+    for s in ("l", "r"):
+        assert abs(np.degrees(tw1[s] - tw0[s]) - 40.0) < 3.0
+    st_src = with_hinges(stance_from_rest(skel, jm), jm, lrot, skel)
+    st_tgt = with_hinges(stance_from_rest(skel, jm), jm, src.local_rotations, skel)
+    root = np.asarray(src.root_positions, np.float64)
+    want = rot.fk(np.asarray(src.local_rotations, np.float64), skel.local_positions(root),
+                  skel.parents)[0]
+
+    def hand_error_deg(rt: Retargeter) -> float:
+        out, r = rt.transfer(lrot, root)
+        g = rot.fk(out, skel.local_positions(r), skel.parents)[0]
+        d = rot.mul(rot.conj(want[:, [jm.hand_l, jm.hand_r]]), g[:, [jm.hand_l, jm.hand_r]])
+        return float(np.degrees(2 * np.arccos(np.clip(np.abs(d[..., 0]), 0, 1))).mean())
+
+    assert hand_error_deg(Retargeter(skel, skel, jm, jm, st_src, st_tgt)) < 5.0
+    no_twist = Retargeter(skel, skel, jm, jm, replace(st_src, hand_twist_rad={}),
+                          replace(st_tgt, hand_twist_rad={}))
+    assert hand_error_deg(no_twist) > 30.0

@@ -84,6 +84,10 @@ class Stance:
     hip_height_m: float
     reference: NDArray[np.float64] | None = None
     hinges: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+    # Per side ("l", "r") and "head": the hand's (head's) mean twist (rad) about its bone
+    # against the forearm (neck) over the motion measured (:func:`hand_twists`); absent:
+    # the rest pose's (zero).
+    hand_twist_rad: Mapping[str, float] = field(default_factory=dict)
 
 
 HINGE_MIN_RAD = np.radians(10.0)  # bends smaller than this do not show a hinge's axis
@@ -116,9 +120,40 @@ def hinge_axes(
     return out
 
 
-def with_hinges(stance: Stance, jm: JointMap, lrot: NDArray[np.floating]) -> Stance:
-    """``stance`` with the hinge axes measured on ``lrot (F, J, 4)`` (:func:`hinge_axes`)."""
-    return replace(stance, hinges=hinge_axes(jm, lrot))
+def hand_twists(
+    skeleton: Skeleton, jm: JointMap, lrot: NDArray[np.floating]
+) -> dict[str, float]:
+    """Per side (``"l"``, ``"r"``), the circular mean (rad) over ``lrot (F, J, 4)`` of the
+    hand's local twist about its bone (the forearm-to-hand rest direction): how far the
+    rig's hand usually turns against its forearm (pronation); ``"head"`` likewise for the
+    head against the joint below it. The rest pose says nothing about it: Bandai's
+    rest lays every bone along +X, CMU's is a T pose, and a hand aligned by the forearm's
+    hinge alone came out 15-30 degrees turned on CMU walks (left one way, right the other,
+    the same on every clip). Mapping one rig's usual twist onto the other's removes that."""
+    q = np.asarray(lrot, np.float64)
+    p = skeleton.rest_global_positions()
+    out: dict[str, float] = {}
+    below_head = (*jm.spine, *jm.neck)[-1]
+    for s, hand, fore in (*((s, jm.side("hand", s), jm.side("forearm", s)) for s in SIDES),
+                          ("head", jm.head, below_head)):
+        assert hand is not None and fore is not None
+        a = p[hand] - p[fore]
+        if np.linalg.norm(a) < _EPS or q.shape[0] == 0:
+            continue
+        a = a / np.linalg.norm(a)
+        h = q[:, hand]
+        tw = 2.0 * np.arctan2(h[:, 1:] @ a, h[:, 0])
+        out[s] = float(np.arctan2(np.mean(np.sin(tw)), np.mean(np.cos(tw))))
+    return out
+
+
+def with_hinges(
+    stance: Stance, jm: JointMap, lrot: NDArray[np.floating], skeleton: Skeleton | None = None
+) -> Stance:
+    """``stance`` with the hinge axes measured on ``lrot (F, J, 4)`` (:func:`hinge_axes`)
+    and, given the ``skeleton``, the hands' usual twist (:func:`hand_twists`)."""
+    twists = {} if skeleton is None else hand_twists(skeleton, jm, lrot)
+    return replace(stance, hinges=hinge_axes(jm, lrot), hand_twist_rad=twists)
 
 
 def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -172,12 +207,13 @@ def stance_from_motion(
     pitch = float(np.median(np.concatenate(pitches))) if pitches else rest.foot_pitch_rad
     hip = float(np.median(np.concatenate(hips))) if hips else rest.hip_height_m
     hinges = hinge_axes(jm, lrot)
+    twists = hand_twists(skeleton, jm, lrot)
     both = np.flatnonzero(flat[:, 0] & flat[:, 1])
     if both.size == 0:
-        return Stance(pitch, hip, None, hinges)
+        return Stance(pitch, hip, None, hinges, twists)
     low = np.min(g[both][:, [jm.foot_l, jm.foot_r], 1], axis=1)
     best = both[int(np.argmin(np.abs(g[both, jm.pelvis, 1] - low - hip)))]
-    return Stance(pitch, hip, lrot[best], hinges)
+    return Stance(pitch, hip, lrot[best], hinges, twists)
 
 
 _ALIGNED: dict[tuple[int, JointMap, int], tuple[Skeleton, Stance, NDArray[np.float64]]] = {}
@@ -269,7 +305,11 @@ def _canonical_alignment(
     for k, j in enumerate(torso[1:-1], start=1):
         nxt = first_nonzero(*(p[c] - p[j] for c in torso[k + 1 :]), up)
         align(j, nxt, _Y, (shoulders_w, _X))
-    align(jm.head, first_nonzero(p[jm.head] - p[torso[-2]], up), _Y, (shoulders_w, _X))
+    head_aim = first_nonzero(p[jm.head] - p[torso[-2]], up)
+    align(jm.head, head_aim, _Y, (shoulders_w, _X))
+    if "head" in stance.hand_twist_rad:  # as the hands' below
+        mats[jm.head] = mats[jm.head] @ rot.to_matrix(
+            rot.from_axis_angle(head_aim, stance.hand_twist_rad["head"]))
     for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
         # Canonical hinges: a left elbow bends the hand forward from +X to +Z, about -Y (a
         # right one about +Y); a knee swings the shin back from -Y to -Z, about +X.
@@ -284,8 +324,13 @@ def _canonical_alignment(
                   None if a == jm.side("clavicle", s) else elbow)
         hand, fore = jm.side("hand", s), jm.side("forearm", s)
         assert hand is not None and fore is not None and upper is not None
-        align(hand, first_nonzero(p[hand] - p[fore], sign * shoulders), sign * _X,
-              (fwd_w, _Z), elbow)
+        hand_aim = first_nonzero(p[hand] - p[fore], sign * shoulders)
+        align(hand, hand_aim, sign * _X, (fwd_w, _Z), elbow)
+        tw = stance.hand_twist_rad.get(s)
+        if tw is not None:
+            # The rig's usual hand twist counts as canonical (C <- C T(tw), T about the
+            # bone in the rest frame), so one rig's usual hand maps onto the other's.
+            mats[hand] = mats[hand] @ rot.to_matrix(rot.from_axis_angle(hand_aim, tw))
         thigh, shin, foot, toe = (jm.side(r, s) for r in ("thigh", "shin", "foot", "toe"))
         assert thigh is not None and shin is not None and foot is not None
         align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd_w, _Z), knee)

@@ -127,7 +127,7 @@ def rig_pair(
     _, jm, db_map, st = hit
     key_st = stance_from_rest(skeleton, jm)
     if key_lrot is not None and len(key_lrot):
-        key_st = with_hinges(key_st, jm, key_lrot)
+        key_st = with_hinges(key_st, jm, key_lrot, skeleton)
     return RigPair(
         skeleton=skeleton,
         joint_map=jm,
