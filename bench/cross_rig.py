@@ -12,10 +12,12 @@ transfer and of resampling, and a picture.
    (dmg, interpolation, ratio; target <= 0.6), MPJPE, foot skate against ground truth's
    (target <= 1.3x), snap frames (target 0; thresholds from the CMU ground truth of all the
    clips) and the share of pairs connected (target 100%).
-2. Cost: per pair, the time of the transfer onto the keys' rig (:func:`dmg.synthesis.rig.
-   pair_on_rig`: retarget, keys' residual, foot IK, resample) against the database-rig
-   synthesis of the same pair (target <= 15% of the pair's latency); and resampling a 2-s
-   pair (61 frames at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
+2. Cost: per clip (the long ones cut to 10 s), all that the keys' rig adds per pair
+   (:func:`dmg.synthesis.rig.synthesize_on_rig` around already synthesized database-rig
+   segments: keys on both rigs, transfer, keys' residual, foot IK, resampling and the
+   diagnostics on the rig; best of 3) against the database-rig synthesis of the same pairs
+   (their ``ms``; target <= 15% of the pair's latency); and resampling a 2-s pair (61 frames
+   at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
 3. ``--png X.png``: the first 2 s of a walk (02_01) and of a terrain walk (03_01) on the CMU
    rig over ground truth and interpolation, stick figures over time
    (:func:`dmg.evaluation.preview.render_comparison`), written to ``X_02_02_01.png`` and
@@ -52,6 +54,7 @@ from dmg.synthesis.keys import keyframes_at  # noqa: E402
 DATA = Path("/work/shared/data")
 # One walk and one uneven-terrain walk get a picture with --png.
 PNG_CLIPS = ("02/02_01", "03/03_01")
+COST_S = 10.0  # the cost section cuts the long clips to this many seconds
 CLIPS = ("02/02_01", "02/02_02", "02/02_03", "03/03_01", "03/03_02", "03/03_03", "03/03_04")
 
 
@@ -127,34 +130,32 @@ def holdout(db: Database, data: Path, gap: float, png: Path | None) -> None:
 
 def cost(db: Database, data: Path, gap: float) -> None:
     print("\n2. cost")
-    m = load_motion(data / "cmu-asfamc" / "02" / "02_01.amc")
-    frames = list(range(0, m.num_frames, round(gap * m.fps)))
-    keys = keyframes_at(m, frames)
-    opts = SynthesisOptions(fps=m.fps)
-    shares, rig_ms, core_ms = [], [], []
-    for _ in range(3):
-        t = time.perf_counter()
+    rig_ms, core_ms = [], []
+    for c in CLIPS:
+        m = load_motion(data / "cmu-asfamc" / f"{c}.amc")
+        m = m.slice(0, min(m.num_frames, int(COST_S * m.fps) + 1))
+        keys = keyframes_at(m, list(range(0, m.num_frames, round(gap * m.fps))))
+        opts = SynthesisOptions(fps=m.fps)
         req, db_keys = rigmod.prepare(db, keys, opts, m.skeleton)
-        prep = (time.perf_counter() - t) * 1000
         segs = list(synthesize(db, db_keys, replace(opts, fps=None), skeleton=db.skeleton))
-        last = None
-        for s in segs:
-            lrot = np.asarray(s.motion.local_rotations, np.float64)
-            root = np.asarray(s.motion.root_positions, np.float64)
-            if last is not None:
-                lrot, root = np.concatenate([last[0][None], lrot]), np.concatenate(
-                    [last[1][None], root])
-            last = (lrot[-1], root[-1])
+        core = sum(s.diagnostics.ms for s in segs)
+        best = np.inf
+        for _ in range(3):  # everything the rig adds: prepare, transfer, IK, resample, diagnostics
             t = time.perf_counter()
-            rigmod.pair_on_rig(req, s.pair_index, lrot, root, s.contacts)
-            ms = (time.perf_counter() - t) * 1000 + prep / len(segs)
-            rig_ms.append(ms)
-            core_ms.append(s.diagnostics.ms)
-            shares.append(ms / (ms + s.diagnostics.ms))
-    print(f"rig transfer per pair (keys every {gap:g} s, CMU rig, 120 fps): median "
-          f"{np.median(rig_ms):.1f} ms against {np.median(core_ms):.1f} ms of database-rig "
-          f"synthesis: {np.median(shares):.1%} of the pair's latency (target <= 15%)")
+            list(rigmod.synthesize_on_rig(db, keys, opts, m.skeleton,
+                                          lambda k, o, s, segs=segs: iter(segs)))
+            best = min(best, (time.perf_counter() - t) * 1000)
+        rig_ms.append(best / len(segs))
+        core_ms.append(core / len(segs))
+        print(f"{c:9s} {len(segs):3d} pairs: rig {rig_ms[-1]:6.1f} ms/pair, database-rig synthesis "
+              f"{core_ms[-1]:6.1f} ms/pair: {rig_ms[-1] / (rig_ms[-1] + core_ms[-1]):5.1%}")
+    share = np.array(rig_ms) / (np.array(rig_ms) + np.array(core_ms))
+    print(f"rig transfer (keys every {gap:g} s, CMU rig, 120 fps; clips cut to {COST_S:g} s): "
+          f"{np.median(rig_ms):.1f} ms/pair median against {np.median(core_ms):.1f} ms of "
+          f"database-rig synthesis; share of the pair's latency median {np.median(share):.1%}, "
+          f"max {share.max():.1%} (target <= 15%)")
     rng = np.random.default_rng(0)
+    m = load_motion(data / "cmu-asfamc" / "02" / "02_01.amc")
     lrot = np.asarray(m.local_rotations[:241:4], np.float64)  # a 2-s pair at 30 fps
     root = np.asarray(m.root_positions[:241:4], np.float64)
     assert lrot.shape[0] == 61
@@ -181,6 +182,12 @@ def main() -> None:
     db = Database.load(args.index)
     print(f"index {args.index}: {db.num_frames} frames, {len(db.clip_names)} clips "
           f"({time.perf_counter() - t:.1f} s to load)")
+    # One-off per-process work (the index's lazy arrays and search structures, the rig
+    # caches) is paid by a first request, not timed: otherwise the first clip's first pair
+    # spends its search budget on it (a server pays it once).
+    warm = load_motion(Path(args.data) / "cmu-asfamc" / "02" / "02_01.amc")
+    list(synthesize(db, keyframes_at(warm, [0, round(args.gap * warm.fps)]),
+                    SynthesisOptions(fps=warm.fps), skeleton=warm.skeleton))
     holdout(db, Path(args.data), args.gap, Path(args.png) if args.png else None)
     cost(db, Path(args.data), args.gap)
 

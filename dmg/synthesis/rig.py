@@ -249,6 +249,38 @@ def _exact_keys(
 
 
 @dataclass(frozen=True)
+class Legs:
+    """A rig cut to its legs and the joints above them up to the first joint (``joints``,
+    indices into the rig, in order): the foot clean-up changes only the legs' rotations and
+    the root's height, and its forward kinematics cost per joint (CMU: 11 joints of 31)."""
+
+    joints: NDArray[np.int64]
+    skeleton: Skeleton
+    roles: JointRoles
+
+
+def legs_of(skel: Skeleton, roles: JointRoles) -> Legs | None:
+    """The :class:`Legs` of ``skel``; None when its motion root is not above the legs (the
+    clean-up then runs on the whole rig)."""
+    keep: set[int] = set()
+    for j in (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe,
+              roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe):
+        while j >= 0 and j not in keep:
+            keep.add(j)
+            j = int(skel.parents[j])
+    if skel.root not in keep:
+        return None
+    joints = np.array(sorted(keep), np.int64)
+    new = {int(j): k for k, j in enumerate(joints)}
+    parents = np.array([new.get(int(skel.parents[j]), -1) for j in joints], np.int32)
+    sub = Skeleton(tuple(skel.names[j] for j in joints), parents, skel.offsets[joints],
+                   root=new[skel.root])
+    # Roles outside the legs (hips, head, hands) are unused by the clean-up: the root.
+    far = {f: new.get(getattr(roles, f), new[skel.root]) for f in JointRoles.__dataclass_fields__}
+    return Legs(joints, sub, JointRoles(**far))
+
+
+@dataclass(frozen=True)
 class RigRequest:
     """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
     database's own, only resampled), the output ``fps``, the keys on that rig, their frames
@@ -264,6 +296,7 @@ class RigRequest:
     contact: tuple[int, ...]
     floor_m: NDArray[np.float64]
     leg_m: float
+    legs: Legs | None = None
 
 
 def prepare(
@@ -291,7 +324,7 @@ def prepare(
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
         key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
-        floor_m=floor, leg_m=leg_length(skel.offsets, roles),
+        floor_m=floor, leg_m=leg_length(skel.offsets, roles), legs=legs_of(skel, roles),
     )
     return req, db_keys
 
@@ -324,7 +357,13 @@ def pair_on_rig(
         else:
             _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
             con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
-        lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+        legs = req.legs
+        if legs is None:
+            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+        else:
+            sub, root = clean_foot_skate(legs.skeleton, legs.roles, lrot[:, legs.joints],
+                                         root, con, [0, n_db])
+            lrot[:, legs.joints] = sub
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
