@@ -64,6 +64,18 @@ def _cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float6
                      a[0] * b[1] - a[1] * b[0]])
 
 
+def _rest_positions(skeleton: Skeleton) -> NDArray[np.float64]:
+    """``(J, 3)`` m, :meth:`Skeleton.rest_global_positions` bit for bit (identity rotations
+    leave the offsets as they are: a sum down the hierarchy) without its forward kinematics'
+    per-joint rotations, a third of a foreign request's preparation otherwise."""
+    off = np.asarray(skeleton.offsets, np.float64)
+    p = off.copy()
+    for j, par in enumerate(skeleton.parents):
+        if par >= 0:
+            p[j] = off[j] + p[par]
+    return p
+
+
 def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.float64]:
     """Orthonormal basis (columns) with x along ``aim`` and y towards ``sec``."""
     x = _unit(aim)
@@ -131,7 +143,7 @@ def hand_twists(
     hinge alone came out 15-30 degrees turned on CMU walks (left one way, right the other,
     the same on every clip). Mapping one rig's usual twist onto the other's removes that."""
     q = np.asarray(lrot, np.float64)
-    p = skeleton.rest_global_positions()
+    p = _rest_positions(skeleton)
     out: dict[str, float] = {}
     below_head = (*jm.spine, *jm.neck)[-1]
     for s, hand, fore in (*((s, jm.side("hand", s), jm.side("forearm", s)) for s in SIDES),
@@ -164,7 +176,7 @@ def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.
 
 def stance_from_rest(skeleton: Skeleton, jm: JointMap) -> Stance:
     """The :class:`Stance` of a rig whose rest pose stands (T or A pose, feet flat)."""
-    p = skeleton.rest_global_positions()
+    p = _rest_positions(skeleton)
     up = _unit(p[jm.chest] - p[jm.pelvis])
     pitches, lows = [], []
     for s in SIDES:
@@ -245,7 +257,7 @@ def _canonical_alignment(
     onto the canonical T pose's (identity for joints without a role); the feet's canonical
     aim is pitched down by ``stance.foot_pitch_rad``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
-    p = skeleton.rest_global_positions()
+    p = _rest_positions(skeleton)
     # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
     # overhead is most of the cost of a rig's alignment otherwise).
     mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
