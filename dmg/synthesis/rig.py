@@ -166,21 +166,20 @@ class _RigKey:
 def _placed(
     skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
     k: Keyframe,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A pose with the key's placement applied (as the core does on the database rig):
-    ``(lrot (J, 4), root (3,), gpos (J, 3))``."""
+    ``(lrot (J, 4), root (3,))``."""
     lrot = np.array(lrot, np.float64)
     root = np.array(root, np.float64)
-    _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
     if k.placement is not None:
+        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
         theta, shift = alignment(
             gpos, np.array([k.placement.x_m, 0.0, k.placement.z_m]), k.placement.heading_rad,
             roles,
         )
         lrot[skel.root] = rot.mul(rot.from_yaw(np.array(theta)), lrot[skel.root])
         root = place(root, theta, shift)
-        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
-    return lrot, root, gpos
+    return lrot, root
 
 
 def _keys_on_both(
@@ -200,13 +199,13 @@ def _keys_on_both(
     for i, k in enumerate(keyframes):
         if k.clip is not None:
             f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
-            db_lrot[i], db_root[i], _ = _placed(
+            db_lrot[i], db_root[i] = _placed(
                 db.skeleton_of(f), db.roles, np.asarray(db.local_rotations[f], np.float64),
                 np.asarray(db.root_positions[f], np.float64), k,
             )
         else:
             assert k.pose is not None
-            t_lrot[i], t_root[i], _ = _placed(
+            t_lrot[i], t_root[i] = _placed(
                 skeleton, roles, rot.normalize(np.asarray(k.pose.local_rotations, np.float64)),
                 np.asarray(k.pose.root_position, np.float64), k,
             )
