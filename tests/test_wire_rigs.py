@@ -220,6 +220,16 @@ def test_bad_joint_maps_and_rates_name_their_field(client, walk: Motion) -> None
     req.joint_map["hand_l"].joints.append("no_such_joint")
     err = _refused(client, req)
     assert err.field == "joint_map" and "no_such_joint" in err.details
+    # The database's own rig: a map is checked there too, not ignored.
+    req = _request(keys, walk.skeleton, **FAST)
+    req.joint_map["hand_l"].joints.append("no_such_joint")
+    err = _refused(client, req)
+    assert err.field == "joint_map" and "no_such_joint" in err.details
+    req = _request(keys, walk.skeleton, **FAST)
+    req.joint_map["hand_l"].joints.append("Hand_R")  # the hands swapped: not its roles
+    req.joint_map["hand_r"].joints.append("Hand_L")
+    err = _refused(client, req)
+    assert err.field == "joint_map" and "hand_l is 'Hand_L' there" in err.details
     req = _request(keys, walk.skeleton, **FAST, fps=5000.0)
     assert _refused(client, req).field == "options.fps"
     req = pb.SynthesizeRequest(keyframes=req.keyframes)
