@@ -127,7 +127,7 @@ def rig_pair(
     _, jm, db_map, st = hit
     key_st = stance_from_rest(skeleton, jm)
     if key_lrot is not None and len(key_lrot):
-        key_st = with_hinges(key_st, jm, key_lrot)
+        key_st = with_hinges(key_st, jm, key_lrot, skeleton)
     return RigPair(
         skeleton=skeleton,
         joint_map=jm,
@@ -166,21 +166,20 @@ class _RigKey:
 def _placed(
     skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
     k: Keyframe,
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A pose with the key's placement applied (as the core does on the database rig):
-    ``(lrot (J, 4), root (3,), gpos (J, 3))``."""
+    ``(lrot (J, 4), root (3,))``."""
     lrot = np.array(lrot, np.float64)
     root = np.array(root, np.float64)
-    _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
     if k.placement is not None:
+        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
         theta, shift = alignment(
             gpos, np.array([k.placement.x_m, 0.0, k.placement.z_m]), k.placement.heading_rad,
             roles,
         )
         lrot[skel.root] = rot.mul(rot.from_yaw(np.array(theta)), lrot[skel.root])
         root = place(root, theta, shift)
-        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
-    return lrot, root, gpos
+    return lrot, root
 
 
 def _keys_on_both(
@@ -200,13 +199,13 @@ def _keys_on_both(
     for i, k in enumerate(keyframes):
         if k.clip is not None:
             f = int(db.clip_starts[db.clip_index(k.clip)]) + int(k.frame or 0)
-            db_lrot[i], db_root[i], _ = _placed(
+            db_lrot[i], db_root[i] = _placed(
                 db.skeleton_of(f), db.roles, np.asarray(db.local_rotations[f], np.float64),
                 np.asarray(db.root_positions[f], np.float64), k,
             )
         else:
             assert k.pose is not None
-            t_lrot[i], t_root[i], _ = _placed(
+            t_lrot[i], t_root[i] = _placed(
                 skeleton, roles, rot.normalize(np.asarray(k.pose.local_rotations, np.float64)),
                 np.asarray(k.pose.root_position, np.float64), k,
             )
@@ -249,6 +248,38 @@ def _exact_keys(
 
 
 @dataclass(frozen=True)
+class Legs:
+    """A rig cut to its legs and the joints above them up to the first joint (``joints``,
+    indices into the rig, in order): the foot clean-up changes only the legs' rotations and
+    the root's height, and its forward kinematics cost per joint (CMU: 11 joints of 31)."""
+
+    joints: NDArray[np.int64]
+    skeleton: Skeleton
+    roles: JointRoles
+
+
+def legs_of(skel: Skeleton, roles: JointRoles) -> Legs | None:
+    """The :class:`Legs` of ``skel``; None when its motion root is not above the legs (the
+    clean-up then runs on the whole rig)."""
+    keep: set[int] = set()
+    for j in (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe,
+              roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe):
+        while j >= 0 and j not in keep:
+            keep.add(j)
+            j = int(skel.parents[j])
+    if skel.root not in keep:
+        return None
+    joints = np.array(sorted(keep), np.int64)
+    new = {int(j): k for k, j in enumerate(joints)}
+    parents = np.array([new.get(int(skel.parents[j]), -1) for j in joints], np.int32)
+    sub = Skeleton(tuple(skel.names[j] for j in joints), parents, skel.offsets[joints],
+                   root=new[skel.root])
+    # Roles outside the legs (hips, head, hands) are unused by the clean-up: the root.
+    far = {f: new.get(getattr(roles, f), new[skel.root]) for f in JointRoles.__dataclass_fields__}
+    return Legs(joints, sub, JointRoles(**far))
+
+
+@dataclass(frozen=True)
 class RigRequest:
     """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
     database's own, only resampled), the output ``fps``, the keys on that rig, their frames
@@ -264,6 +295,7 @@ class RigRequest:
     contact: tuple[int, ...]
     floor_m: NDArray[np.float64]
     leg_m: float
+    legs: Legs | None = None
 
 
 def prepare(
@@ -291,19 +323,24 @@ def prepare(
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
         key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
-        floor_m=floor, leg_m=leg_length(skel.offsets, roles),
+        floor_m=floor, leg_m=leg_length(skel.offsets, roles), legs=legs_of(skel, roles),
     )
     return req, db_keys
 
 
 def pair_on_rig(
-    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64]
+    req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
+    contacts_db: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pair ``i`` of the database-rig synthesis, ``lrot_db (n + 1, Jdb, 4)`` and ``root_db
     (n + 1, 3)`` m from key a to key b, on the keys' rig at the output rate: transferred
     (joints without a role slerped from key to key), the keys' residual spread, foot skate
     cleaned with IK on the rig's legs, resampled; the keys exact. Returns ``(lrot (m + 1,
-    J, 4), root (m + 1, 3))`` float64."""
+    J, 4), root (m + 1, 3))`` float64. ``contacts_db (n + 1, 4)``: the database path's foot
+    contacts (:attr:`Segment.contacts`); the feet are pinned on the rig where the path has
+    them down, whatever their height (CMU 03 walks on raised ground the database's flat
+    floor never has: a floor from the keys then misses its steps). None: detected on the
+    rig against the keys' floor."""
     skel, rig = req.skeleton, req.rig
     ka, kb = req.keys[i], req.keys[i + 1]
     n_db = lrot_db.shape[0] - 1
@@ -314,9 +351,18 @@ def pair_on_rig(
         fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
         lrot, root = _exact_keys(lrot, root, ka, kb)
-        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-        con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
-        lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+        if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
+            con = np.asarray(contacts_db, bool)
+        else:
+            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+            con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+        legs = req.legs
+        if legs is None:
+            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+        else:
+            sub, root = clean_foot_skate(legs.skeleton, legs.roles, lrot[:, legs.joints],
+                                         root, con, [0, n_db])
+            lrot[:, legs.joints] = sub
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -356,7 +402,7 @@ def synthesize_on_rig(
             root_db = np.concatenate([prev_last[1][None], root_db])
         prev_last = (lrot_db[-1], root_db[-1])
         ka, kb = req.keys[i], req.keys[i + 1]
-        lrot, root = pair_on_rig(req, i, lrot_db, root_db)
+        lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
