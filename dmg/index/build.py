@@ -31,7 +31,6 @@ from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
 from dmg.io import load_motion
 from dmg.motion import features as feat
-from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
@@ -142,11 +141,9 @@ def read_clips(
             roles_of[i] = r
     gpos_of: dict[int, NDArray[np.float32]] = {}
     for idx in by_topo.values():
-        lrot = np.concatenate([motions[i].local_rotations for i in idx])
-        lpos = np.concatenate([motions[i].local_positions() for i in idx])
-        _, g = rot.fk(lrot, lpos, motions[idx[0]].skeleton.parents)
+        g = fk_positions([motions[i] for i in idx])
         cuts = np.cumsum([motions[i].num_frames for i in idx])[:-1]
-        for i, gi in zip(idx, np.split(g.astype(np.float32), cuts), strict=True):
+        for i, gi in zip(idx, np.split(g, cuts), strict=True):
             gpos_of[i] = gi
     cfg_cache: dict[Path, BandaiCfg] = {}
     for i, (p, m) in enumerate(zip(paths, motions, strict=True)):
@@ -180,6 +177,48 @@ def read_clips(
         out.append(c)
     out.sort(key=lambda x: order[x.source])  # file order, as given
     return out
+
+
+def fk_positions(motions: Sequence[Motion]) -> NDArray[np.float32]:
+    """Global joint positions ``(sum F, J, 3) float32`` metres of motions of one topology
+    (bone lengths may differ), frames concatenated; float64 inside, as ``rot.fk``.
+
+    The same products as :func:`dmg.motion.rotations.fk`, but over joint-major component
+    arrays (one contiguous row of all frames per joint and component) and with each
+    non-root joint's constant offset rotated as a vector: the ``(F, J, 4)`` layout made
+    every step a strided gather, 3x slower over a build's hundreds of thousands of frames.
+    """
+    sk = motions[0].skeleton
+    F = sum(m.num_frames for m in motions)
+    J = sk.num_joints
+    # (J, 4, F) rotations and (J, 3, F) local translations, one row per joint component.
+    q = np.empty((J, 4, F))
+    t = np.empty((J, 3, F))
+    at = 0
+    for m in motions:
+        n = m.num_frames
+        q[:, :, at : at + n] = np.asarray(m.local_rotations).transpose(1, 2, 0)
+        t[:, :, at : at + n] = m.skeleton.offsets[:, :, None]
+        t[m.skeleton.root, :, at : at + n] = np.asarray(m.root_positions).T
+        at += n
+    gq = np.empty_like(q)
+    gp = np.empty_like(t)
+    for j, p in enumerate(int(x) for x in sk.parents):
+        if p < 0:
+            gq[j], gp[j] = q[j], t[j]
+            continue
+        (w, x, y, z), (bw, bx, by, bz) = gq[p], q[j]
+        # v' = v + 2w (u x v) + 2 u x (u x v), u = (x, y, z): rot.rotate written out.
+        vx, vy, vz = t[j]
+        tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+        gp[j, 0] = vx + w * tx + (y * tz - z * ty) + gp[p, 0]
+        gp[j, 1] = vy + w * ty + (z * tx - x * tz) + gp[p, 1]
+        gp[j, 2] = vz + w * tz + (x * ty - y * tx) + gp[p, 2]
+        gq[j, 0] = w * bw - x * bx - y * by - z * bz
+        gq[j, 1] = w * bx + x * bw + y * bz - z * by
+        gq[j, 2] = w * by - x * bz + y * bw + z * bx
+        gq[j, 3] = w * bz + x * by - y * bx + z * bw
+    return np.ascontiguousarray(gp.transpose(2, 0, 1), dtype=np.float32)
 
 
 def _numbers_problem(c: Clip) -> str:

@@ -15,6 +15,7 @@ import io
 import logging
 import os
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,68 @@ def _parse_hierarchy(path: str, header: str, header_lines: int) -> _Hierarchy:
     return names, parents, offsets, end_sites, channels
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """Where a header's channels go, worked out once per header (see :func:`_plan_of`)."""
+
+    pos_joints: NDArray[np.intp]  # per position channel: joint, axis, data column
+    pos_axes: NDArray[np.intp]
+    pos_cols: NDArray[np.intp]
+    has_pos: NDArray[np.bool_]  # (J,) joints with any position channel
+    orders: list[str]  # (J,) rotation order per joint, padded to three axes
+    rot_groups: list[tuple[str, NDArray[np.intp], NDArray[np.intp]]]  # order, joints, cols
+    rot_col: NDArray[np.bool_]  # (width,) rotation channel
+    limit: NDArray[np.float64]  # (width,) largest |value| accepted per column
+
+
+_PLANS: dict[tuple[tuple[str, ...], ...], _Plan] = {}
+
+
+def _plan_of(channels: list[list[str]]) -> _Plan:
+    """The channel plan of a header's ``channels`` (cached: a dataset shares a few)."""
+    key = tuple(tuple(c) for c in channels)
+    hit = _PLANS.get(key)
+    if hit is not None:
+        return hit
+    pos: list[tuple[int, int, int]] = []
+    has_pos = np.zeros(len(channels), dtype=bool)
+    orders: list[str] = []
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}  # order -> (joints, columns)
+    col = 0
+    for j, chans in enumerate(channels):
+        order = ""
+        joint_cols = []
+        for c in chans:
+            if c.endswith("position"):
+                pos.append((j, _AXIS[c[0]], col))
+                has_pos[j] = True
+            else:
+                order += c[0].lower()
+                joint_cols.append(col)
+            col += 1
+        if len(order) < 3:
+            # Fewer than three rotation channels: pad with zero angles on the missing axes.
+            missing = [a for a in "zyx" if a not in order]
+            joint_cols += [-1] * len(missing)
+            order += "".join(missing)
+        orders.append(order)
+        group = groups.setdefault(order, ([], []))
+        group[0].append(j)
+        group[1].append(joint_cols)
+    p = np.array(pos, dtype=np.intp).reshape(-1, 3)
+    rot_col = np.array([not c.endswith("position") for chans in channels for c in chans], bool)
+    plan = _Plan(
+        pos_joints=p[:, 0], pos_axes=p[:, 1], pos_cols=p[:, 2], has_pos=has_pos, orders=orders,
+        rot_groups=[(o, np.array(j, np.intp), np.array(c, np.intp))
+                    for o, (j, c) in groups.items()],
+        rot_col=rot_col, limit=np.where(rot_col, MAX_ANGLE_DEG, 1e7),
+    )
+    if len(_PLANS) >= 32:
+        _PLANS.pop(next(iter(_PLANS)))
+    _PLANS[key] = plan
+    return plan
+
+
 def read_bvh(
     path: str | os.PathLike[str],
     *,
@@ -277,18 +340,18 @@ def read_bvh(
             first_data_line,
             f"{data.shape[1]} values per frame but the CHANNELS declare {width}",
         )
-    bad = ~np.isfinite(data)
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise MotionFormatError(
-            path, first_data_line + int(r), f"non-finite value {data[r, c]} in column {c + 1}"
-        )
-    rot_col = np.array([not c.endswith("position") for chans in channels for c in chans], bool)
     # Any unit: 1e7 is 10 km in millimetres; angles are bounded tighter below.
-    limit = np.where(rot_col, MAX_ANGLE_DEG, 1e7)
-    big = np.abs(data) > limit
-    if big.any():
-        r, c = np.argwhere(big)[0]
+    limit = _plan_of(channels).limit
+    # One pass for the common case (NaN fails the comparison too); the messages after it.
+    if not (np.abs(data) <= limit).all():
+        bad = ~np.isfinite(data)
+        if bad.any():
+            r, c = np.argwhere(bad)[0]
+            raise MotionFormatError(
+                path, first_data_line + int(r), f"non-finite value {data[r, c]} in column {c + 1}"
+            )
+        rot_col = _plan_of(channels).rot_col
+        r, c = np.argwhere(np.abs(data) > limit)[0]
         what = "angle" if rot_col[c] else "position"
         raise MotionFormatError(
             path, first_data_line + int(r),
@@ -298,37 +361,17 @@ def read_bvh(
     # ---- channels -> rotations and translations (loop over joints) -------------------------
     J = len(names)
     parents_arr = np.array(parents, dtype=np.int32)
+    plan = _plan_of(channels)
     lrot = np.empty((n_frames, J, 4))
     ltrans = np.repeat(np.array(offsets, dtype=np.float64)[None], n_frames, axis=0)
-    has_pos = np.zeros(J, dtype=bool)
-    orders: list[str] = []
-    col = 0
-    rot_cols: dict[str, tuple[list[int], list[list[int]]]] = {}  # order -> (joints, columns)
-    for j, chans in enumerate(channels):
-        order = ""
-        joint_cols = []
-        for c in chans:
-            if c.endswith("position"):
-                ltrans[:, j, _AXIS[c[0]]] = data[:, col]
-                has_pos[j] = True
-            else:
-                order += c[0].lower()
-                joint_cols.append(col)
-            col += 1
-        if len(order) < 3:
-            # Fewer than three rotation channels: pad with zero angles on the missing axes.
-            missing = [a for a in "zyx" if a not in order]
-            joint_cols += [-1] * len(missing)
-            order += "".join(missing)
-        orders.append(order)
-        group = rot_cols.setdefault(order, ([], []))
-        group[0].append(j)
-        group[1].append(joint_cols)
+    ltrans[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
+    has_pos = plan.has_pos
+    orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
     padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1)
-    for order, (joints, cols) in rot_cols.items():
-        angles_deg = padded[:, np.array(cols)]  # (F, joints, 3); -1 picks the zero column
-        lrot[:, joints] = rot.from_euler(angles_deg, order, degrees=True)
+    for order, joints, cols in plan.rot_groups:
+        angles_deg = padded[:, cols]  # (F, joints, 3); -1 picks the zero column
+        lrot[:, joints] = euler_deg_to_quat(angles_deg, order)
 
     # The motion root: the first joint whose translation changes over the clip.
     spread = np.ptp(ltrans, axis=0).max(axis=-1)  # (J,) source units
@@ -398,6 +441,37 @@ def read_bvh(
         source=path,
         units=SourceUnits(metres_per_unit=s, angles="deg", up=up.upper(), format="bvh"),
     )
+
+
+def euler_deg_to_quat(angles_deg: NDArray[np.float64], order: str) -> NDArray[np.float64]:
+    """Unit quaternions ``(..., 4)`` float64 of intrinsic Euler angles ``(..., 3)`` degrees
+    in ``order`` (``"zxy"``: ``R = Rz Rx Ry``), as :func:`dmg.motion.rotations.from_euler`.
+
+    The product of the three elementary quaternions written out over contiguous component
+    arrays: the reader's hot path, where scipy's general ``from_euler`` cost as much as
+    parsing the text (0.22 s of a 1.4 s single-core read of 27k frames)."""
+    # Half angles in radians; sine and cosine in float32 (1e-7 off, below the float32 the
+    # rotations are stored in; numpy's float64 trig is ~15x slower here), products in float64.
+    half = (np.moveaxis(np.asarray(angles_deg, np.float64), -1, 0) * (np.pi / 360.0)).astype(
+        np.float32
+    )
+    c, s = np.cos(half).astype(np.float64), np.sin(half).astype(np.float64)  # (3, ...) each
+    axes = [_AXIS[a.upper()] for a in order]
+    # q = (w, v) starts as the first elementary rotation; multiply by the others in turn.
+    w = c[0]
+    v = [np.zeros_like(w) for _ in range(3)]
+    v[axes[0]] = s[0]
+    for k in (1, 2):
+        # (w, v) * (cb, sb e_a) = (w cb - sb v_a, cb v + w sb e_a + sb v x e_a)
+        a, cb, sb = axes[k], c[k], s[k]
+        b1, b2 = (a + 1) % 3, (a + 2) % 3  # v x e_a: +v[b2] on b1, -v[b1] on b2
+        nw = w * cb - sb * v[a]
+        nv = [vi * cb for vi in v]
+        nv[a] += w * sb
+        nv[b1] += sb * v[b2]
+        nv[b2] -= sb * v[b1]
+        w, v = nw, nv
+    return np.stack([w, *v], axis=-1)
 
 
 def _single_child_chain(parents: NDArray[np.int32], j: int) -> list[int]:
