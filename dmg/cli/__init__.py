@@ -66,6 +66,26 @@ def _cmd_index_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_index_add(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    try:
+        before = Database.load(args.index)
+        n_clips, n_frames = before.num_clips, before.num_frames
+        del before
+        db = Database.add(args.index, args.paths, progress=not args.quiet, workers=args.workers)
+    except (DatabaseError, MotionFormatError) as e:
+        print(f"dmg index add: error: {e}", file=sys.stderr)
+        return 2
+    if db.skipped:
+        print(f"skipped {len(db.skipped)} file(s):", file=sys.stderr)
+        for s in db.skipped:
+            print(f"  {s.problem}", file=sys.stderr)
+    print(f"added {db.num_clips - n_clips} clips ({db.num_frames - n_frames} frames) to "
+          f"{args.index} in {time.perf_counter() - t0:.2f} s")
+    _print_summary(db.summary())
+    return 0
+
+
 def _cmd_index_info(args: argparse.Namespace) -> int:
     try:
         db = Database.load(args.index)
@@ -117,6 +137,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=None, help="parser processes (default: cores)")
     b.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=_cmd_index_build)
+    a = isub.add_parser(
+        "add", help="add motion files to an existing index",
+        description="Add BVH and ASF/AMC files and folders to an index file, rewritten "
+                    "atomically. Only the new files are parsed; the old clips are copied from "
+                    "the index. A clip name already in the index is an error.")
+    a.add_argument("index", metavar="INDEX", help="index file to extend")
+    a.add_argument("paths", nargs="+", metavar="PATH", help="files or folders (recursive)")
+    a.add_argument("--workers", type=int, default=None, help="parser processes (default: cores)")
+    a.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    a.set_defaults(func=_cmd_index_add)
     i = isub.add_parser("info", help="describe an index")
     i.add_argument("index", metavar="INDEX")
     i.add_argument("--json", action="store_true", help="machine-readable output")

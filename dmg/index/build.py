@@ -29,6 +29,7 @@ from tqdm import tqdm
 from dmg.index.errors import DatabaseError
 from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
+from dmg.index.store import ClipStore
 from dmg.io import load_motion
 from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
@@ -363,6 +364,55 @@ def check_motion_numbers(m: Motion) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Extending a store (``dmg index add``)
+
+
+def store_roles(store: ClipStore) -> dict[str, str]:
+    """The store's joint roles as overrides (role -> joint name), so clips added to it are
+    analysed with the roles its own clips were."""
+    return {r: store.skeleton.names[j] for r, j in store.roles.as_dict().items()}
+
+
+def store_clips(store: ClipStore) -> list[Clip]:
+    """The store's clips as :class:`Clip` s whose arrays are views of its arrays (slices of
+    the memory map: nothing is read or copied until written), in store order."""
+    u = store.meta.get("source_units")
+    units = None if u is None else SourceUnits(**u)
+    out = []
+    for i, name in enumerate(store.clip_names):
+        a, b = int(store.clip_starts[i]), int(store.clip_stops[i])
+        out.append(Clip(
+            name=name, source=store.clip_sources[i], labels=store.clip_labels[i],
+            fps=store.fps, skeleton=store.skeleton_of(a), lrot=store.local_rotations[a:b],
+            rpos=store.root_positions[a:b], gpos=store.global_positions[a:b], units=units,
+            features=store.features[a:b], contacts=store.contacts[a:b],
+        ))
+    return out
+
+
+def extend_parts(
+    store: ClipStore, clips: list[Clip]
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any]]:
+    """:func:`assemble_parts` of the store's clips followed by ``clips`` (new, analysed):
+    the arrays a build of the old and new sources in that order would make.
+
+    Raises :class:`DatabaseError` for a new clip whose name is already in the store (or in
+    ``clips`` twice), and, from the assembly, one that does not fit the store (skeleton,
+    root, frame rate)."""
+    have = {n: src for n, src in zip(store.clip_names, store.clip_sources, strict=True)}
+    # A store built from same-stem files holds folder/stem names: the stem is taken too.
+    have.update({n.rsplit("/", 1)[-1]: src for n, src in list(have.items())})
+    for c in clips:
+        if c.name in have:
+            raise DatabaseError(
+                f"{c.source}: clip {c.name!r} is already in the index (from {have[c.name]}); "
+                "rename the file or build a new index"
+            )
+        have[c.name] = c.source
+    return assemble_parts(store_clips(store) + clips, store_roles(store))
+
+
+# --------------------------------------------------------------------------------------------
 # Concatenation
 
 
@@ -370,6 +420,16 @@ def assemble(
     clips: list[Clip], role_overrides: dict[str, str] | None = None
 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """The store's ``(arrays, meta)`` from analysed clips (see :mod:`dmg.index.store`)."""
+    parts, meta = assemble_parts(clips, role_overrides)
+    return {k: np.concatenate(v) for k, v in parts.items()}, meta
+
+
+def assemble_parts(
+    clips: list[Clip], role_overrides: dict[str, str] | None = None
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any]]:
+    """:func:`assemble` with each array left as its parts (per clip), so that a caller can
+    stream them into an index file (:func:`dmg.index.fileformat.write_index`) without
+    holding the concatenation."""
     if not clips:
         raise DatabaseError("no clips to index")
     ref = clips[0].skeleton
@@ -415,18 +475,18 @@ def assemble(
     lengths = np.array([c.lrot.shape[0] for c in clips], dtype=np.int64)
     stops = np.cumsum(lengths)
     starts = stops - lengths
-    arrays: dict[str, NDArray[Any]] = {
-        "local_rotations": np.concatenate([c.lrot for c in clips]),
-        "root_positions": np.concatenate([c.rpos for c in clips]),
-        "global_positions": np.concatenate([c.gpos for c in clips]),
-        "features": np.concatenate([_analysed(c.features, c) for c in clips]),
-        "contacts": np.concatenate([_analysed(c.contacts, c) for c in clips]),
-        "clip_starts": starts,
-        "clip_stops": stops,
-        "clip_ids": np.repeat(np.arange(len(clips), dtype=np.int32), lengths),
-        "skeleton_ids": np.repeat(clip_variant, lengths),
-        "offsets": offsets,
-        "leg_lengths": legs,
+    arrays: dict[str, list[NDArray[Any]]] = {
+        "local_rotations": [c.lrot for c in clips],
+        "root_positions": [c.rpos for c in clips],
+        "global_positions": [c.gpos for c in clips],
+        "features": [_analysed(c.features, c) for c in clips],
+        "contacts": [_analysed(c.contacts, c) for c in clips],
+        "clip_starts": [starts],
+        "clip_stops": [stops],
+        "clip_ids": [np.repeat(np.arange(len(clips), dtype=np.int32), lengths)],
+        "skeleton_ids": [np.repeat(clip_variant, lengths)],
+        "offsets": [offsets],
+        "leg_lengths": [legs],
     }
     units = clips[0].units
     ref_ends = ref.end_sites

@@ -10,6 +10,7 @@ built by :mod:`dmg.index.build`, persists to one file of raw aligned arrays that
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import time
@@ -31,7 +32,7 @@ from dmg.index.fileformat import (
     source_key,
     write_index,
 )
-from dmg.index.knn import FeatureIndex
+from dmg.index.knn import FeatureIndex, features_kd_order
 from dmg.index.labels import clip_labels
 from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
 from dmg.motion.roles import leg_length
@@ -157,6 +158,62 @@ class Database(ClipStore):
         clips = _build.clips_from_motions(motions, role_overrides)
         return cls(*_build.assemble(clips, role_overrides))
 
+    @classmethod
+    def add(
+        cls,
+        index: str | os.PathLike[str],
+        paths: Iterable[str | os.PathLike[str]],
+        *,
+        progress: bool = True,
+        workers: int | None = None,
+    ) -> Database:
+        """Add the motion files under ``paths`` to the index file ``index``, rewritten
+        atomically, and return it loaded.
+
+        Only the new files are parsed and analysed (with the index's joint roles); the old
+        clips' arrays are streamed from the memory map into the new file, and the kd-tree
+        order is recomputed over all frames (the PCA basis is fitted at load, so it is the
+        basis a build of every clip would get). The arrays equal those of a build of the old
+        sources followed by the new ones. A clip name already in the index is an error, as
+        is a file that does not fit (skeleton, root, frame rate); unreadable files are
+        skipped with a warning, as in :meth:`build`.
+        """
+        t0 = time.perf_counter()
+        old = cls.load(index)
+        paths = list(paths)
+        files = find_sources(paths)
+        if not files:
+            raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
+        clips, skipped = _build.ingest(
+            files, progress=progress, workers=workers, role_overrides=_build.store_roles(old)
+        )
+        if not clips:
+            listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
+            raise DatabaseError(f"no usable motion file among {len(files)}: {listed}")
+        for s in skipped:
+            log.warning("skipped %s", s.problem)
+        parts, meta = _build.extend_parts(old, clips)
+        for k in ("source_key", "source_paths", "skipped_sources", "build_time_s"):
+            if k in old.meta:
+                meta[k] = old.meta[k]
+        # Not the key of any build: an extended index is never mistaken for a cached one.
+        meta["source_key"] = hashlib.sha256(
+            f"{old.meta.get('source_key')}+{source_key(files)}".encode()
+        ).hexdigest()
+        meta["source_paths"] = [*old.meta.get("source_paths", []),
+                                *(str(Path(p).resolve()) for p in paths)]
+        meta["skipped_sources"] = [*old.meta.get("skipped_sources", []),
+                                   *({"source": s.source, "problem": s.problem}
+                                     for s in skipped)]
+        meta["added"] = [*old.meta.get("added", []), {
+            "clips": len(clips), "frames": int(sum(c.lrot.shape[0] for c in clips)),
+            "time_s": round(time.perf_counter() - t0, 3)}]
+        write_parts(index, parts, meta)
+        del old, parts  # the old memory map, before the new file is mapped
+        db = cls.load(index)
+        db.skipped = skipped
+        return db
+
     # ---- persistence -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the index file atomically (see :mod:`dmg.index.fileformat`)."""
@@ -211,3 +268,14 @@ class Database(ClipStore):
         db = cls.build(paths, progress=progress)
         db.save(cached)
         return cls.load(cached)
+
+
+def write_parts(
+    path: str | os.PathLike[str], parts: Mapping[str, Sequence[NDArray[Any]]],
+    meta: Mapping[str, Any],
+) -> None:
+    """Write a store given as array parts (:func:`dmg.index.build.assemble_parts`) as an
+    index file, atomically, with the kd-tree order computed over its features (the one
+    array that needs all frames in memory: 60 bytes a frame, plus the tree's build)."""
+    kd = features_kd_order(np.concatenate(parts["features"]))
+    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, "kd_order": kd}, meta)

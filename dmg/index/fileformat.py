@@ -44,10 +44,9 @@ _ALIGN = 64
 _CHUNK = 1 << 24  # CRC-32 in 16 MiB steps: one call over a whole memory map holds the GIL
 
 
-def _crc32(a: memoryview) -> int:
-    """CRC-32 of a buffer (an array's ``.data``), in chunks."""
+def _crc32(a: memoryview, c: int = 0) -> int:
+    """CRC-32 of a buffer (an array's ``.data``), in chunks, continuing from ``c``."""
     mv = a.cast("B")
-    c = 0
     for i in range(0, len(mv), _CHUNK):
         c = zlib.crc32(mv[i : i + _CHUNK], c)
     return c
@@ -57,10 +56,31 @@ def _aligned(n: int) -> int:
     return (n + _ALIGN - 1) // _ALIGN * _ALIGN
 
 
+# An array to write: one array, or parts to be written one after another as the
+# concatenation along the first axis (a build streams clips without concatenating them).
+ArrayParts = NDArray[Any] | Sequence[NDArray[Any]]
+
+
+def _parts(name: str, x: ArrayParts) -> tuple[list[NDArray[Any]], np.dtype[Any], tuple[int, ...]]:
+    """``(parts, dtype, shape of the concatenation)`` of an array or its parts."""
+    parts = [np.ascontiguousarray(x)] if isinstance(x, np.ndarray) else [
+        np.ascontiguousarray(a) for a in x
+    ]
+    if not parts:
+        raise ValueError(f"array {name}: no parts")
+    dt, tail = parts[0].dtype, parts[0].shape[1:]
+    for a in parts:
+        if a.dtype != dt or a.shape[1:] != tail or a.ndim == 0:
+            raise ValueError(f"array {name}: parts of {a.dtype} {a.shape} and {dt} {tail}")
+    return parts, dt, (sum(a.shape[0] for a in parts), *tail)
+
+
 def write_index(
-    path: str | os.PathLike[str], arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]
+    path: str | os.PathLike[str], arrays: Mapping[str, ArrayParts], meta: Mapping[str, Any]
 ) -> None:
-    """Write ``arrays`` (in the given order) and ``meta`` atomically.
+    """Write ``arrays`` (in the given order) and ``meta`` atomically. An array may be given
+    as a sequence of parts (memory maps, per-clip slices), written without concatenating
+    them: one pass computes the CRC-32s, a second writes, so the peak memory is a part's.
 
     JSON has no NaN: the skeleton's ``end_sites`` NaNs (joints without an end site) are
     written as null and read back as NaN by :func:`read_index`.
@@ -69,19 +89,17 @@ def write_index(
     offset = 0
     placed = []
     for name, arr in arrays.items():
-        a = np.ascontiguousarray(arr)
+        parts, dt, shape = _parts(name, arr)
         offset = _aligned(offset)
+        crc = 0
+        for a in parts:
+            crc = _crc32(a.data, crc)
         entries.append(
-            {
-                "name": name,
-                "dtype": a.dtype.str,
-                "shape": list(a.shape),
-                "offset": offset,
-                "crc32": _crc32(a.data),
-            }
+            {"name": name, "dtype": dt.str, "shape": list(shape), "offset": offset, "crc32": crc}
         )
-        placed.append((offset, a))
-        offset += a.nbytes
+        nbytes = sum(a.nbytes for a in parts)
+        placed.append((offset, parts, nbytes))
+        offset += nbytes
     out_meta = dict(meta)
     out_meta["skeleton"] = dict(out_meta["skeleton"])
     out_meta["skeleton"]["end_sites"] = [
@@ -101,12 +119,13 @@ def write_index(
         f.write(summed)
         f.write(b"\0" * (base - head))
         pos = 0
-        for off, a in placed:
+        for off, parts, nbytes in placed:
             f.write(b"\0" * (off - pos))
-            # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
-            # Python 3.12, so memoryview(a) itself does not type-check.
-            f.write(a.data.cast("B"))
-            pos = off + a.nbytes
+            for a in parts:
+                # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
+                # Python 3.12, so memoryview(a) itself does not type-check.
+                f.write(a.data.cast("B"))
+            pos = off + nbytes
 
 
 def read_index(

@@ -24,6 +24,35 @@ PCA_SAMPLE = 50000
 _Tree = tuple[cKDTree, NDArray[np.int64] | None]
 
 
+def pca_basis(
+    features: NDArray[np.floating],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(mean (15,), eigenvectors (15, 15))`` float64 of features ``(F, 15)``, strongest
+    direction first, fitted on every n-th frame (about :data:`PCA_SAMPLE` of them). Fitted
+    at load, never stored: an index extended by ``dmg index add`` gets the basis a build of
+    all its clips would."""
+    sample = np.asarray(features[:: max(1, features.shape[0] // PCA_SAMPLE)], np.float64)
+    mean = sample.mean(axis=0)
+    if sample.shape[0] > 1 and np.all(np.isfinite(sample)):
+        _, vecs = np.linalg.eigh(np.cov((sample - mean).T))
+        vecs = vecs[:, ::-1].copy()
+    else:  # one frame (no covariance): the identity basis
+        vecs = np.eye(sample.shape[1])
+    return mean, vecs
+
+
+def leaf_order(pts: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Points ``(N, D)`` in the leaf order of their kd-tree (see :meth:`FeatureIndex.tree`)."""
+    return cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).indices.astype(np.int64)
+
+
+def features_kd_order(features: NDArray[np.floating]) -> NDArray[np.int64]:
+    """The ``kd_order`` of the unfiltered tree over ``features (F, 15)`` (what
+    :class:`FeatureIndex` computes on first use and the index file stores)."""
+    mean, vecs = pca_basis(features)
+    return leaf_order((np.asarray(features, np.float64) - mean) @ vecs)
+
+
 class FeatureIndex:
     """The kNN index over a store's ``features``; trees are built on first use per filter.
 
@@ -60,9 +89,7 @@ class FeatureIndex:
             # the unfiltered tree is saved in the index, so a warm start builds one tree.
             order = self.kd_order if ids is None else None
             if order is None or order.shape != (pts.shape[0],):
-                order = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).indices.astype(
-                    np.int64
-                )
+                order = leaf_order(pts)
                 if ids is None:
                     self.kd_order = order
             tree = cKDTree(pts[order], leafsize=LEAF_SIZE, balanced_tree=False)
@@ -73,15 +100,7 @@ class FeatureIndex:
     def to_pca(self, x: NDArray[np.floating]) -> NDArray[np.float64]:
         """Features ``[..., 15]`` in the PCA basis (fitted once on a sample of the store)."""
         if self._pca is None:
-            f = self.store.features
-            sample = np.asarray(f[:: max(1, f.shape[0] // PCA_SAMPLE)], np.float64)
-            mean = sample.mean(axis=0)
-            if sample.shape[0] > 1 and np.all(np.isfinite(sample)):
-                _, vecs = np.linalg.eigh(np.cov((sample - mean).T))
-                vecs = vecs[:, ::-1].copy()
-            else:  # one frame (no covariance): the identity basis
-                vecs = np.eye(sample.shape[1])
-            self._pca = (mean, vecs)
+            self._pca = pca_basis(self.store.features)
         mean, vecs = self._pca
         return (np.asarray(x, np.float64) - mean) @ vecs
 
