@@ -15,6 +15,8 @@ import pytest
 
 from dmg.index import Database, DatabaseError
 from dmg.index import build as _build
+from dmg.index.fileformat import read_index, write_index
+from dmg.index.knn import _NODE
 from dmg.io import read_bvh
 from dmg.io.bvh import write_bvh
 
@@ -124,3 +126,33 @@ def test_cli_index_add(d1_files, tmp_path) -> None:  # type: ignore[no-untyped-d
     assert "dmg index add: error:" in r.stderr and "already in the index" in r.stderr
     r = dmg("index", "add", str(tmp_path / "missing.dmgidx"), str(d1_files[0]), "-q")
     assert r.returncode == 2 and "missing.dmgidx" in r.stderr
+
+
+def test_stored_tree_answers_like_a_built_one(split_index) -> None:  # type: ignore[no-untyped-def]
+    _, full, _ = split_index
+    assert full._knn._stored is not None  # the tree comes from the file, not a build
+    fresh = Database({k: getattr(full, k) for k in Database._ARRAYS if k != "kd_order"},
+                     dict(full.meta))
+    assert fresh._knn._stored is None
+    q = np.asarray(full.features[::53], np.float32) + 0.02
+    for kw in ({}, {"min_remaining": 20}):
+        fa, da = full.knn(q, 32, **kw)  # type: ignore[arg-type]
+        fb, db_ = fresh.knn(q, 32, **kw)  # type: ignore[arg-type]
+        assert np.array_equal(fa, fb) and np.allclose(da, db_, atol=1e-6)
+    tree, _ = full._knn.tree(None)
+    assert np.shares_memory(tree.data, full._knn._stored["kd_points"])  # mapped, not copied
+
+
+def test_crafted_tree_nodes_are_refused(split_index, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A file whose checksums match but whose node buffer points outside the tree (a crafted
+    file: scipy would follow it unchecked) is refused at load."""
+    _, _, part = split_index
+    arrays, meta = read_index(part, (), mmap=False)
+    nodes = arrays["kd_nodes"].copy().view(_NODE)
+    inner = np.flatnonzero(nodes["split_dim"] != -1)
+    nodes["_less"][inner[0]] = nodes.size + 5
+    arrays["kd_nodes"] = nodes.view(np.uint8)
+    bad = tmp_path / "bad.dmgidx"
+    write_index(bad, arrays, meta)
+    with pytest.raises(DatabaseError, match=r"kd_nodes less children"):
+        Database.load(bad)

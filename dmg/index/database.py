@@ -32,7 +32,7 @@ from dmg.index.fileformat import (
     source_key,
     write_index,
 )
-from dmg.index.knn import FeatureIndex, features_kd_order
+from dmg.index.knn import TREE_ARRAYS, FeatureIndex, tree_arrays, tree_meta, tree_problem
 from dmg.index.labels import clip_labels
 from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
 from dmg.motion.roles import leg_length
@@ -71,7 +71,10 @@ class Database(ClipStore):
         super().__init__(arrays, meta)
         # Source files a build left out, each with its problem (see :meth:`build`).
         self.skipped: list[_build.Skipped] = []
-        self._knn = FeatureIndex(self, arrays.get("kd_order"))
+        stored = None
+        if all(k in arrays for k in TREE_ARRAYS) and meta.get("kd_tree") == tree_meta():
+            stored = {k: arrays[k] for k in TREE_ARRAYS}
+        self._knn = FeatureIndex(self, arrays.get("kd_order"), stored)
 
     # ---- kNN -------------------------------------------------------------------------------
     @property
@@ -216,12 +219,13 @@ class Database(ClipStore):
 
     # ---- persistence -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the index file atomically (see :mod:`dmg.index.fileformat`)."""
-        if self.kd_order is None:
-            self.prepare()  # computes kd_order, and the tree is ready for queries too
+        """Write the index file atomically (see :mod:`dmg.index.fileformat`), with the
+        unfiltered kd-tree, so that a load maps the tree instead of building it."""
         meta = dict(self.meta)
         meta["skeleton"] = {**meta["skeleton"], "end_sites": self.skeleton.end_sites}
-        write_index(path, {name: getattr(self, name) for name in self._ARRAYS}, meta)
+        tree = write_parts(path, {name: [getattr(self, name)] for name in STORE_ARRAYS}, meta)
+        if self._knn.kd_order is None:  # as if prepared: a filtered tree needs no new order
+            self._knn.kd_order = tree["kd_order"]
 
     @classmethod
     def load(
@@ -233,8 +237,11 @@ class Database(ClipStore):
         array's CRC-32 with ``verify`` (default; 0.12 s for the 220 MB dataset-2 index).
         Anything wrong raises :class:`DatabaseError` naming the file and the problem.
         """
-        arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify)
+        arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify,
+                                  writable=TREE_ARRAYS)
         problem = check_store(arrays, meta)
+        if not problem and all(k in arrays for k in TREE_ARRAYS):
+            problem = tree_problem(arrays, int(arrays["features"].shape[0]))
         if problem:
             raise DatabaseError(f"{path}: corrupt index ({problem})")
         try:
@@ -273,9 +280,12 @@ class Database(ClipStore):
 def write_parts(
     path: str | os.PathLike[str], parts: Mapping[str, Sequence[NDArray[Any]]],
     meta: Mapping[str, Any],
-) -> None:
+) -> dict[str, NDArray[Any]]:
     """Write a store given as array parts (:func:`dmg.index.build.assemble_parts`) as an
-    index file, atomically, with the kd-tree order computed over its features (the one
-    array that needs all frames in memory: 60 bytes a frame, plus the tree's build)."""
-    kd = features_kd_order(np.concatenate(parts["features"]))
-    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, "kd_order": kd}, meta)
+    index file, atomically, with the unfiltered kd-tree over its features
+    (:func:`dmg.index.knn.tree_arrays`: the one step that holds all frames' features).
+    Returns the tree's arrays."""
+    tree = tree_arrays(np.concatenate(parts["features"]))
+    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
+                {**meta, "kd_tree": tree_meta()})
+    return tree

@@ -134,8 +134,12 @@ def read_index(
     *,
     mmap: bool = True,
     verify: bool = True,
+    writable: Sequence[str] = (),
 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
-    """``(arrays, meta)`` of an index file (arrays memory-mapped read-only by default).
+    """``(arrays, meta)`` of an index file (arrays memory-mapped read-only by default;
+    those named in ``writable`` copy-on-write: shared with every process that maps the file
+    until written to, which a caller that needs writable buffers, such as scipy's kd-tree,
+    never does).
 
     Raises :class:`DatabaseError` for anything that is not an intact index of this version,
     including a header of valid JSON but the wrong structure, a header checksum mismatch, a
@@ -174,7 +178,7 @@ def read_index(
         raise DatabaseError(f"{path}: corrupt index (header checksum mismatch)")
     base = _aligned(len(INDEX_MAGIC) + 8 + n + len(want))
     try:
-        return _from_header(path, header, base, size, required, mmap, verify)
+        return _from_header(path, header, base, size, required, mmap, verify, writable)
     except DatabaseError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as e:
@@ -190,6 +194,7 @@ def _from_header(
     required: Sequence[str],
     mmap: bool,
     verify: bool,
+    writable: Sequence[str] = (),
 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """The arrays and meta described by a parsed ``header`` whose arrays start at ``base``."""
     meta = header["meta"]
@@ -209,7 +214,8 @@ def _from_header(
             continue
         if mmap:
             arrays[e["name"]] = np.memmap(
-                path, dtype=dt, mode="r", offset=base + e["offset"], shape=shape
+                path, dtype=dt, mode="c" if e["name"] in writable else "r",
+                offset=base + e["offset"], shape=shape,
             )
         else:
             with open(path, "rb") as f:

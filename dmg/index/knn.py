@@ -6,8 +6,10 @@ by over-fetching.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
+import scipy
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
@@ -46,11 +48,95 @@ def leaf_order(pts: NDArray[np.float64]) -> NDArray[np.int64]:
     return cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).indices.astype(np.int64)
 
 
+# The unfiltered tree as stored in the index file, so that every server worker maps one
+# copy instead of building its own (at 10 M frames a tree holds 1.2 GB of float64 points):
+# the PCA basis, the points in leaf order (the tree's own data) and scipy's node buffer.
+TREE_ARRAYS = ("kd_points", "kd_indices", "kd_nodes", "kd_bounds", "pca_mean", "pca_vecs")
+# scipy's ckdtreenode: split_dim, children, split, start_idx, end_idx, less*, greater*,
+# _less, _greater (pointers are rebuilt from _less/_greater when the tree is unpickled).
+_NODE = np.dtype([("split_dim", "<i8"), ("children", "<i8"), ("split", "<f8"),
+                  ("start_idx", "<i8"), ("end_idx", "<i8"), ("less", "<u8"),
+                  ("greater", "<u8"), ("_less", "<i8"), ("_greater", "<i8")])
+
+
+def tree_meta() -> dict[str, object]:
+    """What a stored tree depends on beyond its arrays: it is used only when these match."""
+    return {"scipy": scipy.__version__, "leafsize": LEAF_SIZE, "node_bytes": _NODE.itemsize}
+
+
 def features_kd_order(features: NDArray[np.floating]) -> NDArray[np.int64]:
     """The ``kd_order`` of the unfiltered tree over ``features (F, 15)`` (what
     :class:`FeatureIndex` computes on first use and the index file stores)."""
     mean, vecs = pca_basis(features)
     return leaf_order((np.asarray(features, np.float64) - mean) @ vecs)
+
+
+def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
+    """``kd_order`` and the :data:`TREE_ARRAYS` of the unfiltered tree over ``features
+    (F, 15)``: what :meth:`FeatureIndex.tree` would build, to be stored in the index file.
+    Peak memory about four float64 copies of the features (0.5 KB a frame)."""
+    mean, vecs = pca_basis(features)
+    pts = (np.asarray(features, np.float64) - mean) @ vecs
+    order = leaf_order(pts)
+    pts = pts[order]
+    state = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).__getstate__()
+    return {
+        "kd_order": order,
+        "kd_points": np.ascontiguousarray(state[1], np.float64),
+        "kd_indices": np.asarray(state[7], np.int64),
+        "kd_nodes": np.frombuffer(state[0].tobytes(), np.uint8).copy(),
+        "kd_bounds": np.stack([np.asarray(state[5]), np.asarray(state[6])]),  # maxes, mins
+        "pca_mean": mean,
+        "pca_vecs": vecs,
+    }
+
+
+def tree_problem(arrays: Mapping[str, NDArray[Any]], num_frames: int) -> str:
+    """Why stored tree arrays cannot be used (wrong shapes, node indices out of range, a
+    child before its parent), or ``""``. Checked at load: scipy follows the nodes without
+    bounds checks, so a crafted file must not reach it."""
+    F, D = num_frames, FEATURE_DIM
+    want = {"kd_points": ((F, D), "f8"), "kd_indices": ((F,), "i8"), "kd_bounds": ((2, D), "f8"),
+            "pca_mean": ((D,), "f8"), "pca_vecs": ((D, D), "f8")}
+    for name, (shape, dt) in want.items():
+        a = arrays[name]
+        if tuple(a.shape) != shape or a.dtype != np.dtype(dt):
+            return f"{name} is {a.dtype} {tuple(a.shape)}, expected {dt} {shape}"
+    raw = arrays["kd_nodes"]
+    if raw.dtype != np.uint8 or raw.ndim != 1 or raw.size == 0 or raw.size % _NODE.itemsize:
+        return f"kd_nodes is not a whole number of {_NODE.itemsize}-byte nodes"
+    nodes = np.asarray(raw).view(_NODE)
+    n = nodes.size
+    own = np.arange(n)
+    inner = nodes["split_dim"] != -1
+    if np.any((nodes["start_idx"] < 0) | (nodes["end_idx"] > F)
+              | (nodes["start_idx"] > nodes["end_idx"])):
+        return "kd_nodes index ranges outside the points"
+    if np.any(inner & ((nodes["split_dim"] < 0) | (nodes["split_dim"] >= D))):
+        return "kd_nodes split dimension out of range"
+    for side in ("_less", "_greater"):
+        c = nodes[side][inner]
+        if np.any((c <= own[inner]) | (c >= n)):
+            return f"kd_nodes {side[1:]} children out of order or range"
+    kd = np.asarray(arrays["kd_indices"])
+    if kd.min() < 0 or kd.max() >= F:
+        return "kd_indices out of range"
+    if not (np.all(np.isfinite(arrays["kd_points"])) and np.all(np.isfinite(arrays["pca_vecs"]))):
+        return "kd_points or pca_vecs are not finite"
+    return ""
+
+
+def _stored_tree(stored: Mapping[str, NDArray[Any]]) -> cKDTree:
+    """The tree over the stored arrays, sharing their memory (no copy when they are
+    writable copy-on-write maps, as :func:`dmg.index.fileformat.read_index` gives them)."""
+    pts = stored["kd_points"]
+    tree = cKDTree.__new__(cKDTree)
+    tree.__setstate__((
+        np.asarray(stored["kd_nodes"]).view("S1"), pts, pts.shape[0], pts.shape[1], LEAF_SIZE,
+        np.array(stored["kd_bounds"][0]), np.array(stored["kd_bounds"][1]),
+        stored["kd_indices"], None, None,
+    ))
+    return tree
 
 
 class FeatureIndex:
@@ -60,11 +146,21 @@ class FeatureIndex:
     a warm start builds one tree instead of two (computed on first use if not given).
     """
 
-    def __init__(self, store: ClipStore, kd_order: NDArray[np.int64] | None = None) -> None:
+    def __init__(
+        self,
+        store: ClipStore,
+        kd_order: NDArray[np.int64] | None = None,
+        stored: Mapping[str, NDArray[Any]] | None = None,
+    ) -> None:
         self.store = store
         self.kd_order = kd_order
         self._trees: dict[lab.FilterKey, _Tree] = {}
         self._pca: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        # The stored unfiltered tree (:data:`TREE_ARRAYS`), checked by the loader.
+        self._stored = stored if stored is not None and kd_order is not None else None
+        if self._stored is not None:
+            self._pca = (np.asarray(self._stored["pca_mean"]),
+                         np.asarray(self._stored["pca_vecs"]))
         self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
 
     def tree(self, labels: Mapping[str, Sequence[str]] | None) -> _Tree:
@@ -72,6 +168,10 @@ class FeatureIndex:
         each tree point (point i is frame ``frames[i]``)."""
         key = lab.filter_key(labels)
         hit = self._trees.get(key)
+        if hit is None and key is None and self._stored is not None:
+            assert self.kd_order is not None
+            hit = (_stored_tree(self._stored), self.kd_order)
+            self._trees[key] = hit
         if hit is None:
             store = self.store
             mask = store.label_mask(labels)
