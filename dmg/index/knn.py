@@ -74,9 +74,11 @@ def features_kd_order(features: NDArray[np.floating]) -> NDArray[np.int64]:
 def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     """``kd_order`` and the :data:`TREE_ARRAYS` of the unfiltered tree over ``features
     (F, 15)``: what :meth:`FeatureIndex.tree` would build, to be stored in the index file.
-    Peak memory about four float64 copies of the features (0.5 KB a frame)."""
+    Peak memory about two float64 copies of the features (240 B a frame)."""
     mean, vecs = pca_basis(features)
-    pts = (np.asarray(features, np.float64) - mean) @ vecs
+    pts = np.empty((features.shape[0], vecs.shape[1]))
+    for a in range(0, features.shape[0], 1 << 20):  # no float64 copy of all the features
+        pts[a : a + (1 << 20)] = (np.asarray(features[a : a + (1 << 20)], np.float64) - mean) @ vecs
     order = leaf_order(pts)
     pts = pts[order]
     state = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).__getstate__()
