@@ -2,6 +2,7 @@
 
     python bench/index.py            # dataset 1 and dataset 2
     python bench/index.py --quick    # dataset 1 only
+    python bench/index.py --baseline 912c1c2 --repeats 3   # + cold builds against that commit
 
 Datasets: ``../shared/data/bandai-namco-1`` beside the clone (or ``$DMG_SHARED_DATA``) and
 dataset 2, unpacked from ``bandai-namco-2.tar.xz`` into a temporary cache (timed on its own),
@@ -14,8 +15,11 @@ its own: ``build`` (parse + FK + features + contacts over worker processes, then
 ``warm`` (``Database.load`` and the first kNN query, which builds the kd-tree, timed apart)
 followed by the kNN latencies for k = 16, 64, 256 on realistic queries (database features
 plus small noise), single and batched (256 queries), against a brute-force numpy kNN in the
-same process. "cold" means no index exists yet; the OS file cache is whatever it is (the
-files were just unpacked or read), the benchmark does not drop it.
+same process. Dataset 2 also gets ``index add`` (the last tenth of its files added to an index
+of the rest) and, with ``--baseline REV`` (default: 912c1c2, before the build was sped up),
+cold builds of this tree and of REV (a temporary ``git worktree``) alternated in the same
+session, their frames/s and the ratio. "cold" means no index exists yet; the OS file cache is
+whatever it is (the files were just unpacked or read), the benchmark does not drop it.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ sys.path.insert(0, str(HERE))
 
 from _machine import print_machine  # noqa: E402
 
-from dmg.index import Database  # noqa: E402
+from dmg.index import Database, find_sources  # noqa: E402
 
 TARGETS = {
     "build_s": 8.0,  # dataset 2 cold build
@@ -162,9 +166,29 @@ def phase_open(paths: list[str], cache: str) -> dict:
     return {"cold_open_s": t1 - t0, "cached_open_s": t2 - t1}
 
 
-def _run_phase(args: list[str]) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--phase", *args]
-    r = subprocess.run(cmd, capture_output=True, text=True)
+def phase_file(paths: list[str], index: str, workers: int | None) -> dict:
+    """``Database.build_file`` (what ``dmg index build`` runs): build and save in one."""
+    t0 = time.perf_counter()
+    db = Database.build_file(index, paths, progress=False, workers=workers)
+    return {"frames": db.num_frames, "file_s": time.perf_counter() - t0, "rss": _peak_rss()}
+
+
+def phase_add(index: str, listing: str, n_old: int) -> dict:
+    """Build and save the first ``n_old`` files of ``listing`` (one path a line), then time
+    ``Database.add`` of the others: parsing only the new files, streaming the old clips."""
+    files = Path(listing).read_text().split("\n")
+    Database.build(files[:n_old], progress=False).save(index)
+    t0 = time.perf_counter()
+    db = Database.add(index, files[n_old:], progress=False)
+    t1 = time.perf_counter()
+    return {"add_s": t1 - t0, "frames": db.num_frames, "clips": db.num_clips,
+            "new_frames": db.meta["added"][-1]["frames"], "new_clips": len(files) - n_old}
+
+
+def _run_phase(args: list[str], script: Path | None = None,
+               env: dict[str, str] | None = None) -> dict:
+    cmd = [sys.executable, str(script or Path(__file__).resolve()), "--phase", *args]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if r.returncode != 0:
         sys.stderr.write(r.stderr)
         raise SystemExit(f"phase {args[0]} failed ({r.returncode})")
@@ -243,6 +267,62 @@ def bench_dataset(name: str, paths: list[Path], tmp: Path, n_single: int,
     return {"build": b, "warm": w, "open": o, "size": size}
 
 
+def compare_builds(rev: str, paths: list[Path], tmp: Path, repeats: int,
+                   workers: int | None) -> None:
+    """Cold builds by this tree and by commit ``rev`` (a temporary ``git worktree``), run
+    alternately in the same session, so the ratio holds however busy the machine is."""
+    repo = HERE.parent
+    wt = tmp / "baseline"
+    r = subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(wt), rev],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        print(f"\n(no baseline build: git worktree add {rev} failed: {r.stderr.strip()})")
+        return
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        str(wt / d) if d else str(wt) for d in ("", "server", "clients", "proto")))
+    runs: dict[str, list[float]] = {"this": [], rev: []}
+    frames = 0
+    try:
+        for i in range(repeats):
+            for who in (("this", rev) if i % 2 == 0 else (rev, "this")):
+                out = str(tmp / f"cmp-{i}.dmgidx")
+                if who == "this":  # `dmg index build` = Database.build_file here
+                    r = _run_phase(["file", out, str(workers or 0), *map(str, paths)])
+                    runs[who].append(r["file_s"])
+                    frames = r["frames"]
+                else:  # and Database.build + save there
+                    r = _run_phase(["build", out, str(workers or 0), *map(str, paths)],
+                                   wt / "bench" / "index.py", env)
+                    runs[who].append(r["build_s"] + r["save_s"])
+                Path(out).unlink(missing_ok=True)
+    finally:
+        subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)],
+                       capture_output=True)
+    med = {w: float(np.median(v)) for w, v in runs.items()}
+    print(f"\ncold build to an index file (what `dmg index build` does), this tree vs {rev}")
+    print(f"(same session, alternated, median of {repeats}):")
+    for w, t in med.items():
+        print(f"  {w:<8} {t:6.2f} s  ({frames / t:>8,.0f} frames/s)   runs: "
+              + ", ".join(f"{x:.2f}" for x in runs[w]))
+    print(f"  speed-up per frame: {med[rev] / med['this']:.2f}x  (target >= 2x)")
+
+
+def bench_add(paths: list[Path], tmp: Path, full_build_s: float, full_frames: int) -> None:
+    """``Database.add`` of the last ~10% of the files to an index of the others."""
+    files = [str(f) for f in find_sources(paths)]
+    n_old = len(files) - max(1, len(files) // 10)
+    listing = tmp / "files.txt"
+    listing.write_text("\n".join(files))
+    a = _run_phase(["add", str(tmp / "add.dmgidx"), str(listing), str(n_old)])
+    (tmp / "add.dmgidx").unlink(missing_ok=True)
+    share = a["new_frames"] / a["frames"]
+    print(f"\nindex add: {a['new_clips']} clips ({a['new_frames']:,} frames, {share:.0%} of "
+          f"the frames) added to an index of {n_old} in {a['add_s']:.2f} s = "
+          f"{a['add_s'] / full_build_s:.0%} of a full build + save ({full_build_s:.2f} s of "
+          f"{full_frames:,} frames); the rest of the cost is rewriting the file and the "
+          "kd-tree over all frames")
+
+
 def print_targets(res: dict, label: str) -> None:
     b, w = res["build"], res["warm"]
     k64 = w["knn"]["64"] if "64" in w["knn"] else w["knn"][64]
@@ -278,6 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="dataset 1 only")
     p.add_argument("--queries", type=int, default=1000, help="single queries timed per k")
     p.add_argument("--workers", type=int, default=None, help="build worker processes")
+    p.add_argument("--baseline", default="912c1c2", metavar="REV",
+                   help="commit whose cold build is timed against this tree's ('' for none)")
+    p.add_argument("--repeats", type=int, default=3, help="builds per side of that comparison")
     p.add_argument("--phase", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
@@ -286,6 +369,11 @@ def main(argv: list[str] | None = None) -> int:
         if kind == "build":
             index, workers, *paths = rest
             out = phase_build(paths, index, int(workers) or None)
+        elif kind == "file":
+            index, workers, *paths = rest
+            out = phase_file(paths, index, int(workers) or None)
+        elif kind == "add":
+            out = phase_add(*rest[:2], int(rest[2]))
         elif kind == "open":
             cache, *paths = rest
             out = phase_open(paths, cache)
@@ -310,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
                                         if unpack_s is not None else ""))
         r2 = bench_dataset("bandai-namco-2", [data2], tmp, args.queries, args.workers)
         print_targets(r2, "dataset 2")
+        b2 = r2["build"]
+        bench_add([data2], tmp, b2["build_s"] + b2["save_s"], b2["frames"])
+        if args.baseline:
+            compare_builds(args.baseline, [data2], tmp, args.repeats, args.workers)
         if not os.environ.get("DMG_BENCH_CACHE"):
             shutil.rmtree(tmp / "cache", ignore_errors=True)
     return 0

@@ -50,8 +50,8 @@ def _print_summary(info: dict[str, Any], out: TextIO = sys.stdout) -> None:
 def _cmd_index_build(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
-        db = Database.build(args.paths, progress=not args.quiet, workers=args.workers)
-        db.save(args.output)
+        db = Database.build_file(args.output, args.paths, progress=not args.quiet,
+                                 workers=args.workers)
     except (DatabaseError, MotionFormatError) as e:
         print(f"dmg index build: error: {e}", file=sys.stderr)
         return 2

@@ -127,30 +127,32 @@ class Database(ClipStore):
         files that are usable but do not fit together (skeleton, frame rate).
         """
         t0 = time.perf_counter()
-        paths = list(paths)
-        files = find_sources(paths)
-        if not files:
-            raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
-        key = source_key(files)
-        clips, skipped = _build.ingest(
-            files, progress=progress, workers=workers, role_overrides=role_overrides
-        )
-        if not clips:
-            listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
-            more = len(skipped) - MAX_SKIPPED_LISTED
-            raise DatabaseError(
-                f"no usable motion file among {len(files)}: {listed}"
-                + (f"; and {more} more" if more > 0 else "")
-            )
-        for s in skipped:
-            log.warning("skipped %s", s.problem)
-        db = cls(*_build.assemble(clips, role_overrides))
+        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+        db = cls({k: np.concatenate(v) for k, v in parts.items()}, meta)
         db.skipped = skipped
-        db.meta["skipped_sources"] = [{"source": s.source, "problem": s.problem}
-                                      for s in skipped]
-        db.meta["source_key"] = key
-        db.meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
         db.meta["build_time_s"] = round(time.perf_counter() - t0, 3)
+        return db
+
+    @classmethod
+    def build_file(
+        cls,
+        output: str | os.PathLike[str],
+        paths: Iterable[str | os.PathLike[str]],
+        *,
+        progress: bool = True,
+        workers: int | None = None,
+        role_overrides: dict[str, str] | None = None,
+    ) -> Database:
+        """:meth:`build` and :meth:`save` in one, returning the saved index loaded: the
+        clips' arrays go to the file as parts, never concatenated in memory (half the peak
+        memory of build + save, and one copy fewer)."""
+        t0 = time.perf_counter()
+        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+        meta["build_time_s"] = round(time.perf_counter() - t0, 3)
+        write_parts(output, parts, meta)
+        del parts
+        db = cls.load(output)
+        db.skipped = skipped
         return db
 
     @classmethod
@@ -272,9 +274,7 @@ class Database(ClipStore):
                     return db
             except DatabaseError as e:
                 log.warning("rebuilding: %s", e)
-        db = cls.build(paths, progress=progress)
-        db.save(cached)
-        return cls.load(cached)
+        return cls.build_file(cached, paths, progress=progress)
 
 
 def write_parts(
@@ -289,3 +289,35 @@ def write_parts(
     write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
                 {**meta, "kd_tree": tree_meta()})
     return tree
+
+
+def _build_parts(
+    paths: Iterable[str | os.PathLike[str]],
+    progress: bool,
+    workers: int | None,
+    role_overrides: dict[str, str] | None,
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any], list[_build.Skipped]]:
+    """The store of the files under ``paths`` as array parts, its meta, and the skipped
+    files (see :meth:`Database.build`)."""
+    paths = list(paths)
+    files = find_sources(paths)
+    if not files:
+        raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
+    key = source_key(files)
+    clips, skipped = _build.ingest(
+        files, progress=progress, workers=workers, role_overrides=role_overrides
+    )
+    if not clips:
+        listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
+        more = len(skipped) - MAX_SKIPPED_LISTED
+        raise DatabaseError(
+            f"no usable motion file among {len(files)}: {listed}"
+            + (f"; and {more} more" if more > 0 else "")
+        )
+    for s in skipped:
+        log.warning("skipped %s", s.problem)
+    parts, meta = _build.assemble_parts(clips, role_overrides)
+    meta["skipped_sources"] = [{"source": s.source, "problem": s.problem} for s in skipped]
+    meta["source_key"] = key
+    meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
+    return parts, meta, skipped
