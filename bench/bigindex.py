@@ -30,6 +30,7 @@ import resource
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -165,6 +166,31 @@ def make_variants(index: str, clip_ids: list[int], mirror: bool, s: float, stem:
 def _hwm_kib(pid: int) -> int:
     m = re.search(r"^VmHWM:\s+(\d+)", Path(f"/proc/{pid}/status").read_text(), re.M)
     return int(m.group(1)) if m else 0
+
+
+class AnonPeak:
+    """Highest anonymous RSS (``RssAnon``: heap, arrays; not file pages, which the kernel
+    can drop) of this process, sampled every 0.2 s by a thread while in the block. The
+    plain peak RSS also counts the memory-mapped spill files and index pages read while
+    writing, which are page cache."""
+
+    def __init__(self) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.2):
+            m = re.search(r"^RssAnon:\s+(\d+)", Path("/proc/self/status").read_text(), re.M)
+            self.peak = max(self.peak, int(m.group(1)) * 1024 if m else 0)
+
+    def __enter__(self) -> AnonPeak:
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._t.join()
 
 
 # ---- the big build (parent side) ------------------------------------------------------------
@@ -339,12 +365,14 @@ def main(argv: list[str] | None = None) -> int:
         d2 = Database.load(small)
         big = Path(args.keep) if args.keep else tmp / "big.dmgidx"
         print(f"\n== 2. big index: {args.frames:,.0f} frames from dataset 2 variants")
-        b = big_build(small, d2, int(args.frames), big, tmp, args.workers)
+        with AnonPeak() as anon:
+            b = big_build(small, d2, int(args.frames), big, tmp, args.workers)
         print(f"  built {b['frames']:,} frames in {b['total_s']:.1f} s (variants + analysis "
               f"{b['variants_s']:.1f} s, assemble + write + kd-tree {b['write_s']:.1f} s): "
               f"{b['frames'] / b['total_s']:,.0f} frames/s")
         print(f"  index file {_mib(b['size'])} ({b['size'] / b['frames']:.0f} B/frame); peak "
-              f"RSS: parent {_mib(b['parent_hwm'])}, largest worker {_mib(b['worker_hwm'])}")
+              f"RSS: parent {_mib(b['parent_hwm'])} (anonymous {_mib(anon.peak)}; the rest "
+              f"is mapped file pages), largest worker {_mib(b['worker_hwm'])}")
         del d2
         print(f"\n== 3. serving: 2 workers per index, {args.requests} requests of "
               f"{args.keys - 1} pairs ({args.gap} s gaps) on each, alternated")

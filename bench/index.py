@@ -42,7 +42,8 @@ sys.path.insert(0, str(HERE))
 
 from _machine import print_machine  # noqa: E402
 
-from dmg.index import Database, find_sources  # noqa: E402
+from dmg.index import Database  # noqa: E402
+from dmg.index.build import find_sources  # noqa: E402
 
 TARGETS = {
     "build_s": 8.0,  # dataset 2 cold build

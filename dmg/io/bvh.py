@@ -17,6 +17,7 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -185,6 +186,7 @@ class _Plan:
     rot_groups: list[tuple[str, NDArray[np.intp], NDArray[np.intp]]]  # order, joints, cols
     rot_col: NDArray[np.bool_]  # (width,) rotation channel
     limit: NDArray[np.float64]  # (width,) largest |value| accepted per column
+    padded: bool  # some joint has fewer than three rotation channels (column -1 is zero)
 
 
 _PLANS: dict[tuple[tuple[str, ...], ...], _Plan] = {}
@@ -228,6 +230,7 @@ def _plan_of(channels: list[list[str]]) -> _Plan:
         rot_groups=[(o, np.array(j, np.intp), np.array(c, np.intp))
                     for o, (j, c) in groups.items()],
         rot_col=rot_col, limit=np.where(rot_col, MAX_ANGLE_DEG, 1e7),
+        padded=any(-1 in jc for _, cols in groups.values() for jc in cols),
     )
     if len(_PLANS) >= 32:
         _PLANS.pop(next(iter(_PLANS)))
@@ -275,12 +278,16 @@ def read_bvh(
     names, parents, offsets, end_sites, channels = hit
 
     # ---- motion header ---------------------------------------------------------------------
-    rest = raw[m.end() :]
-    lines_iter = iter(rest.split(b"\n", 3))
-    next(lines_iter, b"")  # remainder of the MOTION line
-    frames_line = next(lines_iter, b"").decode("latin-1").strip()
-    time_line = next(lines_iter, b"").decode("latin-1").strip()
-    body = next(lines_iter, b"")
+    # The two lines after MOTION, then the body: one copy of it (split() made two).
+    eol = [m.end()]
+    for _ in range(3):
+        nl = raw.find(b"\n", eol[-1] + (len(eol) > 1))
+        eol.append(len(raw) if nl < 0 else nl)
+    frames_line = raw[eol[1] + 1 : eol[2]].decode("latin-1").strip() if eol[1] < len(raw) \
+        else ""
+    time_line = raw[eol[2] + 1 : eol[3]].decode("latin-1").strip() if eol[2] < len(raw) \
+        else ""
+    body = raw[eol[3] + 1 :]
     motion_line = header_lines + 1
     fm = re.fullmatch(r"Frames:\s*(\S+)", frames_line)
     if fm is None:
@@ -310,7 +317,7 @@ def read_bvh(
     width = sum(len(c) for c in channels)
     if b"\r" in body or b"\t" in body:
         body = body.replace(b"\r", b" ").replace(b"\t", b" ")
-    if body.strip():
+    if body and not body.isspace():  # (isspace stops at the first number; strip copies)
         try:
             data = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
         except ValueError as e:
@@ -362,16 +369,19 @@ def read_bvh(
     J = len(names)
     parents_arr = np.array(parents, dtype=np.int32)
     plan = _plan_of(channels)
-    lrot = np.empty((n_frames, J, 4))
+    # Rotations in float32 when that is what is returned (half the memory traffic; the
+    # error, ~1e-7, is float32's own), else float64.
+    work = np.float32 if np.dtype(dtype) == np.float32 else np.float64
+    lrot = np.empty((n_frames, J, 4), dtype=work)
     ltrans = np.repeat(np.array(offsets, dtype=np.float64)[None], n_frames, axis=0)
     ltrans[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
     has_pos = plan.has_pos
     orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
-    padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1)
+    padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1) if plan.padded else data
     for order, joints, cols in plan.rot_groups:
         angles_deg = padded[:, cols]  # (F, joints, 3); -1 picks the zero column
-        lrot[:, joints] = euler_deg_to_quat(angles_deg, order)
+        lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
 
     # The motion root: the first joint whose translation changes over the clip.
     spread = np.ptp(ltrans, axis=0).max(axis=-1)  # (J,) source units
@@ -443,19 +453,21 @@ def read_bvh(
     )
 
 
-def euler_deg_to_quat(angles_deg: NDArray[np.float64], order: str) -> NDArray[np.float64]:
-    """Unit quaternions ``(..., 4)`` float64 of intrinsic Euler angles ``(..., 3)`` degrees
-    in ``order`` (``"zxy"``: ``R = Rz Rx Ry``), as :func:`dmg.motion.rotations.from_euler`.
+def euler_deg_to_quat(
+    angles_deg: NDArray[np.float64], order: str, dtype: type = np.float64
+) -> NDArray[Any]:
+    """Unit quaternions ``(..., 4)`` of intrinsic Euler angles ``(..., 3)`` degrees in
+    ``order`` (``"zxy"``: ``R = Rz Rx Ry``), as :func:`dmg.motion.rotations.from_euler`,
+    computed in ``dtype`` (float32: numpy's float32 sine and cosine are ~15x faster than
+    its float64 ones here, and float32 is what an index stores).
 
     The product of the three elementary quaternions written out over contiguous component
     arrays: the reader's hot path, where scipy's general ``from_euler`` cost as much as
     parsing the text (0.22 s of a 1.4 s single-core read of 27k frames)."""
-    # Half angles in radians; sine and cosine in float32 (1e-7 off, below the float32 the
-    # rotations are stored in; numpy's float64 trig is ~15x slower here), products in float64.
-    half = (np.moveaxis(np.asarray(angles_deg, np.float64), -1, 0) * (np.pi / 360.0)).astype(
-        np.float32
-    )
-    c, s = np.cos(half).astype(np.float64), np.sin(half).astype(np.float64)  # (3, ...) each
+    half: NDArray[Any] = (
+        np.moveaxis(np.asarray(angles_deg, np.float64), -1, 0) * (np.pi / 360.0)
+    ).astype(dtype)
+    c, s = np.cos(half), np.sin(half)  # (3, ...) each
     axes = [_AXIS[a.upper()] for a in order]
     # q = (w, v) starts as the first elementary rotation; multiply by the others in turn.
     w = c[0]
@@ -486,11 +498,11 @@ def _single_child_chain(parents: NDArray[np.int32], j: int) -> list[int]:
 
 
 def _bake_chain(
-    lrot: NDArray[np.float64],
+    lrot: NDArray[Any],
     ltrans: NDArray[np.float64],
     rest: NDArray[np.float64],
     chain: list[int],
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+) -> tuple[NDArray[Any], NDArray[np.float64]]:
     """Move the animation of ``chain[:-1]`` into ``chain[-1]``; the ancestors become static
     (identity rotation, rest offset) and the global transform of every joint is unchanged."""
     lrot = lrot.copy()
