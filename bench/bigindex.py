@@ -50,6 +50,7 @@ from dmg.motion.roles import JointRoles  # noqa: E402
 from dmg.motion.skeleton import Motion  # noqa: E402
 from dmg.synthesis import SynthesisOptions  # noqa: E402
 from dmg_clients.client import DmgClient  # noqa: E402
+from dmg_server.limits import Limits  # noqa: E402
 from dmg_server.service import _running_server  # noqa: E402
 
 TARGETS = {"build_s": 180.0, "worker_extra_mib": 200.0, "latency_ratio": 1.5}
@@ -305,6 +306,28 @@ def pair_latencies(client: DmgClient, keys: list, options: SynthesisOptions) -> 
     return out
 
 
+def workers_of(index: Path) -> set[int]:
+    """This process's children that map ``index`` (the workers serving it, now)."""
+    out = set()
+    for pid in _children():
+        try:
+            if str(index) in Path(f"/proc/{pid}/maps").read_text():
+                out.add(pid)
+        except OSError:
+            continue
+    return out
+
+
+def memory_of(index: Path) -> dict[int, dict[str, int]]:
+    out = {}
+    for pid in workers_of(index):
+        try:
+            out[pid] = smaps(pid)
+        except OSError:  # gone meanwhile
+            continue
+    return out
+
+
 def serve_and_compare(small: Path, big: Path, requests: int, keys: int, gap: float) -> dict:
     sys.path.insert(0, str(REPO / "bench"))
     from server import screened_requests  # noqa: PLC0415 - the server bench's own requests
@@ -312,28 +335,34 @@ def serve_and_compare(small: Path, big: Path, requests: int, keys: int, gap: flo
     small_db = Database.load(small)
     args = argparse.Namespace(keys=keys, gap=gap)
     reqs = screened_requests(small_db, requests, args)
+    del small_db
     options = SynthesisOptions(seed=0)
-    res: dict[str, Any] = {"requests": len(reqs), "pairs": {}, "memory": {}}
-    before = _children()
-    with _running_server(small, workers=2) as rs_small:
-        small_workers = _children() - before
-        with _running_server(big, workers=2) as rs_big:
-            big_workers = _children() - before - small_workers
-            with DmgClient(f"127.0.0.1:{rs_small.port}") as cs, \
-                    DmgClient(f"127.0.0.1:{rs_big.port}") as cb:
-                mem_ready = {p: smaps(p) for p in big_workers | small_workers}
-                pair_latencies(cs, reqs[0], options)  # warm both
-                pair_latencies(cb, reqs[0], options)
-                lat: dict[str, list[float]] = {"small": [], "big": []}
-                for i, k in enumerate(reqs):
-                    order = (("small", cs), ("big", cb)) if i % 2 == 0 else (("big", cb),
-                                                                              ("small", cs))
-                    for name, c in order:
-                        lat[name].extend(pair_latencies(c, k, options))
-                mem_after = {p: smaps(p) for p in big_workers | small_workers}
+    res: dict[str, Any] = {"requests": len(reqs)}
+    # No idle recycling: it compares a worker's VmRSS with its start, and the index pages a
+    # big index's queries map in (shared page cache, not the worker's memory) exceed the
+    # default 64 MiB within a few requests, so workers were replaced every few seconds.
+    lim = Limits(recycle_mb=0)
+    with _running_server(small, workers=2, limits=lim) as rs_small, \
+            _running_server(big, workers=2, limits=lim) as rs_big, \
+            DmgClient(f"127.0.0.1:{rs_small.port}") as cs, \
+            DmgClient(f"127.0.0.1:{rs_big.port}") as cb:
+        mem_ready = {"small": memory_of(small), "big": memory_of(big)}
+        seen = {"small": set(mem_ready["small"]), "big": set(mem_ready["big"])}
+        for _ in range(2):  # each of the two workers of each server once
+            pair_latencies(cs, reqs[0], options)
+            pair_latencies(cb, reqs[0], options)
+        lat: dict[str, list[float]] = {"small": [], "big": []}
+        for i, k in enumerate(reqs):
+            order = (("small", cs), ("big", cb)) if i % 2 == 0 else (("big", cb), ("small", cs))
+            for name, c in order:
+                lat[name].extend(pair_latencies(c, k, options))
+            seen["small"] |= workers_of(small)
+            seen["big"] |= workers_of(big)
+        mem_after = {"small": memory_of(small), "big": memory_of(big)}
     res["pairs"] = lat
-    res["memory"] = {"small": {p: (mem_ready[p], mem_after[p]) for p in small_workers},
-                     "big": {p: (mem_ready[p], mem_after[p]) for p in big_workers}}
+    res["memory"] = {n: {p: (mem_ready[n].get(p), m) for p, m in mem_after[n].items()}
+                     for n in ("small", "big")}
+    res["workers_seen"] = {n: len(v) for n, v in seen.items()}
     return res
 
 
@@ -346,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--keys", type=int, default=4, help="keys per request (pairs + 1)")
     p.add_argument("--gap", type=float, default=1.0, help="seconds between keys")
     p.add_argument("--tmp", default=None, help="folder for the temporary files")
-    p.add_argument("--keep", default=None, metavar="INDEX", help="keep the big index here")
+    p.add_argument("--index", default=None, type=Path, metavar="INDEX",
+                   help="write the big index here and keep it; if it exists, serve it as is")
     args = p.parse_args(argv)
     print_machine()
     data = _dataset2()
@@ -363,16 +393,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {d2.num_clips} clips, {d2.num_frames:,} frames: build + save {dt:.1f} s "
               f"({d2.num_frames / dt:,.0f} frames/s), {_mib(small.stat().st_size)}")
         d2 = Database.load(small)
-        big = Path(args.keep) if args.keep else tmp / "big.dmgidx"
-        print(f"\n== 2. big index: {args.frames:,.0f} frames from dataset 2 variants")
-        with AnonPeak() as anon:
-            b = big_build(small, d2, int(args.frames), big, tmp, args.workers)
-        print(f"  built {b['frames']:,} frames in {b['total_s']:.1f} s (variants + analysis "
-              f"{b['variants_s']:.1f} s, assemble + write + kd-tree {b['write_s']:.1f} s): "
-              f"{b['frames'] / b['total_s']:,.0f} frames/s")
-        print(f"  index file {_mib(b['size'])} ({b['size'] / b['frames']:.0f} B/frame); peak "
-              f"RSS: parent {_mib(b['parent_hwm'])} (anonymous {_mib(anon.peak)}; the rest "
-              f"is mapped file pages), largest worker {_mib(b['worker_hwm'])}")
+        big = args.index.resolve() if args.index else tmp / "big.dmgidx"
+        b: dict[str, Any] | None = None
+        if big.is_file():
+            print(f"\n== 2. big index: reusing {big} ({_mib(big.stat().st_size)}; not rebuilt)")
+        else:
+            print(f"\n== 2. big index: {args.frames:,.0f} frames from dataset 2 variants")
+            with AnonPeak() as anon:
+                b = big_build(small, d2, int(args.frames), big, tmp, args.workers)
+            print(f"  built {b['frames']:,} frames in {b['total_s']:.1f} s (variants + analysis "
+                  f"{b['variants_s']:.1f} s, assemble + write + kd-tree {b['write_s']:.1f} s): "
+                  f"{b['frames'] / b['total_s']:,.0f} frames/s")
+            print(f"  index file {_mib(b['size'])} ({b['size'] / b['frames']:.0f} B/frame); peak "
+                  f"RSS: parent {_mib(b['parent_hwm'])} (anonymous {_mib(anon.peak)}; the rest "
+                  f"is mapped file pages), largest worker {_mib(b['worker_hwm'])}")
         del d2
         print(f"\n== 3. serving: 2 workers per index, {args.requests} requests of "
               f"{args.keys - 1} pairs ({args.gap} s gaps) on each, alternated")
@@ -383,17 +417,20 @@ def main(argv: list[str] | None = None) -> int:
               f"{'anonymous':>13}")
         for name in ("small", "big"):
             for pid, (m0, m1) in s["memory"][name].items():
-                row = [f"{m0[k] / 2**20:,.0f}->{m1[k] / 2**20:,.0f}"
+                row = [(f"{m0[k] / 2**20:,.0f}" if m0 else "?") + f"->{m1[k] / 2**20:,.0f}"
                        for k in ("Rss", "Pss", "USS", "Anonymous")]
                 print(f"  {name:<6} {pid:>7} " + " ".join(f"{x:>13}" for x in row))
+        print(f"  worker processes seen (2 per server unless one was replaced): "
+              f"{s['workers_seen']}")
         med = {k: statistics.median(v) for k, v in s["pairs"].items()}
         print(f"  per-pair latency median: dataset 2 {med['small'] * 1e3:.1f} ms, big "
               f"{med['big'] * 1e3:.1f} ms ({len(s['pairs']['big'])} pairs each): "
               f"{med['big'] / med['small']:.2f}x")
-        big_anon = max(m1["Anonymous"] for m0, m1 in s["memory"]["big"].values())
-        rows = [
+        big_anon = max((m1["Anonymous"] for m0, m1 in s["memory"]["big"].values()), default=0)
+        rows = [] if b is None else [
             ("10 M-frame build", f"{b['total_s']:.0f} s", f"<= {TARGETS['build_s']:.0f} s",
-             b["total_s"] <= TARGETS["build_s"]),
+             b["total_s"] <= TARGETS["build_s"])]
+        rows += [
             ("worker memory beyond the shared map (anonymous)", _mib(big_anon),
              f"<= {TARGETS['worker_extra_mib']:.0f} MiB",
              big_anon <= TARGETS["worker_extra_mib"] * 2**20),

@@ -127,6 +127,10 @@ def _check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) ->
     return ""
 
 
+def _as_list(x: Any) -> list[Any]:
+    return x if isinstance(x, list) else list(x)
+
+
 class ClipStore:
     """The arrays (one per attribute, see the module doc), ``meta``, and clip lookups."""
 
@@ -144,9 +148,11 @@ class ClipStore:
         self.leg_lengths: NDArray[np.float64] = arrays["leg_lengths"]
         self.meta = meta
         self.fps: float = float(meta["fps"])
-        self.clip_names: list[str] = list(meta["clip_names"])
-        self.clip_sources: list[str] = list(meta["clip_sources"])
-        self.clip_labels: list[dict[str, str]] = [dict(x) for x in meta["clip_labels"]]
+        # The meta's own lists, not copies: at 75k clips (10 M frames) a copy of the names,
+        # sources and labels is ~100 MB in every server worker.
+        self.clip_names: list[str] = _as_list(meta["clip_names"])
+        self.clip_sources: list[str] = _as_list(meta["clip_sources"])
+        self.clip_labels: list[dict[str, str]] = _as_list(meta["clip_labels"])
         sk = meta["skeleton"]
         self.skeleton = Skeleton(
             names=tuple(sk["names"]),
@@ -160,7 +166,11 @@ class ClipStore:
         self._name_to_clip = {n: i for i, n in enumerate(self.clip_names)}
         self._label_values: dict[str, list[str]] | None = None
         # Frames left in the clip after each frame (0 at a clip's last frame).
-        self.frames_to_end = self.clip_stops[self.clip_ids] - 1 - np.arange(self.num_frames)
+        # int32: 40 MB at 10 M frames rather than 80 (frame counts stay far below 2**31).
+        self.frames_to_end: NDArray[np.int32] = (
+            self.clip_stops.astype(np.int32)[self.clip_ids] - 1
+            - np.arange(self.num_frames, dtype=np.int32)
+        )
 
     # ---- facts -----------------------------------------------------------------------------
     @property
