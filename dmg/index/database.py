@@ -10,9 +10,12 @@ built by :mod:`dmg.index.build`, persists to one file of raw aligned arrays that
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import hashlib
 import logging
 import os
+import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -247,9 +250,11 @@ class Database(ClipStore):
         if problem:
             raise DatabaseError(f"{path}: corrupt index ({problem})")
         try:
-            return cls(arrays, meta)
+            db = cls(arrays, meta)
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise DatabaseError(f"{path}: corrupt index ({type(e).__name__}: {e})") from None
+        _trim_heap()
+        return db
 
     @classmethod
     def open(
@@ -321,3 +326,12 @@ def _build_parts(
     meta["source_key"] = key
     meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
     return parts, meta, skipped
+
+
+def _trim_heap() -> None:
+    """Give the heap's free memory back to the OS (glibc ``malloc_trim``): the load-time
+    checks' temporaries of a big index otherwise stay resident in every server worker
+    (glibc raises its mmap threshold after large frees, so they come from the heap)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).malloc_trim(0)

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from dmg.index import labels as lab
-from dmg.index.store import ClipStore
+from dmg.index.store import ClipStore, all_finite
 from dmg.motion.features import FEATURE_DIM
 
 # Leaves of 32: below that, 15-d queries spend their time walking nodes rather than
@@ -123,7 +123,7 @@ def tree_problem(arrays: Mapping[str, NDArray[Any]], num_frames: int) -> str:
     kd = np.asarray(arrays["kd_indices"])
     if kd.min() < 0 or kd.max() >= F:
         return "kd_indices out of range"
-    if not (np.all(np.isfinite(arrays["kd_points"])) and np.all(np.isfinite(arrays["pca_vecs"]))):
+    if not (all_finite(arrays["kd_points"]) and all_finite(arrays["pca_vecs"])):
         return "kd_points or pca_vecs are not finite"
     return ""
 

@@ -42,6 +42,15 @@ STORE_ARRAYS = (
 )
 
 
+_BLOCK = 1 << 20  # frames per block of the load-time checks
+
+
+def all_finite(a: NDArray[Any]) -> bool:
+    """Whether every value of ``a`` is finite, checked in blocks of frames (a 10 M-frame
+    array's whole-array mask would be 150 MB of temporaries that stay in the heap)."""
+    return all(bool(np.isfinite(a[i : i + _BLOCK]).all()) for i in range(0, a.shape[0], _BLOCK))
+
+
 def check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) -> str:
     """The first broken structural invariant of a store's ``(arrays, meta)`` in words, or
     ``""``: what every lookup relies on (shapes agree, clips tile the frames in order,
@@ -96,9 +105,14 @@ def _check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) ->
         starts[1:] != stops[:-1]
     ):
         return "clip_starts/clip_stops do not tile the frames in order"
-    lengths = stops - starts
-    if not np.array_equal(np.asarray(arrays["clip_ids"]), np.repeat(np.arange(C), lengths)):
-        return "clip_ids disagree with clip_starts/clip_stops"
+    ids = arrays["clip_ids"]
+    for a in range(0, F, _BLOCK):  # in blocks: no frame-sized temporaries in every worker
+        b = min(F, a + _BLOCK)
+        c0 = int(np.searchsorted(stops, a, side="right"))  # first clip ending after a
+        c1 = int(np.searchsorted(starts, b, side="left"))  # clips starting before b
+        overlap = np.minimum(stops[c0:c1], b) - np.maximum(starts[c0:c1], a)
+        if not np.array_equal(np.asarray(ids[a:b]), np.repeat(np.arange(c0, c1), overlap)):
+            return "clip_ids disagree with clip_starts/clip_stops"
     S = int(arrays["offsets"].shape[0])
     if S == 0 or tuple(arrays["offsets"].shape) != (S, J, 3):
         return f"offsets have shape {tuple(arrays['offsets'].shape)}, expected (S, {J}, 3)"
@@ -113,7 +127,7 @@ def _check_store(arrays: Mapping[str, NDArray[Any]], meta: Mapping[str, Any]) ->
     if not np.all(np.isfinite(np.asarray(arrays["offsets"]))):
         return "offsets are not finite"
     for name in ("features", "root_positions"):
-        if not np.all(np.isfinite(np.asarray(arrays[name]))):
+        if not all_finite(arrays[name]):
             return f"{name} contain NaN or Inf"
     if "kd_order" in arrays:
         kd = np.asarray(arrays["kd_order"])
