@@ -3,6 +3,7 @@
     python bench/index.py            # dataset 1 and dataset 2
     python bench/index.py --quick    # dataset 1 only
     python bench/index.py --baseline 912c1c2 --repeats 3   # + cold builds against that commit
+    python bench/index.py --compare-only                    # only those cold builds
 
 Datasets: ``../shared/data/bandai-namco-1`` beside the clone (or ``$DMG_SHARED_DATA``) and
 dataset 2, unpacked from ``bandai-namco-2.tar.xz`` into a temporary cache (timed on its own),
@@ -362,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--baseline", default="912c1c2", metavar="REV",
                    help="commit whose cold build is timed against this tree's ('' for none)")
     p.add_argument("--repeats", type=int, default=3, help="builds per side of that comparison")
+    p.add_argument("--compare-only", action="store_true",
+                   help="only the cold builds against --baseline (dataset 2)")
     p.add_argument("--phase", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
@@ -384,6 +387,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     print_machine()
+    if args.compare_only:
+        with tempfile.TemporaryDirectory(prefix="dmg-bench-index-") as t:
+            data2, _, how = _dataset2(Path(t))
+            print(f"\ndataset 2: {how}")
+            compare_builds(args.baseline or "912c1c2", [data2], Path(t), args.repeats,
+                           args.workers)
+        return 0
     d1 = _shared_data() / "bandai-namco-1"
     if not d1.is_dir():
         raise SystemExit(f"{d1} not found")
