@@ -11,6 +11,11 @@ library's :func:`~dmg.synthesis.synthesize` in this process, or the stream of a 
 - ``--k/--b/--iterations/--seed/--label`` override the keys file's options only when given
   (defaults: :class:`dmg.synthesis.SynthesisOptions`); ``--label KEY=VALUE[,VALUE...]``,
   repeated flags merge;
+- keys on any humanoid rig (``--keys-from`` a CMU ``.amc``, a Mixamo or UE-named BVH, ...):
+  the output is on that rig (:mod:`dmg.synthesis.rig`), its roles found by name or topology
+  or given by ``--joint-map map.json`` (format in :mod:`dmg.motion.rigmap`); ``--fps`` sets
+  the output rate, by default the key file's own rate for ``--keys-from`` a motion file and
+  the database's otherwise;
 - output by extension; with ``--server`` a ``.usda``/``.usdc`` is written by the server
   (``ExportUsd``) unless ``--preview`` needs the frames here;
 - a line per resolved pair on stdout, or with ``--progress jsonl`` one JSON object per line,
@@ -37,11 +42,18 @@ from pathlib import Path
 
 import numpy as np
 
-from dmg.cli.remote import refusal, remote_export, remote_segments
+from dmg.cli.remote import (
+    add_connection_flags,
+    connect,
+    refusal,
+    remote_export,
+    remote_segments,
+)
 from dmg.evaluation.preview import render_preview
 from dmg.index import Database, DatabaseError
 from dmg.io import MotionFormatError, load_motion, save_motion
 from dmg.io.atomic import atomic_write
+from dmg.motion.rigmap import load_joint_map_file
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 from dmg.synthesis import (
     Keyframe,
@@ -55,7 +67,6 @@ from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.keys import frames_every, keyframes_at, load_keys
 from dmg.synthesis.request import validate
 from dmg_clients.client import (
-    DmgClient,
     DmgRpcError,
     ExportProgress,
     PairEvent,
@@ -99,8 +110,10 @@ def options_from_args(args: argparse.Namespace, base: SynthesisOptions) -> Synth
         k=base.k if args.k is None else int(args.k),
         b=base.b if args.b is None else int(args.b),
         max_iterations=base.max_iterations if args.iterations is None else int(args.iterations),
+        budget_ms=base.budget_ms if args.budget_ms is None else float(args.budget_ms),
         seed=base.seed if args.seed is None else int(args.seed),
         labels=parse_labels(args.label) or base.labels,
+        fps=base.fps if getattr(args, "fps", None) is None else float(args.fps),
     )
 
 
@@ -113,6 +126,7 @@ class KeyRequest:
     options: SynthesisOptions
     skeleton: Skeleton | None = None
     units: SourceUnits | None = None
+    joint_map: dict[str, object] | None = None
 
 
 def request_from_args(
@@ -134,9 +148,14 @@ def request_from_args(
             req, key_clip = KeyRequest(keys, SynthesisOptions()), source
             duration = (clip_frames[source] - 1) / fps
         else:
-            motion = load_motion(source)
+            up = getattr(args, "keys_up", None)
+            if up is not None and Path(source).suffix.lower() != ".bvh":
+                raise UsageError("--keys-up is for BVH files (ASF/AMC is Y-up, USD says its own)")
+            motion = load_motion(source, **({"up": up} if up else {}))
             keys = keyframes_at(motion, frames_every(motion.num_frames, motion.fps, args.every))
-            req = KeyRequest(keys, SynthesisOptions(), motion.skeleton, motion.units)
+            # Output at the key file's own rate unless --fps says otherwise.
+            req = KeyRequest(keys, SynthesisOptions(fps=float(motion.fps)), motion.skeleton,
+                             motion.units)
             key_clip, duration = motion.name, motion.duration_s
         if len(keys) < 2:
             raise RequestError(
@@ -145,6 +164,11 @@ def request_from_args(
     else:
         raise UsageError("give --keys KEYS.json or --keys-from CLIP --every SECONDS")
     req.options = options_from_args(args, req.options)
+    if getattr(args, "joint_map", None):
+        try:
+            req.joint_map = load_joint_map_file(args.joint_map)
+        except ValueError as e:
+            raise RequestError("--joint-map", str(e)) from None
     if key_clip is not None and key_clip in clip_frames:
         req.options.exclude_clips = [*req.options.exclude_clips, key_clip]
         print(f"excluding {key_clip} (the key clip) from the search", file=sys.stderr)
@@ -208,12 +232,21 @@ class Progress:
                 "received_at": received_at,
             })
             return
-        mark = "ok " if d.connected else f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+        # "ok" only for a connected pair at natural speed; else what is wrong, and why.
+        if not d.connected:
+            mark = f"BEST-EFFORT ({d.stop_reason or 'not connected'})"
+            mark += f" {d.warp_flag}" if d.warp_flag else ""
+        else:
+            mark = d.warp_flag or "ok "
+        worst = f" ({d.snap_joint} {d.snap_ratio:.1f}x)" if d.snap_frames else ""
         print(
             f"pair {d.pair_index + 1}/{self.pair_count} {mark} frames {frame_count:4d} "
             f"warp {d.time_warp:.3f} iter {d.iterations:2d} "
             f"nodes {d.out_tree_nodes}+{d.in_tree_nodes} "
-            f"skate {d.foot_skate_cm_s:.1f} cm/s  {d.ms:.0f} ms",
+            f"skate {d.foot_skate_cm_s:.1f} cm/s "
+            f"snaps {d.snap_frames}{worst}"
+            f"  {d.ms:.0f} ms"
+            + (f"  [{d.reason}]" if d.reason else ""),
             flush=True,
         )
 
@@ -329,16 +362,20 @@ def _run_local(args: argparse.Namespace, out: Path, t0: float) -> Outcome:
     db.prepare(req.options.labels or None)
     t_ready = time.perf_counter()
     progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
-    validate(db, req.keyframes, req.options, skeleton=req.skeleton)  # no header when refused
-    progress.header(len(req.keyframes), db.fps, db.num_joints, time.time())
+    validate(db, req.keyframes, req.options, skeleton=req.skeleton,
+             joint_map=req.joint_map)  # no header when refused
+    fps = db.fps if req.options.fps is None else req.options.fps
+    joints = db.num_joints if req.skeleton is None else req.skeleton.num_joints
+    progress.header(len(req.keyframes), fps, joints, time.time())
     segments = []
-    for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton):
+    for seg in synthesize(db, req.keyframes, req.options, skeleton=req.skeleton,
+                          joint_map=req.joint_map):
         segments.append(seg)
         progress.local(seg)
     progress.summary(time.time(), compute_time_s=time.perf_counter() - t_ready)
     motion = _save(segments, out, req.units)
     where = f"{t_ready - t0:.2f} s loading"
-    return Outcome(req, motion, motion.num_frames, db.fps, progress.diagnostics, where)
+    return Outcome(req, motion, motion.num_frames, fps, progress.diagnostics, where)
 
 
 def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
@@ -347,13 +384,13 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
         raise SynthFailure(f"output must be .bvh, .usda or .usdc, got {out.name!r}",
                            field="--output")
     where = f"server {args.server}"
-    with DmgClient(args.server) as client:
+    with connect(args) as client:
         info = client.describe()
         req = request_from_args(args, {c.name: c.frame_count for c in info.clips}, info.fps)
         progress = Progress(args.progress == "jsonl", len(req.keyframes) - 1)
         if suffix == ".bvh" or args.preview:
             segments = list(remote_segments(
-                client, req.keyframes, req.options, req.skeleton, progress.event
+                client, req.keyframes, req.options, req.skeleton, progress.event, req.joint_map
             ))
             progress.summary(time.time())  # a no-op: the server's summary came last
             motion = _save(segments, out, req.units)
@@ -364,7 +401,8 @@ def _run_remote(args: argparse.Namespace, out: Path) -> Outcome:
             progress.event(p)
 
         fmt = "usda" if suffix == ".usda" else "usdc"
-        data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress)
+        data = remote_export(client, req.keyframes, req.options, req.skeleton, fmt, on_progress,
+                             req.joint_map)
         progress.summary(time.time())  # ExportUsd's summary is not passed on by the client
         try:
             with atomic_write(out, "wb") as f:
@@ -446,7 +484,8 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--index", metavar="INDEX", help="index file from 'dmg index build'")
     p.add_argument("--server", metavar="HOST:PORT",
                    help="synthesize on a dmg-server instead (not with --index: the server "
-                   "has its own database)")
+                   "has its own database); dns:///NAME:PORT or A:P,B:P for several replicas")
+    add_connection_flags(p)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--keys", metavar="KEYS.json", help="keyframes file")
     src.add_argument(
@@ -455,9 +494,24 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--every", type=float, metavar="SECONDS", help="key spacing for --keys-from")
     p.add_argument(
+        "--keys-up", choices=("Y", "Z"), default=None,
+        help="up axis of a --keys-from BVH file (BVH does not say; default Y). The output "
+        "file is written in the keys file's up axis and units",
+    )
+    p.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="output motion (.bvh, .usda, .usdc)"
     )
     p.add_argument("--diagnostics", metavar="FILE.json", help="write per-pair diagnostics")
+    p.add_argument(
+        "--fps", type=float, metavar="FPS",
+        help="output frame rate, 1-1000 (default: the rate of the --keys-from motion file, "
+        "else the database's); resampled with the keys exact",
+    )
+    p.add_argument(
+        "--joint-map", metavar="MAP.json",
+        help='roles of the keys\' rig, {"roles": {"hand_l": "MyHand", ...}}, overriding the '
+        "automatic map (by names, else topology); see the README, 'Any rig'",
+    )
     p.add_argument("--preview", metavar="OUT.gif", help="render a stick-figure preview")
     # Default None = "not given": a keys file's options are overridden only by flags passed.
     p.add_argument("--k", type=int, help=f"neighbours per expanded node (default {defaults.k})")
@@ -466,7 +520,13 @@ def add_synth_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--iterations", type=int,
-        help=f"search iterations per pair (default {defaults.max_iterations})",
+        help=f"search iteration cap per second of gap (default {defaults.max_iterations}; "
+        "--budget-ms usually ends an unconnected search first)",
+    )
+    p.add_argument(
+        "--budget-ms", type=float, metavar="MS",
+        help="wall-clock search budget per pair, milliseconds (default: sized to the gap, "
+        "400 ms + 200 ms per second)",
     )
     p.add_argument(
         "--seed", type=int, help=f"seed (same seed, same frames; default {defaults.seed})"

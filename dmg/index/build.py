@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,12 +29,14 @@ from tqdm import tqdm
 from dmg.index.errors import DatabaseError
 from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
-from dmg.index.store import ClipStore
 from dmg.io import load_motion
 from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
+
+if TYPE_CHECKING:  # store imports rigs, which imports this module
+    from dmg.index.store import ClipStore
 
 SOURCE_SUFFIXES = (".bvh", ".amc")
 

@@ -37,6 +37,7 @@ from dmg.index.fileformat import (
 )
 from dmg.index.knn import TREE_ARRAYS, FeatureIndex, tree_arrays, tree_meta, tree_problem
 from dmg.index.labels import clip_labels
+from dmg.index.rigs import unify
 from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
@@ -162,9 +163,14 @@ class Database(ClipStore):
     def from_motions(
         cls, motions: Sequence[Motion], role_overrides: dict[str, str] | None = None
     ) -> Database:
-        """Index motions already in memory (tests, USD sources, augmented data)."""
+        """Index motions already in memory (tests, USD sources, augmented data); motions on
+        several rigs are retargeted onto one (:mod:`dmg.index.rigs`)."""
         clips = _build.clips_from_motions(motions, role_overrides)
-        return cls(*_build.assemble(clips, role_overrides))
+        clips, off_rig, rig_meta = unify(clips, role_overrides)
+        if off_rig:
+            raise DatabaseError(off_rig[0].problem)
+        arrays, meta = _build.assemble(clips, role_overrides)
+        return cls(arrays, {**meta, **rig_meta})
 
     @classmethod
     def add(
@@ -201,9 +207,19 @@ class Database(ClipStore):
         for s in skipped:
             log.warning("skipped %s", s.problem)
         parts, meta = _build.extend_parts(old, clips)
-        for k in ("source_key", "source_paths", "skipped_sources", "build_time_s"):
+        for k in ("source_key", "source_paths", "skipped_sources", "build_time_s",
+                  "canonical_rig", "retarget_time_s"):
             if k in old.meta:
                 meta[k] = old.meta[k]
+        if old.meta.get("rigs"):
+            # New clips are on the index's own skeleton (extend_parts checked): its
+            # canonical rig (dmg.index.rigs), whose count grows.
+            rigs = [dict(r) for r in old.meta["rigs"]]
+            canon = next((i for i, r in enumerate(rigs)
+                          if r["name"] == old.meta.get("canonical_rig")), 0)
+            rigs[canon]["clip_count"] = int(rigs[canon]["clip_count"]) + len(clips)
+            meta["rigs"] = rigs
+            meta["clip_rigs"] = [*old.meta["clip_rigs"], *([canon] * len(clips))]
         # Not the key of any build: an extended index is never mistaken for a cached one.
         meta["source_key"] = hashlib.sha256(
             f"{old.meta.get('source_key')}+{source_key(files)}".encode()
@@ -319,9 +335,16 @@ def _build_parts(
             f"no usable motion file among {len(files)}: {listed}"
             + (f"; and {more} more" if more > 0 else "")
         )
+    # Clips of several rigs: all onto one (dmg.index.rigs).
+    clips, off_rig, rig_meta = unify(clips, role_overrides)
+    skipped = [*skipped, *off_rig]
+    if not clips:
+        raise DatabaseError("no usable motion file: " + "; ".join(
+            s.problem for s in skipped[:MAX_SKIPPED_LISTED]))
     for s in skipped:
         log.warning("skipped %s", s.problem)
     parts, meta = _build.assemble_parts(clips, role_overrides)
+    meta.update(rig_meta)
     meta["skipped_sources"] = [{"source": s.source, "problem": s.problem} for s in skipped]
     meta["source_key"] = key
     meta["source_paths"] = [str(Path(p).resolve()) for p in paths]

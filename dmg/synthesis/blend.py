@@ -20,6 +20,12 @@ from dmg.motion.curves import smoothstep
 
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
 
+# Frames on each side of a connection over which half of the two trees' residual difference
+# is spread. The matched windows are short (often 1-2 frames), and a cross-fade that short
+# turns the residual (up to ~12 cm of root, degrees of every joint) into a one-frame jump:
+# ramped in over 15 frames (0.5 s at 30 fps) the same 12 cm adds ~1.5 m/s^2.
+CONNECT_SPREAD_FRAMES = 15
+
 
 @dataclass
 class Piece:
@@ -109,6 +115,71 @@ def splice_backward(
         drot, droot = pose_offset(next_lrot, next_root, p.anchor_lrot, p.anchor_root)
         p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p))[::-1].copy())
         next_lrot, next_root = p.lrot[0], p.root[0]
+
+
+def ramp_up(n: int, tail: int, length: int) -> NDArray[np.float64]:
+    """Weights ``(n,)``: 1 on the last ``tail`` frames, rising smoothly from 0 over the
+    ``length`` frames before them, 0 before that (a displacement map's envelope)."""
+    k = np.arange(n, dtype=np.float64)
+    x = (k - (n - tail - length) + 1.0) / (length + 1.0)
+    return smoothstep(np.clip(x, 0.0, 1.0))
+
+
+def spread_connection(o: Piece, i: Piece, window: int,
+                      length: int = CONNECT_SPREAD_FRAMES) -> None:
+    """Meet at a connection, in place: ``o`` (the T_out side, its last ``window`` frames
+    matched with the first ``window`` of the T_in side ``i``) takes a share of the offset
+    from its window's middle frame onto ``i``'s, ramped in over up to ``length`` frames
+    before the window; ``i`` takes the rest the other way, ramped out after it. The shares
+    are in proportion to those ramps' lengths (halves when both sides have ``length``
+    frames to spare). The cross-fade of the window then blends two nearly equal poses. Neither ramp
+    reaches the keys (they lie outside ``o`` and ``i``)."""
+    w = window
+    if w < 1 or length < 1 or len(o) < w or len(i) < w:
+        return
+    j = w // 2
+    drot, droot = pose_offset(i.lrot[j], i.root[j], o.lrot[len(o) - w + j],
+                              o.root[len(o) - w + j])
+    lo = min(length, len(o) - w)
+    li = min(length, len(i) - w)
+    if lo + li == 0:
+        return
+    # Shares by the room each side has to ramp in: a side that ends at its key after the
+    # window (a connection at a tree's root) cannot take any without a jump at that key.
+    share = lo / (lo + li)
+    o.lrot, o.root = apply_offset(o.lrot, o.root, share * drot, share * droot,
+                                  ramp_up(len(o), w, lo))
+    i.lrot, i.root = apply_offset(i.lrot, i.root, (share - 1.0) * drot, (share - 1.0) * droot,
+                                  ramp_up(len(i), w, li)[::-1].copy())
+
+
+def match_entry_velocity(
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    prev_lrot: NDArray[np.float64],
+    prev_root: NDArray[np.float64],
+    length: int = SPLICE_FRAMES,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Frames ``lrot (n, J, 4)``, ``root (n, 3)`` starting at a key (frame 0, unchanged) made
+    to leave it at the velocity the frame ``prev_*`` before the key arrived with.
+
+    Two pairs meet at a key with each its own velocity (their paths come from different
+    database segments): a step in velocity is a one-frame spike of acceleration at the key.
+    The difference of the two steps ``D`` (per joint, rotation vectors, and root metres per
+    frame) is added as the displacement map ``h(t) D``, ``h(t) = t (1 - t/N)^2`` over
+    ``N = min(length, n - 1)`` frames: zero at the key, slope 1 there (so the first step
+    equals the incoming one), and zero with zero slope at ``N``, which lies before the
+    pair's other key.
+    """
+    n = lrot.shape[0]
+    N = min(length, n - 1)
+    if N < 2:
+        return lrot, root
+    v_in_rot, v_in_root = pose_offset(lrot[0], root[0], prev_lrot, prev_root)
+    v_out_rot, v_out_root = pose_offset(lrot[1], root[1], lrot[0], root[0])
+    t = np.arange(n, dtype=np.float64)
+    h = np.where(t <= N, t * (1.0 - t / N) ** 2, 0.0)
+    return apply_offset(lrot, root, v_in_rot - v_out_rot, v_in_root - v_out_root, h)
 
 
 def blend_window(

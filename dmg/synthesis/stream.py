@@ -15,15 +15,19 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from dmg.index import Database
+from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.roles import leg_length
@@ -33,15 +37,32 @@ from dmg.synthesis.blend import (
     apply_offset,
     blend_window,
     join_pieces,
+    match_entry_velocity,
     pose_offset,
     splice_backward,
     splice_forward,
+    spread_connection,
     time_warp,
 )
-from dmg.synthesis.diagnostics import PairDiagnostics
+from dmg.synthesis.diagnostics import WARP_RANGE, PairDiagnostics, warp_flag
 from dmg.synthesis.refine import clean_foot_skate
-from dmg.synthesis.request import Keyframe, SynthesisOptions, validate
-from dmg.synthesis.search import KeyPose, SearchParams, SearchResult, alignment, place, search_pair
+from dmg.synthesis.request import (
+    Keyframe,
+    SynthesisOptions,
+    default_budget_ms,
+    iteration_cap,
+    validate,
+)
+from dmg.synthesis.rig import needs_rig, synthesize_on_rig
+from dmg.synthesis.search import (
+    KeyPose,
+    SearchParams,
+    SearchResult,
+    alignment,
+    fastest_speed_m_s,
+    place,
+    search_pair,
+)
 
 log = logging.getLogger(__name__)
 
@@ -206,22 +227,25 @@ def _closest_nodes(
     stop_event: threading.Event | None = None,
 ) -> tuple[int, int, float]:
     """The (out node, in node) pair with the smallest mean distance (m) of their five feature
-    points, and that distance; the first such pair in row-major order on ties.
+    points, and that distance; the first out node on ties.
 
-    In blocks of out nodes: the whole ``(N_out, N_in, 15)`` difference of two large
-    unconnected trees (thousands of nodes each after 200 iterations) would need gigabytes.
-    Each block computes the same values, so the result is that of the whole matrix."""
+    An exact kd-tree query of every out node against the in nodes, in blocks of out nodes
+    with a look at the stop event between them: the whole ``(N_out, N_in, 15)`` difference
+    of two large unconnected trees (thousands of nodes each) took a second or more."""
+    kd = cKDTree(in_points)
+    best_out, best_d = 0, np.inf
     rows = max(1, _CLOSEST_CHUNK // max(1, in_points.shape[0] * in_points.shape[1]))
-    best = (0, 0, np.inf)
     for start in range(0, out_points.shape[0], rows):
-        if stop_event is not None and stop_event.is_set():  # each block takes ~10 ms
+        if stop_event is not None and stop_event.is_set():
             raise _Cancelled
-        block = out_points[start : start + rows]
-        d = np.linalg.norm(block[:, None] - in_points[None], axis=-1) / np.sqrt(5)
-        io, ii = np.unravel_index(np.argmin(d), d.shape)
-        if d[io, ii] < best[2]:  # strictly: an earlier block keeps a tie
-            best = (start + int(io), int(ii), float(d[io, ii]))
-    return best
+        d, _ = kd.query(out_points[start : start + rows], k=1)
+        io = int(np.argmin(d))
+        if d[io] < best_d:  # strictly: an earlier block keeps a tie
+            best_out, best_d = start + io, float(d[io])
+    # The winner's distances once more, exactly as a whole matrix row: first in node on ties.
+    row = np.linalg.norm(out_points[best_out][None] - in_points, axis=-1) / np.sqrt(5)
+    ii = int(np.argmin(row))
+    return best_out, ii, float(row[ii])
 
 
 def _assemble(
@@ -243,6 +267,7 @@ def _assemble(
         o = join_pieces(outs, db.num_joints)
         i = join_pieces(ins, db.num_joints)
         w = c.window
+        spread_connection(o, i, w)
         b_lrot, b_root = blend_window(o.lrot[-w:], o.root[-w:], i.lrot[:w], i.root[:w])
         lrot = np.concatenate([ka.lrot[None], o.lrot[:-w], b_lrot, i.lrot[w:], kb.lrot[None]])
         root = np.concatenate([ka.root[None], o.root[:-w], b_root, i.root[w:], kb.root[None]])
@@ -323,6 +348,7 @@ class _Plan:
     labels: dict[str, list[str]] | None
     allowed: NDArray[np.bool_] | None
     seed: int
+    budget_ms: float | None = None  # per pair; None: default_budget_ms(gap)
 
 
 @dataclass(frozen=True)
@@ -362,6 +388,7 @@ def _resolve(
         labels={k: list(v) for k, v in options.labels.items()} or None,
         allowed=allowed,
         seed=options.seed,
+        budget_ms=options.budget_ms,
     )
 
 
@@ -370,16 +397,78 @@ def _pair_frames(plan: _Plan, i: int) -> int:
     return int(plan.key_frames[i + 1] - plan.key_frames[i])
 
 
+def _pair_budget_ms(db: Database, plan: _Plan, i: int) -> float:
+    """Pair ``i``'s wall-clock search budget: the request's, or sized to its gap."""
+    if plan.budget_ms is not None:
+        return float(plan.budget_ms)
+    return default_budget_ms(_pair_frames(plan, i) / db.fps)
+
+
+def _pair_reason(
+    db: Database, plan: _Plan, i: int, res: SearchResult, time_warp: float
+) -> str:
+    """Why pair ``i`` is best effort or off its recorded speed (empty when neither): what was
+    impossible about the request, else what ended the search."""
+    flag = warp_flag(time_warp)
+    if res.connected and not flag:
+        return ""
+    gap_s = _pair_frames(plan, i) / db.fps
+    ra, rb = plan.keys[i].root, plan.keys[i + 1].root
+    dist = float(np.hypot(*(rb - ra)[[0, 2]]))
+    pace = dist / gap_s
+    fastest = fastest_speed_m_s(db, plan.labels, plan.allowed)
+    within = "the label filter " + ", ".join(
+        f"{k}={'/'.join(v)}" for k, v in (plan.labels or {}).items()
+    ) if plan.labels else "the database"
+    parts = []
+    if pace > fastest * WARP_RANGE[1]:
+        parts.append(
+            f"impossible at natural speed: the keys are {dist:.1f} m apart in {gap_s:.1f} s "
+            f"({pace:.1f} m/s), faster than anything {within} holds "
+            f"({fastest:.1f} m/s, {fastest * WARP_RANGE[1]:.1f} m/s at 1.25x)"
+        )
+    elif plan.labels and fastest < 0.2 and pace > 0.5:
+        parts.append(f"{within} leaves no locomotion (fastest {fastest:.2f} m/s) for keys "
+                     f"{dist:.1f} m apart")
+    if not res.connected:
+        ended = {
+            "budget_ms": f"the {_pair_budget_ms(db, plan, i):.0f}-ms budget ran out",
+            "max_iterations": f"the iteration cap ran out ({res.iterations})",
+            "node_limit": "the node cap (memory budget) was reached",
+            "cancelled": "the call was cancelled",
+        }.get(res.stop_reason, res.stop_reason)
+        parts.append(f"best effort: the trees did not meet ({ended}, "
+                     f"{len(res.out_tree)}+{len(res.in_tree)} nodes)")
+    elif flag:
+        ended = "the budget ran out" if res.stop_reason == "budget_ms" else "the search ended"
+        ya = feat.root_frames(plan.keys[i].gpos, db.roles)[1]
+        yb = feat.root_frames(plan.keys[i + 1].gpos, db.roles)[1]
+        turn = abs(float(np.degrees(np.angle(np.exp(1j * (yb - ya))))))
+        parts.append(f"{flag}: no connection lasting 0.8-1.25x the gap was found before "
+                     f"{ended} (the keys ask for {pace:.1f} m/s over {dist:.1f} m with a "
+                     f"{turn:.0f} deg turn in {gap_s:.1f} s); the closest one is played at "
+                     "this warp")
+    return "; ".join(parts)
+
+
 def _solve_pair(
     db: Database, plan: _Plan, i: int, stop_event: threading.Event | None
 ) -> SearchResult:
-    """The bidirectional search of pair ``i``, seeded by the request seed and the pair."""
+    """The bidirectional search of pair ``i``, seeded by the request seed and the pair, within
+    its wall-clock budget (``options.budget_ms``, by default sized to the gap) and an
+    iteration cap that grows with the gap (``max_iterations`` per second of gap)."""
+    n = _pair_frames(plan, i)
+    params = replace(
+        plan.params,
+        budget_ms=_pair_budget_ms(db, plan, i),
+        max_iterations=iteration_cap(plan.params.max_iterations, n / db.fps),
+    )
     return search_pair(
         db,
         plan.keys[i].pose,
         plan.keys[i + 1].pose,
-        _pair_frames(plan, i),
-        plan.params,
+        n,
+        params,
         labels=plan.labels,
         allowed=plan.allowed,
         stop_event=stop_event,
@@ -393,8 +482,10 @@ def _finish_pair(
     i: int,
     res: SearchResult,
     stop_event: threading.Event | None = None,
+    before: _Finished | None = None,
 ) -> _Finished:
-    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys.
+    """Assemble the path, warp it to the gap, leave key a at the velocity the previous pair
+    (``before``) arrived with, clean foot skate, and restore the keys.
     Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
     best-effort pair (the one step that grows with the trees)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
@@ -406,12 +497,38 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
-    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n])
+    if before is not None:
+        lrot_w, root_w = match_entry_velocity(lrot_w, root_w, before.lrot[-2], before.root[-2])
+    lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
+                                      db.fps)
     lrot_w = rot.normalize(lrot_w)
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root
     lrot_w[-1], root_w[-1] = kb.lrot, kb.root
     return _Finished(lrot_w, root_w, path)
+
+
+def _pair_snaps(
+    db: Database, plan: _Plan, i: int, g: NDArray[np.float64], used: list[int],
+    before: _Finished | None,
+) -> snaps.Snaps:
+    """Snaps of pair ``i`` (frames ``g (n + 1, J, 3)``, key a to key b) on the output
+    timeline: the frames from key a (measured with ``before``, the previous pair, whose last
+    frame is key a) to the one before key b, against the thresholds of the clips ``used``."""
+    s = snaps.stride(db.fps)
+    skel = plan.out_skel
+    lead = 0
+    if before is not None:
+        tail = slice(-s - 1, -1)  # the previous pair's frames before key a
+        _, gb = rot.fk(before.lrot[tail], skel.local_positions(before.root[tail]),
+                       skel.parents)
+        lead = gb.shape[0]
+        g = np.concatenate([gb, g])
+    found = snaps.find_snaps(g, db.fps, clip_thresholds(db, used))
+    at = found.frames - lead
+    keep = (at >= 0) & (at < g.shape[0] - lead - 1)
+    return snaps.Snaps(frames=at[keep] + int(plan.key_frames[i]), joints=found.joints[keep],
+                       ratios=found.ratios[keep])
 
 
 def _diagnose(
@@ -422,9 +539,10 @@ def _diagnose(
     done: _Finished,
     t0: float,
     t_search: float,
+    before: _Finished | None = None,
 ) -> PairDiagnostics:
     """The pair's typed record; ``t0`` and ``t_search`` (perf_counter s) are when its work
-    and its search started and ended."""
+    and its search started and ended; ``before`` the previous pair (for the snaps at key a)."""
     ka, kb = plan.keys[i], plan.keys[i + 1]
     n = _pair_frames(plan, i)
     m = done.path.lrot.shape[0] - 1
@@ -432,6 +550,7 @@ def _diagnose(
     _, g = rot.fk(done.lrot, skel.local_positions(done.root), skel.parents)
     frames = done.path.frames
     used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+    snapped = _pair_snaps(db, plan, i, g, used, before)
     conn = res.connection
     foot = list(db.roles.contact_joints)
     skate = round(foot_skate_cm_s(g, db.fps, foot), 3)
@@ -454,6 +573,12 @@ def _diagnose(
         blend_distance_m=done.path.blend_distance_m,
         clips_used=tuple(db.clip_names[u] for u in used)[:CLIPS_REPORTED],
         stop_reason=res.stop_reason,
+        budget_ms=round(_pair_budget_ms(db, plan, i), 1),
+        reason=_pair_reason(db, plan, i, res, m / n if n else 1.0),
+        snap_frames=snapped.count,
+        snap_joint=skel.names[snapped.worst_joint] if snapped.count else "",
+        snap_ratio=round(snapped.worst_ratio, 3),
+        snap_at=tuple(int(f) for f in snapped.frames),
     )
 
 
@@ -464,6 +589,7 @@ def synthesize(
     stop_event: threading.Event | None = None,
     params: SearchParams | None = None,
     skeleton: Skeleton | None = None,
+    joint_map: Mapping[str, Any] | None = None,
 ) -> Iterator[Segment]:
     """Yield one :class:`Segment` per keyframe pair, as each resolves (see module doc).
 
@@ -474,12 +600,22 @@ def synthesize(
     assembled). Raises
     :class:`RequestError` for invalid input before any work.
 
-    skeleton: the skeleton of explicit-pose keys (same topology as the database, any bone
-    lengths; default the database's). The output is on the first key's skeleton.
+    skeleton: the skeleton of explicit-pose keys (default the database's). The output is on
+    the first key's skeleton. Any humanoid topology (``joint_map``: role overrides, see
+    :mod:`dmg.motion.rigmap`) or an ``options.fps`` other than the database's goes through
+    :mod:`dmg.synthesis.rig` (retargeted both ways, resampled; still pair by pair).
     """
     options = options or SynthesisOptions()
-    validate(db, keyframes, options, skeleton=skeleton)
+    validate(db, keyframes, options, skeleton=skeleton, joint_map=joint_map)
+    if needs_rig(db, skeleton, options):
+        yield from synthesize_on_rig(
+            db, keyframes, options, skeleton,
+            lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel),
+            joint_map,
+        )
+        return
     plan = _resolve(db, keyframes, options, params, skeleton)
+    done: _Finished | None = None  # the previous pair's, for the snaps at the shared key
     for i in range(len(plan.keys) - 1):
         if stop_event is not None and stop_event.is_set():
             return
@@ -488,13 +624,14 @@ def synthesize(
         if stop_event is not None and stop_event.is_set():
             return
         t_search = time.perf_counter()
+        before = done
         try:
-            done = _finish_pair(db, plan, i, res, stop_event)
+            done = _finish_pair(db, plan, i, res, stop_event, before)
         except _Cancelled:
             return
         if stop_event is not None and stop_event.is_set():
             return
-        diag = _diagnose(db, plan, i, res, done, t0, t_search)
+        diag = _diagnose(db, plan, i, res, done, t0, t_search, before)
         first = 0 if i == 0 else 1
         motion = Motion(
             skeleton=plan.out_skel,

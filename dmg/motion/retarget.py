@@ -1,0 +1,475 @@
+"""Motion transfer between humanoid skeletons of any topology (world-space rotation deltas).
+
+Each rig's rest pose is aligned once to a canonical T pose: for every joint with a role
+(:mod:`dmg.motion.rigmap`) a rotation ``C_j`` (world space, ``(J, 4)`` w-first) takes its
+rest frame onto the canonical one, built from two directions: the bone's own (towards its
+child in the chain: +Y up the spine, +-X out along the arms, -Y down the legs, +Z from foot
+to toe) and a body direction (the hip or shoulder line, +X, or the body's forward, +Z). A
+pose is then a world-space *delta* per role, ``D_j = G_j C_j^-1`` (``G_j`` the joint's
+global rotation), which means the same on every rig; the target's global rotation is
+``D C_target``. Bones point the same way on both rigs, so a T-pose rig and an A-pose rig
+exchange motion correctly, and Bandai's rest (every bone along +X) needs nothing special.
+
+- Spine and neck chains of different lengths share their rotation: the target's joint at
+  fraction ``u`` of its chain takes the source delta slerped at ``u`` of the source's chain
+  (the pelvis at 0, the chest at 1), so the chest is exact and the bend is spread.
+- Feet: the toe bone of a flat foot points down by a rig's own angle (ankle height against
+  foot length), so a foot's canonical aim is its rig's flat-foot toe direction, not +Z, and
+  a flat foot stays flat on the other rig (toes neither in the floor nor lifted). That
+  angle and the hip height come from a :class:`Stance`: from a standing rest pose
+  (:func:`stance_from_rest`, most DCC rigs) or measured on motion whose feet are down
+  (:func:`stance_from_motion`, e.g. a database whose rest is no pose at all, as Bandai's).
+- The root translation is the source pelvis position scaled by the hip-height ratio
+  (target over source: the pelvis above the lowest foot joint when standing), written
+  into the target's motion root so that the target pelvis lands there.
+- Target joints without a role (twist bones, fingers, props) keep the rotations given in
+  ``fill_lrot`` (the key's, interpolated by the caller) or their rest (identity).
+- An optional role one rig lacks: a target clavicle follows the chest, a target toe the
+  foot; a source-only one is dropped.
+
+Vectorized over frames; loops over joints only. Construction (once per skeleton pair) does
+the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmg.motion import rotations as rot
+from dmg.motion.rigmap import SIDES, JointMap, find_joint_map
+from dmg.motion.skeleton import Skeleton
+
+log = logging.getLogger(__name__)
+
+_X = np.array([1.0, 0.0, 0.0])
+_Y = np.array([0.0, 1.0, 0.0])
+_Z = np.array([0.0, 0.0, 1.0])
+_EPS = 1e-6
+
+
+def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    n = float(np.linalg.norm(v))
+    return v / n if n > _EPS else np.zeros(3)
+
+
+def _cross3(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Cross product of two 3-vectors (``np.cross`` costs ~20x more on one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
+def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Orthonormal basis (columns) with x along ``aim`` and y towards ``sec``."""
+    x = _unit(aim)
+    z = _unit(_cross3(x, sec))
+    y = _cross3(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class Stance:
+    """How a rig stands: ``foot_pitch_rad``, the angle of the foot-to-toe bone below the
+    horizontal with the sole flat (0 for a rig without toes), ``hip_height_m``, the pelvis
+    above the lowest foot joint (metres), and ``reference``, the local rotations ``(J, 4)``
+    of a standing pose that fixes each bone's twist (the body's sideways and forward
+    directions in every bone's frame); None: the rest pose stands and is the reference."""
+
+    foot_pitch_rad: float
+    hip_height_m: float
+    reference: NDArray[np.float64] | None = None
+    hinges: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+
+
+HINGE_MIN_RAD = np.radians(10.0)  # bends smaller than this do not show a hinge's axis
+
+
+def hinge_axes(
+    jm: JointMap, lrot: NDArray[np.floating]
+) -> dict[str, NDArray[np.float64]]:
+    """The elbows' and knees' hinge axes (unit ``(3,)`` in the rest frame) measured on local
+    rotations ``lrot (F, J, 4)``: the mean direction of the forearm's (shin's) rotation
+    vector over the frames where it bends more than :data:`HINGE_MIN_RAD` (they bend one
+    way, so the mean also fixes the sign). Keys ``elbow_l``, ``elbow_r``, ``knee_l``,
+    ``knee_r``; a joint that never bends is left out.
+
+    The hinge fixes the limb bones' twist anatomically: a rest pose says which way a bone
+    points, not which way its elbow bends (CMU's forearm frames are turned 30 degrees from
+    a palms-down T pose; Bandai's right arm is mirrored with its frame turned 180)."""
+    q = np.asarray(lrot, np.float64)
+    out: dict[str, NDArray[np.float64]] = {}
+    for s in SIDES:
+        for name, role in (("elbow", "forearm"), ("knee", "shin")):
+            j = jm.side(role, s)
+            assert j is not None
+            v = rot.to_scaled_angle_axis(q[:, j])
+            v = v[np.linalg.norm(v, axis=-1) > HINGE_MIN_RAD]
+            if len(v):
+                m = v.mean(axis=0)
+                if np.linalg.norm(m) > 1e-6:
+                    out[f"{name}_{s}"] = m / np.linalg.norm(m)
+    return out
+
+
+def with_hinges(stance: Stance, jm: JointMap, lrot: NDArray[np.floating]) -> Stance:
+    """``stance`` with the hinge axes measured on ``lrot (F, J, 4)`` (:func:`hinge_axes`)."""
+    return replace(stance, hinges=hinge_axes(jm, lrot))
+
+
+def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angle (rad) of directions ``[..., 3]`` below the plane normal to ``up``."""
+    n = np.linalg.norm(toe_dir, axis=-1)
+    return np.arcsin(np.clip(-(toe_dir @ up) / np.maximum(n, _EPS), -1.0, 1.0))
+
+
+def stance_from_rest(skeleton: Skeleton, jm: JointMap) -> Stance:
+    """The :class:`Stance` of a rig whose rest pose stands (T or A pose, feet flat)."""
+    p = skeleton.rest_global_positions()
+    up = _unit(p[jm.chest] - p[jm.pelvis])
+    pitches, lows = [], []
+    for s in SIDES:
+        foot, toe = jm.side("foot", s), jm.side("toe", s)
+        assert foot is not None
+        lows.append(float(p[foot] @ up))
+        if toe is not None:
+            pitches.append(float(_pitch(p[toe] - p[foot], up)))
+            lows.append(float(p[toe] @ up))
+    hip = float(p[jm.pelvis] @ up) - min(lows)
+    return Stance(float(np.mean(pitches)) if pitches else 0.0, hip if hip > _EPS else 1.0)
+
+
+def stance_from_motion(
+    skeleton: Skeleton, jm: JointMap, lrot: NDArray[np.floating], root: NDArray[np.floating],
+    flat: NDArray[np.bool_],
+) -> Stance:
+    """The :class:`Stance` measured on motion ``lrot (F, J, 4)``, ``root (F, 3)`` m (Y up):
+    ``flat (F, 2)`` is True where the left/right foot is flat on the floor (ankle and toe in
+    contact). Pitch and hip height are medians over those frames, the reference pose the
+    frame with both feet flat whose hip height is nearest the median (the rest pose's
+    values where there are no such frames)."""
+    rest = stance_from_rest(skeleton, jm)
+    lrot = np.asarray(lrot, np.float64)
+    _, g = rot.fk(lrot, skeleton.local_positions(np.asarray(root, np.float64)),
+                  skeleton.parents)
+    flat = np.asarray(flat, bool)
+    pitches, hips = [], []
+    for k, s in enumerate(SIDES):
+        foot, toe = jm.side("foot", s), jm.side("toe", s)
+        assert foot is not None
+        rows = np.flatnonzero(flat[:, k])
+        if rows.size == 0:
+            continue
+        low = g[rows, foot, 1]
+        if toe is not None:
+            pitches.append(_pitch(g[rows, toe] - g[rows, foot], _Y))
+            low = np.minimum(low, g[rows, toe, 1])
+        hips.append(g[rows, jm.pelvis, 1] - low)
+    pitch = float(np.median(np.concatenate(pitches))) if pitches else rest.foot_pitch_rad
+    hip = float(np.median(np.concatenate(hips))) if hips else rest.hip_height_m
+    hinges = hinge_axes(jm, lrot)
+    both = np.flatnonzero(flat[:, 0] & flat[:, 1])
+    if both.size == 0:
+        return Stance(pitch, hip, None, hinges)
+    low = np.min(g[both][:, [jm.foot_l, jm.foot_r], 1], axis=1)
+    best = both[int(np.argmin(np.abs(g[both, jm.pelvis, 1] - low - hip)))]
+    return Stance(pitch, hip, lrot[best], hinges)
+
+
+_ALIGNED: dict[tuple[int, JointMap, int], tuple[Skeleton, Stance, NDArray[np.float64]]] = {}
+_ALIGNED_SIZE = 32
+
+
+def canonical_alignment(
+    skeleton: Skeleton, jm: JointMap, stance: Stance | None = None
+) -> NDArray[np.float64]:
+    """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
+    onto the canonical T pose's (:func:`_canonical_alignment`), cached per skeleton, map and
+    stance object (a database's rig is aligned once, not per request)."""
+    stance = stance or stance_from_rest(skeleton, jm)
+    key = (id(skeleton), jm, id(stance))
+    hit = _ALIGNED.get(key)
+    if hit is not None and hit[0] is skeleton and hit[1] is stance:
+        return hit[2]
+    out = _canonical_alignment(skeleton, jm, stance)
+    if len(_ALIGNED) >= _ALIGNED_SIZE:
+        _ALIGNED.pop(next(iter(_ALIGNED)))
+    _ALIGNED[key] = (skeleton, stance, out)
+    return out
+
+
+def _canonical_alignment(
+    skeleton: Skeleton, jm: JointMap, stance: Stance
+) -> NDArray[np.float64]:
+    """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
+    onto the canonical T pose's (identity for joints without a role); the feet's canonical
+    aim is pitched down by ``stance.foot_pitch_rad``."""
+    flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
+    p = skeleton.rest_global_positions()
+    # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
+    # overhead is most of the cost of a rig's alignment otherwise).
+    mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+
+    def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
+        for v in vs:
+            if np.linalg.norm(v) > _EPS:
+                return _unit(v)
+        return _unit(vs[-1])
+
+    def body_dirs(
+        q: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
+        up = first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
+        hips = first_nonzero(
+            q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
+            q[jm.foot_l] - q[jm.foot_r],
+        )
+        shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
+        fwd = _unit(_cross3(hips - (hips @ up) * up, up))
+        return up, hips, shoulders, fwd
+
+    # Aims come from the rest offsets (a bone's direction in its own frame); the twist
+    # references (body directions) from a standing pose, in each bone's own frame.
+    up, hips, shoulders, fwd = body_dirs(p)
+    if stance.reference is None:
+        g_ref = rot.identity((skeleton.num_joints,))
+        ref_dirs = (up, hips, shoulders, fwd)
+    else:
+        g_ref, p_ref = rot.fk(np.asarray(stance.reference, np.float64),
+                              skeleton.offsets, skeleton.parents)
+        ref_dirs = body_dirs(p_ref)
+    up_w, hips_w, shoulders_w, fwd_w = ref_dirs
+    body = ((hips_w, _X), (fwd_w, _Z), (up_w, _Y), (shoulders_w, _X))
+
+    def align(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
+              sec: tuple[NDArray[np.float64], NDArray[np.float64]],
+              hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
+        aim_r = _unit(aim_r)
+        # (direction in the bone's rest frame, its canonical direction): the hinge first;
+        # a generator, as the first pair nearly always does.
+        pairs = (p for p in ([] if hinge is None else [hinge]))
+        ref = ((rot.inv_rotate(g_ref[j], w) if stance.reference is not None else w, c)
+               for w, c in (sec, *body))
+        for sec_r, sec_c in itertools.chain(pairs, ref):
+            # A body direction nearly along the bone cannot fix its twist: try the next one.
+            if np.linalg.norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and np.linalg.norm(
+                _cross3(aim_c, sec_c)
+            ) > 0.2:
+                mats[j] = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
+                return
+        mats[j] = rot.to_matrix(rot.between(aim_r, aim_c))
+
+    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
+    align(jm.pelvis, up, _Y, (hips_w, _X))
+    for k, j in enumerate(torso[1:-1], start=1):
+        nxt = first_nonzero(*(p[c] - p[j] for c in torso[k + 1 :]), up)
+        align(j, nxt, _Y, (shoulders_w, _X))
+    align(jm.head, first_nonzero(p[jm.head] - p[torso[-2]], up), _Y, (shoulders_w, _X))
+    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        # Canonical hinges: a left elbow bends the hand forward from +X to +Z, about -Y (a
+        # right one about +Y); a knee swings the shin back from -Y to -Z, about +X.
+        h = stance.hinges.get(f"elbow_{s}")
+        elbow = None if h is None else (h, -sign * _Y)
+        h = stance.hinges.get(f"knee_{s}")
+        knee = None if h is None else (h, _X)
+        arm = jm.arm(s)
+        upper = jm.side("upperarm", s)
+        for a, b in zip(arm[:-1], arm[1:], strict=True):
+            align(a, first_nonzero(p[b] - p[a], sign * shoulders), sign * _X, (fwd_w, _Z),
+                  None if a == jm.side("clavicle", s) else elbow)
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        assert hand is not None and fore is not None and upper is not None
+        align(hand, first_nonzero(p[hand] - p[fore], sign * shoulders), sign * _X,
+              (fwd_w, _Z), elbow)
+        thigh, shin, foot, toe = (jm.side(r, s) for r in ("thigh", "shin", "foot", "toe"))
+        assert thigh is not None and shin is not None and foot is not None
+        align(thigh, first_nonzero(p[shin] - p[thigh], -up), -_Y, (fwd_w, _Z), knee)
+        align(shin, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z), knee)
+        if toe is not None:
+            toe_dir = first_nonzero(p[toe] - p[foot], fwd)
+            align(foot, toe_dir, flat_toe, (hips_w, _X))
+            align(toe, toe_dir, flat_toe, (hips_w, _X))
+        else:
+            align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
+    return rot.from_matrix(mats)
+
+
+def _chain_recipe(
+    src: list[int], n_tgt: int
+) -> list[tuple[int, int, float]]:
+    """For each of ``n_tgt`` target chain joints, ``(source a, source b, weight of b)``;
+    ``src[0]`` is the chain's base (pelvis or chest, fraction 0), the rest its joints."""
+    n_src = len(src) - 1
+    out = []
+    for k in range(n_tgt):
+        x = (k + 1) / n_tgt * n_src
+        lo = min(int(np.floor(x + 1e-9)), n_src)
+        hi = min(lo + 1, n_src)
+        out.append((src[lo], src[hi], float(x - lo) if hi != lo else 0.0))
+    return out
+
+
+class Retargeter:
+    """Transfers motion from ``source`` to ``target`` (any humanoid topologies).
+
+    Built once per skeleton pair (the maps are found if not given; raises
+    :class:`~dmg.motion.rigmap.RigMapError`); :meth:`transfer` is vectorized over frames.
+
+    ``source_stance``/``target_stance``: how each rig stands (:class:`Stance`; default from
+    its rest pose). ``root_scale``: the hip-height ratio, target over source.
+    """
+
+    def __init__(
+        self,
+        source: Skeleton,
+        target: Skeleton,
+        source_map: JointMap | None = None,
+        target_map: JointMap | None = None,
+        source_stance: Stance | None = None,
+        target_stance: Stance | None = None,
+    ) -> None:
+        self.source = source
+        self.target = target
+        self.source_map = source_map or find_joint_map(source)
+        self.target_map = target_map or find_joint_map(target)
+        sm, tm = self.source_map, self.target_map
+        s_st = source_stance or stance_from_rest(source, sm)
+        t_st = target_stance or stance_from_rest(target, tm)
+        self._c_src = canonical_alignment(source, sm, s_st)
+        self._c_tgt = canonical_alignment(target, tm, t_st)
+        self.root_scale = t_st.hip_height_m / s_st.hip_height_m
+        # Per target joint: (source a, source b, weight of b), or absent: no role.
+        recipe: dict[int, tuple[int, int, float]] = {tm.pelvis: (sm.pelvis, sm.pelvis, 0.0)}
+        j: int
+        for j, r in zip(tm.spine, _chain_recipe([sm.pelvis, *sm.spine], len(tm.spine)),
+                        strict=True):
+            recipe[j] = r
+        for j, r in zip(tm.neck, _chain_recipe([sm.chest, *sm.neck], len(tm.neck)),
+                        strict=True):
+            recipe[j] = r
+        recipe[tm.head] = (sm.head, sm.head, 0.0)
+        for s in SIDES:
+            for role in ("upperarm", "forearm", "hand", "thigh", "shin", "foot"):
+                a = sm.side(role, s)
+                assert a is not None
+                recipe[int(tm.side(role, s))] = (a, a, 0.0)  # type: ignore[arg-type]
+            for role, fallback in (("clavicle", sm.chest), ("toe", sm.side("foot", s))):
+                tj = tm.side(role, s)
+                if tj is not None:
+                    src = sm.side(role, s)
+                    src = fallback if src is None else src
+                    assert src is not None
+                    recipe[tj] = (src, src, 0.0)
+        self._recipe = recipe
+        self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
+        # The target's motion root must carry the pelvis (be it or above it).
+        if target.root != tm.pelvis and target.root not in _ancestors_of(target, tm.pelvis):
+            raise ValueError(
+                f"the target's motion root {target.names[target.root]!r} is not the pelvis "
+                f"{target.names[tm.pelvis]!r} nor above it"
+            )
+        log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
+                  target.num_joints, self.root_scale)
+
+    def joint_sources(self) -> NDArray[np.int64]:
+        """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
+        (the first of two shared ones), for a joint without a role its nearest ancestor's
+        (a twist bone or finger moves with its limb), the source pelvis above them all."""
+        out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
+        for j in range(self.target.num_joints):
+            r = self._recipe.get(j)
+            if r is not None:
+                out[j] = r[0]
+            elif self.target.parents[j] >= 0:
+                out[j] = out[int(self.target.parents[j])]
+        return out
+
+    @property
+    def unmapped_target_joints(self) -> tuple[int, ...]:
+        """Target joints without a role (they keep ``fill_lrot`` or their rest)."""
+        return tuple(j for j in range(self.target.num_joints) if j not in self._recipe)
+
+    def transfer(
+        self,
+        lrot: NDArray[np.floating],
+        root: NDArray[np.floating],
+        fill_lrot: NDArray[np.floating] | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The source motion ``lrot (F, Js, 4)``, ``root (F, 3)`` m on the target rig:
+        ``(lrot (F, Jt, 4), root (F, 3) m)`` float64. ``fill_lrot (F, Jt, 4)`` or ``(Jt, 4)``:
+        local rotations of the target's joints without a role (default: rest, identity);
+        its values at joints with a role are ignored."""
+        lrot_s = np.asarray(lrot, dtype=np.float64)
+        root_s = np.asarray(root, dtype=np.float64)
+        F = lrot_s.shape[0]
+        src, tgt = self.source, self.target
+        grot_s, gpos_s = rot.fk(lrot_s, src.local_positions(root_s), src.parents)
+        # Every mapped target joint's global rotation at once: its source delta (slerped
+        # along shared chains) times its alignment.
+        srcs = np.asarray(self._sources)
+        deltas = np.empty((F, tgt.num_joints, 4))
+        d_src = rot.mul_inv(grot_s[:, srcs], self._c_src[srcs])
+        at = {int(a): k for k, a in enumerate(srcs)}
+        mapped = np.array(sorted(self._recipe))
+        a_idx = np.array([at[self._recipe[j][0]] for j in mapped])
+        b_idx = np.array([at[self._recipe[j][1]] for j in mapped])
+        w = np.array([self._recipe[j][2] for j in mapped])
+        d = d_src[:, a_idx]
+        shared = w > 0.0
+        if shared.any():
+            d[:, shared] = rot.slerp(d_src[:, a_idx[shared]], d_src[:, b_idx[shared]],
+                                     np.broadcast_to(w[shared], (F, int(shared.sum()))))
+        deltas[:, mapped] = d
+        if fill_lrot is None:
+            fill = rot.identity((F, tgt.num_joints))
+        else:
+            fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
+        grot = np.empty((F, tgt.num_joints, 4))
+        grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
+        # Joints without a role hang from their parents with their fill rotation: parents
+        # first (topological order), one joint at a time (they are few).
+        is_mapped = np.zeros(tgt.num_joints, bool)
+        is_mapped[mapped] = True
+        for j in np.flatnonzero(~is_mapped):
+            p = int(tgt.parents[j])
+            grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
+        out = np.array(fill, dtype=np.float64, copy=True)
+        par = tgt.parents[mapped]
+        child = mapped[par >= 0]
+        out[:, child] = rot.inv_mul(grot[:, tgt.parents[child]], grot[:, child])
+        top = mapped[par < 0]
+        out[:, top] = grot[:, top]
+        out = rot.normalize(out)
+        # Root: put the target pelvis at the scaled source pelvis. A root translation moves
+        # the pelvis by the root's parent rotation (static) applied to it, linearly.
+        want = self.root_scale * gpos_s[:, self.source_map.pelvis]
+        # FK along the chain from the top joint to the pelvis only, root translation 0.
+        chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
+        g_rot = rot.identity((F,))
+        g_pos = np.zeros((F, 3))
+        g_par = g_rot
+        for j in chain:
+            if j == tgt.root:
+                g_par = g_rot  # the root's parent frame (static joints above it)
+                step = np.zeros(3)
+            else:
+                step = tgt.offsets[j]
+            g_pos = g_pos + rot.rotate(g_rot, np.broadcast_to(step, (F, 3)))
+            g_rot = rot.mul(g_rot, out[:, j])
+        shift = want - g_pos
+        root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
+        return out, root_t
+
+
+def _ancestors_of(skeleton: Skeleton, j: int) -> list[int]:
+    out = []
+    p = int(skeleton.parents[j])
+    while p >= 0:
+        out.append(p)
+        p = int(skeleton.parents[p])
+    return out

@@ -1,0 +1,299 @@
+"""Snaps: the metric (dmg.motion.snaps, dmg.index.reference) on real mocap with defects put
+in by hand, and the synthesis causes it found (knee IK at full reach, splices)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmg.index import Database, reference
+from dmg.io import load_motion
+from dmg.motion import rotations as rot
+from dmg.motion import snaps
+from dmg.motion.skeleton import Motion
+from dmg.synthesis import concatenate, synthesize
+from dmg.synthesis.keys import load_keys
+from dmg.synthesis.refine import (
+    RAMP_FRAMES,
+    SOFT_REACH_FRACTION,
+    _fade,
+    fade_frames,
+    two_bone_ik,
+)
+
+WALKS = ("active_001", "angry_002", "childish_001", "happy_001", "proud_001", "sad_001",
+         "old_001", "tired_001")
+HELD = "normal_001"
+
+
+@pytest.fixture(scope="module")
+def walks(shared_data: Path) -> tuple[list[Motion], Motion]:
+    data = shared_data / "bandai-namco-1" / "data"
+    refs = [load_motion(data / f"dataset-1_walk_{w}.bvh") for w in WALKS]
+    return refs, load_motion(data / f"dataset-1_walk_{HELD}.bvh")
+
+
+@pytest.fixture(scope="module")
+def walk_thresholds(walks: tuple[list[Motion], Motion]) -> np.ndarray:
+    refs, _ = walks
+    return snaps.joint_thresholds((m.global_positions(), m.fps) for m in refs)
+
+
+def _knee_snap(m: Motion, t: int, knee: int) -> np.ndarray:
+    """Global positions of ``m`` with the knee at frame ``t`` straightened (rest rotation)
+    for that one frame: bent to straight and back, as the IK did at full reach."""
+    lrot = np.asarray(m.local_rotations, np.float64).copy()
+    lrot[t, knee] = [1.0, 0.0, 0.0, 0.0]
+    _, g = rot.fk(lrot, m.skeleton.local_positions(m.root_positions), m.skeleton.parents)
+    return g
+
+
+def test_accelerations_of_a_parabola_at_any_rate() -> None:
+    # x = 0.5 a t^2 has acceleration a everywhere, at 24, 30 and 120 fps alike.
+    for fps in (24.0, 30.0, 120.0):
+        t = np.arange(int(2 * fps)) / fps
+        g = np.zeros((t.size, 2, 3))
+        g[:, 1, 0] = 0.5 * 7.0 * t**2
+        acc = snaps.joint_accelerations(g, fps)
+        s = snaps.stride(fps)
+        assert s == (4 if fps == 120 else 1)
+        np.testing.assert_allclose(acc[s:-s, 1], 7.0, rtol=1e-9)
+        assert np.all(acc[:s] == 0) and np.all(acc[-s:] == 0) and np.all(acc[:, 0] == 0)
+
+
+def test_real_walk_has_no_snaps(walks, walk_thresholds) -> None:  # type: ignore[no-untyped-def]
+    _, held = walks
+    found = snaps.find_snaps(held.global_positions(), held.fps, walk_thresholds)
+    assert found.count == 0, found
+
+
+def test_one_frame_knee_snap_is_found(walks, walk_thresholds) -> None:  # type: ignore[no-untyped-def]
+    _, held = walks
+    names = list(held.skeleton.names)
+    knee, foot = names.index("LowerLeg_R"), names.index("Foot_R")
+    # A frame where the right knee is well bent (swing): the foot then jumps furthest.
+    lrot = np.asarray(held.local_rotations, np.float64)
+    bend = 2 * np.arccos(np.clip(np.abs(lrot[:, knee, 0]), 0, 1))
+    t = int(np.argmax(bend[10:-10])) + 10
+    assert np.degrees(bend[t]) > 30
+    found = snaps.find_snaps(_knee_snap(held, t, knee), held.fps, walk_thresholds)
+    assert t in found.frames
+    assert set(found.frames.tolist()) <= {t - 1, t, t + 1}
+    assert names[found.worst_joint] in ("Foot_R", "Toes_R")
+    assert found.joints[found.frames == t][0] in (foot, foot + 1)
+
+
+def test_root_jump_at_a_splice_is_found(walks, walk_thresholds) -> None:  # type: ignore[no-untyped-def]
+    _, held = walks
+    g = held.global_positions().astype(np.float64)
+    t = held.num_frames // 2
+    # The body (Hips and below; joint_Root above them stays) moves 3 cm between t-1 and t.
+    g[t:, 1:] += np.array([0.03, 0.0, 0.0])
+    found = snaps.find_snaps(g, held.fps, walk_thresholds)
+    assert found.count >= 1 and set(found.frames.tolist()) <= {t - 1, t}
+    assert held.skeleton.names[found.worst_joint] in ("Hips", "Spine", "Chest")
+    # 1 cm (9 m/s^2 at 30 fps) is not: walking's hips reach ~20 m/s^2 (1.5 x p99.9).
+    g2 = held.global_positions().astype(np.float64)
+    g2[t:, 1:] += np.array([0.01, 0.0, 0.0])
+    assert snaps.find_snaps(g2, held.fps, walk_thresholds).count == 0
+
+
+def test_rate_does_not_change_the_verdict(walks, walk_thresholds) -> None:  # type: ignore[no-untyped-def]
+    # The held-out walk resampled to 120 fps is judged against 30 fps references: still no
+    # snap; a 3 cm jump in it still is one.
+    _, held = walks
+    g = held.global_positions().astype(np.float64)
+    src = np.linspace(0, g.shape[0] - 1, 4 * (g.shape[0] - 1) + 1)
+    i0 = np.minimum(np.floor(src).astype(int), g.shape[0] - 2)
+    w = (src - i0)[:, None, None]
+    g120 = (1 - w) * g[i0] + w * g[i0 + 1]
+    assert snaps.find_snaps(g120, 120.0, walk_thresholds).count == 0
+    g120[200:, 1:] += np.array([0.0, 0.0, 0.03])
+    assert snaps.find_snaps(g120, 120.0, walk_thresholds).count >= 1
+
+
+def test_thresholds_validate_their_input() -> None:
+    with pytest.raises(ValueError, match="no reference motion"):
+        snaps.joint_thresholds([(np.zeros((2, 3, 3)), 30.0)])
+    with pytest.raises(ValueError, match="fps"):
+        snaps.joint_accelerations(np.zeros((5, 3, 3)), 0.0)
+    with pytest.raises(ValueError, match="shape"):
+        snaps.find_snaps(np.zeros((5, 3, 3)), 30.0, np.ones(4))
+    # A joint real motion never moves gets the floor, not 0 (float noise is no snap).
+    thr = snaps.joint_thresholds([(np.zeros((10, 2, 3)), 30.0)])
+    np.testing.assert_array_equal(thr, snaps.MIN_THRESHOLD_M_S2)
+
+
+def test_database_thresholds_are_per_label_and_cached(db: Database) -> None:
+    walk = reference.label_thresholds(db, "walk")
+    run = reference.label_thresholds(db, "run")
+    assert walk.shape == run.shape == (db.num_joints,)
+    foot = db.roles.left_foot
+    assert run[foot] > 1.5 * walk[foot]  # running's feet accelerate much harder
+    assert reference.label_thresholds(db, "walk") is walk  # cached
+    assert not walk.flags.writeable
+    # A walk clip of the index is real walking: no snap against walking's thresholds.
+    c = next(i for i, lab in enumerate(db.clip_labels) if lab.get("content") == "walk")
+    m = db.clip_motion(c)
+    assert snaps.find_snaps(m.global_positions(), db.fps, walk).count == 0
+    both = reference.clip_thresholds(db, [c, next(
+        i for i, lab in enumerate(db.clip_labels) if lab.get("content") == "run")])
+    np.testing.assert_array_equal(both, np.maximum(walk, run))
+    np.testing.assert_array_equal(reference.clip_thresholds(db, []),
+                                  reference.label_thresholds(db, None))
+
+
+# --------------------------------------------------------------------------------------------
+# Causes: the knee IK at full reach, pins, splices; and the result on the README's example
+
+
+def _leg_chain(m: Motion, frames: np.ndarray) -> dict[str, np.ndarray]:
+    skel = m.skeleton
+    names = list(skel.names)
+    hip, knee, ankle = (names.index(n) for n in ("UpperLeg_L", "LowerLeg_L", "Foot_L"))
+    lrot = np.asarray(m.local_rotations, np.float64)[frames]
+    grot, gpos = rot.fk(lrot, skel.local_positions(np.asarray(m.root_positions)[frames]),
+                        skel.parents)
+    return {"lrot": lrot, "grot": grot, "gpos": gpos, "hip": hip, "knee": knee,
+            "ankle": ankle, "parent": int(skel.parents[hip])}
+
+
+def _knee_angles(c: dict[str, np.ndarray], hip_l: np.ndarray, knee_l: np.ndarray,
+                 m: Motion, frames: np.ndarray) -> np.ndarray:
+    lrot = c["lrot"].copy()
+    lrot[:, c["hip"]], lrot[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lrot, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    u = g[:, c["hip"]] - g[:, c["knee"]]
+    v = g[:, c["ankle"]] - g[:, c["knee"]]
+    cos = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_long_reach_does_not_straighten_the_knee_in_one_frame(walks) -> None:  # type: ignore[no-untyped-def]
+    # A planted foot the body walks away from: the ankle's target recedes from the hip at
+    # 5 mm per frame from 96% to 104% of the leg's length (beyond reach). The exact two-bone
+    # solution straightens the knee ~14 degrees in the frame the target leaves its reach; the
+    # soft reach spreads it over frames.
+    _, m = walks
+    frames = np.full(17, 40)
+    c = _leg_chain(m, frames)
+    a = c["gpos"][:, c["hip"]]
+    full = float(np.linalg.norm(m.skeleton.offsets[c["knee"]])
+                 + np.linalg.norm(m.skeleton.offsets[c["ankle"]]))
+    direction = c["gpos"][0, c["ankle"]] - a[0]
+    direction /= np.linalg.norm(direction)
+    reach = full * 0.96 + 0.005 * np.arange(frames.size)
+    target = a + reach[:, None] * direction
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], a, c["gpos"][:, c["knee"]],
+                                c["gpos"][:, c["ankle"]], target, c["lrot"][:, c["hip"]],
+                                c["lrot"][:, c["knee"]])
+    knee = _knee_angles(c, hip_l, knee_l, m, frames)
+    assert knee[0] < 170 and knee[-1] > 176  # bent at the start, (nearly) straight at the end
+    assert np.max(np.abs(np.diff(knee))) < 8.0, np.round(np.diff(knee), 1)
+    # Reachable targets are still reached (the softening starts just short of full reach).
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, reached = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                        m.skeleton.parents)
+    ok = reach < (1 - 2 * SOFT_REACH_FRACTION) * full
+    err = np.linalg.norm(reached[:, c["ankle"]] - target, axis=-1)
+    assert ok.sum() >= 3 and err[ok].max() < 1e-3
+
+
+def test_ik_keeps_a_straight_standing_leg_steady(walks) -> None:  # type: ignore[no-untyped-def]
+    # A nearly straight leg whose ankle target moves 1 mm per frame: the knee must not swing
+    # from side to side (the per-frame bend plane of a straight leg is noise).
+    _, m = walks
+    lrot = np.asarray(m.local_rotations, np.float64)
+    names = list(m.skeleton.names)
+    knee_j = names.index("LowerLeg_L")
+    bend = 2 * np.degrees(np.arccos(np.clip(np.abs(lrot[:, knee_j, 0]), 0, 1)))
+    f = int(np.argmin(bend))
+    frames = np.full(20, f)
+    c = _leg_chain(m, frames)
+    target = c["gpos"][:, c["ankle"]] + np.arange(20)[:, None] * np.array([0.001, 0.0005, 0.0])
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], c["gpos"][:, c["hip"]],
+                                c["gpos"][:, c["knee"]], c["gpos"][:, c["ankle"]], target,
+                                c["lrot"][:, c["hip"]], c["lrot"][:, c["knee"]])
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    acc = snaps.joint_accelerations(g, m.fps)[:, c["knee"]]
+    assert acc.max() < 2.0, acc.round(2)  # m/s^2; a swinging knee shows tens
+
+
+def test_a_target_on_its_ankle_changes_nothing_short_of_full_reach(walks) -> None:  # type: ignore[no-untyped-def]
+    # Frames whose leg is short of the soft zone keep their pose; a straight leg bends a
+    # little (the soft reach never quite arrives), its ankle staying within s / e of place.
+    _, m = walks
+    frames = np.arange(20, 140)
+    c = _leg_chain(m, frames)
+    a, k, t = c["gpos"][:, c["hip"]], c["gpos"][:, c["knee"]], c["gpos"][:, c["ankle"]]
+    hip_l, knee_l = two_bone_ik(c["grot"][:, c["parent"]], a, k, t, t,
+                                c["lrot"][:, c["hip"]], c["lrot"][:, c["knee"]])
+    full = float(np.linalg.norm(m.skeleton.offsets[c["knee"]])
+                 + np.linalg.norm(m.skeleton.offsets[c["ankle"]]))
+    short = np.linalg.norm(t - a, axis=-1) < (1 - 2 * SOFT_REACH_FRACTION) * full
+    assert 10 < short.sum() < frames.size  # both kinds of frame are in the walk
+    for new, old in ((hip_l, c["lrot"][:, c["hip"]]), (knee_l, c["lrot"][:, c["knee"]])):
+        np.testing.assert_allclose(np.abs(np.sum(new * old, -1))[short], 1, atol=1e-9)
+    lr = c["lrot"].copy()
+    lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
+    _, g = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
+                  m.skeleton.parents)
+    assert np.linalg.norm(g[:, c["ankle"]] - t, axis=-1).max() < SOFT_REACH_FRACTION * full / 2
+
+
+def test_pin_fade_is_as_long_as_the_offset_needs() -> None:
+    assert fade_frames(0.0, 30.0) == RAMP_FRAMES
+    assert fade_frames(0.10, 30.0) > 2 * RAMP_FRAMES  # 10 cm: ~0.35 s
+    assert fade_frames(0.10, 120.0) == pytest.approx(4 * fade_frames(0.10, 30.0), abs=4)
+    # Between two runs the faded offsets never exceed the larger of the two.
+    off = np.zeros((30, 3))
+    mask = np.zeros(30, bool)
+    mask[:10] = mask[14:] = True
+    off[:10, 0] = 0.1
+    off[14:, 0] = 0.1
+    out = _fade(off, mask, 30.0)
+    assert out[:, 0].max() <= 0.1 + 1e-12 and np.all(out[10:14, 0] > 0.05)
+
+
+@pytest.fixture(scope="module")
+def example_index(shared_data: Path) -> Database:
+    """The clips examples/keys.json keys on, and a few more dataset-1 walks to search."""
+    data = shared_data / "bandai-namco-1" / "data"
+    styles = ("normal_001", "happy_001", "sad_001", "normal_002", "happy_002", "sad_002",
+              "proud_001", "tired_001", "active_001", "old_001")
+    return Database.build([data / f"dataset-1_walk_{s}.bvh" for s in styles], progress=False)
+
+
+def _example(db: Database) -> list:  # type: ignore[type-arg]
+    keys, opts = load_keys(Path(__file__).resolve().parents[1] / "examples" / "keys.json")
+    return list(synthesize(db, keys, opts))
+
+
+def test_examples_keys_snaps_are_counted_and_few(example_index: Database) -> None:
+    # The README's example, on an index of dataset-1 walks (the full dataset-1 index is
+    # bench/snaps.py's). The per-pair counts add up to what the metric finds on the whole
+    # output, and stay below what the engine gave before the fixes (8 frames up to 2.1x).
+    db = example_index
+    segs = _example(db)
+    assert all(s.connected for s in segs)
+    out = concatenate(segs)
+    used = sorted({db.clip_index(c) for s in segs for c in s.diagnostics.clips_used})
+    whole = snaps.find_snaps(out.global_positions(), db.fps, reference.clip_thresholds(db, used))
+    per_pair = [f for s in segs for f in s.diagnostics.snap_at]
+    # Per pair, thresholds are those of that pair's clips (a subset of all used): never fewer.
+    assert set(whole.frames.tolist()) <= set(per_pair)
+    assert len(per_pair) <= 4 and max(s.diagnostics.snap_ratio for s in segs) < 2.5
+
+
+@pytest.mark.xfail(strict=True, reason="snaps remain at splices of path pieces (velocity "
+                   "steps between database segments matched on pose only); see the notes")
+def test_examples_keys_have_no_snaps(example_index: Database) -> None:
+    segs = _example(example_index)
+    assert not [s.diagnostics.snap_at for s in segs if s.diagnostics.snap_frames]
