@@ -55,6 +55,8 @@ def test_add_equals_build_from_scratch(split_index) -> None:  # type: ignore[no-
     assert added.clip_sources == full.clip_sources
     assert added.clip_labels == full.clip_labels
     assert added.meta["roles"] == full.meta["roles"]
+    assert added.meta["rigs"] == full.meta["rigs"]  # rig entries carried over and counted
+    assert added.meta["clip_rigs"] == full.meta["clip_rigs"]
     assert added.offsets.shape[0] > 1  # several actors: variants were merged, not re-made
     q = np.asarray(full.features[::97], np.float32) + 0.01
     fa, da = added.knn(q, 16, min_remaining=10)
