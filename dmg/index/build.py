@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,11 +31,13 @@ from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
 from dmg.io import load_motion
 from dmg.motion import features as feat
-from dmg.motion import rotations as rot
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.rigmap import joint_roles_of
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
+
+if TYPE_CHECKING:  # store imports rigs, which imports this module
+    from dmg.index.store import ClipStore
 
 SOURCE_SUFFIXES = (".bvh", ".amc")
 
@@ -143,11 +145,9 @@ def read_clips(
             roles_of[i] = r
     gpos_of: dict[int, NDArray[np.float32]] = {}
     for idx in by_topo.values():
-        lrot = np.concatenate([motions[i].local_rotations for i in idx])
-        lpos = np.concatenate([motions[i].local_positions() for i in idx])
-        _, g = rot.fk(lrot, lpos, motions[idx[0]].skeleton.parents)
+        g = fk_positions([motions[i] for i in idx])
         cuts = np.cumsum([motions[i].num_frames for i in idx])[:-1]
-        for i, gi in zip(idx, np.split(g.astype(np.float32), cuts), strict=True):
+        for i, gi in zip(idx, np.split(g, cuts), strict=True):
             gpos_of[i] = gi
     cfg_cache: dict[Path, BandaiCfg] = {}
     for i, (p, m) in enumerate(zip(paths, motions, strict=True)):
@@ -181,6 +181,48 @@ def read_clips(
         out.append(c)
     out.sort(key=lambda x: order[x.source])  # file order, as given
     return out
+
+
+def fk_positions(motions: Sequence[Motion]) -> NDArray[np.float32]:
+    """Global joint positions ``(sum F, J, 3) float32`` metres of motions of one topology
+    (bone lengths may differ), frames concatenated; float64 inside, as ``rot.fk``.
+
+    The same products as :func:`dmg.motion.rotations.fk`, but over joint-major component
+    arrays (one contiguous row of all frames per joint and component) and with each
+    non-root joint's constant offset rotated as a vector: the ``(F, J, 4)`` layout made
+    every step a strided gather, 3x slower over a build's hundreds of thousands of frames.
+    """
+    sk = motions[0].skeleton
+    F = sum(m.num_frames for m in motions)
+    J = sk.num_joints
+    # (J, 4, F) rotations and (J, 3, F) local translations, one row per joint component.
+    q = np.empty((J, 4, F))
+    t = np.empty((J, 3, F))
+    at = 0
+    for m in motions:
+        n = m.num_frames
+        q[:, :, at : at + n] = np.asarray(m.local_rotations).transpose(1, 2, 0)
+        t[:, :, at : at + n] = m.skeleton.offsets[:, :, None]
+        t[m.skeleton.root, :, at : at + n] = np.asarray(m.root_positions).T
+        at += n
+    gq = np.empty_like(q)
+    gp = np.empty_like(t)
+    for j, p in enumerate(int(x) for x in sk.parents):
+        if p < 0:
+            gq[j], gp[j] = q[j], t[j]
+            continue
+        (w, x, y, z), (bw, bx, by, bz) = gq[p], q[j]
+        # v' = v + 2w (u x v) + 2 u x (u x v), u = (x, y, z): rot.rotate written out.
+        vx, vy, vz = t[j]
+        tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+        gp[j, 0] = vx + w * tx + (y * tz - z * ty) + gp[p, 0]
+        gp[j, 1] = vy + w * ty + (z * tx - x * tz) + gp[p, 1]
+        gp[j, 2] = vz + w * tz + (x * ty - y * tx) + gp[p, 2]
+        gq[j, 0] = w * bw - x * bx - y * by - z * bz
+        gq[j, 1] = w * bx + x * bw + y * bz - z * by
+        gq[j, 2] = w * by - x * bz + y * bw + z * bx
+        gq[j, 3] = w * bz + x * by - y * bx + z * bw
+    return np.ascontiguousarray(gp.transpose(2, 0, 1), dtype=np.float32)
 
 
 def _numbers_problem(c: Clip) -> str:
@@ -325,6 +367,55 @@ def check_motion_numbers(m: Motion) -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Extending a store (``dmg index add``)
+
+
+def store_roles(store: ClipStore) -> dict[str, str]:
+    """The store's joint roles as overrides (role -> joint name), so clips added to it are
+    analysed with the roles its own clips were."""
+    return {r: store.skeleton.names[j] for r, j in store.roles.as_dict().items()}
+
+
+def store_clips(store: ClipStore) -> list[Clip]:
+    """The store's clips as :class:`Clip` s whose arrays are views of its arrays (slices of
+    the memory map: nothing is read or copied until written), in store order."""
+    u = store.meta.get("source_units")
+    units = None if u is None else SourceUnits(**u)
+    out = []
+    for i, name in enumerate(store.clip_names):
+        a, b = int(store.clip_starts[i]), int(store.clip_stops[i])
+        out.append(Clip(
+            name=name, source=store.clip_sources[i], labels=store.clip_labels[i],
+            fps=store.fps, skeleton=store.skeleton_of(a), lrot=store.local_rotations[a:b],
+            rpos=store.root_positions[a:b], gpos=store.global_positions[a:b], units=units,
+            features=store.features[a:b], contacts=store.contacts[a:b],
+        ))
+    return out
+
+
+def extend_parts(
+    store: ClipStore, clips: list[Clip]
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any]]:
+    """:func:`assemble_parts` of the store's clips followed by ``clips`` (new, analysed):
+    the arrays a build of the old and new sources in that order would make.
+
+    Raises :class:`DatabaseError` for a new clip whose name is already in the store (or in
+    ``clips`` twice), and, from the assembly, one that does not fit the store (skeleton,
+    root, frame rate)."""
+    have = {n: src for n, src in zip(store.clip_names, store.clip_sources, strict=True)}
+    # A store built from same-stem files holds folder/stem names: the stem is taken too.
+    have.update({n.rsplit("/", 1)[-1]: src for n, src in list(have.items())})
+    for c in clips:
+        if c.name in have:
+            raise DatabaseError(
+                f"{c.source}: clip {c.name!r} is already in the index (from {have[c.name]}); "
+                "rename the file or build a new index"
+            )
+        have[c.name] = c.source
+    return assemble_parts(store_clips(store) + clips, store_roles(store))
+
+
+# --------------------------------------------------------------------------------------------
 # Concatenation
 
 
@@ -332,6 +423,16 @@ def assemble(
     clips: list[Clip], role_overrides: dict[str, str] | None = None
 ) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """The store's ``(arrays, meta)`` from analysed clips (see :mod:`dmg.index.store`)."""
+    parts, meta = assemble_parts(clips, role_overrides)
+    return {k: np.concatenate(v) for k, v in parts.items()}, meta
+
+
+def assemble_parts(
+    clips: list[Clip], role_overrides: dict[str, str] | None = None
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any]]:
+    """:func:`assemble` with each array left as its parts (per clip), so that a caller can
+    stream them into an index file (:func:`dmg.index.fileformat.write_index`) without
+    holding the concatenation."""
     if not clips:
         raise DatabaseError("no clips to index")
     ref = clips[0].skeleton
@@ -377,18 +478,18 @@ def assemble(
     lengths = np.array([c.lrot.shape[0] for c in clips], dtype=np.int64)
     stops = np.cumsum(lengths)
     starts = stops - lengths
-    arrays: dict[str, NDArray[Any]] = {
-        "local_rotations": np.concatenate([c.lrot for c in clips]),
-        "root_positions": np.concatenate([c.rpos for c in clips]),
-        "global_positions": np.concatenate([c.gpos for c in clips]),
-        "features": np.concatenate([_analysed(c.features, c) for c in clips]),
-        "contacts": np.concatenate([_analysed(c.contacts, c) for c in clips]),
-        "clip_starts": starts,
-        "clip_stops": stops,
-        "clip_ids": np.repeat(np.arange(len(clips), dtype=np.int32), lengths),
-        "skeleton_ids": np.repeat(clip_variant, lengths),
-        "offsets": offsets,
-        "leg_lengths": legs,
+    arrays: dict[str, list[NDArray[Any]]] = {
+        "local_rotations": [c.lrot for c in clips],
+        "root_positions": [c.rpos for c in clips],
+        "global_positions": [c.gpos for c in clips],
+        "features": [_analysed(c.features, c) for c in clips],
+        "contacts": [_analysed(c.contacts, c) for c in clips],
+        "clip_starts": [starts],
+        "clip_stops": [stops],
+        "clip_ids": [np.repeat(np.arange(len(clips), dtype=np.int32), lengths)],
+        "skeleton_ids": [np.repeat(clip_variant, lengths)],
+        "offsets": [offsets],
+        "leg_lengths": [legs],
     }
     units = clips[0].units
     ref_ends = ref.end_sites

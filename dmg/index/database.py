@@ -10,8 +10,12 @@ built by :mod:`dmg.index.build`, persists to one file of raw aligned arrays that
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import hashlib
 import logging
 import os
+import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -31,7 +35,7 @@ from dmg.index.fileformat import (
     source_key,
     write_index,
 )
-from dmg.index.knn import FeatureIndex
+from dmg.index.knn import TREE_ARRAYS, FeatureIndex, tree_arrays, tree_meta, tree_problem
 from dmg.index.labels import clip_labels
 from dmg.index.rigs import unify
 from dmg.index.store import STORE_ARRAYS, ClipStore, check_store
@@ -71,7 +75,10 @@ class Database(ClipStore):
         super().__init__(arrays, meta)
         # Source files a build left out, each with its problem (see :meth:`build`).
         self.skipped: list[_build.Skipped] = []
-        self._knn = FeatureIndex(self, arrays.get("kd_order"))
+        stored = None
+        if all(k in arrays for k in TREE_ARRAYS) and meta.get("kd_tree") == tree_meta():
+            stored = {k: arrays[k] for k in TREE_ARRAYS}
+        self._knn = FeatureIndex(self, arrays.get("kd_order"), stored)
 
     # ---- kNN -------------------------------------------------------------------------------
     @property
@@ -124,37 +131,32 @@ class Database(ClipStore):
         files that are usable but do not fit together (skeleton, frame rate).
         """
         t0 = time.perf_counter()
-        paths = list(paths)
-        files = find_sources(paths)
-        if not files:
-            raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
-        key = source_key(files)
-        clips, skipped = _build.ingest(
-            files, progress=progress, workers=workers, role_overrides=role_overrides
-        )
-        if not clips:
-            listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
-            more = len(skipped) - MAX_SKIPPED_LISTED
-            raise DatabaseError(
-                f"no usable motion file among {len(files)}: {listed}"
-                + (f"; and {more} more" if more > 0 else "")
-            )
-        # Clips of several rigs: all onto one (dmg.index.rigs).
-        clips, off_rig, rig_meta = unify(clips, role_overrides)
-        skipped = [*skipped, *off_rig]
-        if not clips:
-            raise DatabaseError("no usable motion file: " + "; ".join(
-                s.problem for s in skipped[:MAX_SKIPPED_LISTED]))
-        for s in skipped:
-            log.warning("skipped %s", s.problem)
-        arrays, meta = _build.assemble(clips, role_overrides)
-        db = cls(arrays, {**meta, **rig_meta})
+        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+        db = cls({k: np.concatenate(v) for k, v in parts.items()}, meta)
         db.skipped = skipped
-        db.meta["skipped_sources"] = [{"source": s.source, "problem": s.problem}
-                                      for s in skipped]
-        db.meta["source_key"] = key
-        db.meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
         db.meta["build_time_s"] = round(time.perf_counter() - t0, 3)
+        return db
+
+    @classmethod
+    def build_file(
+        cls,
+        output: str | os.PathLike[str],
+        paths: Iterable[str | os.PathLike[str]],
+        *,
+        progress: bool = True,
+        workers: int | None = None,
+        role_overrides: dict[str, str] | None = None,
+    ) -> Database:
+        """:meth:`build` and :meth:`save` in one, returning the saved index loaded: the
+        clips' arrays go to the file as parts, never concatenated in memory (half the peak
+        memory of build + save, and one copy fewer)."""
+        t0 = time.perf_counter()
+        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+        meta["build_time_s"] = round(time.perf_counter() - t0, 3)
+        write_parts(output, parts, meta)
+        del parts
+        db = cls.load(output)
+        db.skipped = skipped
         return db
 
     @classmethod
@@ -170,14 +172,81 @@ class Database(ClipStore):
         arrays, meta = _build.assemble(clips, role_overrides)
         return cls(arrays, {**meta, **rig_meta})
 
+    @classmethod
+    def add(
+        cls,
+        index: str | os.PathLike[str],
+        paths: Iterable[str | os.PathLike[str]],
+        *,
+        progress: bool = True,
+        workers: int | None = None,
+    ) -> Database:
+        """Add the motion files under ``paths`` to the index file ``index``, rewritten
+        atomically, and return it loaded.
+
+        Only the new files are parsed and analysed (with the index's joint roles); the old
+        clips' arrays are streamed from the memory map into the new file, and the kd-tree
+        order is recomputed over all frames (the PCA basis is fitted at load, so it is the
+        basis a build of every clip would get). The arrays equal those of a build of the old
+        sources followed by the new ones. A clip name already in the index is an error, as
+        is a file that does not fit (skeleton, root, frame rate); unreadable files are
+        skipped with a warning, as in :meth:`build`.
+        """
+        t0 = time.perf_counter()
+        old = cls.load(index)
+        paths = list(paths)
+        files = find_sources(paths)
+        if not files:
+            raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
+        clips, skipped = _build.ingest(
+            files, progress=progress, workers=workers, role_overrides=_build.store_roles(old)
+        )
+        if not clips:
+            listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
+            raise DatabaseError(f"no usable motion file among {len(files)}: {listed}")
+        for s in skipped:
+            log.warning("skipped %s", s.problem)
+        parts, meta = _build.extend_parts(old, clips)
+        for k in ("source_key", "source_paths", "skipped_sources", "build_time_s",
+                  "canonical_rig", "retarget_time_s"):
+            if k in old.meta:
+                meta[k] = old.meta[k]
+        if old.meta.get("rigs"):
+            # New clips are on the index's own skeleton (extend_parts checked): its
+            # canonical rig (dmg.index.rigs), whose count grows.
+            rigs = [dict(r) for r in old.meta["rigs"]]
+            canon = next((i for i, r in enumerate(rigs)
+                          if r["name"] == old.meta.get("canonical_rig")), 0)
+            rigs[canon]["clip_count"] = int(rigs[canon]["clip_count"]) + len(clips)
+            meta["rigs"] = rigs
+            meta["clip_rigs"] = [*old.meta["clip_rigs"], *([canon] * len(clips))]
+        # Not the key of any build: an extended index is never mistaken for a cached one.
+        meta["source_key"] = hashlib.sha256(
+            f"{old.meta.get('source_key')}+{source_key(files)}".encode()
+        ).hexdigest()
+        meta["source_paths"] = [*old.meta.get("source_paths", []),
+                                *(str(Path(p).resolve()) for p in paths)]
+        meta["skipped_sources"] = [*old.meta.get("skipped_sources", []),
+                                   *({"source": s.source, "problem": s.problem}
+                                     for s in skipped)]
+        meta["added"] = [*old.meta.get("added", []), {
+            "clips": len(clips), "frames": int(sum(c.lrot.shape[0] for c in clips)),
+            "time_s": round(time.perf_counter() - t0, 3)}]
+        write_parts(index, parts, meta)
+        del old, parts  # the old memory map, before the new file is mapped
+        db = cls.load(index)
+        db.skipped = skipped
+        return db
+
     # ---- persistence -----------------------------------------------------------------------
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the index file atomically (see :mod:`dmg.index.fileformat`)."""
-        if self.kd_order is None:
-            self.prepare()  # computes kd_order, and the tree is ready for queries too
+        """Write the index file atomically (see :mod:`dmg.index.fileformat`), with the
+        unfiltered kd-tree, so that a load maps the tree instead of building it."""
         meta = dict(self.meta)
         meta["skeleton"] = {**meta["skeleton"], "end_sites": self.skeleton.end_sites}
-        write_index(path, {name: getattr(self, name) for name in self._ARRAYS}, meta)
+        tree = write_parts(path, {name: [getattr(self, name)] for name in STORE_ARRAYS}, meta)
+        if self._knn.kd_order is None:  # as if prepared: a filtered tree needs no new order
+            self._knn.kd_order = tree["kd_order"]
 
     @classmethod
     def load(
@@ -189,14 +258,19 @@ class Database(ClipStore):
         array's CRC-32 with ``verify`` (default; 0.12 s for the 220 MB dataset-2 index).
         Anything wrong raises :class:`DatabaseError` naming the file and the problem.
         """
-        arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify)
+        arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify,
+                                  writable=TREE_ARRAYS)
         problem = check_store(arrays, meta)
+        if not problem and all(k in arrays for k in TREE_ARRAYS):
+            problem = tree_problem(arrays, int(arrays["features"].shape[0]))
         if problem:
             raise DatabaseError(f"{path}: corrupt index ({problem})")
         try:
-            return cls(arrays, meta)
+            db = cls(arrays, meta)
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise DatabaseError(f"{path}: corrupt index ({type(e).__name__}: {e})") from None
+        _trim_heap()
+        return db
 
     @classmethod
     def open(
@@ -221,6 +295,66 @@ class Database(ClipStore):
                     return db
             except DatabaseError as e:
                 log.warning("rebuilding: %s", e)
-        db = cls.build(paths, progress=progress)
-        db.save(cached)
-        return cls.load(cached)
+        return cls.build_file(cached, paths, progress=progress)
+
+
+def write_parts(
+    path: str | os.PathLike[str], parts: Mapping[str, Sequence[NDArray[Any]]],
+    meta: Mapping[str, Any],
+) -> dict[str, NDArray[Any]]:
+    """Write a store given as array parts (:func:`dmg.index.build.assemble_parts`) as an
+    index file, atomically, with the unfiltered kd-tree over its features
+    (:func:`dmg.index.knn.tree_arrays`: the one step that holds all frames' features).
+    Returns the tree's arrays."""
+    tree = tree_arrays(np.concatenate(parts["features"]))
+    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
+                {**meta, "kd_tree": tree_meta()})
+    return tree
+
+
+def _build_parts(
+    paths: Iterable[str | os.PathLike[str]],
+    progress: bool,
+    workers: int | None,
+    role_overrides: dict[str, str] | None,
+) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any], list[_build.Skipped]]:
+    """The store of the files under ``paths`` as array parts, its meta, and the skipped
+    files (see :meth:`Database.build`)."""
+    paths = list(paths)
+    files = find_sources(paths)
+    if not files:
+        raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
+    key = source_key(files)
+    clips, skipped = _build.ingest(
+        files, progress=progress, workers=workers, role_overrides=role_overrides
+    )
+    if not clips:
+        listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
+        more = len(skipped) - MAX_SKIPPED_LISTED
+        raise DatabaseError(
+            f"no usable motion file among {len(files)}: {listed}"
+            + (f"; and {more} more" if more > 0 else "")
+        )
+    # Clips of several rigs: all onto one (dmg.index.rigs).
+    clips, off_rig, rig_meta = unify(clips, role_overrides)
+    skipped = [*skipped, *off_rig]
+    if not clips:
+        raise DatabaseError("no usable motion file: " + "; ".join(
+            s.problem for s in skipped[:MAX_SKIPPED_LISTED]))
+    for s in skipped:
+        log.warning("skipped %s", s.problem)
+    parts, meta = _build.assemble_parts(clips, role_overrides)
+    meta.update(rig_meta)
+    meta["skipped_sources"] = [{"source": s.source, "problem": s.problem} for s in skipped]
+    meta["source_key"] = key
+    meta["source_paths"] = [str(Path(p).resolve()) for p in paths]
+    return parts, meta, skipped
+
+
+def _trim_heap() -> None:
+    """Give the heap's free memory back to the OS (glibc ``malloc_trim``): the load-time
+    checks' temporaries of a big index otherwise stay resident in every server worker
+    (glibc raises its mmap threshold after large frees, so they come from the heap)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).malloc_trim(0)
