@@ -240,7 +240,9 @@ def test_a_target_on_its_ankle_changes_nothing_short_of_full_reach(walks) -> Non
     short = np.linalg.norm(t - a, axis=-1) < (1 - 2 * SOFT_REACH_FRACTION) * full
     assert 10 < short.sum() < frames.size  # both kinds of frame are in the walk
     for new, old in ((hip_l, c["lrot"][:, c["hip"]]), (knee_l, c["lrot"][:, c["knee"]])):
-        np.testing.assert_allclose(np.abs(np.sum(new * old, -1))[short], 1, atol=1e-9)
+        # The clip's rotations are float32 (their norms are 1 within ~2e-7), so "unchanged" is
+        # to float32 precision; a real bend of the leg moves the dot product by > 1e-4.
+        np.testing.assert_allclose(np.abs(np.sum(new * old, -1))[short], 1, atol=1e-6)
     lr = c["lrot"].copy()
     lr[:, c["hip"]], lr[:, c["knee"]] = hip_l, knee_l
     _, g = rot.fk(lr, m.skeleton.local_positions(np.asarray(m.root_positions)[frames]),
