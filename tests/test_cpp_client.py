@@ -3,37 +3,33 @@
 ``.ci/run`` builds it (``cmake -S clients/cpp -B clients/cpp/build``); here the build is
 brought up to date when cmake and the system gRPC are present (a no-op when it is), else the
 module skips saying what is missing. The server runs in-process over the conftest's small
-index, as in ``tests/test_server.py``; the TLS test puts a real gRPC TLS front (throwaway
-certificates, a bearer-token and client-certificate check) before it.
+index, as in ``tests/test_server.py``; the TLS test runs the server with TLS, client
+certificates and bearer tokens (throwaway certificates from ``tests/pki.py``).
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import ipaddress
 import json
 import os
 import shutil
 import subprocess
 import time
-from collections.abc import Iterator
-from concurrent import futures
 from pathlib import Path
 from typing import Any
 
-import grpc
 import numpy as np
 import pytest
+from pki import make_pki
 
 from dmg.index import Database
 from dmg.io import read_bvh
 from dmg.synthesis import Keyframe, SynthesisOptions
 from dmg.synthesis.keys import keyframes_at, keyframes_to_json, load_keys
-from dmg.v1 import dmg_pb2 as pb
-from dmg.v1 import dmg_pb2_grpc as pb_grpc
 from dmg_clients.client import DmgClient
+from dmg_server import auth
 from dmg_server.limits import Limits
-from dmg_server.service import _running_server
+from dmg_server.main import build_parser, server_security
+from dmg_server.service import _running_server, start_server
 
 REPO = Path(__file__).resolve().parents[1]
 CPP = REPO / "clients" / "cpp"
@@ -243,104 +239,42 @@ def test_server_errors_are_one_line_with_the_status(cli, server, db, tmp_path) -
 # TLS, mTLS and the bearer token, against a real gRPC TLS front of the server
 
 
-def _pki(folder: Path) -> dict[str, Path]:
-    """A CA, a server certificate for 127.0.0.1/localhost and a client certificate (PEM)."""
-    x509 = pytest.importorskip("cryptography.x509")
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-    now = dt.datetime.now(dt.UTC)
-
-    def name(cn: str) -> Any:
-        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-    def cert(cn: str, key: Any, issuer: Any, issuer_key: Any, ca: bool, usage: Any = None,
-             sans: Any = None) -> Any:
-        b = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(issuer)
-             .public_key(key.public_key()).serial_number(x509.random_serial_number())
-             .not_valid_before(now - dt.timedelta(minutes=5))
-             .not_valid_after(now + dt.timedelta(hours=2))
-             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
-        if usage is not None:
-            b = b.add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
-        if sans is not None:
-            b = b.add_extension(x509.SubjectAlternativeName(sans), critical=False)
-        return b.sign(issuer_key, hashes.SHA256())
-
-    out: dict[str, Path] = {}
-
-    def write(stem: str, key: Any, crt: Any) -> None:
-        out[f"{stem}_key"] = folder / f"{stem}.key"
-        out[f"{stem}_key"].write_bytes(key.private_bytes(
-            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption()))
-        out[stem] = folder / f"{stem}.pem"
-        out[stem].write_bytes(crt.public_bytes(serialization.Encoding.PEM))
-
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = cert("dmg test CA", ca_key, name("dmg test CA"), ca_key, True)
-    write("ca", ca_key, ca)
-    for stem, usage, sans in (
-        ("server", ExtendedKeyUsageOID.SERVER_AUTH,
-         [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-        ("client", ExtendedKeyUsageOID.CLIENT_AUTH, None),
-    ):
-        key = ec.generate_private_key(ec.SECP256R1())
-        write(stem, key, cert(f"dmg test {stem}", key, ca.subject, ca_key, False, usage, sans))
-    return out
-
-
-class _Front(pb_grpc.DmgServiceServicer):
-    """Checks the bearer token, then relays the call to the real server."""
-
-    def __init__(self, target: str) -> None:
-        self.channel = grpc.insecure_channel(target)
-        self.stub = pb_grpc.DmgServiceStub(self.channel)
-        self.tokens: list[str] = []
-
-    def Synthesize(  # noqa: N802 (the gRPC method name)
-        self, request: pb.SynthesizeRequest, context: grpc.ServicerContext
-    ) -> Iterator[pb.SynthesizeResponse]:
-        auth = dict(context.invocation_metadata()).get("authorization", "")
-        self.tokens.append(str(auth))
-        if auth != f"Bearer {TOKEN}":
-            context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or unknown token")
-        call = self.stub.Synthesize(request)
-        context.add_callback(call.cancel)
-        yield from call
-
-
 @pytest.fixture(scope="module")
-def tls_front(server, tmp_path_factory):  # type: ignore[no-untyped-def]
-    """``(port, pki, front)``: TLS requiring a client certificate the CA signed (mTLS)."""
-    pki = _pki(tmp_path_factory.mktemp("pki"))
-    front = _Front(f"127.0.0.1:{server.port}")
-    srv = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    pb_grpc.add_DmgServiceServicer_to_server(front, srv)
-    creds = grpc.ssl_server_credentials(
-        [(pki["server_key"].read_bytes(), pki["server"].read_bytes())],
-        root_certificates=pki["ca"].read_bytes(), require_client_auth=True)
-    port = srv.add_secure_port("127.0.0.1:0", creds)
-    srv.start()
+def secure_server(small_index: Path, tmp_path_factory):  # type: ignore[no-untyped-def]
+    """``(server, pki, token)``: the real server as ``dmg-server --tls-cert --tls-key
+    --tls-client-ca --tokens`` sets it up: TLS, client certificates the CA signed (mTLS), and
+    bearer tokens from a hashed token file."""
+    pytest.importorskip("cryptography")
+
+
+    pki = make_pki(tmp_path_factory.mktemp("pki"))
+    tokens = tmp_path_factory.mktemp("tokens") / "tokens.txt"
+    token = auth.add_token(tokens, "cpp-test")
+    args = build_parser().parse_args([
+        "--tls-cert", str(pki.server_cert), "--tls-key", str(pki.server_key),
+        "--tls-client-ca", str(pki.ca), "--tokens", str(tokens),
+    ])
+    creds, interceptors, options = server_security(args)
+    rs = start_server(0, host="127.0.0.1", workers=1, limits=Limits(express_workers=0),
+                      credentials=creds, interceptors=interceptors, options=options)
+    rs.load(small_index)
     try:
-        yield port, pki, front
+        yield rs, pki, token
     finally:
-        srv.stop(0)
-        front.channel.close()
+        rs.stop(grace=0.5)
 
 
-def test_tls_client_certificate_and_token(cli, server, db, tls_front, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    port, pki, front = tls_front
+def test_tls_client_certificate_and_token(cli, server, db, secure_server, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    srv, pki, token = secure_server
     name, _ = _walk(db)
     keys = tmp_path / "keys.json"
     keys.write_text(json.dumps({"keyframes": [{"time_s": 0, "clip": name, "frame": 0},
                                               {"time_s": 1, "clip": name, "frame": 30}]}))
     token_file = tmp_path / "token"
-    token_file.write_text(f"{TOKEN}\n")
-    tls = ["--tls-ca", str(pki["ca"]), "--client-cert", str(pki["client"]),
-           "--client-key", str(pki["client_key"])]
-    base = ["--server", f"127.0.0.1:{port}", "--keys", str(keys), "--timeout-s", "60"]
+    token_file.write_text(f"{token}\n")
+    tls = ["--tls-ca", str(pki.ca), "--client-cert", str(pki.client_cert),
+           "--client-key", str(pki.client_key)]
+    base = ["--server", f"127.0.0.1:{srv.port}", "--keys", str(keys), "--timeout-s", "60"]
     direct = tmp_path / "direct.f32"
     via_tls = tmp_path / "tls.f32"
     r = _run(cli, "--server", f"127.0.0.1:{server.port}", "--keys", str(keys),
@@ -348,16 +282,20 @@ def test_tls_client_certificate_and_token(cli, server, db, tls_front, tmp_path) 
     assert r.returncode == 0, r.stderr
     r = _run(cli, *base, *tls, "--token-file", str(token_file), "--frames-out", str(via_tls))
     assert r.returncode == 0, r.stderr
-    assert front.tokens[-1] == f"Bearer {TOKEN}"
-    assert direct.read_bytes() == via_tls.read_bytes()
+    assert direct.read_bytes() == via_tls.read_bytes()  # same index, same frames over TLS
     # The token from $DMG_TOKEN when no file is given.
     env_run = subprocess.run([str(cli), *base, *tls], capture_output=True, text=True, timeout=120,
-                             env={"DMG_TOKEN": TOKEN, "PATH": "/usr/bin:/bin"})
+                             env={"DMG_TOKEN": token, "PATH": "/usr/bin:/bin"})
     assert env_run.returncode == 0, env_run.stderr
-    # No token: the front refuses; no client certificate: the handshake fails.
+    # No token: UNAUTHENTICATED; an unknown one: PERMISSION_DENIED; no client certificate:
+    # the handshake fails.
     r = _run(cli, *base, *tls)
-    assert r.returncode == 1 and ": UNAUTHENTICATED: missing or unknown token" in r.stderr
-    r = _run(cli, *base, "--tls-ca", str(pki["ca"]), "--token-file", str(token_file))
+    assert r.returncode == 1 and ": UNAUTHENTICATED: " in r.stderr, r.stderr
+    wrong = tmp_path / "wrong"
+    wrong.write_text("not-a-token\n")
+    r = _run(cli, *base, *tls, "--token-file", str(wrong))
+    assert r.returncode == 1 and ": PERMISSION_DENIED: " in r.stderr, r.stderr
+    r = _run(cli, *base, "--tls-ca", str(pki.ca), "--token-file", str(token_file))
     assert r.returncode == 1 and ": UNAVAILABLE: " in r.stderr, r.stderr
     # Plaintext to a TLS port fails too; a CA file that is not there is named.
     r = _run(cli, *base, "--token-file", str(token_file))
