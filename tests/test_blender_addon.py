@@ -17,19 +17,19 @@ import os
 import subprocess
 import sys
 import time
-from concurrent import futures
 from pathlib import Path
 from types import ModuleType
 
-import grpc
 import numpy as np
 import pytest
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from pki import make_pki
 
 from dmg.v1 import dmg_pb2 as pb
-from dmg.v1 import dmg_pb2_grpc as pb_grpc
 from dmg_clients.client import DmgClient, PairEvent, StreamHeader
-from dmg_server.service import _running_server
+from dmg_server import auth
+from dmg_server.limits import Limits
+from dmg_server.main import build_parser, server_security
+from dmg_server.service import _running_server, start_server
 
 pytestmark = pytest.mark.blender
 
@@ -37,7 +37,6 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 CLIP = "bandai-namco-1/data/dataset-1_walk_normal_001.bvh"
 EVERY, KEYS = 60, 4  # keys every 2 s: 3 pairs, 180 frames
-TOKEN = "s3cret-token"
 
 
 def _build_module() -> ModuleType:
@@ -91,77 +90,36 @@ def _run_session(py: str, server, bvh: Path, out: Path, steps: list[str],  # typ
             "stderr": r.stderr}
 
 
-def _self_signed(folder: Path) -> tuple[bytes, bytes, Path]:
-    """A throwaway certificate for ``localhost``: (key PEM, cert PEM, cert path)."""
-    import datetime
-
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
-    now = datetime.datetime.now(datetime.UTC)
-    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
-            .public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(hours=1))
-            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), False)
-            .add_extension(x509.BasicConstraints(ca=True, path_length=None), True)
-            .sign(key, hashes.SHA256()))
-    key_pem = key.private_bytes(serialization.Encoding.PEM,
-                                serialization.PrivateFormat.PKCS8,
-                                serialization.NoEncryption())
-    cert_pem = cert.public_bytes(serialization.Encoding.PEM)
-    path = folder / "ca.pem"
-    path.write_bytes(cert_pem)
-    return key_pem, cert_pem, path
-
-
 @pytest.fixture(scope="module")
-def tls_front(server, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    """A TLS front for the add-on's CA-file and token settings: real gRPC TLS with a throwaway
-    certificate, a bearer-token check, health open like the server's, DescribeDatabase
-    forwarded to the live server. Yields ``(target, CA file)``, or None without the
-    ``cryptography`` package (the TLS test then skips, the others run)."""
-    if importlib.util.find_spec("cryptography") is None:
-        yield None
-        return
-    key_pem, cert_pem, ca = _self_signed(tmp_path_factory.mktemp("tls"))
-    upstream = grpc.insecure_channel(f"127.0.0.1:{server.port}")
-
-    class Describe(pb_grpc.DmgServiceServicer):
-        def DescribeDatabase(self, request, context):  # type: ignore[no-untyped-def]
-            if ("authorization", f"Bearer {TOKEN}") not in context.invocation_metadata():
-                context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or unknown token")
-            return pb_grpc.DmgServiceStub(upstream).DescribeDatabase(request, timeout=10)
-
-    front = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
-    pb_grpc.add_DmgServiceServicer_to_server(Describe(), front)
-    hs = health.HealthServicer()
-    hs.set("dmg.v1.DmgService", health_pb2.HealthCheckResponse.SERVING)
-    health_pb2_grpc.add_HealthServicer_to_server(hs, front)
-    port = front.add_secure_port("127.0.0.1:0",
-                                 grpc.ssl_server_credentials([(key_pem, cert_pem)]))
-    front.start()
+def tls_server(small_index: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """The real server with TLS and bearer tokens, as ``dmg-server --tls-cert --tls-key
+    --tokens`` sets it up (throwaway certificates from ``tests/pki.py``), for the add-on's
+    CA-file and token settings. Yields ``(target, CA file, token)``."""
+    pki = make_pki(tmp_path_factory.mktemp("pki"))
+    tokens = tmp_path_factory.mktemp("tokens") / "tokens.txt"
+    token = auth.add_token(tokens, "blender-test")
+    args = build_parser().parse_args([
+        "--tls-cert", str(pki.server_cert), "--tls-key", str(pki.server_key),
+        "--tokens", str(tokens),
+    ])
+    creds, interceptors, options = server_security(args)
+    rs = start_server(0, host="127.0.0.1", workers=1, limits=Limits(express_workers=0),
+                      credentials=creds, interceptors=interceptors, options=options)
+    rs.load(small_index)
     try:
-        yield f"localhost:{port}", ca
+        yield f"localhost:{rs.port}", pki.ca, token
     finally:
-        front.stop(0)
-        upstream.close()
+        rs.stop(grace=0.5)
 
 
 @pytest.fixture(scope="module")
-def session(blender_python: str, server, tls_front, shared_data: Path,  # type: ignore[no-untyped-def]
+def session(blender_python: str, server, tls_server, shared_data: Path,  # type: ignore[no-untyped-def]
             tmp_path_factory: pytest.TempPathFactory) -> dict:
     """One Blender session through every step; returns its report, the output folder and
     the server's stop count before and after."""
     steps = ["inbetween", "move_key", "panel", "cancel", "errors", "rig", "euler"]
-    tls = {}
-    if tls_front is not None:
-        steps.append("tls")
-        tls = {"tls_server": tls_front[0], "ca_file": str(tls_front[1]), "token": TOKEN}
+    steps.append("tls")
+    tls = {"tls_server": tls_server[0], "ca_file": str(tls_server[1]), "token": tls_server[2]}
     return _run_session(blender_python, server, shared_data / CLIP,
                         tmp_path_factory.mktemp("addon"), steps, **tls)
 
@@ -251,9 +209,7 @@ def test_panel_health_labels_and_pair_report(session, small_index: Path) -> None
 
 
 def test_tls_and_bearer_token(session) -> None:  # type: ignore[no-untyped-def]
-    """The preferences' CA file and token, against :func:`tls_front`."""
-    if "tls" not in session["report"]["steps"]:
-        pytest.skip("the cryptography package (throwaway certificates) is not installed")
+    """The preferences' CA file and token, against the server's own TLS and token auth."""
     t = session["report"]["steps"]["tls"]
     assert t["health"] == "SERVING"
     assert t["describe"].startswith("clips=") and t["describe"] != "clips=0"
