@@ -25,7 +25,9 @@ Protocol, per held-out clip and gap:
    that joint over ground truth of the same content label, i.e. all held-out clips of the
    label being evaluated (:func:`snap_thresholds`; a clip evaluated alone: its own ground
    truth). One clip is too small a sample of "real motion of that kind": a standing
-   ground truth would call the first step any method takes a snap.
+   ground truth would call the first step any method takes a snap. A label's held-out
+   clips (~3,000 frames on the 1-in-10 split) are still too few for a 99.9th percentile,
+   so they are topped up to 10,000 frames with the index's clips of the label.
 5. Summary (:func:`summarize`): means over clips per content label (and ``all``), gap and
    method; snap frames summed over the clips, with the share of clips that have one;
    success (pairs connected) and per-pair latency pooled over pairs.
@@ -49,7 +51,7 @@ from tqdm import tqdm
 
 from dmg.evaluation import metrics
 from dmg.evaluation.preview import render_comparison
-from dmg.index import Database, clip_labels
+from dmg.index import Database, clip_labels, reference
 from dmg.index.labels import matches
 from dmg.io import MOTION_SUFFIXES, load_motion
 from dmg.io.atomic import atomic_path
@@ -417,12 +419,19 @@ def choose_previews(results: Sequence[ClipResult], count: int) -> list[ClipResul
 
 
 def snap_thresholds(
-    chosen: Sequence[tuple[Path, dict[str, str]]], progress: bool = False
+    chosen: Sequence[tuple[Path, dict[str, str]]], progress: bool = False,
+    db: Database | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """Per content label of ``chosen`` (``(path, labels)`` of held-out clips), the snap
     thresholds ``(J,)`` m/s^2 of its ground truth: every clip of the label, whole. Clips
-    that cannot be read are left out (the evaluation reports them)."""
+    that cannot be read are left out (the evaluation reports them).
+
+    db: a label whose ground truth has fewer than
+    :data:`~dmg.index.reference.MIN_REFERENCE_FRAMES` frames is topped up to that many with
+    the database's own clips of the label (same skeleton only), real motion of the same
+    label too: a 99.9th percentile of 3,000 frames rests on 3 of them and is biased low."""
     accs: dict[str, list[NDArray[np.float64]]] = {}
+    names: dict[str, list[str]] = {}
     for path, labels in tqdm(chosen, unit="clip", desc="ground truth", disable=not progress,
                              dynamic_ncols=True):
         try:
@@ -431,12 +440,21 @@ def snap_thresholds(
             continue
         a = snaps.joint_accelerations(m.global_positions(), m.fps)
         s = snaps.stride(m.fps)
-        same = accs.setdefault(labels.get("content", "?"), [])
+        lab = labels.get("content", "?")
+        same = accs.setdefault(lab, [])
         # A clip of another skeleton cannot be evaluated either (check_clip): leave it out.
         if a.shape[0] > 2 * s and (not same or same[0].shape[1] == a.shape[1]):
             same.append(a[s:-s])
-    return {lab: snaps.thresholds_from_accelerations(np.concatenate(a))
-            for lab, a in accs.items() if a}
+            names.setdefault(lab, list(m.skeleton.names))
+    out = {}
+    for lab, parts in accs.items():
+        if not parts:
+            continue
+        short = reference.MIN_REFERENCE_FRAMES - sum(x.shape[0] for x in parts)
+        if db is not None and short > 0 and names[lab] == list(db.skeleton.names):
+            parts = [*parts, reference.label_accelerations(db, lab, short).astype(np.float64)]
+        out[lab] = snaps.thresholds_from_accelerations(np.concatenate(parts))
+    return out
 
 
 def evaluate(
@@ -470,7 +488,7 @@ def evaluate(
     n_labels = max(len({lab.get("content", "?") for _, lab in chosen}), 1)
     per_label = -(-previews // n_labels) + 1 if previews > 0 else 0
     kept: dict[tuple[float, str], int] = {}
-    thresholds = snap_thresholds(chosen, progress)
+    thresholds = snap_thresholds(chosen, progress, db)
     bar = None
     if progress:
         bar = tqdm(total=len(chosen), unit="clip", desc="evaluating", dynamic_ncols=True)

@@ -26,7 +26,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmg.index import Database
-from dmg.index.reference import label_thresholds
 from dmg.io.atomic import atomic_path, atomic_write
 from dmg.motion.contacts import foot_skate_cm_s
 from dmg.synthesis import Keyframe, SynthesisOptions, synthesize
@@ -364,8 +363,6 @@ def evaluate_scenes(
     # A warm server: the one-time tables (kd-tree, contact changes, snap thresholds of every
     # content label) are built before the clock of the first pair starts.
     prepare_search(db, options.labels or None)
-    for value in db.label_values().get("content", []):
-        label_thresholds(db, value)
     run = run_scenes(db, scenes, options, on_pair=lambda p: echo(_pair_line(p)))
     rows = summarize(run)
     echo("")

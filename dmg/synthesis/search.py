@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from dmg.index import Database
+from dmg.index import Database, reference
 from dmg.index.labels import clip_mask
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
@@ -322,10 +322,12 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
 
 def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
     """Build now what the first search would otherwise build on the database inside its
-    budget: the kd-tree for ``labels``, the contact-change tables and root speeds."""
+    budget: the kd-tree for ``labels``, the contact-change tables, root speeds and the snap
+    thresholds of every content label (the diagnostics count snaps against them)."""
     db.prepare(labels)
     _contact_change_tables(db)
     _root_speeds(db)
+    reference.prepare(db)
 
 
 FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed

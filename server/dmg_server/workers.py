@@ -45,6 +45,7 @@ from dmg.index import Database
 from dmg.io.usd import export_usd_bytes
 from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import Keyframe, RequestError, Segment, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis.search import prepare_search
 from dmg.v1 import dmg_pb2 as pb
 
 log = logging.getLogger(__name__)
@@ -212,9 +213,11 @@ def _worker_main(
     # whole index again at every start and every recycle.
     db = Database.load(index_path, verify=False)
     try:
-        db.prepare()  # the unfiltered kd-tree, so the first request does not pay for it
-    except Exception:  # noqa: BLE001 - a worker without a warm tree still works
-        log.exception("prewarming the kd-tree failed")
+        # The unfiltered kd-tree, the search tables and every label's snap thresholds, so
+        # the first request does not pay for them.
+        prepare_search(db)
+    except Exception:  # noqa: BLE001 - a worker without warm tables still works
+        log.exception("prewarming the search tables failed")
     state = _WorkerState()
     threading.Thread(target=_control_loop, args=(ctrl, state), daemon=True).start()
     conn.send(Ready(os.getpid()))
