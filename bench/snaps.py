@@ -6,7 +6,9 @@ README's ``examples/keys.json``.
 
 1. Held-out protocol (``dmg eval``'s, at ``--gap`` s): every held-out clip keyed every gap,
    synthesized, and scored; snaps against the thresholds of the ground truth of the label
-   (every held-out clip of it, as ``dmg eval`` does). Prints the
+   (every held-out clip of it, topped up to 10,000 frames with the index's clips of the
+   label, as ``dmg eval`` does; the count against the ground truth alone is printed too,
+   ``GT-only``). Prints the
    summary row of dmg (NPSS, MPJPE, foot skate with ground truth's, success, snap frames and
    the share of clips with one) and each snapped clip with its frames and worst joints.
 2. ``examples/keys.json`` on the dataset-1 index: the per-pair snap diagnostics (thresholds
@@ -52,8 +54,10 @@ def holdout(db: Database, folder: Path, gap: float, limit: int | None
     if limit is not None and limit < len(files):  # spread over the labels (files sort by them)
         files = [files[i] for i in np.linspace(0, len(files) - 1, limit).astype(int)]
     chosen = [(p, ev.clip_labels(p.resolve())) for p in files]
-    thresholds = ev.snap_thresholds(chosen, progress=True)
+    thresholds = ev.snap_thresholds(chosen, progress=True, db=db)
+    alone = ev.snap_thresholds(chosen)
     results, snapped = [], []
+    gt_only = [0, 0]  # snap frames, clips with one, against the ground truth alone
     for path, labels in tqdm(chosen, unit="clip", desc=f"held-out {gap:g} s", dynamic_ncols=True):
         motion = load_motion(path)
         motion.name = path.stem
@@ -68,10 +72,14 @@ def holdout(db: Database, folder: Path, gap: float, limit: int | None
         out = r.motions.motions["dmg"].global_positions()
         found = snaps.find_snaps(out, db.fps, thr)
         assert found.count == r.metrics["dmg"]["snap_frames"]
+        n_alone = snaps.find_snaps(out, db.fps, alone[label]).count
+        gt_only[0] += n_alone
+        gt_only[1] += n_alone > 0
         if found.count:
             snapped.append((r, found, snaps.joint_accelerations(out, db.fps), thr))
         r.motions = None
         results.append(r)
+    print(f"GT-only thresholds: {gt_only[0]} snap frames in {gt_only[1]} clips")
     return results, snapped
 
 

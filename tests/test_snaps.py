@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dmg.evaluation import protocol as ev
 from dmg.index import Database, reference
 from dmg.io import load_motion
 from dmg.motion import rotations as rot
@@ -143,6 +144,39 @@ def test_database_thresholds_are_per_label_and_cached(db: Database) -> None:
     np.testing.assert_array_equal(both, np.maximum(walk, run))
     np.testing.assert_array_equal(reference.clip_thresholds(db, []),
                                   reference.label_thresholds(db, None))
+
+
+
+def test_prepare_measures_every_label_at_load(small_index: Path) -> None:
+    db = Database.load(small_index)  # a fresh object: nothing cached for it yet
+    reference.prepare(db)
+    cached = reference._cache[db]
+    assert set(db.label_values()["content"]) | {None} <= set(cached)
+    assert reference.label_thresholds(db, "walk") is cached["walk"]  # the first pair pays 0
+
+
+def test_small_ground_truth_is_topped_up_from_the_index(db: Database, shared_data: Path
+                                                        ) -> None:
+    # dmg eval's real motion of a label is its held-out ground truth; one clip of 200-odd
+    # frames is far too few for a 99.9th percentile (it rests on no frame at all), so it is
+    # topped up to MIN_REFERENCE_FRAMES with the index's clips of the same label.
+    path = shared_data / "bandai-namco-1" / "data" / "dataset-1_walk_normal_001.bvh"
+    chosen = [(path, {"content": "walk"})]
+    alone = ev.snap_thresholds(chosen)["walk"]
+    pooled = ev.snap_thresholds(chosen, db=db)["walk"]
+    m = load_motion(path)
+    s = snaps.stride(m.fps)
+    gt = snaps.joint_accelerations(m.global_positions(), m.fps)[s:-s]
+    short = reference.MIN_REFERENCE_FRAMES - gt.shape[0]
+    top = reference.label_accelerations(db, "walk", short)
+    assert 0 < top.shape[0] <= short
+    np.testing.assert_allclose(
+        pooled, snaps.thresholds_from_accelerations(np.concatenate([gt, top])), rtol=1e-6)
+    np.testing.assert_array_equal(alone, snaps.thresholds_from_accelerations(gt))
+    assert not np.array_equal(alone, pooled)
+    # A label the index lacks, or a ground truth of another skeleton, stays alone.
+    other = ev.snap_thresholds([(path, {"content": "no-such-label"})], db=db)["no-such-label"]
+    np.testing.assert_array_equal(other, alone)
 
 
 # --------------------------------------------------------------------------------------------
