@@ -31,6 +31,14 @@ MAX_FADE_S = 0.5
 # (between the contact detection's entry and exit speeds, 0.55 and 1.05).
 PIN_SPEED = 0.8
 assert SPEED_ON < PIN_SPEED < SPEED_OFF
+# A pin's offset may be smoothed over this time (Gaussian sigma, s; 0 = off). Where a pin
+# lets go, its offset's velocity steps from the foot's (held still) to the fade's (zero
+# slope): up to PIN_SPEED leg lengths per second in one frame, which an ankle takes but a
+# knee near full reach turns into a bent-to-straight snap. Smoothing spreads the step over
+# a few frames, at the price of slide at the run's ends: on the held-out 2-s protocol 0.025
+# s halves the snap frames (78 -> 38) and costs 0.11 cm/s of foot skate (4.62 -> 4.73); 0.05
+# s costs 0.30. Off, because the skate must not get worse (issue 10's guard).
+PIN_SMOOTH_S = 0.0
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -306,7 +314,12 @@ def clean_foot_skate(
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
-        off = _fade(off, mask, fps) * _key_weights(F, keys[~mask[keys]])[:, None]
+        off = _fade(off, mask, fps)
+        if PIN_SMOOTH_S > 0:  # not at keys: a key inside a run keeps its pin exactly
+            smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
+                                               mode="nearest")
+            off = off + (smooth - off) * key_w[:, None]
+        off = off * _key_weights(F, keys[~mask[keys]])[:, None]
         targets.append(gpos[:, ankle] + off)
     # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
     drop = np.zeros(F)
