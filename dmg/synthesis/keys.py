@@ -44,7 +44,10 @@ from dmg.synthesis.request import ExplicitPose, Keyframe, Placement, RequestErro
 
 # The keys each level of a keys file may hold.
 TOP_KEYS = ("keyframes", "options")
-OPTION_KEYS = ("k", "b", "max_iterations", "budget_ms", "seed", "labels", "exclude_clips", "fps")
+OPTION_KEYS = (
+    "k", "b", "max_iterations", "budget_ms", "seed", "labels", "exclude_clips", "fps",
+    "bypass_cache",
+)
 KEYFRAME_KEYS = ("time_s", "clip", "frame", "pose", "placement")
 PLACEMENT_KEYS = ("x_m", "z_m", "heading_deg", "heading_rad")
 POSE_KEYS = ("root_position_m", "local_rotations_wxyz")
@@ -184,6 +187,9 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
     exclude = o.get("exclude_clips", [])
     if not isinstance(exclude, list):
         raise RequestError("options.exclude_clips", "must be a list of clip names")
+    bypass = o.get("bypass_cache", False)
+    if not isinstance(bypass, bool):
+        raise RequestError("options.bypass_cache", "must be true or false")
     return SynthesisOptions(
         k=_integer(o, "k", "options", defaults.k),
         b=_integer(o, "b", "options", defaults.b),
@@ -193,6 +199,7 @@ def _options(o: dict[str, Any]) -> SynthesisOptions:
         labels={str(a): [str(v) for v in vs] for a, vs in labels.items()},
         exclude_clips=[str(c) for c in exclude],
         fps=None if o.get("fps") is None else _number(o, "fps", "options"),
+        bypass_cache=bypass,
     )
 
 
@@ -250,6 +257,8 @@ def keyframes_to_json(
         }
         if options.fps is not None:
             res["options"]["fps"] = options.fps
+        if options.bypass_cache:
+            res["options"]["bypass_cache"] = True
     return res
 
 

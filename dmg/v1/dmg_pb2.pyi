@@ -174,7 +174,7 @@ class LabelFilter(_message.Message):
     def __init__(self, values: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class SynthesisOptions(_message.Message):
-    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips", "fps", "budget_ms")
+    __slots__ = ("k", "b", "max_iterations", "labels", "seed", "exclude_clips", "fps", "budget_ms", "bypass_cache")
     class LabelsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -190,6 +190,7 @@ class SynthesisOptions(_message.Message):
     EXCLUDE_CLIPS_FIELD_NUMBER: _ClassVar[int]
     FPS_FIELD_NUMBER: _ClassVar[int]
     BUDGET_MS_FIELD_NUMBER: _ClassVar[int]
+    BYPASS_CACHE_FIELD_NUMBER: _ClassVar[int]
     k: int
     b: int
     max_iterations: int
@@ -198,7 +199,8 @@ class SynthesisOptions(_message.Message):
     exclude_clips: _containers.RepeatedScalarFieldContainer[str]
     fps: float
     budget_ms: float
-    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., budget_ms: _Optional[float] = ...) -> None: ...
+    bypass_cache: bool
+    def __init__(self, k: _Optional[int] = ..., b: _Optional[int] = ..., max_iterations: _Optional[int] = ..., labels: _Optional[_Mapping[str, LabelFilter]] = ..., seed: _Optional[int] = ..., exclude_clips: _Optional[_Iterable[str]] = ..., fps: _Optional[float] = ..., budget_ms: _Optional[float] = ..., bypass_cache: _Optional[bool] = ...) -> None: ...
 
 class SynthesizeRequest(_message.Message):
     __slots__ = ("keyframes", "options", "pose_skeleton", "joint_map")
@@ -226,7 +228,7 @@ class RoleJoints(_message.Message):
     def __init__(self, joints: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class PairDiagnostics(_message.Message):
-    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason", "budget_ms", "reason", "snap_frames", "snap_joint", "snap_ratio", "snap_at")
+    __slots__ = ("pair_index", "connected", "iterations", "out_tree_nodes", "in_tree_nodes", "connections_found", "path_cost", "path_frames", "frames", "time_warp", "foot_skate_cm_s", "key_error_m", "search_ms", "ms", "blend_distance_m", "clips_used", "stop_reason", "budget_ms", "reason", "snap_frames", "snap_joint", "snap_ratio", "snap_at", "cached")
     PAIR_INDEX_FIELD_NUMBER: _ClassVar[int]
     CONNECTED_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
@@ -250,6 +252,7 @@ class PairDiagnostics(_message.Message):
     SNAP_JOINT_FIELD_NUMBER: _ClassVar[int]
     SNAP_RATIO_FIELD_NUMBER: _ClassVar[int]
     SNAP_AT_FIELD_NUMBER: _ClassVar[int]
+    CACHED_FIELD_NUMBER: _ClassVar[int]
     pair_index: int
     connected: bool
     iterations: int
@@ -273,7 +276,8 @@ class PairDiagnostics(_message.Message):
     snap_joint: str
     snap_ratio: float
     snap_at: _containers.RepeatedScalarFieldContainer[int]
-    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ..., budget_ms: _Optional[float] = ..., reason: _Optional[str] = ..., snap_frames: _Optional[int] = ..., snap_joint: _Optional[str] = ..., snap_ratio: _Optional[float] = ..., snap_at: _Optional[_Iterable[int]] = ...) -> None: ...
+    cached: bool
+    def __init__(self, pair_index: _Optional[int] = ..., connected: _Optional[bool] = ..., iterations: _Optional[int] = ..., out_tree_nodes: _Optional[int] = ..., in_tree_nodes: _Optional[int] = ..., connections_found: _Optional[int] = ..., path_cost: _Optional[float] = ..., path_frames: _Optional[int] = ..., frames: _Optional[int] = ..., time_warp: _Optional[float] = ..., foot_skate_cm_s: _Optional[float] = ..., key_error_m: _Optional[float] = ..., search_ms: _Optional[float] = ..., ms: _Optional[float] = ..., blend_distance_m: _Optional[float] = ..., clips_used: _Optional[_Iterable[str]] = ..., stop_reason: _Optional[str] = ..., budget_ms: _Optional[float] = ..., reason: _Optional[str] = ..., snap_frames: _Optional[int] = ..., snap_joint: _Optional[str] = ..., snap_ratio: _Optional[float] = ..., snap_at: _Optional[_Iterable[int]] = ..., cached: _Optional[bool] = ...) -> None: ...
 
 class DiagnosticValue(_message.Message):
     __slots__ = ("number_value", "int_value", "bool_value", "string_value")
