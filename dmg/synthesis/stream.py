@@ -438,6 +438,11 @@ def _pair_reason(
     within = "the label filter " + ", ".join(
         f"{k}={'/'.join(v)}" for k, v in (plan.labels or {}).items()
     ) if plan.labels else "the database"
+    ya = feat.root_frames(plan.keys[i].gpos, db.roles)[1]
+    yb = feat.root_frames(plan.keys[i + 1].gpos, db.roles)[1]
+    turn = abs(float(np.degrees(np.angle(np.exp(1j * (yb - ya))))))
+    asks = (f"the keys ask for {pace:.1f} m/s over {dist:.1f} m with a {turn:.0f} deg turn in "
+            f"{gap_s:.1f} s")
     parts = []
     if pace > fastest * WARP_RANGE[1]:
         parts.append(
@@ -456,16 +461,11 @@ def _pair_reason(
             "cancelled": "the call was cancelled",
         }.get(res.stop_reason, res.stop_reason)
         parts.append(f"best effort: the trees did not meet ({ended}, "
-                     f"{len(res.out_tree)}+{len(res.in_tree)} nodes)")
+                     f"{len(res.out_tree)}+{len(res.in_tree)} nodes; {asks})")
     elif flag:
         ended = "the budget ran out" if res.stop_reason == "budget_ms" else "the search ended"
-        ya = feat.root_frames(plan.keys[i].gpos, db.roles)[1]
-        yb = feat.root_frames(plan.keys[i + 1].gpos, db.roles)[1]
-        turn = abs(float(np.degrees(np.angle(np.exp(1j * (yb - ya))))))
         parts.append(f"{flag}: no connection lasting 0.8-1.25x the gap was found before "
-                     f"{ended} (the keys ask for {pace:.1f} m/s over {dist:.1f} m with a "
-                     f"{turn:.0f} deg turn in {gap_s:.1f} s); the closest one is played at "
-                     "this warp")
+                     f"{ended} ({asks}); the closest one is played at this warp")
     return "; ".join(parts)
 
 
