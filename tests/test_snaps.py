@@ -296,6 +296,24 @@ def test_pin_fade_is_as_long_as_the_offset_needs() -> None:
     assert out[:, 0].max() <= 0.1 + 1e-12 and np.all(out[10:14, 0] > 0.05)
 
 
+def test_a_pin_lets_go_without_a_velocity_step() -> None:
+    # Inside the run the pin holds the foot while the path's foot moves on (the offset grows
+    # 2 cm per frame); where the run ends the offset carries that step on and decays, so the
+    # foot leaves the pin accelerating from rest instead of taking the path's speed at once.
+    off = np.zeros((40, 3))
+    mask = np.zeros(40, bool)
+    mask[:12] = True
+    off[:12, 0] = -0.02 * np.arange(12)
+    out = _fade(off, mask, 30.0)
+    step = np.diff(out[:, 0])
+    assert abs(step[11] - step[10]) < 0.005  # was a 2 cm/frame step (the fade starts flat)
+    # The foot then comes to its path's speed over frames: no velocity change as large as
+    # the one-frame step the release used to be.
+    assert np.max(np.abs(np.diff(step[10:]))) < 0.8 * 0.02
+    assert abs(out[-1, 0]) < 1e-3 and np.all(np.abs(out[12:, 0]) < 0.3)
+    np.testing.assert_array_equal(out[:12], off[:12])  # the run itself stays pinned
+
+
 @pytest.fixture(scope="module")
 def example_index(shared_data: Path) -> Database:
     """The clips examples/keys.json keys on, and a few more dataset-1 walks to search."""

@@ -37,8 +37,16 @@ assert SPEED_ON < PIN_SPEED < SPEED_OFF
 # knee near full reach turns into a bent-to-straight snap. Smoothing spreads the step over
 # a few frames, at the price of slide at the run's ends: on the held-out 2-s protocol 0.025
 # s halves the snap frames (78 -> 38) and costs 0.11 cm/s of foot skate (4.62 -> 4.73); 0.05
-# s costs 0.30. Off, because the skate must not get worse (issue 10's guard).
-PIN_SMOOTH_S = 0.0
+# s costs 0.30. With RELEASE_S (below) taking the step out of the release first, 0.015 s
+# (a 3-tap filter at 30 fps) removes more snaps without costing foot skate (see README).
+PIN_SMOOTH_S = 0.015
+# Where a pin lets go, its offset keeps the velocity it had inside the run for a moment,
+# decaying over this time constant (s): the offset outside the run is the usual fade plus
+# ``v * d * exp(-(d - 1) / tau)`` (d frames from the run, v its last step per frame), so
+# the first frame out moves by the run's last step. The foot leaves its pin accelerating
+# from rest instead of jumping to the path's speed in one frame; held back a little longer,
+# it also slides less.
+RELEASE_S = 0.1
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -133,7 +141,8 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDAr
     """Offsets ``(F, 3)`` of the contact runs (``mask``) extended beyond them: each run's
     first and last offset fade smoothly to zero over :func:`fade_frames` frames before and
     after it. Between two runs whose fades overlap the two are mixed with weights that sum
-    to at most 1, so the correction never exceeds the larger of the two."""
+    to at most 1, so the correction never exceeds the larger of the two. Each run's end also
+    carries its last step outwards (:data:`RELEASE_S`)."""
     F = off.shape[0]
     runs = _intervals(mask)
     if not runs:
@@ -151,6 +160,20 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDAr
             acc += w[:, None] * off[edge][None]
     gap = ~mask
     out[gap] = acc[gap] / np.maximum(wsum[gap], 1.0)[:, None]
+    if RELEASE_S > 0:
+        tau = RELEASE_S * fps
+        carry = np.zeros_like(off)
+        for a, b in runs:
+            for edge, direction in ((a, -1), (b - 1, 1)):
+                inner = edge - direction
+                if not (a <= inner < b):
+                    continue
+                v = off[edge] - off[inner]  # m per frame, outward
+                dist = (t - edge) * direction
+                # The first frame out moves by the run's last step (continuous velocity).
+                w = np.where(dist > 0, dist * np.exp(-(dist - 1.0) / tau), 0.0)
+                carry += w[:, None] * v[None]
+        out[gap] += carry[gap]
     return out
 
 
