@@ -35,10 +35,10 @@ assert SPEED_ON < PIN_SPEED < SPEED_OFF
 # lets go, its offset's velocity steps from the foot's (held still) to the fade's (zero
 # slope): up to PIN_SPEED leg lengths per second in one frame, which an ankle takes but a
 # knee near full reach turns into a bent-to-straight snap. Smoothing spreads the step over
-# a few frames, at the price of slide at the run's ends: on the held-out 2-s protocol 0.025
-# s halves the snap frames (78 -> 38) and costs 0.11 cm/s of foot skate (4.62 -> 4.73); 0.05
-# s costs 0.30. With RELEASE_S (below) taking the step out of the release first, 0.015 s
-# (a 3-tap filter at 30 fps) removes more snaps without costing foot skate (see README).
+# a few frames, at the price of slide at the run's ends: alone, on the held-out 2-s protocol,
+# 0.025 s halves the snap frames (78 -> 38) but costs 0.11 cm/s of foot skate (4.62 -> 4.73);
+# 0.05 s costs 0.30. After RELEASE_S (below) has taken most of the step out of the release,
+# 0.015 s (nearly a 3-tap filter at 30 fps) removes more without costing skate (README).
 PIN_SMOOTH_S = 0.015
 # Where a pin lets go, its offset keeps the velocity it had inside the run for a moment,
 # decaying over this time constant (s): the offset outside the run is the usual fade plus
