@@ -31,6 +31,22 @@ MAX_FADE_S = 0.5
 # (between the contact detection's entry and exit speeds, 0.55 and 1.05).
 PIN_SPEED = 0.8
 assert SPEED_ON < PIN_SPEED < SPEED_OFF
+# A pin's offset may be smoothed over this time (Gaussian sigma, s; 0 = off). Where a pin
+# lets go, its offset's velocity steps from the foot's (held still) to the fade's (zero
+# slope): up to PIN_SPEED leg lengths per second in one frame, which an ankle takes but a
+# knee near full reach turns into a bent-to-straight snap. Smoothing spreads the step over
+# a few frames, at the price of slide at the run's ends: alone, on the held-out 2-s protocol,
+# 0.025 s halves the snap frames (78 -> 38) but costs 0.11 cm/s of foot skate (4.62 -> 4.73);
+# 0.05 s costs 0.30. After RELEASE_S (below) has taken most of the step out of the release,
+# 0.015 s (nearly a 3-tap filter at 30 fps) removes more without costing skate (README).
+PIN_SMOOTH_S = 0.015
+# Where a pin lets go, its offset keeps the velocity it had inside the run for a moment,
+# decaying over this time constant (s): the offset outside the run is the usual fade plus
+# ``v * d * exp(-(d - 1) / tau)`` (d frames from the run, v its last step per frame), so
+# the first frame out moves by the run's last step. The foot leaves its pin accelerating
+# from rest instead of jumping to the path's speed in one frame; held back a little longer,
+# it also slides less.
+RELEASE_S = 0.1
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -125,7 +141,8 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDAr
     """Offsets ``(F, 3)`` of the contact runs (``mask``) extended beyond them: each run's
     first and last offset fade smoothly to zero over :func:`fade_frames` frames before and
     after it. Between two runs whose fades overlap the two are mixed with weights that sum
-    to at most 1, so the correction never exceeds the larger of the two."""
+    to at most 1, so the correction never exceeds the larger of the two. Each run's end also
+    carries its last step outwards (:data:`RELEASE_S`)."""
     F = off.shape[0]
     runs = _intervals(mask)
     if not runs:
@@ -143,6 +160,20 @@ def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDAr
             acc += w[:, None] * off[edge][None]
     gap = ~mask
     out[gap] = acc[gap] / np.maximum(wsum[gap], 1.0)[:, None]
+    if RELEASE_S > 0:
+        tau = RELEASE_S * fps
+        carry = np.zeros_like(off)
+        for a, b in runs:
+            for edge, direction in ((a, -1), (b - 1, 1)):
+                inner = edge - direction
+                if not (a <= inner < b):
+                    continue
+                v = off[edge] - off[inner]  # m per frame, outward
+                dist = (t - edge) * direction
+                # The first frame out moves by the run's last step (continuous velocity).
+                w = np.where(dist > 0, dist * np.exp(-(dist - 1.0) / tau), 0.0)
+                carry += w[:, None] * v[None]
+        out[gap] += carry[gap]
     return out
 
 
@@ -306,7 +337,12 @@ def clean_foot_skate(
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
-        off = _fade(off, mask, fps) * _key_weights(F, keys[~mask[keys]])[:, None]
+        off = _fade(off, mask, fps)
+        if PIN_SMOOTH_S > 0:  # not at keys: a key inside a run keeps its pin exactly
+            smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
+                                               mode="nearest")
+            off = off + (smooth - off) * key_w[:, None]
+        off = off * _key_weights(F, keys[~mask[keys]])[:, None]
         targets.append(gpos[:, ankle] + off)
     # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
     drop = np.zeros(F)
