@@ -240,10 +240,14 @@ def test_asf_long_chain_parses_in_linear_time(tmp_path: Path) -> None:
         return p
 
     def cost(n: int) -> float:
+        # Best of three: a loaded machine stretches single runs, not the best one.
         p = asf(n)
-        t0 = time.perf_counter()
-        parse_asf(p)
-        return time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            parse_asf(p)
+            best = min(best, time.perf_counter() - t0)
+        return best
 
     small, big = cost(2_000), cost(16_000)
     assert big < 20 * small + 0.5  # 8x the bones: linear is 8x, quadratic was 64x
