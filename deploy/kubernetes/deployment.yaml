@@ -73,8 +73,8 @@ spec:
             - --max-connection-age-s=300
             # One call may grow its worker by this much (watched; bench/pod_memory.py).
             - --max-call-mb=768
-            # Prometheus metrics (the metrics work adds this flag; the port is declared below).
-            # - --metrics-port=9100
+            # Prometheus metrics over plain HTTP on the pod's address (README "Observability").
+            - --metrics-port=9100
           ports:
             - name: grpc
               containerPort: 50051
