@@ -192,3 +192,39 @@ def time_warp(
     lrot_w[0], lrot_w[-1] = lrot[0], lrot[-1]
     root_w[0], root_w[-1] = root[0], root[-1]
     return lrot_w, root_w, src
+
+
+def meet_key_velocities(
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    v_a: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    v_b: tuple[NDArray[np.float64], NDArray[np.float64]] | None,
+    length: int = SPLICE_FRAMES,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A pair's frames ``lrot (n + 1, J, 4)``, ``root (n + 1, 3)`` (key a to key b, both
+    unchanged) made to leave key a with step ``v_a`` and arrive at key b with step ``v_b``.
+
+    A step is ``(rotation vectors (J, 3) per frame, left-multiplied; root (3,) m per frame)``,
+    None leaves that end as it is. Both pairs that share a key meet the same step there, so
+    the key is no velocity discontinuity, and neither pair needs the other's frames.
+    The difference ``D`` of the wanted and the present first step is added as the
+    displacement map ``h(t) D``, ``h(t) = t (1 - t/N)^2 / (1 - 1/N)^2`` over
+    ``N = min(length, n - 1)`` frames: zero at the key (keys stay exact), exactly 1 on the
+    frame next to it (that step becomes ``v``), zero with zero slope from ``N`` on, so the
+    other end's last two frames are untouched and the two maps do not disturb each other.
+    """
+    n = lrot.shape[0] - 1
+    big_n = min(length, n - 1)
+    if big_n < 2:
+        return lrot, root
+    t = np.arange(n + 1, dtype=np.float64)
+    h = np.where(t <= big_n, t * (1.0 - t / big_n) ** 2, 0.0) / (1.0 - 1.0 / big_n) ** 2
+    if v_a is not None:
+        s_rot, s_root = pose_offset(lrot[1], root[1], lrot[0], root[0])
+        lrot, root = apply_offset(lrot, root, v_a[0] - s_rot, v_a[1] - s_root, h)
+    if v_b is not None:
+        # Backwards from key b the wanted step is -v_b (frame n-1 = exp(-w) frame n).
+        s_rot, s_root = pose_offset(lrot[-2], root[-2], lrot[-1], root[-1])
+        hb = h[::-1].copy()
+        lrot, root = apply_offset(lrot, root, -v_b[0] - s_rot, -v_b[1] - s_root, hb)
+    return lrot, root

@@ -37,6 +37,7 @@ from dmg.synthesis.blend import (
     apply_offset,
     blend_window,
     join_pieces,
+    meet_key_velocities,
     pose_offset,
     splice_backward,
     splice_forward,
@@ -131,6 +132,38 @@ def _resolve_key(db: Database, k: Keyframe, key_skeleton: Skeleton | None = None
     fe = feat.features(gpos, db.roles, leg)
     pts = feat.world_feature_points(gpos, db.roles)
     return _Key(lrot, root, gpos, skel, f, KeyPose(points=pts, feature=fe, gpos=gpos, frame=f))
+
+
+Step = tuple[NDArray[np.float64], NDArray[np.float64]]  # (J, 3) rad/frame, (3,) m/frame
+
+
+def _key_velocity(db: Database, plan: _Plan, k: _Key) -> Step | None:
+    """The step a key is passed through with: the recorded velocity (central difference
+    within its clip) of the key's database frame, or for an explicit pose of its nearest
+    database frame in feature space (the request's label filter and exclusions), turned to
+    the key's heading and scaled to the output's leg length. A function of the key alone:
+    both pairs sharing the key compute the same step without seeing each other's frames
+    (the pair cache needs pairs independent). None where no database frame qualifies."""
+    f = k.frame
+    if f < 0:
+        nb, _ = db.knn(k.pose.feature, 1, labels=plan.labels, allowed=plan.allowed)
+        f = int(np.asarray(nb).reshape(-1)[0])
+        if f < 0:
+            return None
+    c = int(db.clip_ids[f])
+    lo, hi = max(f - 1, int(db.clip_starts[c])), min(f + 1, int(db.clip_stops[c]) - 1)
+    if hi == lo:
+        return None
+    sr = db.skeleton.root
+    q = np.asarray(db.local_rotations[[lo, hi, f]], np.float64)
+    w = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(q[1], rot.conj(q[0])))) / (hi - lo)
+    roots = np.asarray(db.root_positions[[lo, hi]], np.float64)
+    v = (roots[1] - roots[0]) / (hi - lo)
+    # The database frame's heading onto the key's (a placement or another recording).
+    turn = rot.yaw(rot.mul(k.lrot[sr], rot.conj(q[2, sr])))
+    w[sr] = rot.rotate(turn, w[sr])
+    v = rot.rotate(turn, v) * (plan.leg_out / float(db.leg_lengths[int(db.skeleton_ids[f])]))
+    return w, v
 
 
 # --------------------------------------------------------------------------------------------
@@ -506,7 +539,8 @@ def _finish_pair(
     res: SearchResult,
     stop_event: threading.Event | None = None,
 ) -> _Finished:
-    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys. A pair
+    """Assemble the path, warp it to the gap, pass both keys with their own velocity
+    (:func:`_key_velocity`), clean foot skate, and restore the keys. A pair
     depends on its own two keys only (never on its neighbours' frames), so any subset of the
     pairs can be computed alone (``synthesize(pairs=...)``, the server's pair cache).
     Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
@@ -520,6 +554,9 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
+    # Both pairs at a key pass it with the key's own velocity: no step there between them.
+    lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_velocity(db, plan, ka),
+                                         _key_velocity(db, plan, kb))
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
     lrot_w = rot.normalize(lrot_w)
