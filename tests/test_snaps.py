@@ -14,8 +14,10 @@ from dmg.io import load_motion
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.skeleton import Motion
-from dmg.synthesis import concatenate, synthesize
+from dmg.synthesis import Keyframe, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis.blend import meet_key_velocities
 from dmg.synthesis.keys import load_keys
+from dmg.synthesis.request import ExplicitPose
 from dmg.synthesis.refine import (
     RAMP_FRAMES,
     SOFT_REACH_FRACTION,
@@ -352,3 +354,61 @@ def test_examples_keys_snaps_are_counted_and_few(example_index: Database) -> Non
 def test_examples_keys_have_no_snaps(example_index: Database) -> None:
     segs = _example(example_index)
     assert not [s.diagnostics.snap_at for s in segs if s.diagnostics.snap_frames]
+
+
+# --------------------------------------------------------------------------------------------
+# Velocity at shared keys: each key's own, met by both pairs, pairs still independent
+
+
+def test_a_pair_leaves_and_reaches_its_keys_with_the_given_steps() -> None:
+    rng = np.random.default_rng(4)
+    n, joints = 40, 5
+    w = np.cumsum(rng.normal(0.0, 0.02, (n + 1, joints, 3)), axis=0)
+    lrot = rot.from_scaled_angle_axis(w)
+    root = np.cumsum(rng.normal(0.0, 0.01, (n + 1, 3)), axis=0)
+    v_a = (rng.normal(0.0, 0.02, (joints, 3)), np.array([0.03, 0.0, -0.01]))
+    v_b = (rng.normal(0.0, 0.02, (joints, 3)), np.array([-0.02, 0.001, 0.02]))
+    out_rot, out_root = meet_key_velocities(lrot, root, v_a, v_b)
+    # Keys exact; the steps next to them are the wanted ones (root exactly, rotations to
+    # second order in the step size); the middle is untouched.
+    assert np.array_equal(out_rot[[0, -1]], lrot[[0, -1]])
+    assert np.array_equal(out_root[[0, -1]], root[[0, -1]])
+    np.testing.assert_allclose(out_root[1] - out_root[0], v_a[1], atol=1e-12)
+    np.testing.assert_allclose(out_root[-1] - out_root[-2], v_b[1], atol=1e-12)
+    step_a = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(out_rot[1], rot.conj(out_rot[0]))))
+    step_b = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(out_rot[-1], rot.conj(out_rot[-2]))))
+    np.testing.assert_allclose(step_a, v_a[0], atol=2e-3)
+    np.testing.assert_allclose(step_b, v_b[0], atol=2e-3)
+    assert np.array_equal(out_root[12:-12], root[12:-12])
+    # None leaves an end as it is.
+    same_rot, same_root = meet_key_velocities(lrot, root, None, None)
+    assert np.array_equal(same_rot, lrot) and np.array_equal(same_root, root)
+
+
+def _posed_keys(walk: Motion, n: int) -> list[Keyframe]:
+    """``n`` explicit-pose keys 1 s apart from a walk that is not in the index."""
+    step = round(float(walk.fps))
+    return [Keyframe(time_s=float(i), pose=ExplicitPose(
+        np.asarray(walk.root_positions[i * step], np.float64),
+        np.asarray(walk.local_rotations[i * step], np.float64))) for i in range(n)]
+
+
+def test_posed_keys_pairs_are_independent_and_meet_at_keys(db: Database, walks) -> None:  # type: ignore[no-untyped-def]
+    _, held = walks
+    keys = _posed_keys(held, 4)
+    opts = SynthesisOptions(seed=2)
+    full = list(synthesize(db, keys, opts))
+    part = list(synthesize(db, keys, opts, pairs={1}))
+    assert [s.pair_index for s in part] == [1]
+    ref = full[1]
+    assert part[0].start_frame == ref.start_frame
+    assert np.array_equal(part[0].motion.local_rotations, ref.motion.local_rotations)
+    assert np.array_equal(part[0].motion.root_positions, ref.motion.root_positions)
+    # At each shared key the root arrives and leaves with the same horizontal step (the key's
+    # own; the foot clean-up may still lower the hips a little after it).
+    m = concatenate(full)
+    root = np.asarray(m.root_positions, np.float64)
+    for s in full[1:]:
+        k = s.start_frame - 1
+        step_in, step_out = root[k] - root[k - 1], root[k + 1] - root[k]
+        assert np.abs((step_out - step_in)[[0, 2]]).max() < 1e-6, (k, step_in, step_out)
