@@ -17,7 +17,6 @@ from dmg.motion.skeleton import Motion
 from dmg.synthesis import Keyframe, SynthesisOptions, concatenate, synthesize
 from dmg.synthesis.blend import meet_key_velocities
 from dmg.synthesis.keys import load_keys
-from dmg.synthesis.request import ExplicitPose
 from dmg.synthesis.refine import (
     RAMP_FRAMES,
     SOFT_REACH_FRACTION,
@@ -25,6 +24,7 @@ from dmg.synthesis.refine import (
     fade_frames,
     two_bone_ik,
 )
+from dmg.synthesis.request import ExplicitPose
 
 WALKS = ("active_001", "angry_002", "childish_001", "happy_001", "proud_001", "sad_001",
          "old_001", "tired_001")
