@@ -66,6 +66,10 @@ from dmg.synthesis.search import (
 
 log = logging.getLogger(__name__)
 
+# Nearest database frames whose recorded velocities, averaged, give an explicit-pose key its
+# velocity: one frame's can be mid-step of the wrong kind; 8 lowered snaps, NPSS and skate
+# on the held-out protocol (1, 8 and 32 measured; see README "Snaps").
+KEY_VELOCITY_NEIGHBOURS = 8
 CLIPS_REPORTED = 16  # at most this many names in PairDiagnostics.clips_used
 
 
@@ -139,31 +143,40 @@ Step = tuple[NDArray[np.float64], NDArray[np.float64]]  # (J, 3) rad/frame, (3,)
 
 def _key_velocity(db: Database, plan: _Plan, k: _Key) -> Step | None:
     """The step a key is passed through with: the recorded velocity (central difference
-    within its clip) of the key's database frame, or for an explicit pose of its nearest
-    database frame in feature space (the request's label filter and exclusions), turned to
-    the key's heading and scaled to the output's leg length. A function of the key alone:
-    both pairs sharing the key compute the same step without seeing each other's frames
-    (the pair cache needs pairs independent). None where no database frame qualifies."""
-    f = k.frame
-    if f < 0:
-        nb, _ = db.knn(k.pose.feature, 1, labels=plan.labels, allowed=plan.allowed)
-        f = int(np.asarray(nb).reshape(-1)[0])
-        if f < 0:
-            return None
-    c = int(db.clip_ids[f])
-    lo, hi = max(f - 1, int(db.clip_starts[c])), min(f + 1, int(db.clip_stops[c]) - 1)
-    if hi == lo:
+    within its clip) of the key's database frame, or for an explicit pose the mean of its
+    :data:`KEY_VELOCITY_NEIGHBOURS` nearest database frames' in feature space (the request's
+    label filter and exclusions), each turned to the key's heading and scaled to the
+    output's leg length. A function of the key alone: both pairs sharing the key compute the
+    same step without seeing each other's frames (the pair cache needs pairs independent).
+    None where no database frame qualifies."""
+    if k.frame >= 0:
+        nbs = np.array([k.frame])
+    else:
+        nb, _ = db.knn(k.pose.feature, KEY_VELOCITY_NEIGHBOURS, labels=plan.labels,
+                       allowed=plan.allowed)
+        nbs = np.asarray(nb).reshape(-1)
+        nbs = nbs[nbs >= 0]
+    c = np.asarray(db.clip_ids[nbs])
+    lo = np.maximum(nbs - 1, np.asarray(db.clip_starts)[c])
+    hi = np.minimum(nbs + 1, np.asarray(db.clip_stops)[c] - 1)
+    ok = hi > lo
+    if not ok.any():
         return None
+    nbs, lo, hi = nbs[ok], lo[ok], hi[ok]
+    span = (hi - lo).astype(np.float64)
     sr = db.skeleton.root
-    q = np.asarray(db.local_rotations[[lo, hi, f]], np.float64)
-    w = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(q[1], rot.conj(q[0])))) / (hi - lo)
-    roots = np.asarray(db.root_positions[[lo, hi]], np.float64)
-    v = (roots[1] - roots[0]) / (hi - lo)
-    # The database frame's heading onto the key's (a placement or another recording).
-    turn = rot.yaw(rot.mul(k.lrot[sr], rot.conj(q[2, sr])))
-    w[sr] = rot.rotate(turn, w[sr])
-    v = rot.rotate(turn, v) * (plan.leg_out / float(db.leg_lengths[int(db.skeleton_ids[f])]))
-    return w, v
+    q_lo = np.asarray(db.local_rotations[lo], np.float64)
+    q_hi = np.asarray(db.local_rotations[hi], np.float64)
+    w = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(q_hi, rot.conj(q_lo)))) / span[:, None, None]
+    v = (np.asarray(db.root_positions[hi], np.float64)
+         - np.asarray(db.root_positions[lo], np.float64)) / span[:, None]
+    # Each database frame's heading onto the key's (a placement or another recording).
+    q_f = np.asarray(db.local_rotations[nbs, sr], np.float64)
+    turn = rot.yaw(rot.mul(k.lrot[sr][None], rot.conj(q_f)))
+    w[:, sr] = rot.rotate(turn, w[:, sr])
+    ratio = plan.leg_out / np.asarray(db.leg_lengths)[np.asarray(db.skeleton_ids[nbs])]
+    v = rot.rotate(turn, v) * ratio[:, None]
+    return w.mean(axis=0), v.mean(axis=0)
 
 
 # --------------------------------------------------------------------------------------------
