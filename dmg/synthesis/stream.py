@@ -37,6 +37,7 @@ from dmg.synthesis.blend import (
     apply_offset,
     blend_window,
     join_pieces,
+    meet_key_velocities,
     pose_offset,
     splice_backward,
     splice_forward,
@@ -65,6 +66,10 @@ from dmg.synthesis.search import (
 
 log = logging.getLogger(__name__)
 
+# Nearest database frames whose recorded velocities, averaged, give an explicit-pose key its
+# velocity: one frame's can be mid-step of the wrong kind; 8 lowered snaps, NPSS and skate
+# on the held-out protocol (1, 8 and 32 measured; see README "Snaps").
+KEY_VELOCITY_NEIGHBOURS = 8
 CLIPS_REPORTED = 16  # at most this many names in PairDiagnostics.clips_used
 
 
@@ -131,6 +136,47 @@ def _resolve_key(db: Database, k: Keyframe, key_skeleton: Skeleton | None = None
     fe = feat.features(gpos, db.roles, leg)
     pts = feat.world_feature_points(gpos, db.roles)
     return _Key(lrot, root, gpos, skel, f, KeyPose(points=pts, feature=fe, gpos=gpos, frame=f))
+
+
+Step = tuple[NDArray[np.float64], NDArray[np.float64]]  # (J, 3) rad/frame, (3,) m/frame
+
+
+def _key_velocity(db: Database, plan: _Plan, k: _Key) -> Step | None:
+    """The step a key is passed through with: the recorded velocity (central difference
+    within its clip) of the key's database frame, or for an explicit pose the mean of its
+    :data:`KEY_VELOCITY_NEIGHBOURS` nearest database frames' in feature space (the request's
+    label filter and exclusions), each turned to the key's heading and scaled to the
+    output's leg length. A function of the key alone: both pairs sharing the key compute the
+    same step without seeing each other's frames (the pair cache needs pairs independent).
+    None where no database frame qualifies."""
+    if k.frame >= 0:
+        nbs = np.array([k.frame])
+    else:
+        nb, _ = db.knn(k.pose.feature, KEY_VELOCITY_NEIGHBOURS, labels=plan.labels,
+                       allowed=plan.allowed)
+        nbs = np.asarray(nb).reshape(-1)
+        nbs = nbs[nbs >= 0]
+    c = np.asarray(db.clip_ids[nbs])
+    lo = np.maximum(nbs - 1, np.asarray(db.clip_starts)[c])
+    hi = np.minimum(nbs + 1, np.asarray(db.clip_stops)[c] - 1)
+    ok = hi > lo
+    if not ok.any():
+        return None
+    nbs, lo, hi = nbs[ok], lo[ok], hi[ok]
+    span = (hi - lo).astype(np.float64)
+    sr = db.skeleton.root
+    q_lo = np.asarray(db.local_rotations[lo], np.float64)
+    q_hi = np.asarray(db.local_rotations[hi], np.float64)
+    w = rot.to_scaled_angle_axis(rot.abs_w(rot.mul(q_hi, rot.conj(q_lo)))) / span[:, None, None]
+    v = (np.asarray(db.root_positions[hi], np.float64)
+         - np.asarray(db.root_positions[lo], np.float64)) / span[:, None]
+    # Each database frame's heading onto the key's (a placement or another recording).
+    q_f = np.asarray(db.local_rotations[nbs, sr], np.float64)
+    turn = rot.yaw(rot.mul(k.lrot[sr][None], rot.conj(q_f)))
+    w[:, sr] = rot.rotate(turn, w[:, sr])
+    ratio = plan.leg_out / np.asarray(db.leg_lengths)[np.asarray(db.skeleton_ids[nbs])]
+    v = rot.rotate(turn, v) * ratio[:, None]
+    return w.mean(axis=0), v.mean(axis=0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -506,7 +552,8 @@ def _finish_pair(
     res: SearchResult,
     stop_event: threading.Event | None = None,
 ) -> _Finished:
-    """Assemble the path, warp it to the gap, clean foot skate, and restore the keys. A pair
+    """Assemble the path, warp it to the gap, pass both keys with their own velocity
+    (:func:`_key_velocity`), clean foot skate, and restore the keys. A pair
     depends on its own two keys only (never on its neighbours' frames), so any subset of the
     pairs can be computed alone (``synthesize(pairs=...)``, the server's pair cache).
     Raises :class:`_Cancelled` if ``stop_event`` is set during the closest-node scan of a
@@ -520,6 +567,9 @@ def _finish_pair(
     m = path.lrot.shape[0] - 1
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
+    # Both pairs at a key pass it with the key's own velocity: no step there between them.
+    lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_velocity(db, plan, ka),
+                                         _key_velocity(db, plan, kb))
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
     lrot_w = rot.normalize(lrot_w)
