@@ -17,6 +17,7 @@ grow until they connect or a wall-clock budget, an iteration cap or the node cap
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
@@ -249,8 +250,7 @@ def _kd(points: NDArray[np.float64]) -> cKDTree:
 class _GrowContext:
     """What growing a tree needs beyond the tree itself, fixed for one pair.
 
-    next_change/prev_change: per db frame, the next/previous contact change within its clip
-    (segment ends). unit: feature distance -> mean metres. pace: m/s between the keys,
+    unit: feature distance -> mean metres. pace: m/s between the keys,
     standing in for the keys' own (unknown) speed.
     """
 
@@ -258,8 +258,6 @@ class _GrowContext:
     params: SearchParams
     labels: dict[str, list[str]] | None
     allowed: NDArray[np.bool_] | None
-    next_change: NDArray[np.int64]
-    prev_change: NDArray[np.int64]
     unit: float
     pace: float
     stop_event: threading.Event | None = None
@@ -277,38 +275,73 @@ class _ConnectLimits:
     stop_event: threading.Event | None = None
 
 
-def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Per db frame: the next frame (> f) and previous frame (< f) where contacts change,
-    clamped to the clip. Cached on the database object."""
-    cached = getattr(db, "_change_tables", None)
+def _change_positions(db: Database) -> NDArray[np.int64]:
+    """Sorted db frames where the contacts change, plus every clip's first frame (segments
+    never cross clips): (C,) int64, about one frame in ten. Cached on the database object.
+
+    This, not a per-frame table, is what each worker keeps: at 10 M frames the two per-frame
+    tables it replaces were 160 MB per worker; :func:`_next_change`/:func:`_prev_change`
+    give the same values by a binary search."""
+    cached = getattr(db, "_change_pos", None)
     if cached is not None:
         return cached
-    F = db.num_frames
     change = contact_changes(np.asarray(db.contacts))
-    change[np.asarray(db.clip_starts)] = True  # never cross clips
-    idx = np.arange(F)
-    # next change strictly after f: reverse cumulative minimum of change positions
-    pos = np.where(change, idx, F)
-    nxt = np.minimum.accumulate(pos[::-1])[::-1]
-    nxt = np.concatenate([nxt[1:], [F]])
-    stops = np.asarray(db.clip_stops)[np.asarray(db.clip_ids)] - 1
-    nxt = np.minimum(nxt, stops)
-    prv_pos = np.where(change, idx, -1)
-    prv = np.maximum.accumulate(prv_pos)
-    prv = np.concatenate([[-1], prv[:-1]])
-    starts = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)]
-    prv = np.maximum(prv, starts)
-    tables = (nxt.astype(np.int64), prv.astype(np.int64))
-    db._change_tables = tables  # type: ignore[attr-defined]
-    return tables
+    change[np.asarray(db.clip_starts)] = True
+    pos = np.flatnonzero(change).astype(np.int64)
+    db._change_pos = pos  # type: ignore[attr-defined]
+    return pos
+
+
+def _next_change(db: Database, f: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Per db frame in ``f``: the next frame (> f) where contacts change, clamped to the
+    clip's last frame. (n,) int64."""
+    pos = _change_positions(db)
+    i = np.searchsorted(pos, f, side="right")
+    nxt = np.where(i < pos.size, pos[np.minimum(i, pos.size - 1)], db.num_frames)
+    stops = np.asarray(db.clip_stops)[np.asarray(db.clip_ids)[f]] - 1
+    return np.minimum(nxt, stops).astype(np.int64)
+
+
+def _prev_change(db: Database, f: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Per db frame in ``f``: the previous frame (< f) where contacts change, clamped to the
+    clip's first frame. (n,) int64."""
+    pos = _change_positions(db)
+    i = np.searchsorted(pos, f, side="left") - 1
+    prv = np.where(i >= 0, pos[np.maximum(i, 0)], -1)
+    starts = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
+    return np.maximum(prv, starts).astype(np.int64)
+
+
+def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per db frame: :func:`_next_change` and :func:`_prev_change` of every frame, two (F,)
+    int64 tables. Not cached (tests and tools; the search uses the functions)."""
+    f = np.arange(db.num_frames, dtype=np.int64)
+    return _next_change(db, f), _prev_change(db, f)
+
+
+def _speeds_at(db: Database, f: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Horizontal root speed (m/s) at db frames ``f`` (n,): the forward difference within
+    the clip (the backward one at a clip's last frame; 0 for a one-frame clip). Computed
+    from the mapped root positions, bit-identical to :func:`_root_speeds`' entries, so no
+    worker keeps a per-frame table of them."""
+    f = np.asarray(f, np.int64)
+    cid = np.asarray(db.clip_ids)[f]
+    last = np.asarray(db.clip_stops)[cid] - 1
+    single = last == np.asarray(db.clip_starts)[cid]
+    # The frame whose forward difference is used: f itself, or the one before a clip's end.
+    g = np.where(f == last, np.maximum(f - 1, 0), f)
+    g = np.minimum(g, max(db.num_frames - 2, 0))
+    rp = db.root_positions
+    a = np.asarray(rp[g], np.float64)[:, [0, 2]]
+    b = np.asarray(rp[np.minimum(g + 1, db.num_frames - 1)], np.float64)[:, [0, 2]]
+    v = np.linalg.norm(b - a, axis=1) * db.fps
+    return np.where(single, 0.0, v)
 
 
 def _root_speeds(db: Database) -> NDArray[np.float64]:
     """Horizontal root speed (m/s) per db frame, forward difference within each clip (the
-    backward one at a clip's last frame). Cached on the database object."""
-    cached = getattr(db, "_root_speed", None)
-    if cached is not None:
-        return cached
+    backward one at a clip's last frame): (F,) float64, computed on each call (not cached:
+    at 10 M frames it is 80 MB a worker would keep)."""
     r = np.asarray(db.root_positions, np.float64)[:, [0, 2]]
     v = np.zeros(db.num_frames)
     if db.num_frames > 1:
@@ -316,19 +349,32 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
         v[:-1] = step
         last = np.asarray(db.clip_stops) - 1
         v[last] = np.where(last > np.asarray(db.clip_starts), v[np.maximum(last - 1, 0)], 0.0)
-    db._root_speed = v  # type: ignore[attr-defined]
     return v
 
 
 def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
     """Build now what the first search would otherwise build on the database inside its
-    budget: the kd-tree for ``labels``, the contact-change tables and root speeds."""
+    budget: the kd-tree for ``labels``, the contact-change positions and the fastest speed
+    for ``labels``."""
     db.prepare(labels)
-    _contact_change_tables(db)
-    _root_speeds(db)
+    _change_positions(db)
+    fastest_speed_m_s(db, labels)
 
 
 FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed
+_FASTEST_CACHE_SIZE = 64  # label filter x exclusion combinations remembered per database
+
+
+def _fastest_key(
+    labels: dict[str, list[str]] | None, allowed: NDArray[np.bool_] | None
+) -> tuple[object, ...]:
+    """Cache key of a (label filter, allowed frames) pair: the filter's sorted items and a
+    digest of the packed mask (~1 ms at 10 M frames, against ~120 ms for the percentile)."""
+    lab = tuple(sorted((k, tuple(v)) for k, v in labels.items())) if labels else ()
+    if allowed is None:
+        return (lab, None)
+    bits = np.packbits(np.asarray(allowed, bool))
+    return (lab, int(np.asarray(allowed).size), hashlib.blake2b(bits.tobytes()).digest())
 
 
 def fastest_speed_m_s(
@@ -339,13 +385,26 @@ def fastest_speed_m_s(
     """The fastest horizontal root speed (m/s) the search can play at recorded speed: the
     99th percentile over the database frames the label filter and ``allowed`` leave (0 when
     they leave none). A pair whose keys are farther apart than this times the largest warp
-    cannot be met at natural speed."""
+    cannot be met at natural speed. Cached on the database per filter and mask (it is an
+    O(frames) percentile, asked for by every pair that ends best effort or off its speed)."""
+    cache: dict[tuple[object, ...], float] | None = getattr(db, "_fastest_cache", None)
+    if cache is None:
+        cache = {}
+        db._fastest_cache = cache  # type: ignore[attr-defined]
+    key = _fastest_key(labels, allowed)
+    hit = cache.get(key)
+    if hit is not None:
+        return hit
     mask = np.ones(db.num_frames, bool) if allowed is None else np.asarray(allowed, bool).copy()
     if labels:
         clips = clip_mask(db.clip_labels, db.label_values(), labels)
         mask &= clips[np.asarray(db.clip_ids)]
     v = _root_speeds(db)[mask]
-    return float(np.percentile(v, FASTEST_PERCENTILE)) if v.size else 0.0
+    fastest = float(np.percentile(v, FASTEST_PERCENTILE)) if v.size else 0.0
+    if len(cache) >= _FASTEST_CACHE_SIZE:
+        cache.pop(next(iter(cache)))  # the oldest: a bounded cache, not an LRU
+    cache[key] = fastest
+    return fastest
 
 
 def alignment(
@@ -393,8 +452,7 @@ def search_pair(
     the pace between the keys. So a long gap grows deep trees that meet in time too, instead
     of shallow ones that meet in space at a fraction of the duration.
     """
-    nxt, prv = _contact_change_tables(db)
-    _root_speeds(db)
+    _change_positions(db)
     # The budget counts the search itself, not the database's one-time tables above.
     t_start = time.perf_counter()
     rng = rng or np.random.default_rng(0)
@@ -408,8 +466,6 @@ def search_pair(
         params=params,
         labels=labels,
         allowed=allowed,
-        next_change=nxt,
-        prev_change=prv,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=pace,
         stop_event=stop_event,
@@ -573,7 +629,7 @@ def _grow(
     a segment). Raises :class:`_Stopped` when the stop event is set."""
     stop = ctx.stop_event
     room = np.iinfo(np.int64).max if room is None else room
-    db, params, nxt, prv = ctx.db, ctx.params, ctx.next_change, ctx.prev_change
+    db, params = ctx.db, ctx.params
     roles = db.roles
     fj = list(roles.feature_joints)
     gpos = db.global_positions
@@ -586,11 +642,10 @@ def _grow(
     )
     # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
     # leaf, skipping neighbours a few frames from one already taken (same motion).
-    speed = _root_speeds(db)
-    leaf_v = np.array([ctx.pace if n == 0 else speed[tree.frame[n]] for n in leaves])
-    score = nb_d * ctx.unit + params.speed_weight * np.abs(
-        speed[np.maximum(nb_f, 0)] - leaf_v[:, None]
-    )
+    leaf_frame = np.array([0 if n == 0 else tree.frame[n] for n in leaves], np.int64)
+    leaf_v = np.where(np.asarray(leaves) == 0, ctx.pace, _speeds_at(db, leaf_frame))
+    nb_v = _speeds_at(db, np.maximum(nb_f, 0).ravel()).reshape(nb_f.shape)
+    score = nb_d * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[:, None])
     score = np.where(nb_f >= 0, score, np.inf)
     rank = np.argsort(score, axis=1, kind="stable")
     nb_f = np.take_along_axis(nb_f, rank, axis=1)
@@ -626,11 +681,11 @@ def _grow(
     leaf_arr = np.asarray(leaf_of, dtype=np.int64)
     clip_start = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
     if tree.forward:
-        end = np.maximum(nxt[f], f + params.min_segment)
+        end = np.maximum(_next_change(db, f), f + params.min_segment)
         end = np.minimum(np.minimum(end, f + params.max_segment), f + db.frames_to_end[f])
         first, length = f + 1, end - f
     else:
-        start = np.minimum(prv[f], f - params.min_segment)
+        start = np.minimum(_prev_change(db, f), f - params.min_segment)
         start = np.maximum(np.maximum(start, f - params.max_segment), clip_start)
         first, length = start, f - start
     keep = length > 0

@@ -531,8 +531,9 @@ class _Worker:
         self.job: Job | None = None
         self.killed = False
         self.base_anon_bytes = 0  # private memory once ready: what a job's use is measured from
-        self.base_rss_bytes = 0  # all resident memory once ready (shared libraries, index pages)
+        self.base_rss_bytes = 0  # resident memory once ready, the index map's pages excluded
         self.idle_since = 0.0
+        self.idle_checked = False  # its memory was looked at in this idle spell
         self.jobs = 0  # jobs this process finished (benchmarks tell workers apart by it)
         self.warmup_ms = 0.0  # the warm-up synthesis before Ready, milliseconds
         self.ready_at: float | None = None  # time.monotonic() of its Ready
@@ -570,7 +571,7 @@ class _Worker:
                 self.warmup_ms = msg.warmup_ms
                 self.ready_at = time.monotonic()
                 self.base_anon_bytes = msg.base_anon_bytes or anon_rss_bytes(msg.pid) or 0
-                self.base_rss_bytes = anon_rss_bytes(msg.pid, "VmRSS:") or 0
+                self.base_rss_bytes = own_rss_bytes(msg.pid, self.pool.index_path) or 0
                 self.ready.set()
                 self.pool._release(self)
                 continue
@@ -649,6 +650,31 @@ def anon_rss_bytes(pid: int | None, entry: str = "RssAnon:") -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
+
+def own_rss_bytes(pid: int | None, shared_path: str) -> int | None:
+    """Resident memory of process ``pid`` without the pages of its maps of ``shared_path``
+    (the index file): heap, stacks, and the libraries it loaded count; the index's pages,
+    shared by every worker through the page cache and dropped by the kernel under pressure,
+    do not (with a 10 M-frame index a few queries map in more of them than --recycle-mb).
+    From ``/proc/PID/smaps``; None if it cannot be read."""
+    if pid is None:
+        return None
+    shared = os.path.realpath(shared_path)
+    total = 0
+    in_shared = False
+    try:
+        with open(f"/proc/{pid}/smaps") as f:
+            for line in f:
+                if line[0] in "0123456789abcdef":  # a mapping's header: "start-end perms ..."
+                    parts = line.rstrip("\n").split(None, 5)
+                    path = parts[5].removesuffix(" (deleted)") if len(parts) > 5 else ""
+                    in_shared = path == shared
+                elif line.startswith("Rss:") and not in_shared:
+                    total += int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return total
 
 
 class PoolStats(TypedDict):
@@ -799,22 +825,27 @@ class WorkerPool:
         if not self._closing:
             with self._cond:
                 w.idle_since = time.monotonic()
+                w.idle_checked = False
                 self._idle.append(w)
                 self._cond.notify_all()
 
     def _recycle_idle(self) -> None:
-        # A worker idle for RECYCLE_IDLE_S whose resident memory (the shared libraries and
-        # index pages its jobs pulled in, e.g. USD's) stays recycle_bytes over its start:
-        # replaced by a fresh process while nobody needs it, so memory returns after a busy
-        # spell without restarting workers while they are in demand.
+        # A worker idle for RECYCLE_IDLE_S whose own resident memory (heap and the shared
+        # libraries its jobs pulled in, e.g. USD's; not the index map's pages, which every
+        # worker shares and the kernel can drop) stays recycle_bytes over its start: replaced
+        # by a fresh process while nobody needs it, so memory returns after a busy spell
+        # without restarting workers while they are in demand. An idle worker does not grow,
+        # so it is looked at once per idle spell (reading smaps costs a few milliseconds).
         now = time.monotonic()
         if self.recycle_bytes is None or self._closing or now - self._last_idle_check < 0.5:
             return
         self._last_idle_check = now
         with self._cond:
-            idle = [w for w in self._idle if now - w.idle_since >= RECYCLE_IDLE_S]
+            idle = [w for w in self._idle
+                    if not w.idle_checked and now - w.idle_since >= RECYCLE_IDLE_S]
         for w in idle:
-            rss = anon_rss_bytes(w.pid, "VmRSS:")
+            w.idle_checked = True
+            rss = own_rss_bytes(w.pid, self.index_path)
             if rss is None or rss - w.base_rss_bytes <= self.recycle_bytes:
                 continue
             with self._cond:
