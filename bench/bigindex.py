@@ -338,10 +338,10 @@ def serve_and_compare(small: Path, big: Path, requests: int, keys: int, gap: flo
     del small_db
     options = SynthesisOptions(seed=0)
     res: dict[str, Any] = {"requests": len(reqs)}
-    # No idle recycling: it compares a worker's VmRSS with its start, and the index pages a
-    # big index's queries map in (shared page cache, not the worker's memory) exceed the
-    # default 64 MiB within a few requests, so workers were replaced every few seconds.
-    lim = Limits(recycle_mb=0)
+    # The server's default limits, idle recycling included: it measures a worker's own
+    # memory without the index map's pages (which a big index's queries map in by the
+    # hundreds of MiB), so a worker is replaced only if its heap grew.
+    lim = Limits()
     with _running_server(small, workers=2, limits=lim) as rs_small, \
             _running_server(big, workers=2, limits=lim) as rs_big, \
             DmgClient(f"127.0.0.1:{rs_small.port}") as cs, \
@@ -359,6 +359,8 @@ def serve_and_compare(small: Path, big: Path, requests: int, keys: int, gap: flo
             seen["small"] |= workers_of(small)
             seen["big"] |= workers_of(big)
         mem_after = {"small": memory_of(small), "big": memory_of(big)}
+        res["recycled"] = {n: rs.pool.stats()["recycled"] if rs.pool else 0
+                           for n, rs in (("small", rs_small), ("big", rs_big))}
     res["pairs"] = lat
     res["memory"] = {n: {p: (mem_ready[n].get(p), m) for p, m in mem_after[n].items()}
                      for n in ("small", "big")}
@@ -421,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
                        for k in ("Rss", "Pss", "USS", "Anonymous")]
                 print(f"  {name:<6} {pid:>7} " + " ".join(f"{x:>13}" for x in row))
         print(f"  worker processes seen (2 per server unless one was replaced): "
-              f"{s['workers_seen']}")
+              f"{s['workers_seen']}; recycled for their memory: {s['recycled']}")
         med = {k: statistics.median(v) for k, v in s["pairs"].items()}
         print(f"  per-pair latency median: dataset 2 {med['small'] * 1e3:.1f} ms, big "
               f"{med['big'] * 1e3:.1f} ms ({len(s['pairs']['big'])} pairs each): "

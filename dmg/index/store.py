@@ -186,14 +186,20 @@ class ClipStore:
         )
         self._name_to_clip = {n: i for i, n in enumerate(self.clip_names)}
         self._label_values: dict[str, list[str]] | None = None
-        # Frames left in the clip after each frame (0 at a clip's last frame).
-        # int32: 40 MB at 10 M frames rather than 80 (frame counts stay far below 2**31).
-        self.frames_to_end: NDArray[np.int32] = (
-            self.clip_stops.astype(np.int32)[self.clip_ids] - 1
-            - np.arange(self.num_frames, dtype=np.int32)
-        )
 
     # ---- facts -----------------------------------------------------------------------------
+    @property
+    def frames_to_end(self) -> NDArray[np.int64]:
+        """Frames left in the clip after each frame (0 at a clip's last frame): (F,) int64,
+        computed on each access, not kept (80 MB a worker would hold at 10 M frames);
+        :meth:`frames_left` gives it for some frames."""
+        return self.frames_left(np.arange(self.num_frames, dtype=np.int64))
+
+    def frames_left(self, f: NDArray[np.integer]) -> NDArray[np.int64]:
+        """Frames left in the clip after each db frame of ``f`` (any shape; int64)."""
+        f = np.asarray(f, np.int64)
+        return np.asarray(self.clip_stops, np.int64)[np.asarray(self.clip_ids)[f]] - 1 - f
+
     @property
     def num_frames(self) -> int:
         return int(self.features.shape[0])

@@ -682,7 +682,7 @@ def _grow(
     clip_start = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
     if tree.forward:
         end = np.maximum(_next_change(db, f), f + params.min_segment)
-        end = np.minimum(np.minimum(end, f + params.max_segment), f + db.frames_to_end[f])
+        end = np.minimum(np.minimum(end, f + params.max_segment), f + db.frames_left(f))
         first, length = f + 1, end - f
     else:
         start = np.minimum(_prev_change(db, f), f - params.min_segment)
