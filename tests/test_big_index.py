@@ -65,13 +65,15 @@ def test_fastest_speed_is_cached_per_filter_and_mask(db: Database) -> None:
 
 def test_own_memory_leaves_out_the_index_map(small_index) -> None:  # type: ignore[no-untyped-def]
     db = Database.load(small_index)
+    arrays = [db.global_positions, db.local_rotations, db.features]
+    nbytes = sum(a.nbytes for a in arrays)
     before = own_rss_bytes(os.getpid(), str(small_index))
-    touched = float(np.asarray(db.global_positions, np.float64).sum())  # maps its pages in
-    assert np.isfinite(touched)
+    # Reading the arrays maps their pages in (sums: no copies that would grow the heap).
+    assert all(np.isfinite(float(np.asarray(a).sum(dtype=np.float64))) for a in arrays)
     own = own_rss_bytes(os.getpid(), str(small_index))
     rss = anon_rss_bytes(os.getpid(), "VmRSS:")
     assert before is not None and own is not None and rss is not None
-    # The positions' pages are resident and counted by VmRSS, not by the own measure.
-    assert rss - own >= 0.9 * db.global_positions.nbytes
-    assert own - before < 0.5 * db.global_positions.nbytes
+    # The pages are resident and counted by VmRSS, not by the own measure.
+    assert rss - own >= 0.9 * nbytes
+    assert own - before < 0.5 * nbytes
     assert own_rss_bytes(None, str(small_index)) is None

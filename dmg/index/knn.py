@@ -163,7 +163,6 @@ class FeatureIndex:
         if self._stored is not None:
             self._pca = (np.asarray(self._stored["pca_mean"]),
                          np.asarray(self._stored["pca_vecs"]))
-        self._remaining_masks: dict[int, NDArray[np.bool_]] = {}
 
     def tree(self, labels: Mapping[str, Sequence[str]] | None) -> _Tree:
         """The tree of the frames matching ``labels`` and ``frames``, the database frame of
@@ -234,9 +233,8 @@ class FeatureIndex:
         tree, ids = self.tree(labels)
         n = tree.n
         batch = self.to_pca(q.reshape(-1, FEATURE_DIM))
-        ok = self.remaining_mask(min_remaining)
-        if allowed is not None:
-            ok = allowed if ok is None else ok & allowed
+        ok = None if min_remaining == 0 and allowed is None else FrameFilter(
+            self.store, min_remaining, allowed)
         if ok is None:  # every frame qualifies: one query, no filtering
             fetch = min(n, k)
             d, i = tree.query(batch, k=fetch)
@@ -252,21 +250,33 @@ class FeatureIndex:
         shape = q.shape[:-1] + (k,)
         return out_f.reshape(shape), out_d.reshape(shape)
 
-    def remaining_mask(self, min_remaining: int) -> NDArray[np.bool_] | None:
-        """Frames with at least ``min_remaining`` frames after them (before them if negative),
-        cached: the search asks for the same few values on every query."""
-        if min_remaining == 0:
-            return None
-        hit = self._remaining_masks.get(min_remaining)
-        if hit is None:
-            s = self.store
-            if min_remaining > 0:
-                hit = s.frames_to_end >= min_remaining
-            else:
-                since = np.arange(s.num_frames) - s.clip_starts[s.clip_ids]
-                hit = since >= -min_remaining
-            self._remaining_masks[min_remaining] = hit
-        return hit
+
+class FrameFilter:
+    """Which of some frames qualify: at least ``min_remaining`` frames after them in their
+    clip (before them if negative; 0: any) and ``allowed`` ((F,) bool, or None: all).
+    Evaluated on the frames a query returns, not kept as (F,) masks: at 10 M frames each
+    min_remaining value's mask was 10 MB per worker, and ``allowed`` combined with it cost
+    a 10 MB ``&`` per query."""
+
+    def __init__(
+        self, store: ClipStore, min_remaining: int, allowed: NDArray[np.bool_] | None
+    ) -> None:
+        self.store = store
+        self.min_remaining = int(min_remaining)
+        self.allowed = allowed
+
+    def __call__(self, frames: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """``frames`` (any shape, valid db frames) -> bool of the same shape."""
+        s, m = self.store, self.min_remaining
+        if m > 0:
+            ok = s.frames_left(frames) >= m
+        elif m < 0:
+            ok = frames - np.asarray(s.clip_starts)[np.asarray(s.clip_ids)[frames]] >= -m
+        else:
+            ok = np.ones(np.shape(frames), bool)
+        if self.allowed is not None:
+            ok &= self.allowed[frames]
+        return ok
 
 
 def filtered_query(
@@ -274,7 +284,7 @@ def filtered_query(
     ids: NDArray[np.int64] | None,
     batch: NDArray[np.float64],
     k: int,
-    ok: NDArray[np.bool_],
+    ok: FrameFilter,
 ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
     """k nearest frames passing ``ok``: fetch a few more than k, and fetch again (4x
     deeper) for the rows whose neighbourhood was mostly excluded."""
@@ -291,7 +301,7 @@ def filtered_query(
         frames = np.where(valid, i, 0)
         if ids is not None:
             frames = ids[frames]
-        valid &= ok[frames]
+        valid &= ok(frames)
         enough = (valid.sum(axis=1) >= k) | (fetch >= n)
         for row in np.flatnonzero(enough):  # loops over query rows, not frames
             sel = np.flatnonzero(valid[row])[:k]
