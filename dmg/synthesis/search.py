@@ -363,6 +363,7 @@ def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> 
 
 FASTEST_PERCENTILE = 99.0  # the database's "fastest" motion: this percentile of root speed
 _FASTEST_CACHE_SIZE = 64  # label filter x exclusion combinations remembered per database
+_FASTEST_LOCK = threading.Lock()  # in-process servers search from several threads
 
 
 def _fastest_key(
@@ -387,12 +388,13 @@ def fastest_speed_m_s(
     they leave none). A pair whose keys are farther apart than this times the largest warp
     cannot be met at natural speed. Cached on the database per filter and mask (it is an
     O(frames) percentile, asked for by every pair that ends best effort or off its speed)."""
-    cache: dict[tuple[object, ...], float] | None = getattr(db, "_fastest_cache", None)
-    if cache is None:
-        cache = {}
-        db._fastest_cache = cache  # type: ignore[attr-defined]
     key = _fastest_key(labels, allowed)
-    hit = cache.get(key)
+    with _FASTEST_LOCK:
+        cache: dict[tuple[object, ...], float] | None = getattr(db, "_fastest_cache", None)
+        if cache is None:
+            cache = {}
+            db._fastest_cache = cache  # type: ignore[attr-defined]
+        hit = cache.get(key)
     if hit is not None:
         return hit
     mask = np.ones(db.num_frames, bool) if allowed is None else np.asarray(allowed, bool).copy()
@@ -401,9 +403,10 @@ def fastest_speed_m_s(
         mask &= clips[np.asarray(db.clip_ids)]
     v = _root_speeds(db)[mask]
     fastest = float(np.percentile(v, FASTEST_PERCENTILE)) if v.size else 0.0
-    if len(cache) >= _FASTEST_CACHE_SIZE:
-        cache.pop(next(iter(cache)))  # the oldest: a bounded cache, not an LRU
-    cache[key] = fastest
+    with _FASTEST_LOCK:
+        if len(cache) >= _FASTEST_CACHE_SIZE:
+            cache.pop(next(iter(cache)))  # the oldest: a bounded cache, not an LRU
+        cache[key] = fastest
     return fastest
 
 
