@@ -347,8 +347,13 @@ def pair_on_rig(
     if rig is None:
         lrot, root = lrot_db, root_db
     else:
-        s = np.linspace(0.0, 1.0, n_db + 1)
-        fill = rot.slerp(ka.lrot[None], kb.lrot[None], s[:, None])
+        # Joints without a role are slerped from key to key; the transfer ignores the fill
+        # of the others (most of the rig), so only theirs is computed.
+        fill = np.repeat(ka.lrot[None], n_db + 1, axis=0)
+        free = list(rig.from_db.unmapped_target_joints)
+        if free:
+            s = np.linspace(0.0, 1.0, n_db + 1)
+            fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
