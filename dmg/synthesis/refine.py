@@ -9,6 +9,8 @@ Offsets fade in and out around contacts and vanish at keyframes, which stay exac
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
@@ -301,6 +303,28 @@ def two_bone_ik(
     return rot.mul(hip_lrot, rot.mul(r2, r0)), rot.mul(knee_lrot, r1)
 
 
+@functools.lru_cache(maxsize=64)
+def _levels(parents: tuple[int, ...]) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
+    """``[(joints, their parents)]``, one depth of the hierarchy each, from depth 1 down."""
+    depth: list[int] = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    d, par = np.asarray(depth), np.asarray(parents)
+    return [(np.flatnonzero(d == k), par[d == k]) for k in range(1, int(d.max(initial=0)) + 1)]
+
+
+def _positions(grot: NDArray[np.float64], lpos: NDArray[np.float64], parents: NDArray[np.integer]
+               ) -> NDArray[np.float64]:
+    """``(F, J, 3)`` m: the global positions of :func:`dmg.motion.rotations.fk` bit for bit,
+    given its global rotations ``grot (F, J, 4)`` (unchanged by a new root translation)."""
+    gpos = np.array(lpos, np.float64, copy=True)
+    for idx, par in _levels(tuple(int(p) for p in parents)):
+        gpos[:, idx] = rot.rotate(grot[:, par], lpos[:, idx]) + gpos[:, par]
+    return gpos
+
+
 def clean_foot_skate(
     skel: Skeleton,
     roles: JointRoles,
@@ -357,7 +381,8 @@ def clean_foot_skate(
         drop = ndimage.maximum_filter1d(drop, size=2 * RAMP_FRAMES + 1)
         drop = ndimage.gaussian_filter1d(drop, sigma=RAMP_FRAMES / 2.0) * key_w
         root[:, 1] -= drop
-        grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        # A root translation leaves the global rotations as they were: positions only.
+        gpos = _positions(grot, skel.local_positions(root), skel.parents)
     for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
         parent = skel.parents[hip]
         ankle_g = grot[:, ankle].copy()
