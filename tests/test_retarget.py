@@ -14,6 +14,8 @@ from dmg.index import Database
 from dmg.motion import rotations as rot
 from dmg.motion.retarget import (
     Retargeter,
+    _chain_position,
+    _global_rotations,
     hand_twists,
     hinge_axes,
     stance_from_rest,
@@ -21,6 +23,7 @@ from dmg.motion.retarget import (
 )
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.skeleton import Motion
+from dmg.synthesis import refine
 from dmg.synthesis.rig import database_stance
 from tests import rigzoo
 
@@ -45,6 +48,24 @@ def test_identity(shared_data: Path, dtype: type) -> None:
                              m.local_rotations)
     err = np.abs(_gpos(m, lrot, root) - m.global_positions()).max()
     assert err < (1e-4 if dtype == np.float32 else EXACT_M)
+
+
+@pytest.mark.parametrize("rig", ["cmu", "ue_root", "twist", "small_cm_zup"])
+def test_partial_fk_is_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
+    """The transfer's rotation-only FK and pelvis chain, and the foot clean-up's
+    positions-only FK after lowering the root, give the full FK's values exactly (they
+    are there for speed; the rig's output must not change)."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    sk = m.skeleton
+    lrot = np.asarray(m.local_rotations[:61], np.float64)
+    lpos = sk.local_positions(np.asarray(m.root_positions[:61], np.float64))
+    grot, gpos = rot.fk(lrot, lpos, sk.parents)
+    assert np.array_equal(_global_rotations(lrot, sk.parents), grot)
+    pelvis = find_joint_map(sk).pelvis
+    assert np.array_equal(_chain_position(grot, lpos, sk.parents, pelvis), gpos[:, pelvis])
+    lpos[:, sk.root, 1] -= 0.03  # the clean-up lowers the root: rotations stay
+    assert np.array_equal(refine._positions(grot, lpos, sk.parents),
+                          rot.fk(lrot, lpos, sk.parents)[1])
 
 
 @pytest.mark.parametrize("rig", [r for r in rigzoo.RIGS if not r.startswith("fps")])
