@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import itertools
 import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -54,8 +55,14 @@ _Z = np.array([0.0, 0.0, 1.0])
 _EPS = 1e-6
 
 
+def _norm(v: NDArray[np.float64]) -> float:
+    """Length of a 3-vector: ``np.linalg.norm(v)`` bit for bit (it is ``sqrt(v.dot(v))``
+    there too) without its checks, which cost most of a rig's alignment otherwise."""
+    return math.sqrt(v.dot(v))
+
+
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    n = float(np.linalg.norm(v))
+    n = _norm(v)
     return v / n if n > _EPS else np.zeros(3)
 
 
@@ -82,7 +89,9 @@ def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.flo
     x = _unit(aim)
     z = _unit(_cross3(x, sec))
     y = _cross3(z, x)
-    return np.stack([x, y, z], axis=1)
+    out = np.empty((3, 3))
+    out[:, 0], out[:, 1], out[:, 2] = x, y, z
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -128,8 +137,8 @@ def hinge_axes(
             v = v[np.linalg.norm(v, axis=-1) > HINGE_MIN_RAD]
             if len(v):
                 m = v.mean(axis=0)
-                if np.linalg.norm(m) > 1e-6:
-                    out[f"{name}_{s}"] = m / np.linalg.norm(m)
+                if _norm(m) > 1e-6:
+                    out[f"{name}_{s}"] = m / _norm(m)
     return out
 
 
@@ -151,9 +160,9 @@ def hand_twists(
                           ("head", jm.head, below_head)):
         assert hand is not None and fore is not None
         a = p[hand] - p[fore]
-        if np.linalg.norm(a) < _EPS or q.shape[0] == 0:
+        if _norm(a) < _EPS or q.shape[0] == 0:
             continue
-        a = a / np.linalg.norm(a)
+        a = a / _norm(a)
         h = q[:, hand]
         tw = 2.0 * np.arctan2(h[:, 1:] @ a, h[:, 0])
         out[s] = float(np.arctan2(np.mean(np.sin(tw)), np.mean(np.cos(tw))))
@@ -265,7 +274,7 @@ def _canonical_alignment(
 
     def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
         for v in vs:
-            if np.linalg.norm(v) > _EPS:
+            if _norm(v) > _EPS:
                 return _unit(v)
         return _unit(vs[-1])
 
@@ -306,7 +315,7 @@ def _canonical_alignment(
                for w, c in (sec, *body))
         for sec_r, sec_c in itertools.chain(pairs, ref):
             # A body direction nearly along the bone cannot fix its twist: try the next one.
-            if np.linalg.norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and np.linalg.norm(
+            if _norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and _norm(
                 _cross3(aim_c, sec_c)
             ) > 0.2:
                 mats[j] = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
