@@ -68,6 +68,24 @@ def test_partial_fk_is_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
                           rot.fk(lrot, lpos, sk.parents)[1])
 
 
+def test_both_legs_in_one_ik_batch_are_each_leg_alone(shared_data: Path) -> None:
+    """The foot clean-up solves both legs in one batch: bit for bit each leg's own solve."""
+    m = rigzoo.cmu_source(shared_data)
+    sk, r = m.skeleton, find_joint_map(m.skeleton).joint_roles()
+    lrot = np.asarray(m.local_rotations[:61], np.float64)
+    grot, gpos = rot.fk(lrot, sk.local_positions(np.asarray(m.root_positions[:61])), sk.parents)
+    legs = [(r.left_upleg, r.left_knee, r.left_foot), (r.right_upleg, r.right_knee, r.right_foot)]
+    shift = np.linspace(0.0, 0.08, 61)[:, None] * np.array([1.0, -0.5, 0.3])
+    alone = [refine.two_bone_ik(grot[:, sk.parents[h]], gpos[:, h], gpos[:, k], gpos[:, a],
+                                gpos[:, a] + shift, lrot[:, h], lrot[:, k]) for h, k, a in legs]
+    h, k, a = (np.array(x) for x in zip(*legs, strict=True))
+    both = refine.two_bone_ik(grot[:, sk.parents[h]], gpos[:, h], gpos[:, k], gpos[:, a],
+                              gpos[:, a] + shift[:, None], lrot[:, h], lrot[:, k])
+    for i, (hip_l, knee_l) in enumerate(alone):
+        assert np.array_equal(both[0][:, i], hip_l) and np.array_equal(both[1][:, i], knee_l)
+    assert not np.allclose(both[0], lrot[:, h])  # the targets moved: the solve did something
+
+
 @pytest.mark.parametrize("rig", [r for r in rigzoo.RIGS if not r.startswith("fps")])
 def test_round_trip_through_zoo(shared_data: Path, rig: str) -> None:
     """CMU -> rig -> CMU reproduces the motion (joints without roles carried as given)."""

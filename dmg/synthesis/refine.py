@@ -225,7 +225,8 @@ def _hinge_axes(
     a_gr: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
     c: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """World bend axes ``(F, 3)`` of a knee: the bend-plane normal ``(c - a) x (b - a)``
+    """World bend axes ``(F, 3)`` (or ``(F, L, 3)`` for L legs at once) of a knee: the
+    bend-plane normal ``(c - a) x (b - a)``
     averaged in the thigh's frame over the frames (weighted by its squared length, so the
     bent frames decide), then carried by the thigh. A knee is a hinge fixed in the thigh, so
     the axis is the same there every frame; measured per frame it is noise on a nearly
@@ -235,15 +236,18 @@ def _hinge_axes(
     n = np.cross(c - a, b - a)
     local = rot.inv_rotate(a_gr, n)
     w = np.sum(n * n, axis=-1, keepdims=True)
-    axis = np.sum(local * w, axis=0)
-    thigh = np.mean(rot.inv_rotate(a_gr, b - a), axis=0)
-    thigh /= max(float(np.linalg.norm(thigh)), 1e-12)
-    axis -= thigh * float(axis @ thigh)  # a hinge is perpendicular to its bone
-    if np.linalg.norm(axis) < 1e-9:
-        e = np.eye(3)[int(np.argmin(np.abs(thigh)))]
-        axis = np.cross(thigh, e)
-    axis = axis / np.linalg.norm(axis)
-    return rot.rotate(a_gr, np.broadcast_to(axis, a.shape))
+    sums = np.sum(local * w, axis=0)
+    thighs = np.mean(rot.inv_rotate(a_gr, b - a), axis=0)
+    axes = np.empty_like(sums)
+    for i in np.ndindex(sums.shape[:-1]):  # per leg of a batch ``(F, L, 3)``: a few
+        axis, thigh = sums[i].copy(), thighs[i].copy()
+        thigh /= max(float(np.linalg.norm(thigh)), 1e-12)
+        axis -= thigh * float(axis @ thigh)  # a hinge is perpendicular to its bone
+        if np.linalg.norm(axis) < 1e-9:
+            e = np.eye(3)[int(np.argmin(np.abs(thigh)))]
+            axis = np.cross(thigh, e)
+        axes[i] = axis / np.linalg.norm(axis)
+    return rot.rotate(a_gr, np.broadcast_to(axes, a.shape))
 
 
 def two_bone_ik(
@@ -256,7 +260,8 @@ def two_bone_ik(
     knee_lrot: NDArray[np.float64],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """New local rotations ``(F, 4)`` of hip and knee putting the ankle on ``target (F, 3)``
-    (or as near as :func:`soft_reach` allows).
+    (or as near as :func:`soft_reach` allows). Also batched over legs: ``(F, L, ...)``
+    inputs give ``(F, L, 4)``, each leg exactly as alone.
 
     Analytic, after Holden's two-joint IK: bend the knee in its hinge plane
     (:func:`_hinge_axes`), then swing the hip so the chain points at the target. The knee
@@ -383,23 +388,26 @@ def clean_foot_skate(
         root[:, 1] -= drop
         # A root translation leaves the global rotations as they were: positions only.
         gpos = _positions(grot, skel.local_positions(root), skel.parents)
-    for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
-        parent = skel.parents[hip]
-        ankle_g = grot[:, ankle].copy()
-        hip_l, knee_l = two_bone_ik(
-            grot[:, parent],
-            gpos[:, hip],
-            gpos[:, knee],
-            gpos[:, ankle],
-            tgt,
-            lrot[:, hip],
-            lrot[:, knee],
-        )
-        lrot[:, hip] = hip_l
-        lrot[:, knee] = knee_l
-        # Keep the ankle's world orientation, so the foot stays flat on the floor.
-        knee_g = rot.mul(rot.mul(grot[:, parent], hip_l), knee_l)
-        lrot[:, ankle] = rot.inv_mul(knee_g, ankle_g)
+    # Both legs in one batch (the solve is per frame and leg; numpy's per-call overhead is
+    # most of its cost on a pair's frames). The legs' chains are disjoint, so each solve
+    # sees the pose the other leg's leaves.
+    hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
+    parents = skel.parents[hips]
+    ankle_g = grot[:, ankles]
+    hip_l, knee_l = two_bone_ik(
+        grot[:, parents],
+        gpos[:, hips],
+        gpos[:, knees],
+        gpos[:, ankles],
+        np.stack(targets, axis=1),
+        lrot[:, hips],
+        lrot[:, knees],
+    )
+    lrot[:, hips] = hip_l
+    lrot[:, knees] = knee_l
+    # Keep the ankle's world orientation, so the foot stays flat on the floor.
+    knee_g = rot.mul(rot.mul(grot[:, parents], hip_l), knee_l)
+    lrot[:, ankles] = rot.inv_mul(knee_g, ankle_g)
     # Offsets are zero at keys, but the IK's clamps leave ~1e-7 rad; keys must be bit-exact.
     lrot[keys], root[keys] = key_lrot, key_root
     return lrot, root
