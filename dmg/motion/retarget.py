@@ -433,6 +433,16 @@ class Retargeter:
                     assert src is not None
                     recipe[tj] = (src, src, 0.0)
         self._recipe = recipe
+        # Joints without a role whose global rotation a joint with one needs (between it and
+        # its mapped parent, e.g. CMU's hip joints); the others (fingers, twist leaves) keep
+        # their fill as local rotation, their global one is never used.
+        needed: set[int] = set()
+        for j in recipe:
+            p = int(target.parents[j])
+            while p >= 0 and p not in recipe and p not in needed:
+                needed.add(p)
+                p = int(target.parents[p])
+        self._bridges = sorted(needed)
         self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
         # The target's motion root must carry the pelvis (be it or above it).
         if target.root != tm.pelvis and target.root not in _ancestors_of(target, tm.pelvis):
@@ -500,9 +510,7 @@ class Retargeter:
         grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
         # Joints without a role hang from their parents with their fill rotation: parents
         # first (topological order), one joint at a time (they are few).
-        is_mapped = np.zeros(tgt.num_joints, bool)
-        is_mapped[mapped] = True
-        for j in np.flatnonzero(~is_mapped):
+        for j in self._bridges:
             p = int(tgt.parents[j])
             grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
         out = np.array(fill, dtype=np.float64, copy=True)
