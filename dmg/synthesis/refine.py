@@ -10,6 +10,7 @@ Offsets fade in and out around contacts and vanish at keyframes, which stay exac
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -135,8 +136,9 @@ def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
 
 def fade_frames(offset_m: float, fps: float) -> int:
     """Frames over which an offset of ``offset_m`` metres fades (see FADE_ACCEL_M_S2)."""
-    t = float(np.sqrt(6.0 * abs(offset_m) / FADE_ACCEL_M_S2))
-    return int(np.clip(np.ceil(t * fps), RAMP_FRAMES, max(RAMP_FRAMES, MAX_FADE_S * fps)))
+    # Scalars: math, not numpy (called per contact run's edge, numpy's overhead dominated).
+    t = math.sqrt(6.0 * abs(offset_m) / FADE_ACCEL_M_S2)
+    return int(min(max(math.ceil(t * fps), RAMP_FRAMES), max(RAMP_FRAMES, MAX_FADE_S * fps)))
 
 
 def _fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDArray[np.float64]:
