@@ -228,13 +228,12 @@ def _hinge_axes(
     c: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """World bend axes ``(F, 3)`` (or ``(F, L, 3)`` for L legs at once) of a knee: the
-    bend-plane normal ``(c - a) x (b - a)``
-    averaged in the thigh's frame over the frames (weighted by its squared length, so the
-    bent frames decide), then carried by the thigh. A knee is a hinge fixed in the thigh, so
-    the axis is the same there every frame; measured per frame it is noise on a nearly
-    straight leg, and an IK that bends a straight knee about noise swings the knee from side
-    to side each frame. A leg straight throughout bends about the thigh's axis most
-    perpendicular to the thigh bone."""
+    bend-plane normal ``(c - a) x (b - a)`` averaged in the thigh's frame over the frames
+    (weighted by its squared length, so the bent frames decide), then carried by the thigh.
+    A knee is a hinge fixed in the thigh, so the axis is the same there every frame;
+    measured per frame it is noise on a nearly straight leg, and an IK that bends a straight
+    knee about noise swings the knee from side to side each frame. A leg straight
+    throughout bends about the thigh's axis most perpendicular to the thigh bone."""
     n = np.cross(c - a, b - a)
     local = rot.inv_rotate(a_gr, n)
     w = np.sum(n * n, axis=-1, keepdims=True)
