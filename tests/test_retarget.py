@@ -14,6 +14,8 @@ from dmg.index import Database
 from dmg.motion import rotations as rot
 from dmg.motion.retarget import (
     Retargeter,
+    _alignment_matrices,
+    _canonical_alignment,
     _chain_position,
     _global_rotations,
     hand_twists,
@@ -66,6 +68,19 @@ def test_partial_fk_is_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
     lpos[:, sk.root, 1] -= 0.03  # the clean-up lowers the root: rotations stay
     assert np.array_equal(refine._positions(grot, lpos, sk.parents),
                           rot.fk(lrot, lpos, sk.parents)[1])
+
+
+@pytest.mark.parametrize("rig", ["cmu", "apose", "twist", "biped"])
+def test_cached_part_of_the_alignment_is_the_full_alignment(shared_data: Path, rig: str) -> None:
+    """A keys' rig's alignment reuses its hinge- and twist-free joints across requests:
+    bit for bit the full computation, for keys of other hinges and twists each time."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    jm = find_joint_map(m.skeleton)
+    for sl in (slice(0, 2), slice(60, 63), slice(0, 240, 12)):
+        st = with_hinges(stance_from_rest(m.skeleton, jm), jm, m.local_rotations[sl], m.skeleton)
+        assert st.hinges and st.hand_twist_rad
+        full = rot.from_matrix(_alignment_matrices(m.skeleton, jm, st))
+        assert np.array_equal(_canonical_alignment(m.skeleton, jm, st), full)
 
 
 def test_both_legs_in_one_ik_batch_are_each_leg_alone(shared_data: Path) -> None:

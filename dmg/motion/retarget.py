@@ -260,17 +260,53 @@ def canonical_alignment(
     return out
 
 
+# (rest offsets, parents, root, map, foot pitch) -> the alignment matrices ``(J, 3, 3)`` of a
+# rig standing in its rest (no reference pose) without hinges and twists: a keys' rig gets
+# its hinges and twists from each request's keys, the rest of its alignment does not change.
+_UNHINGED: dict[tuple[bytes, JointMap, float], NDArray[np.float64]] = {}
+
+
 def _canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance
 ) -> NDArray[np.float64]:
     """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
     onto the canonical T pose's (identity for joints without a role); the feet's canonical
-    aim is pitched down by ``stance.foot_pitch_rad``."""
+    aim is pitched down by ``stance.foot_pitch_rad``. For a rig standing in its rest, the
+    joints that do not depend on the hinges and twists come from :data:`_UNHINGED` (the
+    same values: each joint's alignment depends on its own inputs only)."""
+    if stance.reference is not None:
+        return rot.from_matrix(_alignment_matrices(skeleton, jm, stance))
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    base = _UNHINGED.get(key)
+    if base is None:
+        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
+        if len(_UNHINGED) >= _ALIGNED_SIZE:
+            _UNHINGED.pop(next(iter(_UNHINGED)))
+        _UNHINGED[key] = base
+    only = {jm.head}
+    for s in SIDES:
+        arm = jm.arm(s)
+        only.update(a for a in arm if a != jm.side("clavicle", s))
+        only.update(int(j) for j in (jm.side("thigh", s), jm.side("shin", s)) if j is not None)
+    return rot.from_matrix(_alignment_matrices(skeleton, jm, stance, base, only))
+
+
+def _alignment_matrices(
+    skeleton: Skeleton, jm: JointMap, stance: Stance,
+    base: NDArray[np.float64] | None = None, only: set[int] | None = None,
+) -> NDArray[np.float64]:
+    """The rotation matrices ``(J, 3, 3)`` of :func:`_canonical_alignment`; given ``base``
+    and ``only``, the joints in ``only`` computed, the others taken from ``base``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = _rest_positions(skeleton)
     # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
     # overhead is most of the cost of a rig's alignment otherwise).
-    mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+    if base is None:
+        mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+    else:
+        mats = base.copy()
 
     def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
         for v in vs:
@@ -307,6 +343,8 @@ def _canonical_alignment(
     def align(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
               sec: tuple[NDArray[np.float64], NDArray[np.float64]],
               hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
+        if only is not None and j not in only:
+            return
         aim_r = _unit(aim_r)
         # (direction in the bone's rest frame, its canonical direction): the hinge first;
         # a generator, as the first pair nearly always does.
@@ -329,7 +367,7 @@ def _canonical_alignment(
         align(j, nxt, _Y, (shoulders_w, _X))
     head_aim = first_nonzero(p[jm.head] - p[torso[-2]], up)
     align(jm.head, head_aim, _Y, (shoulders_w, _X))
-    if "head" in stance.hand_twist_rad:  # as the hands' below
+    if "head" in stance.hand_twist_rad and (only is None or jm.head in only):  # as the hands
         mats[jm.head] = mats[jm.head] @ rot.to_matrix(
             rot.from_axis_angle(head_aim, stance.hand_twist_rad["head"]))
     for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
@@ -349,7 +387,7 @@ def _canonical_alignment(
         hand_aim = first_nonzero(p[hand] - p[fore], sign * shoulders)
         align(hand, hand_aim, sign * _X, (fwd_w, _Z), elbow)
         tw = stance.hand_twist_rad.get(s)
-        if tw is not None:
+        if tw is not None and (only is None or hand in only):
             # The rig's usual hand twist counts as canonical (C <- C T(tw), T about the
             # bone in the rest frame), so one rig's usual hand maps onto the other's.
             mats[hand] = mats[hand] @ rot.to_matrix(rot.from_axis_angle(hand_aim, tw))
@@ -363,7 +401,7 @@ def _canonical_alignment(
             align(toe, toe_dir, flat_toe, (hips_w, _X))
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
-    return rot.from_matrix(mats)
+    return mats
 
 
 def _chain_recipe(
