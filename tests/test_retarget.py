@@ -14,6 +14,10 @@ from dmg.index import Database
 from dmg.motion import rotations as rot
 from dmg.motion.retarget import (
     Retargeter,
+    _alignment_matrices,
+    _canonical_alignment,
+    _chain_position,
+    _global_rotations,
     hand_twists,
     hinge_axes,
     stance_from_rest,
@@ -21,6 +25,7 @@ from dmg.motion.retarget import (
 )
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.skeleton import Motion
+from dmg.synthesis import refine
 from dmg.synthesis.rig import database_stance
 from tests import rigzoo
 
@@ -45,6 +50,55 @@ def test_identity(shared_data: Path, dtype: type) -> None:
                              m.local_rotations)
     err = np.abs(_gpos(m, lrot, root) - m.global_positions()).max()
     assert err < (1e-4 if dtype == np.float32 else EXACT_M)
+
+
+@pytest.mark.parametrize("rig", ["cmu", "ue_root", "twist", "small_cm_zup"])
+def test_partial_fk_is_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
+    """The transfer's rotation-only FK and pelvis chain, and the foot clean-up's
+    positions-only FK after lowering the root, give the full FK's values exactly (they
+    are there for speed; the rig's output must not change)."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    sk = m.skeleton
+    lrot = np.asarray(m.local_rotations[:61], np.float64)
+    lpos = sk.local_positions(np.asarray(m.root_positions[:61], np.float64))
+    grot, gpos = rot.fk(lrot, lpos, sk.parents)
+    assert np.array_equal(_global_rotations(lrot, sk.parents), grot)
+    pelvis = find_joint_map(sk).pelvis
+    assert np.array_equal(_chain_position(grot, lpos, sk.parents, pelvis), gpos[:, pelvis])
+    lpos[:, sk.root, 1] -= 0.03  # the clean-up lowers the root: rotations stay
+    assert np.array_equal(refine._positions(grot, lpos, sk.parents),
+                          rot.fk(lrot, lpos, sk.parents)[1])
+
+
+@pytest.mark.parametrize("rig", ["cmu", "apose", "twist", "biped"])
+def test_cached_part_of_the_alignment_is_the_full_alignment(shared_data: Path, rig: str) -> None:
+    """A keys' rig's alignment reuses its hinge- and twist-free joints across requests:
+    bit for bit the full computation, for keys of other hinges and twists each time."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    jm = find_joint_map(m.skeleton)
+    for sl in (slice(0, 2), slice(60, 63), slice(0, 240, 12)):
+        st = with_hinges(stance_from_rest(m.skeleton, jm), jm, m.local_rotations[sl], m.skeleton)
+        assert st.hinges and st.hand_twist_rad
+        full = rot.from_matrix(_alignment_matrices(m.skeleton, jm, st))
+        assert np.array_equal(_canonical_alignment(m.skeleton, jm, st), full)
+
+
+def test_both_legs_in_one_ik_batch_are_each_leg_alone(shared_data: Path) -> None:
+    """The foot clean-up solves both legs in one batch: bit for bit each leg's own solve."""
+    m = rigzoo.cmu_source(shared_data)
+    sk, r = m.skeleton, find_joint_map(m.skeleton).joint_roles()
+    lrot = np.asarray(m.local_rotations[:61], np.float64)
+    grot, gpos = rot.fk(lrot, sk.local_positions(np.asarray(m.root_positions[:61])), sk.parents)
+    legs = [(r.left_upleg, r.left_knee, r.left_foot), (r.right_upleg, r.right_knee, r.right_foot)]
+    shift = np.linspace(0.0, 0.08, 61)[:, None] * np.array([1.0, -0.5, 0.3])
+    alone = [refine.two_bone_ik(grot[:, sk.parents[h]], gpos[:, h], gpos[:, k], gpos[:, a],
+                                gpos[:, a] + shift, lrot[:, h], lrot[:, k]) for h, k, a in legs]
+    h, k, a = (np.array(x) for x in zip(*legs, strict=True))
+    both = refine.two_bone_ik(grot[:, sk.parents[h]], gpos[:, h], gpos[:, k], gpos[:, a],
+                              gpos[:, a] + shift[:, None], lrot[:, h], lrot[:, k])
+    for i, (hip_l, knee_l) in enumerate(alone):
+        assert np.array_equal(both[0][:, i], hip_l) and np.array_equal(both[1][:, i], knee_l)
+    assert not np.allclose(both[0], lrot[:, h])  # the targets moved: the solve did something
 
 
 @pytest.mark.parametrize("rig", [r for r in rigzoo.RIGS if not r.startswith("fps")])

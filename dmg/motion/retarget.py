@@ -33,8 +33,10 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -53,8 +55,14 @@ _Z = np.array([0.0, 0.0, 1.0])
 _EPS = 1e-6
 
 
+def _norm(v: NDArray[np.float64]) -> float:
+    """Length of a 3-vector: ``np.linalg.norm(v)`` bit for bit (it is ``sqrt(v.dot(v))``
+    there too) without its checks, which cost most of a rig's alignment otherwise."""
+    return math.sqrt(v.dot(v))
+
+
 def _unit(v: NDArray[np.float64]) -> NDArray[np.float64]:
-    n = float(np.linalg.norm(v))
+    n = _norm(v)
     return v / n if n > _EPS else np.zeros(3)
 
 
@@ -81,7 +89,9 @@ def _frame(aim: NDArray[np.float64], sec: NDArray[np.float64]) -> NDArray[np.flo
     x = _unit(aim)
     z = _unit(_cross3(x, sec))
     y = _cross3(z, x)
-    return np.stack([x, y, z], axis=1)
+    out = np.empty((3, 3))
+    out[:, 0], out[:, 1], out[:, 2] = x, y, z
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,8 +137,8 @@ def hinge_axes(
             v = v[np.linalg.norm(v, axis=-1) > HINGE_MIN_RAD]
             if len(v):
                 m = v.mean(axis=0)
-                if np.linalg.norm(m) > 1e-6:
-                    out[f"{name}_{s}"] = m / np.linalg.norm(m)
+                if _norm(m) > 1e-6:
+                    out[f"{name}_{s}"] = m / _norm(m)
     return out
 
 
@@ -150,9 +160,9 @@ def hand_twists(
                           ("head", jm.head, below_head)):
         assert hand is not None and fore is not None
         a = p[hand] - p[fore]
-        if np.linalg.norm(a) < _EPS or q.shape[0] == 0:
+        if _norm(a) < _EPS or q.shape[0] == 0:
             continue
-        a = a / np.linalg.norm(a)
+        a = a / _norm(a)
         h = q[:, hand]
         tw = 2.0 * np.arctan2(h[:, 1:] @ a, h[:, 0])
         out[s] = float(np.arctan2(np.mean(np.sin(tw)), np.mean(np.cos(tw))))
@@ -250,21 +260,57 @@ def canonical_alignment(
     return out
 
 
+# (rest offsets, parents, root, map, foot pitch) -> the alignment matrices ``(J, 3, 3)`` of a
+# rig standing in its rest (no reference pose) without hinges and twists: a keys' rig gets
+# its hinges and twists from each request's keys, the rest of its alignment does not change.
+_UNHINGED: dict[tuple[bytes, JointMap, float], NDArray[np.float64]] = {}
+
+
 def _canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance
 ) -> NDArray[np.float64]:
     """``(J, 4)`` float64: per joint with a role, the world rotation taking its rest frame
     onto the canonical T pose's (identity for joints without a role); the feet's canonical
-    aim is pitched down by ``stance.foot_pitch_rad``."""
+    aim is pitched down by ``stance.foot_pitch_rad``. For a rig standing in its rest, the
+    joints that do not depend on the hinges and twists come from :data:`_UNHINGED` (the
+    same values: each joint's alignment depends on its own inputs only)."""
+    if stance.reference is not None:
+        return rot.from_matrix(_alignment_matrices(skeleton, jm, stance))
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    base = _UNHINGED.get(key)
+    if base is None:
+        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
+        if len(_UNHINGED) >= _ALIGNED_SIZE:
+            _UNHINGED.pop(next(iter(_UNHINGED)))
+        _UNHINGED[key] = base
+    only = {jm.head}
+    for s in SIDES:
+        arm = jm.arm(s)
+        only.update(a for a in arm if a != jm.side("clavicle", s))
+        only.update(int(j) for j in (jm.side("thigh", s), jm.side("shin", s)) if j is not None)
+    return rot.from_matrix(_alignment_matrices(skeleton, jm, stance, base, only))
+
+
+def _alignment_matrices(
+    skeleton: Skeleton, jm: JointMap, stance: Stance,
+    base: NDArray[np.float64] | None = None, only: set[int] | None = None,
+) -> NDArray[np.float64]:
+    """The rotation matrices ``(J, 3, 3)`` of :func:`_canonical_alignment`; given ``base``
+    and ``only``, the joints in ``only`` computed, the others taken from ``base``."""
     flat_toe = np.array([0.0, -np.sin(stance.foot_pitch_rad), np.cos(stance.foot_pitch_rad)])
     p = _rest_positions(skeleton)
     # Rotation matrices, converted to quaternions in one call at the end (scipy's per-call
     # overhead is most of the cost of a rig's alignment otherwise).
-    mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+    if base is None:
+        mats = np.broadcast_to(np.eye(3), (skeleton.num_joints, 3, 3)).copy()
+    else:
+        mats = base.copy()
 
     def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
         for v in vs:
-            if np.linalg.norm(v) > _EPS:
+            if _norm(v) > _EPS:
                 return _unit(v)
         return _unit(vs[-1])
 
@@ -297,6 +343,8 @@ def _canonical_alignment(
     def align(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
               sec: tuple[NDArray[np.float64], NDArray[np.float64]],
               hinge: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None) -> None:
+        if only is not None and j not in only:
+            return
         aim_r = _unit(aim_r)
         # (direction in the bone's rest frame, its canonical direction): the hinge first;
         # a generator, as the first pair nearly always does.
@@ -305,7 +353,7 @@ def _canonical_alignment(
                for w, c in (sec, *body))
         for sec_r, sec_c in itertools.chain(pairs, ref):
             # A body direction nearly along the bone cannot fix its twist: try the next one.
-            if np.linalg.norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and np.linalg.norm(
+            if _norm(_cross3(aim_r, _unit(sec_r))) > 0.2 and _norm(
                 _cross3(aim_c, sec_c)
             ) > 0.2:
                 mats[j] = _frame(aim_c, sec_c) @ _frame(aim_r, sec_r).T
@@ -319,7 +367,7 @@ def _canonical_alignment(
         align(j, nxt, _Y, (shoulders_w, _X))
     head_aim = first_nonzero(p[jm.head] - p[torso[-2]], up)
     align(jm.head, head_aim, _Y, (shoulders_w, _X))
-    if "head" in stance.hand_twist_rad:  # as the hands' below
+    if "head" in stance.hand_twist_rad and (only is None or jm.head in only):  # as the hands
         mats[jm.head] = mats[jm.head] @ rot.to_matrix(
             rot.from_axis_angle(head_aim, stance.hand_twist_rad["head"]))
     for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
@@ -339,7 +387,7 @@ def _canonical_alignment(
         hand_aim = first_nonzero(p[hand] - p[fore], sign * shoulders)
         align(hand, hand_aim, sign * _X, (fwd_w, _Z), elbow)
         tw = stance.hand_twist_rad.get(s)
-        if tw is not None:
+        if tw is not None and (only is None or hand in only):
             # The rig's usual hand twist counts as canonical (C <- C T(tw), T about the
             # bone in the rest frame), so one rig's usual hand maps onto the other's.
             mats[hand] = mats[hand] @ rot.to_matrix(rot.from_axis_angle(hand_aim, tw))
@@ -353,7 +401,7 @@ def _canonical_alignment(
             align(toe, toe_dir, flat_toe, (hips_w, _X))
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
-    return rot.from_matrix(mats)
+    return mats
 
 
 def _chain_recipe(
@@ -423,6 +471,16 @@ class Retargeter:
                     assert src is not None
                     recipe[tj] = (src, src, 0.0)
         self._recipe = recipe
+        # Joints without a role whose global rotation a joint with one needs (between it and
+        # its mapped parent, e.g. CMU's hip joints); the others (fingers, twist leaves) keep
+        # their fill as local rotation, their global one is never used.
+        needed: set[int] = set()
+        for j in recipe:
+            p = int(target.parents[j])
+            while p >= 0 and p not in recipe and p not in needed:
+                needed.add(p)
+                p = int(target.parents[p])
+        self._bridges = sorted(needed)
         self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
         # The target's motion root must carry the pelvis (be it or above it).
         if target.root != tm.pelvis and target.root not in _ancestors_of(target, tm.pelvis):
@@ -465,7 +523,7 @@ class Retargeter:
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
         src, tgt = self.source, self.target
-        grot_s, gpos_s = rot.fk(lrot_s, src.local_positions(root_s), src.parents)
+        grot_s = _global_rotations(lrot_s, src.parents)
         # Every mapped target joint's global rotation at once: its source delta (slerped
         # along shared chains) times its alignment.
         srcs = np.asarray(self._sources)
@@ -490,9 +548,7 @@ class Retargeter:
         grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
         # Joints without a role hang from their parents with their fill rotation: parents
         # first (topological order), one joint at a time (they are few).
-        is_mapped = np.zeros(tgt.num_joints, bool)
-        is_mapped[mapped] = True
-        for j in np.flatnonzero(~is_mapped):
+        for j in self._bridges:
             p = int(tgt.parents[j])
             grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
         out = np.array(fill, dtype=np.float64, copy=True)
@@ -504,7 +560,8 @@ class Retargeter:
         out = rot.normalize(out)
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
-        want = self.root_scale * gpos_s[:, self.source_map.pelvis]
+        want = self.root_scale * _chain_position(
+            grot_s, src.local_positions(root_s), src.parents, self.source_map.pelvis)
         # FK along the chain from the top joint to the pelvis only, root translation 0.
         chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
         g_rot = rot.identity((F,))
@@ -521,6 +578,49 @@ class Retargeter:
         shift = want - g_pos
         root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
         return out, root_t
+
+
+@functools.lru_cache(maxsize=64)
+def _levels(parents: tuple[int, ...]) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
+    """``[(joints, their parents)]`` one depth of the hierarchy each, from depth 1 down."""
+    depth: list[int] = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    d, par = np.asarray(depth), np.asarray(parents)
+    return [(np.flatnonzero(d == k), par[d == k]) for k in range(1, int(d.max(initial=0)) + 1)]
+
+
+def _global_rotations(lrot: NDArray[np.float64], parents: NDArray[np.integer]
+                      ) -> NDArray[np.float64]:
+    """``(F, J, 4)``: the global rotations of :func:`dmg.motion.rotations.fk` bit for bit,
+    without its positions (a transfer needs one joint's position: half the FK's products)."""
+    grot = np.array(lrot, np.float64, copy=True)
+    for idx, par in _levels(tuple(int(p) for p in parents)):
+        grot[:, idx] = rot.mul(grot[:, par], lrot[:, idx])
+    return grot
+
+
+def _chain_position(grot: NDArray[np.float64], lpos: NDArray[np.float64],
+                    parents: NDArray[np.integer], j: int) -> NDArray[np.float64]:
+    """``(F, 3)`` m: joint ``j``'s global position as :func:`dmg.motion.rotations.fk` gives it
+    (bit for bit), from the global rotations ``grot (F, J, 4)`` along its ancestors only."""
+    chain = [j, *_ancestor_chain(tuple(int(p) for p in parents), j)][::-1]
+    pos = lpos[:, chain[0]]
+    for a, b in zip(chain[:-1], chain[1:], strict=False):
+        pos = rot.rotate(grot[:, a], lpos[:, b]) + pos
+    return pos
+
+
+@functools.lru_cache(maxsize=256)
+def _ancestor_chain(parents: tuple[int, ...], j: int) -> tuple[int, ...]:
+    out = []
+    p = parents[j]
+    while p >= 0:
+        out.append(p)
+        p = parents[p]
+    return tuple(out)
 
 
 def _ancestors_of(skeleton: Skeleton, j: int) -> list[int]:
