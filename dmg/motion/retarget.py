@@ -580,24 +580,12 @@ class Retargeter:
         return out, root_t
 
 
-@functools.lru_cache(maxsize=64)
-def _levels(parents: tuple[int, ...]) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
-    """``[(joints, their parents)]`` one depth of the hierarchy each, from depth 1 down."""
-    depth: list[int] = []
-    for j, p in enumerate(parents):
-        if p >= j:
-            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
-        depth.append(0 if p < 0 else depth[p] + 1)
-    d, par = np.asarray(depth), np.asarray(parents)
-    return [(np.flatnonzero(d == k), par[d == k]) for k in range(1, int(d.max(initial=0)) + 1)]
-
-
 def _global_rotations(lrot: NDArray[np.float64], parents: NDArray[np.integer]
                       ) -> NDArray[np.float64]:
     """``(F, J, 4)``: the global rotations of :func:`dmg.motion.rotations.fk` bit for bit,
     without its positions (a transfer needs one joint's position: half the FK's products)."""
     grot = np.array(lrot, np.float64, copy=True)
-    for idx, par in _levels(tuple(int(p) for p in parents)):
+    for idx, par in rot.hierarchy_levels(tuple(int(p) for p in parents)):
         grot[:, idx] = rot.mul(grot[:, par], lrot[:, idx])
     return grot
 

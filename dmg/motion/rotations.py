@@ -320,6 +320,20 @@ def from_yaw(angle: ArrayLike, up: int = 1) -> Array:
     return from_axis_angle(axis, angle)
 
 
+@functools.lru_cache(maxsize=64)
+def hierarchy_levels(parents: tuple[int, ...]) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
+    """``[(joints, their parents)]``, one depth of the hierarchy each, from depth 1 down: a
+    parents-first pass over joints (FK) runs one vectorized step per depth. Cached per
+    hierarchy (``parents`` as a tuple)."""
+    depth: list[int] = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    d, par = np.asarray(depth), np.asarray(parents)
+    return [(np.flatnonzero(d == k), par[d == k]) for k in range(1, int(d.max(initial=0)) + 1)]
+
+
 def fk(
     local_rotations: ArrayLike,
     local_positions: ArrayLike,

@@ -9,7 +9,6 @@ Offsets fade in and out around contacts and vanish at keyframes, which stay exac
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
@@ -309,24 +308,12 @@ def two_bone_ik(
     return rot.mul(hip_lrot, rot.mul(r2, r0)), rot.mul(knee_lrot, r1)
 
 
-@functools.lru_cache(maxsize=64)
-def _levels(parents: tuple[int, ...]) -> list[tuple[NDArray[np.int64], NDArray[np.int64]]]:
-    """``[(joints, their parents)]``, one depth of the hierarchy each, from depth 1 down."""
-    depth: list[int] = []
-    for j, p in enumerate(parents):
-        if p >= j:
-            raise ValueError(f"parents must precede their children: joint {j} has parent {p}")
-        depth.append(0 if p < 0 else depth[p] + 1)
-    d, par = np.asarray(depth), np.asarray(parents)
-    return [(np.flatnonzero(d == k), par[d == k]) for k in range(1, int(d.max(initial=0)) + 1)]
-
-
 def _positions(grot: NDArray[np.float64], lpos: NDArray[np.float64], parents: NDArray[np.integer]
                ) -> NDArray[np.float64]:
     """``(F, J, 3)`` m: the global positions of :func:`dmg.motion.rotations.fk` bit for bit,
     given its global rotations ``grot (F, J, 4)`` (unchanged by a new root translation)."""
     gpos = np.array(lpos, np.float64, copy=True)
-    for idx, par in _levels(tuple(int(p) for p in parents)):
+    for idx, par in rot.hierarchy_levels(tuple(int(p) for p in parents)):
         gpos[:, idx] = rot.rotate(grot[:, par], lpos[:, idx]) + gpos[:, par]
     return gpos
 
