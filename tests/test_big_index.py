@@ -30,7 +30,8 @@ def _tables_as_before(db: Database) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_contact_changes_on_demand_equal_the_tables(db: Database) -> None:
-    nxt, prv = search._contact_change_tables(db)
+    f = np.arange(db.num_frames, dtype=np.int64)
+    nxt, prv = search._next_change(db, f), search._prev_change(db, f)  # every frame, on demand
     old_nxt, old_prv = _tables_as_before(db)
     assert np.array_equal(nxt, old_nxt) and np.array_equal(prv, old_prv)
     # The worker keeps the change positions only: a fraction of the frames.

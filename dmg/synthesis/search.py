@@ -312,13 +312,6 @@ def _prev_change(db: Database, f: NDArray[np.int64]) -> NDArray[np.int64]:
     return np.maximum(prv, starts).astype(np.int64)
 
 
-def _contact_change_tables(db: Database) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Per db frame: :func:`_next_change` and :func:`_prev_change` of every frame, two (F,)
-    int64 tables. Not cached (tests and tools; the search uses the functions)."""
-    f = np.arange(db.num_frames, dtype=np.int64)
-    return _next_change(db, f), _prev_change(db, f)
-
-
 def _speeds_at(db: Database, f: NDArray[np.int64]) -> NDArray[np.float64]:
     """Horizontal root speed (m/s) at db frames ``f`` (n,): the forward difference within
     the clip (the backward one at a clip's last frame; 0 for a one-frame clip). Computed
