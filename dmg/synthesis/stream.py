@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -177,6 +177,14 @@ def _key_velocity(db: Database, plan: _Plan, k: _Key) -> Step | None:
     ratio = plan.leg_out / np.asarray(db.leg_lengths)[np.asarray(db.skeleton_ids[nbs])]
     v = rot.rotate(turn, v) * ratio[:, None]
     return w.mean(axis=0), v.mean(axis=0)
+
+
+def _key_step(db: Database, plan: _Plan, i: int) -> Step | None:
+    """Key ``i``'s :func:`_key_velocity`, computed once per request (a key is shared by two
+    pairs; its step is a function of the key alone, so caching it keeps pairs independent)."""
+    if i not in plan.key_steps:
+        plan.key_steps[i] = _key_velocity(db, plan, plan.keys[i])
+    return plan.key_steps[i]
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,6 +425,8 @@ class _Plan:
     allowed: NDArray[np.bool_] | None
     seed: int
     budget_ms: float | None = None  # per pair; None: default_budget_ms(gap)
+    # Each key's step (:func:`_key_velocity`) once computed: both pairs at a key use it.
+    key_steps: dict[int, Step | None] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -568,8 +578,8 @@ def _finish_pair(
     lrot_w, root_w, src = time_warp(rot.unroll(path.lrot, axis=0), path.root, n + 1)
     con_w = path.contacts[np.clip(np.round(src).astype(np.int64), 0, m)]
     # Both pairs at a key pass it with the key's own velocity: no step there between them.
-    lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_velocity(db, plan, ka),
-                                         _key_velocity(db, plan, kb))
+    lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_step(db, plan, i),
+                                         _key_step(db, plan, i + 1))
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
     lrot_w = rot.normalize(lrot_w)
