@@ -258,6 +258,7 @@ def two_bone_ik(
     target: NDArray[np.float64],
     hip_lrot: NDArray[np.float64],
     knee_lrot: NDArray[np.float64],
+    softness: NDArray[np.float64] | float = 1.0,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """New local rotations ``(F, 4)`` of hip and knee putting the ankle on ``target (F, 3)``
     (or as near as :func:`soft_reach` allows). Also batched over legs: ``(F, L, ...)``
@@ -268,6 +269,12 @@ def two_bone_ik(
     bends by the change of the soft-reach solution between the leg's own extension and the
     target's, so a frame whose target is its own ankle keeps its pose exactly, and the knee
     angle is a smooth function of the target (no bent-to-straight snap at full reach).
+
+    softness: ``(F,)`` / ``(F, L)`` or a scalar in [0, 1], how much of the soft reach is used
+    (the knee angle is blended between the soft and the exact solution). A leg in the soft
+    zone is bent a little even when its target is its own ankle; at 0 the exact solution
+    keeps it as it is. The foot clean-up passes its key ramps, so a key (whose pose is
+    restored exactly) and the frames beside it are solved alike.
     """
     a, b, c, t = hip, knee, ankle, target
     lab = np.linalg.norm(b - a, axis=-1)
@@ -289,6 +296,9 @@ def two_bone_ik(
     ac_ab_0 = angle(c - a, b - a)
     lat = np.maximum(np.linalg.norm(t - a, axis=-1), np.abs(lab - lcb) + 1e-6)
     ba_bc_1 = _knee_angle(soft_reach(lat, full), lab, lcb)
+    if not np.all(np.equal(softness, 1.0)):
+        w = np.asarray(softness, np.float64)
+        ba_bc_1 = w * ba_bc_1 + (1.0 - w) * _knee_angle(np.minimum(lat, full), lab, lcb)
     # The hip angle of the bent chain, by its geometry (smooth through a straight leg,
     # unlike the law of cosines on the chain length).
     ac_ab_1 = np.arctan2(lcb * np.sin(ba_bc_1), lab - lcb * np.cos(ba_bc_1))
@@ -361,11 +371,15 @@ def clean_foot_skate(
             off = off + (smooth - off) * key_w[:, None]
         off = off * _key_weights(F, keys[~mask[keys]])[:, None]
         targets.append(gpos[:, ankle] + off)
-    # Lower the root where a target is out of the leg's reach (smoothly, never at keys).
+    # Lower the root where a target is out of the leg's reach (smoothly, never at keys). A leg
+    # reaches its own ankle whatever its extension: a straight standing leg with its target
+    # on its ankle needs no drop (dropped by millimetres, the exact solve bends a straight
+    # knee by degrees, and at a key, where nothing may move, it snaps back straight).
     drop = np.zeros(F)
     for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
-        reach = 0.995 * (
-            np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle]))
+        reach = np.maximum(0.995 * (
+            np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle])),
+            np.linalg.norm(gpos[:, ankle] - gpos[:, hip], axis=-1))
         d = tgt - gpos[:, hip]
         horiz2 = d[:, 0] ** 2 + d[:, 2] ** 2
         need = np.sqrt(np.maximum(reach**2 - horiz2, 0.0))  # largest allowed vertical span
@@ -390,6 +404,7 @@ def clean_foot_skate(
         np.stack(targets, axis=1),
         lrot[:, hips],
         lrot[:, knees],
+        key_w[:, None],  # exact solves at keys, soft ones from RAMP_FRAMES away
     )
     lrot[:, hips] = hip_l
     lrot[:, knees] = knee_l
