@@ -49,6 +49,13 @@ PIN_SMOOTH_S = 0.015
 # from rest instead of jumping to the path's speed in one frame; held back a little longer,
 # it also slides less.
 RELEASE_S = 0.1
+# The root is lowered where a pinned ankle's target lies beyond this fraction of the leg
+# (or beyond the leg's own extension, if that is more). Near full reach the exact knee angle
+# changes as the square root of the missing length, so a pinned foot held back at toe-off
+# (the leg stretched behind, its natural flexion starting) turns the knee fast: held-out 2-s
+# snap frames 47 at 0.995 (the soft zone's start), 42 at 0.99, 40 at 0.98; MPJPE 4.037,
+# 4.042, 4.056 cm (main 4.044); foot skate unchanged (4.55).
+DROP_REACH = 0.99
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -377,7 +384,7 @@ def clean_foot_skate(
     # knee by degrees, and at a key, where nothing may move, it snaps back straight).
     drop = np.zeros(F)
     for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
-        reach = np.maximum(0.995 * (
+        reach = np.maximum(DROP_REACH * (
             np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle])),
             np.linalg.norm(gpos[:, ankle] - gpos[:, hip], axis=-1))
         d = tgt - gpos[:, hip]
