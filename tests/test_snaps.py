@@ -21,6 +21,7 @@ from dmg.synthesis.refine import (
     RAMP_FRAMES,
     SOFT_REACH_FRACTION,
     _fade,
+    clean_foot_skate,
     fade_frames,
     two_bone_ik,
 )
@@ -316,6 +317,33 @@ def test_a_pin_lets_go_without_a_velocity_step() -> None:
     assert np.max(np.abs(np.diff(step[10:]))) < 0.8 * 0.02
     assert abs(out[-1, 0]) < 1e-3 and np.all(np.abs(out[12:, 0]) < 0.3)
     np.testing.assert_array_equal(out[:12], off[:12])  # the run itself stays pinned
+
+
+def test_a_straight_standing_leg_stays_still_through_a_key(db: Database, walks) -> None:  # type: ignore[no-untyped-def]
+    # A pose held still, both feet in contact, a key in the middle: every pin target is its
+    # own ankle, so nothing needs correcting. Its left leg is straight, as a standing leg is
+    # in the data: lowering the root by millimetres (a target "beyond 99.5% of the leg") or
+    # the soft reach bends such a knee by degrees, while the key keeps its pose: a one-frame
+    # straight knee, a snap of ~45 m/s^2 at every key of standing clips.
+    _, m = walks
+    skel, roles = m.skeleton, db.roles
+    g = m.global_positions()
+    hip, knee, ankle = roles.left_upleg, roles.left_knee, roles.left_foot
+    full = np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle])
+    f = int(np.argmax(np.linalg.norm(g[:, ankle] - g[:, hip], axis=-1)))
+    assert np.linalg.norm(g[f, ankle] - g[f, hip]) > 0.999 * full
+    n = 61
+    lrot = np.repeat(np.asarray(m.local_rotations[f : f + 1], np.float64), n, axis=0)
+    root = np.repeat(np.asarray(m.root_positions[f : f + 1], np.float64), n, axis=0)
+    out_rot, out_root = clean_foot_skate(skel, roles, lrot, root, np.ones((n, 4), bool),
+                                         [0, 30, 60], m.fps)
+    np.testing.assert_allclose(out_root, root, atol=1e-9)  # no drop: nothing out of reach
+    _, g_out = rot.fk(out_rot, skel.local_positions(out_root), skel.parents)
+    acc = snaps.joint_accelerations(g_out, m.fps)
+    # Away from keys the soft reach may still bend the straight knee a little; it comes in
+    # over the key ramps, a few m/s^2, not a one-frame jump.
+    assert acc[:, knee].max() < 8.0, acc[25:36, knee].round(1)
+    np.testing.assert_allclose(g_out[:, ankle], g[[f] * n, ankle], atol=SOFT_REACH_FRACTION * full)
 
 
 @pytest.fixture(scope="module")
