@@ -19,6 +19,9 @@ from dmg.motion import rotations as rot
 from dmg.motion.curves import smoothstep
 
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
+# Frames over which a splice cross-fades from the previous piece's own continuation in its
+# clip into the next piece (transition blending: the velocity turns over these frames).
+TRANSITION_FRAMES = 10
 
 # Frames on each side of a connection over which half of the two trees' residual difference
 # is spread. The matched windows are short (often 1-2 frames), and a cross-fade that short
@@ -37,6 +40,11 @@ class Piece:
     frames: NDArray[np.int64]  # (n,) db frames, -1 for keys
     anchor_lrot: NDArray[np.float64] | None = None  # (J, 4)
     anchor_root: NDArray[np.float64] | None = None  # (3,)
+    # The database frames that continue the piece on the side the next piece is spliced to
+    # (after its last frame for a T_out piece, before its first for a T_in one; time order),
+    # placed like it: (L, J, 4), (L, 3), L <= TRANSITION_FRAMES, fewer at a clip's end.
+    follow_lrot: NDArray[np.float64] | None = None
+    follow_root: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.lrot.shape[0])
@@ -89,32 +97,58 @@ def apply_offset(
     return rot.mul(q, piece_lrot), piece_root + weights[:, None] * droot[None]
 
 
-def splice_forward(
-    pieces: list[Piece], first_lrot: NDArray[np.float64], first_root: NDArray[np.float64]
-) -> None:
-    """Fix each piece's start to continue the (already fixed) frame before it, in place."""
+def _splice(pieces: list[Piece], first_lrot: NDArray[np.float64],
+            first_root: NDArray[np.float64], backward: bool) -> None:
+    """:func:`splice_forward`, or on time-reversed frames :func:`splice_backward`."""
+    def rev(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+        return None if a is None else (a[::-1] if backward else a)
+
     prev_lrot, prev_root = first_lrot, first_root
-    for p in pieces:
+    cont: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+    for p in (reversed(pieces) if backward else pieces):
         if len(p) == 0:
             continue
         assert p.anchor_lrot is not None and p.anchor_root is not None
+        lrot, root = rev(p.lrot), rev(p.root)
+        assert lrot is not None and root is not None
+        raw_lrot, raw_root = lrot[-1], root[-1]
         drot, droot = pose_offset(prev_lrot, prev_root, p.anchor_lrot, p.anchor_root)
-        p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p)))
-        prev_lrot, prev_root = p.lrot[-1], p.root[-1]
+        lrot, root = apply_offset(lrot, root, drot, droot, decay(len(p)))
+        if cont is not None:
+            # Transition blending: matched on pose only, the piece's first steps are the
+            # database's, not those the motion arrives with (a velocity step at the splice:
+            # a one-frame snap). Cross-fade from the previous piece's own continuation in its
+            # clip into this piece, so the velocity turns from one to the other over frames.
+            n = min(len(p), cont[0].shape[0])
+            if n:
+                w = smoothstep((np.arange(n) + 1.0) / (n + 1.0))
+                lrot[:n] = rot.slerp(cont[0][:n], lrot[:n], w[:, None])
+                root[:n] = cont[1][:n] + w[:, None] * (root[:n] - cont[1][:n])
+        cont = None
+        f_lrot, f_root = rev(p.follow_lrot), rev(p.follow_root)
+        if f_lrot is not None and f_root is not None and f_lrot.shape[0]:
+            # The continuation carries the offset the piece ends with.
+            e_rot, e_root = pose_offset(lrot[-1], root[-1], raw_lrot, raw_root)
+            cont = apply_offset(f_lrot, f_root, e_rot, e_root, np.ones(f_lrot.shape[0]))
+        prev_lrot, prev_root = lrot[-1], root[-1]
+        p.lrot, p.root = (lrot[::-1].copy(), root[::-1].copy()) if backward else (lrot, root)
+
+
+def splice_forward(
+    pieces: list[Piece], first_lrot: NDArray[np.float64], first_root: NDArray[np.float64]
+) -> None:
+    """Fix each piece's start to continue the (already fixed) frame before it, in place: the
+    pose offset decays over :data:`SPLICE_FRAMES`; where the piece before has
+    ``follow`` frames, the piece's first frames are cross-faded from them (the velocity
+    turns from the previous piece's to this one's over frames, not in one)."""
+    _splice(pieces, first_lrot, first_root, backward=False)
 
 
 def splice_backward(
     pieces: list[Piece], last_lrot: NDArray[np.float64], last_root: NDArray[np.float64]
 ) -> None:
     """Mirror of :func:`splice_forward`: pieces are in time order, fixed from the end."""
-    next_lrot, next_root = last_lrot, last_root
-    for p in reversed(pieces):
-        if len(p) == 0:
-            continue
-        assert p.anchor_lrot is not None and p.anchor_root is not None
-        drot, droot = pose_offset(next_lrot, next_root, p.anchor_lrot, p.anchor_root)
-        p.lrot, p.root = apply_offset(p.lrot, p.root, drot, droot, decay(len(p))[::-1].copy())
-        next_lrot, next_root = p.lrot[0], p.root[0]
+    _splice(pieces, last_lrot, last_root, backward=True)
 
 
 def ramp_up(n: int, tail: int, length: int) -> NDArray[np.float64]:

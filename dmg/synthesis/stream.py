@@ -33,6 +33,7 @@ from dmg.motion.curves import smoothstep
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.blend import (
+    TRANSITION_FRAMES,
     Piece,
     apply_offset,
     blend_window,
@@ -235,17 +236,32 @@ def _chain_pieces(
     """Pieces along T_out from the key to ``out_node`` (its segment cut after ``out_until``)
     and along T_in from ``in_node`` (its segment starting at ``in_from``) to the key."""
     ot, it = res.out_tree, res.in_tree
+    clip_of = np.asarray(db.clip_ids)
     outs = []
     for n in reversed(ot.chain(out_node)):
         stop = ot.seg_stop[n] if (n != out_node or out_until is None) else out_until + 1
-        frames = np.arange(ot.seg_start[n], stop)
-        outs.append(_piece(db, frames, ot.theta[n], ot.shift[n], ot.anchor[n], leg_out))
+        # The frames after the piece in its clip: the next piece cross-fades from them.
+        more = min(stop + TRANSITION_FRAMES, int(db.clip_stops[clip_of[stop - 1]]))
+        frames = np.arange(ot.seg_start[n], more)
+        p = _piece(db, frames, ot.theta[n], ot.shift[n], ot.anchor[n], leg_out)
+        outs.append(_follow(p, stop - ot.seg_start[n], after=True))
     ins = []
     for n in it.chain(in_node):
         start = it.seg_start[n] if (n != in_node or in_from is None) else in_from
-        frames = np.arange(start, it.seg_stop[n])
-        ins.append(_piece(db, frames, it.theta[n], it.shift[n], it.anchor[n], leg_out))
+        less = max(start - TRANSITION_FRAMES, int(db.clip_starts[clip_of[start]]))
+        frames = np.arange(less, it.seg_stop[n])
+        p = _piece(db, frames, it.theta[n], it.shift[n], it.anchor[n], leg_out)
+        ins.append(_follow(p, start - less, after=False))
     return outs, ins
+
+
+def _follow(p: Piece, cut: int, after: bool) -> Piece:
+    """``p`` split at ``cut`` into the piece and its ``follow`` frames (the last frames
+    when ``after``, else the first)."""
+    body, extra = (slice(0, cut), slice(cut, None)) if after else (slice(cut, None), slice(0, cut))
+    return Piece(lrot=p.lrot[body], root=p.root[body], contacts=p.contacts[body],
+                 frames=p.frames[body], anchor_lrot=p.anchor_lrot, anchor_root=p.anchor_root,
+                 follow_lrot=p.lrot[extra], follow_root=p.root[extra])
 
 
 def _key_contacts(k: _Key, db: Database, beside: NDArray[np.bool_]) -> NDArray[np.bool_]:
