@@ -202,6 +202,39 @@ def blend_window(
     return lrot, root
 
 
+def blend_connection(
+    o: Piece, i: Piece, window: int,
+    o_after: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+    i_before: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+    extra: int = TRANSITION_FRAMES // 2,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The frames of ``o`` then ``i`` joined at a connection, ``(len(o) + len(i) - window,
+    J, 4)`` and ``(..., 3)``: ``o``'s last ``window`` frames, matched with ``i``'s first,
+    cross-faded (:func:`blend_window`). The matched window is often 1-2 frames, and a
+    cross-fade that short turns the two sides' velocity difference (a walk meeting a run)
+    into a one-frame snap; with ``o_after`` (the database frames after ``o``'s end, placed
+    like it) and ``i_before`` (those before ``i``'s start) the fade also takes up to
+    ``extra`` frames on either side, each side played on in its own clip."""
+    w = window
+    m = min(extra, len(o) - w, len(i) - w)
+    if o_after is None or i_before is None:
+        m = 0
+    else:
+        m = max(0, min(m, o_after[0].shape[0], i_before[0].shape[0]))
+    o_lrot, o_root = o.lrot[len(o) - w - m :], o.root[len(o) - w - m :]
+    i_lrot, i_root = i.lrot[: w + m], i.root[: w + m]
+    if m:
+        assert o_after is not None and i_before is not None
+        o_lrot = np.concatenate([o_lrot, o_after[0][:m]])
+        o_root = np.concatenate([o_root, o_after[1][:m]])
+        i_lrot = np.concatenate([i_before[0][-m:], i_lrot])
+        i_root = np.concatenate([i_before[1][-m:], i_root])
+    b_lrot, b_root = blend_window(o_lrot, o_root, i_lrot, i_root)
+    lrot = np.concatenate([o.lrot[: len(o) - w - m], b_lrot, i.lrot[w + m :]])
+    root = np.concatenate([o.root[: len(o) - w - m], b_root, i.root[w + m :]])
+    return lrot, root
+
+
 def time_warp(
     lrot: NDArray[np.float64],
     root: NDArray[np.float64],

@@ -36,7 +36,7 @@ from dmg.synthesis.blend import (
     TRANSITION_FRAMES,
     Piece,
     apply_offset,
-    blend_window,
+    blend_connection,
     join_pieces,
     meet_key_velocities,
     pose_offset,
@@ -335,15 +335,29 @@ def _assemble(
         outs, ins = _chain_pieces(
             db, res, leg_out, c.out_node, c.in_node, c.out_frame + c.window - 1, c.in_frame
         )
+        last, first = outs[-1], ins[0]
+        raw = (last.lrot[-1:].copy(), last.root[-1:].copy(), first.lrot[:1].copy(),
+               first.root[:1].copy()) if len(last) and len(first) else None
         splice_forward(outs, ka.lrot, ka.root)
         splice_backward(ins, kb.lrot, kb.root)
         o = join_pieces(outs, db.num_joints)
         i = join_pieces(ins, db.num_joints)
         w = c.window
         spread_connection(o, i, w)
-        b_lrot, b_root = blend_window(o.lrot[-w:], o.root[-w:], i.lrot[:w], i.root[:w])
-        lrot = np.concatenate([ka.lrot[None], o.lrot[:-w], b_lrot, i.lrot[w:], kb.lrot[None]])
-        root = np.concatenate([ka.root[None], o.root[:-w], b_root, i.root[w:], kb.root[None]])
+        o_after = i_before = None
+        if raw is not None and last.follow_lrot is not None and first.follow_lrot is not None:
+            # Each side's own continuation in its clip, carrying the offset that side ends
+            # (or starts) with after the splices and the spread.
+            assert last.follow_root is not None and first.follow_root is not None
+            e = pose_offset(o.lrot[-1], o.root[-1], raw[0][0], raw[1][0])
+            o_after = apply_offset(last.follow_lrot, last.follow_root, *e,
+                                   np.ones(last.follow_lrot.shape[0]))
+            e = pose_offset(i.lrot[0], i.root[0], raw[2][0], raw[3][0])
+            i_before = apply_offset(first.follow_lrot, first.follow_root, *e,
+                                    np.ones(first.follow_lrot.shape[0]))
+        m_lrot, m_root = blend_connection(o, i, w, o_after, i_before)
+        lrot = np.concatenate([ka.lrot[None], m_lrot, kb.lrot[None]])
+        root = np.concatenate([ka.root[None], m_root, kb.root[None]])
         half = w // 2
         con = np.concatenate(
             [
