@@ -22,6 +22,10 @@ SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
 # Frames over which a splice cross-fades from the previous piece's own continuation in its
 # clip into the next piece (transition blending: the velocity turns over these frames).
 TRANSITION_FRAMES = 10
+# At a connection the cross-fade of the matched window also takes up to this many frames of
+# each side's own continuation (held-out 2-s protocol: 5 frames gave 2 snap frames fewer
+# than 3, for +0.008 cm MPJPE and +0.045 cm/s foot skate).
+CONNECT_EXTRA_FRAMES = 3
 
 # Frames on each side of a connection over which half of the two trees' residual difference
 # is spread. The matched windows are short (often 1-2 frames), and a cross-fade that short
@@ -206,7 +210,7 @@ def blend_connection(
     o: Piece, i: Piece, window: int,
     o_after: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
     i_before: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
-    extra: int = TRANSITION_FRAMES // 2,
+    extra: int = CONNECT_EXTRA_FRAMES,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The frames of ``o`` then ``i`` joined at a connection, ``(len(o) + len(i) - window,
     J, 4)`` and ``(..., 3)``: ``o``'s last ``window`` frames, matched with ``i``'s first,

@@ -30,8 +30,12 @@ RAMP_FRAMES = 5
 FADE_ACCEL_M_S2 = 5.0
 MAX_FADE_S = 0.5
 # Leg lengths per second: the ends of a contact run where the foot moves faster are not pinned
-# (between the contact detection's entry and exit speeds, 0.55 and 1.05).
-PIN_SPEED = 0.8
+# (between the contact detection's entry and exit speeds, 0.55 and 1.05). The heel of a
+# database contact run often lifts at up to ~0.8 leg/s while still labelled down; pinned
+# there, the ankle is held back by centimetres that the leg, stretched behind, lets go at
+# toe-off. 0.75 (was 0.8) after the transition blending: held-out 2 s 22 -> 20 snap frames,
+# MPJPE 4.049 -> 4.047 cm, foot skate 4.555 -> 4.553 (0.7: 20, 4.045, 4.567).
+PIN_SPEED = 0.75
 assert SPEED_ON < PIN_SPEED < SPEED_OFF
 # A pin's offset may be smoothed over this time (Gaussian sigma, s; 0 = off). Where a pin
 # lets go, its offset's velocity steps from the foot's (held still) to the fade's (zero
@@ -49,13 +53,12 @@ PIN_SMOOTH_S = 0.015
 # from rest instead of jumping to the path's speed in one frame; held back a little longer,
 # it also slides less.
 RELEASE_S = 0.1
-# The root is lowered where a pinned ankle's target lies beyond this fraction of the leg
-# (or beyond the leg's own extension, if that is more). Near full reach the exact knee angle
-# changes as the square root of the missing length, so a pinned foot held back at toe-off
-# (the leg stretched behind, its natural flexion starting) turns the knee fast: held-out 2-s
-# snap frames 47 at 0.995 (the soft zone's start), 42 at 0.99, 40 at 0.98; MPJPE 4.037,
-# 4.042, 4.056 cm (main 4.044); foot skate unchanged (4.55).
-DROP_REACH = 0.99
+# The root is lowered where a pinned ankle's target lies beyond this fraction of the leg or
+# beyond the leg's own extension, whichever is more (a leg always reaches its own ankle).
+# Lower values keep the legs further from full reach, where the knee angle changes fastest:
+# 0.99 and 0.98 remove a few more knee snaps at toe-off (held-out 2 s: 47 -> 42 -> 40 before
+# the transition blending) but lower the hips more (MPJPE +0.005 / +0.019 cm).
+DROP_REACH = 0.995
 
 
 def _intervals(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -204,8 +207,10 @@ def _key_weights(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64
 # its speed is unbounded as the leg straightens: a target moving 1 mm near full reach turns
 # the knee by degrees in one frame (the bent-to-straight snap). Softened, the knee turns at
 # most ~0.1 rad per cm of target motion; the price is an ankle up to SOFT_REACH_FRACTION / e
-# of the leg (5 mm for an adult) short of a target at or beyond full reach.
-SOFT_REACH_FRACTION = 0.005
+# of the leg (3 mm for an adult) short of a target at or beyond full reach. 0.01 (was 0.005,
+# now that keys are solved exactly and the soft reach ramps in beside them): held-out 2-s
+# foot skate 4.60 -> 4.56 cm/s with the transition blending, snap frames unchanged.
+SOFT_REACH_FRACTION = 0.01
 
 
 def soft_reach(
