@@ -15,7 +15,7 @@ from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.skeleton import Motion
 from dmg.synthesis import Keyframe, SynthesisOptions, concatenate, synthesize
-from dmg.synthesis.blend import meet_key_velocities
+from dmg.synthesis.blend import Piece, blend_connection, meet_key_velocities, splice_forward
 from dmg.synthesis.keys import load_keys
 from dmg.synthesis.refine import (
     RAMP_FRAMES,
@@ -440,3 +440,57 @@ def test_posed_keys_pairs_are_independent_and_meet_at_keys(db: Database, walks) 
         k = s.start_frame - 1
         step_in, step_out = root[k] - root[k - 1], root[k + 1] - root[k]
         assert np.abs((step_out - step_in)[[0, 2]]).max() < 1e-6, (k, step_in, step_out)
+
+
+# --------------------------------------------------------------------------------------------
+# Transition blending: a splice or a connection turns the velocity over frames, not in one
+
+
+def _walking_piece(start: float, step: float, n: int, follow: int, joints: int = 3) -> Piece:
+    """A piece whose root moves ``step`` m per frame along x from ``start`` (its anchor one
+    step before), with ``follow`` frames of its own continuation."""
+    x = start + step * np.arange(-1, n + follow)
+    root = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    lrot = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (root.shape[0], joints, 1))
+    return Piece(lrot=lrot[1 : n + 1], root=root[1 : n + 1], contacts=np.zeros((n, 4), bool),
+                 frames=np.arange(n), anchor_lrot=lrot[0], anchor_root=root[0],
+                 follow_lrot=lrot[n + 1 :], follow_root=root[n + 1 :])
+
+
+def test_a_splice_turns_the_velocity_over_frames() -> None:
+    # A walk at 2 cm/frame spliced onto a run at 6 cm/frame (matched on pose: the run's
+    # anchor is where the walk ends). Without transition blending the root's speed steps by
+    # 4 cm/frame in one frame (36 m/s^2 at 30 fps); blended from the walk's own
+    # continuation it turns over TRANSITION_FRAMES (the two paths part linearly, so the
+    # fade peaks at about a third of the step).
+    lrot0, root0 = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (3, 1)), np.zeros(3)
+    for follow, limit in ((0, None), (10, 0.016)):  # < 40% of the 4 cm step
+        walk = _walking_piece(0.02, 0.02, 20, follow)
+        run = _walking_piece(0.40 + 0.06, 0.06, 20, 0)  # its anchor where the walk ends
+        splice_forward([walk, run], lrot0, root0)
+        x = np.concatenate([[0.0], walk.root[:, 0], run.root[:, 0]])
+        jump = np.abs(np.diff(x, 2)).max()
+        if limit is None:
+            assert jump > 0.035  # the one-frame step
+        else:
+            assert jump < limit, jump
+        np.testing.assert_allclose(np.diff(x)[-5:], 0.06, atol=1e-9)  # then the run's pace
+        np.testing.assert_allclose(np.diff(x)[:15], 0.02, atol=1e-9)  # the walk untouched
+
+
+def test_a_connection_fades_over_both_sides_continuations() -> None:
+    # The trees meet in a 1-frame window between a walk (out side) and a run (in side): the
+    # cross-fade also takes CONNECT_EXTRA_FRAMES of each side's own continuation.
+    o = _walking_piece(0.0, 0.02, 20, 5)
+    x_in = 0.02 * 19 + 0.06 * np.arange(-5, 21)
+    i_root = np.stack([x_in, np.zeros_like(x_in), np.zeros_like(x_in)], axis=1)
+    i_lrot = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (x_in.size, 3, 1))
+    i = Piece(lrot=i_lrot[5:], root=i_root[5:], contacts=np.zeros((21, 4), bool),
+              frames=np.arange(21))
+    hard = blend_connection(o, i, 1)[1][:, 0]
+    soft = blend_connection(o, i, 1, (o.follow_lrot, o.follow_root),
+                            (i_lrot[:5], i_root[:5]))[1][:, 0]
+    assert hard.shape == soft.shape == (40,)
+    assert np.abs(np.diff(soft, 2)).max() < 0.6 * np.abs(np.diff(hard, 2)).max()
+    np.testing.assert_array_equal(soft[:15], hard[:15])  # far from the window: unchanged
+    np.testing.assert_array_equal(soft[-15:], hard[-15:])
