@@ -276,7 +276,9 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])  # the fork server imports numpy/scipy/dmg once
+    # The fork server imports numpy/scipy/dmg once, and compiles the MOTION reader once
+    # for all workers (dmg.io.numparse: warmed at the import of dmg.io.warm_reader).
+    ctx.set_forkserver_preload([__name__, "dmg.io.warm_reader"])
     return ctx
 
 

@@ -43,9 +43,21 @@ def pca_basis(
     return mean, vecs
 
 
-def leaf_order(pts: NDArray[np.float64]) -> NDArray[np.int64]:
-    """Points ``(N, D)`` in the leaf order of their kd-tree (see :meth:`FeatureIndex.tree`)."""
-    return cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).indices.astype(np.int64)
+def leaf_ordered_tree(pts: NDArray[np.float64]) -> tuple[cKDTree, NDArray[np.int64]]:
+    """A kd-tree over ``pts (N, D)`` whose points are stored in its own leaf order, and that
+    order (tree point i is ``pts[order[i]]``; see :meth:`FeatureIndex.tree`).
+
+    One build: the tree's nodes address its points only through ``indices``, so the same
+    nodes over the points permuted into leaf order, with ``indices`` the identity, are a
+    valid tree of those points (building a second tree over them cost as much again)."""
+    first = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False)
+    order = first.indices.astype(np.int64)
+    state = list(first.__getstate__())
+    state[1] = np.ascontiguousarray(np.asarray(pts, np.float64)[order])  # data
+    state[7] = np.arange(order.size, dtype=np.intp)  # indices
+    tree = cKDTree.__new__(cKDTree)
+    tree.__setstate__(tuple(state))
+    return tree, order
 
 
 # The unfiltered tree as stored in the index file, so that every server worker maps one
@@ -64,13 +76,6 @@ def tree_meta() -> dict[str, object]:
     return {"scipy": scipy.__version__, "leafsize": LEAF_SIZE, "node_bytes": _NODE.itemsize}
 
 
-def features_kd_order(features: NDArray[np.floating]) -> NDArray[np.int64]:
-    """The ``kd_order`` of the unfiltered tree over ``features (F, 15)`` (what
-    :class:`FeatureIndex` computes on first use and the index file stores)."""
-    mean, vecs = pca_basis(features)
-    return leaf_order((np.asarray(features, np.float64) - mean) @ vecs)
-
-
 def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     """``kd_order`` and the :data:`TREE_ARRAYS` of the unfiltered tree over ``features
     (F, 15)``: what :meth:`FeatureIndex.tree` would build, to be stored in the index file.
@@ -79,9 +84,9 @@ def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     pts = np.empty((features.shape[0], vecs.shape[1]))
     for a in range(0, features.shape[0], 1 << 20):  # no float64 copy of all the features
         pts[a : a + (1 << 20)] = (np.asarray(features[a : a + (1 << 20)], np.float64) - mean) @ vecs
-    order = leaf_order(pts)
-    pts = pts[order]
-    state = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).__getstate__()
+    tree, order = leaf_ordered_tree(pts)
+    del pts
+    state = tree.__getstate__()
     return {
         "kd_order": order,
         "kd_points": np.ascontiguousarray(state[1], np.float64),
@@ -190,10 +195,11 @@ class FeatureIndex:
             # the unfiltered tree is saved in the index, so a warm start builds one tree.
             order = self.kd_order if ids is None else None
             if order is None or order.shape != (pts.shape[0],):
-                order = leaf_order(pts)
+                tree, order = leaf_ordered_tree(pts)
                 if ids is None:
                     self.kd_order = order
-            tree = cKDTree(pts[order], leafsize=LEAF_SIZE, balanced_tree=False)
+            else:
+                tree = cKDTree(pts[order], leafsize=LEAF_SIZE, balanced_tree=False)
             hit = (tree, order if ids is None else ids[order])
             self._trees[key] = hit
         return hit

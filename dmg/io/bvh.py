@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dmg.io import numparse
 from dmg.io.atomic import atomic_write
 from dmg.io.errors import (
     MAX_ANGLE_DEG,
@@ -317,7 +318,10 @@ def read_bvh(
     width = sum(len(c) for c in channels)
     if b"\r" in body or b"\t" in body:
         body = body.replace(b"\r", b" ").replace(b"\t", b" ")
-    if body and not body.isspace():  # (isspace stops at the first number; strip copies)
+    fast = numparse.parse_table(body) if numparse.worth(len(body)) else None
+    if fast is not None:
+        data = fast
+    elif body and not body.isspace():  # (isspace stops at the first number; strip copies)
         try:
             data = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
         except ValueError as e:
@@ -396,7 +400,7 @@ def read_bvh(
         lrot, ltrans = _bake_chain(lrot, ltrans, np.array(offsets, dtype=np.float64), chain)
     static_offsets = ltrans.mean(axis=0)
     static_offsets[root] = np.array(offsets[root])
-    others = np.setdiff1d(moving, [root] + chain)
+    others = np.array(sorted(set(moving.tolist()) - {root, *chain}), dtype=np.int64)
     if others.size:
         # Translations that wobble (numerical noise in exported files) are kept as the mean.
         worst = others[np.argmax(spread[others])]

@@ -1,0 +1,109 @@
+"""The compiled MOTION reader (dmg.io.numparse) against np.loadtxt: the same float64 bits on
+real files and on generated decimals, and ``None`` (so the caller falls back to loadtxt and
+its error message) for anything that is not a plain decimal table."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmg.io import bvh, numparse
+
+pytest.importorskip("numba")
+
+
+def _loadtxt(body: bytes) -> np.ndarray:
+    return np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
+
+
+def _body(path: Path) -> bytes:
+    raw = path.read_bytes()
+    at = raw.index(b"Frame Time:")
+    return raw[raw.index(b"\n", at) + 1 :]
+
+
+def test_real_files_bit_identical(shared_data: Path) -> None:
+    files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[::12]
+    assert len(files) >= 10
+    for f in files:
+        body = _body(f)
+        got = numparse.parse_table(body)
+        assert got is not None, f.name
+        want = _loadtxt(body)
+        assert got.shape == want.shape, f.name
+        # Bits, not values: -0.0 keeps its sign, as strtod gives it.
+        assert np.array_equal(got.view(np.int64), want.view(np.int64)), f.name
+
+
+@pytest.mark.parametrize("fmt", ["%.6f", "%.3f", "%.1f", "%.0f", "%.9f", "%.15g", "%g", "%.6E"])
+def test_generated_decimals_bit_identical(fmt: str) -> None:
+    rng = np.random.default_rng(7)
+    x = rng.normal(scale=[[1.0, 30.0, 180.0, 1e4, 1e-3]], size=(200, 5))
+    text = "\n".join(" ".join(fmt % v for v in row) for row in x) + "\n"
+    body = text.encode()
+    want = _loadtxt(body)
+    got = numparse.parse_table(body)
+    assert got is not None
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_layouts_it_accepts() -> None:
+    got = numparse.parse_table(b"  1 -2.5\t+3.\r\n\n.25 -0 7E+2\n")
+    assert got is not None
+    assert got.tolist() == [[1.0, -2.5, 3.0], [0.25, 0.0, 700.0]]
+    assert np.signbit(got[1, 1])
+    got = numparse.parse_table(b"4 5 6")  # no final newline
+    assert got is not None and got.shape == (1, 3)
+
+
+def test_values_beyond_the_exact_path() -> None:
+    body = (b"1.50341e-18 1234567890123456 0.12345678901234567890123\n"
+            b"-1e-300 12345678901234567890 2.5e+30\n" * 3)
+    got = numparse.parse_table(body)
+    assert got is not None
+    assert np.array_equal(got.view(np.int64), _loadtxt(body).view(np.int64))
+
+
+@pytest.mark.parametrize("body", [
+    b"1 2 3\n4 5\n",  # ragged
+    b"1e 2 3\n",
+    b"nan 1\n",
+    b"inf 1\n",
+    b"1.2.3 4\n",
+    b"- 4\n",
+    b". 4\n",
+    b"1,5 4\n",
+    b"\n  \n",
+    b"",
+])
+def test_falls_back_on_anything_else(body: bytes) -> None:
+    assert numparse.parse_table(body) is None
+
+
+def test_read_bvh_same_motion_either_way(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = sorted((shared_data / "bandai-namco-1" / "data").glob("dataset-1_run_*.bvh"))[0]
+    numparse.warm()
+    fast = bvh.read_bvh(path)
+    monkeypatch.setattr(numparse, "worth", lambda n: False)
+    slow = bvh.read_bvh(path)
+    np.testing.assert_array_equal(fast.local_rotations, slow.local_rotations)
+    np.testing.assert_array_equal(fast.root_positions, slow.root_positions)
+    np.testing.assert_array_equal(fast.skeleton.offsets, slow.skeleton.offsets)
+
+
+def test_malformed_file_still_names_the_line(tmp_path: Path) -> None:
+    numparse.warm()
+    good = (
+        "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition "
+        "Zrotation Xrotation Yrotation\n  End Site\n  {\n    OFFSET 0 10 0\n  }\n}\n"
+        "MOTION\nFrames: 2\nFrame Time: 0.033333\n"
+    )
+    p = tmp_path / "bad.bvh"
+    p.write_text(good + "0 90 0 0 0 0\n0 90 0 0 x 0\n")
+    with pytest.raises(bvh.MotionFormatError, match=r"bad\.bvh:15: bad MOTION data"):
+        bvh.read_bvh(p)
