@@ -32,6 +32,7 @@ from dmg.index.labels import BandaiCfg, clip_labels
 from dmg.io import load_motion
 from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
+from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import joint_roles_of
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
@@ -185,44 +186,76 @@ def read_clips(
 
 def fk_positions(motions: Sequence[Motion]) -> NDArray[np.float32]:
     """Global joint positions ``(sum F, J, 3) float32`` metres of motions of one topology
-    (bone lengths may differ), frames concatenated; float64 inside, as ``rot.fk``.
+    (bone lengths may differ), frames concatenated; float64 inside, the same products in
+    the same order as :func:`dmg.motion.rotations.fk`, so the same bits.
 
-    The same products as :func:`dmg.motion.rotations.fk`, but over joint-major component
-    arrays (one contiguous row of all frames per joint and component) and with each
-    non-root joint's constant offset rotated as a vector: the ``(F, J, 4)`` layout made
-    every step a strided gather, 3x slower over a build's hundreds of thousands of frames.
-    """
+    A compiled loop over frames and joints (:data:`_FK`): numpy's per-joint passes over
+    all frames were 20 % of a build's worker time even joint-major."""
     sk = motions[0].skeleton
     F = sum(m.num_frames for m in motions)
-    J = sk.num_joints
-    # (J, 4, F) rotations and (J, 3, F) local translations, one row per joint component.
-    q = np.empty((J, 4, F))
-    t = np.empty((J, 3, F))
+    out = np.empty((F, sk.num_joints, 3), np.float32)
+    parents = np.asarray(sk.parents, np.int64)
     at = 0
     for m in motions:
         n = m.num_frames
-        q[:, :, at : at + n] = np.asarray(m.local_rotations).transpose(1, 2, 0)
-        t[:, :, at : at + n] = m.skeleton.offsets[:, :, None]
-        t[m.skeleton.root, :, at : at + n] = np.asarray(m.root_positions).T
+        _FK(np.ascontiguousarray(m.local_rotations, np.float32),
+            np.ascontiguousarray(m.root_positions, np.float64),
+            np.ascontiguousarray(m.skeleton.offsets, np.float64), parents, int(m.skeleton.root),
+            out[at : at + n])
         at += n
-    gq = np.empty_like(q)
-    gp = np.empty_like(t)
-    for j, p in enumerate(int(x) for x in sk.parents):
-        if p < 0:
-            gq[j], gp[j] = q[j], t[j]
-            continue
-        (w, x, y, z), (bw, bx, by, bz) = gq[p], q[j]
-        # v' = v + 2w (u x v) + 2 u x (u x v), u = (x, y, z): rot.rotate written out.
-        vx, vy, vz = t[j]
-        tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-        gp[j, 0] = vx + w * tx + (y * tz - z * ty) + gp[p, 0]
-        gp[j, 1] = vy + w * ty + (z * tx - x * tz) + gp[p, 1]
-        gp[j, 2] = vz + w * tz + (x * ty - y * tx) + gp[p, 2]
-        gq[j, 0] = w * bw - x * bx - y * by - z * bz
-        gq[j, 1] = w * bx + x * bw + y * bz - z * by
-        gq[j, 2] = w * by - x * bz + y * bw + z * bx
-        gq[j, 3] = w * bz + x * by - y * bx + z * bw
-    return np.ascontiguousarray(gp.transpose(2, 0, 1), dtype=np.float32)
+    return out
+
+
+def _fk_kernel(lrot: Any, rpos: Any, offsets: Any, parents: Any, root: int, gpos: Any) -> None:
+    """``gpos (F, J, 3) float32`` from ``lrot (F, J, 4) float32`` w-first, ``rpos (F, 3)``,
+    ``offsets (J, 3)`` metres (parents before children). v' = v + 2w (u x v) + 2 u x (u x v),
+    u = (x, y, z): :func:`dmg.motion.rotations.rotate` written out."""
+    F, J = lrot.shape[0], lrot.shape[1]
+    gq = np.empty((J, 4))
+    gp = np.empty((J, 3))
+    for f in range(F):
+        for j in range(J):
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    gq[j, c] = lrot[f, j, c]
+                if j == root:
+                    for c in range(3):
+                        gp[j, c] = rpos[f, c]
+                else:
+                    for c in range(3):
+                        gp[j, c] = offsets[j, c]
+            else:
+                w, x, y, z = gq[p, 0], gq[p, 1], gq[p, 2], gq[p, 3]
+                bw = np.float64(lrot[f, j, 0])
+                bx = np.float64(lrot[f, j, 1])
+                by = np.float64(lrot[f, j, 2])
+                bz = np.float64(lrot[f, j, 3])
+                vx, vy, vz = offsets[j, 0], offsets[j, 1], offsets[j, 2]
+                if j == root:
+                    vx, vy, vz = rpos[f, 0], rpos[f, 1], rpos[f, 2]
+                tx = 2.0 * (y * vz - z * vy)
+                ty = 2.0 * (z * vx - x * vz)
+                tz = 2.0 * (x * vy - y * vx)
+                gp[j, 0] = vx + w * tx + (y * tz - z * ty) + gp[p, 0]
+                gp[j, 1] = vy + w * ty + (z * tx - x * tz) + gp[p, 1]
+                gp[j, 2] = vz + w * tz + (x * ty - y * tx) + gp[p, 2]
+                gq[j, 0] = w * bw - x * bx - y * by - z * bz
+                gq[j, 1] = w * bx + x * bw + y * bz - z * by
+                gq[j, 2] = w * by - x * bz + y * bw + z * bx
+                gq[j, 3] = w * bz + x * by - y * bx + z * bw
+            for c in range(3):
+                gpos[f, j, c] = gp[j, c]
+
+
+_FK = Kernel(_fk_kernel, lambda t: t.none(
+    t.Array(t.float32, 3, "C"), t.Array(t.float64, 2, "C"), t.Array(t.float64, 2, "C"),
+    t.Array(t.int64, 1, "C"), t.int64, t.Array(t.float32, 3, "C")))
+
+
+def warm() -> None:
+    """Compile this module's kernels in this process (see :mod:`dmg.index.warm`)."""
+    _FK.compiled()
 
 
 def _numbers_problem(c: Clip) -> str:
@@ -277,8 +310,8 @@ def _pool_context() -> multiprocessing.context.BaseContext:
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
     # The fork server imports numpy/scipy/dmg once, and compiles the MOTION reader once
-    # for all workers (dmg.io.numparse: warmed at the import of dmg.io.warm_reader).
-    ctx.set_forkserver_preload([__name__, "dmg.io.warm_reader"])
+    # for all workers.
+    ctx.set_forkserver_preload([__name__, "dmg.index.warm"])
     return ctx
 
 

@@ -16,13 +16,12 @@ workers (whose fork server calls :func:`warm`) and large bodies (:data:`WORTH_BY
 
 from __future__ import annotations
 
-import logging
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-log = logging.getLogger(__name__)
+from dmg.motion.jit import Kernel
 
 # A body this large parses about 70 ms faster than with loadtxt: worth numba's start-up.
 WORTH_BYTES = 16 << 20
@@ -32,149 +31,133 @@ _POW10 = np.array([10.0**i for i in range(23)])  # exact in float64 up to 1e22
 # a body with more is left to loadtxt.
 _SLOW_CAPACITY = 4096
 
-_kernel: Any = None
-
-
-def _compile() -> Any:
-    import numba  # noqa: PLC0415 - a 0.3 s import, paid only where the reader is used
-
-    def kernel(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, int]:
-        """Values into ``out``; ``(values, rows, width, slow tokens)``, or a negative count
-        when the bytes are not a decimal table (the caller falls back). A value beyond the
-        exact path (over 15 significant digits, or 10**p beyond 1e22) gets its byte range
-        and its place in ``out`` in a row of ``slow (capacity, 3)``, for the caller to
-        convert, and 0 in ``out``."""
-        n = buf.size
-        i = 0
-        k = 0
-        rows = 0
-        width = -1
-        cnt = 0  # values on the current line
-        ns = 0
+def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, int]:
+    """Values into ``out``; ``(values, rows, width, slow tokens)``, or a negative count
+    when the bytes are not a decimal table (the caller falls back). A value beyond the
+    exact path (over 15 significant digits, or 10**p beyond 1e22) gets its byte range
+    and its place in ``out`` in a row of ``slow (capacity, 3)``, for the caller to
+    convert, and 0 in ``out``."""
+    n = buf.size
+    i = 0
+    k = 0
+    rows = 0
+    width = -1
+    cnt = 0  # values on the current line
+    ns = 0
+    while i < n:
+        c = buf[i]
+        if c == 10:
+            if cnt:
+                if width < 0:
+                    width = cnt
+                elif cnt != width:
+                    return -1, rows, width, ns
+                rows += 1
+                cnt = 0
+            i += 1
+            continue
+        if c == 32 or c == 9 or c == 13:
+            i += 1
+            continue
+        start = i
+        neg = c == 45
+        if c == 45 or c == 43:
+            i += 1
+        m = 0
+        sig = 0  # significant digits so far
+        frac = 0
+        digits = 0
+        dot = False
         while i < n:
             c = buf[i]
-            if c == 10:
-                if cnt:
-                    if width < 0:
-                        width = cnt
-                    elif cnt != width:
-                        return -1, rows, width, ns
-                    rows += 1
-                    cnt = 0
+            if 48 <= c <= 57:
+                if m or c != 48:
+                    sig += 1
+                if sig <= 15:  # beyond: the slow path, m is not used
+                    m = m * 10 + (c - 48)
+                    if dot:
+                        frac += 1
+                digits += 1
                 i += 1
-                continue
-            if c == 32 or c == 9 or c == 13:
+            elif c == 46 and not dot:
+                dot = True
                 i += 1
-                continue
-            start = i
-            neg = c == 45
-            if c == 45 or c == 43:
-                i += 1
-            m = 0
-            sig = 0  # significant digits so far
-            frac = 0
-            digits = 0
-            dot = False
-            while i < n:
-                c = buf[i]
-                if 48 <= c <= 57:
-                    if m or c != 48:
-                        sig += 1
-                    if sig <= 15:  # beyond: the slow path, m is not used
-                        m = m * 10 + (c - 48)
-                        if dot:
-                            frac += 1
-                    digits += 1
-                    i += 1
-                elif c == 46 and not dot:
-                    dot = True
-                    i += 1
-                else:
-                    break
-            if digits == 0:
-                return -3, rows, width, ns
-            p = -frac  # the value is m * 10**p (when sig <= 15)
-            if i < n and (buf[i] == 101 or buf[i] == 69):  # e, E
-                i += 1
-                eneg = False
-                if i < n and (buf[i] == 45 or buf[i] == 43):
-                    eneg = buf[i] == 45
-                    i += 1
-                e = 0
-                edigits = 0
-                while i < n and 48 <= buf[i] <= 57:
-                    if edigits < 6:
-                        e = e * 10 + (buf[i] - 48)
-                    edigits += 1
-                    i += 1
-                if edigits == 0:
-                    return -3, rows, width, ns
-                p += -e if eneg else e
-            if i < n:
-                c = buf[i]
-                if not (c == 32 or c == 10 or c == 9 or c == 13):
-                    return -3, rows, width, ns
-            if k >= out.size:
-                return -4, rows, width, ns
-            if sig <= 15 and -22 <= p <= 22:
-                # One correctly rounded operation on exact operands: strtod's result.
-                v = m * pow10[p] if p >= 0 else m / pow10[-p]
-                out[k] = -v if neg else v
             else:
-                if ns >= slow.shape[0]:
-                    return -5, rows, width, ns
-                slow[ns, 0] = start
-                slow[ns, 1] = i
-                slow[ns, 2] = k
-                ns += 1
-                out[k] = 0.0
-            k += 1
-            cnt += 1
-        if cnt:
-            if width < 0:
-                width = cnt
-            elif cnt != width:
-                return -1, rows, width, ns
-            rows += 1
-        return k, rows, width, ns
+                break
+        if digits == 0:
+            return -3, rows, width, ns
+        p = -frac  # the value is m * 10**p (when sig <= 15)
+        if i < n and (buf[i] == 101 or buf[i] == 69):  # e, E
+            i += 1
+            eneg = False
+            if i < n and (buf[i] == 45 or buf[i] == 43):
+                eneg = buf[i] == 45
+                i += 1
+            e = 0
+            edigits = 0
+            while i < n and 48 <= buf[i] <= 57:
+                if edigits < 6:
+                    e = e * 10 + (buf[i] - 48)
+                edigits += 1
+                i += 1
+            if edigits == 0:
+                return -3, rows, width, ns
+            p += -e if eneg else e
+        if i < n:
+            c = buf[i]
+            if not (c == 32 or c == 10 or c == 9 or c == 13):
+                return -3, rows, width, ns
+        if k >= out.size:
+            return -4, rows, width, ns
+        if sig <= 15 and -22 <= p <= 22:
+            # One correctly rounded operation on exact operands: strtod's result.
+            v = m * pow10[p] if p >= 0 else m / pow10[-p]
+            out[k] = -v if neg else v
+        else:
+            if ns >= slow.shape[0]:
+                return -5, rows, width, ns
+            slow[ns, 0] = start
+            slow[ns, 1] = i
+            slow[ns, 2] = k
+            ns += 1
+            out[k] = 0.0
+        k += 1
+        cnt += 1
+    if cnt:
+        if width < 0:
+            width = cnt
+        elif cnt != width:
+            return -1, rows, width, ns
+        rows += 1
+    return k, rows, width, ns
 
-    t = numba.types
-    f8 = t.Array(t.float64, 1, "C")
+
+def _signature(t: Any) -> Any:
     # The body is a bytes object: a read-only buffer.
-    sig = t.UniTuple(t.int64, 4)(t.Array(t.uint8, 1, "C", readonly=True), f8,
-                                 t.Array(t.float64, 1, "C", readonly=True),
-                                 t.Array(t.int64, 2, "C"))
-    try:
-        return numba.njit(sig, cache=True, nogil=True)(kernel)
-    except RuntimeError as e:  # no writable cache location: compile for this process only
-        log.debug("numba cache unavailable (%s); compiling without it", e)
-        return numba.njit(sig, nogil=True)(kernel)
+    return t.UniTuple(t.int64, 4)(t.Array(t.uint8, 1, "C", readonly=True),
+                                  t.Array(t.float64, 1, "C"),
+                                  t.Array(t.float64, 1, "C", readonly=True),
+                                  t.Array(t.int64, 2, "C"))
 
 
-def warm() -> bool:
-    """Compile (or load from numba's cache) the reader in this process; ``False`` when
-    numba is not installed, and :func:`parse_table` then always returns ``None``."""
-    global _kernel
-    if _kernel is None:
-        try:
-            _kernel = _compile()
-        except ImportError:
-            _kernel = False
-    return bool(_kernel)
+_kernel = Kernel(_parse, _signature)
+
+
+def warm() -> None:
+    """Compile (or load from numba's cache) the reader in this process."""
+    _kernel.compiled()
 
 
 def worth(nbytes: int) -> bool:
     """Whether to use the reader for a body of ``nbytes``: when it is already compiled in
     this process, or the body is large enough to pay for compiling it."""
-    return bool(_kernel) or (nbytes >= WORTH_BYTES and _kernel is None)
+    return _kernel.ready or nbytes >= WORTH_BYTES
 
 
 def parse_table(body: bytes) -> NDArray[np.float64] | None:
     """The table in ``body`` (lines of whitespace-separated plain decimals, every non-empty
     line the same count) as ``(rows, width) float64``, or ``None`` when it is anything
-    else or numba is missing. Empty lines are skipped, as ``loadtxt`` does."""
-    if not warm():
-        return None
+    else. Empty lines are skipped, as ``loadtxt`` does."""
     buf = np.frombuffer(body, np.uint8)
     # A value takes at least two bytes with its separator (one more for a last one).
     out = np.empty(len(body) // 2 + 1)

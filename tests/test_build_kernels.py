@@ -1,6 +1,7 @@
-"""The compiled MOTION reader (dmg.io.numparse) against np.loadtxt: the same float64 bits on
+"""The index build's compiled kernels: the MOTION reader (dmg.io.numparse) against np.loadtxt: the same float64 bits on
 real files and on generated decimals, and ``None`` (so the caller falls back to loadtxt and
-its error message) for anything that is not a plain decimal table."""
+its error message) for anything that is not a decimal table; the build's FK against
+Motion.fk."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmg.io import bvh, numparse
+from dmg.index.build import fk_positions
+from dmg.io import bvh, load_motion, numparse
 
 pytest.importorskip("numba")
 
@@ -107,3 +109,16 @@ def test_malformed_file_still_names_the_line(tmp_path: Path) -> None:
     p.write_text(good + "0 90 0 0 0 0\n0 90 0 0 x 0\n")
     with pytest.raises(bvh.MotionFormatError, match=r"bad\.bvh:15: bad MOTION data"):
         bvh.read_bvh(p)
+
+
+def test_build_fk_matches_motion_fk(shared_data: Path) -> None:
+    """The build's compiled FK against Motion.fk on Bandai and CMU clips, several at once
+    (bone-length variants concatenated, as a build's worker does)."""
+    bandai = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:3]
+    cmu = sorted((shared_data / "cmu-asfamc").rglob("*.amc"))[:2]
+    for group in (bandai, cmu):
+        motions = [load_motion(p) for p in group]
+        got = fk_positions(motions)
+        want = np.concatenate([m.fk()[1] for m in motions]).astype(np.float32)
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
