@@ -1,7 +1,7 @@
-"""The index build's compiled kernels: the MOTION reader (dmg.io.numparse) against np.loadtxt: the same float64 bits on
-real files and on generated decimals, and ``None`` (so the caller falls back to loadtxt and
-its error message) for anything that is not a decimal table; the build's FK against
-Motion.fk."""
+"""The index build's compiled kernels. The MOTION reader (dmg.io.numparse) against
+np.loadtxt: the same float64 bits on real files and on generated decimals, and ``None`` (so
+the caller falls back to loadtxt and its error message) for anything that is not a decimal
+table. The build's FK against Motion.fk."""
 
 from __future__ import annotations
 
