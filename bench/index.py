@@ -175,6 +175,17 @@ def phase_file(paths: list[str], index: str, workers: int | None) -> dict:
     return {"frames": db.num_frames, "file_s": time.perf_counter() - t0, "rss": _peak_rss()}
 
 
+def phase_cpu(paths: list[str], index: str) -> dict:
+    """A build and save in this one process (``workers=1``: no pool), timed in CPU seconds,
+    which a busy machine inflates far less than wall time. Only APIs that every compared
+    revision has, so the same phase runs against a baseline's ``dmg`` (``PYTHONPATH``)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    db = Database.build(paths, progress=False, workers=1)
+    db.save(index)
+    return {"frames": db.num_frames, "cpu_s": time.process_time() - c0,
+            "wall_s": time.perf_counter() - t0}
+
+
 def phase_add(index: str, listing: str, n_old: int) -> dict:
     """Build and save the first ``n_old`` files of ``listing`` (one path a line), then time
     ``Database.add`` of the others: parsing only the new files, streaming the old clips."""
@@ -283,6 +294,7 @@ def compare_builds(rev: str, paths: list[Path], tmp: Path, repeats: int,
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         str(wt / d) if d else str(wt) for d in ("", "server", "clients", "proto")))
     runs: dict[str, list[float]] = {"this": [], rev: []}
+    cpu: dict[str, list[float]] = {"this": [], rev: []}
     frames = 0
     try:
         for i in range(repeats):
@@ -297,6 +309,15 @@ def compare_builds(rev: str, paths: list[Path], tmp: Path, repeats: int,
                                    wt / "bench" / "index.py", env)
                     runs[who].append(r["build_s"] + r["save_s"])
                 Path(out).unlink(missing_ok=True)
+        # The same comparison in CPU seconds: one process each (this bench's own phase,
+        # importing each revision's dmg), alternated.
+        for i in range(repeats):
+            for who in (("this", rev) if i % 2 == 0 else (rev, "this")):
+                out = str(tmp / f"cpu-{i}.dmgidx")
+                r = _run_phase(["cpu", out, *map(str, paths)], env=None if who == "this"
+                               else env)
+                cpu[who].append(r["cpu_s"])
+                Path(out).unlink(missing_ok=True)
     finally:
         subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)],
                        capture_output=True)
@@ -306,7 +327,13 @@ def compare_builds(rev: str, paths: list[Path], tmp: Path, repeats: int,
     for w, t in med.items():
         print(f"  {w:<8} {t:6.2f} s  ({frames / t:>8,.0f} frames/s)   runs: "
               + ", ".join(f"{x:.2f}" for x in runs[w]))
-    print(f"  speed-up per frame: {med[rev] / med['this']:.2f}x  (target >= 2x)")
+    print(f"  speed-up per frame (wall): {med[rev] / med['this']:.2f}x  (target >= 2x)")
+    mc = {w: float(np.median(v)) for w, v in cpu.items()}
+    print("one process, no pool, CPU seconds (a busy machine inflates these far less):")
+    for w, t in mc.items():
+        print(f"  {w:<8} {t:6.2f} s  ({frames / t:>8,.0f} frames per CPU-second)   runs: "
+              + ", ".join(f"{x:.2f}" for x in cpu[w]))
+    print(f"  speed-up per frame (CPU): {mc[rev] / mc['this']:.2f}x  (target >= 2x)")
 
 
 def bench_add(paths: list[Path], tmp: Path, full_build_s: float, full_frames: int) -> None:
@@ -376,6 +403,9 @@ def main(argv: list[str] | None = None) -> int:
         elif kind == "file":
             index, workers, *paths = rest
             out = phase_file(paths, index, int(workers) or None)
+        elif kind == "cpu":
+            index, *paths = rest
+            out = phase_cpu(paths, index)
         elif kind == "add":
             out = phase_add(*rest[:2], int(rest[2]))
         elif kind == "open":

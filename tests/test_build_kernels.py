@@ -10,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from dmg.index.build import fk_positions
 from dmg.io import bvh, load_motion, numparse
+from dmg.motion.contacts import _dilate3, _erode3
 
 pytest.importorskip("numba")
 
@@ -122,3 +124,17 @@ def test_build_fk_matches_motion_fk(shared_data: Path) -> None:
         want = np.concatenate([m.fk()[1] for m in motions]).astype(np.float32)
         assert got.shape == want.shape
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 4, 7, 60])
+def test_contact_blip_filter_is_scipy_closing_then_opening(frames: int) -> None:
+    """The contacts' blip filter written with slices gives scipy.ndimage's closing (kept
+    where already on) then opening, border off, on random flags of every density."""
+    rng = np.random.default_rng(frames)
+    for density in (0.1, 0.5, 0.9):
+        for _ in range(40):
+            x = rng.random((frames, 4)) < density
+            want = ndimage.binary_closing(x, structure=np.ones((3, 1)), border_value=0) | x
+            want = ndimage.binary_opening(want, structure=np.ones((3, 1)))
+            got = _dilate3(_erode3(_erode3(_dilate3(x)) | x))
+            assert np.array_equal(got, want), x.astype(int).T

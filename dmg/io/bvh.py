@@ -377,8 +377,15 @@ def read_bvh(
     # error, ~1e-7, is float32's own), else float64.
     work = np.float32 if np.dtype(dtype) == np.float32 else np.float64
     lrot = np.empty((n_frames, J, 4), dtype=work)
-    ltrans = np.repeat(np.array(offsets, dtype=np.float64)[None], n_frames, axis=0)
-    ltrans[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
+    off = np.array(offsets, dtype=np.float64)  # (J, 3) source units
+    # Per joint translation statistics from the position columns alone: the (F, J, 3)
+    # translations are built only where a clip needs them (a chain to bake, below).
+    pos = data[:, plan.pos_cols]  # (F, P)
+    lo, hi = pos.min(axis=0, initial=np.inf), pos.max(axis=0, initial=-np.inf)
+    col_spread = np.zeros((J, 3))
+    col_spread[plan.pos_joints, plan.pos_axes] = hi - lo
+    static_offsets = off.copy()
+    static_offsets[plan.pos_joints, plan.pos_axes] = pos.mean(axis=0)
     has_pos = plan.has_pos
     orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
@@ -388,8 +395,10 @@ def read_bvh(
         lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
 
     # The motion root: the first joint whose translation changes over the clip.
-    spread = np.ptp(ltrans, axis=0).max(axis=-1)  # (J,) source units
-    moving = np.flatnonzero(has_pos & (spread > 1e-9 * max(1.0, float(np.abs(ltrans).max()))))
+    spread = col_spread.max(axis=-1)  # (J,) source units
+    scale = max(1.0, float(np.abs(off).max()), float(np.abs(lo).max(initial=0.0)),
+                float(np.abs(hi).max(initial=0.0)))
+    moving = np.flatnonzero(has_pos & (spread > 1e-9 * scale))
     root = int(moving[0]) if moving.size else 0
     chain = _single_child_chain(parents_arr, int(moving[-1])) if moving.size > 1 else []
     if chain and set(moving.tolist()) <= set(chain):
@@ -397,9 +406,12 @@ def read_bvh(
         # (Bandai's joint_Root carries root motion in some clips): bake the chain into its
         # deepest joint, so there is one motion root and the helpers above it are static.
         root = int(moving[-1])
-        lrot, ltrans = _bake_chain(lrot, ltrans, np.array(offsets, dtype=np.float64), chain)
-    static_offsets = ltrans.mean(axis=0)
-    static_offsets[root] = np.array(offsets[root])
+        lrot, ltrans = _bake_chain(lrot, _translations(data, plan, off), off, chain)
+        static_offsets = ltrans.mean(axis=0)
+        root_trans = ltrans[:, root]
+    else:
+        root_trans = _translations(data, plan, off, root)
+    static_offsets[root] = off[root]
     others = np.array(sorted(set(moving.tolist()) - {root, *chain}), dtype=np.int64)
     if others.size:
         # Translations that wobble (numerical noise in exported files) are kept as the mean.
@@ -419,7 +431,7 @@ def read_bvh(
     if metres_per_unit is None:
         metres_per_unit = _guess_metres_per_unit(extent)
     s = float(metres_per_unit)
-    root_pos = ltrans[:, root] * s
+    root_pos = root_trans * s
     static_offsets = static_offsets * s
     check_metres(path, static_offsets, 1, "OFFSET")
     check_metres(path, root_pos, first_data_line, "root position")
@@ -455,6 +467,23 @@ def read_bvh(
         source=path,
         units=SourceUnits(metres_per_unit=s, angles="deg", up=up.upper(), format="bvh"),
     )
+
+
+def _translations(
+    data: NDArray[np.float64], plan: _Plan, offsets: NDArray[np.float64], joint: int | None = None
+) -> NDArray[np.float64]:
+    """Local translations ``(F, J, 3)`` source units from the MOTION ``data (F, width)``:
+    the position channels where a joint has them, its OFFSET elsewhere; ``(F, 3)`` of one
+    ``joint`` only."""
+    F = data.shape[0]
+    if joint is None:
+        out = np.repeat(offsets[None], F, axis=0)
+        out[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
+        return out
+    one = np.repeat(offsets[joint][None], F, axis=0)
+    mine = plan.pos_joints == joint
+    one[:, plan.pos_axes[mine]] = data[:, plan.pos_cols[mine]]
+    return one
 
 
 def euler_deg_to_quat(

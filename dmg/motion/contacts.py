@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 # Fractions of the leg length (~0.85 m for an adult): 2.5 cm / 5 cm of height above the
 # joint's floor level, 0.45 m/s / 0.9 m/s of speed.
@@ -76,10 +75,29 @@ def detect_contacts(
     idx = np.where(decisive, np.arange(F)[:, None], -1)
     idx = np.maximum.accumulate(idx, axis=0)
     state = np.where(idx >= 0, np.take_along_axis(on, np.maximum(idx, 0), axis=0), False)
-    # Drop one-frame blips either way.
-    state = ndimage.binary_closing(state, structure=np.ones((3, 1)), border_value=0) | state
-    state = ndimage.binary_opening(state, structure=np.ones((3, 1)))
-    return state.astype(bool)
+    # Drop one-frame blips either way: a closing (kept where already on) then an opening
+    # along time with a 3-frame window and off beyond the clip, as scipy.ndimage's
+    # binary_closing / binary_opening (border 0) compute them, without their per-call cost
+    # (four calls were a third of this function over a build's thousands of clips).
+    state = _erode3(_dilate3(state)) | state
+    return _dilate3(_erode3(state))
+
+
+def _dilate3(x: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``x (F, ...)`` on where it or a neighbouring frame is on."""
+    out = x.copy()
+    out[1:] |= x[:-1]
+    out[:-1] |= x[1:]
+    return out
+
+
+def _erode3(x: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``x (F, ...)`` on where it and both neighbouring frames are on (off at the ends)."""
+    out = x.copy()
+    out[1:] &= x[:-1]
+    out[:-1] &= x[1:]
+    out[0] = out[-1] = False
+    return out
 
 
 def contact_changes(contacts: NDArray[np.bool_]) -> NDArray[np.bool_]:
