@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ from dmg.index.fileformat import (
     INDEX_MAGIC,
     INDEX_VERSION,
     cached_index_path,
+    checksum,
     read_index,
     source_key,
     write_index,
@@ -306,9 +308,14 @@ def write_parts(
     index file, atomically, with the unfiltered kd-tree over its features
     (:func:`dmg.index.knn.tree_arrays`: the one step that holds all frames' features).
     Returns the tree's arrays."""
-    tree = tree_arrays(np.concatenate(parts["features"]))
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        tree_job = pool.submit(tree_arrays, np.concatenate(parts["features"]))
+        # The store's checksums meanwhile: zlib, BLAS and scipy's tree build all release
+        # the GIL, so the two run on two cores (a third of the save's time).
+        sums = {k: checksum(parts[k]) for k in STORE_ARRAYS}
+        tree = tree_job.result()
     write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
-                {**meta, "kd_tree": tree_meta()})
+                {**meta, "kd_tree": tree_meta()}, checksums=sums)
     return tree
 
 

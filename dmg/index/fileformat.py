@@ -75,12 +75,23 @@ def _parts(name: str, x: ArrayParts) -> tuple[list[NDArray[Any]], np.dtype[Any],
     return parts, dt, (sum(a.shape[0] for a in parts), *tail)
 
 
+def checksum(x: ArrayParts) -> int:
+    """The CRC-32 :func:`write_index` stores for an array or its parts (zlib releases the
+    GIL: a caller may compute it in one thread while another builds the kd-tree)."""
+    crc = 0
+    for a in _parts("checksum", x)[0]:
+        crc = _crc32(a.data, crc)
+    return crc
+
+
 def write_index(
-    path: str | os.PathLike[str], arrays: Mapping[str, ArrayParts], meta: Mapping[str, Any]
+    path: str | os.PathLike[str], arrays: Mapping[str, ArrayParts], meta: Mapping[str, Any],
+    checksums: Mapping[str, int] | None = None,
 ) -> None:
     """Write ``arrays`` (in the given order) and ``meta`` atomically. An array may be given
     as a sequence of parts (memory maps, per-clip slices), written without concatenating
-    them: one pass computes the CRC-32s, a second writes, so the peak memory is a part's.
+    them: one pass computes the CRC-32s (those not given in ``checksums``, see
+    :func:`checksum`), a second writes, so the peak memory is a part's.
 
     JSON has no NaN: the skeleton's ``end_sites`` NaNs (joints without an end site) are
     written as null and read back as NaN by :func:`read_index`.
@@ -91,9 +102,12 @@ def write_index(
     for name, arr in arrays.items():
         parts, dt, shape = _parts(name, arr)
         offset = _aligned(offset)
-        crc = 0
-        for a in parts:
-            crc = _crc32(a.data, crc)
+        if checksums is not None and name in checksums:
+            crc = checksums[name]
+        else:
+            crc = 0
+            for a in parts:
+                crc = _crc32(a.data, crc)
         entries.append(
             {"name": name, "dtype": dt.str, "shape": list(shape), "offset": offset, "crc32": crc}
         )

@@ -279,7 +279,7 @@ def read_bvh(
     names, parents, offsets, end_sites, channels = hit
 
     # ---- motion header ---------------------------------------------------------------------
-    # The two lines after MOTION, then the body: one copy of it (split() made two).
+    # The two lines after MOTION, then the body: a view of it (split() made two copies).
     eol = [m.end()]
     for _ in range(3):
         nl = raw.find(b"\n", eol[-1] + (len(eol) > 1))
@@ -288,7 +288,7 @@ def read_bvh(
         else ""
     time_line = raw[eol[2] + 1 : eol[3]].decode("latin-1").strip() if eol[2] < len(raw) \
         else ""
-    body = raw[eol[3] + 1 :]
+    body = memoryview(raw)[eol[3] + 1 :]  # no copy for the compiled reader
     motion_line = header_lines + 1
     fm = re.fullmatch(r"Frames:\s*(\S+)", frames_line)
     if fm is None:
@@ -316,14 +316,15 @@ def read_bvh(
     check_size(path, n_frames, len(names), len(raw), motion_line + 1)
 
     width = sum(len(c) for c in channels)
-    if b"\r" in body or b"\t" in body:
-        body = body.replace(b"\r", b" ").replace(b"\t", b" ")
     fast = numparse.parse_table(body) if numparse.worth(len(body)) else None
+    text = b"" if fast is not None else bytes(body)
+    if b"\r" in text or b"\t" in text:
+        text = text.replace(b"\r", b" ").replace(b"\t", b" ")
     if fast is not None:
         data = fast
-    elif body and not body.isspace():  # (isspace stops at the first number; strip copies)
+    elif text and not text.isspace():  # (isspace stops at the first number; strip copies)
         try:
-            data = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
+            data = np.loadtxt(io.BytesIO(text), dtype=np.float64, ndmin=2, comments=None)
         except ValueError as e:
             msg = str(e)
             rm = re.search(r"row (\d+)", msg)

@@ -154,7 +154,7 @@ def worth(nbytes: int) -> bool:
     return _kernel.ready or nbytes >= WORTH_BYTES
 
 
-def parse_table(body: bytes) -> NDArray[np.float64] | None:
+def parse_table(body: bytes | memoryview) -> NDArray[np.float64] | None:
     """The table in ``body`` (lines of whitespace-separated plain decimals, every non-empty
     line the same count) as ``(rows, width) float64``, or ``None`` when it is anything
     else. Empty lines are skipped, as ``loadtxt`` does."""
@@ -166,5 +166,5 @@ def parse_table(body: bytes) -> NDArray[np.float64] | None:
     if k < 0 or rows == 0:
         return None
     for a, b, at in slow[:ns].tolist():  # Python's float() rounds correctly too
-        out[at] = float(body[a:b])
+        out[at] = float(bytes(body[a:b]))
     return out[:k].reshape(rows, width)
