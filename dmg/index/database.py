@@ -32,7 +32,6 @@ from dmg.index.fileformat import (
     INDEX_MAGIC,
     INDEX_VERSION,
     cached_index_path,
-    checksum,
     read_index,
     source_key,
     write_index,
@@ -310,13 +309,11 @@ def write_parts(
     Returns the tree's arrays."""
     with ThreadPoolExecutor(max_workers=1) as pool:
         tree_job = pool.submit(tree_arrays, np.concatenate(parts["features"]))
-        # The store's checksums meanwhile: zlib, BLAS and scipy's tree build all release
-        # the GIL, so the two run on two cores (a third of the save's time).
-        sums = {k: checksum(parts[k]) for k in STORE_ARRAYS}
-        tree = tree_job.result()
-    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
-                {**meta, "kd_tree": tree_meta()}, checksums=sums)
-    return tree
+        # The store is checksummed and written meanwhile: zlib, file writes, BLAS and
+        # scipy's tree build all release the GIL, so the two run on two cores.
+        write_index(path, {k: parts[k] for k in STORE_ARRAYS}, {**meta, "kd_tree": tree_meta()},
+                    tail=tree_job.result, tail_names=("kd_order", *TREE_ARRAYS))
+        return tree_job.result()
 
 
 def _build_parts(

@@ -25,7 +25,7 @@ import json
 import math
 import os
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,71 +75,78 @@ def _parts(name: str, x: ArrayParts) -> tuple[list[NDArray[Any]], np.dtype[Any],
     return parts, dt, (sum(a.shape[0] for a in parts), *tail)
 
 
-def checksum(x: ArrayParts) -> int:
-    """The CRC-32 :func:`write_index` stores for an array or its parts (zlib releases the
-    GIL: a caller may compute it in one thread while another builds the kd-tree)."""
-    crc = 0
-    for a in _parts("checksum", x)[0]:
-        crc = _crc32(a.data, crc)
-    return crc
-
-
 def write_index(
     path: str | os.PathLike[str], arrays: Mapping[str, ArrayParts], meta: Mapping[str, Any],
-    checksums: Mapping[str, int] | None = None,
+    tail: Callable[[], Mapping[str, ArrayParts]] | None = None, tail_names: Sequence[str] = (),
 ) -> None:
     """Write ``arrays`` (in the given order) and ``meta`` atomically. An array may be given
     as a sequence of parts (memory maps, per-clip slices), written without concatenating
-    them: one pass computes the CRC-32s (those not given in ``checksums``, see
-    :func:`checksum`), a second writes, so the peak memory is a part's.
+    them: each part is checksummed and written in turn, so the peak memory is a part's.
+
+    ``tail``: arrays still being computed (the kd-tree, in another thread), fetched once
+    ``arrays`` are written and written after them; ``tail_names`` are their names, for the
+    room their header entries take. The header goes in last, into room reserved at the start
+    (a JSON header may end in spaces), so the store's 200+ MB are written while the tree
+    builds instead of after it.
 
     JSON has no NaN: the skeleton's ``end_sites`` NaNs (joints without an end site) are
     written as null and read back as NaN by :func:`read_index`.
     """
-    entries = []
-    offset = 0
-    placed = []
-    for name, arr in arrays.items():
-        parts, dt, shape = _parts(name, arr)
-        offset = _aligned(offset)
-        if checksums is not None and name in checksums:
-            crc = checksums[name]
-        else:
-            crc = 0
-            for a in parts:
-                crc = _crc32(a.data, crc)
-        entries.append(
-            {"name": name, "dtype": dt.str, "shape": list(shape), "offset": offset, "crc32": crc}
-        )
-        nbytes = sum(a.nbytes for a in parts)
-        placed.append((offset, parts, nbytes))
-        offset += nbytes
     out_meta = dict(meta)
     out_meta["skeleton"] = dict(out_meta["skeleton"])
     out_meta["skeleton"]["end_sites"] = [
         [None if x is None or np.isnan(x) else x for x in row]
         for row in np.asarray(meta["skeleton"]["end_sites"], dtype=np.float64).tolist()
     ]
+    laid = [(name, *_parts(name, arr)) for name, arr in arrays.items()]
+    entries: list[dict[str, Any]] = [
+        {"name": n, "dtype": dt.str, "shape": list(shape), "offset": 0, "crc32": 0}
+        for n, _, dt, shape in laid
+    ]
+    # Room for the header: every number at its widest (20 digits), the tail's too.
+    widest = 10**19
+    room = [{**e, "shape": [widest] * len(shape), "offset": widest, "crc32": widest}
+            for e, (_, _, _, shape) in zip(entries, laid, strict=True)]
+    room += [{"name": n, "dtype": "<f8", "shape": [widest] * 3, "offset": widest,
+              "crc32": widest} for n in tail_names]
     # allow_nan=False: a NaN or Inf in meta would not read back as JSON.
-    header = json.dumps({"arrays": entries, "meta": out_meta}, allow_nan=False).encode()
-    length = len(header).to_bytes(8, "little")
-    summed = HEADER_SUM_TAG + zlib.crc32(length + header).to_bytes(4, "little")
-    head = len(INDEX_MAGIC) + 8 + len(header) + len(summed)
-    base = _aligned(head)
+    n_room = len(json.dumps({"arrays": room, "meta": out_meta}, allow_nan=False).encode())
+    base = _aligned(len(INDEX_MAGIC) + 8 + n_room + len(HEADER_SUM_TAG) + 4)
     with atomic_write(path, "wb") as f:
-        f.write(INDEX_MAGIC)
-        f.write(length)
-        f.write(header)
-        f.write(summed)
-        f.write(b"\0" * (base - head))
+        f.seek(base)
         pos = 0
-        for off, parts, nbytes in placed:
+
+        def put(entry: dict[str, Any], parts: list[NDArray[Any]]) -> None:
+            nonlocal pos
+            off = _aligned(pos)
             f.write(b"\0" * (off - pos))
+            crc = 0
             for a in parts:
                 # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
                 # Python 3.12, so memoryview(a) itself does not type-check.
+                crc = _crc32(a.data, crc)
                 f.write(a.data.cast("B"))
-            pos = off + nbytes
+            entry["offset"], entry["crc32"] = off, crc
+            pos = off + sum(a.nbytes for a in parts)
+
+        for e, (_, parts, _, _) in zip(entries, laid, strict=True):
+            put(e, parts)
+        for name, arr in (tail() if tail is not None else {}).items():
+            parts, dt, shape = _parts(name, arr)
+            if name not in tail_names or len(shape) > 3:
+                raise ValueError(f"array {name}: not among the tail's names or over 3-D")
+            e = {"name": name, "dtype": dt.str, "shape": list(shape), "offset": 0, "crc32": 0}
+            put(e, parts)
+            entries.append(e)
+        header = json.dumps({"arrays": entries, "meta": out_meta}, allow_nan=False).encode()
+        # Spaces up to the reserved room: the arrays start where the reader computes.
+        header += b" " * (base - len(INDEX_MAGIC) - 8 - len(HEADER_SUM_TAG) - 4 - len(header))
+        length = len(header).to_bytes(8, "little")
+        f.seek(0)
+        f.write(INDEX_MAGIC)
+        f.write(length)
+        f.write(header)
+        f.write(HEADER_SUM_TAG + zlib.crc32(length + header).to_bytes(4, "little"))
 
 
 def read_index(
