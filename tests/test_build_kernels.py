@@ -1,7 +1,8 @@
 """The index build's compiled kernels. The MOTION reader (dmg.io.numparse) against
 np.loadtxt: the same float64 bits on real files and on generated decimals, and ``None`` (so
 the caller falls back to loadtxt and its error message) for anything that is not a decimal
-table. The build's FK against Motion.fk."""
+table. The build's FK against Motion.fk, the contacts' blip filter against scipy's, and
+the index file written with the kd-tree after the store."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 from scipy import ndimage
 
 from dmg.index.build import fk_positions
+from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
 from dmg.io import bvh, load_motion, numparse
 from dmg.motion.contacts import _dilate3, _erode3
 
@@ -138,3 +140,25 @@ def test_contact_blip_filter_is_scipy_closing_then_opening(frames: int) -> None:
             want = ndimage.binary_opening(want, structure=np.ones((3, 1)))
             got = _dilate3(_erode3(_erode3(_dilate3(x)) | x))
             assert np.array_equal(got, want), x.astype(int).T
+
+
+def test_index_file_with_a_tail_written_after_the_store(tmp_path: Path) -> None:
+    """Arrays fetched after the others (the kd-tree, built while the store is written) read
+    back intact, checksums verified, and the reserved header room holds the widest tail."""
+    meta = {"version": INDEX_VERSION, "skeleton": {"end_sites": [[np.nan, 0.0, 1.0]]}}
+    rng = np.random.default_rng(1)
+    first = {"a": [rng.normal(size=(5, 3)), rng.normal(size=(7, 3))],
+             "b": np.arange(12, dtype=np.int16)}
+    late = {"t": rng.normal(size=(3, 2, 2)), "u": np.array([2**62, 5], np.int64)}
+    path = tmp_path / "x.dmgidx"
+    write_index(path, first, meta, tail=lambda: late, tail_names=("t", "u"))
+    arrays, got_meta = read_index(path, ["a", "b", "t", "u"], verify=True)
+    np.testing.assert_array_equal(arrays["a"], np.concatenate(first["a"]))
+    np.testing.assert_array_equal(arrays["b"], first["b"])
+    np.testing.assert_array_equal(arrays["t"], late["t"])
+    np.testing.assert_array_equal(arrays["u"], late["u"])
+    assert np.isnan(got_meta["skeleton"]["end_sites"][0][0])
+    with pytest.raises(ValueError, match="array v"):
+        write_index(tmp_path / "y.dmgidx", first, meta, tail=lambda: {"v": np.zeros(2)},
+                    tail_names=("t",))
+    assert not (tmp_path / "y.dmgidx").exists()  # nothing half-written
