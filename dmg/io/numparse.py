@@ -3,8 +3,8 @@
 ``np.loadtxt`` reads about 110 MB/s, and parsing was 40 % of an index build's time. This
 reader, one pass over the bytes compiled by numba, reads about 3.5x as fast and returns
 the same float64 bits as ``loadtxt`` for the plain decimals exporters write
-(``-12.345678``, ``0``, ``+3.``, ``5.1072e-06``): a mantissa of at most 15 significant
-digits multiplied or divided once by an exact power of ten (up to 1e22) is the correctly
+(``-12.345678``, ``0``, ``+3.``, ``5.1072e-06``): a mantissa below 2**53 (exact in
+float64) multiplied or divided once by an exact power of ten (up to 1e22) is the correctly
 rounded value, as ``strtod`` gives; the rare value beyond that (``1.5e-18``) goes through
 Python's ``float``. Anything else (``nan``, ragged rows, stray characters) returns ``None`` and
 the caller falls back to ``loadtxt``, which also words the error.
@@ -34,7 +34,7 @@ _SLOW_CAPACITY = 4096
 def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, int]:
     """Values into ``out``; ``(values, rows, width, slow tokens)``, or a negative count
     when the bytes are not a decimal table (the caller falls back). A value beyond the
-    exact path (over 15 significant digits, or 10**p beyond 1e22) gets its byte range
+    exact path (a mantissa over 2**53 or 18 digits, 10**p beyond 1e22) gets its byte range
     and its place in ``out`` in a row of ``slow (capacity, 3)``, for the caller to
     convert, and 0 in ``out``."""
     n = buf.size
@@ -64,29 +64,24 @@ def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, in
         if c == 45 or c == 43:
             i += 1
         m = 0
-        sig = 0  # significant digits so far
-        frac = 0
         digits = 0
-        dot = False
+        dot_at = -1  # digits before the point, or -1
         while i < n:
-            c = buf[i]
-            if 48 <= c <= 57:
-                if m or c != 48:
-                    sig += 1
-                if sig <= 15:  # beyond: the slow path, m is not used
-                    m = m * 10 + (c - 48)
-                    if dot:
-                        frac += 1
+            d = np.int64(buf[i]) - 48
+            if 0 <= d <= 9:
+                if digits < 18:  # m < 1e18 fits int64; beyond, the slow path
+                    m = m * 10 + d
                 digits += 1
                 i += 1
-            elif c == 46 and not dot:
-                dot = True
+            elif d == -2 and dot_at < 0:  # "."
+                dot_at = digits
                 i += 1
             else:
                 break
         if digits == 0:
             return -3, rows, width, ns
-        p = -frac  # the value is m * 10**p (when sig <= 15)
+        frac = digits - dot_at if dot_at >= 0 else 0
+        p = -frac  # the value is m * 10**p
         if i < n and (buf[i] == 101 or buf[i] == 69):  # e, E
             i += 1
             eneg = False
@@ -109,7 +104,7 @@ def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, in
                 return -3, rows, width, ns
         if k >= out.size:
             return -4, rows, width, ns
-        if sig <= 15 and -22 <= p <= 22:
+        if digits <= 18 and m <= 9007199254740992 and -22 <= p <= 22:
             # One correctly rounded operation on exact operands: strtod's result.
             v = m * pow10[p] if p >= 0 else m / pow10[-p]
             out[k] = -v if neg else v
