@@ -16,7 +16,7 @@ from scipy import ndimage
 from dmg.index.build import fk_positions
 from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
 from dmg.io import bvh, load_motion, numparse
-from dmg.motion.contacts import _dilate3, _erode3
+from dmg.motion.contacts import FLOOR_PERCENTILE, _dilate3, _erode3, floor_levels
 
 pytest.importorskip("numba")
 
@@ -162,3 +162,18 @@ def test_index_file_with_a_tail_written_after_the_store(tmp_path: Path) -> None:
         write_index(tmp_path / "y.dmgidx", first, meta, tail=lambda: {"v": np.zeros(2)},
                     tail_names=("t",))
     assert not (tmp_path / "y.dmgidx").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 30, 51, 52, 333, 4097])
+def test_floor_levels_is_numpy_percentile(frames: int) -> None:
+    """The floor level written out gives np.percentile's own bits (every index's contacts
+    were detected with it), for one column, many, NaN columns and every frame count."""
+    rng = np.random.default_rng(frames)
+    for shape in ((frames,), (frames, 4), (frames, 2, 3)):
+        x = rng.normal(size=shape) * rng.choice([0.01, 1.0, 100.0])
+        if x.ndim == 2:
+            x[rng.integers(frames), 1] = np.nan
+        want = np.percentile(x, FLOOR_PERCENTILE, axis=0)
+        got = floor_levels(x)
+        assert np.shape(got) == np.shape(want)
+        assert np.array_equal(np.asarray(got).view(np.int64), np.asarray(want).view(np.int64))

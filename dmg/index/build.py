@@ -29,7 +29,7 @@ from tqdm import tqdm
 from dmg.index.errors import DatabaseError
 from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
-from dmg.io import load_motion
+from dmg.io import load_motion, numparse
 from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.jit import Kernel
@@ -348,6 +348,8 @@ def ingest(
                     if bar is not None:
                         bar.update(len(part))
         else:
+            if sum(f.stat().st_size for f in files) >= numparse.WORTH_BYTES:
+                numparse.warm()  # as the pool's fork server does (dmg.index.warm)
             for c in chunks:
                 results.extend(read_clips(c, role_overrides))
                 if bar is not None:

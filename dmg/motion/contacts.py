@@ -39,7 +39,22 @@ def floor_levels(heights: NDArray[np.floating]) -> NDArray[np.float64]:
     lowest frame. It is also the level the stored contacts were detected with: changing it
     would change every index's contacts and so the synthesis output.
     """
-    return np.percentile(np.asarray(heights, np.float64), FLOOR_PERCENTILE, axis=0)
+    h = np.asarray(heights, np.float64)
+    F = h.shape[0]
+    if F < 2:  # (np.percentile raises on no frames too)
+        return np.percentile(h, FLOOR_PERCENTILE, axis=0)
+    # np.percentile's "linear" method written out (its own steps, so the same bits): the
+    # two order statistics around (F - 1) q by one partition, then its lerp. Its per-call
+    # cost was most of contact detection over a build's thousands of clips.
+    at = (F - 1) * (FLOOR_PERCENTILE / 100)
+    lo = int(np.floor(at))
+    g = at - lo
+    part = np.partition(h, (lo, lo + 1), axis=0)
+    a, b = part[lo], part[lo + 1]
+    diff = b - a
+    out = b - diff * (1 - g) if g >= 0.5 else a + diff * g
+    out = np.where(np.isnan(h).any(axis=0), np.nan, out)  # as np.percentile: NaN in, NaN out
+    return out[()] if out.ndim == 0 else out  # a scalar for one column, as np.percentile
 
 
 def detect_contacts(
