@@ -63,7 +63,7 @@ def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, in
         neg = c == 45
         if c == 45 or c == 43:
             i += 1
-        m = 0
+        m = np.int64(0)
         digits = 0
         dot_at = -1  # digits before the point, or -1
         while i < n:
