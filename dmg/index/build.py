@@ -150,7 +150,7 @@ def read_clips(
         cuts = np.cumsum([motions[i].num_frames for i in idx])[:-1]
         for i, gi in zip(idx, np.split(g, cuts), strict=True):
             gpos_of[i] = gi
-    cfg_cache: dict[Path, BandaiCfg] = {}
+    cfg_cache: dict[str, BandaiCfg] = {}
     for i, (p, m) in enumerate(zip(paths, motions, strict=True)):
         if i not in roles_of:
             continue
@@ -159,7 +159,7 @@ def read_clips(
                 Clip(
                     name=m.name,
                     source=p,
-                    labels=clip_labels(Path(p), cfg_cache),
+                    labels=clip_labels(p, cfg_cache),
                     fps=m.fps,
                     skeleton=m.skeleton,
                     lrot=np.asarray(m.local_rotations, dtype=np.float32),

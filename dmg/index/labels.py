@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from collections.abc import Mapping, Sequence
 from collections.abc import Set as AbstractSet
@@ -52,32 +53,42 @@ def _bandai_cfg(path: Path) -> BandaiCfg:
     return None
 
 
-def clip_labels(path: Path, cfg_cache: dict[Path, BandaiCfg] | None = None) -> dict[str, str]:
+def clip_labels(
+    path: str | os.PathLike[str], cfg_cache: dict[str, BandaiCfg] | None = None
+) -> dict[str, str]:
     """Labels of a clip from the Bandai ``.json`` + ``cfg/`` labels, or its file/folder names.
 
     Bandai: ``dataset-N_{content}_{style}_{take}.bvh`` with ``{"content": i, "style": j}``
     beside it. Elsewhere: ``folder`` (parent folder name) and ``name`` (file stem).
-    cfg_cache: per-folder cfg lists, shared over the clips of one build.
+    cfg_cache: per-folder cfg lists, shared over the clips of one build. (``os.path``
+    rather than ``Path``: a build calls it for every clip, and Path objects cost more than
+    reading the small label file.)
     """
-    labels = {"folder": path.parent.name}
-    js = path.with_suffix(".json")
-    if js.is_file():
+    path = os.fspath(path)
+    folder, stem = os.path.dirname(path), os.path.splitext(os.path.basename(path))[0]
+    labels = {"folder": os.path.basename(folder)}
+    js = os.path.splitext(path)[0] + ".json"
+    try:
+        with open(js, "rb") as f:
+            text = f.read()
+    except OSError:  # no label file beside it
+        text = None
+    if text is not None:
         try:
-            idx = json.loads(js.read_text())
-            key = path.parent
-            if cfg_cache is not None and key in cfg_cache:
-                cfg = cfg_cache[key]
+            idx = json.loads(text)
+            if cfg_cache is not None and folder in cfg_cache:
+                cfg = cfg_cache[folder]
             else:
-                cfg = _bandai_cfg(path)
+                cfg = _bandai_cfg(Path(path))
                 if cfg_cache is not None:
-                    cfg_cache[key] = cfg
+                    cfg_cache[folder] = cfg
             if cfg is not None:
                 labels["content"] = cfg[0][int(idx["content"])]
                 labels["style"] = cfg[1][int(idx["style"])]
         except (ValueError, KeyError, IndexError, TypeError) as e:
             log.warning("%s: ignoring unreadable labels (%s)", js, e)
     if "content" not in labels:
-        labels.update(bandai_stem_labels(path.stem))
+        labels.update(bandai_stem_labels(stem))
     return labels
 
 

@@ -16,7 +16,6 @@ import logging
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -254,7 +253,8 @@ def read_bvh(
     """
     path = os.fspath(path)
     try:
-        raw = Path(path).read_bytes()
+        with open(path, "rb") as f:  # (a Path per file cost more than reading small files)
+            raw = f.read()
     except OSError as e:
         raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
     m = re.search(rb"^[ \t]*MOTION[ \t]*\r?$", raw, flags=re.MULTILINE)
@@ -464,7 +464,7 @@ def read_bvh(
         local_rotations=rot.normalize(lrot).astype(dtype),
         root_positions=root_pos.astype(dtype),
         fps=_nice_rate(fps),
-        name=Path(path).stem,
+        name=os.path.splitext(os.path.basename(path))[0],
         source=path,
         units=SourceUnits(metres_per_unit=s, angles="deg", up=up.upper(), format="bvh"),
     )
