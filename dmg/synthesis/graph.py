@@ -27,7 +27,9 @@ class Tree:
     ``time`` in frames from the tree's key (forward for T_out, backward for T_in), ``parent``
     (-1 for the key), ``cost`` of the best (only) path from the key, world feature ``points``
     (5, 3) m, and the edge ``seg_start``/``seg_stop`` (db frames, inclusive/exclusive) plus
-    the db frame ``anchor`` that was matched to the parent's pose.
+    the db frame ``anchor`` that was matched to the parent's pose, and the world ``yaw`` (rad)
+    the node's root heads to (the search steers the trees to meet heading the same way) and
+    its ``root`` on the ground (x, z) m.
     """
 
     forward: bool
@@ -42,11 +44,19 @@ class Tree:
     seg_stop: list[int] = field(default_factory=list)
     anchor: list[int] = field(default_factory=list)
     expanded: list[bool] = field(default_factory=list)
+    yaw: list[float] = field(default_factory=list)
+    root: list[NDArray[np.float64]] = field(default_factory=list)
     _points_cache: NDArray[np.float64] = field(
         default_factory=lambda: np.zeros((0, 15)), repr=False
     )
     _time_cache: NDArray[np.int64] = field(
         default_factory=lambda: np.zeros(0, np.int64), repr=False
+    )
+    _yaw_cache: NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros(0), repr=False
+    )
+    _root_cache: NDArray[np.float64] = field(
+        default_factory=lambda: np.zeros((0, 2)), repr=False
     )
 
     def __len__(self) -> int:
@@ -65,6 +75,8 @@ class Tree:
         seg_start: int = -1,
         seg_stop: int = -1,
         anchor: int = -1,
+        yaw: float = 0.0,
+        root: NDArray[np.float64] | None = None,
     ) -> int:
         self.frame.append(frame)
         self.theta.append(theta)
@@ -77,6 +89,8 @@ class Tree:
         self.seg_stop.append(seg_stop)
         self.anchor.append(anchor)
         self.expanded.append(False)
+        self.yaw.append(yaw)
+        self.root.append(np.zeros(2) if root is None else np.asarray(root, np.float64))
         return len(self.frame) - 1
 
     def points_array(
@@ -98,6 +112,23 @@ class Tree:
         if cache.shape[0] < len(self):
             cache = np.asarray(self.time, np.int64)
             self._time_cache = cache
+        return cache
+
+    def yaw_array(self) -> NDArray[np.float64]:
+        """``(n,)`` node yaws (rad), kept like :meth:`points_array`."""
+        cache = self._yaw_cache
+        if cache.shape[0] < len(self):
+            cache = np.asarray(self.yaw, np.float64)
+            self._yaw_cache = cache
+        return cache
+
+    def root_array(self) -> NDArray[np.float64]:
+        """``(n, 2)`` node roots on the ground (x, z) m, kept like :meth:`points_array`."""
+        cache = self._root_cache
+        if cache.shape[0] < len(self):
+            new = np.stack(self.root[cache.shape[0]:]).reshape(-1, 2)
+            cache = new if cache.shape[0] == 0 else np.concatenate([cache, new])
+            self._root_cache = cache
         return cache
 
     def chain(self, node: int) -> list[int]:

@@ -87,6 +87,11 @@ class SearchParams:
     time_weight: how far apart in time two nodes of the trees count, as a multiple of the
     pace between the keys (m/s): D_node measures space-time, so the trees grow to cover
     the gap's duration as well as its distance.
+    heading_s: how far apart two nodes facing different ways count: the distance their
+    roots drift apart in this many seconds at the keys' pace, per radian of heading
+    difference (so trees meet facing the same way, not crossing at an angle).
+    guide_weight: metres-equivalent per metre a node lies off the pair's guide
+    (:class:`_Guide`), in choosing both the leaves to expand and their children.
     """
 
     k: int = _DEFAULTS.k
@@ -106,6 +111,8 @@ class SearchParams:
     max_loosen: float = 4.0
     budget_ms: float = 0.0
     time_weight: float = 0.5
+    heading_s: float = 0.5
+    guide_weight: float = 0.5
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -251,7 +258,7 @@ class _GrowContext:
     """What growing a tree needs beyond the tree itself, fixed for one pair.
 
     unit: feature distance -> mean metres. pace: m/s between the keys,
-    standing in for the keys' own (unknown) speed.
+    standing in for the keys' own (unknown) speed. guide: the pair's guide path.
     """
 
     db: Database
@@ -260,7 +267,67 @@ class _GrowContext:
     allowed: NDArray[np.bool_] | None
     unit: float
     pace: float
+    guide: _Guide
     stop_event: threading.Event | None = None
+
+
+@dataclass(frozen=True)
+class _Guide:
+    """Where a path between the keys would plausibly be at each moment: the cubic Hermite
+    curve from key a's root to key b's on the ground, leaving a and reaching b along the
+    keys' facings (tangents as long as the chord), at a uniform rate over the gap.
+
+    Space-time D_node says how close the trees are to each other, not where they should
+    meet: two straight-running trees meet at the corner of a turn, facing apart by the whole
+    turn, or a walking tree never keeps up with a running one. Nodes far off the guide (in
+    place for their time, or in heading) are expanded later and their segments taken less.
+
+    p0, p1: (2,) key roots (x, z) m; m0, m1: (2,) tangents m; target: gap (frames);
+    heading_s: metres of deviation per radian of heading, per m/s of the guide's speed.
+    """
+
+    p0: NDArray[np.float64]
+    p1: NDArray[np.float64]
+    m0: NDArray[np.float64]
+    m1: NDArray[np.float64]
+    target: int
+    fps: float
+    heading_s: float
+
+    @staticmethod
+    def between(a: KeyPose, b: KeyPose, target: int, db: Database, heading_s: float) -> _Guide:
+        ya = float(feat.heading_angles(a.gpos, db.roles))
+        yb = float(feat.heading_angles(b.gpos, db.roles))
+        r = db.skeleton.root
+        p0 = np.asarray(a.gpos[r], np.float64)[[0, 2]]
+        p1 = np.asarray(b.gpos[r], np.float64)[[0, 2]]
+        length = float(np.hypot(*(p1 - p0)))
+        m0 = length * np.array([np.sin(ya), np.cos(ya)])
+        m1 = length * np.array([np.sin(yb), np.cos(yb)])
+        return _Guide(p0, p1, m0, m1, max(int(target), 1), float(db.fps), heading_s)
+
+    def deviation(
+        self,
+        time: NDArray[np.int64],
+        root_xz: NDArray[np.float64],
+        yaw: NDArray[np.float64],
+        forward: bool,
+    ) -> NDArray[np.float64]:
+        """``(n,)`` metres off the guide of nodes at ``time`` frames from their tree's key
+        (``forward``: T_out), ground root ``root_xz (n, 2)`` and heading ``yaw (n,)`` rad:
+        distance to the guide's point at that moment, plus the heading difference (chord of
+        the unit circle, about the angle) times ``heading_s`` times the guide's speed."""
+        t = np.asarray(time, np.float64)
+        s = np.clip((t if forward else self.target - t) / self.target, 0.0, 1.0)[:, None]
+        s2, s3 = s * s, s * s * s
+        p = ((2 * s3 - 3 * s2 + 1) * self.p0 + (s3 - 2 * s2 + s) * self.m0
+             + (-2 * s3 + 3 * s2) * self.p1 + (s3 - s2) * self.m1)
+        v = ((6 * s2 - 6 * s) * self.p0 + (3 * s2 - 4 * s + 1) * self.m0
+             + (-6 * s2 + 6 * s) * self.p1 + (3 * s2 - 2 * s) * self.m1)
+        speed = np.hypot(v[:, 0], v[:, 1]) * self.fps / self.target  # m/s along the guide
+        ref = np.arctan2(v[:, 0], v[:, 1])
+        turn = 2.0 * np.abs(np.sin(0.5 * (np.asarray(yaw) - ref)))
+        return np.hypot(*(np.asarray(root_xz) - p).T) + self.heading_s * speed * turn
 
 
 @dataclass(frozen=True)
@@ -466,11 +533,14 @@ def search_pair(
         allowed=allowed,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=pace,
+        guide=_Guide.between(key_a, key_b, T, db, params.heading_s),
         stop_event=stop_event,
     )
     # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
     # a slow walk's pace, so that keys placed on one spot still grow to the gap's duration.
     m_per_frame = params.time_weight * max(pace, 0.5) / db.fps * np.sqrt(5)
+    # Metres per radian of heading difference, likewise (the roots' drift in heading_s).
+    m_per_rad = params.heading_s * max(pace, 0.5) * np.sqrt(5)
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -483,6 +553,8 @@ def search_pair(
             parent=-1,
             cost=0.0,
             points=key.points,
+            yaw=float(feat.root_frames(key.gpos, db.roles)[1]),
+            root=np.asarray(key.gpos[db.skeleton.root], np.float64)[[0, 2]],
         )
     segs = (_Segments(), _Segments())
     best: Connection | None = None
@@ -507,7 +579,7 @@ def search_pair(
             # D_node: space-time distance of every node to the closest node of the other tree.
             # Trees only grow, so each node's distance only shrinks: update it with the
             # nodes added since the last iteration instead of querying everything again.
-            pts = [_spacetime(t, T, m_per_frame) for t in trees]
+            pts = [_spacetime(t, T, m_per_frame, m_per_rad) for t in trees]
             d_node = [_update_d_node(d_node[s], pts[s], pts[1 - s], seen[1 - s], stop_event)
                       for s in (0, 1)]
             seen = [len(trees[0]), len(trees[1])]
@@ -521,7 +593,10 @@ def search_pair(
                 room = cap - len(trees[0]) - len(trees[1])
                 if cand.size == 0 or room <= 0:
                     continue
-                dn = d_node[side][cand] + 1e-6 * rng.random(cand.size)
+                dn = (d_node[side][cand] + 1e-6 * rng.random(cand.size)
+                      + params.guide_weight * np.sqrt(5) * ctx.guide.deviation(
+                          tree.time_array()[cand], tree.root_array()[cand],
+                          tree.yaw_array()[cand], tree.forward))
                 # Never more leaves than the node cap leaves room for (k nodes each at most):
                 # the default request is far below it, so its leaves are unchanged.
                 n_leaves = min(params.b, max(1, -(-room // params.k)))
@@ -606,13 +681,40 @@ def _update_d_node(
     return np.concatenate([old, _min_dist(pts[d.size :], other, stop_event)])
 
 
-def _spacetime(tree: Tree, target: int, m_per_frame: float) -> NDArray[np.float64]:
-    """``(n, 16)``: each node's 15 world point coordinates and its time on the pair's
-    timeline (frames after key a) in metres (``m_per_frame``)."""
+def _spacetime(
+    tree: Tree, target: int, m_per_frame: float, m_per_rad: float
+) -> NDArray[np.float64]:
+    """``(n, 18)``: each node's 15 world point coordinates, its time on the pair's timeline
+    (frames after key a) in metres (``m_per_frame``) and its heading as a point on a circle
+    of radius ``m_per_rad`` (two headings a small angle apart differ by about that angle
+    times ``m_per_rad``)."""
     t = tree.time_array().astype(np.float64)
     if not tree.forward:
         t = target - t
-    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None]], axis=1)
+    yaw = tree.yaw_array()
+    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None],
+                           m_per_rad * np.stack([np.sin(yaw), np.cos(yaw)], axis=1)], axis=1)
+
+
+def _travel_yaw(
+    db: Database,
+    first: NDArray[np.int64],
+    length: NDArray[np.int64],
+    theta: NDArray[np.float64],
+    node_frame: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """World heading (rad, yaw about +Y from +Z) of each segment ``(n,)``: the direction its
+    root travels from its first to its last frame, turned by the alignment ``theta``; where
+    the root moves less than 5 cm (standing), the facing at ``node_frame``. The facing
+    alone swings some 15 degrees either way with every step, more than a turn accumulates
+    over a few segments, so it cannot steer turns."""
+    rp = db.root_positions
+    last = first + length - 1
+    d = np.asarray(rp[last], np.float64)[:, [0, 2]] - np.asarray(rp[first], np.float64)[:, [0, 2]]
+    travel = np.arctan2(d[:, 0], d[:, 1])
+    facing = feat.heading_angles(np.asarray(db.global_positions[node_frame], np.float64),
+                                 db.roles)
+    return theta + np.where(np.hypot(d[:, 0], d[:, 1]) >= 0.05, travel, facing)
 
 
 def _grow(
@@ -624,7 +726,11 @@ def _grow(
 ) -> _SegmentFrames | None:
     """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``
     (at most ``room`` of them); returns the new segments' frames (None if no neighbour gave
-    a segment). Raises :class:`_Stopped` when the stop event is set."""
+    a segment). Raises :class:`_Stopped` when the stop event is set.
+
+    Each leaf's ``3k`` nearest poses are placed first, and the k kept are those whose pose,
+    speed and segment (where it leaves the tree: off the pair's guide, :class:`_Guide`)
+    fit best: pose-nearest alone, a walking leaf's children all walk straight on."""
     stop = ctx.stop_event
     room = np.iinfo(np.int64).max if room is None else room
     db, params = ctx.db, ctx.params
@@ -638,45 +744,15 @@ def _grow(
     nb_f, nb_d = db.knn(
         queries, params.k * 3, labels=ctx.labels, min_remaining=min_rem, allowed=ctx.allowed
     )
-    # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
-    # leaf, skipping neighbours a few frames from one already taken (same motion).
     leaf_frame = np.array([0 if n == 0 else tree.frame[n] for n in leaves], np.int64)
     leaf_v = np.where(np.asarray(leaves) == 0, ctx.pace, _speeds_at(db, leaf_frame))
-    nb_v = _speeds_at(db, np.maximum(nb_f, 0).ravel()).reshape(nb_f.shape)
-    score = nb_d * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[:, None])
-    score = np.where(nb_f >= 0, score, np.inf)
-    rank = np.argsort(score, axis=1, kind="stable")
-    nb_f = np.take_along_axis(nb_f, rank, axis=1)
-    score = np.take_along_axis(score, rank, axis=1)
-    leaf_of: list[int] = []
-    nbr: list[int] = []
-    dist: list[float] = []
-    gap = params.min_segment // 2 + 1
-    _check(stop)
-    for li, leaf in enumerate(leaves):
-        if li % _STOP_LEAVES == _STOP_LEAVES - 1:
-            _check(stop)
-        if len(nbr) >= room:
-            break
-        tree.expanded[int(leaf)] = True
-        row = nb_f[li]
-        ok = row >= 0
-        taken = 0
-        blocked: set[int] = set()  # frames within `gap` of one already taken
-        for f, d in zip(row[ok].tolist(), score[li][ok].tolist(), strict=True):
-            if taken >= params.k or len(nbr) >= room:
-                break
-            if f in blocked:
-                continue
-            taken += 1
-            blocked.update(range(f - gap + 1, f + gap))
-            leaf_of.append(int(leaf))
-            nbr.append(f)
-            dist.append(d)
-    if not nbr:
+    # Every candidate (leaf row, neighbour) at once: its segment, alignment and guide fit.
+    row, col = np.nonzero(nb_f >= 0)
+    if row.size == 0:
+        for leaf in leaves:
+            tree.expanded[int(leaf)] = True
         return None
-    f = np.asarray(nbr, dtype=np.int64)
-    leaf_arr = np.asarray(leaf_of, dtype=np.int64)
+    f = nb_f[row, col].astype(np.int64)
     clip_start = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
     if tree.forward:
         end = np.maximum(_next_change(db, f), f + params.min_segment)
@@ -686,33 +762,69 @@ def _grow(
         start = np.minimum(_prev_change(db, f), f - params.min_segment)
         start = np.maximum(np.maximum(start, f - params.max_segment), clip_start)
         first, length = start, f - start
-    keep = length > 0
-    f, leaf_arr, first, length = f[keep], leaf_arr[keep], first[keep], length[keep]
-    dist_arr = np.asarray(dist)[keep]
-    if f.size == 0:
-        return None
     # Alignment of each neighbour onto its leaf's root frame (yaw + horizontal shift).
+    _check(stop)
     leaf_g = np.stack(
-        [
-            key.gpos if n == 0 else place(gpos[tree.frame[n]], tree.theta[n], tree.shift[n])
-            for n in np.unique(leaf_arr)
-        ]
+        [key.gpos if n == 0 else place(gpos[tree.frame[n]], tree.theta[n], tree.shift[n])
+         for n in leaves]
     )
-    uniq = np.unique(leaf_arr)
     l_origin, l_yaw = feat.root_frames(leaf_g, roles)
-    li = np.searchsorted(uniq, leaf_arr)
-    # Row-wise work in chunks with a look at the stop event between them (one chunk for a
-    # default request, so its values come from the very same calls).
     n_origin = np.empty((f.size, 3))
     n_yaw = np.empty(f.size)
     for c0 in range(0, f.size, _STOP_NODES):
         _check(stop)
         sl = slice(c0, c0 + _STOP_NODES)
         n_origin[sl], n_yaw[sl] = feat.root_frames(np.asarray(gpos[f[sl]], np.float64), roles)
-    theta = l_yaw[li] - n_yaw
+    theta = l_yaw[row] - n_yaw
     q = rot.from_yaw(theta)
-    shift = l_origin[li] - rot.rotate(q, n_origin)
+    shift = l_origin[row] - rot.rotate(q, n_origin)
     shift[:, 1] = 0.0
+    node_frame = first + length - 1 if tree.forward else first
+    node_time = np.asarray(tree.time, np.int64)[np.asarray(leaves)[row]] + length
+    node_yaw = _travel_yaw(db, first, np.maximum(length, 1), theta, node_frame)
+    node_root = (rot.rotate(q, np.asarray(db.root_positions[node_frame], np.float64))
+                 + shift)[:, [0, 2]]
+    # Rank by pose distance plus root-speed difference (metres-equivalent) plus how far the
+    # segment leaves the pair's guide, then keep k per leaf, skipping neighbours a few frames
+    # from one already taken (same motion).
+    nb_v = _speeds_at(db, f)
+    score = nb_d[row, col] * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[row])
+    score = score + params.guide_weight * ctx.guide.deviation(node_time, node_root, node_yaw,
+                                                             tree.forward)
+    score = np.where(length > 0, score, np.inf)
+    cand = np.lexsort((score, row))  # by leaf, best first within a leaf
+    chosen: list[int] = []
+    gap = params.min_segment // 2 + 1
+    _check(stop)
+    starts = np.searchsorted(row[cand], np.arange(len(leaves)))
+    stops = np.searchsorted(row[cand], np.arange(len(leaves)), side="right")
+    for li, leaf in enumerate(leaves):
+        if li % _STOP_LEAVES == _STOP_LEAVES - 1:
+            _check(stop)
+        if len(chosen) >= room:
+            break
+        tree.expanded[int(leaf)] = True
+        taken = 0
+        blocked: set[int] = set()  # frames within `gap` of one already taken
+        for c in cand[starts[li]:stops[li]].tolist():
+            if taken >= params.k or len(chosen) >= room:
+                break
+            fc = int(f[c])
+            if fc in blocked or not np.isfinite(score[c]):
+                continue
+            taken += 1
+            blocked.update(range(fc - gap + 1, fc + gap))
+            chosen.append(c)
+    if not chosen:
+        return None
+    sel = np.asarray(chosen, np.int64)
+    f, first, length, theta, shift = f[sel], first[sel], length[sel], theta[sel], shift[sel]
+    q = q[sel]
+    leaf_arr = np.asarray(leaves, np.int64)[row[sel]]
+    # The path cost counts the transitions only (the guide steers, it does not judge).
+    dist_arr = (nb_d[row[sel], col[sel]] * ctx.unit
+                + params.speed_weight * np.abs(nb_v[sel] - leaf_v[row[sel]]))
+    node_yaw, node_root = node_yaw[sel], node_root[sel]
     # All segment frames at once.
     seg_id = np.repeat(np.arange(f.size), length)
     offs = np.arange(seg_id.size) - np.repeat(np.cumsum(length) - length, length)
@@ -744,6 +856,8 @@ def _grow(
             seg_start=int(first[s]),
             seg_stop=int(first[s] + length[s]),
             anchor=int(f[s]),
+            yaw=float(node_yaw[s]),
+            root=node_root[s],
         )
     leaf_time = np.asarray(tree.time)[leaf_arr][seg_id]
     if tree.forward:
