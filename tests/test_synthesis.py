@@ -171,7 +171,8 @@ def test_search_falls_back_to_a_slower_warp_before_best_effort(db: Database, hol
 @pytest.mark.parametrize("frame", [30, 45])
 def test_neighbours_follow_the_pace_between_keys(db: Database, holdout, frame: int) -> None:  # type: ignore[no-untyped-def]
     # The same key pose, with key b placed 0.6 m or 6 m ahead (0.3 or 3 m/s over 2 s): pose
-    # alone cannot tell them apart; the speed term picks slower or faster database motion.
+    # alone cannot tell them apart; the speed term picks slower or faster database motion
+    # (the guide, which also would, is off here: tests/test_search_guide.py).
     s, _ = holdout
     a = _key_pose(db, s + frame)
     root = db.skeleton.root
@@ -183,7 +184,8 @@ def test_neighbours_follow_the_pace_between_keys(db: Database, holdout, frame: i
         b = _key_pose(db, s + frame)
         shift = ahead * pace * 2.0
         b = KeyPose(points=b.points + shift, feature=b.feature, gpos=b.gpos + shift, frame=-1)
-        r = search_pair(db, a, b, 60, SearchParams(max_iterations=1, speed_weight=weight),
+        r = search_pair(db, a, b, 60, SearchParams(max_iterations=1, speed_weight=weight,
+                                                         guide_weight=0.0),
                         allowed=_allowed(db), rng=np.random.default_rng(0))
         anchors = np.asarray(r.out_tree.anchor[1:])
         return float(np.mean(_root_speeds(db)[anchors]))

@@ -113,6 +113,9 @@ class SearchParams:
     time_weight: float = 0.5
     heading_s: float = 0.5
     guide_weight: float = 0.5
+    guide_child_weight: float = 0.5
+    guide_after: int = 4
+    guide_slack_m: float = 0.3
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -328,6 +331,15 @@ class _Guide:
         ref = np.arctan2(v[:, 0], v[:, 1])
         turn = 2.0 * np.abs(np.sin(0.5 * (np.asarray(yaw) - ref)))
         return np.hypot(*(np.asarray(root_xz) - p).T) + self.heading_s * speed * turn
+
+    def speed(self, time: NDArray[np.int64], forward: bool) -> NDArray[np.float64]:
+        """``(n,)`` the guide's ground speed (m/s) at ``time`` frames from a tree's key."""
+        t = np.asarray(time, np.float64)
+        s = np.clip((t if forward else self.target - t) / self.target, 0.0, 1.0)[:, None]
+        s2 = s * s
+        v = ((6 * s2 - 6 * s) * self.p0 + (3 * s2 - 4 * s + 1) * self.m0
+             + (-6 * s2 + 6 * s) * self.p1 + (3 * s2 - 2 * s) * self.m1)
+        return np.asarray(np.hypot(v[:, 0], v[:, 1]) * self.fps / self.target)
 
 
 @dataclass(frozen=True)
@@ -601,7 +613,9 @@ def search_pair(
                 # the default request is far below it, so its leaves are unchanged.
                 n_leaves = min(params.b, max(1, -(-room // params.k)))
                 leaves = cand[np.argsort(dn)[:n_leaves]]
-                new = _grow(ctx, tree, keys[side], leaves, room)
+                # Children follow the guide only once the plain search has had its strict
+                # iterations: pose-nearest children keep the motion closest to the database's.
+                new = _grow(ctx, tree, keys[side], leaves, room, it >= params.guide_after)
                 if new is None:
                     continue
                 segs[side].add(new)
@@ -696,6 +710,87 @@ def _spacetime(
                            m_per_rad * np.stack([np.sin(yaw), np.cos(yaw)], axis=1)], axis=1)
 
 
+# Transition candidates: database frames grouped by root speed in bands a factor
+# SPEED_BAND_RATIO wide from SPEED_BAND_FLOOR_M_S up (slower: one standing band), each with a
+# kd-tree over at most SPEED_BAND_FRAMES of its frames (chosen evenly), built on first use.
+SPEED_BAND_RATIO = 1.25
+SPEED_BAND_FLOOR_M_S = 0.25
+SPEED_BAND_FRAMES = 20000
+_BAND_LOCK = threading.Lock()
+
+
+def _speed_band(v: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Band index of root speeds ``v`` (m/s): -1 below the floor (standing), then 0, 1, ..."""
+    v = np.asarray(v, np.float64)
+    b = np.floor(np.log(np.maximum(v, 1e-9) / SPEED_BAND_FLOOR_M_S) / np.log(SPEED_BAND_RATIO))
+    return np.where(v < SPEED_BAND_FLOOR_M_S, -1, b).astype(np.int64)
+
+
+def _band_tree(db: Database, band: int) -> tuple[cKDTree, NDArray[np.int64]] | None:
+    """The kd-tree over (up to :data:`SPEED_BAND_FRAMES` of) the database frames whose root
+    speed lies in ``band``, and those frames; None if the band is empty. Cached on the
+    database: about 3 MB a band at most, whatever the database's size."""
+    with _BAND_LOCK:
+        cache: dict[int, tuple[cKDTree, NDArray[np.int64]] | None] | None = getattr(
+            db, "_band_trees", None)
+        if cache is None:
+            cache = {}
+            db._band_trees = cache  # type: ignore[attr-defined]
+        if band in cache:
+            return cache[band]
+        frames = np.flatnonzero(_speed_band(_root_speeds(db)) == band).astype(np.int64)
+        if frames.size > SPEED_BAND_FRAMES:
+            frames = frames[np.linspace(0, frames.size - 1, SPEED_BAND_FRAMES).astype(np.int64)]
+        hit = None if frames.size == 0 else (
+            cKDTree(np.asarray(db.features[frames], np.float64)), frames)
+        cache[band] = hit
+        return hit
+
+
+def _transition_candidates(
+    ctx: _GrowContext,
+    queries: NDArray[np.float32],
+    bands: NDArray[np.int64],
+    count: int,
+    forward: bool,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Per query pose ``(n, 15)``: the ``count`` nearest frames of its speed ``bands`` (n,)
+    that the request may use (label filter, ``allowed``, room for a segment), as db frames
+    ``(n, count)`` (-1 where fewer) and feature distances. A walking pose's nearest poses
+    are all walks (a run's nearest pose is some three times farther than its 16th nearest
+    walk): only these let a tree change its gait when the guide asks for another speed."""
+    db, params = ctx.db, ctx.params
+    out_f = np.full((len(queries), count), -1, np.int64)
+    out_d = np.full((len(queries), count), np.inf)
+    clips_ok = None
+    if ctx.labels:
+        clips_ok = clip_mask(db.clip_labels, db.label_values(), ctx.labels)
+    for band in np.unique(bands):
+        hit = _band_tree(db, int(band))
+        if hit is None:
+            continue
+        kd, frames = hit
+        rows = np.flatnonzero(bands == band)
+        fetch = min(kd.n, 4 * count)
+        d, i = kd.query(np.asarray(queries[rows], np.float64), k=fetch)
+        d, i = np.asarray(d).reshape(rows.size, fetch), np.asarray(i).reshape(rows.size, fetch)
+        f = frames[i]
+        cid = np.asarray(db.clip_ids)[f]
+        if forward:
+            ok = db.frames_left(f) >= params.min_segment
+        else:
+            ok = f - np.asarray(db.clip_starts)[cid] >= params.min_segment
+        if ctx.allowed is not None:
+            ok &= ctx.allowed[f]
+        if clips_ok is not None:
+            ok &= clips_ok[cid]
+        for r, row in enumerate(rows):  # loops over leaves, not frames
+            sel = np.flatnonzero(ok[r])[:count]
+            out_f[row, : sel.size] = f[r, sel]
+            out_d[row, : sel.size] = d[r, sel]
+    return out_f, out_d
+
+
 def _travel_yaw(
     db: Database,
     first: NDArray[np.int64],
@@ -723,6 +818,7 @@ def _grow(
     key: KeyPose,
     leaves: NDArray[np.int64],
     room: int | None = None,
+    late: bool = False,
 ) -> _SegmentFrames | None:
     """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``
     (at most ``room`` of them); returns the new segments' frames (None if no neighbour gave
@@ -746,6 +842,27 @@ def _grow(
     )
     leaf_frame = np.array([0 if n == 0 else tree.frame[n] for n in leaves], np.int64)
     leaf_v = np.where(np.asarray(leaves) == 0, ctx.pace, _speeds_at(db, leaf_frame))
+    # Children follow the guide once the plain search has had its strict iterations
+    # (``late``), or where the leaf has strayed from the guide: pose-nearest children keep
+    # the motion closest to the database's, and on held-out keys steering them from the
+    # start cost foot skate.
+    lv = np.asarray(leaves)
+    leaf_dev = ctx.guide.deviation(tree.time_array()[lv], tree.root_array()[lv],
+                                   tree.yaw_array()[lv], tree.forward)
+    steer = np.where(late | (leaf_dev > params.guide_slack_m), params.guide_child_weight, 0.0)
+    if steer.any():
+        # Steered leaves moving at a speed far from the guide's get a few neighbours of its
+        # speed.
+        need = ctx.guide.speed(tree.time_array()[lv], tree.forward)
+        off = (steer > 0) & ((leaf_v * SPEED_BAND_RATIO < need)
+                             | (leaf_v > need * SPEED_BAND_RATIO))
+        if off.any():
+            extra_f = np.full((len(leaves), max(1, params.k // 4)), -1, np.int64)
+            extra_d = np.full(extra_f.shape, np.inf)
+            extra_f[off], extra_d[off] = _transition_candidates(
+                ctx, queries[off], _speed_band(need[off]), extra_f.shape[1], tree.forward)
+            nb_f = np.concatenate([nb_f, extra_f], axis=1)
+            nb_d = np.concatenate([np.asarray(nb_d, np.float64), extra_d], axis=1)
     # Every candidate (leaf row, neighbour) at once: its segment, alignment and guide fit.
     row, col = np.nonzero(nb_f >= 0)
     if row.size == 0:
@@ -789,7 +906,7 @@ def _grow(
     # from one already taken (same motion).
     nb_v = _speeds_at(db, f)
     score = nb_d[row, col] * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[row])
-    score = score + params.guide_weight * ctx.guide.deviation(node_time, node_root, node_yaw,
+    score = score + steer[row] * ctx.guide.deviation(node_time, node_root, node_yaw,
                                                              tree.forward)
     score = np.where(length > 0, score, np.inf)
     cand = np.lexsort((score, row))  # by leaf, best first within a leaf
