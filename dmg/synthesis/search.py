@@ -112,7 +112,7 @@ class SearchParams:
     budget_ms: float = 0.0
     time_weight: float = 0.5
     heading_s: float = 0.5
-    guide_weight: float = 0.5
+    guide_weight: float = 1.0
     guide_child_weight: float = 0.5
     guide_after: int = 4
     guide_slack_m: float = 0.3
