@@ -13,6 +13,15 @@ Beyond the paper: D_node also counts time (a node's place on the pair's timeline
 distance covered at the keys' pace), so long gaps grow trees that meet in time as well as in
 space; a connection must last 0.8-1.25x the gap (natural speed once warped); and the trees
 grow until they connect or a wall-clock budget, an iteration cap or the node cap ends them.
+
+Also beyond it: a guide (:class:`_Guide`, a curve from key a to key b along the keys'
+facings, traversed over the gap) says where a path would plausibly be at each moment. A
+node's distance off it, in place, time and travel heading, is added to D_node, and once the
+plain search has had its strict iterations (or where a leaf strayed) it also ranks the
+leaf's children, which then include a few poses moving at the guide's speed (a walking
+pose's nearest poses are all walks). Without it, two trees meet at the corner of a turn
+facing apart, or a walking tree never keeps up with a running one, and the pair is played
+off its speed or best effort.
 """
 
 from __future__ import annotations
@@ -90,8 +99,11 @@ class SearchParams:
     heading_s: how far apart two nodes facing different ways count: the distance their
     roots drift apart in this many seconds at the keys' pace, per radian of heading
     difference (so trees meet facing the same way, not crossing at an angle).
-    guide_weight: metres-equivalent per metre a node lies off the pair's guide
-    (:class:`_Guide`), in choosing both the leaves to expand and their children.
+    guide_weight: metres-equivalent (added to D_node) per metre a node lies off the pair's
+    guide (:class:`_Guide`), in choosing the leaves to expand. guide_child_weight: the same
+    in choosing a leaf's children, from ``strict_iterations`` on, or earlier for a leaf
+    more than ``guide_slack_m`` off the guide; such leaves also get transition candidates
+    (neighbours moving at the guide's speed, :func:`_transition_candidates`).
     """
 
     k: int = _DEFAULTS.k
@@ -114,7 +126,6 @@ class SearchParams:
     heading_s: float = 0.5
     guide_weight: float = 1.0
     guide_child_weight: float = 0.5
-    guide_after: int = 4
     guide_slack_m: float = 0.3
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
@@ -426,11 +437,13 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
 
 def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
     """Build now what the first search would otherwise build on the database inside its
-    budget: the kd-tree for ``labels``, the contact-change positions, the fastest speed for
+    budget: the kd-tree for ``labels``, the contact-change positions, the speed bands'
+    kd-trees (transition candidates), the fastest speed for
     ``labels`` and the snap thresholds of every content label (the diagnostics count snaps
     against them)."""
     db.prepare(labels)
     _change_positions(db)
+    _band_trees(db)
     fastest_speed_m_s(db, labels)
     reference.prepare(db)
 
@@ -615,7 +628,7 @@ def search_pair(
                 leaves = cand[np.argsort(dn)[:n_leaves]]
                 # Children follow the guide only once the plain search has had its strict
                 # iterations: pose-nearest children keep the motion closest to the database's.
-                new = _grow(ctx, tree, keys[side], leaves, room, it >= params.guide_after)
+                new = _grow(ctx, tree, keys[side], leaves, room, it >= params.strict_iterations)
                 if new is None:
                     continue
                 segs[side].add(new)
@@ -726,25 +739,29 @@ def _speed_band(v: NDArray[np.float64]) -> NDArray[np.int64]:
     return np.where(v < SPEED_BAND_FLOOR_M_S, -1, b).astype(np.int64)
 
 
-def _band_tree(db: Database, band: int) -> tuple[cKDTree, NDArray[np.int64]] | None:
-    """The kd-tree over (up to :data:`SPEED_BAND_FRAMES` of) the database frames whose root
-    speed lies in ``band``, and those frames; None if the band is empty. Cached on the
-    database: about 3 MB a band at most, whatever the database's size."""
+def _band_trees(db: Database) -> dict[int, tuple[cKDTree, NDArray[np.int64]]]:
+    """Per speed band that has frames: the kd-tree over (up to :data:`SPEED_BAND_FRAMES` of)
+    the database frames whose root speed lies in it, and those frames. Built at once on
+    first use (one pass over the root speeds) and cached on the database: at most about
+    3 MB a band, whatever the database's size."""
     with _BAND_LOCK:
-        cache: dict[int, tuple[cKDTree, NDArray[np.int64]] | None] | None = getattr(
+        cached: dict[int, tuple[cKDTree, NDArray[np.int64]]] | None = getattr(
             db, "_band_trees", None)
-        if cache is None:
-            cache = {}
-            db._band_trees = cache  # type: ignore[attr-defined]
-        if band in cache:
-            return cache[band]
-        frames = np.flatnonzero(_speed_band(_root_speeds(db)) == band).astype(np.int64)
-        if frames.size > SPEED_BAND_FRAMES:
-            frames = frames[np.linspace(0, frames.size - 1, SPEED_BAND_FRAMES).astype(np.int64)]
-        hit = None if frames.size == 0 else (
-            cKDTree(np.asarray(db.features[frames], np.float64)), frames)
-        cache[band] = hit
-        return hit
+        if cached is not None:
+            return cached
+        bands = _speed_band(_root_speeds(db))
+        order = np.argsort(bands, kind="stable")
+        edges = np.flatnonzero(np.diff(bands[order])) + 1
+        trees = {}
+        for frames in np.split(order.astype(np.int64), edges):
+            if frames.size == 0:
+                continue
+            band = int(bands[frames[0]])
+            if frames.size > SPEED_BAND_FRAMES:
+                frames = frames[np.linspace(0, frames.size - 1, SPEED_BAND_FRAMES).astype(np.int64)]
+            trees[band] = (cKDTree(np.asarray(db.features[frames], np.float64)), frames)
+        db._band_trees = trees  # type: ignore[attr-defined]
+        return trees
 
 
 def _transition_candidates(
@@ -765,8 +782,9 @@ def _transition_candidates(
     clips_ok = None
     if ctx.labels:
         clips_ok = clip_mask(db.clip_labels, db.label_values(), ctx.labels)
+    trees = _band_trees(db)
     for band in np.unique(bands):
-        hit = _band_tree(db, int(band))
+        hit = trees.get(int(band))
         if hit is None:
             continue
         kd, frames = hit
