@@ -43,13 +43,27 @@ def main() -> int:
     db = Database.load(args.index)
     db.prepare(None)
     print(f"index {args.index}: {db.num_frames} frames, {len(db.clip_names)} clips")
-    for seed in args.seed or [1]:
+    seeds = args.seed or [1]
+    merged = sc.SceneRun()
+    for seed in seeds:
         out = args.out / f"seed{seed}"
         report = sc.evaluate_scenes(db, args.scenes, seed,
                                     SynthesisOptions(budget_ms=args.budget_ms), out)
         with atomic_write(out / "scenes.json", "w") as f:
             json.dump(report, f, indent=1, default=float)
         print(f"wrote {out / 'scenes.json'}\n")
+        merged.pairs += [sc.PairScore(**p) for p in report["pairs"]]
+        merged.first_pair_ms += report["first_pair_ms"]
+        merged.first_pair_cpu_ms += report["first_pair_cpu_ms"]
+    if len(seeds) > 1:
+        # Every seed's pairs together: the figures by gap length over all the scenes.
+        print(f"all {len(seeds)} seeds ({', '.join(map(str, seeds))}), "
+              f"{len(seeds) * args.scenes} scenes:")
+        print(sc.format_table(sc.summarize(merged), merged))
+        png = args.out / "scenes_all.png"
+        sc.plot(merged, png, f"{len(seeds) * args.scenes} random scenes, seeds "
+                f"{', '.join(map(str, seeds))}")
+        print(f"wrote {png}")
     return 0
 
 
