@@ -749,14 +749,15 @@ def _band_trees(db: Database) -> dict[int, tuple[cKDTree, NDArray[np.int64]]]:
             db, "_band_trees", None)
         if cached is not None:
             return cached
-        bands = _speed_band(_root_speeds(db))
-        order = np.argsort(bands, kind="stable")
-        edges = np.flatnonzero(np.diff(bands[order])) + 1
+        # int8 bands from speeds in blocks, one pass per band: no (F,) float64 or int64
+        # arrays (80 MB each at 10 M frames).
+        bands = np.empty(db.num_frames, np.int8)
+        for c0 in range(0, db.num_frames, 1 << 20):
+            f = np.arange(c0, min(c0 + (1 << 20), db.num_frames), dtype=np.int64)
+            bands[f] = np.clip(_speed_band(_speeds_at(db, f)), -1, 127)
         trees = {}
-        for frames in np.split(order.astype(np.int64), edges):
-            if frames.size == 0:
-                continue
-            band = int(bands[frames[0]])
+        for band in np.unique(bands).tolist():
+            frames = np.flatnonzero(bands == band).astype(np.int64)
             if frames.size > SPEED_BAND_FRAMES:
                 frames = frames[np.linspace(0, frames.size - 1, SPEED_BAND_FRAMES).astype(np.int64)]
             trees[band] = (cKDTree(np.asarray(db.features[frames], np.float64)), frames)
