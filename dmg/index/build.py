@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import functools
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import signal
 import sys
@@ -313,6 +314,14 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     # for all workers.
     ctx.set_forkserver_preload([__name__, "dmg.index.warm"])
     return ctx
+
+
+def start_workers() -> None:
+    """Start the pool's fork server now (its imports and kernels take most of a second),
+    so that it gets ready while the caller still looks for the files."""
+    ctx = _pool_context()
+    if isinstance(ctx, multiprocessing.context.ForkServerContext):
+        multiprocessing.forkserver.ensure_running()
 
 
 def ingest(

@@ -324,6 +324,8 @@ def _build_parts(
 ) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any], list[_build.Skipped]]:
     """The store of the files under ``paths`` as array parts, its meta, and the skipped
     files (see :meth:`Database.build`)."""
+    if workers is None or workers > 1:
+        _build.start_workers()  # ready by the time the files are found
     paths = list(paths)
     files = find_sources(paths)
     if not files:
