@@ -28,7 +28,10 @@ RUN groupadd --system --gid 10001 dmg \
 COPY --from=build /opt/dmg /opt/dmg
 # The index cache of --data (a dataset indexed at start) and temporary files go to volumes
 # in Kubernetes (the root filesystem is read-only there); these defaults work without them.
-ENV PATH=/opt/dmg/bin:$PATH PYTHONUNBUFFERED=1 DMG_CACHE=/cache MPLBACKEND=Agg
+# NUMBA_CACHE_DIR: the index build's compiled kernels are cached there, not beside the
+# read-only package.
+ENV PATH=/opt/dmg/bin:$PATH PYTHONUNBUFFERED=1 DMG_CACHE=/cache MPLBACKEND=Agg \
+    NUMBA_CACHE_DIR=/tmp/numba
 RUN mkdir -p /cache /index && chown dmg:dmg /cache
 USER 10001:10001
 # 50051 gRPC (TLS in production), 8081 plaintext health for probes, 9100 metrics.

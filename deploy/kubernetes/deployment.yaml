@@ -120,6 +120,8 @@ spec:
               value: /cache
             - name: TMPDIR
               value: /tmp
+            - name: NUMBA_CACHE_DIR  # the build's compiled kernels (the root is read-only)
+              value: /tmp/numba
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
