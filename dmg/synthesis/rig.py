@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from dmg.index import Database
 from dmg.index.reference import clip_thresholds
+from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
@@ -91,13 +92,14 @@ class RigPair:
     roles: JointRoles
     to_db: Retargeter
     from_db: Retargeter
+    db_floor_m: NDArray[np.float64]  # (4,) the database's contact joints' floor heights, m
 
 
-# (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance). The
-# weak reference tells a live database from a new one that got a dead one's id, without
-# keeping any index alive.
+# (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance, db
+# floor). The weak reference tells a live database from a new one that got a dead one's id,
+# without keeping any index alive.
 _CACHE: dict[tuple[int, bytes, tuple[Any, ...]],
-             tuple[weakref.ref[Database], JointMap, JointMap, Stance]] = {}
+             tuple[weakref.ref[Database], JointMap, JointMap, Stance, NDArray[np.float64]]] = {}
 _CACHE_SIZE = 16
 
 
@@ -120,11 +122,11 @@ def rig_pair(
     if hit is None or hit[0]() is not db:
         jm = joint_map_of(skeleton, overrides)
         db_map = joint_map_of(db.skeleton, None, "database skeleton")
-        hit = (weakref.ref(db), jm, db_map, database_stance(db, db_map))
+        hit = (weakref.ref(db), jm, db_map, database_stance(db, db_map), database_floor(db))
         if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = hit
-    _, jm, db_map, st = hit
+    _, jm, db_map, st, floor = hit
     key_st = stance_from_rest(skeleton, jm)
     if key_lrot is not None and len(key_lrot):
         key_st = with_hinges(key_st, jm, key_lrot, skeleton)
@@ -134,6 +136,7 @@ def rig_pair(
         roles=jm.joint_roles(),
         to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
+        db_floor_m=floor,
     )
 
 
@@ -150,6 +153,55 @@ def database_stance(db: Database, db_map: JointMap) -> Stance:
     flat = np.stack([con[:, 0] & con[:, 1], con[:, 2] & con[:, 3]], axis=1)
     return stance_from_motion(db.skeleton, db_map, np.asarray(db.local_rotations[rows]),
                               np.asarray(db.root_positions[rows]), flat)
+
+
+def database_floor(db: Database) -> NDArray[np.float64]:
+    """``(4,)`` m: each contact joint's height while in contact on the database rig (the
+    median over up to :data:`STANCE_SAMPLE` evenly spaced frames): where its feet stand."""
+    step = max(1, db.num_frames // STANCE_SAMPLE)
+    rows = np.arange(0, db.num_frames, step)
+    h = np.asarray(db.global_positions[rows][:, list(db.roles.contact_joints), 1], np.float64)
+    con = np.asarray(db.contacts[rows], bool)
+    return np.array([float(np.median(h[con[:, j], j])) if con[:, j].any() else 0.0
+                     for j in range(h.shape[1])])
+
+
+GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing on the floor)
+
+
+def ground_offsets(
+    db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
+    root: NDArray[np.float64], floor_m: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """``(K,)`` m: how far above the database's floor each key ``lrot (K, J, 4)``, ``root
+    (K, 3)`` (database rig) stands, its lowest contact joint against that joint's floor
+    ``floor_m (4,)`` -- or 0 where the database has the pose nearer as it is (a jump's
+    apex, a foot lifted). Keys on raised ground (CMU 03 walks 10-40 cm up on blocks) are
+    otherwise a pose no frame of a flat-floor database has: the features keep height, so
+    their nearest frames lie 2-4x farther than a floor key's, the trees grow from poor
+    frames and never meet. Each key is judged alone, its nearest frame (the request's
+    labels and exclusions) at both heights, so both pairs at a key see the same key."""
+    _, g = rot.fk(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
+    cj = list(db.roles.contact_joints)
+    c = np.min(g[:, cj, 1] - floor_m, axis=1)
+    out = np.zeros(len(c))
+    try_at = np.flatnonzero(np.abs(c) > GROUND_MIN_M)
+    if try_at.size == 0:
+        return out
+    lifted = g[try_at].copy()
+    lifted[..., 1] -= c[try_at, None]
+    leg = leg_length(db.skeleton.offsets, db.roles)
+    fe = feat.features(np.concatenate([g[try_at], lifted]), db.roles, leg)
+    allowed = None
+    if options.exclude_clips:
+        allowed = np.ones(db.num_frames, dtype=bool)
+        for name in options.exclude_clips:
+            ci = db.clip_index(name)
+            allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
+    _, d = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
+    d = np.asarray(d, np.float64).reshape(2, try_at.size)
+    out[try_at] = np.where(d[1] < d[0], c[try_at], 0.0)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -183,11 +235,14 @@ def _placed(
 
 
 def _keys_on_both(
-    db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton
+    db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton,
+    options: SynthesisOptions,
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
     on the keys' rig. ``rig`` None: the same topology (only the rate differs). Each side's
-    keys are retargeted in one batch."""
+    keys are retargeted in one batch; a key retargeted onto the database rig is lowered onto
+    its floor by :func:`ground_offsets` (the transfer back and the keys' residual put the
+    height back: the pair between two raised keys stays raised)."""
     K = len(keyframes)
     db_lrot = np.empty((K, db.num_joints, 4))
     db_root = np.empty((K, 3))
@@ -218,6 +273,8 @@ def _keys_on_both(
                                                                     db_root[from_db])
         if to_db:
             db_lrot[to_db], db_root[to_db] = rig.to_db.transfer(t_lrot[to_db], t_root[to_db])
+            db_root[to_db, 1] -= ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
+                                                rig.db_floor_m)
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     db_keys = [replace(k, clip=None, frame=None, placement=None,
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
@@ -314,7 +371,7 @@ def prepare(
         rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
     roles = db.roles if rig is None else rig.roles
     fps = float(options.fps if options.fps is not None else db.fps)
-    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel, options)
     times = np.array([k.time_s for k in keyframes])
     contact = tuple(roles.contact_joints)
     # Floor per contact joint: its lowest height over the keys (a pair alone may never
