@@ -11,9 +11,11 @@ import pytest
 
 from dmg import synthesis
 from dmg.index import Database
+from dmg.io import load_motion
+from dmg.motion.skeleton import Motion
 from dmg.synthesis import Keyframe, SynthesisOptions, synthesize
 from dmg.synthesis.cache import ENTRY_OVERHEAD_BYTES, CachedPair, PairCache, pair_keys
-from dmg.synthesis.keys import keyframes_from_json, keyframes_to_json
+from dmg.synthesis.keys import keyframes_at, keyframes_from_json, keyframes_to_json
 from dmg.synthesis.request import ExplicitPose, Placement
 from dmg_clients.client import DmgClient, PairEvent, StreamSummary
 from dmg_server.limits import Limits
@@ -120,6 +122,79 @@ def test_lru_is_bounded_in_bytes_and_keeps_the_recently_used() -> None:
 
 
 # --------------------------------------------------------------------------------------------
+# Keys on another rig (CMU ASF/AMC) and at another rate: pairs independent as well
+
+
+def _cmu(shared_data: Path) -> Motion:
+    """A CMU walk on uneven terrain (keys on raised ground: the ground offsets too)."""
+    return load_motion(shared_data / "cmu-asfamc" / "03" / "03_01.amc").slice(0, 370)
+
+
+def _cmu_keys(m: Motion, db: Database, moved: int | None = None) -> list[Keyframe]:
+    """Keys every 0.75 s on the CMU rig (key ``moved`` with the pose 9 frames later, at the
+    same time), one of them a database frame and one placed: every kind of key a rig
+    request holds."""
+    frames = [0, 90, 180, 270, 360]
+    poses = [f + 9 * (i == moved) for i, f in enumerate(frames)]
+    keys = [replace(k, time_s=f / m.fps) for k, f in zip(keyframes_at(m, poses), frames,
+                                                          strict=True)]
+    name, _ = _walk(db)
+    keys[2] = replace(keys[2], placement=Placement(0.3, 1.2, 0.4))
+    keys[3] = Keyframe(time_s=keys[3].time_s, clip=name, frame=40 + (moved == 3) * 9)
+    return keys
+
+
+def _same_segments(a: list, b: list) -> None:
+    assert [s.pair_index for s in a] == [s.pair_index for s in b]
+    for x, y in zip(a, b, strict=True):
+        assert x.start_frame == y.start_frame
+        assert np.array_equal(x.motion.local_rotations, y.motion.local_rotations), x.pair_index
+        assert np.array_equal(x.motion.root_positions, y.motion.root_positions), x.pair_index
+
+
+def test_rig_pairs_alone_and_after_an_edit_are_bit_identical(db: Database,
+                                                             shared_data: Path) -> None:
+    m = _cmu(shared_data)
+    opts = SynthesisOptions(seed=2, fps=m.fps)
+    keys = _cmu_keys(m, db)
+    full = list(synthesize(db, keys, opts, skeleton=m.skeleton))
+    assert len(full) == 4
+    part = list(synthesize(db, keys, opts, skeleton=m.skeleton, pairs=[1, 3]))
+    _same_segments(part, [full[1], full[3]])
+    # Moving key 2 changes pairs 1 and 2 only; the others are those of the first request.
+    edited = list(synthesize(db, _cmu_keys(m, db, moved=2), opts, skeleton=m.skeleton))
+    _same_segments([edited[0], edited[3]], [full[0], full[3]])
+    assert not np.array_equal(edited[1].motion.local_rotations, full[1].motion.local_rotations)
+    # The same rig at another rate only (the database's topology): likewise.
+    dkeys = _keys(db, 4, shift=5)
+    at60 = SynthesisOptions(seed=2, fps=60.0)
+    _same_segments(list(synthesize(db, dkeys, at60, pairs=[2])),
+                   [list(synthesize(db, dkeys, at60))[2]])
+
+
+def test_rig_pair_keys_are_per_pair(db: Database, shared_data: Path) -> None:
+    m = _cmu(shared_data)
+    opts = SynthesisOptions(fps=m.fps)
+    base = pair_keys(db, _cmu_keys(m, db), opts, m.skeleton)
+    assert len(set(base)) == 4
+    for moved, pairs in ((0, [0]), (2, [1, 2]), (3, [2, 3]), (4, [3])):
+        keys = pair_keys(db, _cmu_keys(m, db, moved=moved), opts, m.skeleton)
+        assert [i for i in range(4) if keys[i] != base[i]] == pairs
+    # The output rate, the joint map and the rig are content of every pair.
+    for other in (pair_keys(db, _cmu_keys(m, db), replace(opts, fps=60.0), m.skeleton),
+                  pair_keys(db, _cmu_keys(m, db), opts, m.skeleton, {"toe_l": None}),
+                  pair_keys(db, _cmu_keys(m, db), opts,
+                            replace(m.skeleton, offsets=m.skeleton.offsets * 1.01))):
+        assert not set(other) & set(base)
+    # Spans on the output timeline that round alike at the database's rate differ at 120 fps.
+    keys = _cmu_keys(m, db)
+    nudged = [replace(k, time_s=k.time_s + (0.01 if i == 4 else 0.0))
+              for i, k in enumerate(keys)]
+    assert [a != b for a, b in zip(pair_keys(db, nudged, opts, m.skeleton), base,
+                                   strict=True)] == [False, False, False, True]
+
+
+# --------------------------------------------------------------------------------------------
 # Server
 
 
@@ -188,6 +263,22 @@ def test_server_serves_cached_pairs_bit_identically_and_recomputes_only_edited_o
             assert np.array_equal(p.local_rotations, seg.motion.local_rotations)
     st = server.servicer.cache.stats()
     assert st.hits >= 6 + 4 and st.bypassed >= 6 and st.bytes <= st.max_bytes
+
+
+def test_server_caches_rig_requests_per_pair(server, db: Database, shared_data: Path) -> None:
+    m = _cmu(shared_data)
+    opts = SynthesisOptions(seed=4, fps=m.fps)
+
+    def run(keys: list[Keyframe], o: SynthesisOptions) -> list[PairEvent]:
+        with DmgClient(f"127.0.0.1:{server.port}") as client:
+            return [ev for ev in client.synthesize(keys, o, skeleton=m.skeleton)
+                    if isinstance(ev, PairEvent)]
+
+    first = run(_cmu_keys(m, db), opts)
+    assert _cached(first) == []
+    edited = run(_cmu_keys(m, db, moved=2), opts)
+    assert _cached(edited) == [0, 3]  # only key 2's two pairs were computed
+    _same_frames(edited, run(_cmu_keys(m, db, moved=2), replace(opts, bypass_cache=True)))
 
 
 def test_bypass_neither_reads_nor_fills_the_cache(server, db: Database) -> None:

@@ -33,6 +33,7 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
+import copy
 import functools
 import itertools
 import logging
@@ -445,6 +446,7 @@ class Retargeter:
         sm, tm = self.source_map, self.target_map
         s_st = source_stance or stance_from_rest(source, sm)
         t_st = target_stance or stance_from_rest(target, tm)
+        self.source_stance, self.target_stance = s_st, t_st
         self._c_src = canonical_alignment(source, sm, s_st)
         self._c_tgt = canonical_alignment(target, tm, t_st)
         self.root_scale = t_st.hip_height_m / s_st.hip_height_m
@@ -490,6 +492,22 @@ class Retargeter:
             )
         log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
                   target.num_joints, self.root_scale)
+
+    def with_stances(
+        self, source_stance: Stance | None = None, target_stance: Stance | None = None
+    ) -> Retargeter:
+        """This retargeter with another stance on one side or both (None: the same): only
+        that side's alignment is computed again, the joint recipe is shared. The same values
+        as a new :class:`Retargeter` with those stances."""
+        out = copy.copy(self)
+        if source_stance is not None:
+            out.source_stance = source_stance
+            out._c_src = canonical_alignment(self.source, self.source_map, source_stance)
+        if target_stance is not None:
+            out.target_stance = target_stance
+            out._c_tgt = canonical_alignment(self.target, self.target_map, target_stance)
+        out.root_scale = out.target_stance.hip_height_m / out.source_stance.hip_height_m
+        return out
 
     def joint_sources(self) -> NDArray[np.int64]:
         """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's

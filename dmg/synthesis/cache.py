@@ -17,7 +17,11 @@ What a pair's frames depend on (:mod:`dmg.synthesis.stream`), hence its key:
 - the output skeleton (the first key's bone-length variant, or the pose skeleton) and the
   skeleton of explicit-pose keys, by content;
 - every option except ``bypass_cache`` (new options are included without a change here),
-  and the database's frame rate, which is the output rate.
+  and the database's frame rate;
+- keys on another rig or output at another rate (:mod:`dmg.synthesis.rig`): also the joint
+  map and the pair's span at the output rate. The rig transfer measures the keys' rig on
+  that rig and the pair's own two keys (hinges, hand twists, ground height), so these pairs
+  are cached one by one as well.
 
 The database itself is not in the key: a cache belongs to one loaded database (a server's).
 """
@@ -87,11 +91,15 @@ def pair_keys(
     """One 32-byte content key per pair of a validated request (see the module doc).
 
     A request on another rig or at another rate (:func:`dmg.synthesis.rig.needs_rig`) is
-    transferred with hinge axes and a stance measured on all its keys, so each of its pairs
-    depends on every key: their keys hold all the keys (and the joint map), and an edit
-    recomputes the whole request while a repeated one is served from the cache."""
+    keyed per pair too: its transfer is measured on the rig and the pair's own two keys.
+    Its keys add the joint map and the pair's span on the output timeline at the output
+    rate (the database-rate span fixes the core's pair, the output-rate one its frames)."""
     times = np.array([k.time_s for k in keyframes], dtype=np.float64)
     key_frames = np.round((times - times[0]) * db.fps).astype(np.int64)
+    rig = needs_rig(db, skeleton, options)
+    out_frames = key_frames
+    if rig and options.fps is not None:
+        out_frames = np.round((times - times[0]) * float(options.fps)).astype(np.int64)
     k0 = keyframes[0]
     if k0.clip is not None:
         f0 = int(db.clip_starts[db.clip_index(k0.clip)]) + int(k0.frame or 0)
@@ -103,13 +111,14 @@ def pair_keys(
         _skeleton_bytes(skeleton),
     ])
     key_parts = [_key_bytes(db, k) for k in keyframes]
-    if needs_rig(db, skeleton, options):
-        common += b"|rig|" + repr(sorted((joint_map or {}).items())).encode() + b"|".join(
-            key_parts)
+    if rig:
+        common += b"|rig|" + repr(sorted((joint_map or {}).items())).encode()
     out = []
     for i in range(len(keyframes) - 1):
         h = hashlib.blake2b(common, digest_size=32)
         h.update(b"|pair:%d:%d:%d|" % (i, key_frames[i], key_frames[i + 1]))
+        if rig:
+            h.update(b"out:%d:%d|" % (out_frames[i], out_frames[i + 1]))
         h.update(key_parts[i])
         h.update(b"|")
         h.update(key_parts[i + 1])

@@ -85,14 +85,42 @@ def joint_map_of(
 
 @dataclass(frozen=True)
 class RigPair:
-    """The keys' rig against the database's: maps, the two retargeters, the keys' roles."""
+    """The keys' rig against the database's: maps, the keys' roles, the two retargeters
+    with the keys' rig standing as its rest says (``rest_stance``, no hinges or hand
+    twists: a function of the rig alone) and the database's floor (``db_floor_m (4,)`` m,
+    :func:`database_floor`).
+
+    The keys' rig's elbow and knee hinges and usual hand twist (which its rest pose cannot
+    tell) are measured on a key's own pose when it goes onto the database rig
+    (:meth:`to_db_for`) and on a pair's own two keys when the pair comes back
+    (:meth:`from_db_for`): never on other keys, so every pair is a function of its own two
+    keys (``synthesize(pairs=...)`` and the pair cache rely on it)."""
 
     skeleton: Skeleton
     joint_map: JointMap
     roles: JointRoles
     to_db: Retargeter
     from_db: Retargeter
-    db_floor_m: NDArray[np.float64]  # (4,) the database's contact joints' floor heights, m
+    db_floor_m: NDArray[np.float64]
+    rest_stance: Stance
+
+    def stance_of(self, lrot: NDArray[np.floating]) -> Stance:
+        """The keys' rig's :class:`Stance` with hinges and hand twists measured on poses
+        ``lrot (K, J, 4)`` (its rest stance for none)."""
+        if len(lrot) == 0:
+            return self.rest_stance
+        return with_hinges(self.rest_stance, self.joint_map, lrot, self.skeleton)
+
+    def to_db_for(self, lrot: NDArray[np.floating]) -> Retargeter:
+        """The retargeter onto the database rig for the key pose ``lrot (J, 4)``."""
+        return self.to_db.with_stances(source_stance=self.stance_of(lrot[None]))
+
+    def from_db_for(self, lrot: NDArray[np.floating]) -> Retargeter:
+        """The retargeter back onto the keys' rig for a pair whose explicit-pose keys are
+        ``lrot (K, J, 4)`` (K = 0-2; none: the rig's rest stance)."""
+        if len(lrot) == 0:
+            return self.from_db
+        return self.from_db.with_stances(target_stance=self.stance_of(lrot))
 
 
 # (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance, db
@@ -104,14 +132,10 @@ _CACHE_SIZE = 16
 
 
 def rig_pair(
-    db: Database,
-    skeleton: Skeleton,
-    overrides: Mapping[str, Any] | None = None,
-    key_lrot: NDArray[np.floating] | None = None,
+    db: Database, skeleton: Skeleton, overrides: Mapping[str, Any] | None = None
 ) -> RigPair:
-    """The :class:`RigPair` of ``skeleton`` against ``db``. The maps and the database's
-    stance are cached per skeleton and map; the keys' rig's elbow and knee hinges are
-    measured on ``key_lrot (K, J, 4)`` (the keys' local rotations) when given."""
+    """The :class:`RigPair` of ``skeleton`` against ``db``. The maps, the database's stance
+    and floor are cached per skeleton and map."""
     key = (
         id(db),
         np.asarray(skeleton.offsets).tobytes() + "\0".join(skeleton.names).encode()
@@ -128,8 +152,6 @@ def rig_pair(
         _CACHE[key] = hit
     _, jm, db_map, st, floor = hit
     key_st = stance_from_rest(skeleton, jm)
-    if key_lrot is not None and len(key_lrot):
-        key_st = with_hinges(key_st, jm, key_lrot, skeleton)
     return RigPair(
         skeleton=skeleton,
         joint_map=jm,
@@ -137,6 +159,7 @@ def rig_pair(
         to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
         db_floor_m=floor,
+        rest_stance=key_st,
     )
 
 
@@ -198,8 +221,8 @@ def ground_offsets(
         for name in options.exclude_clips:
             ci = db.clip_index(name)
             allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
-    _, d = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
-    d = np.asarray(d, np.float64).reshape(2, try_at.size)
+    _, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
+    d = np.asarray(d32, np.float64).reshape(2, try_at.size)
     out[try_at] = np.where(d[1] < d[0], c[try_at], 0.0)
     return out
 
@@ -268,11 +291,14 @@ def _keys_on_both(
         t_lrot[from_db], t_root[from_db] = db_lrot[from_db], db_root[from_db]
         db_lrot[to_db], db_root[to_db] = t_lrot[to_db], t_root[to_db]
     else:
-        if from_db:
+        if from_db:  # the rig's rest stance: there is no pose on the rig to measure
             t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
                                                                     db_root[from_db])
+        for i in to_db:  # each with its own hinges and hand twists
+            d_lrot, d_root = rig.to_db_for(t_lrot[i]).transfer(t_lrot[i][None],
+                                                                t_root[i][None])
+            db_lrot[i], db_root[i] = d_lrot[0], d_root[0]
         if to_db:
-            db_lrot[to_db], db_root[to_db] = rig.to_db.transfer(t_lrot[to_db], t_root[to_db])
             db_root[to_db, 1] -= ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
                                                 rig.db_floor_m)
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
@@ -339,8 +365,10 @@ def legs_of(skel: Skeleton, roles: JointRoles) -> Legs | None:
 @dataclass(frozen=True)
 class RigRequest:
     """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
-    database's own, only resampled), the output ``fps``, the keys on that rig, their frames
-    on the output timeline, the contact joints, their floor levels (m) and the leg (m)."""
+    database's own, only resampled), the output ``fps``, the keys on that rig (``explicit``:
+    which were explicit poses, not database frames), their frames on the output timeline,
+    the contact joints and the leg (m); ``db_keys``: the keys on the database rig as the
+    core holds them (explicit poses)."""
 
     db_fps: float
     skeleton: Skeleton
@@ -348,11 +376,28 @@ class RigRequest:
     roles: JointRoles
     fps: float
     keys: tuple[_RigKey, ...]
+    explicit: tuple[bool, ...]
     key_frames: NDArray[np.int64]
     contact: tuple[int, ...]
-    floor_m: NDArray[np.float64]
     leg_m: float
+    db_keys: tuple[Keyframe, ...]
     legs: Legs | None = None
+
+    def from_db(self, i: int) -> Retargeter:
+        """Pair ``i``'s retargeter back onto the keys' rig (its own keys' hinges)."""
+        assert self.rig is not None
+        own = [self.keys[j].lrot for j in (i, i + 1) if self.explicit[j]]
+        return self.rig.from_db_for(np.stack(own) if own else np.zeros((0, 0, 4)))
+
+    def db_key_frame(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Key ``i`` on the database rig as the core's segments carry it (normalized, float32
+        values): ``(lrot (Jdb, 4), root (3,))``."""
+        pose = self.db_keys[i].pose
+        assert pose is not None
+        lrot = rot.normalize(np.asarray(pose.local_rotations, np.float64))
+        root = np.asarray(pose.root_position, np.float64)
+        return (lrot.astype(np.float32).astype(np.float64),
+                root.astype(np.float32).astype(np.float64))
 
 
 def prepare(
@@ -364,23 +409,17 @@ def prepare(
 ) -> tuple[RigRequest, list[Keyframe]]:
     """The :class:`RigRequest` and the keys on the database rig (explicit, placed)."""
     skel = skeleton or db.skeleton
-    rig = None
-    if foreign(db, skel):
-        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
-                 if k.pose is not None]
-        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
+    rig = rig_pair(db, skel, joint_map) if foreign(db, skel) else None
     roles = db.roles if rig is None else rig.roles
     fps = float(options.fps if options.fps is not None else db.fps)
     db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel, options)
     times = np.array([k.time_s for k in keyframes])
-    contact = tuple(roles.contact_joints)
-    # Floor per contact joint: its lowest height over the keys (a pair alone may never
-    # put a foot down, so its own percentile would not be the floor).
-    floor = np.min(np.stack([k.gpos[list(contact), 1] for k in rig_keys]), axis=0)
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
-        key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
-        floor_m=floor, leg_m=leg_length(skel.offsets, roles), legs=legs_of(skel, roles),
+        explicit=tuple(k.clip is None for k in keyframes),
+        key_frames=np.round((times - times[0]) * fps).astype(np.int64),
+        contact=tuple(roles.contact_joints), leg_m=leg_length(skel.offsets, roles),
+        db_keys=tuple(db_keys), legs=legs_of(skel, roles),
     )
     return req, db_keys
 
@@ -397,7 +436,7 @@ def pair_on_rig(
     contacts (:attr:`Segment.contacts`); the feet are pinned on the rig where the path has
     them down, whatever their height (CMU 03 walks on raised ground the database's flat
     floor never has: a floor from the keys then misses its steps). None: detected on the
-    rig against the keys' floor."""
+    rig against the floor of the pair's two keys (each contact joint's lower height)."""
     skel, rig = req.skeleton, req.rig
     ka, kb = req.keys[i], req.keys[i + 1]
     n_db = lrot_db.shape[0] - 1
@@ -411,19 +450,22 @@ def pair_on_rig(
         if free:
             s = np.linspace(0.0, 1.0, n_db + 1)
             fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
-        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
+        lrot, root = req.from_db(i).transfer(lrot_db, root_db, fill)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
         else:
             _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-            con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+            cj = list(req.contact)
+            floor = np.minimum(ka.gpos[cj, 1], kb.gpos[cj, 1])
+            con = detect_contacts(g, req.db_fps, cj, req.leg_m, floor)
         legs = req.legs
         if legs is None:
-            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
+            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db],
+                                          req.db_fps)
         else:
             sub, root = clean_foot_skate(legs.skeleton, legs.roles, lrot[:, legs.joints],
-                                         root, con, [0, n_db])
+                                         root, con, [0, n_db], req.db_fps)
             lrot[:, legs.joints] = sub
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
@@ -445,31 +487,33 @@ def synthesize_on_rig(
 ) -> Iterator[Any]:
     """Segments on ``skeleton`` (default the database's) at ``options.fps`` (default the
     database's rate); ``core`` runs the database-rig synthesis (the stream's own
-    ``synthesize`` with the same database, stop event and search parameters). ``joint_map``:
-    role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
+    ``synthesize`` with the same database, stop event, search parameters and ``pairs``: each
+    pair on the rig depends only on its own two keys, like the core's). ``joint_map``: role
+    overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
     stream's ``Segment`` type."""
     req, db_keys = prepare(db, keyframes, options, skeleton, joint_map)
     skel, fps, kf_out = req.skeleton, req.fps, req.key_frames
-    prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
     prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
+    prev_i = -2
     for seg in core(db_keys, replace(options, fps=None), db.skeleton):
         t0 = time.perf_counter()
         i = int(seg.pair_index)
         m = seg.motion
         lrot_db = np.asarray(m.local_rotations, np.float64)
         root_db = np.asarray(m.root_positions, np.float64)
-        if i > 0:
-            assert prev_last is not None
-            lrot_db = np.concatenate([prev_last[0][None], lrot_db])
-            root_db = np.concatenate([prev_last[1][None], root_db])
-        prev_last = (lrot_db[-1], root_db[-1])
+        if i > 0:  # the core's segment starts after key a: the key, as the core holds it
+            lrot_a, root_a = req.db_key_frame(i)
+            lrot_db = np.concatenate([lrot_a[None], lrot_db])
+            root_db = np.concatenate([root_a[None], root_db])
         ka, kb = req.keys[i], req.keys[i + 1]
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
-        found = _snaps_on_rig(db, req.rig, d, g, prev_g, fps)
-        prev_g = g
+        # The snaps at key a are measured with the previous pair's frames when it was computed
+        # in this run (as the core's diagnostics).
+        found = _snaps_on_rig(db, req.rig, d, g, prev_g if prev_i == i - 1 else None, fps)
+        prev_g, prev_i = g, i
         diag = replace(
             d,
             snap_frames=found.count,

@@ -696,16 +696,13 @@ def synthesize(
     options = options or SynthesisOptions()
     validate(db, keyframes, options, skeleton=skeleton, joint_map=joint_map)
     if needs_rig(db, skeleton, options):
-        # The rig's transfer is measured on all the keys (hinge axes, stance), so its pairs are
-        # not independent: all are computed, the wanted ones yielded (dmg.synthesis.cache keys
-        # such requests by all their keys).
-        for seg in synthesize_on_rig(
+        # Each pair on another rig depends on its own two keys too: only the wanted ones run.
+        yield from synthesize_on_rig(
             db, keyframes, options, skeleton,
-            lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel),
+            lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel,
+                                                pairs=pairs),
             joint_map,
-        ):
-            if pairs is None or seg.pair_index in pairs:
-                yield seg
+        )
         return
     plan = _resolve(db, keyframes, options, params, skeleton)
     done: _Finished | None = None  # the previous pair's, for the snaps at the shared key
