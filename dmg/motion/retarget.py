@@ -509,6 +509,16 @@ class Retargeter:
         out.root_scale = out.target_stance.hip_height_m / out.source_stance.hip_height_m
         return out
 
+    @property
+    def source_alignment(self) -> NDArray[np.float64]:
+        """``(Js, 4)``: the source rig's alignment (:func:`canonical_alignment`) in use."""
+        return self._c_src
+
+    @property
+    def target_alignment(self) -> NDArray[np.float64]:
+        """``(Jt, 4)``: the target rig's alignment (:func:`canonical_alignment`) in use."""
+        return self._c_tgt
+
     def joint_sources(self) -> NDArray[np.int64]:
         """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
         (the first of two shared ones), for a joint without a role its nearest ancestor's
@@ -532,11 +542,14 @@ class Retargeter:
         lrot: NDArray[np.floating],
         root: NDArray[np.floating],
         fill_lrot: NDArray[np.floating] | None = None,
+        target_alignment: NDArray[np.floating] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The source motion ``lrot (F, Js, 4)``, ``root (F, 3)`` m on the target rig:
         ``(lrot (F, Jt, 4), root (F, 3) m)`` float64. ``fill_lrot (F, Jt, 4)`` or ``(Jt, 4)``:
         local rotations of the target's joints without a role (default: rest, identity);
-        its values at joints with a role are ignored."""
+        its values at joints with a role are ignored. ``target_alignment (F, Jt, 4)``: the
+        target's alignment per frame (default :attr:`target_alignment` on every frame), e.g.
+        one blended from one key's to the next."""
         lrot_s = np.asarray(lrot, dtype=np.float64)
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
@@ -563,7 +576,9 @@ class Retargeter:
         else:
             fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
         grot = np.empty((F, tgt.num_joints, 4))
-        grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
+        c_tgt = (self._c_tgt[mapped] if target_alignment is None
+                 else np.asarray(target_alignment, np.float64)[:, mapped])
+        grot[:, mapped] = rot.mul(deltas[:, mapped], c_tgt)
         # Joints without a role hang from their parents with their fill rotation: parents
         # first (topological order), one joint at a time (they are few).
         for j in self._bridges:

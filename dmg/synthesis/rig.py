@@ -91,10 +91,10 @@ class RigPair:
     :func:`database_floor`).
 
     The keys' rig's elbow and knee hinges and usual hand twist (which its rest pose cannot
-    tell) are measured on a key's own pose when it goes onto the database rig
-    (:meth:`to_db_for`) and on a pair's own two keys when the pair comes back
-    (:meth:`from_db_for`): never on other keys, so every pair is a function of its own two
-    keys (``synthesize(pairs=...)`` and the pair cache rely on it)."""
+    tell) are measured on each key's own pose (:meth:`for_key`): the key goes onto the
+    database rig with them, and a pair comes back with its alignment blended from key a's
+    to key b's (:func:`pair_on_rig`). Never on other keys, so every pair is a function of
+    its own two keys (``synthesize(pairs=...)`` and the pair cache rely on it)."""
 
     skeleton: Skeleton
     joint_map: JointMap
@@ -104,38 +104,26 @@ class RigPair:
     db_floor_m: NDArray[np.float64]
     rest_stance: Stance
 
-    def stance_of(self, lrot: NDArray[np.floating]) -> Stance:
-        """The keys' rig's :class:`Stance` with hinges and hand twists measured on poses
-        ``lrot (K, J, 4)`` (its rest stance for none)."""
-        if len(lrot) == 0:
-            return self.rest_stance
-        return with_hinges(self.rest_stance, self.joint_map, lrot, self.skeleton)
-
-    def to_db_for(self, lrot: NDArray[np.floating]) -> Retargeter:
-        """The retargeter onto the database rig for the key pose ``lrot (J, 4)``."""
-        return self.to_db.with_stances(source_stance=self.stance_of(lrot[None]))
-
-    def from_db_for(self, lrot: NDArray[np.floating]) -> Retargeter:
-        """The retargeter back onto the keys' rig for a pair whose explicit-pose keys are
-        ``lrot (K, J, 4)`` (K = 0-2; none: the rig's rest stance)."""
-        if len(lrot) == 0:
-            return self.from_db
-        return self.from_db.with_stances(target_stance=self.stance_of(lrot))
+    def for_key(self, lrot: NDArray[np.floating]) -> Retargeter:
+        """The retargeter onto the database rig for the key pose ``lrot (J, 4)``: the keys'
+        rig's hinges and hand twists measured on that pose (its
+        :attr:`~Retargeter.source_alignment` is the key's alignment back)."""
+        st = with_hinges(self.rest_stance, self.joint_map, lrot[None], self.skeleton)
+        return self.to_db.with_stances(source_stance=st)
 
 
-# (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance, db
-# floor). The weak reference tells a live database from a new one that got a dead one's id,
-# without keeping any index alive.
-_CACHE: dict[tuple[int, bytes, tuple[Any, ...]],
-             tuple[weakref.ref[Database], JointMap, JointMap, Stance, NDArray[np.float64]]] = {}
+# (id(db), key rig, overrides) -> (a weak reference to db, its RigPair). The weak reference
+# tells a live database from a new one that got a dead one's id, without keeping any index
+# alive.
+_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], tuple[weakref.ref[Database], RigPair]] = {}
 _CACHE_SIZE = 16
 
 
 def rig_pair(
     db: Database, skeleton: Skeleton, overrides: Mapping[str, Any] | None = None
 ) -> RigPair:
-    """The :class:`RigPair` of ``skeleton`` against ``db``. The maps, the database's stance
-    and floor are cached per skeleton and map."""
+    """The :class:`RigPair` of ``skeleton`` against ``db``, cached per database, rig and
+    overrides (it is a function of them alone)."""
     key = (
         id(db),
         np.asarray(skeleton.offsets).tobytes() + "\0".join(skeleton.names).encode()
@@ -143,24 +131,25 @@ def rig_pair(
         tuple(sorted((k, str(v)) for k, v in (overrides or {}).items())),
     )
     hit = _CACHE.get(key)
-    if hit is None or hit[0]() is not db:
-        jm = joint_map_of(skeleton, overrides)
-        db_map = joint_map_of(db.skeleton, None, "database skeleton")
-        hit = (weakref.ref(db), jm, db_map, database_stance(db, db_map), database_floor(db))
-        if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
-            _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = hit
-    _, jm, db_map, st, floor = hit
+    if hit is not None and hit[0]() is db:
+        return hit[1]
+    jm = joint_map_of(skeleton, overrides)
+    db_map = joint_map_of(db.skeleton, None, "database skeleton")
+    st = database_stance(db, db_map)
     key_st = stance_from_rest(skeleton, jm)
-    return RigPair(
+    out = RigPair(
         skeleton=skeleton,
         joint_map=jm,
         roles=jm.joint_roles(),
         to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
-        db_floor_m=floor,
+        db_floor_m=database_floor(db),
         rest_stance=key_st,
     )
+    if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = (weakref.ref(db), out)
+    return out
 
 
 STANCE_SAMPLE = 20_000  # database frames measured for its stance (evenly spaced)
@@ -236,6 +225,7 @@ class _RigKey:
     lrot: NDArray[np.float64]  # (Jt, 4) on the keys' rig, placed
     root: NDArray[np.float64]  # (3,) m
     gpos: NDArray[np.float64]  # (Jt, 3) m
+    align: NDArray[np.float64] | None = None  # (Jt, 4) the keys' rig's alignment at this key
 
 
 def _placed(
@@ -294,10 +284,12 @@ def _keys_on_both(
         if from_db:  # the rig's rest stance: there is no pose on the rig to measure
             t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
                                                                     db_root[from_db])
+        align = np.broadcast_to(rig.from_db.target_alignment, (K, *t_lrot.shape[1:])).copy()
         for i in to_db:  # each with its own hinges and hand twists
-            d_lrot, d_root = rig.to_db_for(t_lrot[i]).transfer(t_lrot[i][None],
-                                                                t_root[i][None])
+            rt = rig.for_key(t_lrot[i])
+            d_lrot, d_root = rt.transfer(t_lrot[i][None], t_root[i][None])
             db_lrot[i], db_root[i] = d_lrot[0], d_root[0]
+            align[i] = rt.source_alignment
         if to_db:
             db_root[to_db, 1] -= ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
                                                 rig.db_floor_m)
@@ -305,7 +297,8 @@ def _keys_on_both(
     db_keys = [replace(k, clip=None, frame=None, placement=None,
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
                for i, k in enumerate(keyframes)]
-    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i]) for i in range(K)]
+    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i])
+                for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -365,10 +358,9 @@ def legs_of(skel: Skeleton, roles: JointRoles) -> Legs | None:
 @dataclass(frozen=True)
 class RigRequest:
     """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
-    database's own, only resampled), the output ``fps``, the keys on that rig (``explicit``:
-    which were explicit poses, not database frames), their frames on the output timeline,
-    the contact joints and the leg (m); ``db_keys``: the keys on the database rig as the
-    core holds them (explicit poses)."""
+    database's own, only resampled), the output ``fps``, the keys on that rig, their frames
+    on the output timeline, the contact joints and the leg (m); ``db_keys``: the keys on the
+    database rig as the core holds them (explicit poses)."""
 
     db_fps: float
     skeleton: Skeleton
@@ -376,18 +368,11 @@ class RigRequest:
     roles: JointRoles
     fps: float
     keys: tuple[_RigKey, ...]
-    explicit: tuple[bool, ...]
     key_frames: NDArray[np.int64]
     contact: tuple[int, ...]
     leg_m: float
     db_keys: tuple[Keyframe, ...]
     legs: Legs | None = None
-
-    def from_db(self, i: int) -> Retargeter:
-        """Pair ``i``'s retargeter back onto the keys' rig (its own keys' hinges)."""
-        assert self.rig is not None
-        own = [self.keys[j].lrot for j in (i, i + 1) if self.explicit[j]]
-        return self.rig.from_db_for(np.stack(own) if own else np.zeros((0, 0, 4)))
 
     def db_key_frame(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Key ``i`` on the database rig as the core's segments carry it (normalized, float32
@@ -416,7 +401,6 @@ def prepare(
     times = np.array([k.time_s for k in keyframes])
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
-        explicit=tuple(k.clip is None for k in keyframes),
         key_frames=np.round((times - times[0]) * fps).astype(np.int64),
         contact=tuple(roles.contact_joints), leg_m=leg_length(skel.offsets, roles),
         db_keys=tuple(db_keys), legs=legs_of(skel, roles),
@@ -450,7 +434,12 @@ def pair_on_rig(
         if free:
             s = np.linspace(0.0, 1.0, n_db + 1)
             fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
-        lrot, root = req.from_db(i).transfer(lrot_db, root_db, fill)
+        # The keys' rig's alignment goes from key a's to key b's (hinges and hand twists
+        # measured on each key alone), so each key comes back as it went.
+        s = smoothstep(np.linspace(0.0, 1.0, n_db + 1))
+        assert ka.align is not None and kb.align is not None
+        align = rot.slerp(ka.align[None], kb.align[None], s[:, None])
+        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill, align)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
