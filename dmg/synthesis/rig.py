@@ -36,7 +36,7 @@ from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
-from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
+from dmg.motion.contacts import HEIGHT_OFF, detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
 from dmg.motion.retarget import (
@@ -50,7 +50,7 @@ from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate
+from dmg.synthesis.refine import clean_foot_skate, fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.search import alignment, place
 
@@ -103,6 +103,7 @@ class RigPair:
     from_db: Retargeter
     db_floor_m: NDArray[np.float64]
     rest_stance: Stance
+    floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
 
     def for_key(self, lrot: NDArray[np.floating]) -> Retargeter:
         """The retargeter onto the database rig for the key pose ``lrot (J, 4)``: the keys'
@@ -145,6 +146,7 @@ def rig_pair(
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
         db_floor_m=database_floor(db),
         rest_stance=key_st,
+        floor_m=_rest_floor(skeleton, jm.joint_roles()),
     )
     if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -153,6 +155,13 @@ def rig_pair(
 
 
 STANCE_SAMPLE = 20_000  # database frames measured for its stance (evenly spaced)
+
+
+def _rest_floor(skeleton: Skeleton, roles: JointRoles) -> NDArray[np.float64]:
+    """``(4,)`` m: the contact joints' heights above the lowest of them in the rig's
+    standing rest: each joint's height when the rig stands on a floor at 0."""
+    h = skeleton.rest_global_positions()[list(roles.contact_joints), 1]
+    return np.asarray(h - h.min(), np.float64)
 
 
 def database_stance(db: Database, db_map: JointMap) -> Stance:
@@ -184,22 +193,27 @@ GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing o
 def ground_offsets(
     db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
     root: NDArray[np.float64], floor_m: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """``(K,)`` m: how far above the database's floor each key ``lrot (K, J, 4)``, ``root
-    (K, 3)`` (database rig) stands, its lowest contact joint against that joint's floor
-    ``floor_m (4,)`` -- or 0 where the database has the pose nearer as it is (a jump's
-    apex, a foot lifted). Keys on raised ground (CMU 03 walks 10-40 cm up on blocks) are
-    otherwise a pose no frame of a flat-floor database has: the features keep height, so
-    their nearest frames lie 2-4x farther than a floor key's, the trees grow from poor
-    frames and never meet. Each key is judged alone, its nearest frame (the request's
-    labels and exclusions) at both heights, so both pairs at a key see the same key."""
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(ground (K,), clearance (K,))`` m: how much higher each key ``lrot (K, J, 4)``,
+    ``root (K, 3)`` (database rig) stands than the database would have the pose, and the
+    height its lowest contact joint keeps above the floor once lowered by that.
+
+    The key's lowest contact joint stands ``c`` above that joint's floor ``floor_m (4,)``;
+    lowered by ``c`` onto the floor, its nearest database frame (the request's labels and
+    exclusions) has its own lowest joint ``q`` up (a run's flight, a foot lifted: 0 for a
+    foot down), so the ground is ``c - q``. It is 0 where the key as it is lies nearer the
+    database than lowered (a jump's apex in a database with jumps). Keys on raised ground
+    (CMU 03 walks 10-40 cm up on blocks) are otherwise a pose no frame of a flat-floor
+    database has: the features keep height, so their nearest frames lie 2-4x farther than
+    a floor key's, the trees grow from poor frames and never meet. Each key is judged alone,
+    so both pairs at a key see the same key."""
     _, g = rot.fk(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
     cj = list(db.roles.contact_joints)
     c = np.min(g[:, cj, 1] - floor_m, axis=1)
-    out = np.zeros(len(c))
+    ground, clearance = np.zeros(len(c)), c.copy()
     try_at = np.flatnonzero(np.abs(c) > GROUND_MIN_M)
     if try_at.size == 0:
-        return out
+        return ground, clearance
     lifted = g[try_at].copy()
     lifted[..., 1] -= c[try_at, None]
     leg = leg_length(db.skeleton.offsets, db.roles)
@@ -210,10 +224,15 @@ def ground_offsets(
         for name in options.exclude_clips:
             ci = db.clip_index(name)
             allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
-    _, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
+    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
     d = np.asarray(d32, np.float64).reshape(2, try_at.size)
-    out[try_at] = np.where(d[1] < d[0], c[try_at], 0.0)
-    return out
+    f = np.asarray(nb).reshape(2, try_at.size)[1]
+    q = np.min(np.asarray(db.global_positions[np.maximum(f, 0)][:, cj, 1], np.float64)
+               - floor_m, axis=1)
+    low = (d[1] < d[0]) & (f >= 0)
+    ground[try_at] = np.where(low, c[try_at] - q, 0.0)
+    clearance[try_at] = np.where(low, q, c[try_at])
+    return ground, clearance
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,6 +245,7 @@ class _RigKey:
     root: NDArray[np.float64]  # (3,) m
     gpos: NDArray[np.float64]  # (Jt, 3) m
     align: NDArray[np.float64] | None = None  # (Jt, 4) the keys' rig's alignment at this key
+    lift_m: float = 0.0  # the ground's height under the key on its rig, if it was lowered
 
 
 def _placed(
@@ -290,15 +310,33 @@ def _keys_on_both(
             d_lrot, d_root = rt.transfer(t_lrot[i][None], t_root[i][None])
             db_lrot[i], db_root[i] = d_lrot[0], d_root[0]
             align[i] = rt.source_alignment
-        if to_db:
-            db_root[to_db, 1] -= ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
-                                                rig.db_floor_m)
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    lift = np.zeros(K)
+    if rig is not None and to_db:
+        off, clear = ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
+                                    rig.db_floor_m)
+        db_root[to_db, 1] -= off
+        # The ground under a lowered key on its own rig: as high as both rigs say. On the
+        # database rig it is the offset (scaled), which also holds the transfer's height
+        # error (a flat-floor CMU key comes out up to 5 cm off the Bandai floor: no ground
+        # to follow); on the keys' rig its lowest contact joint above that joint's standing
+        # height, less its match's clearance, which counts a foot lifted in push-off as
+        # ground (the rigs' toe joints sit at other heights: 1 cm on CMU, 4 on Bandai).
+        cj = list(rig.roles.contact_joints)
+        scale = rig.from_db.root_scale
+        own = np.min(g[to_db][:, cj, 1] - rig.floor_m, axis=1) - clear * scale
+        db_says = off * scale
+        agree = np.sign(own) == np.sign(db_says)
+        lift[to_db] = np.where(agree, np.sign(own) * np.minimum(np.abs(own), np.abs(db_says)),
+                               0.0)
+        # Within a foot's contact height of the floor is the floor (a heel lifted, a run's
+        # flight: not ground to follow).
+        lift[np.abs(lift) < HEIGHT_OFF * leg_length(skeleton.offsets, rig.roles)] = 0.0
     db_keys = [replace(k, clip=None, frame=None, placement=None,
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
                for i, k in enumerate(keyframes)]
-    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i])
-                for i in range(K)]
+    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i],
+                        float(lift[i])) for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -321,6 +359,25 @@ def _exact_keys(
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
     return lrot, root
+
+
+def _on_ground(
+    root: NDArray[np.float64], ka: _RigKey, kb: _RigKey, s: NDArray[np.float64], fps: float
+) -> NDArray[np.float64]:
+    """``root (n + 1, 3)`` m raised onto the ground under the keys (their ``lift_m``, blended
+    by ``s (n + 1,)`` from key a to key b), then each key's remaining height error (the
+    transfer's, e.g. a foot longer on one rig) faded in near its key only, over
+    :func:`dmg.synthesis.refine.fade_frames` frames: spread over the pair it would sink or
+    float the feet mid-pair by the mean of both keys' errors."""
+    n = root.shape[0] - 1
+    root = root.copy()
+    root[:, 1] += (1.0 - s) * ka.lift_m + s * kb.lift_m
+    t = np.arange(n + 1, dtype=np.float64)
+    for err, dist in ((ka.root[1] - root[0, 1], t), (kb.root[1] - root[-1, 1], n - t)):
+        width = min(fade_frames(float(err), fps), n)
+        if width > 0:
+            root[:, 1] += err * (1.0 - smoothstep(np.clip(dist / width, 0.0, 1.0)))
+    return root
 
 
 @dataclass(frozen=True)
@@ -440,6 +497,7 @@ def pair_on_rig(
         assert ka.align is not None and kb.align is not None
         align = rot.slerp(ka.align[None], kb.align[None], s[:, None])
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill, align)
+        root = _on_ground(root, ka, kb, s, req.db_fps)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
