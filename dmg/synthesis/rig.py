@@ -102,6 +102,7 @@ class RigPair:
     to_db: Retargeter
     from_db: Retargeter
     db_floor_m: NDArray[np.float64]
+    db_clearance_m: tuple[float, float]
     rest_stance: Stance
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
 
@@ -138,13 +139,15 @@ def rig_pair(
     db_map = joint_map_of(db.skeleton, None, "database skeleton")
     st = database_stance(db, db_map)
     key_st = stance_from_rest(skeleton, jm)
+    floor, clearance = database_floor(db)
     out = RigPair(
         skeleton=skeleton,
         joint_map=jm,
         roles=jm.joint_roles(),
         to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
-        db_floor_m=database_floor(db),
+        db_floor_m=floor,
+        db_clearance_m=clearance,
         rest_stance=key_st,
         floor_m=_rest_floor(skeleton, jm.joint_roles()),
     )
@@ -176,15 +179,19 @@ def database_stance(db: Database, db_map: JointMap) -> Stance:
                               np.asarray(db.root_positions[rows]), flat)
 
 
-def database_floor(db: Database) -> NDArray[np.float64]:
-    """``(4,)`` m: each contact joint's height while in contact on the database rig (the
-    median over up to :data:`STANCE_SAMPLE` evenly spaced frames): where its feet stand."""
+def database_floor(db: Database) -> tuple[NDArray[np.float64], tuple[float, float]]:
+    """``(floor (4,), (lowest, highest))`` m, over up to :data:`STANCE_SAMPLE` evenly spaced
+    database frames: each contact joint's median height while in contact (where its feet
+    stand), and the range of the frames' clearance (their lowest contact joint above its
+    floor: a pose standing higher than every frame of the database is on raised ground)."""
     step = max(1, db.num_frames // STANCE_SAMPLE)
     rows = np.arange(0, db.num_frames, step)
     h = np.asarray(db.global_positions[rows][:, list(db.roles.contact_joints), 1], np.float64)
     con = np.asarray(db.contacts[rows], bool)
-    return np.array([float(np.median(h[con[:, j], j])) if con[:, j].any() else 0.0
-                     for j in range(h.shape[1])])
+    floor = np.array([float(np.median(h[con[:, j], j])) if con[:, j].any() else 0.0
+                      for j in range(h.shape[1])])
+    clear = np.min(h - floor, axis=1)
+    return floor, (float(clear.min()), float(clear.max()))
 
 
 GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing on the floor)
@@ -192,7 +199,7 @@ GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing o
 
 def ground_offsets(
     db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
-    root: NDArray[np.float64], floor_m: NDArray[np.float64],
+    root: NDArray[np.float64], floor_m: NDArray[np.float64], clearance_m: tuple[float, float],
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``(ground (K,), clearance (K,))`` m: how much higher each key ``lrot (K, J, 4)``,
     ``root (K, 3)`` (database rig) stands than the database would have the pose, and the
@@ -202,7 +209,9 @@ def ground_offsets(
     lowered by ``c`` onto the floor, its nearest database frame (the request's labels and
     exclusions) has its own lowest joint ``q`` up (a run's flight, a foot lifted: 0 for a
     foot down), so the ground is ``c - q``. It is 0 where the key as it is lies nearer the
-    database than lowered (a jump's apex in a database with jumps). Keys on raised ground
+    database than lowered (a jump's apex in a database with jumps; asked only where ``c`` is
+    within the database's ``clearance_m`` range, which no frame outside it can be). Keys on
+    raised ground
     (CMU 03 walks 10-40 cm up on blocks) are otherwise a pose no frame of a flat-floor
     database has: the features keep height, so their nearest frames lie 2-4x farther than
     a floor key's, the trees grow from poor frames and never meet. Each key is judged alone,
@@ -216,8 +225,11 @@ def ground_offsets(
         return ground, clearance
     lifted = g[try_at].copy()
     lifted[..., 1] -= c[try_at, None]
+    # As it is, a pose standing beyond every frame's clearance is nowhere near them (and a
+    # kd-tree query far from its points is the slow kind: 3 ms against 0.2).
+    both = try_at[(c[try_at] >= clearance_m[0]) & (c[try_at] <= clearance_m[1])]
     leg = leg_length(db.skeleton.offsets, db.roles)
-    fe = feat.features(np.concatenate([g[try_at], lifted]), db.roles, leg)
+    fe = feat.features(np.concatenate([lifted, g[both]]), db.roles, leg)
     allowed = None
     if options.exclude_clips:
         allowed = np.ones(db.num_frames, dtype=bool)
@@ -225,11 +237,13 @@ def ground_offsets(
             ci = db.clip_index(name)
             allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
     nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
-    d = np.asarray(d32, np.float64).reshape(2, try_at.size)
-    f = np.asarray(nb).reshape(2, try_at.size)[1]
+    d = np.asarray(d32, np.float64).reshape(-1)
+    f = np.asarray(nb).reshape(-1)[: try_at.size]
+    d_as_is = np.full(try_at.size, np.inf)
+    d_as_is[np.searchsorted(try_at, both)] = d[try_at.size :]
     q = np.min(np.asarray(db.global_positions[np.maximum(f, 0)][:, cj, 1], np.float64)
                - floor_m, axis=1)
-    low = (d[1] < d[0]) & (f >= 0)
+    low = (d[: try_at.size] < d_as_is) & (f >= 0)
     ground[try_at] = np.where(low, c[try_at] - q, 0.0)
     clearance[try_at] = np.where(low, q, c[try_at])
     return ground, clearance
@@ -314,7 +328,7 @@ def _keys_on_both(
     lift = np.zeros(K)
     if rig is not None and to_db:
         off, clear = ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
-                                    rig.db_floor_m)
+                                    rig.db_floor_m, rig.db_clearance_m)
         db_root[to_db, 1] -= off
         # The ground under a lowered key on its own rig: as high as both rigs say. On the
         # database rig it is the offset (scaled), which also holds the transfer's height
