@@ -50,7 +50,7 @@ from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate, fade_frames
+from dmg.synthesis.refine import clean_foot_skate, fade_frames, two_bone_ik
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.search import alignment, place
 
@@ -394,6 +394,56 @@ def _on_ground(
     return root
 
 
+TOE_SOFT_M = 0.005  # the smooth max's width: toes within ~5 mm of their place are left be
+
+
+def keep_toe_clearance(
+    skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
+    want_m: NDArray[np.float64], floor_m: NDArray[np.float64], fps: float,
+) -> NDArray[np.float64]:
+    """``lrot (F, J, 4)`` with each leg lifted (two-bone IK on hip and knee, the foot's
+    world rotation kept) where its toe joint stands lower than ``want_m (F, 2)`` m (left,
+    right) above its floor ``floor_m (2,)`` (NaN: that leg is left alone); none at the first
+    and last frame (keys), faded in from them over :func:`dmg.synthesis.refine.fade_frames`
+    of the lift there (``fps``).
+
+    The transfer copies the foot's rotation, not its toe's clearance: rigs put the toe
+    joint at other places along the foot (CMU's at the sole, Bandai's 4 cm up a foot
+    pitched 40 degrees), so the same swing passes a CMU toe 2 cm nearer the floor than the
+    Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
+    height 1 cm against 3) and the toes skim the floor."""
+    out = lrot.copy()
+    grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    n = lrot.shape[0] - 1
+    t = np.arange(n + 1, dtype=np.float64)
+    legs = []
+    for k, (hip, knee, ankle, toe) in enumerate((
+            (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe),
+            (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe))):
+        if toe == ankle or not np.isfinite(floor_m[k]):
+            continue
+        rise = floor_m[k] + want_m[:, k] - gpos[:, toe, 1]
+        # Only ever raised (a toe higher than the database's is no skate), by a smooth max.
+        rise = 0.5 * (rise + np.sqrt(rise * rise + TOE_SOFT_M * TOE_SOFT_M))
+        w = np.ones(n + 1)
+        for end, dist in ((0, t), (n, n - t)):
+            width = max(fade_frames(float(rise[end]), fps), 1)
+            w = np.minimum(w, smoothstep(np.clip(dist / width, 0.0, 1.0)))
+        legs.append((hip, knee, ankle, rise * w))
+    if not legs:
+        return out
+    hips, knees, ankles = (np.array([leg[c] for leg in legs]) for c in range(3))
+    target = gpos[:, ankles].copy()
+    target[..., 1] += np.stack([leg[3] for leg in legs], axis=1)
+    parents = skel.parents[hips]
+    hip_l, knee_l = two_bone_ik(grot[:, parents], gpos[:, hips], gpos[:, knees],
+                                gpos[:, ankles], target, lrot[:, hips], lrot[:, knees])
+    out[:, hips], out[:, knees] = hip_l, knee_l
+    knee_g = rot.mul(rot.mul(grot[:, parents], hip_l), knee_l)
+    out[:, ankles] = rot.inv_mul(knee_g, grot[:, ankles])
+    return out
+
+
 @dataclass(frozen=True)
 class Legs:
     """A rig cut to its legs and the joints above them up to the first joint (``joints``,
@@ -521,13 +571,15 @@ def pair_on_rig(
             floor = np.minimum(ka.gpos[cj, 1], kb.gpos[cj, 1])
             con = detect_contacts(g, req.db_fps, cj, req.leg_m, floor)
         legs = req.legs
-        if legs is None:
-            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db],
-                                          req.db_fps)
-        else:
-            sub, root = clean_foot_skate(legs.skeleton, legs.roles, lrot[:, legs.joints],
-                                         root, con, [0, n_db], req.db_fps)
-            lrot[:, legs.joints] = sub
+        sub_skel, sub_roles = (skel, req.roles) if legs is None else (legs.skeleton,
+                                                                       legs.roles)
+        cols = slice(None) if legs is None else legs.joints
+        sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
+                                     [0, n_db], req.db_fps)
+        want, floor = _toe_clearance(req, rig, lrot_db, root_db, con, sub_skel, sub_roles,
+                                     sub, root, s, ka, kb)
+        lrot[:, cols] = keep_toe_clearance(sub_skel, sub_roles, sub, root, want, floor,
+                                           req.db_fps)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -536,6 +588,30 @@ def pair_on_rig(
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
     return lrot, root
+
+
+def _toe_clearance(
+    req: RigRequest, rig: RigPair, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
+    con: NDArray[np.bool_], skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64],
+    root: NDArray[np.float64], s: NDArray[np.float64], ka: _RigKey, kb: _RigKey,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """For :func:`keep_toe_clearance` on one pair: ``(want (n + 1, 2), floor (2,))`` m, the
+    database path's toes above their floor scaled to the keys' rig (hip-height ratio), and
+    the rig's toe floors: each toe's median height where the contacts ``con`` have it down
+    (less the ground under the keys), NaN where it never is. So the feet stand as the
+    transfer puts them and only the swing's clearance is the database's."""
+    db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
+    toes_db = [db_roles.left_toe, db_roles.right_toe]
+    _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
+    want = (g_db[:, toes_db, 1] - rig.db_floor_m[[1, 3]]) * rig.from_db.root_scale
+    _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
+    h = g[:, [roles.left_toe, roles.right_toe], 1] - ground[:, None]
+    floor = np.full(2, np.nan)
+    for k, c in enumerate((1, 3)):
+        if con[:, c].any():
+            floor[k] = float(np.median(h[con[:, c], k]))
+    return want + ground[:, None], floor
 
 
 def synthesize_on_rig(
