@@ -394,7 +394,7 @@ def _on_ground(
     return root
 
 
-TOE_SOFT_M = 0.005  # the smooth max's width: toes within ~5 mm of their place are left be
+TOE_SOFT_M = 0.005  # a lift below this (m) is eased in quadratically (no kink where it starts)
 
 
 def keep_toe_clearance(
@@ -423,8 +423,10 @@ def keep_toe_clearance(
         if toe == ankle or not np.isfinite(floor_m[k]):
             continue
         rise = floor_m[k] + want_m[:, k] - gpos[:, toe, 1]
-        # Only ever raised (a toe higher than the database's is no skate), by a smooth max.
-        rise = 0.5 * (rise + np.sqrt(rise * rise + TOE_SOFT_M * TOE_SOFT_M))
+        # Only ever raised (a toe higher than the database's is no skate), C1 from 0 up.
+        e = TOE_SOFT_M
+        rise = np.where(rise <= 0.0, 0.0, np.where(rise < e, rise * rise / (2 * e),
+                                                    rise - e / 2))
         w = np.ones(n + 1)
         for end, dist in ((0, t), (n, n - t)):
             width = max(fade_frames(float(rise[end]), fps), 1)
@@ -597,7 +599,7 @@ def _toe_clearance(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """For :func:`keep_toe_clearance` on one pair: ``(want (n + 1, 2), floor (2,))`` m, the
     database path's toes above their floor scaled to the keys' rig (hip-height ratio), and
-    the rig's toe floors: each toe's median height where the contacts ``con`` have it down
+    the rig's toe floors: each toe's lowest height where the contacts ``con`` have it down
     (less the ground under the keys), NaN where it never is. So the feet stand as the
     transfer puts them and only the swing's clearance is the database's."""
     db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
@@ -610,7 +612,7 @@ def _toe_clearance(
     floor = np.full(2, np.nan)
     for k, c in enumerate((1, 3)):
         if con[:, c].any():
-            floor[k] = float(np.median(h[con[:, c], k]))
+            floor[k] = float(np.min(h[con[:, c], k]))
     return want + ground[:, None], floor
 
 
