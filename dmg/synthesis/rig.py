@@ -397,32 +397,36 @@ def _on_ground(
 TOE_SOFT_M = 0.005  # a lift below this (m) is eased in quadratically (no kink where it starts)
 
 
-def keep_toe_clearance(
+def keep_foot_clearance(
     skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
     want_m: NDArray[np.float64], floor_m: NDArray[np.float64], fps: float,
 ) -> NDArray[np.float64]:
     """``lrot (F, J, 4)`` with each leg lifted (two-bone IK on hip and knee, the foot's
-    world rotation kept) where its toe joint stands lower than ``want_m (F, 2)`` m (left,
-    right) above its floor ``floor_m (2,)`` (NaN: that leg is left alone); none at the first
-    and last frame (keys), faded in from them over :func:`dmg.synthesis.refine.fade_frames`
-    of the lift there (``fps``).
+    world rotation kept) where one of its contact joints (``roles.contact_joints``: left
+    ankle, toe, right ankle, toe) stands lower than ``want_m (F, 4)`` m above its floor
+    ``floor_m (4,)`` (NaN: that joint is left out); none at the first and last frame
+    (keys), faded in from them over :func:`dmg.synthesis.refine.fade_frames` of the lift
+    there (``fps``).
 
-    The transfer copies the foot's rotation, not its toe's clearance: rigs put the toe
-    joint at other places along the foot (CMU's at the sole, Bandai's 4 cm up a foot
-    pitched 40 degrees), so the same swing passes a CMU toe 2 cm nearer the floor than the
-    Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
-    height 1 cm against 3) and the toes skim the floor."""
+    The transfer copies the foot's rotation, not its joints' clearance: rigs put the ankle
+    and toe joints at other places in the foot (CMU's toe at the sole, Bandai's 4 cm up a
+    foot pitched 40 degrees), so the same swing passes a CMU toe 2 cm nearer the floor than
+    the Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
+    height 1 cm against 3) and the feet skim the floor."""
     out = lrot.copy()
     grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
     n = lrot.shape[0] - 1
     t = np.arange(n + 1, dtype=np.float64)
     legs = []
-    for k, (hip, knee, ankle, toe) in enumerate((
-            (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe),
-            (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe))):
-        if toe == ankle or not np.isfinite(floor_m[k]):
+    cj = list(roles.contact_joints)
+    for k, (hip, knee, ankle) in enumerate((
+            (roles.left_upleg, roles.left_knee, roles.left_foot),
+            (roles.right_upleg, roles.right_knee, roles.right_foot))):
+        mine = [c for c in (2 * k, 2 * k + 1) if np.isfinite(floor_m[c])]
+        if not mine:
             continue
-        rise = floor_m[k] + want_m[:, k] - gpos[:, toe, 1]
+        rise = np.max(np.stack([floor_m[c] + want_m[:, c] - gpos[:, cj[c], 1]
+                                for c in mine]), axis=0)
         # Only ever raised (a toe higher than the database's is no skate), C1 from 0 up.
         e = TOE_SOFT_M
         rise = np.where(rise <= 0.0, 0.0, np.where(rise < e, rise * rise / (2 * e),
@@ -578,10 +582,10 @@ def pair_on_rig(
         cols = slice(None) if legs is None else legs.joints
         sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
                                      [0, n_db], req.db_fps)
-        want, floor = _toe_clearance(req, rig, lrot_db, root_db, con, sub_skel, sub_roles,
-                                     sub, root, s, ka, kb)
-        lrot[:, cols] = keep_toe_clearance(sub_skel, sub_roles, sub, root, want, floor,
-                                           req.db_fps)
+        want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_skel, sub_roles,
+                                      sub, root, s, ka, kb)
+        lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
+                                            req.db_fps)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -592,27 +596,27 @@ def pair_on_rig(
     return lrot, root
 
 
-def _toe_clearance(
-    req: RigRequest, rig: RigPair, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
+def _foot_clearance(
+    rig: RigPair, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
     con: NDArray[np.bool_], skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64],
     root: NDArray[np.float64], s: NDArray[np.float64], ka: _RigKey, kb: _RigKey,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """For :func:`keep_toe_clearance` on one pair: ``(want (n + 1, 2), floor (2,))`` m, the
-    database path's toes above their floor scaled to the keys' rig (hip-height ratio), and
-    the rig's toe floors: each toe's lowest height where the contacts ``con`` have it down
-    (less the ground under the keys), NaN where it never is. So the feet stand as the
-    transfer puts them and only the swing's clearance is the database's."""
+    """For :func:`keep_foot_clearance` on one pair: ``(want (n + 1, 4), floor (4,))`` m, the
+    database path's contact joints above their floor scaled to the keys' rig (hip-height
+    ratio), and the rig's floors: each contact joint's lowest height where the contacts
+    ``con`` have it down (less the ground under the keys), NaN where it never is. So the
+    feet stand as the transfer puts them and only the swing's clearance is the
+    database's."""
     db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
-    toes_db = [db_roles.left_toe, db_roles.right_toe]
     _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
-    want = (g_db[:, toes_db, 1] - rig.db_floor_m[[1, 3]]) * rig.from_db.root_scale
+    want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
     _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
     ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
-    h = g[:, [roles.left_toe, roles.right_toe], 1] - ground[:, None]
-    floor = np.full(2, np.nan)
-    for k, c in enumerate((1, 3)):
+    h = g[:, list(roles.contact_joints), 1] - ground[:, None]
+    floor = np.full(4, np.nan)
+    for c in range(4):
         if con[:, c].any():
-            floor[k] = float(np.min(h[con[:, c], k]))
+            floor[c] = float(np.min(h[con[:, c], c]))
     return want + ground[:, None], floor
 
 
