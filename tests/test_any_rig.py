@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -263,3 +264,78 @@ def test_joint_map_with_the_database_rig(db: Database) -> None:
     segs = list(synthesize(db, keys, SynthesisOptions(), skeleton=db.skeleton,
                            joint_map={"hand_l": own["hand_l"]}))
     assert len(segs) == 1
+
+
+def test_keys_on_raised_ground(db: Database, shared_data: Path) -> None:
+    """Keys standing 25 cm up (a flat-floor walk lifted onto a stage) are searched on the
+    database's floor -- the key on the database rig stands there, its nearest frame as near
+    as the unlifted key's -- and the pair between them stays on the raised ground."""
+    from dmg.motion import features as feat
+    from dmg.motion.roles import leg_length
+    from dmg.synthesis import rig as rigmod
+
+    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc").slice(0, 241)
+    keys, frames = _keys_every(m, 1.0)
+    up = [replace(k, pose=replace(k.pose, root_position=k.pose.root_position + [0, 0.25, 0]))
+          for k in keys]
+    opts = SynthesisOptions(fps=m.fps)
+    _, flat_db = rigmod.prepare(db, keys, opts, m.skeleton)
+    req, up_db = rigmod.prepare(db, up, opts, m.skeleton)
+    assert req.rig is not None
+    leg = leg_length(db.skeleton.offsets, db.roles)
+
+    def lowest_and_nearest(k) -> tuple[float, float]:
+        lp = db.skeleton.local_positions(np.asarray(k.pose.root_position))
+        _, g = rot.fk(np.asarray(k.pose.local_rotations), lp, db.skeleton.parents)
+        low = float(np.min(g[list(db.roles.contact_joints), 1] - req.rig.db_floor_m))
+        _, d = db.knn(feat.features(g, db.roles, leg), 1)
+        return low, float(np.ravel(d)[0])
+
+    for a, b in zip(flat_db, up_db, strict=True):
+        (low_a, d_a), (low_b, d_b) = lowest_and_nearest(a), lowest_and_nearest(b)
+        assert abs(low_b - low_a) < 0.06 and d_b < d_a + 0.05  # searched as on the floor
+    assert all(0.2 < k.lift_m < 0.3 for k in req.keys)  # the ground under the keys
+    segs = list(synthesize(db, up, opts, skeleton=m.skeleton))
+    raised = Motion(skeleton=m.skeleton, local_rotations=m.local_rotations,
+                    root_positions=m.root_positions + np.float32([0, 0.25, 0]), fps=m.fps)
+    out = _check_result(raised, segs, frames, m.fps)
+    jm = find_joint_map(m.skeleton)
+    feet = out.global_positions()[:, [jm.foot_l, jm.toe_l, jm.foot_r, jm.toe_r], 1]
+    gt = m.global_positions()[:, [jm.foot_l, jm.toe_l, jm.foot_r, jm.toe_r], 1]
+    # Mid-pair too the feet stand on the stage (as low as the flat walk's plus 25 cm).
+    assert abs(float(np.percentile(feet, 2) - np.percentile(gt, 2)) - 0.25) < 0.03
+
+
+def test_swing_clearance_of_the_database_is_kept(db: Database, shared_data: Path) -> None:
+    """A Bandai walk transferred onto the CMU rig: the feet cleaned as a pair's are, then
+    each leg lifted where a contact joint passes lower than the Bandai one above its floor
+    (scaled); the swing's toes no longer skim the floor, the stance feet stay, the first
+    and last frames (keys) are untouched."""
+    from dmg.motion.contacts import detect_contacts
+    from dmg.synthesis import rig as rigmod
+    from dmg.synthesis.refine import clean_foot_skate
+
+    cmu = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+    rig = rigmod.rig_pair(db, cmu.skeleton)
+    walk = next(i for i, n in enumerate(db.clip_names) if "_walk_" in n)
+    src = db.clip_motion(walk).slice(0, 91)
+    g_src = src.global_positions()
+    cj_db, cj = list(db.roles.contact_joints), list(rig.roles.contact_joints)
+    con = detect_contacts(g_src, src.fps, cj_db)
+    lrot, root = rig.from_db.transfer(src.local_rotations, src.root_positions)
+    lrot, root = clean_foot_skate(cmu.skeleton, rig.roles, lrot, root, con, [0, 90], src.fps)
+    _, g = rot.fk(lrot, cmu.skeleton.local_positions(root), cmu.skeleton.parents)
+    floor = np.array([g[con[:, c], cj[c], 1].min() for c in range(4)])
+    want = (g_src[:, cj_db, 1] - rig.db_floor_m) * rig.from_db.root_scale
+    kept = rigmod.keep_foot_clearance(cmu.skeleton, rig.roles, lrot, root, want, floor,
+                                      src.fps)
+    _, g2 = rot.fk(kept, cmu.skeleton.local_positions(root), cmu.skeleton.parents)
+    assert np.array_equal(kept[[0, 90]], lrot[[0, 90]])
+    swing = ~con[:, 1] & (np.arange(91) > 10) & (np.arange(91) < 80)
+    before = g[swing, cj[1], 1] - floor[1] - want[swing, 1]
+    after = g2[swing, cj[1], 1] - floor[1] - want[swing, 1]
+    assert before.min() < -0.01 and after.min() > -0.005  # it was lower; now it is not
+    for side in (0, 2):  # a foot flat on the floor stays where it stands
+        stance = con[:, side] & con[:, side + 1]
+        foot = cj[side : side + 2]
+        assert stance.any() and np.abs(g2[stance][:, foot] - g[stance][:, foot]).max() < 0.005

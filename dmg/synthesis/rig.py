@@ -447,6 +447,7 @@ def keep_foot_clearance(
     out[:, hips], out[:, knees] = hip_l, knee_l
     knee_g = rot.mul(rot.mul(grot[:, parents], hip_l), knee_l)
     out[:, ankles] = rot.inv_mul(knee_g, grot[:, ankles])
+    out[[0, n]] = lrot[[0, n]]  # the IK leaves a target on its own ankle within ~1e-16
     return out
 
 
