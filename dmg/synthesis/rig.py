@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import time
 import weakref
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -283,13 +283,15 @@ def _placed(
 
 def _keys_on_both(
     db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton,
-    options: SynthesisOptions,
+    options: SynthesisOptions, needed: Collection[int] | None = None,
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
-    on the keys' rig. ``rig`` None: the same topology (only the rate differs). Each side's
-    keys are retargeted in one batch; a key retargeted onto the database rig is lowered onto
-    its floor by :func:`ground_offsets` (the transfer back and the keys' residual put the
-    height back: the pair between two raised keys stays raised)."""
+    on the keys' rig. ``rig`` None: the same topology (only the rate differs). A key
+    retargeted onto the database rig goes with its own hinges (:meth:`RigPair.for_key`) and
+    is lowered onto its floor by :func:`ground_offsets` (the transfer back and the keys'
+    residual put the height back: the pair between two raised keys stays raised).
+    ``needed``: the keys the pairs to compute use (default all); the others only get a
+    stand-in of the right shape (the rig's rest alignment, not lowered)."""
     K = len(keyframes)
     db_lrot = np.empty((K, db.num_joints, 4))
     db_root = np.empty((K, 3))
@@ -297,6 +299,7 @@ def _keys_on_both(
     t_root = np.empty((K, 3))
     from_db = [i for i, k in enumerate(keyframes) if k.clip is not None]
     to_db = [i for i, k in enumerate(keyframes) if k.clip is None]
+    work = [i for i in to_db if needed is None or i in needed]
     roles = db.roles if rig is None else rig.roles
     for i, k in enumerate(keyframes):
         if k.clip is not None:
@@ -319,17 +322,20 @@ def _keys_on_both(
             t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
                                                                     db_root[from_db])
         align = np.broadcast_to(rig.from_db.target_alignment, (K, *t_lrot.shape[1:])).copy()
-        for i in to_db:  # each with its own hinges and hand twists
+        rest = [i for i in to_db if i not in work]
+        if rest:
+            db_lrot[rest], db_root[rest] = rig.to_db.transfer(t_lrot[rest], t_root[rest])
+        for i in work:  # each with its own hinges and hand twists
             rt = rig.for_key(t_lrot[i])
             d_lrot, d_root = rt.transfer(t_lrot[i][None], t_root[i][None])
             db_lrot[i], db_root[i] = d_lrot[0], d_root[0]
             align[i] = rt.source_alignment
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     lift = np.zeros(K)
-    if rig is not None and to_db:
-        off, clear = ground_offsets(db, options, db_lrot[to_db], db_root[to_db],
+    if rig is not None and work:
+        off, clear = ground_offsets(db, options, db_lrot[work], db_root[work],
                                     rig.db_floor_m, rig.db_clearance_m)
-        db_root[to_db, 1] -= off
+        db_root[work, 1] -= off
         # The ground under a lowered key on its own rig: as high as both rigs say. On the
         # database rig it is the offset (scaled), which also holds the transfer's height
         # error (a flat-floor CMU key comes out up to 5 cm off the Bandai floor: no ground
@@ -338,10 +344,10 @@ def _keys_on_both(
         # ground (the rigs' toe joints sit at other heights: 1 cm on CMU, 4 on Bandai).
         cj = list(rig.roles.contact_joints)
         scale = rig.from_db.root_scale
-        own = np.min(g[to_db][:, cj, 1] - rig.floor_m, axis=1) - clear * scale
+        own = np.min(g[work][:, cj, 1] - rig.floor_m, axis=1) - clear * scale
         db_says = off * scale
         agree = np.sign(own) == np.sign(db_says)
-        lift[to_db] = np.where(agree, np.sign(own) * np.minimum(np.abs(own), np.abs(db_says)),
+        lift[work] = np.where(agree, np.sign(own) * np.minimum(np.abs(own), np.abs(db_says)),
                                0.0)
         # Within a foot's contact height of the floor is the floor (a heel lifted, a run's
         # flight: not ground to follow).
@@ -400,8 +406,10 @@ TOE_SOFT_M = 0.005  # a lift below this (m) is eased in quadratically (no kink w
 def keep_foot_clearance(
     skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
     want_m: NDArray[np.float64], floor_m: NDArray[np.float64], fps: float,
+    fk: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
 ) -> NDArray[np.float64]:
-    """``lrot (F, J, 4)`` with each leg lifted (two-bone IK on hip and knee, the foot's
+    """``lrot (F, J, 4)`` (``fk``: its global rotations and positions, if at hand) with each
+    leg lifted (two-bone IK on hip and knee, the foot's
     world rotation kept) where one of its contact joints (``roles.contact_joints``: left
     ankle, toe, right ankle, toe) stands lower than ``want_m (F, 4)`` m above its floor
     ``floor_m (4,)`` (NaN: that joint is left out); none at the first and last frame
@@ -414,7 +422,7 @@ def keep_foot_clearance(
     the Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
     height 1 cm against 3) and the feet skim the floor."""
     out = lrot.copy()
-    grot, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    grot, gpos = fk or rot.fk(lrot, skel.local_positions(root), skel.parents)
     n = lrot.shape[0] - 1
     t = np.arange(n + 1, dtype=np.float64)
     legs = []
@@ -519,13 +527,16 @@ def prepare(
     options: SynthesisOptions,
     skeleton: Skeleton | None,
     joint_map: Mapping[str, Any] | None = None,
+    pairs: Collection[int] | None = None,
 ) -> tuple[RigRequest, list[Keyframe]]:
-    """The :class:`RigRequest` and the keys on the database rig (explicit, placed)."""
+    """The :class:`RigRequest` and the keys on the database rig (explicit, placed), worked
+    out fully for the keys of ``pairs`` (default all pairs)."""
     skel = skeleton or db.skeleton
     rig = rig_pair(db, skel, joint_map) if foreign(db, skel) else None
     roles = db.roles if rig is None else rig.roles
     fps = float(options.fps if options.fps is not None else db.fps)
-    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel, options)
+    needed = None if pairs is None else {j for i in pairs for j in (int(i), int(i) + 1)}
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel, options, needed)
     times = np.array([k.time_s for k in keyframes])
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
@@ -583,10 +594,10 @@ def pair_on_rig(
         cols = slice(None) if legs is None else legs.joints
         sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
                                      [0, n_db], req.db_fps)
-        want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_skel, sub_roles,
-                                      sub, root, s, ka, kb)
+        fk = rot.fk(sub, sub_skel.local_positions(root), sub_skel.parents)
+        want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
         lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
-                                            req.db_fps)
+                                            req.db_fps, fk)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -599,10 +610,11 @@ def pair_on_rig(
 
 def _foot_clearance(
     rig: RigPair, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
-    con: NDArray[np.bool_], skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64],
-    root: NDArray[np.float64], s: NDArray[np.float64], ka: _RigKey, kb: _RigKey,
+    con: NDArray[np.bool_], roles: JointRoles, g: NDArray[np.float64],
+    s: NDArray[np.float64], ka: _RigKey, kb: _RigKey,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """For :func:`keep_foot_clearance` on one pair: ``(want (n + 1, 4), floor (4,))`` m, the
+    """For :func:`keep_foot_clearance` on one pair whose rig positions are ``g (n + 1, J,
+    3)``: ``(want (n + 1, 4), floor (4,))`` m, the
     database path's contact joints above their floor scaled to the keys' rig (hip-height
     ratio), and the rig's floors: each contact joint's lowest height where the contacts
     ``con`` have it down (less the ground under the keys), NaN where it never is. So the
@@ -611,7 +623,6 @@ def _foot_clearance(
     db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
     _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
     want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
-    _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
     ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
     h = g[:, list(roles.contact_joints), 1] - ground[:, None]
     floor = np.full(4, np.nan)
@@ -628,14 +639,15 @@ def synthesize_on_rig(
     skeleton: Skeleton | None,
     core: Core,
     joint_map: Mapping[str, Any] | None = None,
+    pairs: Collection[int] | None = None,
 ) -> Iterator[Any]:
     """Segments on ``skeleton`` (default the database's) at ``options.fps`` (default the
     database's rate); ``core`` runs the database-rig synthesis (the stream's own
-    ``synthesize`` with the same database, stop event, search parameters and ``pairs``: each
-    pair on the rig depends only on its own two keys, like the core's). ``joint_map``: role
-    overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
-    stream's ``Segment`` type."""
-    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map)
+    ``synthesize`` with the same database, stop event, search parameters and the same
+    ``pairs``: each pair on the rig depends only on its own two keys, like the core's, and
+    only the keys of ``pairs`` are worked out). ``joint_map``: role overrides of the keys'
+    rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the stream's ``Segment`` type."""
+    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map, pairs)
     skel, fps, kf_out = req.skeleton, req.fps, req.key_frames
     prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
     prev_i = -2

@@ -701,7 +701,7 @@ def synthesize(
             db, keyframes, options, skeleton,
             lambda keys, opts, skel: synthesize(db, keys, opts, stop_event, params, skel,
                                                 pairs=pairs),
-            joint_map,
+            joint_map, pairs,
         )
         return
     plan = _resolve(db, keyframes, options, params, skeleton)
