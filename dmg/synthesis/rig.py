@@ -105,6 +105,7 @@ class RigPair:
     db_clearance_m: tuple[float, float]
     rest_stance: Stance
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
+    db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
 
     def for_key(self, lrot: NDArray[np.floating]) -> Retargeter:
         """The retargeter onto the database rig for the key pose ``lrot (J, 4)``: the keys'
@@ -150,6 +151,7 @@ def rig_pair(
         db_clearance_m=clearance,
         rest_stance=key_st,
         floor_m=_rest_floor(skeleton, jm.joint_roles()),
+        db_legs=legs_of(db.skeleton, db_map.joint_roles()),
     )
     if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -447,15 +449,23 @@ def keep_foot_clearance(
     if not legs:
         return out
     hips, knees, ankles = (np.array([leg[c] for leg in legs]) for c in range(3))
-    target = gpos[:, ankles].copy()
-    target[..., 1] += np.stack([leg[3] for leg in legs], axis=1)
+    lift = np.stack([leg[3] for leg in legs], axis=1)
+    # Only the frames with a lift (the IK leaves a target on its own ankle as it is, within
+    # ~1e-16): the keys and most of the stance are not solved at all.
+    f = np.flatnonzero((lift > 0.0).any(axis=1) & (t > 0) & (t < n))
+    if f.size == 0:
+        return out
+    target = gpos[f][:, ankles]
+    target[..., 1] += lift[f]
     parents = skel.parents[hips]
-    hip_l, knee_l = two_bone_ik(grot[:, parents], gpos[:, hips], gpos[:, knees],
-                                gpos[:, ankles], target, lrot[:, hips], lrot[:, knees])
-    out[:, hips], out[:, knees] = hip_l, knee_l
-    knee_g = rot.mul(rot.mul(grot[:, parents], hip_l), knee_l)
-    out[:, ankles] = rot.inv_mul(knee_g, grot[:, ankles])
-    out[[0, n]] = lrot[[0, n]]  # the IK leaves a target on its own ankle within ~1e-16
+    g_par = grot[f][:, parents]
+    hip_l, knee_l = two_bone_ik(g_par, gpos[f][:, hips], gpos[f][:, knees], gpos[f][:, ankles],
+                                target, lrot[f][:, hips], lrot[f][:, knees])
+    knee_g = rot.mul(rot.mul(g_par, hip_l), knee_l)
+    rows = out[f]
+    rows[:, hips], rows[:, knees] = hip_l, knee_l
+    rows[:, ankles] = rot.inv_mul(knee_g, grot[f][:, ankles])
+    out[f] = rows
     return out
 
 
@@ -620,7 +630,11 @@ def _foot_clearance(
     ``con`` have it down (less the ground under the keys), NaN where it never is. So the
     feet stand as the transfer puts them and only the swing's clearance is the
     database's."""
-    db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
+    db_legs = rig.db_legs
+    if db_legs is None:
+        db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
+    else:  # the legs alone: their heights are all it needs
+        db_skel, db_roles, lrot_db = db_legs.skeleton, db_legs.roles, lrot_db[:, db_legs.joints]
     _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
     want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
     ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
