@@ -179,6 +179,41 @@ def with_hinges(
     return replace(stance, hinges=hinge_axes(jm, lrot), hand_twist_rad=twists)
 
 
+def key_stances(
+    stance: Stance, jm: JointMap, lrot: NDArray[np.floating], skeleton: Skeleton
+) -> list[Stance]:
+    """Per pose of ``lrot (K, J, 4)``, ``stance`` with the hinges and hand twists measured
+    on that pose alone: ``with_hinges(stance, jm, lrot[k:k+1], skeleton)`` for every ``k``
+    (within rounding), in a few array operations instead of some twenty per pose."""
+    q = np.asarray(lrot, np.float64)
+    K = q.shape[0]
+    hinges: list[dict[str, NDArray[np.float64]]] = [{} for _ in range(K)]
+    for s in SIDES:
+        for name, role in (("elbow", "forearm"), ("knee", "shin")):
+            j = jm.side(role, s)
+            assert j is not None
+            v = rot.to_scaled_angle_axis(q[:, j])
+            n = np.sqrt(np.sum(v * v, axis=-1))
+            for k in np.flatnonzero((n > HINGE_MIN_RAD) & (n > 1e-6)):
+                hinges[k][f"{name}_{s}"] = v[k] / n[k]
+    p = _rest_positions(skeleton)
+    below_head = (*jm.spine, *jm.neck)[-1]
+    twists: list[dict[str, float]] = [{} for _ in range(K)]
+    for s, hand, fore in (*((s, jm.side("hand", s), jm.side("forearm", s)) for s in SIDES),
+                          ("head", jm.head, below_head)):
+        assert hand is not None and fore is not None
+        a = p[hand] - p[fore]
+        if _norm(a) < _EPS:
+            continue
+        a = a / _norm(a)
+        h = q[:, hand]
+        tw = 2.0 * np.arctan2(h[:, 1:] @ a, h[:, 0])
+        tw = np.arctan2(np.sin(tw), np.cos(tw))
+        for k in range(K):
+            twists[k][s] = float(tw[k])
+    return [replace(stance, hinges=hinges[k], hand_twist_rad=twists[k]) for k in range(K)]
+
+
 def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
     """Angle (rad) of directions ``[..., 3]`` below the plane normal to ``up``."""
     n = np.linalg.norm(toe_dir, axis=-1)
