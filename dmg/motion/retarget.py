@@ -33,7 +33,6 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
-import copy
 import functools
 import itertools
 import logging
@@ -481,7 +480,6 @@ class Retargeter:
         sm, tm = self.source_map, self.target_map
         s_st = source_stance or stance_from_rest(source, sm)
         t_st = target_stance or stance_from_rest(target, tm)
-        self.source_stance, self.target_stance = s_st, t_st
         self._c_src = canonical_alignment(source, sm, s_st)
         self._c_tgt = canonical_alignment(target, tm, t_st)
         self.root_scale = t_st.hip_height_m / s_st.hip_height_m
@@ -528,27 +526,6 @@ class Retargeter:
         log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
                   target.num_joints, self.root_scale)
 
-    def with_stances(
-        self, source_stance: Stance | None = None, target_stance: Stance | None = None
-    ) -> Retargeter:
-        """This retargeter with another stance on one side or both (None: the same): only
-        that side's alignment is computed again, the joint recipe is shared. The same values
-        as a new :class:`Retargeter` with those stances."""
-        out = copy.copy(self)
-        if source_stance is not None:
-            out.source_stance = source_stance
-            out._c_src = canonical_alignment(self.source, self.source_map, source_stance)
-        if target_stance is not None:
-            out.target_stance = target_stance
-            out._c_tgt = canonical_alignment(self.target, self.target_map, target_stance)
-        out.root_scale = out.target_stance.hip_height_m / out.source_stance.hip_height_m
-        return out
-
-    @property
-    def source_alignment(self) -> NDArray[np.float64]:
-        """``(Js, 4)``: the source rig's alignment (:func:`canonical_alignment`) in use."""
-        return self._c_src
-
     @property
     def target_alignment(self) -> NDArray[np.float64]:
         """``(Jt, 4)``: the target rig's alignment (:func:`canonical_alignment`) in use."""
@@ -578,13 +555,15 @@ class Retargeter:
         root: NDArray[np.floating],
         fill_lrot: NDArray[np.floating] | None = None,
         target_alignment: NDArray[np.floating] | None = None,
+        source_alignment: NDArray[np.floating] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The source motion ``lrot (F, Js, 4)``, ``root (F, 3)`` m on the target rig:
         ``(lrot (F, Jt, 4), root (F, 3) m)`` float64. ``fill_lrot (F, Jt, 4)`` or ``(Jt, 4)``:
         local rotations of the target's joints without a role (default: rest, identity);
         its values at joints with a role are ignored. ``target_alignment (F, Jt, 4)``: the
         target's alignment per frame (default :attr:`target_alignment` on every frame), e.g.
-        one blended from one key's to the next."""
+        one blended from one key's to the next; ``source_alignment (F, Js, 4)`` likewise
+        (e.g. keys each with their own, transferred in one call)."""
         lrot_s = np.asarray(lrot, dtype=np.float64)
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
@@ -594,7 +573,9 @@ class Retargeter:
         # along shared chains) times its alignment.
         srcs = np.asarray(self._sources)
         deltas = np.empty((F, tgt.num_joints, 4))
-        d_src = rot.mul_inv(grot_s[:, srcs], self._c_src[srcs])
+        c_src = (self._c_src[srcs] if source_alignment is None
+                 else np.asarray(source_alignment, np.float64)[:, srcs])
+        d_src = rot.mul_inv(grot_s[:, srcs], c_src)
         at = {int(a): k for k, a in enumerate(srcs)}
         mapped = np.array(sorted(self._recipe))
         a_idx = np.array([at[self._recipe[j][0]] for j in mapped])

@@ -42,6 +42,7 @@ from dmg.motion.resample import resample_arrays
 from dmg.motion.retarget import (
     Retargeter,
     Stance,
+    canonical_alignment,
     key_stances,
     stance_from_motion,
     stance_from_rest,
@@ -91,7 +92,7 @@ class RigPair:
     :func:`database_floor`).
 
     The keys' rig's elbow and knee hinges and usual hand twist (which its rest pose cannot
-    tell) are measured on each key's own pose (:meth:`for_keys`): the key goes onto the
+    tell) are measured on each key's own pose (:meth:`key_alignments`): the key goes onto the
     database rig with them, and a pair comes back with its alignment blended from key a's
     to key b's (:func:`pair_on_rig`). Never on other keys, so every pair is a function of
     its own two keys (``synthesize(pairs=...)`` and the pair cache rely on it)."""
@@ -107,13 +108,16 @@ class RigPair:
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
     db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
 
-    def for_keys(self, lrot: NDArray[np.floating]) -> list[Retargeter]:
-        """The retargeters onto the database rig for the key poses ``lrot (K, J, 4)``: the
-        keys' rig's hinges and hand twists measured on each pose alone
-        (:func:`dmg.motion.retarget.key_stances`; a retargeter's
-        :attr:`~Retargeter.source_alignment` is its key's alignment back)."""
-        return [self.to_db.with_stances(source_stance=st)
-                for st in key_stances(self.rest_stance, self.joint_map, lrot, self.skeleton)]
+    def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
+        """``(K, J, 4)``: the keys' rig's alignment (:func:`~dmg.motion.retarget.
+        canonical_alignment`) for each key pose of ``lrot (K, J, 4)``, its hinges and hand
+        twists measured on that pose alone (:func:`~dmg.motion.retarget.key_stances`). The
+        key goes onto the database rig with it (``to_db.transfer(...,
+        source_alignment=)``) and comes back with it (``from_db.transfer(...,
+        target_alignment=)``); the hip height, hence the root scale, is the rest's."""
+        src = self.to_db.source  # the rig object the alignment cache knows
+        stances = key_stances(self.rest_stance, self.joint_map, lrot, src)
+        return np.stack([canonical_alignment(src, self.joint_map, st) for st in stances])
 
 
 # (id(db), key rig, overrides) -> (a weak reference to db, its RigPair). The weak reference
@@ -290,7 +294,7 @@ def _keys_on_both(
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
     on the keys' rig. ``rig`` None: the same topology (only the rate differs). A key
-    retargeted onto the database rig goes with its own hinges (:meth:`RigPair.for_keys`) and
+    retargeted onto the database rig goes with its own hinges (:meth:`RigPair.key_alignments`) and
     is lowered onto its floor by :func:`ground_offsets` (the transfer back and the keys'
     residual put the height back: the pair between two raised keys stays raised).
     ``needed``: the keys the pairs to compute use (default all); the others only get a
@@ -328,10 +332,10 @@ def _keys_on_both(
         rest = [i for i in to_db if i not in work]
         if rest:
             db_lrot[rest], db_root[rest] = rig.to_db.transfer(t_lrot[rest], t_root[rest])
-        for i, rt in zip(work, rig.for_keys(t_lrot[work]), strict=True):  # each its own
-            d_lrot, d_root = rt.transfer(t_lrot[i][None], t_root[i][None])
-            db_lrot[i], db_root[i] = d_lrot[0], d_root[0]
-            align[i] = rt.source_alignment
+        if work:  # each key with its own hinges and hand twists, in one transfer
+            align[work] = rig.key_alignments(t_lrot[work])
+            db_lrot[work], db_root[work] = rig.to_db.transfer(
+                t_lrot[work], t_root[work], source_alignment=align[work])
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     lift = np.zeros(K)
     if rig is not None and work:
