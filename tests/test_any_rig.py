@@ -18,11 +18,16 @@ from test_server import client, server  # noqa: F401 - fixtures (a real server o
 from dmg.evaluation.protocol import evaluate_clip
 from dmg.index import Database
 from dmg.io import load_motion
+from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion.contacts import detect_contacts
 from dmg.motion.rigmap import find_joint_map
+from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
 from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis import rig as rigmod
 from dmg.synthesis.keys import keyframes_at
+from dmg.synthesis.refine import clean_foot_skate
 from tests import rigzoo
 
 KEY_ERROR_M = 1e-3
@@ -270,9 +275,6 @@ def test_keys_on_raised_ground(db: Database, shared_data: Path) -> None:
     """Keys standing 25 cm up (a flat-floor walk lifted onto a stage) are searched on the
     database's floor -- the key on the database rig stands there, its nearest frame as near
     as the unlifted key's -- and the pair between them stays on the raised ground."""
-    from dmg.motion import features as feat
-    from dmg.motion.roles import leg_length
-    from dmg.synthesis import rig as rigmod
 
     m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc").slice(0, 241)
     keys, frames = _keys_every(m, 1.0)
@@ -311,10 +313,6 @@ def test_swing_clearance_of_the_database_is_kept(db: Database, shared_data: Path
     each leg lifted where a contact joint passes lower than the Bandai one above its floor
     (scaled); the swing's toes no longer skim the floor, the stance feet stay, the first
     and last frames (keys) are untouched."""
-    from dmg.motion.contacts import detect_contacts
-    from dmg.synthesis import rig as rigmod
-    from dmg.synthesis.refine import clean_foot_skate
-
     cmu = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
     rig = rigmod.rig_pair(db, cmu.skeleton)
     walk = next(i for i, n in enumerate(db.clip_names) if "_walk_" in n)

@@ -18,8 +18,11 @@ from dmg.motion.retarget import (
     _canonical_alignment,
     _chain_position,
     _global_rotations,
+    canonical_alignment,
     hand_twists,
     hinge_axes,
+    key_alignments,
+    key_stances,
     stance_from_rest,
     with_hinges,
 )
@@ -227,3 +230,24 @@ def test_usual_hand_twist_is_calibrated(shared_data: Path) -> None:
     no_twist = Retargeter(skel, skel, jm, jm, replace(st_src, hand_twist_rad={}),
                           replace(st_tgt, hand_twist_rad={}))
     assert hand_error_deg(no_twist) > 30.0
+
+
+@pytest.mark.parametrize("rig", ["cmu", "apose", "extra_spine", "biped"])
+def test_key_alignments_are_each_keys_alignment(shared_data: Path, rig: str) -> None:
+    """The batched per-key alignment equals each key's stance aligned on its own
+    (:func:`canonical_alignment` of :func:`key_stances`, itself ``with_hinges`` per key)."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    jm = find_joint_map(m.skeleton)
+    st = stance_from_rest(m.skeleton, jm)
+    lrot = rot.normalize(np.asarray(m.local_rotations[::9][:12], np.float64))
+    stances = key_stances(st, jm, lrot, m.skeleton)
+    for k in (0, 5):
+        one = with_hinges(st, jm, lrot[k : k + 1], m.skeleton)
+        assert one.hinges.keys() == stances[k].hinges.keys()
+        for name, axis in one.hinges.items():
+            assert np.allclose(axis, stances[k].hinges[name], atol=1e-12)
+        assert one.hand_twist_rad == pytest.approx(stances[k].hand_twist_rad, abs=1e-12)
+    want = np.stack([canonical_alignment(m.skeleton, jm, s) for s in stances])
+    got = key_alignments(m.skeleton, jm, st, lrot)
+    assert np.allclose(got, want, atol=1e-9)
+    assert not np.allclose(got[0], got[5], atol=1e-3)  # the keys' hinges do differ

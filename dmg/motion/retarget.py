@@ -328,6 +328,28 @@ def _canonical_alignment(
     return rot.from_matrix(_alignment_matrices(skeleton, jm, stance, base, only))
 
 
+def _first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The first of ``vs`` that is not (nearly) zero, as a unit vector."""
+    for v in vs:
+        if _norm(v) > _EPS:
+            return _unit(v)
+    return _unit(vs[-1])
+
+
+def _body_dirs(
+    q: NDArray[np.float64], jm: JointMap,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
+    up = _first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
+    hips = _first_nonzero(
+        q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
+        q[jm.foot_l] - q[jm.foot_r],
+    )
+    shoulders = _first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
+    fwd = _unit(_cross3(hips - (hips @ up) * up, up))
+    return up, hips, shoulders, fwd
+
+
 def _alignment_matrices(
     skeleton: Skeleton, jm: JointMap, stance: Stance,
     base: NDArray[np.float64] | None = None, only: set[int] | None = None,
@@ -343,35 +365,18 @@ def _alignment_matrices(
     else:
         mats = base.copy()
 
-    def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
-        for v in vs:
-            if _norm(v) > _EPS:
-                return _unit(v)
-        return _unit(vs[-1])
-
-    def body_dirs(
-        q: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
-        up = first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
-        hips = first_nonzero(
-            q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
-            q[jm.foot_l] - q[jm.foot_r],
-        )
-        shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
-        fwd = _unit(_cross3(hips - (hips @ up) * up, up))
-        return up, hips, shoulders, fwd
+    first_nonzero = _first_nonzero
 
     # Aims come from the rest offsets (a bone's direction in its own frame); the twist
     # references (body directions) from a standing pose, in each bone's own frame.
-    up, hips, shoulders, fwd = body_dirs(p)
+    up, hips, shoulders, fwd = _body_dirs(p, jm)
     if stance.reference is None:
         g_ref = rot.identity((skeleton.num_joints,))
         ref_dirs = (up, hips, shoulders, fwd)
     else:
         g_ref, p_ref = rot.fk(np.asarray(stance.reference, np.float64),
                               skeleton.offsets, skeleton.parents)
-        ref_dirs = body_dirs(p_ref)
+        ref_dirs = _body_dirs(p_ref, jm)
     up_w, hips_w, shoulders_w, fwd_w = ref_dirs
     body = ((hips_w, _X), (fwd_w, _Z), (up_w, _Y), (shoulders_w, _X))
 
@@ -437,6 +442,74 @@ def _alignment_matrices(
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
     return mats
+
+
+def key_alignments(
+    skeleton: Skeleton, jm: JointMap, stance: Stance, lrot: NDArray[np.floating]
+) -> NDArray[np.float64]:
+    """``(K, J, 4)``: :func:`canonical_alignment` of a rig standing in its rest (``stance``
+    without a reference pose, :func:`stance_from_rest`) for each of the stances
+    :func:`key_stances` measures on the poses ``lrot (K, J, 4)``, within rounding, batched
+    over the keys: only the joints the hinges and twists turn (upper arms, forearms, hands,
+    thighs, shins, head) differ from the rest's alignment, each by one frame built from its
+    hinge (where the pose bends it) and the hand's or head's twist."""
+    q = np.asarray(lrot, np.float64)
+    K = q.shape[0]
+    stances = key_stances(stance, jm, q, skeleton)
+    if stance.reference is not None:  # not a rig standing in its rest: one at a time
+        return np.stack([canonical_alignment(skeleton, jm, st) for st in stances])
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    base = _UNHINGED.get(key)
+    if base is None:
+        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
+        _UNHINGED[key] = base
+    p = _rest_positions(skeleton)
+    up, _, shoulders, _ = _body_dirs(p, jm)
+    mats = np.broadcast_to(base, (K, *base.shape)).copy()
+
+    def hinged(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
+               hinge_c: NDArray[np.float64], name: str) -> None:
+        # Where the key bends the joint: the frame of its hinge (the first candidate of
+        # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
+        h = np.array([st.hinges.get(name, np.zeros(3)) for st in stances])
+        x = _unit(aim_r)
+        c = np.cross(x, h)
+        cn = np.linalg.norm(c, axis=-1)
+        ok = (cn > 0.2) & (_norm(_cross3(aim_c, hinge_c)) > 0.2)
+        if not ok.any():
+            return
+        z = c[ok] / cn[ok, None]
+        frame_r = np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=-1)
+        mats[ok, j] = _frame(aim_c, hinge_c) @ np.swapaxes(frame_r, -1, -2)
+
+    def twisted(j: int, aim: NDArray[np.float64], name: str) -> None:
+        tw = np.array([st.hand_twist_rad.get(name, np.nan) for st in stances])
+        ok = np.isfinite(tw)
+        if ok.any():
+            turn = rot.to_matrix(rot.from_axis_angle(np.broadcast_to(aim, (int(ok.sum()), 3)),
+                                                     tw[ok]))
+            mats[ok, j] = mats[ok, j] @ turn
+
+    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        arm = jm.arm(s)
+        for a, b in zip(arm[:-1], arm[1:], strict=True):
+            if a != jm.side("clavicle", s):
+                hinged(a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
+                       -sign * _Y, f"elbow_{s}")
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
+        assert hand is not None and fore is not None
+        assert thigh is not None and shin is not None and foot is not None
+        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
+        hinged(hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}")
+        twisted(hand, hand_aim, s)
+        hinged(thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}")
+        hinged(shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}")
+    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
+    twisted(jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head")
+    return rot.from_matrix(mats)
 
 
 def _chain_recipe(

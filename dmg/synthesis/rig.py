@@ -42,8 +42,7 @@ from dmg.motion.resample import resample_arrays
 from dmg.motion.retarget import (
     Retargeter,
     Stance,
-    canonical_alignment,
-    key_stances,
+    key_alignments,
     stance_from_motion,
     stance_from_rest,
 )
@@ -109,15 +108,13 @@ class RigPair:
     db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
 
     def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
-        """``(K, J, 4)``: the keys' rig's alignment (:func:`~dmg.motion.retarget.
-        canonical_alignment`) for each key pose of ``lrot (K, J, 4)``, its hinges and hand
-        twists measured on that pose alone (:func:`~dmg.motion.retarget.key_stances`). The
+        """``(K, J, 4)``: the keys' rig's alignment for each key pose of ``lrot (K, J, 4)``,
+        its hinges and hand twists measured on that pose alone
+        (:func:`dmg.motion.retarget.key_alignments`). The
         key goes onto the database rig with it (``to_db.transfer(...,
         source_alignment=)``) and comes back with it (``from_db.transfer(...,
         target_alignment=)``); the hip height, hence the root scale, is the rest's."""
-        src = self.to_db.source  # the rig object the alignment cache knows
-        stances = key_stances(self.rest_stance, self.joint_map, lrot, src)
-        return np.stack([canonical_alignment(src, self.joint_map, st) for st in stances])
+        return key_alignments(self.skeleton, self.joint_map, self.rest_stance, lrot)
 
 
 # (id(db), key rig, overrides) -> (a weak reference to db, its RigPair). The weak reference
