@@ -275,7 +275,6 @@ def test_keys_on_raised_ground(db: Database, shared_data: Path) -> None:
     """Keys standing 25 cm up (a flat-floor walk lifted onto a stage) are searched on the
     database's floor -- the key on the database rig stands there, its nearest frame as near
     as the unlifted key's -- and the pair between them stays on the raised ground."""
-
     m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc").slice(0, 241)
     keys, frames = _keys_every(m, 1.0)
     up = [replace(k, pose=replace(k.pose, root_position=k.pose.root_position + [0, 0.25, 0]))
