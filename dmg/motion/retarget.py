@@ -301,6 +301,21 @@ def canonical_alignment(
 _UNHINGED: dict[tuple[bytes, JointMap, float], NDArray[np.float64]] = {}
 
 
+def _unhinged(skeleton: Skeleton, jm: JointMap, stance: Stance) -> NDArray[np.float64]:
+    """The :data:`_UNHINGED` matrices ``(J, 3, 3)`` of a rig standing in its rest (computed
+    once per rest offsets, parents, map and foot pitch)."""
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    base = _UNHINGED.get(key)
+    if base is None:
+        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
+        if len(_UNHINGED) >= _ALIGNED_SIZE:
+            _UNHINGED.pop(next(iter(_UNHINGED)))
+        _UNHINGED[key] = base
+    return base
+
+
 def _canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance
 ) -> NDArray[np.float64]:
@@ -311,15 +326,7 @@ def _canonical_alignment(
     same values: each joint's alignment depends on its own inputs only)."""
     if stance.reference is not None:
         return rot.from_matrix(_alignment_matrices(skeleton, jm, stance))
-    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
-           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
-           jm, float(stance.foot_pitch_rad))
-    base = _UNHINGED.get(key)
-    if base is None:
-        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
-        if len(_UNHINGED) >= _ALIGNED_SIZE:
-            _UNHINGED.pop(next(iter(_UNHINGED)))
-        _UNHINGED[key] = base
+    base = _unhinged(skeleton, jm, stance)
     only = {jm.head}
     for s in SIDES:
         arm = jm.arm(s)
@@ -458,13 +465,7 @@ def key_alignments(
     stances = key_stances(stance, jm, q, skeleton)
     if stance.reference is not None:  # not a rig standing in its rest: one at a time
         return np.stack([canonical_alignment(skeleton, jm, st) for st in stances])
-    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
-           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
-           jm, float(stance.foot_pitch_rad))
-    base = _UNHINGED.get(key)
-    if base is None:
-        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
-        _UNHINGED[key] = base
+    base = _unhinged(skeleton, jm, stance)
     p = _rest_positions(skeleton)
     up, _, shoulders, _ = _body_dirs(p, jm)
     mats = np.broadcast_to(base, (K, *base.shape)).copy()
