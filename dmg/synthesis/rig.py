@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import time
 import weakref
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -33,23 +33,24 @@ from numpy.typing import NDArray
 
 from dmg.index import Database
 from dmg.index.reference import clip_thresholds
+from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
-from dmg.motion.contacts import detect_contacts, foot_skate_cm_s
+from dmg.motion.contacts import HEIGHT_OFF, detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
 from dmg.motion.retarget import (
     Retargeter,
     Stance,
+    key_alignments,
     stance_from_motion,
     stance_from_rest,
-    with_hinges,
 )
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate
+from dmg.synthesis.refine import clean_foot_skate, fade_frames, two_bone_ik
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.search import alignment, place
 
@@ -84,32 +85,50 @@ def joint_map_of(
 
 @dataclass(frozen=True)
 class RigPair:
-    """The keys' rig against the database's: maps, the two retargeters, the keys' roles."""
+    """The keys' rig against the database's: maps, the keys' roles, the two retargeters
+    with the keys' rig standing as its rest says (``rest_stance``, no hinges or hand
+    twists: a function of the rig alone) and the database's floor (``db_floor_m (4,)`` m,
+    :func:`database_floor`).
+
+    The keys' rig's elbow and knee hinges and usual hand twist (which its rest pose cannot
+    tell) are measured on each key's own pose (:meth:`key_alignments`): the key goes onto the
+    database rig with them, and a pair comes back with its alignment blended from key a's
+    to key b's (:func:`pair_on_rig`). Never on other keys, so every pair is a function of
+    its own two keys (``synthesize(pairs=...)`` and the pair cache rely on it)."""
 
     skeleton: Skeleton
     joint_map: JointMap
     roles: JointRoles
     to_db: Retargeter
     from_db: Retargeter
+    db_floor_m: NDArray[np.float64]
+    db_clearance_m: tuple[float, float]
+    rest_stance: Stance
+    floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
+    db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
+
+    def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
+        """``(K, J, 4)``: the keys' rig's alignment for each key pose of ``lrot (K, J, 4)``,
+        its hinges and hand twists measured on that pose alone
+        (:func:`dmg.motion.retarget.key_alignments`). The
+        key goes onto the database rig with it (``to_db.transfer(...,
+        source_alignment=)``) and comes back with it (``from_db.transfer(...,
+        target_alignment=)``); the hip height, hence the root scale, is the rest's."""
+        return key_alignments(self.skeleton, self.joint_map, self.rest_stance, lrot)
 
 
-# (id(db), key rig, overrides) -> (a weak reference to db, key map, db map, db stance). The
-# weak reference tells a live database from a new one that got a dead one's id, without
-# keeping any index alive.
-_CACHE: dict[tuple[int, bytes, tuple[Any, ...]],
-             tuple[weakref.ref[Database], JointMap, JointMap, Stance]] = {}
+# (id(db), key rig, overrides) -> (a weak reference to db, its RigPair). The weak reference
+# tells a live database from a new one that got a dead one's id, without keeping any index
+# alive.
+_CACHE: dict[tuple[int, bytes, tuple[Any, ...]], tuple[weakref.ref[Database], RigPair]] = {}
 _CACHE_SIZE = 16
 
 
 def rig_pair(
-    db: Database,
-    skeleton: Skeleton,
-    overrides: Mapping[str, Any] | None = None,
-    key_lrot: NDArray[np.floating] | None = None,
+    db: Database, skeleton: Skeleton, overrides: Mapping[str, Any] | None = None
 ) -> RigPair:
-    """The :class:`RigPair` of ``skeleton`` against ``db``. The maps and the database's
-    stance are cached per skeleton and map; the keys' rig's elbow and knee hinges are
-    measured on ``key_lrot (K, J, 4)`` (the keys' local rotations) when given."""
+    """The :class:`RigPair` of ``skeleton`` against ``db``, cached per database, rig and
+    overrides (it is a function of them alone)."""
     key = (
         id(db),
         np.asarray(skeleton.offsets).tobytes() + "\0".join(skeleton.names).encode()
@@ -117,27 +136,39 @@ def rig_pair(
         tuple(sorted((k, str(v)) for k, v in (overrides or {}).items())),
     )
     hit = _CACHE.get(key)
-    if hit is None or hit[0]() is not db:
-        jm = joint_map_of(skeleton, overrides)
-        db_map = joint_map_of(db.skeleton, None, "database skeleton")
-        hit = (weakref.ref(db), jm, db_map, database_stance(db, db_map))
-        if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
-            _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = hit
-    _, jm, db_map, st = hit
+    if hit is not None and hit[0]() is db:
+        return hit[1]
+    jm = joint_map_of(skeleton, overrides)
+    db_map = joint_map_of(db.skeleton, None, "database skeleton")
+    st = database_stance(db, db_map)
     key_st = stance_from_rest(skeleton, jm)
-    if key_lrot is not None and len(key_lrot):
-        key_st = with_hinges(key_st, jm, key_lrot, skeleton)
-    return RigPair(
+    floor, clearance = database_floor(db)
+    out = RigPair(
         skeleton=skeleton,
         joint_map=jm,
         roles=jm.joint_roles(),
         to_db=Retargeter(skeleton, db.skeleton, jm, db_map, key_st, st),
         from_db=Retargeter(db.skeleton, skeleton, db_map, jm, st, key_st),
+        db_floor_m=floor,
+        db_clearance_m=clearance,
+        rest_stance=key_st,
+        floor_m=_rest_floor(skeleton, jm.joint_roles()),
+        db_legs=legs_of(db.skeleton, db_map.joint_roles()),
     )
+    if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = (weakref.ref(db), out)
+    return out
 
 
 STANCE_SAMPLE = 20_000  # database frames measured for its stance (evenly spaced)
+
+
+def _rest_floor(skeleton: Skeleton, roles: JointRoles) -> NDArray[np.float64]:
+    """``(4,)`` m: the contact joints' heights above the lowest of them in the rig's
+    standing rest: each joint's height when the rig stands on a floor at 0."""
+    h = skeleton.rest_global_positions()[list(roles.contact_joints), 1]
+    return np.asarray(h - h.min(), np.float64)
 
 
 def database_stance(db: Database, db_map: JointMap) -> Stance:
@@ -152,6 +183,76 @@ def database_stance(db: Database, db_map: JointMap) -> Stance:
                               np.asarray(db.root_positions[rows]), flat)
 
 
+def database_floor(db: Database) -> tuple[NDArray[np.float64], tuple[float, float]]:
+    """``(floor (4,), (lowest, highest))`` m, over up to :data:`STANCE_SAMPLE` evenly spaced
+    database frames: each contact joint's median height while in contact (where its feet
+    stand), and the range of the frames' clearance (their lowest contact joint above its
+    floor: a pose standing higher than every frame of the database is on raised ground)."""
+    step = max(1, db.num_frames // STANCE_SAMPLE)
+    rows = np.arange(0, db.num_frames, step)
+    h = np.asarray(db.global_positions[rows][:, list(db.roles.contact_joints), 1], np.float64)
+    con = np.asarray(db.contacts[rows], bool)
+    floor = np.array([float(np.median(h[con[:, j], j])) if con[:, j].any() else 0.0
+                      for j in range(h.shape[1])])
+    clear = np.min(h - floor, axis=1)
+    return floor, (float(clear.min()), float(clear.max()))
+
+
+GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing on the floor)
+
+
+def ground_offsets(
+    db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
+    root: NDArray[np.float64], floor_m: NDArray[np.float64], clearance_m: tuple[float, float],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(ground (K,), clearance (K,))`` m: how much higher each key ``lrot (K, J, 4)``,
+    ``root (K, 3)`` (database rig) stands than the database would have the pose, and the
+    height its lowest contact joint keeps above the floor once lowered by that.
+
+    The key's lowest contact joint stands ``c`` above that joint's floor ``floor_m (4,)``;
+    lowered by ``c`` onto the floor, its nearest database frame (the request's labels and
+    exclusions) has its own lowest joint ``q`` up (a run's flight, a foot lifted: 0 for a
+    foot down), so the ground is ``c - q``. It is 0 where the key as it is lies nearer the
+    database than lowered (a jump's apex in a database with jumps; asked only where ``c`` is
+    within the database's ``clearance_m`` range, which no frame outside it can be). Keys on
+    raised ground
+    (CMU 03 walks 10-40 cm up on blocks) are otherwise a pose no frame of a flat-floor
+    database has: the features keep height, so their nearest frames lie 2-4x farther than
+    a floor key's, the trees grow from poor frames and never meet. Each key is judged alone,
+    so both pairs at a key see the same key."""
+    _, g = rot.fk(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
+    cj = list(db.roles.contact_joints)
+    c = np.min(g[:, cj, 1] - floor_m, axis=1)
+    ground, clearance = np.zeros(len(c)), c.copy()
+    try_at = np.flatnonzero(np.abs(c) > GROUND_MIN_M)
+    if try_at.size == 0:
+        return ground, clearance
+    lifted = g[try_at].copy()
+    lifted[..., 1] -= c[try_at, None]
+    # As it is, a pose standing beyond every frame's clearance is nowhere near them (and a
+    # kd-tree query far from its points is the slow kind: 3 ms against 0.2).
+    both = try_at[(c[try_at] >= clearance_m[0]) & (c[try_at] <= clearance_m[1])]
+    leg = leg_length(db.skeleton.offsets, db.roles)
+    fe = feat.features(np.concatenate([lifted, g[both]]), db.roles, leg)
+    allowed = None
+    if options.exclude_clips:
+        allowed = np.ones(db.num_frames, dtype=bool)
+        for name in options.exclude_clips:
+            ci = db.clip_index(name)
+            allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
+    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
+    d = np.asarray(d32, np.float64).reshape(-1)
+    f = np.asarray(nb).reshape(-1)[: try_at.size]
+    d_as_is = np.full(try_at.size, np.inf)
+    d_as_is[np.searchsorted(try_at, both)] = d[try_at.size :]
+    q = np.min(np.asarray(db.global_positions[np.maximum(f, 0)][:, cj, 1], np.float64)
+               - floor_m, axis=1)
+    low = (d[: try_at.size] < d_as_is) & (f >= 0)
+    ground[try_at] = np.where(low, c[try_at] - q, 0.0)
+    clearance[try_at] = np.where(low, q, c[try_at])
+    return ground, clearance
+
+
 # --------------------------------------------------------------------------------------------
 # Keys on both rigs
 
@@ -161,6 +262,8 @@ class _RigKey:
     lrot: NDArray[np.float64]  # (Jt, 4) on the keys' rig, placed
     root: NDArray[np.float64]  # (3,) m
     gpos: NDArray[np.float64]  # (Jt, 3) m
+    align: NDArray[np.float64] | None = None  # (Jt, 4) the keys' rig's alignment at this key
+    lift_m: float = 0.0  # the ground's height under the key on its rig, if it was lowered
 
 
 def _placed(
@@ -183,11 +286,16 @@ def _placed(
 
 
 def _keys_on_both(
-    db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton
+    db: Database, rig: RigPair | None, keyframes: Sequence[Keyframe], skeleton: Skeleton,
+    options: SynthesisOptions, needed: Collection[int] | None = None,
 ) -> tuple[list[Keyframe], list[_RigKey]]:
     """The database-rig keys (explicit poses, placed, no placement left) and the placed keys
-    on the keys' rig. ``rig`` None: the same topology (only the rate differs). Each side's
-    keys are retargeted in one batch."""
+    on the keys' rig. ``rig`` None: the same topology (only the rate differs). A key
+    retargeted onto the database rig goes with its own hinges (:meth:`RigPair.key_alignments`) and
+    is lowered onto its floor by :func:`ground_offsets` (the transfer back and the keys'
+    residual put the height back: the pair between two raised keys stays raised).
+    ``needed``: the keys the pairs to compute use (default all); the others only get a
+    stand-in of the right shape (the rig's rest alignment, not lowered)."""
     K = len(keyframes)
     db_lrot = np.empty((K, db.num_joints, 4))
     db_root = np.empty((K, 3))
@@ -195,6 +303,7 @@ def _keys_on_both(
     t_root = np.empty((K, 3))
     from_db = [i for i, k in enumerate(keyframes) if k.clip is not None]
     to_db = [i for i, k in enumerate(keyframes) if k.clip is None]
+    work = [i for i in to_db if needed is None or i in needed]
     roles = db.roles if rig is None else rig.roles
     for i, k in enumerate(keyframes):
         if k.clip is not None:
@@ -213,16 +322,44 @@ def _keys_on_both(
         t_lrot[from_db], t_root[from_db] = db_lrot[from_db], db_root[from_db]
         db_lrot[to_db], db_root[to_db] = t_lrot[to_db], t_root[to_db]
     else:
-        if from_db:
+        if from_db:  # the rig's rest stance: there is no pose on the rig to measure
             t_lrot[from_db], t_root[from_db] = rig.from_db.transfer(db_lrot[from_db],
                                                                     db_root[from_db])
-        if to_db:
-            db_lrot[to_db], db_root[to_db] = rig.to_db.transfer(t_lrot[to_db], t_root[to_db])
+        align = np.broadcast_to(rig.from_db.target_alignment, (K, *t_lrot.shape[1:])).copy()
+        rest = [i for i in to_db if i not in work]
+        if rest:
+            db_lrot[rest], db_root[rest] = rig.to_db.transfer(t_lrot[rest], t_root[rest])
+        if work:  # each key with its own hinges and hand twists, in one transfer
+            align[work] = rig.key_alignments(t_lrot[work])
+            db_lrot[work], db_root[work] = rig.to_db.transfer(
+                t_lrot[work], t_root[work], source_alignment=align[work])
     _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    lift = np.zeros(K)
+    if rig is not None and work:
+        off, clear = ground_offsets(db, options, db_lrot[work], db_root[work],
+                                    rig.db_floor_m, rig.db_clearance_m)
+        db_root[work, 1] -= off
+        # The ground under a lowered key on its own rig: as high as both rigs say. On the
+        # database rig it is the offset (scaled), which also holds the transfer's height
+        # error (a flat-floor CMU key comes out up to 5 cm off the Bandai floor: no ground
+        # to follow); on the keys' rig its lowest contact joint above that joint's standing
+        # height, less its match's clearance, which counts a foot lifted in push-off as
+        # ground (the rigs' toe joints sit at other heights: 1 cm on CMU, 4 on Bandai).
+        cj = list(rig.roles.contact_joints)
+        scale = rig.from_db.root_scale
+        own = np.min(g[work][:, cj, 1] - rig.floor_m, axis=1) - clear * scale
+        db_says = off * scale
+        agree = np.sign(own) == np.sign(db_says)
+        lift[work] = np.where(agree, np.sign(own) * np.minimum(np.abs(own), np.abs(db_says)),
+                               0.0)
+        # Within a foot's contact height of the floor is the floor (a heel lifted, a run's
+        # flight: not ground to follow).
+        lift[np.abs(lift) < HEIGHT_OFF * leg_length(skeleton.offsets, rig.roles)] = 0.0
     db_keys = [replace(k, clip=None, frame=None, placement=None,
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
                for i, k in enumerate(keyframes)]
-    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i]) for i in range(K)]
+    rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i],
+                        float(lift[i])) for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -245,6 +382,92 @@ def _exact_keys(
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
     return lrot, root
+
+
+def _on_ground(
+    root: NDArray[np.float64], ka: _RigKey, kb: _RigKey, s: NDArray[np.float64], fps: float
+) -> NDArray[np.float64]:
+    """``root (n + 1, 3)`` m raised onto the ground under the keys (their ``lift_m``, blended
+    by ``s (n + 1,)`` from key a to key b), then each key's remaining height error (the
+    transfer's, e.g. a foot longer on one rig) faded in near its key only, over
+    :func:`dmg.synthesis.refine.fade_frames` frames: spread over the pair it would sink or
+    float the feet mid-pair by the mean of both keys' errors."""
+    n = root.shape[0] - 1
+    root = root.copy()
+    root[:, 1] += (1.0 - s) * ka.lift_m + s * kb.lift_m
+    t = np.arange(n + 1, dtype=np.float64)
+    for err, dist in ((ka.root[1] - root[0, 1], t), (kb.root[1] - root[-1, 1], n - t)):
+        width = min(fade_frames(float(err), fps), n)
+        if width > 0:
+            root[:, 1] += err * (1.0 - smoothstep(np.clip(dist / width, 0.0, 1.0)))
+    return root
+
+
+TOE_SOFT_M = 0.005  # a lift below this (m) is eased in quadratically (no kink where it starts)
+
+
+def keep_foot_clearance(
+    skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
+    want_m: NDArray[np.float64], floor_m: NDArray[np.float64], fps: float,
+    fk: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None,
+) -> NDArray[np.float64]:
+    """``lrot (F, J, 4)`` (``fk``: its global rotations and positions, if at hand) with each
+    leg lifted (two-bone IK on hip and knee, the foot's
+    world rotation kept) where one of its contact joints (``roles.contact_joints``: left
+    ankle, toe, right ankle, toe) stands lower than ``want_m (F, 4)`` m above its floor
+    ``floor_m (4,)`` (NaN: that joint is left out); none at the first and last frame
+    (keys), faded in from them over :func:`dmg.synthesis.refine.fade_frames` of the lift
+    there (``fps``).
+
+    The transfer copies the foot's rotation, not its joints' clearance: rigs put the ankle
+    and toe joints at other places in the foot (CMU's toe at the sole, Bandai's 4 cm up a
+    foot pitched 40 degrees), so the same swing passes a CMU toe 2 cm nearer the floor than
+    the Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
+    height 1 cm against 3) and the feet skim the floor."""
+    out = lrot.copy()
+    grot, gpos = fk or rot.fk(lrot, skel.local_positions(root), skel.parents)
+    n = lrot.shape[0] - 1
+    t = np.arange(n + 1, dtype=np.float64)
+    legs = []
+    cj = list(roles.contact_joints)
+    for k, (hip, knee, ankle) in enumerate((
+            (roles.left_upleg, roles.left_knee, roles.left_foot),
+            (roles.right_upleg, roles.right_knee, roles.right_foot))):
+        mine = [c for c in (2 * k, 2 * k + 1) if np.isfinite(floor_m[c])]
+        if not mine:
+            continue
+        rise = np.max(np.stack([floor_m[c] + want_m[:, c] - gpos[:, cj[c], 1]
+                                for c in mine]), axis=0)
+        # Only ever raised (a toe higher than the database's is no skate), C1 from 0 up.
+        e = TOE_SOFT_M
+        rise = np.where(rise <= 0.0, 0.0, np.where(rise < e, rise * rise / (2 * e),
+                                                    rise - e / 2))
+        w = np.ones(n + 1)
+        for end, dist in ((0, t), (n, n - t)):
+            width = max(fade_frames(float(rise[end]), fps), 1)
+            w = np.minimum(w, smoothstep(np.clip(dist / width, 0.0, 1.0)))
+        legs.append((hip, knee, ankle, rise * w))
+    if not legs:
+        return out
+    hips, knees, ankles = (np.array([leg[c] for leg in legs]) for c in range(3))
+    lift = np.stack([leg[3] for leg in legs], axis=1)
+    # Only the frames with a lift (the IK leaves a target on its own ankle as it is, within
+    # ~1e-16): the keys and most of the stance are not solved at all.
+    f = np.flatnonzero((lift > 0.0).any(axis=1) & (t > 0) & (t < n))
+    if f.size == 0:
+        return out
+    target = gpos[f][:, ankles]
+    target[..., 1] += lift[f]
+    parents = skel.parents[hips]
+    g_par = grot[f][:, parents]
+    hip_l, knee_l = two_bone_ik(g_par, gpos[f][:, hips], gpos[f][:, knees], gpos[f][:, ankles],
+                                target, lrot[f][:, hips], lrot[f][:, knees])
+    knee_g = rot.mul(rot.mul(g_par, hip_l), knee_l)
+    rows = out[f]
+    rows[:, hips], rows[:, knees] = hip_l, knee_l
+    rows[:, ankles] = rot.inv_mul(knee_g, grot[f][:, ankles])
+    out[f] = rows
+    return out
 
 
 @dataclass(frozen=True)
@@ -283,7 +506,8 @@ def legs_of(skel: Skeleton, roles: JointRoles) -> Legs | None:
 class RigRequest:
     """A request resolved for :func:`pair_on_rig`: the keys' rig (``rig`` None: the
     database's own, only resampled), the output ``fps``, the keys on that rig, their frames
-    on the output timeline, the contact joints, their floor levels (m) and the leg (m)."""
+    on the output timeline, the contact joints and the leg (m); ``db_keys``: the keys on the
+    database rig as the core holds them (explicit poses)."""
 
     db_fps: float
     skeleton: Skeleton
@@ -293,9 +517,19 @@ class RigRequest:
     keys: tuple[_RigKey, ...]
     key_frames: NDArray[np.int64]
     contact: tuple[int, ...]
-    floor_m: NDArray[np.float64]
     leg_m: float
+    db_keys: tuple[Keyframe, ...]
     legs: Legs | None = None
+
+    def db_key_frame(self, i: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Key ``i`` on the database rig as the core's segments carry it (normalized, float32
+        values): ``(lrot (Jdb, 4), root (3,))``."""
+        pose = self.db_keys[i].pose
+        assert pose is not None
+        lrot = rot.normalize(np.asarray(pose.local_rotations, np.float64))
+        root = np.asarray(pose.root_position, np.float64)
+        return (lrot.astype(np.float32).astype(np.float64),
+                root.astype(np.float32).astype(np.float64))
 
 
 def prepare(
@@ -304,26 +538,22 @@ def prepare(
     options: SynthesisOptions,
     skeleton: Skeleton | None,
     joint_map: Mapping[str, Any] | None = None,
+    pairs: Collection[int] | None = None,
 ) -> tuple[RigRequest, list[Keyframe]]:
-    """The :class:`RigRequest` and the keys on the database rig (explicit, placed)."""
+    """The :class:`RigRequest` and the keys on the database rig (explicit, placed), worked
+    out fully for the keys of ``pairs`` (default all pairs)."""
     skel = skeleton or db.skeleton
-    rig = None
-    if foreign(db, skel):
-        poses = [np.asarray(k.pose.local_rotations, np.float64) for k in keyframes
-                 if k.pose is not None]
-        rig = rig_pair(db, skel, joint_map, np.stack(poses) if poses else None)
+    rig = rig_pair(db, skel, joint_map) if foreign(db, skel) else None
     roles = db.roles if rig is None else rig.roles
     fps = float(options.fps if options.fps is not None else db.fps)
-    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel)
+    needed = None if pairs is None else {j for i in pairs for j in (int(i), int(i) + 1)}
+    db_keys, rig_keys = _keys_on_both(db, rig, keyframes, skel, options, needed)
     times = np.array([k.time_s for k in keyframes])
-    contact = tuple(roles.contact_joints)
-    # Floor per contact joint: its lowest height over the keys (a pair alone may never
-    # put a foot down, so its own percentile would not be the floor).
-    floor = np.min(np.stack([k.gpos[list(contact), 1] for k in rig_keys]), axis=0)
     req = RigRequest(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
-        key_frames=np.round((times - times[0]) * fps).astype(np.int64), contact=contact,
-        floor_m=floor, leg_m=leg_length(skel.offsets, roles), legs=legs_of(skel, roles),
+        key_frames=np.round((times - times[0]) * fps).astype(np.int64),
+        contact=tuple(roles.contact_joints), leg_m=leg_length(skel.offsets, roles),
+        db_keys=tuple(db_keys), legs=legs_of(skel, roles),
     )
     return req, db_keys
 
@@ -340,7 +570,7 @@ def pair_on_rig(
     contacts (:attr:`Segment.contacts`); the feet are pinned on the rig where the path has
     them down, whatever their height (CMU 03 walks on raised ground the database's flat
     floor never has: a floor from the keys then misses its steps). None: detected on the
-    rig against the keys' floor."""
+    rig against the floor of the pair's two keys (each contact joint's lower height)."""
     skel, rig = req.skeleton, req.rig
     ka, kb = req.keys[i], req.keys[i + 1]
     n_db = lrot_db.shape[0] - 1
@@ -354,20 +584,31 @@ def pair_on_rig(
         if free:
             s = np.linspace(0.0, 1.0, n_db + 1)
             fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
-        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill)
+        # The keys' rig's alignment goes from key a's to key b's (hinges and hand twists
+        # measured on each key alone), so each key comes back as it went.
+        s = smoothstep(np.linspace(0.0, 1.0, n_db + 1))
+        assert ka.align is not None and kb.align is not None
+        align = rot.slerp(ka.align[None], kb.align[None], s[:, None])
+        lrot, root = rig.from_db.transfer(lrot_db, root_db, fill, align)
+        root = _on_ground(root, ka, kb, s, req.db_fps)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
         else:
             _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
-            con = detect_contacts(g, req.db_fps, list(req.contact), req.leg_m, req.floor_m)
+            cj = list(req.contact)
+            floor = np.minimum(ka.gpos[cj, 1], kb.gpos[cj, 1])
+            con = detect_contacts(g, req.db_fps, cj, req.leg_m, floor)
         legs = req.legs
-        if legs is None:
-            lrot, root = clean_foot_skate(skel, req.roles, lrot, root, con, [0, n_db])
-        else:
-            sub, root = clean_foot_skate(legs.skeleton, legs.roles, lrot[:, legs.joints],
-                                         root, con, [0, n_db])
-            lrot[:, legs.joints] = sub
+        sub_skel, sub_roles = (skel, req.roles) if legs is None else (legs.skeleton,
+                                                                       legs.roles)
+        cols = slice(None) if legs is None else legs.joints
+        sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
+                                     [0, n_db], req.db_fps)
+        fk = rot.fk(sub, sub_skel.local_positions(root), sub_skel.parents)
+        want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
+        lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
+                                            req.db_fps, fk)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -378,6 +619,34 @@ def pair_on_rig(
     return lrot, root
 
 
+def _foot_clearance(
+    rig: RigPair, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
+    con: NDArray[np.bool_], roles: JointRoles, g: NDArray[np.float64],
+    s: NDArray[np.float64], ka: _RigKey, kb: _RigKey,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """For :func:`keep_foot_clearance` on one pair whose rig positions are ``g (n + 1, J,
+    3)``: ``(want (n + 1, 4), floor (4,))`` m, the
+    database path's contact joints above their floor scaled to the keys' rig (hip-height
+    ratio), and the rig's floors: each contact joint's lowest height where the contacts
+    ``con`` have it down (less the ground under the keys), NaN where it never is. So the
+    feet stand as the transfer puts them and only the swing's clearance is the
+    database's."""
+    db_legs = rig.db_legs
+    if db_legs is None:
+        db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
+    else:  # the legs alone: their heights are all it needs
+        db_skel, db_roles, lrot_db = db_legs.skeleton, db_legs.roles, lrot_db[:, db_legs.joints]
+    _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
+    want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
+    ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
+    h = g[:, list(roles.contact_joints), 1] - ground[:, None]
+    floor = np.full(4, np.nan)
+    for c in range(4):
+        if con[:, c].any():
+            floor[c] = float(np.min(h[con[:, c], c]))
+    return want + ground[:, None], floor
+
+
 def synthesize_on_rig(
     db: Database,
     keyframes: Sequence[Keyframe],
@@ -385,34 +654,37 @@ def synthesize_on_rig(
     skeleton: Skeleton | None,
     core: Core,
     joint_map: Mapping[str, Any] | None = None,
+    pairs: Collection[int] | None = None,
 ) -> Iterator[Any]:
     """Segments on ``skeleton`` (default the database's) at ``options.fps`` (default the
     database's rate); ``core`` runs the database-rig synthesis (the stream's own
-    ``synthesize`` with the same database, stop event and search parameters). ``joint_map``:
-    role overrides of the keys' rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the
-    stream's ``Segment`` type."""
-    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map)
+    ``synthesize`` with the same database, stop event, search parameters and the same
+    ``pairs``: each pair on the rig depends only on its own two keys, like the core's, and
+    only the keys of ``pairs`` are worked out). ``joint_map``: role overrides of the keys'
+    rig (:func:`dmg.motion.rigmap.find_joint_map`). Yields the stream's ``Segment`` type."""
+    req, db_keys = prepare(db, keyframes, options, skeleton, joint_map, pairs)
     skel, fps, kf_out = req.skeleton, req.fps, req.key_frames
-    prev_last: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
     prev_g: NDArray[np.float64] | None = None  # the previous pair's frames on the rig
+    prev_i = -2
     for seg in core(db_keys, replace(options, fps=None), db.skeleton):
         t0 = time.perf_counter()
         i = int(seg.pair_index)
         m = seg.motion
         lrot_db = np.asarray(m.local_rotations, np.float64)
         root_db = np.asarray(m.root_positions, np.float64)
-        if i > 0:
-            assert prev_last is not None
-            lrot_db = np.concatenate([prev_last[0][None], lrot_db])
-            root_db = np.concatenate([prev_last[1][None], root_db])
-        prev_last = (lrot_db[-1], root_db[-1])
+        if i > 0:  # the core's segment starts after key a: the key, as the core holds it
+            lrot_a, root_a = req.db_key_frame(i)
+            lrot_db = np.concatenate([lrot_a[None], lrot_db])
+            root_db = np.concatenate([root_a[None], root_db])
         ka, kb = req.keys[i], req.keys[i + 1]
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
-        found = _snaps_on_rig(db, req.rig, d, g, prev_g, fps)
-        prev_g = g
+        # The snaps at key a are measured with the previous pair's frames when it was computed
+        # in this run (as the core's diagnostics).
+        found = _snaps_on_rig(db, req.rig, d, g, prev_g if prev_i == i - 1 else None, fps)
+        prev_g, prev_i = g, i
         diag = replace(
             d,
             snap_frames=found.count,
