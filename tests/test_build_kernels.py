@@ -6,6 +6,7 @@ the index file written with the kd-tree after the store."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from pathlib import Path
 
@@ -177,3 +178,13 @@ def test_floor_levels_is_numpy_percentile(frames: int) -> None:
         got = floor_levels(x)
         assert np.shape(got) == np.shape(want)
         assert np.array_equal(np.asarray(got).view(np.int64), np.asarray(want).view(np.int64))
+
+
+def test_build_fk_takes_read_only_arrays(shared_data: Path) -> None:
+    """An index's memory-mapped rotations are read-only: FK over them works."""
+    m = load_motion(sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[0])
+    want = fk_positions([m])
+    lrot = np.array(m.local_rotations)
+    lrot.setflags(write=False)
+    np.testing.assert_array_equal(fk_positions([dataclasses.replace(m, local_rotations=lrot)]),
+                                  want)

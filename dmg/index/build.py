@@ -249,9 +249,11 @@ def _fk_kernel(lrot: Any, rpos: Any, offsets: Any, parents: Any, root: int, gpos
                 gpos[f, j, c] = gp[j, c]
 
 
+# Inputs read-only (a writable array passes too): they may be an index's memory map.
 _FK = Kernel(_fk_kernel, lambda t: t.none(
-    t.Array(t.float32, 3, "C"), t.Array(t.float64, 2, "C"), t.Array(t.float64, 2, "C"),
-    t.Array(t.int64, 1, "C"), t.int64, t.Array(t.float32, 3, "C")))
+    t.Array(t.float32, 3, "C", readonly=True), t.Array(t.float64, 2, "C", readonly=True),
+    t.Array(t.float64, 2, "C", readonly=True), t.Array(t.int64, 1, "C", readonly=True), t.int64,
+    t.Array(t.float32, 3, "C")))
 
 
 def warm() -> None:
