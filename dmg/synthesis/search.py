@@ -726,9 +726,12 @@ def _spacetime(
 # Transition candidates: database frames grouped by root speed in bands a factor
 # SPEED_BAND_RATIO wide from SPEED_BAND_FLOOR_M_S up (slower: one standing band), each with a
 # kd-tree over at most SPEED_BAND_FRAMES of its frames (chosen evenly), built on first use.
+# 4,000 rather than 20,000: every server worker holds its own trees (0.6 MB a band, up to
+# ~16 bands), and at 10 M frames 20,000 took a worker 228 MiB beyond the shared map against
+# the 200 allowed; scenes (seeds 1-4) and the held-out 2-s figures came out the same.
 SPEED_BAND_RATIO = 1.25
 SPEED_BAND_FLOOR_M_S = 0.25
-SPEED_BAND_FRAMES = 20000
+SPEED_BAND_FRAMES = 4000
 _BAND_LOCK = threading.Lock()
 
 
@@ -743,7 +746,7 @@ def _band_trees(db: Database) -> dict[int, tuple[cKDTree, NDArray[np.int64]]]:
     """Per speed band that has frames: the kd-tree over (up to :data:`SPEED_BAND_FRAMES` of)
     the database frames whose root speed lies in it, and those frames. Built at once on
     first use (one pass over the root speeds) and cached on the database: at most about
-    3 MB a band, whatever the database's size."""
+    0.6 MB a band, whatever the database's size."""
     with _BAND_LOCK:
         cached: dict[int, tuple[cKDTree, NDArray[np.int64]]] | None = getattr(
             db, "_band_trees", None)
