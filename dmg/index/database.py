@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -306,10 +307,13 @@ def write_parts(
     index file, atomically, with the unfiltered kd-tree over its features
     (:func:`dmg.index.knn.tree_arrays`: the one step that holds all frames' features).
     Returns the tree's arrays."""
-    tree = tree_arrays(np.concatenate(parts["features"]))
-    write_index(path, {**{k: parts[k] for k in STORE_ARRAYS}, **tree},
-                {**meta, "kd_tree": tree_meta()})
-    return tree
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        tree_job = pool.submit(tree_arrays, np.concatenate(parts["features"]))
+        # The store is checksummed and written meanwhile: zlib, file writes, BLAS and
+        # scipy's tree build all release the GIL, so the two run on two cores.
+        write_index(path, {k: parts[k] for k in STORE_ARRAYS}, {**meta, "kd_tree": tree_meta()},
+                    tail=tree_job.result, tail_names=("kd_order", *TREE_ARRAYS))
+        return tree_job.result()
 
 
 def _build_parts(
@@ -320,6 +324,8 @@ def _build_parts(
 ) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any], list[_build.Skipped]]:
     """The store of the files under ``paths`` as array parts, its meta, and the skipped
     files (see :meth:`Database.build`)."""
+    if workers is None or workers > 1:
+        _build.start_workers()  # ready by the time the files are found
     paths = list(paths)
     files = find_sources(paths)
     if not files:

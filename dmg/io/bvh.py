@@ -16,12 +16,12 @@ import logging
 import os
 import re
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from dmg.io import numparse
 from dmg.io.atomic import atomic_write
 from dmg.io.errors import (
     MAX_ANGLE_DEG,
@@ -253,7 +253,8 @@ def read_bvh(
     """
     path = os.fspath(path)
     try:
-        raw = Path(path).read_bytes()
+        with open(path, "rb") as f:  # (a Path per file cost more than reading small files)
+            raw = f.read()
     except OSError as e:
         raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
     m = re.search(rb"^[ \t]*MOTION[ \t]*\r?$", raw, flags=re.MULTILINE)
@@ -278,7 +279,7 @@ def read_bvh(
     names, parents, offsets, end_sites, channels = hit
 
     # ---- motion header ---------------------------------------------------------------------
-    # The two lines after MOTION, then the body: one copy of it (split() made two).
+    # The two lines after MOTION, then the body: a view of it (split() made two copies).
     eol = [m.end()]
     for _ in range(3):
         nl = raw.find(b"\n", eol[-1] + (len(eol) > 1))
@@ -287,7 +288,7 @@ def read_bvh(
         else ""
     time_line = raw[eol[2] + 1 : eol[3]].decode("latin-1").strip() if eol[2] < len(raw) \
         else ""
-    body = raw[eol[3] + 1 :]
+    body = memoryview(raw)[eol[3] + 1 :]  # no copy for the compiled reader
     motion_line = header_lines + 1
     fm = re.fullmatch(r"Frames:\s*(\S+)", frames_line)
     if fm is None:
@@ -315,11 +316,15 @@ def read_bvh(
     check_size(path, n_frames, len(names), len(raw), motion_line + 1)
 
     width = sum(len(c) for c in channels)
-    if b"\r" in body or b"\t" in body:
-        body = body.replace(b"\r", b" ").replace(b"\t", b" ")
-    if body and not body.isspace():  # (isspace stops at the first number; strip copies)
+    fast = numparse.parse_table(body) if numparse.worth(len(body)) else None
+    text = b"" if fast is not None else bytes(body)
+    if b"\r" in text or b"\t" in text:
+        text = text.replace(b"\r", b" ").replace(b"\t", b" ")
+    if fast is not None:
+        data = fast
+    elif text and not text.isspace():  # (isspace stops at the first number; strip copies)
         try:
-            data = np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
+            data = np.loadtxt(io.BytesIO(text), dtype=np.float64, ndmin=2, comments=None)
         except ValueError as e:
             msg = str(e)
             rm = re.search(r"row (\d+)", msg)
@@ -373,8 +378,15 @@ def read_bvh(
     # error, ~1e-7, is float32's own), else float64.
     work = np.float32 if np.dtype(dtype) == np.float32 else np.float64
     lrot = np.empty((n_frames, J, 4), dtype=work)
-    ltrans = np.repeat(np.array(offsets, dtype=np.float64)[None], n_frames, axis=0)
-    ltrans[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
+    off = np.array(offsets, dtype=np.float64)  # (J, 3) source units
+    # Per joint translation statistics from the position columns alone: the (F, J, 3)
+    # translations are built only where a clip needs them (a chain to bake, below).
+    pos = data[:, plan.pos_cols]  # (F, P)
+    lo, hi = pos.min(axis=0, initial=np.inf), pos.max(axis=0, initial=-np.inf)
+    col_spread = np.zeros((J, 3))
+    col_spread[plan.pos_joints, plan.pos_axes] = hi - lo
+    static_offsets = off.copy()
+    static_offsets[plan.pos_joints, plan.pos_axes] = pos.mean(axis=0)
     has_pos = plan.has_pos
     orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
@@ -384,8 +396,10 @@ def read_bvh(
         lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
 
     # The motion root: the first joint whose translation changes over the clip.
-    spread = np.ptp(ltrans, axis=0).max(axis=-1)  # (J,) source units
-    moving = np.flatnonzero(has_pos & (spread > 1e-9 * max(1.0, float(np.abs(ltrans).max()))))
+    spread = col_spread.max(axis=-1)  # (J,) source units
+    scale = max(1.0, float(np.abs(off).max()), float(np.abs(lo).max(initial=0.0)),
+                float(np.abs(hi).max(initial=0.0)))
+    moving = np.flatnonzero(has_pos & (spread > 1e-9 * scale))
     root = int(moving[0]) if moving.size else 0
     chain = _single_child_chain(parents_arr, int(moving[-1])) if moving.size > 1 else []
     if chain and set(moving.tolist()) <= set(chain):
@@ -393,10 +407,13 @@ def read_bvh(
         # (Bandai's joint_Root carries root motion in some clips): bake the chain into its
         # deepest joint, so there is one motion root and the helpers above it are static.
         root = int(moving[-1])
-        lrot, ltrans = _bake_chain(lrot, ltrans, np.array(offsets, dtype=np.float64), chain)
-    static_offsets = ltrans.mean(axis=0)
-    static_offsets[root] = np.array(offsets[root])
-    others = np.setdiff1d(moving, [root] + chain)
+        lrot, ltrans = _bake_chain(lrot, _translations(data, plan, off), off, chain)
+        static_offsets = ltrans.mean(axis=0)
+        root_trans = ltrans[:, root]
+    else:
+        root_trans = _translations(data, plan, off, root)
+    static_offsets[root] = off[root]
+    others = np.array(sorted(set(moving.tolist()) - {root, *chain}), dtype=np.int64)
     if others.size:
         # Translations that wobble (numerical noise in exported files) are kept as the mean.
         worst = others[np.argmax(spread[others])]
@@ -415,7 +432,7 @@ def read_bvh(
     if metres_per_unit is None:
         metres_per_unit = _guess_metres_per_unit(extent)
     s = float(metres_per_unit)
-    root_pos = ltrans[:, root] * s
+    root_pos = root_trans * s
     static_offsets = static_offsets * s
     check_metres(path, static_offsets, 1, "OFFSET")
     check_metres(path, root_pos, first_data_line, "root position")
@@ -447,10 +464,27 @@ def read_bvh(
         local_rotations=rot.normalize(lrot).astype(dtype),
         root_positions=root_pos.astype(dtype),
         fps=_nice_rate(fps),
-        name=Path(path).stem,
+        name=os.path.splitext(os.path.basename(path))[0],
         source=path,
         units=SourceUnits(metres_per_unit=s, angles="deg", up=up.upper(), format="bvh"),
     )
+
+
+def _translations(
+    data: NDArray[np.float64], plan: _Plan, offsets: NDArray[np.float64], joint: int | None = None
+) -> NDArray[np.float64]:
+    """Local translations ``(F, J, 3)`` source units from the MOTION ``data (F, width)``:
+    the position channels where a joint has them, its OFFSET elsewhere; ``(F, 3)`` of one
+    ``joint`` only."""
+    F = data.shape[0]
+    if joint is None:
+        out = np.repeat(offsets[None], F, axis=0)
+        out[:, plan.pos_joints, plan.pos_axes] = data[:, plan.pos_cols]
+        return out
+    one = np.repeat(offsets[joint][None], F, axis=0)
+    mine = plan.pos_joints == joint
+    one[:, plan.pos_axes[mine]] = data[:, plan.pos_cols[mine]]
+    return one
 
 
 def euler_deg_to_quat(

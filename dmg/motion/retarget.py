@@ -178,6 +178,41 @@ def with_hinges(
     return replace(stance, hinges=hinge_axes(jm, lrot), hand_twist_rad=twists)
 
 
+def key_stances(
+    stance: Stance, jm: JointMap, lrot: NDArray[np.floating], skeleton: Skeleton
+) -> list[Stance]:
+    """Per pose of ``lrot (K, J, 4)``, ``stance`` with the hinges and hand twists measured
+    on that pose alone: ``with_hinges(stance, jm, lrot[k:k+1], skeleton)`` for every ``k``
+    (within rounding), in a few array operations instead of some twenty per pose."""
+    q = np.asarray(lrot, np.float64)
+    K = q.shape[0]
+    hinges: list[dict[str, NDArray[np.float64]]] = [{} for _ in range(K)]
+    for s in SIDES:
+        for name, role in (("elbow", "forearm"), ("knee", "shin")):
+            j = jm.side(role, s)
+            assert j is not None
+            v = rot.to_scaled_angle_axis(q[:, j])
+            n = np.sqrt(np.sum(v * v, axis=-1))
+            for k in np.flatnonzero((n > HINGE_MIN_RAD) & (n > 1e-6)):
+                hinges[k][f"{name}_{s}"] = v[k] / n[k]
+    p = _rest_positions(skeleton)
+    below_head = (*jm.spine, *jm.neck)[-1]
+    twists: list[dict[str, float]] = [{} for _ in range(K)]
+    for s, hand, fore in (*((s, jm.side("hand", s), jm.side("forearm", s)) for s in SIDES),
+                          ("head", jm.head, below_head)):
+        assert hand is not None and fore is not None
+        a = p[hand] - p[fore]
+        if _norm(a) < _EPS:
+            continue
+        a = a / _norm(a)
+        h = q[:, hand]
+        tw = 2.0 * np.arctan2(h[:, 1:] @ a, h[:, 0])
+        tw = np.arctan2(np.sin(tw), np.cos(tw))
+        for k in range(K):
+            twists[k][s] = float(tw[k])
+    return [replace(stance, hinges=hinges[k], hand_twist_rad=twists[k]) for k in range(K)]
+
+
 def _pitch(toe_dir: NDArray[np.float64], up: NDArray[np.float64]) -> NDArray[np.float64]:
     """Angle (rad) of directions ``[..., 3]`` below the plane normal to ``up``."""
     n = np.linalg.norm(toe_dir, axis=-1)
@@ -266,6 +301,21 @@ def canonical_alignment(
 _UNHINGED: dict[tuple[bytes, JointMap, float], NDArray[np.float64]] = {}
 
 
+def _unhinged(skeleton: Skeleton, jm: JointMap, stance: Stance) -> NDArray[np.float64]:
+    """The :data:`_UNHINGED` matrices ``(J, 3, 3)`` of a rig standing in its rest (computed
+    once per rest offsets, parents, map and foot pitch)."""
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    base = _UNHINGED.get(key)
+    if base is None:
+        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
+        if len(_UNHINGED) >= _ALIGNED_SIZE:
+            _UNHINGED.pop(next(iter(_UNHINGED)))
+        _UNHINGED[key] = base
+    return base
+
+
 def _canonical_alignment(
     skeleton: Skeleton, jm: JointMap, stance: Stance
 ) -> NDArray[np.float64]:
@@ -276,21 +326,35 @@ def _canonical_alignment(
     same values: each joint's alignment depends on its own inputs only)."""
     if stance.reference is not None:
         return rot.from_matrix(_alignment_matrices(skeleton, jm, stance))
-    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
-           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
-           jm, float(stance.foot_pitch_rad))
-    base = _UNHINGED.get(key)
-    if base is None:
-        base = _alignment_matrices(skeleton, jm, replace(stance, hinges={}, hand_twist_rad={}))
-        if len(_UNHINGED) >= _ALIGNED_SIZE:
-            _UNHINGED.pop(next(iter(_UNHINGED)))
-        _UNHINGED[key] = base
+    base = _unhinged(skeleton, jm, stance)
     only = {jm.head}
     for s in SIDES:
         arm = jm.arm(s)
         only.update(a for a in arm if a != jm.side("clavicle", s))
         only.update(int(j) for j in (jm.side("thigh", s), jm.side("shin", s)) if j is not None)
     return rot.from_matrix(_alignment_matrices(skeleton, jm, stance, base, only))
+
+
+def _first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The first of ``vs`` that is not (nearly) zero, as a unit vector."""
+    for v in vs:
+        if _norm(v) > _EPS:
+            return _unit(v)
+    return _unit(vs[-1])
+
+
+def _body_dirs(
+    q: NDArray[np.float64], jm: JointMap,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
+    up = _first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
+    hips = _first_nonzero(
+        q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
+        q[jm.foot_l] - q[jm.foot_r],
+    )
+    shoulders = _first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
+    fwd = _unit(_cross3(hips - (hips @ up) * up, up))
+    return up, hips, shoulders, fwd
 
 
 def _alignment_matrices(
@@ -308,35 +372,18 @@ def _alignment_matrices(
     else:
         mats = base.copy()
 
-    def first_nonzero(*vs: NDArray[np.float64]) -> NDArray[np.float64]:
-        for v in vs:
-            if _norm(v) > _EPS:
-                return _unit(v)
-        return _unit(vs[-1])
-
-    def body_dirs(
-        q: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Up, hip line (left minus right), shoulder line and forward of positions ``q``."""
-        up = first_nonzero(q[jm.chest] - q[jm.pelvis], q[jm.head] - q[jm.pelvis])
-        hips = first_nonzero(
-            q[jm.thigh_l] - q[jm.thigh_r], q[jm.shin_l] - q[jm.shin_r],
-            q[jm.foot_l] - q[jm.foot_r],
-        )
-        shoulders = first_nonzero(q[jm.upperarm_l] - q[jm.upperarm_r], hips)
-        fwd = _unit(_cross3(hips - (hips @ up) * up, up))
-        return up, hips, shoulders, fwd
+    first_nonzero = _first_nonzero
 
     # Aims come from the rest offsets (a bone's direction in its own frame); the twist
     # references (body directions) from a standing pose, in each bone's own frame.
-    up, hips, shoulders, fwd = body_dirs(p)
+    up, hips, shoulders, fwd = _body_dirs(p, jm)
     if stance.reference is None:
         g_ref = rot.identity((skeleton.num_joints,))
         ref_dirs = (up, hips, shoulders, fwd)
     else:
         g_ref, p_ref = rot.fk(np.asarray(stance.reference, np.float64),
                               skeleton.offsets, skeleton.parents)
-        ref_dirs = body_dirs(p_ref)
+        ref_dirs = _body_dirs(p_ref, jm)
     up_w, hips_w, shoulders_w, fwd_w = ref_dirs
     body = ((hips_w, _X), (fwd_w, _Z), (up_w, _Y), (shoulders_w, _X))
 
@@ -402,6 +449,68 @@ def _alignment_matrices(
         else:
             align(foot, first_nonzero(p[foot] - p[shin], -up), -_Y, (fwd_w, _Z))
     return mats
+
+
+def key_alignments(
+    skeleton: Skeleton, jm: JointMap, stance: Stance, lrot: NDArray[np.floating]
+) -> NDArray[np.float64]:
+    """``(K, J, 4)``: :func:`canonical_alignment` of a rig standing in its rest (``stance``
+    without a reference pose, :func:`stance_from_rest`) for each of the stances
+    :func:`key_stances` measures on the poses ``lrot (K, J, 4)``, within rounding, batched
+    over the keys: only the joints the hinges and twists turn (upper arms, forearms, hands,
+    thighs, shins, head) differ from the rest's alignment, each by one frame built from its
+    hinge (where the pose bends it) and the hand's or head's twist."""
+    q = np.asarray(lrot, np.float64)
+    K = q.shape[0]
+    stances = key_stances(stance, jm, q, skeleton)
+    if stance.reference is not None:  # not a rig standing in its rest: one at a time
+        return np.stack([canonical_alignment(skeleton, jm, st) for st in stances])
+    base = _unhinged(skeleton, jm, stance)
+    p = _rest_positions(skeleton)
+    up, _, shoulders, _ = _body_dirs(p, jm)
+    mats = np.broadcast_to(base, (K, *base.shape)).copy()
+
+    def hinged(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
+               hinge_c: NDArray[np.float64], name: str) -> None:
+        # Where the key bends the joint: the frame of its hinge (the first candidate of
+        # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
+        h = np.array([st.hinges.get(name, np.zeros(3)) for st in stances])
+        x = _unit(aim_r)
+        c = np.cross(x, h)
+        cn = np.linalg.norm(c, axis=-1)
+        ok = (cn > 0.2) & (_norm(_cross3(aim_c, hinge_c)) > 0.2)
+        if not ok.any():
+            return
+        z = c[ok] / cn[ok, None]
+        frame_r = np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=-1)
+        mats[ok, j] = _frame(aim_c, hinge_c) @ np.swapaxes(frame_r, -1, -2)
+
+    def twisted(j: int, aim: NDArray[np.float64], name: str) -> None:
+        tw = np.array([st.hand_twist_rad.get(name, np.nan) for st in stances])
+        ok = np.isfinite(tw)
+        if ok.any():
+            turn = rot.to_matrix(rot.from_axis_angle(np.broadcast_to(aim, (int(ok.sum()), 3)),
+                                                     tw[ok]))
+            mats[ok, j] = mats[ok, j] @ turn
+
+    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        arm = jm.arm(s)
+        for a, b in zip(arm[:-1], arm[1:], strict=True):
+            if a != jm.side("clavicle", s):
+                hinged(a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
+                       -sign * _Y, f"elbow_{s}")
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
+        assert hand is not None and fore is not None
+        assert thigh is not None and shin is not None and foot is not None
+        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
+        hinged(hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}")
+        twisted(hand, hand_aim, s)
+        hinged(thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}")
+        hinged(shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}")
+    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
+    twisted(jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head")
+    return rot.from_matrix(mats)
 
 
 def _chain_recipe(
@@ -491,6 +600,11 @@ class Retargeter:
         log.debug("retargeter %d -> %d joints, root scale %.3f", source.num_joints,
                   target.num_joints, self.root_scale)
 
+    @property
+    def target_alignment(self) -> NDArray[np.float64]:
+        """``(Jt, 4)``: the target rig's alignment (:func:`canonical_alignment`) in use."""
+        return self._c_tgt
+
     def joint_sources(self) -> NDArray[np.int64]:
         """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
         (the first of two shared ones), for a joint without a role its nearest ancestor's
@@ -514,11 +628,16 @@ class Retargeter:
         lrot: NDArray[np.floating],
         root: NDArray[np.floating],
         fill_lrot: NDArray[np.floating] | None = None,
+        target_alignment: NDArray[np.floating] | None = None,
+        source_alignment: NDArray[np.floating] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The source motion ``lrot (F, Js, 4)``, ``root (F, 3)`` m on the target rig:
         ``(lrot (F, Jt, 4), root (F, 3) m)`` float64. ``fill_lrot (F, Jt, 4)`` or ``(Jt, 4)``:
         local rotations of the target's joints without a role (default: rest, identity);
-        its values at joints with a role are ignored."""
+        its values at joints with a role are ignored. ``target_alignment (F, Jt, 4)``: the
+        target's alignment per frame (default :attr:`target_alignment` on every frame), e.g.
+        one blended from one key's to the next; ``source_alignment (F, Js, 4)`` likewise
+        (e.g. keys each with their own, transferred in one call)."""
         lrot_s = np.asarray(lrot, dtype=np.float64)
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
@@ -528,7 +647,9 @@ class Retargeter:
         # along shared chains) times its alignment.
         srcs = np.asarray(self._sources)
         deltas = np.empty((F, tgt.num_joints, 4))
-        d_src = rot.mul_inv(grot_s[:, srcs], self._c_src[srcs])
+        c_src = (self._c_src[srcs] if source_alignment is None
+                 else np.asarray(source_alignment, np.float64)[:, srcs])
+        d_src = rot.mul_inv(grot_s[:, srcs], c_src)
         at = {int(a): k for k, a in enumerate(srcs)}
         mapped = np.array(sorted(self._recipe))
         a_idx = np.array([at[self._recipe[j][0]] for j in mapped])
@@ -545,7 +666,9 @@ class Retargeter:
         else:
             fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
         grot = np.empty((F, tgt.num_joints, 4))
-        grot[:, mapped] = rot.mul(deltas[:, mapped], self._c_tgt[mapped])
+        c_tgt = (self._c_tgt[mapped] if target_alignment is None
+                 else np.asarray(target_alignment, np.float64)[:, mapped])
+        grot[:, mapped] = rot.mul(deltas[:, mapped], c_tgt)
         # Joints without a role hang from their parents with their fill rotation: parents
         # first (topological order), one joint at a time (they are few).
         for j in self._bridges:

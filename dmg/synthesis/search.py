@@ -13,6 +13,15 @@ Beyond the paper: D_node also counts time (a node's place on the pair's timeline
 distance covered at the keys' pace), so long gaps grow trees that meet in time as well as in
 space; a connection must last 0.8-1.25x the gap (natural speed once warped); and the trees
 grow until they connect or a wall-clock budget, an iteration cap or the node cap ends them.
+
+Also beyond it: a guide (:class:`_Guide`, a curve from key a to key b along the keys'
+facings, traversed over the gap) says where a path would plausibly be at each moment. A
+node's distance off it, in place, time and travel heading, is added to D_node, and once the
+plain search has had its strict iterations (or where a leaf strayed) it also ranks the
+leaf's children, which then include a few poses moving at the guide's speed (a walking
+pose's nearest poses are all walks). Without it, two trees meet at the corner of a turn
+facing apart, or a walking tree never keeps up with a running one, and the pair is played
+off its speed or best effort.
 """
 
 from __future__ import annotations
@@ -87,6 +96,14 @@ class SearchParams:
     time_weight: how far apart in time two nodes of the trees count, as a multiple of the
     pace between the keys (m/s): D_node measures space-time, so the trees grow to cover
     the gap's duration as well as its distance.
+    heading_s: how far apart two nodes facing different ways count: the distance their
+    roots drift apart in this many seconds at the keys' pace, per radian of heading
+    difference (so trees meet facing the same way, not crossing at an angle).
+    guide_weight: metres-equivalent (added to D_node) per metre a node lies off the pair's
+    guide (:class:`_Guide`), in choosing the leaves to expand. guide_child_weight: the same
+    in choosing a leaf's children, from ``strict_iterations`` on, or earlier for a leaf
+    more than ``guide_slack_m`` off the guide; such leaves also get transition candidates
+    (neighbours moving at the guide's speed, :func:`_transition_candidates`).
     """
 
     k: int = _DEFAULTS.k
@@ -106,6 +123,10 @@ class SearchParams:
     max_loosen: float = 4.0
     budget_ms: float = 0.0
     time_weight: float = 0.5
+    heading_s: float = 0.5
+    guide_weight: float = 1.0
+    guide_child_weight: float = 0.5
+    guide_slack_m: float = 0.3
     speed_weight: float = 0.05
     memory_budget_mb: float = 64.0
     max_nodes: int = 0
@@ -251,7 +272,7 @@ class _GrowContext:
     """What growing a tree needs beyond the tree itself, fixed for one pair.
 
     unit: feature distance -> mean metres. pace: m/s between the keys,
-    standing in for the keys' own (unknown) speed.
+    standing in for the keys' own (unknown) speed. guide: the pair's guide path.
     """
 
     db: Database
@@ -260,7 +281,76 @@ class _GrowContext:
     allowed: NDArray[np.bool_] | None
     unit: float
     pace: float
+    guide: _Guide
     stop_event: threading.Event | None = None
+
+
+@dataclass(frozen=True)
+class _Guide:
+    """Where a path between the keys would plausibly be at each moment: the cubic Hermite
+    curve from key a's root to key b's on the ground, leaving a and reaching b along the
+    keys' facings (tangents as long as the chord), at a uniform rate over the gap.
+
+    Space-time D_node says how close the trees are to each other, not where they should
+    meet: two straight-running trees meet at the corner of a turn, facing apart by the whole
+    turn, or a walking tree never keeps up with a running one. Nodes far off the guide (in
+    place for their time, or in heading) are expanded later and their segments taken less.
+
+    p0, p1: (2,) key roots (x, z) m; m0, m1: (2,) tangents m; target: gap (frames);
+    heading_s: metres of deviation per radian of heading, per m/s of the guide's speed.
+    """
+
+    p0: NDArray[np.float64]
+    p1: NDArray[np.float64]
+    m0: NDArray[np.float64]
+    m1: NDArray[np.float64]
+    target: int
+    fps: float
+    heading_s: float
+
+    @staticmethod
+    def between(a: KeyPose, b: KeyPose, target: int, db: Database, heading_s: float) -> _Guide:
+        ya = float(feat.heading_angles(a.gpos, db.roles))
+        yb = float(feat.heading_angles(b.gpos, db.roles))
+        r = db.skeleton.root
+        p0 = np.asarray(a.gpos[r], np.float64)[[0, 2]]
+        p1 = np.asarray(b.gpos[r], np.float64)[[0, 2]]
+        length = float(np.hypot(*(p1 - p0)))
+        m0 = length * np.array([np.sin(ya), np.cos(ya)])
+        m1 = length * np.array([np.sin(yb), np.cos(yb)])
+        return _Guide(p0, p1, m0, m1, max(int(target), 1), float(db.fps), heading_s)
+
+    def deviation(
+        self,
+        time: NDArray[np.int64],
+        root_xz: NDArray[np.float64],
+        yaw: NDArray[np.float64],
+        forward: bool,
+    ) -> NDArray[np.float64]:
+        """``(n,)`` metres off the guide of nodes at ``time`` frames from their tree's key
+        (``forward``: T_out), ground root ``root_xz (n, 2)`` and heading ``yaw (n,)`` rad:
+        distance to the guide's point at that moment, plus the heading difference (chord of
+        the unit circle, about the angle) times ``heading_s`` times the guide's speed."""
+        t = np.asarray(time, np.float64)
+        s = np.clip((t if forward else self.target - t) / self.target, 0.0, 1.0)[:, None]
+        s2, s3 = s * s, s * s * s
+        p = ((2 * s3 - 3 * s2 + 1) * self.p0 + (s3 - 2 * s2 + s) * self.m0
+             + (-2 * s3 + 3 * s2) * self.p1 + (s3 - s2) * self.m1)
+        v = ((6 * s2 - 6 * s) * self.p0 + (3 * s2 - 4 * s + 1) * self.m0
+             + (-6 * s2 + 6 * s) * self.p1 + (3 * s2 - 2 * s) * self.m1)
+        speed = np.hypot(v[:, 0], v[:, 1]) * self.fps / self.target  # m/s along the guide
+        ref = np.arctan2(v[:, 0], v[:, 1])
+        turn = 2.0 * np.abs(np.sin(0.5 * (np.asarray(yaw) - ref)))
+        return np.hypot(*(np.asarray(root_xz) - p).T) + self.heading_s * speed * turn
+
+    def speed(self, time: NDArray[np.int64], forward: bool) -> NDArray[np.float64]:
+        """``(n,)`` the guide's ground speed (m/s) at ``time`` frames from a tree's key."""
+        t = np.asarray(time, np.float64)
+        s = np.clip((t if forward else self.target - t) / self.target, 0.0, 1.0)[:, None]
+        s2 = s * s
+        v = ((6 * s2 - 6 * s) * self.p0 + (3 * s2 - 4 * s + 1) * self.m0
+             + (-6 * s2 + 6 * s) * self.p1 + (3 * s2 - 2 * s) * self.m1)
+        return np.asarray(np.hypot(v[:, 0], v[:, 1]) * self.fps / self.target)
 
 
 @dataclass(frozen=True)
@@ -347,11 +437,13 @@ def _root_speeds(db: Database) -> NDArray[np.float64]:
 
 def prepare_search(db: Database, labels: dict[str, list[str]] | None = None) -> None:
     """Build now what the first search would otherwise build on the database inside its
-    budget: the kd-tree for ``labels``, the contact-change positions, the fastest speed for
+    budget: the kd-tree for ``labels``, the contact-change positions, the speed bands'
+    kd-trees (transition candidates), the fastest speed for
     ``labels`` and the snap thresholds of every content label (the diagnostics count snaps
     against them)."""
     db.prepare(labels)
     _change_positions(db)
+    _band_trees(db)
     fastest_speed_m_s(db, labels)
     reference.prepare(db)
 
@@ -466,11 +558,14 @@ def search_pair(
         allowed=allowed,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=pace,
+        guide=_Guide.between(key_a, key_b, T, db, params.heading_s),
         stop_event=stop_event,
     )
     # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
     # a slow walk's pace, so that keys placed on one spot still grow to the gap's duration.
     m_per_frame = params.time_weight * max(pace, 0.5) / db.fps * np.sqrt(5)
+    # Metres per radian of heading difference, likewise (the roots' drift in heading_s).
+    m_per_rad = params.heading_s * max(pace, 0.5) * np.sqrt(5)
 
     trees = (Tree(forward=True), Tree(forward=False))
     keys = (key_a, key_b)
@@ -483,6 +578,8 @@ def search_pair(
             parent=-1,
             cost=0.0,
             points=key.points,
+            yaw=float(feat.root_frames(key.gpos, db.roles)[1]),
+            root=np.asarray(key.gpos[db.skeleton.root], np.float64)[[0, 2]],
         )
     segs = (_Segments(), _Segments())
     best: Connection | None = None
@@ -507,7 +604,7 @@ def search_pair(
             # D_node: space-time distance of every node to the closest node of the other tree.
             # Trees only grow, so each node's distance only shrinks: update it with the
             # nodes added since the last iteration instead of querying everything again.
-            pts = [_spacetime(t, T, m_per_frame) for t in trees]
+            pts = [_spacetime(t, T, m_per_frame, m_per_rad) for t in trees]
             d_node = [_update_d_node(d_node[s], pts[s], pts[1 - s], seen[1 - s], stop_event)
                       for s in (0, 1)]
             seen = [len(trees[0]), len(trees[1])]
@@ -521,12 +618,17 @@ def search_pair(
                 room = cap - len(trees[0]) - len(trees[1])
                 if cand.size == 0 or room <= 0:
                     continue
-                dn = d_node[side][cand] + 1e-6 * rng.random(cand.size)
+                dn = (d_node[side][cand] + 1e-6 * rng.random(cand.size)
+                      + params.guide_weight * np.sqrt(5) * ctx.guide.deviation(
+                          tree.time_array()[cand], tree.root_array()[cand],
+                          tree.yaw_array()[cand], tree.forward))
                 # Never more leaves than the node cap leaves room for (k nodes each at most):
                 # the default request is far below it, so its leaves are unchanged.
                 n_leaves = min(params.b, max(1, -(-room // params.k)))
                 leaves = cand[np.argsort(dn)[:n_leaves]]
-                new = _grow(ctx, tree, keys[side], leaves, room)
+                # Children follow the guide only once the plain search has had its strict
+                # iterations: pose-nearest children keep the motion closest to the database's.
+                new = _grow(ctx, tree, keys[side], leaves, room, it >= params.strict_iterations)
                 if new is None:
                     continue
                 segs[side].add(new)
@@ -606,13 +708,130 @@ def _update_d_node(
     return np.concatenate([old, _min_dist(pts[d.size :], other, stop_event)])
 
 
-def _spacetime(tree: Tree, target: int, m_per_frame: float) -> NDArray[np.float64]:
-    """``(n, 16)``: each node's 15 world point coordinates and its time on the pair's
-    timeline (frames after key a) in metres (``m_per_frame``)."""
+def _spacetime(
+    tree: Tree, target: int, m_per_frame: float, m_per_rad: float
+) -> NDArray[np.float64]:
+    """``(n, 18)``: each node's 15 world point coordinates, its time on the pair's timeline
+    (frames after key a) in metres (``m_per_frame``) and its heading as a point on a circle
+    of radius ``m_per_rad`` (two headings a small angle apart differ by about that angle
+    times ``m_per_rad``)."""
     t = tree.time_array().astype(np.float64)
     if not tree.forward:
         t = target - t
-    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None]], axis=1)
+    yaw = tree.yaw_array()
+    return np.concatenate([tree.points_array(), (t * m_per_frame)[:, None],
+                           m_per_rad * np.stack([np.sin(yaw), np.cos(yaw)], axis=1)], axis=1)
+
+
+# Transition candidates: database frames grouped by root speed in bands a factor
+# SPEED_BAND_RATIO wide from SPEED_BAND_FLOOR_M_S up (slower: one standing band), each with a
+# kd-tree over at most SPEED_BAND_FRAMES of its frames (chosen evenly), built on first use.
+# 4,000 rather than 20,000: every server worker holds its own trees (0.6 MB a band, up to
+# ~16 bands), and at 10 M frames 20,000 took a worker 228 MiB beyond the shared map against
+# the 200 allowed; scenes (seeds 1-4) and the held-out 2-s figures came out the same.
+SPEED_BAND_RATIO = 1.25
+SPEED_BAND_FLOOR_M_S = 0.25
+SPEED_BAND_FRAMES = 4000
+_BAND_LOCK = threading.Lock()
+
+
+def _speed_band(v: NDArray[np.float64]) -> NDArray[np.int64]:
+    """Band index of root speeds ``v`` (m/s): -1 below the floor (standing), then 0, 1, ..."""
+    v = np.asarray(v, np.float64)
+    b = np.floor(np.log(np.maximum(v, 1e-9) / SPEED_BAND_FLOOR_M_S) / np.log(SPEED_BAND_RATIO))
+    return np.where(v < SPEED_BAND_FLOOR_M_S, -1, b).astype(np.int64)
+
+
+def _band_trees(db: Database) -> dict[int, tuple[cKDTree, NDArray[np.int64]]]:
+    """Per speed band that has frames: the kd-tree over (up to :data:`SPEED_BAND_FRAMES` of)
+    the database frames whose root speed lies in it, and those frames. Built at once on
+    first use (one pass over the root speeds) and cached on the database: at most about
+    0.6 MB a band, whatever the database's size."""
+    with _BAND_LOCK:
+        cached: dict[int, tuple[cKDTree, NDArray[np.int64]]] | None = getattr(
+            db, "_band_trees", None)
+        if cached is not None:
+            return cached
+        # int8 bands from speeds in blocks, one pass per band: no (F,) float64 or int64
+        # arrays (80 MB each at 10 M frames).
+        bands = np.empty(db.num_frames, np.int8)
+        for c0 in range(0, db.num_frames, 1 << 20):
+            f = np.arange(c0, min(c0 + (1 << 20), db.num_frames), dtype=np.int64)
+            bands[f] = np.clip(_speed_band(_speeds_at(db, f)), -1, 127)
+        trees = {}
+        for band in np.unique(bands).tolist():
+            frames = np.flatnonzero(bands == band).astype(np.int64)
+            if frames.size > SPEED_BAND_FRAMES:
+                frames = frames[np.linspace(0, frames.size - 1, SPEED_BAND_FRAMES).astype(np.int64)]
+            trees[band] = (cKDTree(np.asarray(db.features[frames], np.float64)), frames)
+        db._band_trees = trees  # type: ignore[attr-defined]
+        return trees
+
+
+def _transition_candidates(
+    ctx: _GrowContext,
+    queries: NDArray[np.float32],
+    bands: NDArray[np.int64],
+    count: int,
+    forward: bool,
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Per query pose ``(n, 15)``: the ``count`` nearest frames of its speed ``bands`` (n,)
+    that the request may use (label filter, ``allowed``, room for a segment), as db frames
+    ``(n, count)`` (-1 where fewer) and feature distances. A walking pose's nearest poses
+    are all walks (a run's nearest pose is some three times farther than its 16th nearest
+    walk): only these let a tree change its gait when the guide asks for another speed."""
+    db, params = ctx.db, ctx.params
+    out_f = np.full((len(queries), count), -1, np.int64)
+    out_d = np.full((len(queries), count), np.inf)
+    clips_ok = None
+    if ctx.labels:
+        clips_ok = clip_mask(db.clip_labels, db.label_values(), ctx.labels)
+    trees = _band_trees(db)
+    for band in np.unique(bands):
+        hit = trees.get(int(band))
+        if hit is None:
+            continue
+        kd, frames = hit
+        rows = np.flatnonzero(bands == band)
+        fetch = min(kd.n, 4 * count)
+        d, i = kd.query(np.asarray(queries[rows], np.float64), k=fetch)
+        d, i = np.asarray(d).reshape(rows.size, fetch), np.asarray(i).reshape(rows.size, fetch)
+        f = frames[i]
+        cid = np.asarray(db.clip_ids)[f]
+        if forward:
+            ok = db.frames_left(f) >= params.min_segment
+        else:
+            ok = f - np.asarray(db.clip_starts)[cid] >= params.min_segment
+        if ctx.allowed is not None:
+            ok &= ctx.allowed[f]
+        if clips_ok is not None:
+            ok &= clips_ok[cid]
+        for r, row in enumerate(rows):  # loops over leaves, not frames
+            sel = np.flatnonzero(ok[r])[:count]
+            out_f[row, : sel.size] = f[r, sel]
+            out_d[row, : sel.size] = d[r, sel]
+    return out_f, out_d
+
+
+def _travel_yaw(
+    db: Database,
+    first: NDArray[np.int64],
+    length: NDArray[np.int64],
+    theta: NDArray[np.float64],
+    node_frame: NDArray[np.int64],
+) -> NDArray[np.float64]:
+    """World heading (rad, yaw about +Y from +Z) of each segment ``(n,)``: the direction its
+    root travels from its first to its last frame, turned by the alignment ``theta``; where
+    the root moves less than 5 cm (standing), the facing at ``node_frame``. The facing
+    alone swings some 15 degrees either way with every step, more than a turn accumulates
+    over a few segments, so it cannot steer turns."""
+    rp = db.root_positions
+    last = first + length - 1
+    d = np.asarray(rp[last], np.float64)[:, [0, 2]] - np.asarray(rp[first], np.float64)[:, [0, 2]]
+    travel = np.arctan2(d[:, 0], d[:, 1])
+    facing = feat.heading_angles(np.asarray(db.global_positions[node_frame], np.float64),
+                                 db.roles)
+    return theta + np.where(np.hypot(d[:, 0], d[:, 1]) >= 0.05, travel, facing)
 
 
 def _grow(
@@ -621,10 +840,15 @@ def _grow(
     key: KeyPose,
     leaves: NDArray[np.int64],
     room: int | None = None,
+    late: bool = False,
 ) -> _SegmentFrames | None:
     """Expand ``leaves`` by their k nearest database poses, adding the new nodes to ``tree``
     (at most ``room`` of them); returns the new segments' frames (None if no neighbour gave
-    a segment). Raises :class:`_Stopped` when the stop event is set."""
+    a segment). Raises :class:`_Stopped` when the stop event is set.
+
+    Each leaf's ``3k`` nearest poses are placed first, and the k kept are those whose pose,
+    speed and segment (where it leaves the tree: off the pair's guide, :class:`_Guide`)
+    fit best: pose-nearest alone, a walking leaf's children all walk straight on."""
     stop = ctx.stop_event
     room = np.iinfo(np.int64).max if room is None else room
     db, params = ctx.db, ctx.params
@@ -638,45 +862,36 @@ def _grow(
     nb_f, nb_d = db.knn(
         queries, params.k * 3, labels=ctx.labels, min_remaining=min_rem, allowed=ctx.allowed
     )
-    # Rank by pose distance plus root-speed difference (metres-equivalent), then keep k per
-    # leaf, skipping neighbours a few frames from one already taken (same motion).
     leaf_frame = np.array([0 if n == 0 else tree.frame[n] for n in leaves], np.int64)
     leaf_v = np.where(np.asarray(leaves) == 0, ctx.pace, _speeds_at(db, leaf_frame))
-    nb_v = _speeds_at(db, np.maximum(nb_f, 0).ravel()).reshape(nb_f.shape)
-    score = nb_d * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[:, None])
-    score = np.where(nb_f >= 0, score, np.inf)
-    rank = np.argsort(score, axis=1, kind="stable")
-    nb_f = np.take_along_axis(nb_f, rank, axis=1)
-    score = np.take_along_axis(score, rank, axis=1)
-    leaf_of: list[int] = []
-    nbr: list[int] = []
-    dist: list[float] = []
-    gap = params.min_segment // 2 + 1
-    _check(stop)
-    for li, leaf in enumerate(leaves):
-        if li % _STOP_LEAVES == _STOP_LEAVES - 1:
-            _check(stop)
-        if len(nbr) >= room:
-            break
-        tree.expanded[int(leaf)] = True
-        row = nb_f[li]
-        ok = row >= 0
-        taken = 0
-        blocked: set[int] = set()  # frames within `gap` of one already taken
-        for f, d in zip(row[ok].tolist(), score[li][ok].tolist(), strict=True):
-            if taken >= params.k or len(nbr) >= room:
-                break
-            if f in blocked:
-                continue
-            taken += 1
-            blocked.update(range(f - gap + 1, f + gap))
-            leaf_of.append(int(leaf))
-            nbr.append(f)
-            dist.append(d)
-    if not nbr:
+    # Children follow the guide once the plain search has had its strict iterations
+    # (``late``), or where the leaf has strayed from the guide: pose-nearest children keep
+    # the motion closest to the database's, and on held-out keys steering them from the
+    # start cost foot skate.
+    lv = np.asarray(leaves)
+    leaf_dev = ctx.guide.deviation(tree.time_array()[lv], tree.root_array()[lv],
+                                   tree.yaw_array()[lv], tree.forward)
+    steer = np.where(late | (leaf_dev > params.guide_slack_m), params.guide_child_weight, 0.0)
+    if steer.any():
+        # Steered leaves moving at a speed far from the guide's get a few neighbours of its
+        # speed.
+        need = ctx.guide.speed(tree.time_array()[lv], tree.forward)
+        off = (steer > 0) & ((leaf_v * SPEED_BAND_RATIO < need)
+                             | (leaf_v > need * SPEED_BAND_RATIO))
+        if off.any():
+            extra_f = np.full((len(leaves), max(1, params.k // 4)), -1, np.int64)
+            extra_d = np.full(extra_f.shape, np.inf)
+            extra_f[off], extra_d[off] = _transition_candidates(
+                ctx, queries[off], _speed_band(need[off]), extra_f.shape[1], tree.forward)
+            nb_f = np.concatenate([nb_f, extra_f], axis=1)
+            nb_d = np.concatenate([np.asarray(nb_d, np.float64), extra_d], axis=1)
+    # Every candidate (leaf row, neighbour) at once: its segment, alignment and guide fit.
+    row, col = np.nonzero(nb_f >= 0)
+    if row.size == 0:
+        for leaf in leaves:
+            tree.expanded[int(leaf)] = True
         return None
-    f = np.asarray(nbr, dtype=np.int64)
-    leaf_arr = np.asarray(leaf_of, dtype=np.int64)
+    f = nb_f[row, col].astype(np.int64)
     clip_start = np.asarray(db.clip_starts)[np.asarray(db.clip_ids)[f]]
     if tree.forward:
         end = np.maximum(_next_change(db, f), f + params.min_segment)
@@ -686,33 +901,69 @@ def _grow(
         start = np.minimum(_prev_change(db, f), f - params.min_segment)
         start = np.maximum(np.maximum(start, f - params.max_segment), clip_start)
         first, length = start, f - start
-    keep = length > 0
-    f, leaf_arr, first, length = f[keep], leaf_arr[keep], first[keep], length[keep]
-    dist_arr = np.asarray(dist)[keep]
-    if f.size == 0:
-        return None
     # Alignment of each neighbour onto its leaf's root frame (yaw + horizontal shift).
+    _check(stop)
     leaf_g = np.stack(
-        [
-            key.gpos if n == 0 else place(gpos[tree.frame[n]], tree.theta[n], tree.shift[n])
-            for n in np.unique(leaf_arr)
-        ]
+        [key.gpos if n == 0 else place(gpos[tree.frame[n]], tree.theta[n], tree.shift[n])
+         for n in leaves]
     )
-    uniq = np.unique(leaf_arr)
     l_origin, l_yaw = feat.root_frames(leaf_g, roles)
-    li = np.searchsorted(uniq, leaf_arr)
-    # Row-wise work in chunks with a look at the stop event between them (one chunk for a
-    # default request, so its values come from the very same calls).
     n_origin = np.empty((f.size, 3))
     n_yaw = np.empty(f.size)
     for c0 in range(0, f.size, _STOP_NODES):
         _check(stop)
         sl = slice(c0, c0 + _STOP_NODES)
         n_origin[sl], n_yaw[sl] = feat.root_frames(np.asarray(gpos[f[sl]], np.float64), roles)
-    theta = l_yaw[li] - n_yaw
+    theta = l_yaw[row] - n_yaw
     q = rot.from_yaw(theta)
-    shift = l_origin[li] - rot.rotate(q, n_origin)
+    shift = l_origin[row] - rot.rotate(q, n_origin)
     shift[:, 1] = 0.0
+    node_frame = first + length - 1 if tree.forward else first
+    node_time = np.asarray(tree.time, np.int64)[np.asarray(leaves)[row]] + length
+    node_yaw = _travel_yaw(db, first, np.maximum(length, 1), theta, node_frame)
+    node_root = (rot.rotate(q, np.asarray(db.root_positions[node_frame], np.float64))
+                 + shift)[:, [0, 2]]
+    # Rank by pose distance plus root-speed difference (metres-equivalent) plus how far the
+    # segment leaves the pair's guide, then keep k per leaf, skipping neighbours a few frames
+    # from one already taken (same motion).
+    nb_v = _speeds_at(db, f)
+    score = nb_d[row, col] * ctx.unit + params.speed_weight * np.abs(nb_v - leaf_v[row])
+    score = score + steer[row] * ctx.guide.deviation(node_time, node_root, node_yaw,
+                                                             tree.forward)
+    score = np.where(length > 0, score, np.inf)
+    cand = np.lexsort((score, row))  # by leaf, best first within a leaf
+    chosen: list[int] = []
+    gap = params.min_segment // 2 + 1
+    _check(stop)
+    starts = np.searchsorted(row[cand], np.arange(len(leaves)))
+    stops = np.searchsorted(row[cand], np.arange(len(leaves)), side="right")
+    for li, leaf in enumerate(leaves):
+        if li % _STOP_LEAVES == _STOP_LEAVES - 1:
+            _check(stop)
+        if len(chosen) >= room:
+            break
+        tree.expanded[int(leaf)] = True
+        taken = 0
+        blocked: set[int] = set()  # frames within `gap` of one already taken
+        for c in cand[starts[li]:stops[li]].tolist():
+            if taken >= params.k or len(chosen) >= room:
+                break
+            fc = int(f[c])
+            if fc in blocked or not np.isfinite(score[c]):
+                continue
+            taken += 1
+            blocked.update(range(fc - gap + 1, fc + gap))
+            chosen.append(c)
+    if not chosen:
+        return None
+    sel = np.asarray(chosen, np.int64)
+    f, first, length, theta, shift = f[sel], first[sel], length[sel], theta[sel], shift[sel]
+    q = q[sel]
+    leaf_arr = np.asarray(leaves, np.int64)[row[sel]]
+    # The path cost counts the transitions only (the guide steers, it does not judge).
+    dist_arr = (nb_d[row[sel], col[sel]] * ctx.unit
+                + params.speed_weight * np.abs(nb_v[sel] - leaf_v[row[sel]]))
+    node_yaw, node_root = node_yaw[sel], node_root[sel]
     # All segment frames at once.
     seg_id = np.repeat(np.arange(f.size), length)
     offs = np.arange(seg_id.size) - np.repeat(np.cumsum(length) - length, length)
@@ -744,6 +995,8 @@ def _grow(
             seg_start=int(first[s]),
             seg_stop=int(first[s] + length[s]),
             anchor=int(f[s]),
+            yaw=float(node_yaw[s]),
+            root=node_root[s],
         )
     leaf_time = np.asarray(tree.time)[leaf_arr][seg_id]
     if tree.forward:

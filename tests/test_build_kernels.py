@@ -1,0 +1,190 @@
+"""The index build's compiled kernels. The MOTION reader (dmg.io.numparse) against
+np.loadtxt: the same float64 bits on real files and on generated decimals, and ``None`` (so
+the caller falls back to loadtxt and its error message) for anything that is not a decimal
+table. The build's FK against Motion.fk, the contacts' blip filter against scipy's, and
+the index file written with the kd-tree after the store."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from dmg.index.build import fk_positions
+from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
+from dmg.io import bvh, load_motion, numparse
+from dmg.motion.contacts import FLOOR_PERCENTILE, _dilate3, _erode3, floor_levels
+
+pytest.importorskip("numba")
+
+
+def _loadtxt(body: bytes) -> np.ndarray:
+    return np.loadtxt(io.BytesIO(body), dtype=np.float64, ndmin=2, comments=None)
+
+
+def _body(path: Path) -> bytes:
+    raw = path.read_bytes()
+    at = raw.index(b"Frame Time:")
+    return raw[raw.index(b"\n", at) + 1 :]
+
+
+def test_real_files_bit_identical(shared_data: Path) -> None:
+    files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[::12]
+    assert len(files) >= 10
+    for f in files:
+        body = _body(f)
+        got = numparse.parse_table(body)
+        assert got is not None, f.name
+        want = _loadtxt(body)
+        assert got.shape == want.shape, f.name
+        # Bits, not values: -0.0 keeps its sign, as strtod gives it.
+        assert np.array_equal(got.view(np.int64), want.view(np.int64)), f.name
+
+
+@pytest.mark.parametrize("fmt", ["%.6f", "%.3f", "%.1f", "%.0f", "%.9f", "%.15g", "%g", "%.6E"])
+def test_generated_decimals_bit_identical(fmt: str) -> None:
+    rng = np.random.default_rng(7)
+    x = rng.normal(scale=[[1.0, 30.0, 180.0, 1e4, 1e-3]], size=(200, 5))
+    text = "\n".join(" ".join(fmt % v for v in row) for row in x) + "\n"
+    body = text.encode()
+    want = _loadtxt(body)
+    got = numparse.parse_table(body)
+    assert got is not None
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_layouts_it_accepts() -> None:
+    got = numparse.parse_table(b"  1 -2.5\t+3.\r\n\n.25 -0 7E+2\n")
+    assert got is not None
+    assert got.tolist() == [[1.0, -2.5, 3.0], [0.25, 0.0, 700.0]]
+    assert np.signbit(got[1, 1])
+    got = numparse.parse_table(b"4 5 6")  # no final newline
+    assert got is not None and got.shape == (1, 3)
+
+
+def test_values_beyond_the_exact_path() -> None:
+    body = (b"1.50341e-18 1234567890123456 0.12345678901234567890123\n"
+            b"-1e-300 12345678901234567890 2.5e+30\n" * 3)
+    got = numparse.parse_table(body)
+    assert got is not None
+    assert np.array_equal(got.view(np.int64), _loadtxt(body).view(np.int64))
+
+
+@pytest.mark.parametrize("body", [
+    b"1 2 3\n4 5\n",  # ragged
+    b"1e 2 3\n",
+    b"nan 1\n",
+    b"inf 1\n",
+    b"1.2.3 4\n",
+    b"- 4\n",
+    b". 4\n",
+    b"1,5 4\n",
+    b"\n  \n",
+    b"",
+])
+def test_falls_back_on_anything_else(body: bytes) -> None:
+    assert numparse.parse_table(body) is None
+
+
+def test_read_bvh_same_motion_either_way(
+    shared_data: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = sorted((shared_data / "bandai-namco-1" / "data").glob("dataset-1_run_*.bvh"))[0]
+    numparse.warm()
+    fast = bvh.read_bvh(path)
+    monkeypatch.setattr(numparse, "worth", lambda n: False)
+    slow = bvh.read_bvh(path)
+    np.testing.assert_array_equal(fast.local_rotations, slow.local_rotations)
+    np.testing.assert_array_equal(fast.root_positions, slow.root_positions)
+    np.testing.assert_array_equal(fast.skeleton.offsets, slow.skeleton.offsets)
+
+
+def test_malformed_file_still_names_the_line(tmp_path: Path) -> None:
+    numparse.warm()
+    good = (
+        "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition "
+        "Zrotation Xrotation Yrotation\n  End Site\n  {\n    OFFSET 0 10 0\n  }\n}\n"
+        "MOTION\nFrames: 2\nFrame Time: 0.033333\n"
+    )
+    p = tmp_path / "bad.bvh"
+    p.write_text(good + "0 90 0 0 0 0\n0 90 0 0 x 0\n")
+    with pytest.raises(bvh.MotionFormatError, match=r"bad\.bvh:15: bad MOTION data"):
+        bvh.read_bvh(p)
+
+
+def test_build_fk_matches_motion_fk(shared_data: Path) -> None:
+    """The build's compiled FK against Motion.fk on Bandai and CMU clips, several at once
+    (bone-length variants concatenated, as a build's worker does)."""
+    bandai = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:3]
+    cmu = sorted((shared_data / "cmu-asfamc").rglob("*.amc"))[:2]
+    for group in (bandai, cmu):
+        motions = [load_motion(p) for p in group]
+        got = fk_positions(motions)
+        want = np.concatenate([m.fk()[1] for m in motions]).astype(np.float32)
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 4, 7, 60])
+def test_contact_blip_filter_is_scipy_closing_then_opening(frames: int) -> None:
+    """The contacts' blip filter written with slices gives scipy.ndimage's closing (kept
+    where already on) then opening, border off, on random flags of every density."""
+    rng = np.random.default_rng(frames)
+    for density in (0.1, 0.5, 0.9):
+        for _ in range(40):
+            x = rng.random((frames, 4)) < density
+            want = ndimage.binary_closing(x, structure=np.ones((3, 1)), border_value=0) | x
+            want = ndimage.binary_opening(want, structure=np.ones((3, 1)))
+            got = _dilate3(_erode3(_erode3(_dilate3(x)) | x))
+            assert np.array_equal(got, want), x.astype(int).T
+
+
+def test_index_file_with_a_tail_written_after_the_store(tmp_path: Path) -> None:
+    """Arrays fetched after the others (the kd-tree, built while the store is written) read
+    back intact, checksums verified, and the reserved header room holds the widest tail."""
+    meta = {"version": INDEX_VERSION, "skeleton": {"end_sites": [[np.nan, 0.0, 1.0]]}}
+    rng = np.random.default_rng(1)
+    first = {"a": [rng.normal(size=(5, 3)), rng.normal(size=(7, 3))],
+             "b": np.arange(12, dtype=np.int16)}
+    late = {"t": rng.normal(size=(3, 2, 2)), "u": np.array([2**62, 5], np.int64)}
+    path = tmp_path / "x.dmgidx"
+    write_index(path, first, meta, tail=lambda: late, tail_names=("t", "u"))
+    arrays, got_meta = read_index(path, ["a", "b", "t", "u"], verify=True)
+    np.testing.assert_array_equal(arrays["a"], np.concatenate(first["a"]))
+    np.testing.assert_array_equal(arrays["b"], first["b"])
+    np.testing.assert_array_equal(arrays["t"], late["t"])
+    np.testing.assert_array_equal(arrays["u"], late["u"])
+    assert np.isnan(got_meta["skeleton"]["end_sites"][0][0])
+    with pytest.raises(ValueError, match="array v"):
+        write_index(tmp_path / "y.dmgidx", first, meta, tail=lambda: {"v": np.zeros(2)},
+                    tail_names=("t",))
+    assert not (tmp_path / "y.dmgidx").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("frames", [1, 2, 3, 30, 51, 52, 333, 4097])
+def test_floor_levels_is_numpy_percentile(frames: int) -> None:
+    """The floor level written out gives np.percentile's own bits (every index's contacts
+    were detected with it), for one column, many, NaN columns and every frame count."""
+    rng = np.random.default_rng(frames)
+    for shape in ((frames,), (frames, 4), (frames, 2, 3)):
+        x = rng.normal(size=shape) * rng.choice([0.01, 1.0, 100.0])
+        if x.ndim == 2:
+            x[rng.integers(frames), 1] = np.nan
+        want = np.percentile(x, FLOOR_PERCENTILE, axis=0)
+        got = floor_levels(x)
+        assert np.shape(got) == np.shape(want)
+        assert np.array_equal(np.asarray(got).view(np.int64), np.asarray(want).view(np.int64))
+
+
+def test_build_fk_takes_read_only_arrays(shared_data: Path) -> None:
+    """An index's memory-mapped rotations are read-only: FK over them works."""
+    m = load_motion(sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[0])
+    want = fk_positions([m])
+    lrot = np.array(m.local_rotations)
+    lrot.setflags(write=False)
+    np.testing.assert_array_equal(fk_positions([dataclasses.replace(m, local_rotations=lrot)]),
+                                  want)
