@@ -21,9 +21,12 @@ from dmg.motion.curves import smoothstep
 SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
 # Frames over which a splice cross-fades from the previous piece's own continuation in its
 # clip into the next piece (transition blending: the velocity turns over these frames).
-TRANSITION_FRAMES = 10
+# Longer removes more snaps but strays further from the chosen path (held-out 2 s on main
+# 32f1071: 3 frames 47 -> 30 snap frames with NPSS, MPJPE and foot skate no worse; 5 frames
+# 22 with MPJPE +0.006 cm; 10 frames 23 with MPJPE +0.011 cm and skate +0.026 cm/s).
+TRANSITION_FRAMES = 3
 # At a connection the cross-fade of the matched window also takes up to this many frames of
-# each side's own continuation (held-out 2-s protocol: 5 frames gave 2 snap frames fewer
+# each side's own continuation (held-out 2-s protocol on e4fba59: 5 frames gave 2 fewer
 # than 3, for +0.008 cm MPJPE and +0.045 cm/s foot skate).
 CONNECT_EXTRA_FRAMES = 3
 
