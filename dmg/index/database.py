@@ -156,7 +156,9 @@ class Database(ClipStore):
         meta["build_time_s"] = round(time.perf_counter() - t0, 3)
         write_parts(output, parts, meta)
         del parts
-        db = cls.load(output)
+        # No CRC pass over what was just written (0.1-0.2 s for dataset 2; the page cache
+        # holds it): the structural checks still run.
+        db = cls.load(output, verify=False)
         db.skipped = skipped
         return db
 
@@ -235,7 +237,7 @@ class Database(ClipStore):
             "time_s": round(time.perf_counter() - t0, 3)}]
         write_parts(index, parts, meta)
         del old, parts  # the old memory map, before the new file is mapped
-        db = cls.load(index)
+        db = cls.load(index, verify=False)  # just written (see build_file)
         db.skipped = skipped
         return db
 
