@@ -136,7 +136,9 @@ def test_one_client_spreads_calls_and_rides_out_a_killed_replica(replicas, db) -
     reps, pki, token = replicas
     target = ",".join(f"localhost:{r.port}" for r in reps)
     keys = _keys(db)
-    opts = synthesis.SynthesisOptions(max_iterations=6, seed=3)
+    # bypass_cache: every call computes (the pair cache answered repeats in microseconds, so
+    # under load the kill sometimes found no stream in flight to resume).
+    opts = synthesis.SynthesisOptions(max_iterations=6, seed=3, bypass_cache=True)
     with DmgClient(f"localhost:{reps[0].port}", tls_ca=pki.ca, token=token, timeout=60) as one:
         want = one.synthesize_motion(keys, opts).motion  # the undisturbed frames
     base = [r.calls() for r in reps]

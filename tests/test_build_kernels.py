@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from dmg.index import Database
 from dmg.index.build import fk_positions
 from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
+from dmg.index.store import STORE_ARRAYS
 from dmg.io import bvh, load_motion, numparse
 from dmg.motion.contacts import FLOOR_PERCENTILE, _dilate3, _erode3, floor_levels
-
-pytest.importorskip("numba")
 
 
 def _loadtxt(body: bytes) -> np.ndarray:
@@ -188,3 +188,14 @@ def test_build_fk_takes_read_only_arrays(shared_data: Path) -> None:
     lrot.setflags(write=False)
     np.testing.assert_array_equal(fk_positions([dataclasses.replace(m, local_rotations=lrot)]),
                                   want)
+
+
+def test_pool_build_equals_serial_build(shared_data: Path) -> None:
+    """Clips sent back from the worker pool packed per chunk make the same index as a
+    build in this process, array for array."""
+    files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:24]
+    pooled = Database.build(files, progress=False, workers=2)
+    serial = Database.build(files, progress=False, workers=1)
+    assert pooled.clip_names == serial.clip_names
+    for name in STORE_ARRAYS:
+        np.testing.assert_array_equal(getattr(pooled, name), getattr(serial, name), err_msg=name)

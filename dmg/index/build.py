@@ -185,6 +185,45 @@ def read_clips(
     return out
 
 
+# A chunk's clips as the pool sends them back: their per-frame arrays concatenated per
+# attribute (pickling cost about 25 us an array, five arrays a clip, so sending a chunk took
+# a worker about as long as analysing a tenth of it), the clips without them, and the
+# clips' frame counts. Clips of one bone-length variant share one Skeleton (pickled once).
+_PACKED = ("lrot", "rpos", "gpos", "features", "contacts")
+_Packed = tuple[list["Clip | Skipped"], dict[str, NDArray[Any]], list[int]]
+
+
+def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None) -> _Packed:
+    """:func:`read_clips` packed for the trip back to the parent (see :func:`_unpack`)."""
+    items = read_clips(paths, role_overrides)
+    clips = [c for c in items if isinstance(c, Clip)]
+    if not clips:
+        return items, {}, []
+    lengths = [c.lrot.shape[0] for c in clips]
+    arrays = {a: np.concatenate([getattr(c, a) for c in clips]) for a in _PACKED}
+    skeletons: dict[tuple[Any, ...], Skeleton] = {}
+    for c in clips:
+        for a in _PACKED:
+            setattr(c, a, None)
+        sk = c.skeleton
+        key = (sk.names, sk.root, sk.rotation_orders, sk.parents.tobytes(), sk.offsets.tobytes(),
+               np.asarray(sk.end_sites).tobytes())
+        c.skeleton = skeletons.setdefault(key, c.skeleton)
+    return items, arrays, lengths
+
+
+def _unpack(packed: _Packed) -> list[Clip | Skipped]:
+    """The clips of :func:`_read_packed`, their arrays views of the chunk's."""
+    items, arrays, lengths = packed
+    clips = [c for c in items if isinstance(c, Clip)]
+    at = 0
+    for c, n in zip(clips, lengths, strict=True):
+        for a in _PACKED:
+            setattr(c, a, arrays[a][at : at + n])
+        at += n
+    return items
+
+
 def fk_positions(motions: Sequence[Motion]) -> NDArray[np.float32]:
     """Global joint positions ``(sum F, J, 3) float32`` metres of motions of one topology
     (bone lengths may differ), frames concatenated; float64 inside, the same products in
@@ -353,8 +392,9 @@ def ingest(
                 initializer=_watch_parent,
                 initargs=(os.getpid(),),
             ) as ex:
-                work = functools.partial(read_clips, role_overrides=role_overrides)
-                for part in ex.map(work, chunks):
+                work = functools.partial(_read_packed, role_overrides=role_overrides)
+                for packed in ex.map(work, chunks):
+                    part = _unpack(packed)
                     results.extend(part)
                     if bar is not None:
                         bar.update(len(part))
