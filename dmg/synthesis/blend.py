@@ -23,8 +23,11 @@ SPLICE_FRAMES = 10  # frames over which a splice offset decays to zero
 # clip into the next piece (transition blending: the velocity turns over these frames).
 # Longer removes more snaps but strays further from the chosen path (held-out 2 s on main
 # 32f1071: 3 frames 47 -> 30 snap frames with NPSS, MPJPE and foot skate no worse; 5 frames
-# 22 with MPJPE +0.006 cm; 10 frames 23 with MPJPE +0.011 cm and skate +0.026 cm/s).
-TRANSITION_FRAMES = 3
+# 22 with MPJPE +0.006 cm; 10 frames 23 with MPJPE +0.011 cm and skate +0.026 cm/s). After
+# the merge (the guided search): 3 frames 30 snap frames, NPSS 0.1835, MPJPE 3.81 cm, skate
+# 4.45 cm/s, scenes 64; 5 frames 22, 0.1823, 3.82, 4.46, scenes 41 (the guard: 0.212,
+# 4.14, 4.49); 10 frames 23, 0.1803, 3.83, 4.50, scenes 42.
+TRANSITION_FRAMES = 5
 # At a connection the cross-fade of the matched window also takes up to this many frames of
 # each side's own continuation (held-out 2-s protocol on e4fba59: 5 frames gave 2 fewer
 # than 3, for +0.008 cm MPJPE and +0.045 cm/s foot skate).
