@@ -44,8 +44,8 @@ def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, in
     width = -1
     cnt = 0  # values on the current line
     ns = 0
-    while i < n:
-        c = buf[i]
+    while i <= n:
+        c = buf[i] if i < n else 10  # the end of the body ends the last line
         if c == 10:
             if cnt:
                 if width < 0:
@@ -118,12 +118,6 @@ def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, in
             out[k] = 0.0
         k += 1
         cnt += 1
-    if cnt:
-        if width < 0:
-            width = cnt
-        elif cnt != width:
-            return -1, rows, width, ns
-        rows += 1
     return k, rows, width, ns
 
 
