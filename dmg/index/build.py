@@ -386,6 +386,14 @@ def ingest(
     chunks = [names[i : i + chunk] for i in range(0, len(names), chunk)]
     try:
         if workers > 1 and len(chunks) > 1:
+            if len(chunks) >= 4:
+                # The first chunk here, while the fork server (started by start_workers)
+                # loads its imports and kernels: spawning the pool's workers waits for it,
+                # so the cores would otherwise idle for most of a second.
+                part = read_clips(chunks.pop(0), role_overrides)
+                results.extend(part)
+                if bar is not None:
+                    bar.update(len(part))
             with ProcessPoolExecutor(
                 max_workers=workers,
                 mp_context=_pool_context(),
