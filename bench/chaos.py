@@ -29,7 +29,6 @@ import argparse
 import os
 import re
 import statistics
-import subprocess
 import sys
 import threading
 import time
@@ -50,6 +49,7 @@ from dmg.v1 import dmg_pb2 as pb  # noqa: E402
 from dmg.v1 import dmg_pb2_grpc as pb_grpc  # noqa: E402
 from dmg_clients.client import keyframe_to_proto  # noqa: E402
 from dmg_server.main import open_database  # noqa: E402
+from dmg_server.process import ServerProcess  # noqa: E402
 
 OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
 NON_READER = [*OWN_CONNECTION, ("grpc.http2.bdp_probe", 0)]
@@ -115,38 +115,14 @@ def rss_breakdown(pid: int) -> str:
     return " + ".join(f"{_rss_kb(p) / 1024:.0f} ({_anon_kb(p) / 1024:.0f})" for p in _tree(pid))
 
 
-class Server:
+class Server(ServerProcess):
+    """The server under test (:class:`dmg_server.process.ServerProcess`), ready on return."""
+
     def __init__(self, index: str, workers: int, extra: list[str]) -> None:
-        cmd = [sys.executable, "-m", "dmg_server.main", "--index", index, "--host", "127.0.0.1",
-               "--port", "0", "--workers", str(workers), "--cache-mb", "0", *extra]
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(
-            [str(REPO), str(REPO / "server"), str(REPO / "clients"), env.get("PYTHONPATH", "")])
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, text=True, env=env)
-        self.lines: list[str] = []
-        self.port = 0
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line)
-            m = re.search(r"ready: .* on \S+:(\d+)", line)
-            if m:
-                self.port = int(m.group(1))
-                break
-        if not self.port:
+        super().__init__(["--index", index, "--host", "127.0.0.1", "--port", "0",
+                          "--workers", str(workers), "--cache-mb", "0", *extra])
+        if not self.wait_ready(600) or not self.port:
             raise SystemExit("server did not start:\n" + "".join(self.lines[-20:]))
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
 
 
 class Chaos:

@@ -23,11 +23,9 @@ Loopback only, bounded by ``--calls``. Certificates are made at start (tests/pki
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -51,47 +49,23 @@ from dmg.v1 import dmg_pb2 as pb  # noqa: E402
 from dmg.wire import keyframe_to_proto, options_to_proto  # noqa: E402
 from dmg_clients.client import DmgClient, DmgRpcError, PairEvent  # noqa: E402
 from dmg_server import auth  # noqa: E402
+from dmg_server.process import ServerProcess  # noqa: E402
 
 CALL_LINE = re.compile(r"call /dmg\.v1\.DmgService/Synthesize by ")
 
 
-class Server:
-    """A ``dmg-server`` subprocess on 127.0.0.1; stderr lines collected by a thread."""
+class Server(ServerProcess):
+    """A ``dmg-server`` subprocess on 127.0.0.1 (:class:`dmg_server.process.ServerProcess`)."""
 
     def __init__(self, args: Sequence[str]) -> None:
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [str(REPO), str(REPO / "server"), str(REPO / "clients"), str(REPO / "proto")])}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "dmg_server.main", "--host", "127.0.0.1", "--port", "0",
-             *args], stderr=subprocess.PIPE, text=True, env=env)
-        self.lines: list[str] = []
-        self.port = 0
-        self.ready = threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line)
-            m = re.search(r"ready: .* on \S+:(\d+)", line)
-            if m:
-                self.port = int(m.group(1))
-                self.ready.set()
+        super().__init__(["--host", "127.0.0.1", "--port", "0", *args])
 
     def wait(self) -> None:
-        if not self.ready.wait(300):
+        if not self.wait_ready(300):
             raise SystemExit("a server never got ready:\n" + "".join(self.lines[-20:]))
 
     def calls(self) -> int:
-        return sum(bool(CALL_LINE.search(ln)) for ln in list(self.lines))
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        return self.count(CALL_LINE)
 
 
 def _keys(client: DmgClient, pairs: int, gap_s: float) -> list[Keyframe]:

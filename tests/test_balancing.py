@@ -12,11 +12,8 @@ servers (counted from each server's own per-call log line).
 
 from __future__ import annotations
 
-import os
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from collections import Counter
@@ -42,6 +39,7 @@ from dmg_clients.client import (
     service_config,
 )
 from dmg_server import auth
+from dmg_server.process import ServerProcess
 
 REPO = Path(__file__).resolve().parents[1]
 CALLS = 24
@@ -51,45 +49,15 @@ END_LINE = re.compile(r"ended /dmg\.v1\.DmgService/Synthesize by ")
 DESCRIBE_LINE = re.compile(r"call /dmg\.v1\.DmgService/DescribeDatabase by ")
 
 
-class Replica:
-    """One ``dmg-server`` process; its stderr is read into ``lines`` by a thread."""
-
-    def __init__(self, args: list[str]) -> None:
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [str(REPO), str(REPO / "server"), str(REPO / "clients"), str(REPO / "proto")])}
-        self.proc = subprocess.Popen([sys.executable, "-m", "dmg_server.main", *args],
-                                     cwd=REPO, stderr=subprocess.PIPE, text=True, env=env)
-        self.lines: list[str] = []
-        self.ready = threading.Event()
-        self.port = 0
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line)
-            m = re.search(r"ready: .* on \S+:(\d+)", line)
-            if m:
-                self.port = int(m.group(1))
-                self.ready.set()
+class Replica(ServerProcess):
+    """One ``dmg-server`` process (:class:`dmg_server.process.ServerProcess`)."""
 
     def calls(self, line: re.Pattern[str] = CALL_LINE) -> int:
-        return sum(bool(line.search(ln)) for ln in list(self.lines))
+        return self.count(line)
 
     def in_flight(self) -> int:
         """Synthesize calls started and not ended, by this server's own log."""
         return self.calls() - self.calls(END_LINE)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(timeout=5)
 
 
 @pytest.fixture(scope="module")

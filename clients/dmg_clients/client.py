@@ -499,6 +499,12 @@ class _ChannelSpec:
     credentials: grpc.ChannelCredentials | None
     metadata: tuple[tuple[str, str], ...]
 
+    def open(self, api: Any) -> Any:
+        """The channel from ``api``, ``grpc`` or ``grpc.aio`` (the same two functions)."""
+        if self.credentials is not None:
+            return api.secure_channel(self.target, self.credentials, options=self.options)
+        return api.insecure_channel(self.target, options=self.options)
+
 
 def _channel_spec(
     target: str | Sequence[str], *, tls: bool, tls_ca: Any, client_cert: Any, client_key: Any,
@@ -646,11 +652,7 @@ class DmgClient:
             retries=retries, keepalive_s=keepalive_s,
         )
         self.metadata = spec.metadata
-        self.channel = (
-            grpc.secure_channel(spec.target, spec.credentials, options=spec.options)
-            if spec.credentials is not None
-            else grpc.insecure_channel(spec.target, options=spec.options)
-        )
+        self.channel = spec.open(grpc)
         self.stub = pb_grpc.DmgServiceStub(self.channel)
 
     def __enter__(self) -> DmgClient:
@@ -835,11 +837,7 @@ class AsyncDmgClient:
             retries=retries, keepalive_s=keepalive_s,
         )
         self.metadata = spec.metadata
-        self.channel = (
-            grpc.aio.secure_channel(spec.target, spec.credentials, options=spec.options)
-            if spec.credentials is not None
-            else grpc.aio.insecure_channel(spec.target, options=spec.options)
-        )
+        self.channel = spec.open(grpc.aio)
         self.stub = pb_grpc.DmgServiceStub(self.channel)
 
     async def __aenter__(self) -> AsyncDmgClient:
