@@ -226,8 +226,9 @@ def _unpack(packed: _Packed) -> list[Clip | Skipped]:
 
 def fk_positions(motions: Sequence[Motion]) -> NDArray[np.float32]:
     """Global joint positions ``(sum F, J, 3) float32`` metres of motions of one topology
-    (bone lengths may differ), frames concatenated; float64 inside, the same products in
-    the same order as :func:`dmg.motion.rotations.fk`, so the same bits.
+    (bone lengths may differ), frames concatenated; float64 inside, the products of
+    :func:`dmg.motion.rotations.fk` written out (within 1e-6 m of it; bit-identical to the
+    numpy FK this replaced on dataset 2 and CMU).
 
     A compiled loop over frames and joints (:data:`_FK`): numpy's per-joint passes over
     all frames were 20 % of a build's worker time even joint-major."""
@@ -351,8 +352,8 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
-    # The fork server imports numpy/scipy/dmg once, and compiles the MOTION reader once
-    # for all workers.
+    # The fork server imports numpy/scipy/dmg once, and loads the build's compiled kernels
+    # once for all workers.
     ctx.set_forkserver_preload([__name__, "dmg.index.warm"])
     return ctx
 

@@ -31,6 +31,7 @@ _POW10 = np.array([10.0**i for i in range(23)])  # exact in float64 up to 1e22
 # a body with more is left to loadtxt.
 _SLOW_CAPACITY = 4096
 
+
 def _parse(buf: Any, out: Any, pow10: Any, slow: Any) -> tuple[int, int, int, int]:
     """Values into ``out``; ``(values, rows, width, slow tokens)``, or a negative count
     when the bytes are not a decimal table (the caller falls back). A value beyond the
