@@ -10,14 +10,17 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
+import logging
+import mmap
 import multiprocessing
 import multiprocessing.forkserver
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +44,8 @@ from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 if TYPE_CHECKING:  # store imports rigs, which imports this module
     from dmg.index.store import ClipStore
 
+log = logging.getLogger(__name__)
+
 SOURCE_SUFFIXES = (".bvh", ".amc")
 
 # A skeleton topology: (joint names and parents, motion root).
@@ -48,19 +53,33 @@ _Topology = tuple[tuple[tuple[str, ...], tuple[int, ...]], int]
 
 
 def find_sources(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
-    """Motion files among ``paths`` (files, or folders searched recursively), sorted, unique."""
-    out: set[Path] = set()
+    """Motion files among ``paths`` (files, or folders searched recursively, not into
+    symbolic links to folders), resolved, sorted, unique."""
+    out: set[str] = set()
     for p in paths:
-        p = Path(p)
-        if p.is_dir():
-            out.update(f for f in p.rglob("*") if f.suffix.lower() in SOURCE_SUFFIXES)
-        elif p.is_file():
-            if p.suffix.lower() not in SOURCE_SUFFIXES:
+        p = os.fspath(p)
+        if os.path.isdir(p):
+            _find_in(os.path.realpath(p), out)
+        elif os.path.isfile(p):
+            if os.path.splitext(p)[1].lower() not in SOURCE_SUFFIXES:
                 raise DatabaseError(f"{p}: not a motion file (expected .bvh or .amc)")
-            out.add(p)
+            out.add(os.path.realpath(p))
         else:
             raise DatabaseError(f"{p}: no such file or folder")
-    return sorted(f.resolve() for f in out)
+    return sorted(map(Path, out))
+
+
+def _find_in(folder: str, out: set[str]) -> None:
+    """Add the motion files under ``folder`` (resolved) to ``out``, resolved. Only links are
+    resolved one by one: ``Path.resolve`` of every file cost a dataset's listing 0.1 s."""
+    todo = [folder]
+    while todo:
+        with os.scandir(todo.pop()) as entries:
+            for e in entries:
+                if e.is_dir(follow_symlinks=False):
+                    todo.append(e.path)
+                elif os.path.splitext(e.name)[1].lower() in SOURCE_SUFFIXES:
+                    out.add(os.path.realpath(e.path) if e.is_symlink() else e.path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -186,21 +205,35 @@ def read_clips(
 
 
 # A chunk's clips as the pool sends them back: their per-frame arrays concatenated per
-# attribute (pickling cost about 25 us an array, five arrays a clip, so sending a chunk took
-# a worker about as long as analysing a tenth of it), the clips without them, and the
-# clips' frame counts. Clips of one bone-length variant share one Skeleton (pickled once).
+# attribute (pickling cost about 25 us an array, five arrays a clip), the clips without them,
+# and the clips' frame counts. Clips of one bone-length variant share one Skeleton (pickled
+# once). The arrays go in a file in the build's spill folder, which this process maps: a
+# chunk's 4 MB through the pool's pipe took a worker 15 ms, 64 KB at a time, each waiting
+# for this process to read it (15 % of its time). Where no file can be written (a full or
+# read-only temporary folder), they go through the pipe.
 _PACKED = ("lrot", "rpos", "gpos", "features", "contacts")
-_Packed = tuple[list["Clip | Skipped"], dict[str, NDArray[Any]], list[int]]
+_Spilled = tuple[str, list[tuple[str, str, tuple[int, ...], int]]]  # path, (name, dtype, shape, at)
+_Packed = tuple[list["Clip | Skipped"], "dict[str, NDArray[Any]] | _Spilled", list[int]]
 
 
-def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None) -> _Packed:
-    """:func:`read_clips` packed for the trip back to the parent (see :func:`_unpack`)."""
+def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None,
+                 spill: str | None = None) -> _Packed:
+    """:func:`read_clips` packed for the trip back to the parent (see :func:`_unpack`), its
+    arrays in a new file in the folder ``spill`` if given."""
     items = read_clips(paths, role_overrides)
     clips = [c for c in items if isinstance(c, Clip)]
     if not clips:
         return items, {}, []
     lengths = [c.lrot.shape[0] for c in clips]
-    arrays = {a: np.concatenate([getattr(c, a) for c in clips]) for a in _PACKED}
+    parts = {a: [getattr(c, a) for c in clips] for a in _PACKED}
+    packed: dict[str, NDArray[Any]] | _Spilled
+    try:
+        packed = _spill(parts, spill) if spill is not None else {}
+    except OSError as e:
+        log.debug("chunk arrays through the pipe: %s", e)
+        packed = {}
+    if not packed:
+        packed = {a: np.concatenate(p) for a, p in parts.items()}
     skeletons: dict[tuple[Any, ...], Skeleton] = {}
     for c in clips:
         for a in _PACKED:
@@ -209,12 +242,45 @@ def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None)
         key = (sk.names, sk.root, sk.rotation_orders, sk.parents.tobytes(), sk.offsets.tobytes(),
                np.asarray(sk.end_sites).tobytes())
         c.skeleton = skeletons.setdefault(key, c.skeleton)
-    return items, arrays, lengths
+    return items, packed, lengths
+
+
+def _spill(parts: dict[str, list[NDArray[Any]]], folder: str) -> _Spilled:
+    """Each attribute's parts concatenated straight into one new file in ``folder``, at
+    64-byte aligned offsets: ``(path, [(name, dtype, shape, offset)])``."""
+    layout: list[tuple[str, str, tuple[int, ...], int]] = []
+    at = 0
+    for a, p in parts.items():
+        shape = (sum(x.shape[0] for x in p), *p[0].shape[1:])
+        layout.append((a, p[0].dtype.str, shape, at))
+        at += (int(np.prod(shape)) * p[0].dtype.itemsize + 63) // 64 * 64
+    fd, path = tempfile.mkstemp(dir=folder, suffix=".chunk")
+    try:
+        os.ftruncate(fd, max(at, 1))
+        with mmap.mmap(fd, max(at, 1)) as mm:
+            for (a, dt, shape, off), p in zip(layout, parts.values(), strict=True):
+                np.concatenate(p, out=np.ndarray(shape, dt, buffer=mm, offset=off))
+    except BaseException:
+        os.unlink(path)
+        raise
+    finally:
+        os.close(fd)
+    return path, layout
 
 
 def _unpack(packed: _Packed) -> list[Clip | Skipped]:
-    """The clips of :func:`_read_packed`, their arrays views of the chunk's."""
+    """The clips of :func:`_read_packed`, their arrays views of the chunk's (mapped
+    copy-on-write from its file, which is deleted: the mapping keeps its pages)."""
     items, arrays, lengths = packed
+    if isinstance(arrays, tuple):
+        path, layout = arrays
+        try:
+            with open(path, "rb") as f:
+                mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+        finally:
+            os.unlink(path)
+        arrays = {a: np.ndarray(shape, dt, buffer=mm, offset=off)
+                  for a, dt, shape, off in layout}
     clips = [c for c in items if isinstance(c, Clip)]
     at = 0
     for c, n in zip(clips, lengths, strict=True):
@@ -345,25 +411,52 @@ def _worker_pid(_: object = None) -> int:
 
 
 def _pool_context() -> multiprocessing.context.BaseContext:
-    """Worker processes start from a clean fork server, not a fork of the caller: a caller
-    such as a test runner or a server already runs threads (gRPC, pool managers), and a
-    forked child inherits their objects without the threads, so a finalizer that joins one
-    spins forever, and signal handlers installed by the caller run in the child too."""
+    """How the pool's workers start: forked from this process when it runs no other Python
+    thread (Linux), else from a clean fork server.
+
+    A fork starts a worker in milliseconds, with this process's imports. It is safe only
+    while no other thread can hold a lock the child inherits: a caller such as a test runner
+    or a server runs threads (gRPC, pool managers), and a forked child inherits their objects
+    without the threads, so a finalizer that joins one spins forever. Such a caller gets the
+    fork server: it imports numpy/scipy/dmg and loads the build's kernels once for all
+    workers, which takes most of a second before the first one starts. (The other threads
+    a fork here may copy are BLAS's own, which re-initialize in the child.)"""
+    if sys.platform.startswith("linux") and threading.active_count() == 1:
+        return multiprocessing.get_context("fork")
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     ctx = multiprocessing.get_context("forkserver")
-    # The fork server imports numpy/scipy/dmg once, and loads the build's compiled kernels
-    # once for all workers.
     ctx.set_forkserver_preload([__name__, "dmg.index.warm"])
     return ctx
 
 
-def start_workers() -> None:
-    """Start the pool's fork server now (its imports and kernels take most of a second),
-    so that it gets ready while the caller still looks for the files."""
+def _start_worker(parent_pid: int) -> None:
+    """Pool initializer: default signal handlers (a forked worker inherits its parent's, a
+    server's SIGTERM handler would keep it alive), exit with the building process
+    (:func:`_watch_parent`), and the build's kernels loaded (a forked worker has none yet)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    _watch_parent(parent_pid)
+    numparse.warm()
+    warm()
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int | None = None) -> Iterator[ProcessPoolExecutor | None]:
+    """The build's worker processes (``workers``, default one per CPU; ``None`` for one),
+    started now, so that they get ready while the caller still looks for the files."""
+    n = workers or os.cpu_count() or 1
+    if n <= 1:
+        yield None
+        return
     ctx = _pool_context()
-    if isinstance(ctx, multiprocessing.context.ForkServerContext):
-        multiprocessing.forkserver.ensure_running()
+    with ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_start_worker,
+                             initargs=(os.getpid(),)) as ex:
+        if isinstance(ctx, multiprocessing.context.ForkContext):
+            ex.submit(int)  # forks every worker now, before this process starts any thread
+        elif isinstance(ctx, multiprocessing.context.ForkServerContext):
+            multiprocessing.forkserver.ensure_running()  # boots while the files are found
+        yield ex
 
 
 def ingest(
@@ -372,51 +465,38 @@ def ingest(
     progress: bool = True,
     workers: int | None = None,
     role_overrides: dict[str, str] | None = None,
+    pool: ProcessPoolExecutor | None = None,
 ) -> tuple[list[Clip], list[Skipped]]:
-    """Every file read and analysed, in ``files`` order, over ``workers`` processes (default:
-    one per CPU), and the files that could not be (malformed, out-of-range numbers, joints
+    """Every file read and analysed, in ``files`` order, over ``pool`` (or a
+    :func:`worker_pool` of ``workers`` processes started here), and the files that could not be (malformed, out-of-range numbers, joints
     without roles), each with its problem. Files go out in chunks of up to 64 (about four
     per worker at least) so FK runs over many clips at once and the pool's per-task cost is
     paid rarely."""
     workers = workers or min(len(files), os.cpu_count() or 1)
-    results: list[Clip | Skipped] = []
-    bar = tqdm(total=len(files), unit="file", desc="indexing", dynamic_ncols=True) if progress \
-        else None
     names = [str(f) for f in files]
     chunk = max(1, min(64, len(names) // (4 * workers) or 1))
     chunks = [names[i : i + chunk] for i in range(0, len(names), chunk)]
-    try:
-        if workers > 1 and len(chunks) > 1:
-            if len(chunks) >= 4:
-                # The first chunk here, while the fork server (started by start_workers)
-                # loads its imports and kernels: spawning the pool's workers waits for it,
-                # so the cores would otherwise idle for most of a second.
-                part = read_clips(chunks.pop(0), role_overrides)
+    results: list[Clip | Skipped] = []
+    with contextlib.ExitStack() as stack:
+        if workers > 1 and len(chunks) > 1 and pool is None:
+            pool = stack.enter_context(worker_pool(workers))  # before tqdm's thread
+        bar = stack.enter_context(tqdm(total=len(files), unit="file", desc="indexing",
+                                       dynamic_ncols=True)) if progress else None
+        if workers > 1 and len(chunks) > 1 and pool is not None:
+            spill = stack.enter_context(tempfile.TemporaryDirectory(prefix="dmg-build-"))
+            work = functools.partial(_read_packed, role_overrides=role_overrides, spill=spill)
+            for packed in pool.map(work, chunks):
+                part = _unpack(packed)
                 results.extend(part)
                 if bar is not None:
                     bar.update(len(part))
-            with ProcessPoolExecutor(
-                max_workers=workers,
-                mp_context=_pool_context(),
-                initializer=_watch_parent,
-                initargs=(os.getpid(),),
-            ) as ex:
-                work = functools.partial(_read_packed, role_overrides=role_overrides)
-                for packed in ex.map(work, chunks):
-                    part = _unpack(packed)
-                    results.extend(part)
-                    if bar is not None:
-                        bar.update(len(part))
         else:
             if sum(f.stat().st_size for f in files) >= numparse.WORTH_BYTES:
-                numparse.warm()  # as the pool's fork server does (dmg.index.warm)
+                numparse.warm()  # as the pool's workers do (_start_worker)
             for c in chunks:
                 results.extend(read_clips(c, role_overrides))
                 if bar is not None:
                     bar.update(len(c))
-    finally:
-        if bar is not None:
-            bar.close()
     clips = [c for c in results if isinstance(c, Clip)]
     skipped = [c for c in results if isinstance(c, Skipped)]
     return clips, skipped

@@ -326,16 +326,18 @@ def _build_parts(
 ) -> tuple[dict[str, list[NDArray[Any]]], dict[str, Any], list[_build.Skipped]]:
     """The store of the files under ``paths`` as array parts, its meta, and the skipped
     files (see :meth:`Database.build`)."""
-    if workers is None or workers > 1:
-        _build.start_workers()  # ready by the time the files are found
     paths = list(paths)
-    files = find_sources(paths)
-    if not files:
-        raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
-    key = source_key(files)
-    clips, skipped = _build.ingest(
-        files, progress=progress, workers=workers, role_overrides=role_overrides
-    )
+    with _build.worker_pool(workers) as pool:  # ready by the time the files are found
+        files = find_sources(paths)
+        if not files:
+            raise DatabaseError(f"no .bvh or .amc files under {', '.join(map(str, paths))}")
+        with ThreadPoolExecutor(max_workers=1) as keying:
+            # Reading the files' heads and tails waits on the OS, not the GIL: meanwhile.
+            key_job = keying.submit(source_key, files)
+            clips, skipped = _build.ingest(
+                files, progress=progress, workers=workers, role_overrides=role_overrides,
+                pool=pool)
+            key = key_job.result()
     if not clips:
         listed = "; ".join(s.problem for s in skipped[:MAX_SKIPPED_LISTED])
         more = len(skipped) - MAX_SKIPPED_LISTED

@@ -26,6 +26,7 @@ import math
 import os
 import zlib
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,14 @@ def _crc32(a: memoryview, c: int = 0) -> int:
     return c
 
 
+def _crc32_parts(parts: Sequence[NDArray[Any]]) -> int:
+    """CRC-32 of arrays written one after another."""
+    c = 0
+    for a in parts:
+        c = _crc32(a.data, c)
+    return c
+
+
 def _aligned(n: int) -> int:
     return (n + _ALIGN - 1) // _ALIGN * _ALIGN
 
@@ -72,7 +81,39 @@ def _parts(name: str, x: ArrayParts) -> tuple[list[NDArray[Any]], np.dtype[Any],
     for a in parts:
         if a.dtype != dt or a.shape[1:] != tail or a.ndim == 0:
             raise ValueError(f"array {name}: parts of {a.dtype} {a.shape} and {dt} {tail}")
-    return parts, dt, (sum(a.shape[0] for a in parts), *tail)
+    return _coalesced(parts), dt, (sum(a.shape[0] for a in parts), *tail)
+
+
+def _coalesced(parts: list[NDArray[Any]]) -> list[NDArray[Any]]:
+    """``parts`` with each run of consecutive slices of one buffer merged into one view of
+    it (no copy), empty parts dropped: a build's clips are views of the chunk each worker
+    sent, and writing and checksumming 40 views instead of 2,600 keeps the save's Python
+    loop from holding the GIL that the kd-tree's thread needs."""
+    out: list[NDArray[Any]] = []
+    owners: list[object] = []
+    for a in parts:
+        if a.shape[0] == 0:
+            continue
+        owner = _owner(a)
+        prev = out[-1] if out else None
+        if (prev is not None and owners[-1] is owner and a.flags.c_contiguous
+                and prev.ctypes.data + prev.nbytes == a.ctypes.data):
+            shape = (prev.shape[0] + a.shape[0], *a.shape[1:])
+            # C strides from the shape: a contiguous array's size-1 axes may have any stride.
+            strides = tuple(int(a.itemsize * math.prod(shape[k + 1 :])) for k in range(len(shape)))
+            out[-1] = np.lib.stride_tricks.as_strided(prev, shape, strides, writeable=False)
+        else:
+            out.append(a)
+            owners.append(owner)
+    return out or parts[:1]
+
+
+def _owner(a: NDArray[Any]) -> object:
+    """The object that owns an array's memory (its last ``base``)."""
+    x: object = a
+    while isinstance(x, np.ndarray) and x.base is not None:
+        x = x.base
+    return x
 
 
 def write_index(
@@ -112,25 +153,30 @@ def write_index(
     # allow_nan=False: a NaN or Inf in meta would not read back as JSON.
     n_room = len(json.dumps({"arrays": room, "meta": out_meta}, allow_nan=False).encode())
     base = _aligned(len(INDEX_MAGIC) + 8 + n_room + len(HEADER_SUM_TAG) + 4)
-    with atomic_write(path, "wb") as f:
+    # A second thread checksums each array while this one writes it, and flushes the store to
+    # disk while the tail is still being computed (zlib and fsync release the GIL): the
+    # save's checksum and fsync are then off its critical path.
+    with atomic_write(path, "wb") as f, ThreadPoolExecutor(max_workers=1) as side:
         f.seek(base)
         pos = 0
+        crcs: list[Future[int]] = []
 
         def put(entry: dict[str, Any], parts: list[NDArray[Any]]) -> None:
             nonlocal pos
             off = _aligned(pos)
             f.write(b"\0" * (off - pos))
-            crc = 0
+            crcs.append(side.submit(_crc32_parts, parts))
             for a in parts:
                 # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
                 # Python 3.12, so memoryview(a) itself does not type-check.
-                crc = _crc32(a.data, crc)
                 f.write(a.data.cast("B"))
-            entry["offset"], entry["crc32"] = off, crc
+            entry["offset"] = off
             pos = off + sum(a.nbytes for a in parts)
 
         for e, (_, parts, _, _) in zip(entries, laid, strict=True):
             put(e, parts)
+        f.flush()
+        synced = side.submit(os.fsync, f.fileno())
         for name, arr in (tail() if tail is not None else {}).items():
             parts, dt, shape = _parts(name, arr)
             if name not in tail_names or len(shape) > 3:
@@ -138,6 +184,9 @@ def write_index(
             e = {"name": name, "dtype": dt.str, "shape": list(shape), "offset": 0, "crc32": 0}
             put(e, parts)
             entries.append(e)
+        for e, crc in zip(entries, crcs, strict=True):
+            e["crc32"] = crc.result()
+        synced.result()
         header = json.dumps({"arrays": entries, "meta": out_meta}, allow_nan=False).encode()
         # Spaces up to the reserved room: the arrays start where the reader computes.
         header += b" " * (base - len(INDEX_MAGIC) - 8 - len(HEADER_SUM_TAG) - 4 - len(header))
