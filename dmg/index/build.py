@@ -35,6 +35,7 @@ from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
 from dmg.io import load_motion, numparse
 from dmg.motion import features as feat
+from dmg.motion import contacts
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import joint_roles_of
@@ -363,8 +364,11 @@ _FK = Kernel(_fk_kernel, lambda t: t.none(
 
 
 def warm() -> None:
-    """Compile this module's kernels in this process (see :mod:`dmg.index.warm`)."""
+    """Compile (or load) the build's kernels in this process: the MOTION reader, FK and the
+    contacts (see :mod:`dmg.index.warm`)."""
+    numparse.warm()
     _FK.compiled()
+    contacts.warm()
 
 
 def _numbers_problem(c: Clip) -> str:
@@ -437,7 +441,6 @@ def _start_worker(parent_pid: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     _watch_parent(parent_pid)
-    numparse.warm()
     warm()
 
 
@@ -492,7 +495,7 @@ def ingest(
                     bar.update(len(part))
         else:
             if sum(f.stat().st_size for f in files) >= numparse.WORTH_BYTES:
-                numparse.warm()  # as the pool's workers do (_start_worker)
+                warm()  # as the pool's workers do (_start_worker)
             for c in chunks:
                 results.extend(read_clips(c, role_overrides))
                 if bar is not None:

@@ -9,8 +9,13 @@ Thresholds scale with the leg length so children and giants are treated alike.
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
+
+from dmg.motion.jit import Kernel
 
 # Fractions of the leg length (~0.85 m for an adult): 2.5 cm / 5 cm of height above the
 # joint's floor level, 0.45 m/s / 0.9 m/s of speed.
@@ -69,21 +74,25 @@ def detect_contacts(
     gpos: ``(F, J, 3)`` metres, Y-up. floor_m: ``(C,)`` floor height per joint (default: the
     clip's own :func:`floor_levels`, so a clip recorded on a raised stage still works).
     """
-    gpos = np.asarray(gpos, dtype=np.float64)
+    gpos = np.asarray(gpos)
     if gpos.ndim != 3 or gpos.shape[-1] != 3:
         raise ValueError(f"global positions must have shape (F, J, 3), got {gpos.shape}")
-    p = gpos[:, list(joints)]  # (F, C, 3)
+    p = np.asarray(gpos[:, list(joints)], np.float64)  # (F, C, 3)
     F = p.shape[0]
-    h = p[..., 1]
-    floor = floor_levels(h) if floor_m is None else np.asarray(floor_m)
-    h = h - floor
+    floor = floor_levels(p[..., 1]) if floor_m is None else np.asarray(floor_m)
+    s = leg_length_m
+    if F > 1 and _KERNEL.ready:  # the same flags, compiled (index builds: see warm)
+        out = np.empty(p.shape[:2], np.bool_)
+        _KERNEL(np.ascontiguousarray(p), np.array(np.broadcast_to(floor, p.shape[1:2]), np.float64),
+                float(fps), HEIGHT_ON * s, HEIGHT_OFF * s, SPEED_ON * s, SPEED_OFF * s, out)
+        return out
+    h = p[..., 1] - floor
     v = np.zeros_like(h)
     if F > 1:
         step = np.linalg.norm(np.diff(p, axis=0), axis=-1) * fps
         # Central difference where possible: speed at frame t uses t-1 and t+1.
         v[1:-1] = 0.5 * (step[1:] + step[:-1])
         v[0], v[-1] = step[0], step[-1]
-    s = leg_length_m
     on = (h < HEIGHT_ON * s) & (v < SPEED_ON * s)
     off = (h > HEIGHT_OFF * s) | (v > SPEED_OFF * s)
     decisive = on | off
@@ -96,6 +105,60 @@ def detect_contacts(
     # (four calls were a third of this function over a build's thousands of clips).
     state = _erode3(_dilate3(state)) | state
     return _dilate3(_erode3(state))
+
+
+def _contacts_kernel(p: Any, floor: Any, fps: float, h_on: float, h_off: float, v_on: float,
+                     v_off: float, out: Any) -> None:
+    """:func:`detect_contacts`' flags ``out (F, C) bool`` (F >= 2) from ``p (F, C, 3)``
+    float64 metres and ``floor (C,)``, thresholds already scaled by the leg length: numpy's
+    steps one frame at a time, in its order of operations (the same bits; a build's
+    thousands of clips spent 10 % of their time in numpy's per-call overhead here)."""
+    F, C = p.shape[0], p.shape[1]
+    step = np.empty(F - 1)
+    raw = np.empty(F, np.bool_)
+    tmp = np.empty(F, np.bool_)
+    for c in range(C):
+        for t in range(F - 1):
+            dx = p[t + 1, c, 0] - p[t, c, 0]
+            dy = p[t + 1, c, 1] - p[t, c, 1]
+            dz = p[t + 1, c, 2] - p[t, c, 2]
+            # np.linalg.norm's add.reduce: the first term plus the pairwise sum of the rest.
+            step[t] = math.sqrt(dx * dx + (dy * dy + dz * dz)) * fps
+        last = False
+        for t in range(F):
+            h = p[t, c, 1] - floor[c]
+            if t == 0:
+                v = step[0]
+            elif t == F - 1:
+                v = step[F - 2]
+            else:
+                v = 0.5 * (step[t] + step[t - 1])
+            on = h < h_on and v < v_on
+            if on or h > h_off or v > v_off:
+                last = on
+            raw[t] = last
+        # erode(dilate(raw)) | raw, then dilate(erode(.)) (see _dilate3 and _erode3),
+        # through ``tmp`` and the output column.
+        o = out[:, c]
+        for t in range(F):  # dilate raw -> tmp
+            tmp[t] = raw[t] or (t > 0 and raw[t - 1]) or (t + 1 < F and raw[t + 1])
+        for t in range(F):  # erode tmp, or raw -> o
+            o[t] = (0 < t < F - 1 and tmp[t] and tmp[t - 1] and tmp[t + 1]) or raw[t]
+        for t in range(F):  # erode o -> tmp
+            tmp[t] = 0 < t < F - 1 and o[t] and o[t - 1] and o[t + 1]
+        for t in range(F):  # dilate tmp -> o
+            o[t] = tmp[t] or (t > 0 and tmp[t - 1]) or (t + 1 < F and tmp[t + 1])
+
+
+_KERNEL = Kernel(_contacts_kernel, lambda t: t.none(
+    t.Array(t.float64, 3, "C"), t.Array(t.float64, 1, "C"), t.float64, t.float64, t.float64,
+    t.float64, t.float64, t.Array(t.bool_, 2, "C")))
+
+
+def warm() -> None:
+    """Compile (or load from numba's cache) the contacts kernel in this process: from then
+    on :func:`detect_contacts` uses it."""
+    _KERNEL.compiled()
 
 
 def _dilate3(x: NDArray[np.bool_]) -> NDArray[np.bool_]:
