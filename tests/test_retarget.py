@@ -16,8 +16,6 @@ from dmg.motion.retarget import (
     Retargeter,
     _alignment_matrices,
     _canonical_alignment,
-    _chain_position,
-    _global_rotations,
     canonical_alignment,
     hand_twists,
     hinge_axes,
@@ -56,18 +54,26 @@ def test_identity(shared_data: Path, dtype: type) -> None:
 
 
 @pytest.mark.parametrize("rig", ["cmu", "ue_root", "twist", "small_cm_zup"])
-def test_partial_fk_is_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
-    """The transfer's rotation-only FK and pelvis chain, and the foot clean-up's
-    positions-only FK after lowering the root, give the full FK's values exactly (they
-    are there for speed; the rig's output must not change)."""
+def test_fast_fks_are_the_fk_bit_for_bit(shared_data: Path, rig: str) -> None:
+    """The compiled FK the rig path and the transfer use, and the foot clean-up's
+    positions-only FK after lowering the root, give :func:`rot.fk`'s values exactly (they
+    are there for speed; the rig's output must not change). Also batched over two leading
+    axes with ``(J, 3)`` offsets broadcast, and a bad hierarchy is refused the same way."""
     m, _ = rigzoo.zoo(shared_data, rig)
     sk = m.skeleton
     lrot = np.asarray(m.local_rotations[:61], np.float64)
     lpos = sk.local_positions(np.asarray(m.root_positions[:61], np.float64))
     grot, gpos = rot.fk(lrot, lpos, sk.parents)
-    assert np.array_equal(_global_rotations(lrot, sk.parents), grot)
-    pelvis = find_joint_map(sk).pelvis
-    assert np.array_equal(_chain_position(grot, lpos, sk.parents, pelvis), gpos[:, pelvis])
+    fast = rot.fk_compiled(lrot, lpos, sk.parents)
+    assert np.array_equal(fast[0], grot) and np.array_equal(fast[1], gpos)
+    q = rot.normalize(np.random.default_rng(3).normal(size=(3, 5, sk.num_joints, 4)))
+    for a, b in zip(rot.fk_compiled(q, sk.offsets, sk.parents), rot.fk(q, sk.offsets, sk.parents),
+                    strict=True):
+        assert a.shape == b.shape and np.array_equal(a, b)
+    bad = np.array(sk.parents)
+    bad[1] = 2
+    with pytest.raises(ValueError, match="parents must precede"):
+        rot.fk_compiled(lrot, lpos, bad)
     lpos[:, sk.root, 1] -= 0.03  # the clean-up lowers the root: rotations stay
     assert np.array_equal(refine._positions(grot, lpos, sk.parents),
                           rot.fk(lrot, lpos, sk.parents)[1])

@@ -33,7 +33,6 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import logging
 import math
@@ -642,7 +641,9 @@ class Retargeter:
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
         src, tgt = self.source, self.target
-        grot_s = _global_rotations(lrot_s, src.parents)
+        # One compiled FK (the bits of rot.fk): the global rotations of every source joint
+        # and the source pelvis's position.
+        grot_s, gpos_s = rot.fk_compiled(lrot_s, src.local_positions(root_s), src.parents)
         # Every mapped target joint's global rotation at once: its source delta (slerped
         # along shared chains) times its alignment.
         srcs = np.asarray(self._sources)
@@ -683,8 +684,7 @@ class Retargeter:
         out = rot.normalize(out)
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
-        want = self.root_scale * _chain_position(
-            grot_s, src.local_positions(root_s), src.parents, self.source_map.pelvis)
+        want = self.root_scale * gpos_s[:, self.source_map.pelvis]
         # FK along the chain from the top joint to the pelvis only, root translation 0.
         chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
         g_rot = rot.identity((F,))
@@ -701,37 +701,6 @@ class Retargeter:
         shift = want - g_pos
         root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
         return out, root_t
-
-
-def _global_rotations(lrot: NDArray[np.float64], parents: NDArray[np.integer]
-                      ) -> NDArray[np.float64]:
-    """``(F, J, 4)``: the global rotations of :func:`dmg.motion.rotations.fk` bit for bit,
-    without its positions (a transfer needs one joint's position: half the FK's products)."""
-    grot = np.array(lrot, np.float64, copy=True)
-    for idx, par in rot.hierarchy_levels(tuple(int(p) for p in parents)):
-        grot[:, idx] = rot.mul(grot[:, par], lrot[:, idx])
-    return grot
-
-
-def _chain_position(grot: NDArray[np.float64], lpos: NDArray[np.float64],
-                    parents: NDArray[np.integer], j: int) -> NDArray[np.float64]:
-    """``(F, 3)`` m: joint ``j``'s global position as :func:`dmg.motion.rotations.fk` gives it
-    (bit for bit), from the global rotations ``grot (F, J, 4)`` along its ancestors only."""
-    chain = [j, *_ancestor_chain(tuple(int(p) for p in parents), j)][::-1]
-    pos = lpos[:, chain[0]]
-    for a, b in zip(chain[:-1], chain[1:], strict=False):
-        pos = rot.rotate(grot[:, a], lpos[:, b]) + pos
-    return pos
-
-
-@functools.lru_cache(maxsize=256)
-def _ancestor_chain(parents: tuple[int, ...], j: int) -> tuple[int, ...]:
-    out = []
-    p = parents[j]
-    while p >= 0:
-        out.append(p)
-        p = parents[p]
-    return tuple(out)
 
 
 def _ancestors_of(skeleton: Skeleton, j: int) -> list[int]:

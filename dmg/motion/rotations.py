@@ -21,6 +21,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from dmg.motion.jit import Kernel
+
 # A float array whose dtype follows the input (float32 stays float32, anything else becomes
 # float64). Not NDArray[np.floating]: since numpy 2.2 the stubs make float64 a subclass of
 # floating[_64Bit] rather than an alias of it, so NDArray[np.floating] is no longer assignable
@@ -405,3 +407,67 @@ def ik_local(global_rotations: ArrayLike, parents: ArrayLike) -> Array:
         if p >= 0:
             lrot[..., j, :] = inv_mul(grot[..., p, :], grot[..., j, :])
     return lrot
+
+
+def _fk_kernel(lrot: Any, lpos: Any, parents: Any, grot: Any, gpos: Any) -> None:
+    """:func:`fk` as a loop over frames and joints: ``grot (F, J, 4)``, ``gpos (F, J, 3)``
+    from ``lrot (F, J, 4)``, ``lpos (F, J, 3)`` float64. The products and sums are
+    :func:`mul` and :func:`rotate` written out in their order (no fused multiply-add), so the
+    bits are :func:`fk`'s."""
+    F, J = lrot.shape[0], lrot.shape[1]
+    for f in range(F):
+        for j in range(J):
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    grot[f, j, c] = lrot[f, j, c]
+                for c in range(3):
+                    gpos[f, j, c] = lpos[f, j, c]
+                continue
+            w, x, y, z = grot[f, p, 0], grot[f, p, 1], grot[f, p, 2], grot[f, p, 3]
+            vx, vy, vz = lpos[f, j, 0], lpos[f, j, 1], lpos[f, j, 2]
+            tx = 2.0 * (y * vz - z * vy)
+            ty = 2.0 * (z * vx - x * vz)
+            tz = 2.0 * (x * vy - y * vx)
+            gpos[f, j, 0] = vx + w * tx + (y * tz - z * ty) + gpos[f, p, 0]
+            gpos[f, j, 1] = vy + w * ty + (z * tx - x * tz) + gpos[f, p, 1]
+            gpos[f, j, 2] = vz + w * tz + (x * ty - y * tx) + gpos[f, p, 2]
+            bw, bx, by, bz = lrot[f, j, 0], lrot[f, j, 1], lrot[f, j, 2], lrot[f, j, 3]
+            grot[f, j, 0] = w * bw - x * bx - y * by - z * bz
+            grot[f, j, 1] = w * bx + x * bw + y * bz - z * by
+            grot[f, j, 2] = w * by - x * bz + y * bw + z * bx
+            grot[f, j, 3] = w * bz + x * by - y * bx + z * bw
+
+
+def _fk_signature(t: Any) -> Any:
+    ro = {"readonly": True}
+    return t.none(t.Array(t.float64, 3, "C", **ro), t.Array(t.float64, 3, "C", **ro),
+                  t.Array(t.int64, 1, "C", **ro), t.Array(t.float64, 3, "C"),
+                  t.Array(t.float64, 3, "C"))
+
+
+_FK = Kernel(_fk_kernel, _fk_signature)
+
+
+def fk_compiled(
+    local_rotations: ArrayLike, local_positions: ArrayLike, parents: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`fk` bit for bit on float64 ``[..., J, 4]`` rotations (other float dtypes are
+    computed in float64), by a compiled loop (:data:`_FK`, numba on first use): a pair's
+    frames (tens of joints, ~100 frames) cost numpy's per-call overhead, ~0.5 ms per FK,
+    against tens of microseconds here. ``local_positions`` broadcasts as in :func:`fk`."""
+    lrot = np.asarray(local_rotations, np.float64)
+    lpos = np.asarray(local_positions, np.float64)
+    shape = np.broadcast_shapes(lrot.shape[:-1], lpos.shape[:-1])
+    _check_last(lrot, 4, "quaternions")
+    _check_last(lpos, 3, "vectors")
+    par = np.ascontiguousarray(parents, np.int64)
+    if np.any(par >= np.arange(par.size)):
+        _steps(tuple(int(p) for p in par), False)  # raises: parents must precede children
+    flat = (math.prod(shape[:-1]), shape[-1])
+    lr = np.ascontiguousarray(np.broadcast_to(lrot, (*shape, 4)).reshape(*flat, 4))
+    lp = np.ascontiguousarray(np.broadcast_to(lpos, (*shape, 3)).reshape(*flat, 3))
+    grot = np.empty((*flat, 4))
+    gpos = np.empty((*flat, 3))
+    _FK(lr, lp, par, grot, gpos)
+    return grot.reshape(*shape, 4), gpos.reshape(*shape, 3)

@@ -220,7 +220,7 @@ def ground_offsets(
     database has: the features keep height, so their nearest frames lie 2-4x farther than
     a floor key's, the trees grow from poor frames and never meet. Each key is judged alone,
     so both pairs at a key see the same key."""
-    _, g = rot.fk(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
+    _, g = rot.fk_compiled(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
     cj = list(db.roles.contact_joints)
     c = np.min(g[:, cj, 1] - floor_m, axis=1)
     ground, clearance = np.zeros(len(c)), c.copy()
@@ -275,7 +275,7 @@ def _placed(
     lrot = np.array(lrot, np.float64)
     root = np.array(root, np.float64)
     if k.placement is not None:
-        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        _, gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         theta, shift = alignment(
             gpos, np.array([k.placement.x_m, 0.0, k.placement.z_m]), k.placement.heading_rad,
             roles,
@@ -333,7 +333,7 @@ def _keys_on_both(
             align[work] = rig.key_alignments(t_lrot[work])
             db_lrot[work], db_root[work] = rig.to_db.transfer(
                 t_lrot[work], t_root[work], source_alignment=align[work])
-    _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    _, g = rot.fk_compiled(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     lift = np.zeros(K)
     if rig is not None and work:
         off, clear = ground_offsets(db, options, db_lrot[work], db_root[work],
@@ -425,7 +425,7 @@ def keep_foot_clearance(
     the Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
     height 1 cm against 3) and the feet skim the floor."""
     out = lrot.copy()
-    grot, gpos = fk or rot.fk(lrot, skel.local_positions(root), skel.parents)
+    grot, gpos = fk or rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
     n = lrot.shape[0] - 1
     t = np.arange(n + 1, dtype=np.float64)
     legs = []
@@ -595,7 +595,7 @@ def pair_on_rig(
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
         else:
-            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+            _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
             cj = list(req.contact)
             floor = np.minimum(ka.gpos[cj, 1], kb.gpos[cj, 1])
             con = detect_contacts(g, req.db_fps, cj, req.leg_m, floor)
@@ -605,7 +605,7 @@ def pair_on_rig(
         cols = slice(None) if legs is None else legs.joints
         sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
                                      [0, n_db], req.db_fps)
-        fk = rot.fk(sub, sub_skel.local_positions(root), sub_skel.parents)
+        fk = rot.fk_compiled(sub, sub_skel.local_positions(root), sub_skel.parents)
         want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
         lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
                                             req.db_fps, fk)
@@ -636,7 +636,7 @@ def _foot_clearance(
         db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
     else:  # the legs alone: their heights are all it needs
         db_skel, db_roles, lrot_db = db_legs.skeleton, db_legs.roles, lrot_db[:, db_legs.joints]
-    _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
+    _, g_db = rot.fk_compiled(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
     want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
     ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
     h = g[:, list(roles.contact_joints), 1] - ground[:, None]
@@ -679,7 +679,7 @@ def synthesize_on_rig(
         ka, kb = req.keys[i], req.keys[i + 1]
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
-        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
         # in this run (as the core's diagnostics).
