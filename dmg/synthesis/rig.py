@@ -50,8 +50,9 @@ from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate, fade_frames, two_bone_ik
+from dmg.synthesis.refine import fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
+from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
 
 log = logging.getLogger(__name__)
@@ -603,9 +604,8 @@ def pair_on_rig(
         sub_skel, sub_roles = (skel, req.roles) if legs is None else (legs.skeleton,
                                                                        legs.roles)
         cols = slice(None) if legs is None else legs.joints
-        sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
-                                     [0, n_db], req.db_fps)
-        fk = rot.fk_compiled(sub, sub_skel.local_positions(root), sub_skel.parents)
+        sub, root, fk = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
+                                         [0, n_db], req.db_fps)
         want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
         lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
                                             req.db_fps, fk)

@@ -1,0 +1,280 @@
+"""The rig path's leg IK compiled: :func:`dmg.synthesis.refine.two_bone_ik` and
+:func:`dmg.synthesis.refine.clean_foot_skate` with their forward kinematics and two-bone
+solves as compiled loops (numba, on first use: :class:`dmg.motion.jit.Kernel`).
+
+A pair on a foreign rig is a few tens of frames of two legs. There the numpy versions
+cost per call, not per frame: one solve is ~60 array operations on ``(31, 2, 4)`` arrays,
+~0.7 ms, against tens of microseconds compiled. The database-rig synthesis keeps refine's
+own functions; these are the same computations, within 1e-12 of them (the transcendental
+functions come from another library; ``tests/test_any_rig.py`` checks it on real pairs), so
+the rig's output matches what the numpy path gives to float32.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from dmg.motion import rotations as rot
+from dmg.motion.jit import Kernel
+from dmg.motion.roles import JointRoles, leg_length
+from dmg.motion.skeleton import Skeleton
+from dmg.synthesis import refine
+from dmg.synthesis.refine import (
+    DROP_REACH,
+    PIN_SMOOTH_S,
+    PIN_SPEED,
+    RAMP_FRAMES,
+    SOFT_REACH_FRACTION,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _ik_kernel(gpar: Any, hip: Any, knee: Any, ankle: Any, target: Any, hip_l: Any,
+               knee_l: Any, soft: Any, fraction: float, out_hip: Any, out_knee: Any) -> None:
+    """:func:`dmg.synthesis.refine.two_bone_ik` on ``(F, L, ...)`` float64 arrays (L legs),
+    ``soft (F, L)``; writes ``out_hip``, ``out_knee (F, L, 4)``. The operations are refine's
+    in its order (its sums over frames are sequential, as numpy's over a leading axis)."""
+    F, L = hip.shape[0], hip.shape[1]
+
+    def qmul(aw: float, ax: float, ay: float, az: float, bw: float, bx: float, by: float,
+             bz: float) -> tuple[float, float, float, float]:
+        return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+    def qrot(w: float, x: float, y: float, z: float, vx: float, vy: float, vz: float
+             ) -> tuple[float, float, float]:
+        tx = 2.0 * (y * vz - z * vy)
+        ty = 2.0 * (z * vx - x * vz)
+        tz = 2.0 * (x * vy - y * vx)
+        return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+                vz + w * tz + (x * ty - y * tx))
+
+    def norm3(x: float, y: float, z: float) -> float:
+        return np.sqrt(x * x + y * y + z * z)
+
+    def unit(x: float, y: float, z: float) -> tuple[float, float, float]:
+        n = max(norm3(x, y, z), 1e-9)
+        return x / n, y / n, z / n
+
+    def angle(ux: float, uy: float, uz: float, vx: float, vy: float, vz: float) -> float:
+        a = unit(ux, uy, uz)
+        b = unit(vx, vy, vz)
+        return np.arccos(min(max(a[0] * b[0] + a[1] * b[1] + a[2] * b[2], -1.0), 1.0))
+
+    def knee_angle(d: float, lab: float, lcb: float) -> float:
+        c = (lab**2 + lcb**2 - d**2) / (2 * lab * lcb)
+        return np.arccos(min(max(c, -1.0), 1.0))
+
+    agr = np.empty((F, 4))
+    bgr = np.empty((F, 4))
+    for leg in range(L):
+        # The knee's hinge axis in the thigh's frame, one per leg (refine._hinge_axes).
+        sx = sy = sz = 0.0
+        hx = hy = hz = 0.0
+        for f in range(F):
+            g = gpar[f, leg]
+            q = hip_l[f, leg]
+            a = qmul(g[0], g[1], g[2], g[3], q[0], q[1], q[2], q[3])
+            k = knee_l[f, leg]
+            b = qmul(a[0], a[1], a[2], a[3], k[0], k[1], k[2], k[3])
+            for c in range(4):
+                agr[f, c] = a[c]
+                bgr[f, c] = b[c]
+            pa, pb, pc = hip[f, leg], knee[f, leg], ankle[f, leg]
+            ux, uy, uz = pc[0] - pa[0], pc[1] - pa[1], pc[2] - pa[2]
+            vx, vy, vz = pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2]
+            nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+            lx, ly, lz = qrot(a[0], -a[1], -a[2], -a[3], nx, ny, nz)
+            w = nx * nx + ny * ny + nz * nz
+            sx += lx * w
+            sy += ly * w
+            sz += lz * w
+            tx, ty, tz = qrot(a[0], -a[1], -a[2], -a[3], vx, vy, vz)
+            hx += tx
+            hy += ty
+            hz += tz
+        hx, hy, hz = hx / F, hy / F, hz / F
+        hn = max(norm3(hx, hy, hz), 1e-12)
+        hx, hy, hz = hx / hn, hy / hn, hz / hn
+        d = sx * hx + sy * hy + sz * hz
+        ax, ay, az = sx - hx * d, sy - hy * d, sz - hz * d
+        if norm3(ax, ay, az) < 1e-9:
+            m = 0
+            if abs(hy) < abs(hx):
+                m = 1
+            if abs(hz) < min(abs(hx), abs(hy)):
+                m = 2
+            ex = 1.0 if m == 0 else 0.0
+            ey = 1.0 if m == 1 else 0.0
+            ez = 1.0 if m == 2 else 0.0
+            ax, ay, az = hy * ez - hz * ey, hz * ex - hx * ez, hx * ey - hy * ex
+        an = norm3(ax, ay, az)
+        ax, ay, az = ax / an, ay / an, az / an
+        for f in range(F):
+            a = agr[f]
+            b = bgr[f]
+            x0 = qrot(a[0], a[1], a[2], a[3], ax, ay, az)  # the world hinge axis
+            pa, pb, pc, pt = hip[f, leg], knee[f, leg], ankle[f, leg], target[f, leg]
+            lab = norm3(pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2])
+            lcb = norm3(pb[0] - pc[0], pb[1] - pc[1], pb[2] - pc[2])
+            full = lab + lcb
+            k0 = angle(pa[0] - pb[0], pa[1] - pb[1], pa[2] - pb[2],
+                       pc[0] - pb[0], pc[1] - pb[1], pc[2] - pb[2])
+            h0 = angle(pc[0] - pa[0], pc[1] - pa[1], pc[2] - pa[2],
+                       pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2])
+            lat = max(norm3(pt[0] - pa[0], pt[1] - pa[1], pt[2] - pa[2]), abs(lab - lcb) + 1e-6)
+            s = fraction * full  # refine.soft_reach
+            start = full - s
+            over = max(lat - start, 0.0)
+            reach = start + s * (1.0 - np.exp(-over / max(s, 1e-12))) if lat > start else lat
+            k1 = knee_angle(reach, lab, lcb)
+            wt = soft[f, leg]
+            if wt != 1.0:
+                k1 = wt * k1 + (1.0 - wt) * knee_angle(min(lat, full), lab, lcb)
+            h1 = np.arctan2(lcb * np.sin(k1), lab - lcb * np.cos(k1))
+            phi, psi = h1 - h0, k1 - k0
+            c, sn = np.cos(0.5 * phi), np.sin(0.5 * phi)
+            turn = (c, sn * x0[0], sn * x0[1], sn * x0[2])
+            c2, s2 = np.cos(0.5 * psi), np.sin(0.5 * psi)
+            bend = qmul(turn[0], turn[1], turn[2], turn[3], c2, s2 * x0[0], s2 * x0[1],
+                        s2 * x0[2])
+            r_ab = qrot(turn[0], turn[1], turn[2], turn[3],
+                        pb[0] - pa[0], pb[1] - pa[1], pb[2] - pa[2])
+            r_bc = qrot(bend[0], bend[1], bend[2], bend[3],
+                        pc[0] - pb[0], pc[1] - pb[1], pc[2] - pb[2])
+            bx = pa[0] + r_ab[0] + r_bc[0] - pa[0]
+            by = pa[1] + r_ab[1] + r_bc[1] - pa[1]
+            bz = pa[2] + r_ab[2] + r_bc[2] - pa[2]
+            tx, ty, tz = pt[0] - pa[0], pt[1] - pa[1], pt[2] - pa[2]
+            swing = angle(bx, by, bz, tx, ty, tz)
+            x1 = unit(by * tz - bz * ty, bz * tx - bx * tz, bx * ty - by * tx)
+            l0 = qrot(a[0], -a[1], -a[2], -a[3], x0[0], x0[1], x0[2])
+            l1 = qrot(b[0], -b[1], -b[2], -b[3], x0[0], x0[1], x0[2])
+            l2 = qrot(a[0], -a[1], -a[2], -a[3], x1[0], x1[1], x1[2])
+            c, sn = np.cos(0.5 * phi), np.sin(0.5 * phi)
+            r0 = (c, sn * l0[0], sn * l0[1], sn * l0[2])
+            c, sn = np.cos(0.5 * psi), np.sin(0.5 * psi)
+            r1 = (c, sn * l1[0], sn * l1[1], sn * l1[2])
+            c, sn = np.cos(0.5 * swing), np.sin(0.5 * swing)
+            r2 = (c, sn * l2[0], sn * l2[1], sn * l2[2])
+            r20 = qmul(r2[0], r2[1], r2[2], r2[3], r0[0], r0[1], r0[2], r0[3])
+            q = hip_l[f, leg]
+            o = qmul(q[0], q[1], q[2], q[3], r20[0], r20[1], r20[2], r20[3])
+            k = knee_l[f, leg]
+            p = qmul(k[0], k[1], k[2], k[3], r1[0], r1[1], r1[2], r1[3])
+            for c4 in range(4):
+                out_hip[f, leg, c4] = o[c4]
+                out_knee[f, leg, c4] = p[c4]
+
+
+def _ik_signature(t: Any) -> Any:
+    a3 = t.Array(t.float64, 3, "C", readonly=True)
+    return t.none(a3, a3, a3, a3, a3, a3, a3, t.Array(t.float64, 2, "C", readonly=True),
+                  t.float64, t.Array(t.float64, 3, "C"), t.Array(t.float64, 3, "C"))
+
+
+_IK = Kernel(_ik_kernel, _ik_signature)
+
+
+def two_bone_ik(
+    grot_parent: NDArray[np.float64],
+    hip: NDArray[np.float64],
+    knee: NDArray[np.float64],
+    ankle: NDArray[np.float64],
+    target: NDArray[np.float64],
+    hip_lrot: NDArray[np.float64],
+    knee_lrot: NDArray[np.float64],
+    softness: NDArray[np.float64] | float = 1.0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`dmg.synthesis.refine.two_bone_ik` compiled: the same arguments (``(F, ...)``
+    one leg or ``(F, L, ...)`` legs, ``softness`` a scalar, ``(F,)`` or ``(F, L)``) and
+    results, within 1e-12."""
+    one = np.asarray(hip).ndim == 2
+    arrs = [np.ascontiguousarray(np.asarray(x, np.float64)[:, None] if one else x, np.float64)
+            for x in (grot_parent, hip, knee, ankle, target, hip_lrot, knee_lrot)]
+    F, L = arrs[1].shape[:2]
+    w = np.asarray(softness, np.float64)
+    if one and w.ndim == 1:
+        w = w[:, None]
+    soft = np.ascontiguousarray(np.broadcast_to(w, (F, L)))
+    out_hip, out_knee = np.empty((F, L, 4)), np.empty((F, L, 4))
+    _IK(*arrs, soft, float(SOFT_REACH_FRACTION), out_hip, out_knee)
+    if one:
+        return out_hip[:, 0], out_knee[:, 0]
+    return out_hip, out_knee
+
+
+def clean_foot_skate(
+    skel: Skeleton,
+    roles: JointRoles,
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    contacts: NDArray[np.bool_],
+    keys: NDArray[np.int64] | list[int],
+    fps: float = 30.0,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[NDArray[np.float64],
+                                                           NDArray[np.float64]]]:
+    """:func:`dmg.synthesis.refine.clean_foot_skate` with the compiled FK and IK, and the
+    result's forward kinematics: ``(lrot (F, J, 4), root (F, 3), (grot, gpos))`` (the
+    clearance pass after it needs them). The pins, fades, drops and key weights are
+    refine's own functions; the steps between them are refine's in its order, so a change
+    there must be made here too (``tests/test_any_rig.py`` compares the two)."""
+    keys = np.asarray(keys, dtype=np.int64)
+    F = lrot.shape[0]
+    lrot = np.array(lrot, dtype=np.float64, copy=True)
+    root = np.array(root, dtype=np.float64, copy=True)
+    key_lrot, key_root = lrot[keys].copy(), root[keys].copy()
+    key_w = refine._key_weights(F, keys)
+    grot, gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
+    legs = (
+        (roles.left_upleg, roles.left_knee, roles.left_foot, roles.left_toe, 0, 1),
+        (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
+    )
+    targets = []
+    limit = PIN_SPEED * leg_length(skel.offsets, roles)
+    for _hip, _knee, ankle, toe, ca, ct in legs:
+        heel_down = refine._trim_runs(contacts[:, ca], refine._speed(gpos[:, ankle], fps), limit)
+        toe_only = refine._trim_runs(contacts[:, ct], refine._speed(gpos[:, toe], fps),
+                                     limit) & ~heel_down
+        off = refine._pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        mask = heel_down | toe_only
+        off = refine._fade(off, mask, fps)
+        if PIN_SMOOTH_S > 0:
+            smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
+                                               mode="nearest")
+            off = off + (smooth - off) * key_w[:, None]
+        off = off * refine._key_weights(F, keys[~mask[keys]])[:, None]
+        targets.append(gpos[:, ankle] + off)
+    drop = np.zeros(F)
+    for (hip, knee, ankle, *_), tgt in zip(legs, targets, strict=True):
+        reach = np.maximum(DROP_REACH * (
+            np.linalg.norm(skel.offsets[knee]) + np.linalg.norm(skel.offsets[ankle])),
+            np.linalg.norm(gpos[:, ankle] - gpos[:, hip], axis=-1))
+        d = tgt - gpos[:, hip]
+        horiz2 = d[:, 0] ** 2 + d[:, 2] ** 2
+        need = np.sqrt(np.maximum(reach**2 - horiz2, 0.0))
+        drop = np.maximum(drop, np.maximum(-d[:, 1] - need, 0.0))
+    if drop.any():
+        drop = ndimage.maximum_filter1d(drop, size=2 * RAMP_FRAMES + 1)
+        drop = ndimage.gaussian_filter1d(drop, sigma=RAMP_FRAMES / 2.0) * key_w
+        root[:, 1] -= drop
+        gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)[1]
+    hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
+    parents = skel.parents[hips]
+    ankle_g = grot[:, ankles]
+    hip_l, knee_l = two_bone_ik(grot[:, parents], gpos[:, hips], gpos[:, knees],
+                                gpos[:, ankles], np.stack(targets, axis=1), lrot[:, hips],
+                                lrot[:, knees], key_w[:, None])
+    lrot[:, hips] = hip_l
+    lrot[:, knees] = knee_l
+    knee_g = rot.mul(rot.mul(grot[:, parents], hip_l), knee_l)
+    lrot[:, ankles] = rot.inv_mul(knee_g, ankle_g)
+    lrot[keys], root[keys] = key_lrot, key_root
+    return lrot, root, rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
+
