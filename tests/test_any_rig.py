@@ -24,7 +24,7 @@ from dmg.motion.contacts import detect_contacts
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
-from dmg.synthesis import RequestError, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis import RequestError, SynthesisOptions, concatenate, refine, rig_ik, synthesize
 from dmg.synthesis import rig as rigmod
 from dmg.synthesis.keys import keyframes_at
 from dmg.synthesis.refine import clean_foot_skate
@@ -336,3 +336,55 @@ def test_swing_clearance_of_the_database_is_kept(db: Database, shared_data: Path
         stance = con[:, side] & con[:, side + 1]
         foot = cj[side : side + 2]
         assert stance.any() and np.abs(g2[stance][:, foot] - g[stance][:, foot]).max() < 0.005
+
+
+def test_compiled_leg_ik_is_refines(db: Database, shared_data: Path) -> None:
+    """The rig path's compiled foot clean-up and two-bone IK (dmg.synthesis.rig_ik) compute
+    refine's: Bandai walk and run pairs transferred onto the CMU rig's legs, cleaned with
+    their database contacts, agree with :func:`refine.clean_foot_skate` within 1e-9 (and its
+    FK is the result's); the IK alone, one leg and two, soft and exact, a straight leg (its
+    hinge from the thigh) included, within 1e-12. A change to refine's steps that is not
+    made in rig_ik fails here."""
+    cmu = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+    rig = rigmod.rig_pair(db, cmu.skeleton)
+    legs = rigmod.legs_of(cmu.skeleton, rig.roles)
+    assert legs is not None
+    cj_db = list(db.roles.contact_joints)
+    clips = [i for i, n in enumerate(db.clip_names) if "_walk_" in n or "_run_" in n][:3]
+    moved = 0.0
+    for ci in clips:
+        for start in (0, 40):
+            src = db.clip_motion(ci).slice(start, start + 31)
+            con = detect_contacts(src.global_positions(), src.fps, cj_db)
+            lrot, root = rig.from_db.transfer(src.local_rotations, src.root_positions)
+            args = (legs.skeleton, legs.roles, lrot[:, legs.joints], root, con, [0, 30], src.fps)
+            want = clean_foot_skate(*args)
+            got = rig_ik.clean_foot_skate(*args)
+            assert np.abs(got[0] - want[0]).max() < 1e-9
+            assert np.abs(got[1] - want[1]).max() < 1e-12
+            fk = rot.fk(got[0], legs.skeleton.local_positions(got[1]), legs.skeleton.parents)
+            assert all(np.array_equal(a, b) for a, b in zip(got[2], fk, strict=True))
+            moved = max(moved, float(np.abs(want[0] - lrot[:, legs.joints]).max()))
+    assert moved > 1e-3  # the clean-up did something to compare
+    sk, r = legs.skeleton, legs.roles
+    lrot, root = rig.from_db.transfer(db.clip_motion(clips[0]).local_rotations[:31],
+                                      db.clip_motion(clips[0]).root_positions[:31])
+    lrot = lrot[:, legs.joints]
+    lrot[:20, r.left_knee] = rot.identity((20,))  # a straight left leg: the fallback hinge
+    grot, gpos = rot.fk(lrot, sk.local_positions(root), sk.parents)
+    hips = np.array([r.left_upleg, r.right_upleg])
+    knees, ankles = np.array([r.left_knee, r.right_knee]), np.array([r.left_foot, r.right_foot])
+    rng = np.random.default_rng(5)
+    target = gpos[:, ankles] + rng.normal(0.0, 0.08, (31, 2, 3))
+    ik = (grot[:, sk.parents[hips]], gpos[:, hips], gpos[:, knees], gpos[:, ankles], target,
+          lrot[:, hips], lrot[:, knees])
+    for soft in (1.0, rng.uniform(0.0, 1.0, (31, 1)), rng.uniform(0.0, 1.0, (31, 2))):
+        for a, b in zip(rig_ik.two_bone_ik(*ik, soft), refine.two_bone_ik(*ik, soft), strict=True):
+            assert a.shape == b.shape and np.abs(a - b).max() < 1e-12
+    one = [x[:, 1] for x in ik]
+    for a, b in zip(rig_ik.two_bone_ik(*one, np.linspace(0, 1, 31)),
+                    refine.two_bone_ik(*one, np.linspace(0, 1, 31)), strict=True):
+        assert a.shape == b.shape and np.abs(a - b).max() < 1e-12
+    straight = [x[:20, :1] for x in ik]
+    for a, b in zip(rig_ik.two_bone_ik(*straight), refine.two_bone_ik(*straight), strict=True):
+        assert np.abs(a - b).max() < 1e-12
