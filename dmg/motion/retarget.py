@@ -450,65 +450,125 @@ def _alignment_matrices(
     return mats
 
 
+@dataclass(frozen=True, eq=False)
+class _KeyRecipe:
+    """What :func:`key_alignments` needs of a rig standing in its rest, a function of the rig
+    alone: the unhinged matrices ``base (J, 3, 3)``; the hinged joints ``hinge_joints (N,)``
+    with their hinge's name, their bone's aim in the rest frame ``aim_r (N, 3)`` (unit), the
+    canonical frame of their hinge ``frame_c (N, 3, 3)`` and whether the canonical aim and
+    hinge make one (``usable (N,)``); the twisted joints (hands, head) ``twist_joints (M,)``
+    with their twist's name and their bone's aim ``twist_aim (M, 3)``."""
+
+    base: NDArray[np.float64]
+    hinge_joints: NDArray[np.int64]
+    hinge_names: tuple[str, ...]
+    aim_r: NDArray[np.float64]
+    frame_c: NDArray[np.float64]
+    usable: NDArray[np.bool_]
+    twist_joints: NDArray[np.int64]
+    twist_names: tuple[str, ...]
+    twist_aim: NDArray[np.float64]
+
+
+_RECIPES: dict[tuple[bytes, JointMap, float], _KeyRecipe] = {}
+
+
+def _key_recipe(skeleton: Skeleton, jm: JointMap, stance: Stance) -> _KeyRecipe:
+    """The :class:`_KeyRecipe` of a rig standing in its rest, cached as :func:`_unhinged`."""
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    hit = _RECIPES.get(key)
+    if hit is not None:
+        return hit
+    p = _rest_positions(skeleton)
+    up, _, shoulders, _ = _body_dirs(p, jm)
+    hinged: list[tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                       str]] = []
+    twisted: list[tuple[int, NDArray[np.float64], str]] = []
+    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        arm = jm.arm(s)
+        for a, b in zip(arm[:-1], arm[1:], strict=True):
+            if a != jm.side("clavicle", s):
+                hinged.append((a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
+                               -sign * _Y, f"elbow_{s}"))
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
+        assert hand is not None and fore is not None
+        assert thigh is not None and shin is not None and foot is not None
+        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
+        hinged.append((hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}"))
+        twisted.append((hand, hand_aim, s))
+        hinged.append((thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}"))
+        hinged.append((shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}"))
+    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
+    twisted.append((jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head"))
+    out = _KeyRecipe(
+        base=_unhinged(skeleton, jm, stance),
+        hinge_joints=np.array([h[0] for h in hinged], np.int64),
+        hinge_names=tuple(h[4] for h in hinged),
+        aim_r=np.array([_unit(h[1]) for h in hinged]),
+        frame_c=np.array([_frame(h[2], h[3]) for h in hinged]),
+        usable=np.array([_norm(_cross3(h[2], h[3])) > 0.2 for h in hinged]),
+        twist_joints=np.array([t[0] for t in twisted], np.int64),
+        twist_names=tuple(t[2] for t in twisted),
+        twist_aim=np.array([t[1] for t in twisted]),
+    )
+    if len(_RECIPES) >= _ALIGNED_SIZE:
+        _RECIPES.pop(next(iter(_RECIPES)))
+    _RECIPES[key] = out
+    return out
+
+
+def _cross_n(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.cross(a, b)`` of ``[..., 3]`` arrays (the same products, in one array)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def key_alignments(
     skeleton: Skeleton, jm: JointMap, stance: Stance, lrot: NDArray[np.floating]
 ) -> NDArray[np.float64]:
     """``(K, J, 4)``: :func:`canonical_alignment` of a rig standing in its rest (``stance``
     without a reference pose, :func:`stance_from_rest`) for each of the stances
     :func:`key_stances` measures on the poses ``lrot (K, J, 4)``, within rounding, batched
-    over the keys: only the joints the hinges and twists turn (upper arms, forearms, hands,
-    thighs, shins, head) differ from the rest's alignment, each by one frame built from its
-    hinge (where the pose bends it) and the hand's or head's twist."""
+    over the keys and joints: only the joints the hinges and twists turn (upper arms,
+    forearms, hands, thighs, shins, head) differ from the rest's alignment, each by one
+    frame built from its hinge (where the pose bends it) and the hand's or head's twist
+    (what the rig alone fixes, :class:`_KeyRecipe`, is worked out once per rig)."""
     q = np.asarray(lrot, np.float64)
     K = q.shape[0]
     stances = key_stances(stance, jm, q, skeleton)
     if stance.reference is not None:  # not a rig standing in its rest: one at a time
         return np.stack([canonical_alignment(skeleton, jm, st) for st in stances])
-    base = _unhinged(skeleton, jm, stance)
-    p = _rest_positions(skeleton)
-    up, _, shoulders, _ = _body_dirs(p, jm)
-    mats = np.broadcast_to(base, (K, *base.shape)).copy()
-
-    def hinged(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
-               hinge_c: NDArray[np.float64], name: str) -> None:
-        # Where the key bends the joint: the frame of its hinge (the first candidate of
-        # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
-        h = np.array([st.hinges.get(name, np.zeros(3)) for st in stances])
-        x = _unit(aim_r)
-        c = np.cross(x, h)
-        cn = np.linalg.norm(c, axis=-1)
-        ok = (cn > 0.2) & (_norm(_cross3(aim_c, hinge_c)) > 0.2)
-        if not ok.any():
-            return
-        z = c[ok] / cn[ok, None]
-        frame_r = np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=-1)
-        mats[ok, j] = _frame(aim_c, hinge_c) @ np.swapaxes(frame_r, -1, -2)
-
-    def twisted(j: int, aim: NDArray[np.float64], name: str) -> None:
-        tw = np.array([st.hand_twist_rad.get(name, np.nan) for st in stances])
-        ok = np.isfinite(tw)
-        if ok.any():
-            turn = rot.to_matrix(rot.from_axis_angle(np.broadcast_to(aim, (int(ok.sum()), 3)),
-                                                     tw[ok]))
-            mats[ok, j] = mats[ok, j] @ turn
-
-    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
-        arm = jm.arm(s)
-        for a, b in zip(arm[:-1], arm[1:], strict=True):
-            if a != jm.side("clavicle", s):
-                hinged(a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
-                       -sign * _Y, f"elbow_{s}")
-        hand, fore = jm.side("hand", s), jm.side("forearm", s)
-        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
-        assert hand is not None and fore is not None
-        assert thigh is not None and shin is not None and foot is not None
-        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
-        hinged(hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}")
-        twisted(hand, hand_aim, s)
-        hinged(thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}")
-        hinged(shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}")
-    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
-    twisted(jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head")
+    rec = _key_recipe(skeleton, jm, stance)
+    mats = np.broadcast_to(rec.base, (K, *rec.base.shape)).copy()
+    # Where a key bends a joint: the frame of its hinge (the first candidate of
+    # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
+    zero = np.zeros(3)
+    h = np.array([[st.hinges.get(n, zero) for n in rec.hinge_names] for st in stances])
+    x = np.broadcast_to(rec.aim_r, h.shape)
+    c = _cross_n(x, h)
+    cn = np.sqrt(np.sum(c * c, axis=-1))
+    ok = (cn > 0.2) & rec.usable
+    if ok.any():
+        z = c[ok] / cn[ok][:, None]
+        frame_r = np.stack([x[ok], _cross_n(z, x[ok]), z], axis=-1)
+        sub = mats[:, rec.hinge_joints]
+        sub[ok] = np.broadcast_to(rec.frame_c, (*ok.shape, 3, 3))[ok] @ np.swapaxes(
+            frame_r, -1, -2)
+        mats[:, rec.hinge_joints] = sub
+    tw = np.array([[st.hand_twist_rad.get(n, np.nan) for n in rec.twist_names]
+                   for st in stances])
+    ok = np.isfinite(tw)
+    if ok.any():
+        aim = np.broadcast_to(rec.twist_aim, (*tw.shape, 3))[ok]
+        sub = mats[:, rec.twist_joints]
+        sub[ok] = sub[ok] @ rot.to_matrix(rot.from_axis_angle(aim, tw[ok]))
+        mats[:, rec.twist_joints] = sub
     return rot.from_matrix(mats)
 
 
