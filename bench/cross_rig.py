@@ -16,7 +16,7 @@ transfer and of resampling, and a picture.
    (:func:`dmg.synthesis.rig.synthesize_on_rig` around already synthesized database-rig
    segments: keys on both rigs, transfer, keys' residual, foot IK, resampling and the
    diagnostics on the rig; best of 3) against the database-rig synthesis of the same pairs
-   (their ``ms``; target <= 15% of the pair's latency); and resampling a 2-s pair (61 frames
+   (their ``ms``, best of 3; target <= 15% of the pair's latency); and resampling a 2-s pair (61 frames
    at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
 3. ``--png X.png``: the first 2 s of a walk (02_01) and of a terrain walk (03_01) on the CMU
    rig over ground truth and interpolation, stick figures over time
@@ -137,8 +137,13 @@ def cost(db: Database, data: Path, gap: float) -> None:
         keys = keyframes_at(m, list(range(0, m.num_frames, round(gap * m.fps))))
         opts = SynthesisOptions(fps=m.fps)
         req, db_keys = rigmod.prepare(db, keys, opts, m.skeleton)
+        # Both sides best of 3 (the machine is shared: a single run of either would carry
+        # whatever else ran at that moment).
         segs = list(synthesize(db, db_keys, replace(opts, fps=None), skeleton=db.skeleton))
         core = sum(s.diagnostics.ms for s in segs)
+        for _ in range(2):
+            again = synthesize(db, db_keys, replace(opts, fps=None), skeleton=db.skeleton)
+            core = min(core, sum(s.diagnostics.ms for s in again))
         best = np.inf
         for _ in range(3):  # everything the rig adds: prepare, transfer, IK, resample, diagnostics
             t = time.perf_counter()

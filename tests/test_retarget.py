@@ -257,3 +257,60 @@ def test_key_alignments_are_each_keys_alignment(shared_data: Path, rig: str) -> 
     got = key_alignments(m.skeleton, jm, st, lrot)
     assert np.allclose(got, want, atol=1e-9)
     assert not np.allclose(got[0], got[5], atol=1e-3)  # the keys' hinges do differ
+
+
+def _numpy_transfer_rotations(rt: Retargeter, lrot: np.ndarray, fill: np.ndarray,
+                              c_tgt: np.ndarray, c_src: np.ndarray) -> np.ndarray:
+    """The transfer's rotations as the numpy code the compiled pass replaced computed them."""
+    F, tgt = lrot.shape[0], rt.target
+    grot_s = rot.fk(lrot, rt.source.offsets, rt.source.parents)[0]
+    srcs = np.asarray(rt._sources)
+    at = {int(a): k for k, a in enumerate(srcs)}
+    mapped = np.array(sorted(rt._recipe))
+    a_idx = np.array([at[rt._recipe[j][0]] for j in mapped])
+    b_idx = np.array([at[rt._recipe[j][1]] for j in mapped])
+    w = np.array([rt._recipe[j][2] for j in mapped])
+    d_src = rot.mul_inv(grot_s[:, srcs], c_src[:, srcs])
+    d = d_src[:, a_idx]
+    shared = w > 0.0
+    if shared.any():
+        d[:, shared] = rot.slerp(d_src[:, a_idx[shared]], d_src[:, b_idx[shared]],
+                                 np.broadcast_to(w[shared], (F, int(shared.sum()))))
+    grot = np.empty((F, tgt.num_joints, 4))
+    grot[:, mapped] = rot.mul(d, c_tgt[:, mapped])
+    for j in rt._bridges:
+        p = int(tgt.parents[j])
+        grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
+    out = np.array(fill, copy=True)
+    par = tgt.parents[mapped]
+    child = mapped[par >= 0]
+    out[:, child] = rot.inv_mul(grot[:, tgt.parents[child]], grot[:, child])
+    out[:, mapped[par < 0]] = grot[:, mapped[par < 0]]
+    return rot.normalize(out)
+
+
+@pytest.mark.parametrize("rig", ["cmu", "ue_root", "twist", "short_spine", "extra_spine"])
+def test_compiled_transfer_is_the_numpy_transfer(db: Database, shared_data: Path,
+                                                 rig: str) -> None:
+    """The compiled transfer pass gives the numpy formulation's rotations bit for bit (or
+    within 1e-15 where a shared chain's slerp calls another library's sin and arccos), both
+    ways between a zoo rig and the Bandai rig, with per-frame alignments and fills."""
+    m, _ = rigzoo.zoo(shared_data, rig)
+    rng = np.random.default_rng(7)
+    for rt, src in ((Retargeter(m.skeleton, db.skeleton), m),
+                    (Retargeter(db.skeleton, m.skeleton), db.clip_motion(0))):
+        lrot = np.asarray(src.local_rotations[:31], np.float64)
+        F, nt = lrot.shape[0], rt.target.num_joints
+        fill = rot.normalize(rng.normal(size=(F, nt, 4)))
+        c_tgt = rot.normalize(rt.target_alignment + rng.normal(0, 0.05, (F, nt, 4)))
+        c_src = rot.normalize(rt._c_src + rng.normal(0, 0.05, (F, *rt._c_src.shape)))
+        got, _ = rt.transfer(lrot, np.zeros((F, 3)), fill, c_tgt, c_src)
+        want = _numpy_transfer_rotations(rt, lrot, fill, c_tgt, c_src)
+        assert np.abs(got - want).max() < 1e-15
+        got, _ = rt.transfer(lrot, np.zeros((F, 3)))  # the defaults: rest fill, own alignments
+        want = _numpy_transfer_rotations(rt, lrot, rot.identity((F, nt)),
+                                         np.broadcast_to(rt.target_alignment, (F, nt, 4)),
+                                         np.broadcast_to(rt._c_src, (F, *rt._c_src.shape)))
+        assert np.abs(got - want).max() < 1e-15
+    with pytest.raises(ValueError, match="target_alignment has 2 frames"):
+        rt.transfer(lrot, np.zeros((F, 3)), None, c_tgt[:2])

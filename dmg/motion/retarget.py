@@ -38,11 +38,13 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import SIDES, JointMap, find_joint_map
 from dmg.motion.skeleton import Skeleton
 
@@ -587,6 +589,103 @@ def _chain_recipe(
     return out
 
 
+def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any, w: Any,
+                     mapped: Any, bridges: Any, parents: Any, c_tgt: Any, fill: Any,
+                     out: Any) -> None:
+    """The rotation part of :meth:`Retargeter.transfer` per frame ``f`` of ``grot_s (F, Js,
+    4)`` (the source's global rotations): deltas ``grot_s[srcs] * inv(c_src[srcs])``, per mapped
+    joint its first source's delta or the slerp of both at weight ``w``, times ``c_tgt``;
+    bridges from their parents and ``fill``; local rotations into ``out (F, Jt, 4)``
+    (``fill`` elsewhere), normalized. ``c_src``, ``c_tgt``, ``fill`` have 1 or F frames. The
+    operations are :mod:`dmg.motion.rotations`' in their order."""
+    F, S, J = grot_s.shape[0], srcs.shape[0], out.shape[1]
+    d = np.empty((S, 4))
+    g = np.empty((J, 4))
+    for f in range(F):
+        fs = f if c_src.shape[0] > 1 else 0
+        ft = f if c_tgt.shape[0] > 1 else 0
+        ff = f if fill.shape[0] > 1 else 0
+        for k in range(S):
+            aw, ax, ay, az = (grot_s[f, srcs[k], 0], grot_s[f, srcs[k], 1],
+                              grot_s[f, srcs[k], 2], grot_s[f, srcs[k], 3])
+            i = srcs[k]
+            bw, bx, by, bz = (c_src[fs, i, 0], -c_src[fs, i, 1], -c_src[fs, i, 2],
+                              -c_src[fs, i, 3])
+            d[k, 0] = aw * bw - ax * bx - ay * by - az * bz
+            d[k, 1] = aw * bx + ax * bw + ay * bz - az * by
+            d[k, 2] = aw * by - ax * bz + ay * bw + az * bx
+            d[k, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for m in range(mapped.shape[0]):
+            j = mapped[m]
+            a, b = a_idx[m], b_idx[m]
+            aw, ax, ay, az = d[a, 0], d[a, 1], d[a, 2], d[a, 3]
+            if w[m] > 0.0:  # rot.slerp(d[a], d[b], w[m])
+                t = w[m]
+                qw, qx, qy, qz = d[b, 0], d[b, 1], d[b, 2], d[b, 3]
+                dot = aw * qw + ax * qx + ay * qy + az * qz
+                if dot < 0.0:
+                    qw, qx, qy, qz = -qw, -qx, -qy, -qz
+                dot = abs(dot)
+                theta = np.arccos(min(max(dot, -1.0), 1.0))
+                st = np.sin(theta)
+                if st < 1e-6:
+                    wa, wb = 1.0 - t, t
+                else:
+                    wa, wb = np.sin((1.0 - t) * theta) / st, np.sin(t * theta) / st
+                rw, rx, ry, rz = (wa * aw + wb * qw, wa * ax + wb * qx, wa * ay + wb * qy,
+                                  wa * az + wb * qz)
+                n = max(np.sqrt(rw * rw + rx * rx + ry * ry + rz * rz), 1e-12)
+                aw, ax, ay, az = rw / n, rx / n, ry / n, rz / n
+            bw, bx, by, bz = c_tgt[ft, j, 0], c_tgt[ft, j, 1], c_tgt[ft, j, 2], c_tgt[ft, j, 3]
+            g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
+            g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
+            g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
+            g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for i in range(bridges.shape[0]):
+            j = bridges[i]
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    g[j, c] = fill[ff, j, c]
+            else:
+                aw, ax, ay, az = g[p, 0], g[p, 1], g[p, 2], g[p, 3]
+                bw, bx, by, bz = fill[ff, j, 0], fill[ff, j, 1], fill[ff, j, 2], fill[ff, j, 3]
+                g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
+                g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
+                g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
+                g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for j in range(J):
+            for c in range(4):
+                out[f, j, c] = fill[ff, j, c]
+        for m in range(mapped.shape[0]):
+            j = mapped[m]
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    out[f, j, c] = g[j, c]
+            else:
+                aw, ax, ay, az = g[p, 0], -g[p, 1], -g[p, 2], -g[p, 3]
+                bw, bx, by, bz = g[j, 0], g[j, 1], g[j, 2], g[j, 3]
+                out[f, j, 0] = aw * bw - ax * bx - ay * by - az * bz
+                out[f, j, 1] = aw * bx + ax * bw + ay * bz - az * by
+                out[f, j, 2] = aw * by - ax * bz + ay * bw + az * bx
+                out[f, j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for j in range(J):
+            q0, q1, q2, q3 = out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3]
+            n = max(np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), 1e-12)
+            out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3] = q0 / n, q1 / n, q2 / n, q3 / n
+
+
+def _transfer_signature(t: Any) -> Any:
+    f3 = t.Array(t.float64, 3, "C", readonly=True)
+    i1 = t.Array(t.int64, 1, "C", readonly=True)
+    return t.none(f3, f3, i1, i1, i1, t.Array(t.float64, 1, "C", readonly=True), i1, i1, i1,
+                  f3, f3, t.Array(t.float64, 3, "C"))
+
+
+_TRANSFER = Kernel(_transfer_kernel, _transfer_signature)
+
+
 class Retargeter:
     """Transfers motion from ``source`` to ``target`` (any humanoid topologies).
 
@@ -650,6 +749,19 @@ class Retargeter:
                 p = int(target.parents[p])
         self._bridges = sorted(needed)
         self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
+        # The transfer's index arrays (:func:`_transfer_kernel`): sources, per mapped joint
+        # its two sources (positions in ``sources``) and the weight of the second, the
+        # mapped joints, the bridges, the target's parents.
+        at = {int(a): k for k, a in enumerate(self._sources)}
+        mapped = sorted(recipe)
+        self._plan = (
+            np.array(self._sources, np.int64),
+            np.array([at[recipe[j][0]] for j in mapped], np.int64),
+            np.array([at[recipe[j][1]] for j in mapped], np.int64),
+            np.array([recipe[j][2] for j in mapped], np.float64),
+            np.array(mapped, np.int64), np.array(self._bridges, np.int64),
+            np.asarray(target.parents, np.int64),
+        )
         # The target's motion root must carry the pelvis (be it or above it).
         if target.root != tm.pelvis and target.root not in _ancestors_of(target, tm.pelvis):
             raise ValueError(
@@ -704,44 +816,24 @@ class Retargeter:
         # One compiled FK (the bits of rot.fk): the global rotations of every source joint
         # and the source pelvis's position.
         grot_s, gpos_s = rot.fk_compiled(lrot_s, src.local_positions(root_s), src.parents)
-        # Every mapped target joint's global rotation at once: its source delta (slerped
-        # along shared chains) times its alignment.
-        srcs = np.asarray(self._sources)
-        deltas = np.empty((F, tgt.num_joints, 4))
-        c_src = (self._c_src[srcs] if source_alignment is None
-                 else np.asarray(source_alignment, np.float64)[:, srcs])
-        d_src = rot.mul_inv(grot_s[:, srcs], c_src)
-        at = {int(a): k for k, a in enumerate(srcs)}
-        mapped = np.array(sorted(self._recipe))
-        a_idx = np.array([at[self._recipe[j][0]] for j in mapped])
-        b_idx = np.array([at[self._recipe[j][1]] for j in mapped])
-        w = np.array([self._recipe[j][2] for j in mapped])
-        d = d_src[:, a_idx]
-        shared = w > 0.0
-        if shared.any():
-            d[:, shared] = rot.slerp(d_src[:, a_idx[shared]], d_src[:, b_idx[shared]],
-                                     np.broadcast_to(w[shared], (F, int(shared.sum()))))
-        deltas[:, mapped] = d
-        if fill_lrot is None:
-            fill = rot.identity((F, tgt.num_joints))
-        else:
-            fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
-        grot = np.empty((F, tgt.num_joints, 4))
-        c_tgt = (self._c_tgt[mapped] if target_alignment is None
-                 else np.asarray(target_alignment, np.float64)[:, mapped])
-        grot[:, mapped] = rot.mul(deltas[:, mapped], c_tgt)
-        # Joints without a role hang from their parents with their fill rotation: parents
-        # first (topological order), one joint at a time (they are few).
-        for j in self._bridges:
-            p = int(tgt.parents[j])
-            grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
-        out = np.array(fill, dtype=np.float64, copy=True)
-        par = tgt.parents[mapped]
-        child = mapped[par >= 0]
-        out[:, child] = rot.inv_mul(grot[:, tgt.parents[child]], grot[:, child])
-        top = mapped[par < 0]
-        out[:, top] = grot[:, top]
-        out = rot.normalize(out)
+        # Every mapped target joint's global rotation: its source delta (slerped along shared
+        # chains) times its alignment; the joints without a role between them hang from
+        # their parents with their fill; local rotations, normalized. One compiled pass
+        # (numpy's per-call overhead was most of a pair's transfer).
+        nt = tgt.num_joints
+        c_src = (self._c_src[None] if source_alignment is None
+                 else np.asarray(source_alignment, np.float64))
+        c_tgt = (self._c_tgt[None] if target_alignment is None
+                 else np.asarray(target_alignment, np.float64))
+        fill = (rot.identity((1, nt)) if fill_lrot is None
+                else np.asarray(fill_lrot, np.float64).reshape(-1, nt, 4))
+        for name, arr in (("source_alignment", c_src), ("target_alignment", c_tgt),
+                          ("fill_lrot", fill)):
+            if arr.shape[0] not in (1, F):
+                raise ValueError(f"{name} has {arr.shape[0]} frames, the motion {F}")
+        out = np.empty((F, nt, 4))
+        _TRANSFER(grot_s, np.ascontiguousarray(c_src), *self._plan,
+                  np.ascontiguousarray(c_tgt), np.ascontiguousarray(fill), out)
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
         want = self.root_scale * gpos_s[:, self.source_map.pelvis]
