@@ -88,3 +88,23 @@ def test_keys_file_fps_round_trip() -> None:
     with pytest.raises(RequestError) as e:
         keyframes_from_json({**doc, "options": {"fps": "fast"}})
     assert e.value.field == "options.fps"
+
+
+def test_compiled_catmull_rom_is_the_numpy_formula() -> None:
+    """The compiled Catmull-Rom gives the numpy formulation's samples bit for bit (the
+    padded end neighbours included), for 2 to 31 frames and positions at and near the ends."""
+    from dmg.motion.resample import _catmull_rom
+
+    rng = np.random.default_rng(0)
+    for F in (2, 3, 5, 31):
+        x = rng.normal(size=(F, 7, 4))
+        pos = np.concatenate([np.linspace(0, F - 1, 4 * (F - 1) + 1), [F - 1 - 1e-9, 0.3, F - 1.5]])
+        lo = np.floor(pos).astype(np.int64)
+        w = pos - lo
+        pad = np.concatenate([2.0 * x[:1] - x[1:2], x, 2.0 * x[-1:] - x[-2:-1]])
+        p0, p1 = pad[lo], pad[lo + 1]
+        p2, p3 = pad[np.minimum(lo + 2, F)], pad[np.minimum(lo + 3, F + 1)]
+        t = w[:, None, None]
+        want = 0.5 * (2.0 * p1 + (p2 - p0) * t + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t**2
+                      + (3.0 * (p1 - p2) + p3 - p0) * t**3)
+        assert np.array_equal(_catmull_rom(x, lo, w), want)

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion.jit import Kernel
 from dmg.motion.skeleton import Motion
 
 MIN_FPS = 1.0
@@ -56,21 +58,49 @@ def sample_positions(
 METHODS = ("cubic", "linear")
 
 
+def _catmull_rom_kernel(x: Any, lo: Any, w: Any, w2: Any, w3: Any, out: Any) -> None:
+    """:func:`_catmull_rom` on ``x (F, C)`` (F >= 2) into ``out (N, C)``, its products in
+    its order; ``w2``, ``w3`` are numpy's ``w**2``, ``w**3`` (the same bits)."""
+    F, C = x.shape[0], x.shape[1]
+    for n in range(lo.shape[0]):
+        i = lo[n]
+        t, t2, t3 = w[n], w2[n], w3[n]
+        for c in range(C):
+            p1 = x[i, c]
+            p0 = x[i - 1, c] if i >= 1 else 2.0 * x[0, c] - x[1, c]
+            # The padded track's indices clipped as in _catmull_rom's numpy form:
+            # p2 = pad[min(lo + 2, F)], p3 = pad[min(lo + 3, F + 1)].
+            p2 = x[min(i + 1, F - 1), c]
+            p3 = x[i + 2, c] if i + 2 <= F - 1 else 2.0 * x[F - 1, c] - x[F - 2, c]
+            out[n, c] = 0.5 * (2.0 * p1 + (p2 - p0) * t
+                               + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t2
+                               + (3.0 * (p1 - p2) + p3 - p0) * t3)
+
+
+def _catmull_rom_signature(t: Any) -> Any:
+    f1 = t.Array(t.float64, 1, "C", readonly=True)
+    return t.none(t.Array(t.float64, 2, "C", readonly=True), t.Array(t.int64, 1, "C",
+                  readonly=True), f1, f1, f1, t.Array(t.float64, 2, "C"))
+
+
+_CATMULL_ROM = Kernel(_catmull_rom_kernel, _catmull_rom_signature)
+
+
 def _catmull_rom(x: NDArray[np.float64], lo: NDArray[np.int64], w: NDArray[np.float64]
                  ) -> NDArray[np.float64]:
     """Catmull-Rom samples of ``x (F, ...)`` between frames ``lo`` and ``lo + 1`` at ``w``.
     The outer neighbours of the end frames are extrapolated linearly, so the velocity at an
     end is that of its last step (repeating the end frame would halve it: a kink at every
-    key where pairs meet)."""
+    key where pairs meet). A compiled loop (:data:`_CATMULL_ROM`): a pair's frames are a
+    few thousand channels, where numpy's per-call overhead was most of the cost."""
     F = x.shape[0]
     if F < 2:
         return np.broadcast_to(x[lo], (len(lo), *x.shape[1:])).copy()
-    pad = np.concatenate([2.0 * x[:1] - x[1:2], x, 2.0 * x[-1:] - x[-2:-1]])
-    p0, p1 = pad[lo], pad[lo + 1]
-    p2, p3 = pad[np.minimum(lo + 2, F)], pad[np.minimum(lo + 3, F + 1)]
-    t = w.reshape((-1,) + (1,) * (x.ndim - 1))
-    return 0.5 * (2.0 * p1 + (p2 - p0) * t + (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3) * t**2
-                  + (3.0 * (p1 - p2) + p3 - p0) * t**3)
+    flat = np.ascontiguousarray(x, np.float64).reshape(F, -1)
+    out = np.empty((len(lo), flat.shape[1]))
+    w = np.ascontiguousarray(w, np.float64)
+    _CATMULL_ROM(flat, np.ascontiguousarray(lo, np.int64), w, w**2, w**3, out)
+    return out.reshape(len(lo), *x.shape[1:])
 
 
 def resample_arrays(
