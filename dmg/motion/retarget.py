@@ -748,6 +748,7 @@ class Retargeter:
                 needed.add(p)
                 p = int(target.parents[p])
         self._bridges = sorted(needed)
+        self._joint_sources: NDArray[np.int64] | None = None
         self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
         # The transfer's index arrays (:func:`_transfer_kernel`): sources, per mapped joint
         # its two sources (positions in ``sources``) and the weight of the second, the
@@ -780,14 +781,17 @@ class Retargeter:
         """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
         (the first of two shared ones), for a joint without a role its nearest ancestor's
         (a twist bone or finger moves with its limb), the source pelvis above them all."""
-        out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
-        for j in range(self.target.num_joints):
-            r = self._recipe.get(j)
-            if r is not None:
-                out[j] = r[0]
-            elif self.target.parents[j] >= 0:
-                out[j] = out[int(self.target.parents[j])]
-        return out
+        if self._joint_sources is None:  # a function of the two rigs: once (per pair's snaps)
+            out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
+            for j in range(self.target.num_joints):
+                r = self._recipe.get(j)
+                if r is not None:
+                    out[j] = r[0]
+                elif self.target.parents[j] >= 0:
+                    out[j] = out[int(self.target.parents[j])]
+            out.setflags(write=False)
+            self._joint_sources = out
+        return self._joint_sources
 
     @property
     def unmapped_target_joints(self) -> tuple[int, ...]:

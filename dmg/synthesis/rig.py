@@ -107,6 +107,7 @@ class RigPair:
     rest_stance: Stance
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
     db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
+    legs: Legs | None = None  # the keys' rig cut to its legs
 
     def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
         """``(K, J, 4)``: the keys' rig's alignment for each key pose of ``lrot (K, J, 4)``,
@@ -155,6 +156,7 @@ def rig_pair(
         rest_stance=key_st,
         floor_m=_rest_floor(skeleton, jm.joint_roles()),
         db_legs=legs_of(db.skeleton, db_map.joint_roles()),
+        legs=legs_of(skeleton, jm.joint_roles()),
     )
     if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -554,7 +556,7 @@ def prepare(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
         key_frames=np.round((times - times[0]) * fps).astype(np.int64),
         contact=tuple(roles.contact_joints), leg_m=leg_length(skel.offsets, roles),
-        db_keys=tuple(db_keys), legs=legs_of(skel, roles),
+        db_keys=tuple(db_keys), legs=legs_of(skel, roles) if rig is None else rig.legs,
     )
     return req, db_keys
 
