@@ -34,8 +34,8 @@ from numpy.typing import NDArray
 from dmg.index import Database
 from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
+from dmg.motion import resample, retarget, snaps
 from dmg.motion import rotations as rot
-from dmg.motion import snaps
 from dmg.motion.contacts import HEIGHT_OFF, detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
@@ -49,6 +49,7 @@ from dmg.motion.retarget import (
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis import rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.refine import fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
@@ -734,6 +735,15 @@ def _snaps_on_rig(
     return snaps.Snaps(frames=at[keep], joints=found.joints[keep], ratios=found.ratios[keep])
 
 
+def warm() -> None:
+    """Compile (or load from numba's on-disk cache) the rig path's kernels in this process:
+    the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
+    start (in a thread); otherwise the first request on a foreign rig or at another rate pays
+    it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
+    for kernel in (rot._FK, rig_ik._IK, retarget._TRANSFER, resample._CATMULL_ROM):
+        kernel.compiled()
+
+
 __all__ = [
     "RigPair",
     "RigRequest",
@@ -744,4 +754,5 @@ __all__ = [
     "needs_rig",
     "rig_pair",
     "synthesize_on_rig",
+    "warm",
 ]
