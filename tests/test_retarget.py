@@ -314,3 +314,16 @@ def test_compiled_transfer_is_the_numpy_transfer(db: Database, shared_data: Path
         assert np.abs(got - want).max() < 1e-15
     with pytest.raises(ValueError, match="target_alignment has 2 frames"):
         rt.transfer(lrot, np.zeros((F, 3)), None, c_tgt[:2])
+
+
+def test_slerp_track_is_slerp() -> None:
+    """The compiled pose-to-pose slerp the rig path uses is :func:`rot.slerp` within 1e-15,
+    opposite hemispheres and (nearly) equal quaternions included; bad shapes are refused."""
+    rng = np.random.default_rng(11)
+    a = rot.normalize(rng.normal(size=(9, 4)))
+    b = rot.normalize(rng.normal(size=(9, 4)))
+    b[3], b[4], b[5] = a[3], -a[4], rot.normalize(a[5] + 1e-9)
+    t = np.linspace(0.0, 1.0, 31) ** 1.3
+    assert np.abs(rot.slerp_track(a, b, t) - rot.slerp(a[None], b[None], t[:, None])).max() < 1e-15
+    with pytest.raises(ValueError, match="shape"):
+        rot.slerp_track(a, b[:3], t)

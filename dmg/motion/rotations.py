@@ -471,3 +471,51 @@ def fk_compiled(
     gpos = np.empty((*flat, 3))
     _FK(lr, lp, par, grot, gpos)
     return grot.reshape(*shape, 4), gpos.reshape(*shape, 3)
+
+
+def _slerp_track_kernel(a: Any, b: Any, t: Any, out: Any) -> None:
+    """:func:`slerp` of ``a``, ``b (J, 4)`` at every ``t (F,)`` into ``out (F, J, 4)``, its
+    operations in its order."""
+    for j in range(a.shape[0]):
+        aw, ax, ay, az = a[j, 0], a[j, 1], a[j, 2], a[j, 3]
+        bw, bx, by, bz = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
+        dot = aw * bw + ax * bx + ay * by + az * bz
+        if dot < 0.0:
+            bw, bx, by, bz = -bw, -bx, -by, -bz
+        dot = abs(dot)
+        theta = np.arccos(min(max(dot, -1.0), 1.0))
+        st = np.sin(theta)
+        small = st < 1e-6
+        for f in range(t.shape[0]):
+            s = t[f]
+            if small:
+                wa, wb = 1.0 - s, s
+            else:
+                wa, wb = np.sin((1.0 - s) * theta) / st, np.sin(s * theta) / st
+            qw, qx = wa * aw + wb * bw, wa * ax + wb * bx
+            qy, qz = wa * ay + wb * by, wa * az + wb * bz
+            n = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+            out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3] = qw / n, qx / n, qy / n, qz / n
+
+
+def _slerp_track_signature(t: Any) -> Any:
+    q = t.Array(t.float64, 2, "C", readonly=True)
+    return t.none(q, q, t.Array(t.float64, 1, "C", readonly=True), t.Array(t.float64, 3, "C"))
+
+
+_SLERP_TRACK = Kernel(_slerp_track_kernel, _slerp_track_signature)
+
+
+def slerp_track(a: ArrayLike, b: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+    """``(F, J, 4)``: ``slerp(a[None], b[None], t[:, None])`` of ``a``, ``b (J, 4)`` at the
+    weights ``t (F,)`` (a track from one pose to another), by a compiled loop (the
+    transcendental functions from another library than numpy's: within 1e-15)."""
+    qa = np.ascontiguousarray(a, np.float64)
+    qb = np.ascontiguousarray(b, np.float64)
+    _check_last(qa, 4, "quaternions")
+    if qa.ndim != 2 or qb.shape != qa.shape:
+        raise ValueError(f"a and b must both have shape (J, 4), got {qa.shape} and {qb.shape}")
+    w = np.ascontiguousarray(t, np.float64).reshape(-1)
+    out = np.empty((w.size, qa.shape[0], 4))
+    _SLERP_TRACK(qa, qb, w, out)
+    return out

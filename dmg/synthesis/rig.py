@@ -380,7 +380,7 @@ def _exact_keys(
     s = smoothstep(np.linspace(0.0, 1.0, n + 1))
     off_a = rot.mul_inv(ka.lrot, lrot[0])
     off_b = rot.mul_inv(kb.lrot, lrot[-1])
-    off = rot.slerp(off_a[None], off_b[None], s[:, None])
+    off = rot.slerp_track(off_a, off_b, s)
     lrot = rot.mul(off, lrot)
     root = root + (1.0 - s)[:, None] * (ka.root - root[0]) + s[:, None] * (kb.root - root[-1])
     lrot[0], root[0] = ka.lrot, ka.root
@@ -587,12 +587,12 @@ def pair_on_rig(
         free = list(rig.from_db.unmapped_target_joints)
         if free:
             s = np.linspace(0.0, 1.0, n_db + 1)
-            fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
+            fill[:, free] = rot.slerp_track(ka.lrot[free], kb.lrot[free], s)
         # The keys' rig's alignment goes from key a's to key b's (hinges and hand twists
         # measured on each key alone), so each key comes back as it went.
         s = smoothstep(np.linspace(0.0, 1.0, n_db + 1))
         assert ka.align is not None and kb.align is not None
-        align = rot.slerp(ka.align[None], kb.align[None], s[:, None])
+        align = rot.slerp_track(ka.align, kb.align, s)
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill, align)
         root = _on_ground(root, ka, kb, s, req.db_fps)
         lrot, root = _exact_keys(lrot, root, ka, kb)
@@ -740,7 +740,8 @@ def warm() -> None:
     the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
     start (in a thread); otherwise the first request on a foreign rig or at another rate pays
     it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
-    for kernel in (rot._FK, rig_ik._IK, retarget._TRANSFER, resample._CATMULL_ROM):
+    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, retarget._TRANSFER,
+                   resample._CATMULL_ROM):
         kernel.compiled()
 
 
