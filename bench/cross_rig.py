@@ -16,8 +16,8 @@ transfer and of resampling, and a picture.
    (:func:`dmg.synthesis.rig.synthesize_on_rig` around already synthesized database-rig
    segments: keys on both rigs, transfer, keys' residual, foot IK, resampling and the
    diagnostics on the rig; best of 3) against the database-rig synthesis of the same pairs
-   (their ``ms``, best of 3; target <= 15% of the pair's latency); and resampling a 2-s pair (61 frames
-   at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
+   (their ``ms``, best of 3; target <= 15% of the pair's latency); and resampling a 2-s
+   pair (61 frames at 30 fps, 31 joints) to 120 fps (target <= 5 ms), cubic and linear.
 3. ``--png X.png``: the first 2 s of a walk (02_01) and of a terrain walk (03_01) on the CMU
    rig over ground truth and interpolation, stick figures over time
    (:func:`dmg.evaluation.preview.render_comparison`), written to ``X_02_02_01.png`` and
