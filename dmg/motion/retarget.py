@@ -33,17 +33,18 @@ the alignment; :meth:`Retargeter.transfer` is the cheap per-call part.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dmg.motion import rotations as rot
+from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import SIDES, JointMap, find_joint_map
 from dmg.motion.skeleton import Skeleton
 
@@ -451,65 +452,125 @@ def _alignment_matrices(
     return mats
 
 
+@dataclass(frozen=True, eq=False)
+class _KeyRecipe:
+    """What :func:`key_alignments` needs of a rig standing in its rest, a function of the rig
+    alone: the unhinged matrices ``base (J, 3, 3)``; the hinged joints ``hinge_joints (N,)``
+    with their hinge's name, their bone's aim in the rest frame ``aim_r (N, 3)`` (unit), the
+    canonical frame of their hinge ``frame_c (N, 3, 3)`` and whether the canonical aim and
+    hinge make one (``usable (N,)``); the twisted joints (hands, head) ``twist_joints (M,)``
+    with their twist's name and their bone's aim ``twist_aim (M, 3)``."""
+
+    base: NDArray[np.float64]
+    hinge_joints: NDArray[np.int64]
+    hinge_names: tuple[str, ...]
+    aim_r: NDArray[np.float64]
+    frame_c: NDArray[np.float64]
+    usable: NDArray[np.bool_]
+    twist_joints: NDArray[np.int64]
+    twist_names: tuple[str, ...]
+    twist_aim: NDArray[np.float64]
+
+
+_RECIPES: dict[tuple[bytes, JointMap, float], _KeyRecipe] = {}
+
+
+def _key_recipe(skeleton: Skeleton, jm: JointMap, stance: Stance) -> _KeyRecipe:
+    """The :class:`_KeyRecipe` of a rig standing in its rest, cached as :func:`_unhinged`."""
+    key = (np.asarray(skeleton.offsets, np.float64).tobytes()
+           + np.asarray(skeleton.parents, np.int64).tobytes() + bytes([skeleton.root % 256]),
+           jm, float(stance.foot_pitch_rad))
+    hit = _RECIPES.get(key)
+    if hit is not None:
+        return hit
+    p = _rest_positions(skeleton)
+    up, _, shoulders, _ = _body_dirs(p, jm)
+    hinged: list[tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                       str]] = []
+    twisted: list[tuple[int, NDArray[np.float64], str]] = []
+    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
+        arm = jm.arm(s)
+        for a, b in zip(arm[:-1], arm[1:], strict=True):
+            if a != jm.side("clavicle", s):
+                hinged.append((a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
+                               -sign * _Y, f"elbow_{s}"))
+        hand, fore = jm.side("hand", s), jm.side("forearm", s)
+        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
+        assert hand is not None and fore is not None
+        assert thigh is not None and shin is not None and foot is not None
+        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
+        hinged.append((hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}"))
+        twisted.append((hand, hand_aim, s))
+        hinged.append((thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}"))
+        hinged.append((shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}"))
+    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
+    twisted.append((jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head"))
+    out = _KeyRecipe(
+        base=_unhinged(skeleton, jm, stance),
+        hinge_joints=np.array([h[0] for h in hinged], np.int64),
+        hinge_names=tuple(h[4] for h in hinged),
+        aim_r=np.array([_unit(h[1]) for h in hinged]),
+        frame_c=np.array([_frame(h[2], h[3]) for h in hinged]),
+        usable=np.array([_norm(_cross3(h[2], h[3])) > 0.2 for h in hinged]),
+        twist_joints=np.array([t[0] for t in twisted], np.int64),
+        twist_names=tuple(t[2] for t in twisted),
+        twist_aim=np.array([t[1] for t in twisted]),
+    )
+    if len(_RECIPES) >= _ALIGNED_SIZE:
+        _RECIPES.pop(next(iter(_RECIPES)))
+    _RECIPES[key] = out
+    return out
+
+
+def _cross_n(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.cross(a, b)`` of ``[..., 3]`` arrays (the same products, in one array)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def key_alignments(
     skeleton: Skeleton, jm: JointMap, stance: Stance, lrot: NDArray[np.floating]
 ) -> NDArray[np.float64]:
     """``(K, J, 4)``: :func:`canonical_alignment` of a rig standing in its rest (``stance``
     without a reference pose, :func:`stance_from_rest`) for each of the stances
     :func:`key_stances` measures on the poses ``lrot (K, J, 4)``, within rounding, batched
-    over the keys: only the joints the hinges and twists turn (upper arms, forearms, hands,
-    thighs, shins, head) differ from the rest's alignment, each by one frame built from its
-    hinge (where the pose bends it) and the hand's or head's twist."""
+    over the keys and joints: only the joints the hinges and twists turn (upper arms,
+    forearms, hands, thighs, shins, head) differ from the rest's alignment, each by one
+    frame built from its hinge (where the pose bends it) and the hand's or head's twist
+    (what the rig alone fixes, :class:`_KeyRecipe`, is worked out once per rig)."""
     q = np.asarray(lrot, np.float64)
     K = q.shape[0]
     stances = key_stances(stance, jm, q, skeleton)
     if stance.reference is not None:  # not a rig standing in its rest: one at a time
         return np.stack([canonical_alignment(skeleton, jm, st) for st in stances])
-    base = _unhinged(skeleton, jm, stance)
-    p = _rest_positions(skeleton)
-    up, _, shoulders, _ = _body_dirs(p, jm)
-    mats = np.broadcast_to(base, (K, *base.shape)).copy()
-
-    def hinged(j: int, aim_r: NDArray[np.float64], aim_c: NDArray[np.float64],
-               hinge_c: NDArray[np.float64], name: str) -> None:
-        # Where the key bends the joint: the frame of its hinge (the first candidate of
-        # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
-        h = np.array([st.hinges.get(name, np.zeros(3)) for st in stances])
-        x = _unit(aim_r)
-        c = np.cross(x, h)
-        cn = np.linalg.norm(c, axis=-1)
-        ok = (cn > 0.2) & (_norm(_cross3(aim_c, hinge_c)) > 0.2)
-        if not ok.any():
-            return
-        z = c[ok] / cn[ok, None]
-        frame_r = np.stack([np.broadcast_to(x, z.shape), np.cross(z, x), z], axis=-1)
-        mats[ok, j] = _frame(aim_c, hinge_c) @ np.swapaxes(frame_r, -1, -2)
-
-    def twisted(j: int, aim: NDArray[np.float64], name: str) -> None:
-        tw = np.array([st.hand_twist_rad.get(name, np.nan) for st in stances])
-        ok = np.isfinite(tw)
-        if ok.any():
-            turn = rot.to_matrix(rot.from_axis_angle(np.broadcast_to(aim, (int(ok.sum()), 3)),
-                                                     tw[ok]))
-            mats[ok, j] = mats[ok, j] @ turn
-
-    for s, sign in zip(SIDES, (1.0, -1.0), strict=True):
-        arm = jm.arm(s)
-        for a, b in zip(arm[:-1], arm[1:], strict=True):
-            if a != jm.side("clavicle", s):
-                hinged(a, _first_nonzero(p[b] - p[a], sign * shoulders), sign * _X,
-                       -sign * _Y, f"elbow_{s}")
-        hand, fore = jm.side("hand", s), jm.side("forearm", s)
-        thigh, shin, foot = (jm.side(r, s) for r in ("thigh", "shin", "foot"))
-        assert hand is not None and fore is not None
-        assert thigh is not None and shin is not None and foot is not None
-        hand_aim = _first_nonzero(p[hand] - p[fore], sign * shoulders)
-        hinged(hand, hand_aim, sign * _X, -sign * _Y, f"elbow_{s}")
-        twisted(hand, hand_aim, s)
-        hinged(thigh, _first_nonzero(p[shin] - p[thigh], -up), -_Y, _X, f"knee_{s}")
-        hinged(shin, _first_nonzero(p[foot] - p[shin], -up), -_Y, _X, f"knee_{s}")
-    torso = [jm.pelvis, *jm.spine, *jm.neck, jm.head]
-    twisted(jm.head, _first_nonzero(p[jm.head] - p[torso[-2]], up), "head")
+    rec = _key_recipe(skeleton, jm, stance)
+    mats = np.broadcast_to(rec.base, (K, *rec.base.shape)).copy()
+    # Where a key bends a joint: the frame of its hinge (the first candidate of
+    # _alignment_matrices' align); elsewhere the rest's (no hinge) stays.
+    zero = np.zeros(3)
+    h = np.array([[st.hinges.get(n, zero) for n in rec.hinge_names] for st in stances])
+    x = np.broadcast_to(rec.aim_r, h.shape)
+    c = _cross_n(x, h)
+    cn = np.sqrt(np.sum(c * c, axis=-1))
+    ok = (cn > 0.2) & rec.usable
+    if ok.any():
+        z = c[ok] / cn[ok][:, None]
+        frame_r = np.stack([x[ok], _cross_n(z, x[ok]), z], axis=-1)
+        sub = mats[:, rec.hinge_joints]
+        sub[ok] = np.broadcast_to(rec.frame_c, (*ok.shape, 3, 3))[ok] @ np.swapaxes(
+            frame_r, -1, -2)
+        mats[:, rec.hinge_joints] = sub
+    tw = np.array([[st.hand_twist_rad.get(n, np.nan) for n in rec.twist_names]
+                   for st in stances])
+    ok = np.isfinite(tw)
+    if ok.any():
+        aim = np.broadcast_to(rec.twist_aim, (*tw.shape, 3))[ok]
+        sub = mats[:, rec.twist_joints]
+        sub[ok] = sub[ok] @ rot.to_matrix(rot.from_axis_angle(aim, tw[ok]))
+        mats[:, rec.twist_joints] = sub
     return rot.from_matrix(mats)
 
 
@@ -526,6 +587,103 @@ def _chain_recipe(
         hi = min(lo + 1, n_src)
         out.append((src[lo], src[hi], float(x - lo) if hi != lo else 0.0))
     return out
+
+
+def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any, w: Any,
+                     mapped: Any, bridges: Any, parents: Any, c_tgt: Any, fill: Any,
+                     out: Any) -> None:
+    """The rotation part of :meth:`Retargeter.transfer` per frame ``f`` of ``grot_s (F, Js,
+    4)`` (the source's global rotations): deltas ``grot_s[srcs] * inv(c_src[srcs])``, per mapped
+    joint its first source's delta or the slerp of both at weight ``w``, times ``c_tgt``;
+    bridges from their parents and ``fill``; local rotations into ``out (F, Jt, 4)``
+    (``fill`` elsewhere), normalized. ``c_src``, ``c_tgt``, ``fill`` have 1 or F frames. The
+    operations are :mod:`dmg.motion.rotations`' in their order."""
+    F, S, J = grot_s.shape[0], srcs.shape[0], out.shape[1]
+    d = np.empty((S, 4))
+    g = np.empty((J, 4))
+    for f in range(F):
+        fs = f if c_src.shape[0] > 1 else 0
+        ft = f if c_tgt.shape[0] > 1 else 0
+        ff = f if fill.shape[0] > 1 else 0
+        for k in range(S):
+            aw, ax, ay, az = (grot_s[f, srcs[k], 0], grot_s[f, srcs[k], 1],
+                              grot_s[f, srcs[k], 2], grot_s[f, srcs[k], 3])
+            i = srcs[k]
+            bw, bx, by, bz = (c_src[fs, i, 0], -c_src[fs, i, 1], -c_src[fs, i, 2],
+                              -c_src[fs, i, 3])
+            d[k, 0] = aw * bw - ax * bx - ay * by - az * bz
+            d[k, 1] = aw * bx + ax * bw + ay * bz - az * by
+            d[k, 2] = aw * by - ax * bz + ay * bw + az * bx
+            d[k, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for m in range(mapped.shape[0]):
+            j = mapped[m]
+            a, b = a_idx[m], b_idx[m]
+            aw, ax, ay, az = d[a, 0], d[a, 1], d[a, 2], d[a, 3]
+            if w[m] > 0.0:  # rot.slerp(d[a], d[b], w[m])
+                t = w[m]
+                qw, qx, qy, qz = d[b, 0], d[b, 1], d[b, 2], d[b, 3]
+                dot = aw * qw + ax * qx + ay * qy + az * qz
+                if dot < 0.0:
+                    qw, qx, qy, qz = -qw, -qx, -qy, -qz
+                dot = abs(dot)
+                theta = np.arccos(min(max(dot, -1.0), 1.0))
+                st = np.sin(theta)
+                if st < 1e-6:
+                    wa, wb = 1.0 - t, t
+                else:
+                    wa, wb = np.sin((1.0 - t) * theta) / st, np.sin(t * theta) / st
+                rw, rx, ry, rz = (wa * aw + wb * qw, wa * ax + wb * qx, wa * ay + wb * qy,
+                                  wa * az + wb * qz)
+                n = max(np.sqrt(rw * rw + rx * rx + ry * ry + rz * rz), 1e-12)
+                aw, ax, ay, az = rw / n, rx / n, ry / n, rz / n
+            bw, bx, by, bz = c_tgt[ft, j, 0], c_tgt[ft, j, 1], c_tgt[ft, j, 2], c_tgt[ft, j, 3]
+            g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
+            g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
+            g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
+            g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for i in range(bridges.shape[0]):
+            j = bridges[i]
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    g[j, c] = fill[ff, j, c]
+            else:
+                aw, ax, ay, az = g[p, 0], g[p, 1], g[p, 2], g[p, 3]
+                bw, bx, by, bz = fill[ff, j, 0], fill[ff, j, 1], fill[ff, j, 2], fill[ff, j, 3]
+                g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
+                g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
+                g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
+                g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for j in range(J):
+            for c in range(4):
+                out[f, j, c] = fill[ff, j, c]
+        for m in range(mapped.shape[0]):
+            j = mapped[m]
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    out[f, j, c] = g[j, c]
+            else:
+                aw, ax, ay, az = g[p, 0], -g[p, 1], -g[p, 2], -g[p, 3]
+                bw, bx, by, bz = g[j, 0], g[j, 1], g[j, 2], g[j, 3]
+                out[f, j, 0] = aw * bw - ax * bx - ay * by - az * bz
+                out[f, j, 1] = aw * bx + ax * bw + ay * bz - az * by
+                out[f, j, 2] = aw * by - ax * bz + ay * bw + az * bx
+                out[f, j, 3] = aw * bz + ax * by - ay * bx + az * bw
+        for j in range(J):
+            q0, q1, q2, q3 = out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3]
+            n = max(np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), 1e-12)
+            out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3] = q0 / n, q1 / n, q2 / n, q3 / n
+
+
+def _transfer_signature(t: Any) -> Any:
+    f3 = t.Array(t.float64, 3, "C", readonly=True)
+    i1 = t.Array(t.int64, 1, "C", readonly=True)
+    return t.none(f3, f3, i1, i1, i1, t.Array(t.float64, 1, "C", readonly=True), i1, i1, i1,
+                  f3, f3, t.Array(t.float64, 3, "C"))
+
+
+_TRANSFER = Kernel(_transfer_kernel, _transfer_signature)
 
 
 class Retargeter:
@@ -590,7 +748,21 @@ class Retargeter:
                 needed.add(p)
                 p = int(target.parents[p])
         self._bridges = sorted(needed)
+        self._joint_sources: NDArray[np.int64] | None = None
         self._sources = sorted({x for a, b, _ in recipe.values() for x in (a, b)})
+        # The transfer's index arrays (:func:`_transfer_kernel`): sources, per mapped joint
+        # its two sources (positions in ``sources``) and the weight of the second, the
+        # mapped joints, the bridges, the target's parents.
+        at = {int(a): k for k, a in enumerate(self._sources)}
+        mapped = sorted(recipe)
+        self._plan = (
+            np.array(self._sources, np.int64),
+            np.array([at[recipe[j][0]] for j in mapped], np.int64),
+            np.array([at[recipe[j][1]] for j in mapped], np.int64),
+            np.array([recipe[j][2] for j in mapped], np.float64),
+            np.array(mapped, np.int64), np.array(self._bridges, np.int64),
+            np.asarray(target.parents, np.int64),
+        )
         # The target's motion root must carry the pelvis (be it or above it).
         if target.root != tm.pelvis and target.root not in _ancestors_of(target, tm.pelvis):
             raise ValueError(
@@ -609,14 +781,17 @@ class Retargeter:
         """``(Jt,)`` per target joint, the source joint whose motion carries it: its role's
         (the first of two shared ones), for a joint without a role its nearest ancestor's
         (a twist bone or finger moves with its limb), the source pelvis above them all."""
-        out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
-        for j in range(self.target.num_joints):
-            r = self._recipe.get(j)
-            if r is not None:
-                out[j] = r[0]
-            elif self.target.parents[j] >= 0:
-                out[j] = out[int(self.target.parents[j])]
-        return out
+        if self._joint_sources is None:  # a function of the two rigs: once (per pair's snaps)
+            out = np.full(self.target.num_joints, self.source_map.pelvis, dtype=np.int64)
+            for j in range(self.target.num_joints):
+                r = self._recipe.get(j)
+                if r is not None:
+                    out[j] = r[0]
+                elif self.target.parents[j] >= 0:
+                    out[j] = out[int(self.target.parents[j])]
+            out.setflags(write=False)
+            self._joint_sources = out
+        return self._joint_sources
 
     @property
     def unmapped_target_joints(self) -> tuple[int, ...]:
@@ -642,49 +817,30 @@ class Retargeter:
         root_s = np.asarray(root, dtype=np.float64)
         F = lrot_s.shape[0]
         src, tgt = self.source, self.target
-        grot_s = _global_rotations(lrot_s, src.parents)
-        # Every mapped target joint's global rotation at once: its source delta (slerped
-        # along shared chains) times its alignment.
-        srcs = np.asarray(self._sources)
-        deltas = np.empty((F, tgt.num_joints, 4))
-        c_src = (self._c_src[srcs] if source_alignment is None
-                 else np.asarray(source_alignment, np.float64)[:, srcs])
-        d_src = rot.mul_inv(grot_s[:, srcs], c_src)
-        at = {int(a): k for k, a in enumerate(srcs)}
-        mapped = np.array(sorted(self._recipe))
-        a_idx = np.array([at[self._recipe[j][0]] for j in mapped])
-        b_idx = np.array([at[self._recipe[j][1]] for j in mapped])
-        w = np.array([self._recipe[j][2] for j in mapped])
-        d = d_src[:, a_idx]
-        shared = w > 0.0
-        if shared.any():
-            d[:, shared] = rot.slerp(d_src[:, a_idx[shared]], d_src[:, b_idx[shared]],
-                                     np.broadcast_to(w[shared], (F, int(shared.sum()))))
-        deltas[:, mapped] = d
-        if fill_lrot is None:
-            fill = rot.identity((F, tgt.num_joints))
-        else:
-            fill = np.broadcast_to(np.asarray(fill_lrot, np.float64), (F, tgt.num_joints, 4))
-        grot = np.empty((F, tgt.num_joints, 4))
-        c_tgt = (self._c_tgt[mapped] if target_alignment is None
-                 else np.asarray(target_alignment, np.float64)[:, mapped])
-        grot[:, mapped] = rot.mul(deltas[:, mapped], c_tgt)
-        # Joints without a role hang from their parents with their fill rotation: parents
-        # first (topological order), one joint at a time (they are few).
-        for j in self._bridges:
-            p = int(tgt.parents[j])
-            grot[:, j] = fill[:, j] if p < 0 else rot.mul(grot[:, p], fill[:, j])
-        out = np.array(fill, dtype=np.float64, copy=True)
-        par = tgt.parents[mapped]
-        child = mapped[par >= 0]
-        out[:, child] = rot.inv_mul(grot[:, tgt.parents[child]], grot[:, child])
-        top = mapped[par < 0]
-        out[:, top] = grot[:, top]
-        out = rot.normalize(out)
+        # One compiled FK (the bits of rot.fk): the global rotations of every source joint
+        # and the source pelvis's position.
+        grot_s, gpos_s = rot.fk_compiled(lrot_s, src.local_positions(root_s), src.parents)
+        # Every mapped target joint's global rotation: its source delta (slerped along shared
+        # chains) times its alignment; the joints without a role between them hang from
+        # their parents with their fill; local rotations, normalized. One compiled pass
+        # (numpy's per-call overhead was most of a pair's transfer).
+        nt = tgt.num_joints
+        c_src = (self._c_src[None] if source_alignment is None
+                 else np.asarray(source_alignment, np.float64))
+        c_tgt = (self._c_tgt[None] if target_alignment is None
+                 else np.asarray(target_alignment, np.float64))
+        fill = (rot.identity((1, nt)) if fill_lrot is None
+                else np.asarray(fill_lrot, np.float64).reshape(-1, nt, 4))
+        for name, arr in (("source_alignment", c_src), ("target_alignment", c_tgt),
+                          ("fill_lrot", fill)):
+            if arr.shape[0] not in (1, F):
+                raise ValueError(f"{name} has {arr.shape[0]} frames, the motion {F}")
+        out = np.empty((F, nt, 4))
+        _TRANSFER(grot_s, np.ascontiguousarray(c_src), *self._plan,
+                  np.ascontiguousarray(c_tgt), np.ascontiguousarray(fill), out)
         # Root: put the target pelvis at the scaled source pelvis. A root translation moves
         # the pelvis by the root's parent rotation (static) applied to it, linearly.
-        want = self.root_scale * _chain_position(
-            grot_s, src.local_positions(root_s), src.parents, self.source_map.pelvis)
+        want = self.root_scale * gpos_s[:, self.source_map.pelvis]
         # FK along the chain from the top joint to the pelvis only, root translation 0.
         chain = [self.target_map.pelvis, *_ancestors_of(tgt, self.target_map.pelvis)][::-1]
         g_rot = rot.identity((F,))
@@ -701,37 +857,6 @@ class Retargeter:
         shift = want - g_pos
         root_t = shift if int(tgt.parents[tgt.root]) < 0 else rot.inv_rotate(g_par, shift)
         return out, root_t
-
-
-def _global_rotations(lrot: NDArray[np.float64], parents: NDArray[np.integer]
-                      ) -> NDArray[np.float64]:
-    """``(F, J, 4)``: the global rotations of :func:`dmg.motion.rotations.fk` bit for bit,
-    without its positions (a transfer needs one joint's position: half the FK's products)."""
-    grot = np.array(lrot, np.float64, copy=True)
-    for idx, par in rot.hierarchy_levels(tuple(int(p) for p in parents)):
-        grot[:, idx] = rot.mul(grot[:, par], lrot[:, idx])
-    return grot
-
-
-def _chain_position(grot: NDArray[np.float64], lpos: NDArray[np.float64],
-                    parents: NDArray[np.integer], j: int) -> NDArray[np.float64]:
-    """``(F, 3)`` m: joint ``j``'s global position as :func:`dmg.motion.rotations.fk` gives it
-    (bit for bit), from the global rotations ``grot (F, J, 4)`` along its ancestors only."""
-    chain = [j, *_ancestor_chain(tuple(int(p) for p in parents), j)][::-1]
-    pos = lpos[:, chain[0]]
-    for a, b in zip(chain[:-1], chain[1:], strict=False):
-        pos = rot.rotate(grot[:, a], lpos[:, b]) + pos
-    return pos
-
-
-@functools.lru_cache(maxsize=256)
-def _ancestor_chain(parents: tuple[int, ...], j: int) -> tuple[int, ...]:
-    out = []
-    p = parents[j]
-    while p >= 0:
-        out.append(p)
-        p = parents[p]
-    return tuple(out)
 
 
 def _ancestors_of(skeleton: Skeleton, j: int) -> list[int]:

@@ -21,6 +21,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
+from dmg.motion.jit import Kernel
+
 # A float array whose dtype follows the input (float32 stays float32, anything else becomes
 # float64). Not NDArray[np.floating]: since numpy 2.2 the stubs make float64 a subclass of
 # floating[_64Bit] rather than an alias of it, so NDArray[np.floating] is no longer assignable
@@ -405,3 +407,115 @@ def ik_local(global_rotations: ArrayLike, parents: ArrayLike) -> Array:
         if p >= 0:
             lrot[..., j, :] = inv_mul(grot[..., p, :], grot[..., j, :])
     return lrot
+
+
+def _fk_kernel(lrot: Any, lpos: Any, parents: Any, grot: Any, gpos: Any) -> None:
+    """:func:`fk` as a loop over frames and joints: ``grot (F, J, 4)``, ``gpos (F, J, 3)``
+    from ``lrot (F, J, 4)``, ``lpos (F, J, 3)`` float64. The products and sums are
+    :func:`mul` and :func:`rotate` written out in their order (no fused multiply-add), so the
+    bits are :func:`fk`'s."""
+    F, J = lrot.shape[0], lrot.shape[1]
+    for f in range(F):
+        for j in range(J):
+            p = parents[j]
+            if p < 0:
+                for c in range(4):
+                    grot[f, j, c] = lrot[f, j, c]
+                for c in range(3):
+                    gpos[f, j, c] = lpos[f, j, c]
+                continue
+            w, x, y, z = grot[f, p, 0], grot[f, p, 1], grot[f, p, 2], grot[f, p, 3]
+            vx, vy, vz = lpos[f, j, 0], lpos[f, j, 1], lpos[f, j, 2]
+            tx = 2.0 * (y * vz - z * vy)
+            ty = 2.0 * (z * vx - x * vz)
+            tz = 2.0 * (x * vy - y * vx)
+            gpos[f, j, 0] = vx + w * tx + (y * tz - z * ty) + gpos[f, p, 0]
+            gpos[f, j, 1] = vy + w * ty + (z * tx - x * tz) + gpos[f, p, 1]
+            gpos[f, j, 2] = vz + w * tz + (x * ty - y * tx) + gpos[f, p, 2]
+            bw, bx, by, bz = lrot[f, j, 0], lrot[f, j, 1], lrot[f, j, 2], lrot[f, j, 3]
+            grot[f, j, 0] = w * bw - x * bx - y * by - z * bz
+            grot[f, j, 1] = w * bx + x * bw + y * bz - z * by
+            grot[f, j, 2] = w * by - x * bz + y * bw + z * bx
+            grot[f, j, 3] = w * bz + x * by - y * bx + z * bw
+
+
+def _fk_signature(t: Any) -> Any:
+    ro = {"readonly": True}
+    return t.none(t.Array(t.float64, 3, "C", **ro), t.Array(t.float64, 3, "C", **ro),
+                  t.Array(t.int64, 1, "C", **ro), t.Array(t.float64, 3, "C"),
+                  t.Array(t.float64, 3, "C"))
+
+
+_FK = Kernel(_fk_kernel, _fk_signature)
+
+
+def fk_compiled(
+    local_rotations: ArrayLike, local_positions: ArrayLike, parents: ArrayLike,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`fk` bit for bit on float64 ``[..., J, 4]`` rotations (other float dtypes are
+    computed in float64), by a compiled loop (:data:`_FK`, numba on first use): a pair's
+    frames (tens of joints, ~100 frames) cost numpy's per-call overhead, ~0.5 ms per FK,
+    against tens of microseconds here. ``local_positions`` broadcasts as in :func:`fk`."""
+    lrot = np.asarray(local_rotations, np.float64)
+    lpos = np.asarray(local_positions, np.float64)
+    shape = np.broadcast_shapes(lrot.shape[:-1], lpos.shape[:-1])
+    _check_last(lrot, 4, "quaternions")
+    _check_last(lpos, 3, "vectors")
+    par = np.ascontiguousarray(parents, np.int64)
+    if np.any(par >= np.arange(par.size)):
+        _steps(tuple(int(p) for p in par), False)  # raises: parents must precede children
+    flat = (math.prod(shape[:-1]), shape[-1])
+    lr = np.ascontiguousarray(np.broadcast_to(lrot, (*shape, 4)).reshape(*flat, 4))
+    lp = np.ascontiguousarray(np.broadcast_to(lpos, (*shape, 3)).reshape(*flat, 3))
+    grot = np.empty((*flat, 4))
+    gpos = np.empty((*flat, 3))
+    _FK(lr, lp, par, grot, gpos)
+    return grot.reshape(*shape, 4), gpos.reshape(*shape, 3)
+
+
+def _slerp_track_kernel(a: Any, b: Any, t: Any, out: Any) -> None:
+    """:func:`slerp` of ``a``, ``b (J, 4)`` at every ``t (F,)`` into ``out (F, J, 4)``, its
+    operations in its order."""
+    for j in range(a.shape[0]):
+        aw, ax, ay, az = a[j, 0], a[j, 1], a[j, 2], a[j, 3]
+        bw, bx, by, bz = b[j, 0], b[j, 1], b[j, 2], b[j, 3]
+        dot = aw * bw + ax * bx + ay * by + az * bz
+        if dot < 0.0:
+            bw, bx, by, bz = -bw, -bx, -by, -bz
+        dot = abs(dot)
+        theta = np.arccos(min(max(dot, -1.0), 1.0))
+        st = np.sin(theta)
+        small = st < 1e-6
+        for f in range(t.shape[0]):
+            s = t[f]
+            if small:
+                wa, wb = 1.0 - s, s
+            else:
+                wa, wb = np.sin((1.0 - s) * theta) / st, np.sin(s * theta) / st
+            qw, qx = wa * aw + wb * bw, wa * ax + wb * bx
+            qy, qz = wa * ay + wb * by, wa * az + wb * bz
+            n = max(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+            out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3] = qw / n, qx / n, qy / n, qz / n
+
+
+def _slerp_track_signature(t: Any) -> Any:
+    q = t.Array(t.float64, 2, "C", readonly=True)
+    return t.none(q, q, t.Array(t.float64, 1, "C", readonly=True), t.Array(t.float64, 3, "C"))
+
+
+_SLERP_TRACK = Kernel(_slerp_track_kernel, _slerp_track_signature)
+
+
+def slerp_track(a: ArrayLike, b: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+    """``(F, J, 4)``: ``slerp(a[None], b[None], t[:, None])`` of ``a``, ``b (J, 4)`` at the
+    weights ``t (F,)`` (a track from one pose to another), by a compiled loop (the
+    transcendental functions from another library than numpy's: within 1e-15)."""
+    qa = np.ascontiguousarray(a, np.float64)
+    qb = np.ascontiguousarray(b, np.float64)
+    _check_last(qa, 4, "quaternions")
+    if qa.ndim != 2 or qb.shape != qa.shape:
+        raise ValueError(f"a and b must both have shape (J, 4), got {qa.shape} and {qb.shape}")
+    w = np.ascontiguousarray(t, np.float64).reshape(-1)
+    out = np.empty((w.size, qa.shape[0], 4))
+    _SLERP_TRACK(qa, qb, w, out)
+    return out
