@@ -8,18 +8,22 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
-from dmg.index import Database
+from dmg.index import Database, build
 from dmg.index.build import fk_positions
 from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
 from dmg.index.store import STORE_ARRAYS
 from dmg.io import bvh, load_motion, numparse
+from dmg.motion import contacts
 from dmg.motion.contacts import FLOOR_PERCENTILE, _dilate3, _erode3, floor_levels
+from dmg.motion.rigmap import joint_roles_of
 
 
 def _loadtxt(body: bytes) -> np.ndarray:
@@ -190,12 +194,86 @@ def test_build_fk_takes_read_only_arrays(shared_data: Path) -> None:
                                   want)
 
 
-def test_pool_build_equals_serial_build(shared_data: Path) -> None:
-    """Clips sent back from the worker pool packed per chunk make the same index as a
-    build in this process, array for array."""
+@pytest.mark.parametrize("other_thread", [False, True], ids=["forked", "fork-server"])
+def test_pool_build_equals_serial_build(shared_data: Path, tmp_path: Path,
+                                        other_thread: bool) -> None:
+    """Clips sent back from the worker pool packed per chunk (through spill files) make the
+    same index as a build in this process, array for array: with workers forked from this
+    process, and from the fork server when another thread runs here. The spill folder is
+    gone afterwards."""
     files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:24]
-    pooled = Database.build(files, progress=False, workers=2)
+    stop = threading.Event()
+    runner = threading.Thread(target=stop.wait, daemon=True)
+    if other_thread:
+        runner.start()
+    tempfile.tempdir = str(tmp_path)  # where the build's spill folder goes
+    try:
+        method = build._pool_context().get_start_method()
+        pooled = Database.build(files, progress=False, workers=2)
+    finally:
+        tempfile.tempdir = None
+        stop.set()
+    if other_thread:
+        assert method == "forkserver"
     serial = Database.build(files, progress=False, workers=1)
     assert pooled.clip_names == serial.clip_names
     for name in STORE_ARRAYS:
         np.testing.assert_array_equal(getattr(pooled, name), getattr(serial, name), err_msg=name)
+    assert list(tmp_path.glob("dmg-build-*")) == []
+
+
+def test_chunk_arrays_through_the_pipe_when_no_spill_file(shared_data: Path,
+                                                          tmp_path: Path) -> None:
+    """A spill folder that cannot take a file (gone, read-only, full) sends the chunk's
+    arrays through the pool's pipe instead: the same clips."""
+    files = [str(f) for f in sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:3]]
+    spilled = build._unpack(build._read_packed(files, folder=str(tmp_path)))
+    piped = build._read_packed(files, folder=str(tmp_path / "gone"))
+    assert isinstance(piped[1], dict)
+    for a, b in zip(spilled, build._unpack(piped), strict=True):
+        assert isinstance(a, build.Clip) and isinstance(b, build.Clip)
+        for name in ("lrot", "rpos", "gpos", "features", "contacts"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert list(tmp_path.iterdir()) == []  # the spill file is deleted once mapped
+
+
+def test_contacts_kernel_gives_numpy_flags(shared_data: Path) -> None:
+    """The compiled contact detection (index builds) against the numpy one: the same flags
+    on real clips of both datasets' rigs and on random walks, with and without floors."""
+    m1 = load_motion(sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[5])
+    m2 = load_motion(next(iter(sorted(shared_data.glob("cmu*/**/*.amc")))))
+    cases = [(fk_positions([m]), m.fps, joint_roles_of(m.skeleton).contact_joints, 0.9, None)
+             for m in (m1, m2)]
+    rng = np.random.default_rng(7)
+    for i in range(200):
+        F = int(rng.integers(2, 50))
+        g = rng.normal(0, 0.03, (F, 4, 3)).cumsum(0)
+        g[..., 1] = np.abs(g[..., 1]) * rng.uniform(0.1, 2)
+        cases.append((g, 30.0, (1, 3), 0.9, None if i % 2 else rng.normal(0, 0.02, 2)))
+    saved = contacts._KERNEL._compiled
+    try:
+        contacts._KERNEL._compiled = None  # the numpy path
+        want = [contacts.detect_contacts(*c) for c in cases]
+        contacts.warm()
+        got = [contacts.detect_contacts(*c) for c in cases]
+    finally:
+        contacts._KERNEL._compiled = saved
+    for i, (a, b) in enumerate(zip(want, got, strict=True)):
+        np.testing.assert_array_equal(a, b, err_msg=f"case {i}")
+    assert any(a.any() and not a.all() for a in want[:2])  # real clips step on and off
+
+
+def test_find_sources_resolves_links_and_sorts_like_paths(tmp_path: Path) -> None:
+    """Motion files under folders (any case of suffix), resolved, unique, in Path order; a
+    link to a file counts as its target, a link to a folder is not followed."""
+    (tmp_path / "a" / "deep").mkdir(parents=True)
+    (tmp_path / "a-b").mkdir()
+    for rel in ("a/x.bvh", "a/deep/y.AMC", "a-b/z.bvh", "a/notes.txt", "a/x.bvh.json"):
+        (tmp_path / rel).write_text("")
+    (tmp_path / "a" / "link.bvh").symlink_to(tmp_path / "a-b" / "z.bvh")
+    (tmp_path / "a" / "folder-link").symlink_to(tmp_path / "a-b", target_is_directory=True)
+    found = build.find_sources([tmp_path / "a", tmp_path / "a-b", tmp_path / "a" / "x.bvh"])
+    want = sorted({(tmp_path / p).resolve() for p in ("a/x.bvh", "a/deep/y.AMC", "a-b/z.bvh")})
+    assert found == want
+    assert found.index((tmp_path / "a" / "x.bvh").resolve()) < found.index(
+        (tmp_path / "a-b" / "z.bvh").resolve())  # ("a", ...) before ("a-b", ...), as Paths

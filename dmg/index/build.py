@@ -11,7 +11,6 @@ import contextlib
 import ctypes
 import functools
 import logging
-import mmap
 import multiprocessing
 import multiprocessing.forkserver
 import os
@@ -33,9 +32,10 @@ from tqdm import tqdm
 from dmg.index.errors import DatabaseError
 from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
+from dmg.index.spill import Spilled, spill, unspill
 from dmg.io import load_motion, numparse
-from dmg.motion import features as feat
 from dmg.motion import contacts
+from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import joint_roles_of
@@ -208,31 +208,28 @@ def read_clips(
 # A chunk's clips as the pool sends them back: their per-frame arrays concatenated per
 # attribute (pickling cost about 25 us an array, five arrays a clip), the clips without them,
 # and the clips' frame counts. Clips of one bone-length variant share one Skeleton (pickled
-# once). The arrays go in a file in the build's spill folder, which this process maps: a
-# chunk's 4 MB through the pool's pipe took a worker 15 ms, 64 KB at a time, each waiting
-# for this process to read it (15 % of its time). Where no file can be written (a full or
-# read-only temporary folder), they go through the pipe.
+# once). The arrays go through a file in the build's spill folder (:mod:`dmg.index.spill`),
+# or through the pipe where no file can be written (a full or read-only temporary folder).
 _PACKED = ("lrot", "rpos", "gpos", "features", "contacts")
-_Spilled = tuple[str, list[tuple[str, str, tuple[int, ...], int]]]  # path, (name, dtype, shape, at)
-_Packed = tuple[list["Clip | Skipped"], "dict[str, NDArray[Any]] | _Spilled", list[int]]
+_Packed = tuple[list["Clip | Skipped"], "dict[str, NDArray[Any]] | Spilled", list[int]]
 
 
 def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None,
-                 spill: str | None = None) -> _Packed:
+                 folder: str | None = None) -> _Packed:
     """:func:`read_clips` packed for the trip back to the parent (see :func:`_unpack`), its
-    arrays in a new file in the folder ``spill`` if given."""
+    arrays in a new file in the spill folder ``folder`` if given."""
     items = read_clips(paths, role_overrides)
     clips = [c for c in items if isinstance(c, Clip)]
     if not clips:
         return items, {}, []
     lengths = [c.lrot.shape[0] for c in clips]
     parts = {a: [getattr(c, a) for c in clips] for a in _PACKED}
-    packed: dict[str, NDArray[Any]] | _Spilled
-    try:
-        packed = _spill(parts, spill) if spill is not None else {}
-    except OSError as e:
-        log.debug("chunk arrays through the pipe: %s", e)
-        packed = {}
+    packed: dict[str, NDArray[Any]] | Spilled = {}
+    if folder is not None:
+        try:
+            packed = spill(parts, folder)
+        except OSError as e:
+            log.debug("chunk arrays through the pipe: %s", e)
     if not packed:
         packed = {a: np.concatenate(p) for a, p in parts.items()}
     skeletons: dict[tuple[Any, ...], Skeleton] = {}
@@ -246,42 +243,11 @@ def _read_packed(paths: list[str], role_overrides: dict[str, str] | None = None,
     return items, packed, lengths
 
 
-def _spill(parts: dict[str, list[NDArray[Any]]], folder: str) -> _Spilled:
-    """Each attribute's parts concatenated straight into one new file in ``folder``, at
-    64-byte aligned offsets: ``(path, [(name, dtype, shape, offset)])``."""
-    layout: list[tuple[str, str, tuple[int, ...], int]] = []
-    at = 0
-    for a, p in parts.items():
-        shape = (sum(x.shape[0] for x in p), *p[0].shape[1:])
-        layout.append((a, p[0].dtype.str, shape, at))
-        at += (int(np.prod(shape)) * p[0].dtype.itemsize + 63) // 64 * 64
-    fd, path = tempfile.mkstemp(dir=folder, suffix=".chunk")
-    try:
-        os.ftruncate(fd, max(at, 1))
-        with mmap.mmap(fd, max(at, 1)) as mm:
-            for (a, dt, shape, off), p in zip(layout, parts.values(), strict=True):
-                np.concatenate(p, out=np.ndarray(shape, dt, buffer=mm, offset=off))
-    except BaseException:
-        os.unlink(path)
-        raise
-    finally:
-        os.close(fd)
-    return path, layout
-
-
 def _unpack(packed: _Packed) -> list[Clip | Skipped]:
-    """The clips of :func:`_read_packed`, their arrays views of the chunk's (mapped
-    copy-on-write from its file, which is deleted: the mapping keeps its pages)."""
+    """The clips of :func:`_read_packed`, their arrays views of the chunk's."""
     items, arrays, lengths = packed
     if isinstance(arrays, tuple):
-        path, layout = arrays
-        try:
-            with open(path, "rb") as f:
-                mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
-        finally:
-            os.unlink(path)
-        arrays = {a: np.ndarray(shape, dt, buffer=mm, offset=off)
-                  for a, dt, shape, off in layout}
+        arrays = unspill(arrays)
     clips = [c for c in items if isinstance(c, Clip)]
     at = 0
     for c, n in zip(clips, lengths, strict=True):
@@ -470,11 +436,11 @@ def ingest(
     role_overrides: dict[str, str] | None = None,
     pool: ProcessPoolExecutor | None = None,
 ) -> tuple[list[Clip], list[Skipped]]:
-    """Every file read and analysed, in ``files`` order, over ``pool`` (or a
-    :func:`worker_pool` of ``workers`` processes started here), and the files that could not be (malformed, out-of-range numbers, joints
-    without roles), each with its problem. Files go out in chunks of up to 64 (about four
-    per worker at least) so FK runs over many clips at once and the pool's per-task cost is
-    paid rarely."""
+    """Every file read and analysed, in ``files`` order, and the files that could not be
+    (malformed, out-of-range numbers, joints without roles), each with its problem. Over
+    ``pool``, or a :func:`worker_pool` of ``workers`` processes started here (default: one
+    per CPU). Files go out in chunks of up to 64 (about four per worker at least) so FK runs
+    over many clips at once and the pool's per-task cost is paid rarely."""
     workers = workers or min(len(files), os.cpu_count() or 1)
     names = [str(f) for f in files]
     chunk = max(1, min(64, len(names) // (4 * workers) or 1))
@@ -486,8 +452,8 @@ def ingest(
         bar = stack.enter_context(tqdm(total=len(files), unit="file", desc="indexing",
                                        dynamic_ncols=True)) if progress else None
         if workers > 1 and len(chunks) > 1 and pool is not None:
-            spill = stack.enter_context(tempfile.TemporaryDirectory(prefix="dmg-build-"))
-            work = functools.partial(_read_packed, role_overrides=role_overrides, spill=spill)
+            folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="dmg-build-"))
+            work = functools.partial(_read_packed, role_overrides=role_overrides, folder=folder)
             for packed in pool.map(work, chunks):
                 part = _unpack(packed)
                 results.extend(part)

@@ -82,8 +82,13 @@ def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     Peak memory about two float64 copies of the features (240 B a frame)."""
     mean, vecs = pca_basis(features)
     pts = np.empty((features.shape[0], vecs.shape[1]))
-    for a in range(0, features.shape[0], 1 << 20):  # no float64 copy of all the features
-        pts[a : a + (1 << 20)] = (np.asarray(features[a : a + (1 << 20)], np.float64) - mean) @ vecs
+    # In blocks of 8k frames, into pts: the temporaries (1 MB) are reused from the heap,
+    # where whole-array ones (40 MB each for dataset 2) were fresh pages, each faulted in
+    # and zeroed (most of the projection's time in a build's new process). Same bits.
+    step = 1 << 13
+    for a in range(0, features.shape[0], step):
+        np.matmul(np.asarray(features[a : a + step], np.float64) - mean, vecs,
+                  out=pts[a : a + step])
     tree, order = leaf_ordered_tree(pts)
     del pts
     state = tree.__getstate__()

@@ -47,7 +47,15 @@ from dmg.index import Database
 from dmg.index.store import STORE_ARRAYS
 from dmg.io.usd import export_usd_bytes
 from dmg.motion.skeleton import Skeleton
-from dmg.synthesis import Keyframe, RequestError, Segment, SynthesisOptions, concatenate, synthesize
+from dmg.synthesis import (
+    Keyframe,
+    RequestError,
+    Segment,
+    SynthesisOptions,
+    concatenate,
+    rig,
+    synthesize,
+)
 from dmg.synthesis.search import prepare_search
 from dmg.v1 import dmg_pb2 as pb
 
@@ -319,6 +327,10 @@ def warm_up(db: Database) -> float:
     try:
         touch_index_pages(db)
         db.prepare()  # built already by the worker; a no-op then
+        # The rig path's compiled kernels: loaded from numba's cache (about 0.6 s), or
+        # compiled into it (about 8 s with an empty one, as in a new container), here
+        # rather than in the first request on an editor's own rig.
+        rig.warm()
         keys = warmup_keys(db)
         job = StartJob(0, SynthesizeJob(keys, SynthesisOptions(), None, cache=True))
         if len(keys) >= 2:

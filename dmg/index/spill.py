@@ -1,0 +1,57 @@
+"""Arrays handed between a build's processes through files instead of pipes.
+
+A worker writes its arrays into a new file in a spill folder (:func:`spill`); the receiving
+process maps the file copy-on-write and deletes it (:func:`unspill`): the mapping keeps its
+pages, nothing is copied again, and no process waits on a pipe. Through the pool's pipe, a
+chunk's 4 MB took a worker 15 ms, 64 KB at a time, each waiting for the parent to read it.
+"""
+
+from __future__ import annotations
+
+import math
+import mmap
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+# A spilled set of arrays: the file, and (name, dtype, shape, byte offset) of each.
+Spilled = tuple[str, list[tuple[str, str, tuple[int, ...], int]]]
+
+
+def spill(arrays: Mapping[str, Sequence[NDArray[Any]]], folder: str) -> Spilled:
+    """Each entry's parts (arrays alike but for their first axis) concatenated straight into
+    one new file in ``folder``, at 64-byte aligned offsets. Raises OSError when the file
+    cannot be written (the folder gone, read-only or full), leaving no file."""
+    layout: list[tuple[str, str, tuple[int, ...], int]] = []
+    at = 0
+    for name, parts in arrays.items():
+        shape = (sum(p.shape[0] for p in parts), *parts[0].shape[1:])
+        layout.append((name, parts[0].dtype.str, shape, at))
+        at += (math.prod(shape) * parts[0].dtype.itemsize + 63) // 64 * 64
+    fd, path = tempfile.mkstemp(dir=folder, suffix=".spill")
+    try:
+        os.ftruncate(fd, max(at, 1))
+        with mmap.mmap(fd, max(at, 1)) as mm:
+            for (_, dt, shape, off), parts in zip(layout, arrays.values(), strict=True):
+                np.concatenate(parts, out=np.ndarray(shape, dt, buffer=mm, offset=off))
+    except BaseException:
+        os.unlink(path)
+        raise
+    finally:
+        os.close(fd)
+    return path, layout
+
+
+def unspill(spilled: Spilled) -> dict[str, NDArray[Any]]:
+    """The arrays of :func:`spill`, mapped copy-on-write from its file, which is deleted."""
+    path, layout = spilled
+    try:
+        with open(path, "rb") as f:
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
+    finally:
+        os.unlink(path)
+    return {name: np.ndarray(shape, dt, buffer=mm, offset=off) for name, dt, shape, off in layout}
