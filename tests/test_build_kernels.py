@@ -237,6 +237,20 @@ def test_chunk_arrays_through_the_pipe_when_no_spill_file(shared_data: Path,
     assert list(tmp_path.iterdir()) == []  # the spill file is deleted once mapped
 
 
+def test_build_without_a_writable_temporary_folder(shared_data: Path, tmp_path: Path) -> None:
+    """A temporary folder that does not exist (``TMPDIR`` pointing nowhere) still builds:
+    the chunks come back through the pool's pipe."""
+    files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[:12]
+    tempfile.tempdir = str(tmp_path / "missing")
+    try:
+        pooled = Database.build(files, progress=False, workers=2)
+    finally:
+        tempfile.tempdir = None
+    serial = Database.build(files, progress=False, workers=1)
+    for name in STORE_ARRAYS:
+        np.testing.assert_array_equal(getattr(pooled, name), getattr(serial, name), err_msg=name)
+
+
 def test_contacts_kernel_gives_numpy_flags(shared_data: Path) -> None:
     """The compiled contact detection (index builds) against the numpy one: the same flags
     on real clips of both datasets' rigs and on random walks, with and without floors."""

@@ -452,7 +452,11 @@ def ingest(
         bar = stack.enter_context(tqdm(total=len(files), unit="file", desc="indexing",
                                        dynamic_ncols=True)) if progress else None
         if workers > 1 and len(chunks) > 1 and pool is not None:
-            folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="dmg-build-"))
+            folder: str | None = None
+            try:
+                folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="dmg-build-"))
+            except OSError as e:  # no writable temporary folder: chunks through the pipe
+                log.debug("no spill folder: %s", e)
             work = functools.partial(_read_packed, role_overrides=role_overrides, folder=folder)
             for packed in pool.map(work, chunks):
                 part = _unpack(packed)
