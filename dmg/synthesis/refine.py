@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import SPEED_OFF, SPEED_ON
 from dmg.motion.curves import smoothstep
 from dmg.motion.roles import JointRoles, leg_length
@@ -426,3 +427,144 @@ def clean_foot_skate(
     # Offsets are zero at keys, but the IK's clamps leave ~1e-7 rad; keys must be bit-exact.
     lrot[keys], root[keys] = key_lrot, key_root
     return lrot, root
+
+
+# --------------------------------------------------------------------------------------------
+# De-spiking: what a mocap clean-up tool does to a glitch. The database's clips have frames
+# that snap by themselves (a planted foot jumping for a frame, a knee flicking straight), and
+# a path copies them; splices and the foot IK add a few of their own. After the path is
+# assembled, frames where a joint's acceleration exceeds a margin under its label's snap
+# threshold are smoothed locally, on the rotations that move that joint and nothing else.
+
+# Frames are smoothed until every joint's acceleration is below this fraction of its snap
+# threshold: the pipeline knows only the database's thresholds, while ``dmg eval`` measures
+# against the ground truth's (topped up with the database's), which differ by label and clip.
+DESPIKE_MARGIN = 0.85
+# Rounds of detection and smoothing: each round widens the window (a glitch over several
+# frames needs a wider one than a single displaced frame). The cost is one FK per round, and
+# a pair without a spike pays only the first detection.
+DESPIKE_ROUNDS = 8
+# Gaussian sigma (frames at REFERENCE_FPS-like rates) of the first round; it grows by this
+# much every second round. The window around a spike is 2.5 sigma each side.
+DESPIKE_SIGMA_FRAMES = 1.0
+# Frames next to a key are smoothed less (a smoothstep over this many frames, 0 at the key):
+# the pairs on either side of a key are finished apart, and each passes the key with the
+# key's own velocity; smoothing right next to it would give each side its own.
+DESPIKE_KEY_FRAMES = 1
+
+
+def _despike_chains(parents: NDArray[np.integer], acc: NDArray[np.float64],
+                    limit: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Which rotations cause each spike: ``(rot_mask (F, J), root_mask (F,))`` from the
+    accelerations ``acc (F, J)`` m/s^2 and their limits ``limit (J,)``.
+
+    A joint's position is moved by its ancestors' rotations and the root translation. The
+    spike of joint ``j`` relative to its lowest ancestor that is under its own limit comes
+    from the rotations of the joints between them (that ancestor included); when every
+    ancestor is over up to the root, the root's translation is smoothed as well. (Measured
+    against ``j``'s limit instead, a standing clip's toe, whose limit is a few m/s^2, would
+    smooth the whole leg and unplant the foot.)"""
+    F, J = acc.shape
+    rmask = np.zeros((F, J), bool)
+    tmask = np.zeros(F, bool)
+    for t, j in zip(*np.nonzero(acc > limit[None]), strict=True):
+        p = int(parents[j])
+        if p < 0:  # the root joint itself: its position is the root translation
+            tmask[t] = True
+            continue
+        while p >= 0:
+            rmask[t, p] = True
+            if acc[t, p] <= limit[p]:
+                break
+            if parents[p] < 0:
+                tmask[t] = True
+            p = int(parents[p])
+    return rmask, tmask
+
+
+def _bump(mask: NDArray[np.bool_], half: int) -> NDArray[np.float64]:
+    """``mask (F, ...)`` spread over time: 1 at each True frame, falling smoothly to 0
+    ``half + 1`` frames away (the largest of overlapping bumps)."""
+    out = mask.astype(np.float64)
+    for d in range(1, half + 1):
+        w = 1.0 - float(smoothstep(np.array(d / (half + 1.0))))
+        out[d:] = np.maximum(out[d:], w * mask[:-d])
+        out[:-d] = np.maximum(out[:-d], w * mask[d:])
+    return out
+
+
+def remove_snaps(
+    skel: Skeleton,
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    thresholds: NDArray[np.floating],
+    keys: NDArray[np.int64] | list[int],
+    fps: float = 30.0,
+    margin: float = DESPIKE_MARGIN,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Smooth the frames where some joint accelerates beyond ``margin`` times its snap
+    threshold; returns new ``(lrot (F, J, 4), root (F, 3))`` (the inputs when nothing snaps).
+
+    thresholds: ``(J,)`` m/s^2, :func:`dmg.motion.snaps.joint_thresholds` of real motion of
+    the labels. keys: frames that must not change (bit for bit). Each round finds the
+    joints over the margin (:func:`dmg.motion.snaps.joint_accelerations`), the rotations
+    that move them (:func:`_despike_chains`), and blends those rotations (unrolled
+    quaternions, per component, renormalized) and, where the root spikes, the root
+    translation towards a Gaussian-smoothed copy, fully at the spike and fading out over
+    a few frames; the windows widen round by round (at most :data:`DESPIKE_ROUNDS`).
+    """
+    keys = np.asarray(keys, np.int64)
+    F = lrot.shape[0]
+    thr = np.maximum(np.asarray(thresholds, np.float64) * margin, 1e-9)
+    s = snaps.stride(fps)
+    # Near keys: nothing at a key, less beside it (see DESPIKE_KEY_FRAMES).
+    if keys.size:
+        dist = np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1)
+        key_w = smoothstep(np.clip(dist / float(DESPIKE_KEY_FRAMES * s), 0.0, 1.0))
+    else:
+        key_w = np.ones(F)
+    out_l, out_r = lrot, root
+    parents = skel.parents
+    for r in range(DESPIKE_ROUNDS):
+        grot, gpos = rot.fk(out_l, skel.local_positions(out_r), parents)
+        acc = snaps.joint_accelerations(gpos, fps)
+        if not (acc > thr[None]).any():
+            break
+        if r == 0:
+            out_l = np.array(lrot, np.float64, copy=True)
+            out_r = np.array(root, np.float64, copy=True)
+        rmask, tmask = _despike_chains(parents, acc, thr)
+        # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
+        sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
+        half = int(math.ceil(2.5 * sigma)) + s
+        wr = _bump(rmask, half) * key_w[:, None]
+        chain = wr.max(axis=0) > 0
+        if chain.any():
+            # World rotations are smoothed, not local ones: a planted foot or a steady hand
+            # is the sum of its ancestors' motions cancelling (the foot IK turns the knee
+            # against the hips); smoothing one local rotation alone breaks that and moves
+            # the joint more than the glitch did. Each smoothed joint takes its new world
+            # rotation; the joints below it keep their local ones (they follow it).
+            js = np.flatnonzero(chain)
+            gq = rot.unroll(grot[:, js], axis=0)
+            smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
+            target = rot.normalize(gq + wr[:, js, None] * (smooth - gq))
+            new_g = grot.copy()
+            moved = np.zeros(len(parents), bool)
+            for k, j in enumerate(js.tolist()):
+                p = int(parents[j])
+                new_g[:, j] = target[:, k]
+                out_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
+                moved[j] = True
+                for c in range(j + 1, len(parents)):  # descendants follow their parent
+                    pc = int(parents[c])
+                    if moved[pc] and not chain[c]:
+                        new_g[:, c] = rot.mul(new_g[:, pc], out_l[:, c])
+                        moved[c] = True
+        if tmask.any():
+            wt = _bump(tmask, half) * key_w
+            smooth = ndimage.gaussian_filter1d(out_r, sigma=sigma, axis=0, mode="nearest")
+            out_r = out_r + wt[:, None] * (smooth - out_r)
+    if out_l is not lrot:
+        out_l[keys], out_r[keys] = lrot[keys], root[keys]
+    return out_l, out_r

@@ -46,7 +46,7 @@ from dmg.synthesis.blend import (
     time_warp,
 )
 from dmg.synthesis.diagnostics import WARP_RANGE, PairDiagnostics, warp_flag
-from dmg.synthesis.refine import clean_foot_skate
+from dmg.synthesis.refine import clean_foot_skate, remove_snaps
 from dmg.synthesis.request import (
     Keyframe,
     SynthesisOptions,
@@ -610,8 +610,16 @@ def _finish_pair(
     # Both pairs at a key pass it with the key's own velocity: no step there between them.
     lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_step(db, plan, i),
                                          _key_step(db, plan, i + 1))
+    import os
+    _mode = os.environ.get("DMG_DESPIKE", "post")
+    frames = path.frames
+    thr = clip_thresholds(db, np.unique(db.clip_ids[frames[frames >= 0]]).tolist())
+    if _mode in ("pre", "both"):
+        lrot_w, root_w = remove_snaps(plan.out_skel, lrot_w, root_w, thr, [0, n], db.fps)
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
+    if _mode in ("post", "both"):
+        lrot_w, root_w = remove_snaps(plan.out_skel, lrot_w, root_w, thr, [0, n], db.fps)
     lrot_w = rot.normalize(lrot_w)
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root
