@@ -453,31 +453,35 @@ DESPIKE_SIGMA_FRAMES = 1.0
 DESPIKE_KEY_FRAMES = 1
 
 
-def _despike_chains(parents: NDArray[np.integer], acc: NDArray[np.float64],
+def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.float64],
                     limit: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Which rotations cause each spike: ``(rot_mask (F, J), root_mask (F,))`` from the
-    accelerations ``acc (F, J)`` m/s^2 and their limits ``limit (J,)``.
+    accelerations ``acc (F, J)`` m/s^2 and their limits ``limit (J,)``; ``root`` is the joint
+    that carries the root translation (:attr:`Skeleton.root`).
 
     A joint's position is moved by its ancestors' rotations and the root translation. The
     spike of joint ``j`` relative to its lowest ancestor that is under its own limit comes
     from the rotations of the joints between them (that ancestor included); when every
-    ancestor is over up to the root, the root's translation is smoothed as well. (Measured
-    against ``j``'s limit instead, a standing clip's toe, whose limit is a few m/s^2, would
-    smooth the whole leg and unplant the foot.)"""
+    ancestor is over up to the root joint, the root's translation is smoothed as well.
+    Joints above the root joint (Bandai's ``joint_Root`` at the world origin) are never
+    smoothed: turning them would swing the whole body about the origin. (Measured against
+    ``j``'s limit instead, a standing clip's toe, whose limit is a few m/s^2, would smooth
+    the whole leg and unplant the foot.)"""
     F, J = acc.shape
     rmask = np.zeros((F, J), bool)
     tmask = np.zeros(F, bool)
     for t, j in zip(*np.nonzero(acc > limit[None]), strict=True):
-        p = int(parents[j])
-        if p < 0:  # the root joint itself: its position is the root translation
+        if j == root:  # its position is the root translation
             tmask[t] = True
             continue
+        p = int(parents[j])
         while p >= 0:
             rmask[t, p] = True
             if acc[t, p] <= limit[p]:
                 break
-            if parents[p] < 0:
+            if p == root:
                 tmask[t] = True
+                break
             p = int(parents[p])
     return rmask, tmask
 
@@ -533,7 +537,7 @@ def remove_snaps(
         if r == 0:
             out_l = np.array(lrot, np.float64, copy=True)
             out_r = np.array(root, np.float64, copy=True)
-        rmask, tmask = _despike_chains(parents, acc, thr)
+        rmask, tmask = _despike_chains(parents, skel.root, acc, thr)
         # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
         sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
         half = int(math.ceil(2.5 * sigma)) + s

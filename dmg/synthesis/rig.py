@@ -50,7 +50,7 @@ from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate, fade_frames, two_bone_ik
+from dmg.synthesis.refine import clean_foot_skate, fade_frames, remove_snaps, two_bone_ik
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.search import alignment, place
 
@@ -679,6 +679,9 @@ def synthesize_on_rig(
         ka, kb = req.keys[i], req.keys[i + 1]
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
+        # The transfer and the rig's own foot clean-up add spikes of their own (h10g).
+        lrot, root = remove_snaps(skel, lrot, root, _rig_thresholds(db, req.rig, seg.diagnostics),
+                                  [0, n_out], fps)
         _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
@@ -707,6 +710,18 @@ def synthesize_on_rig(
         yield replace(seg, start_frame=int(kf_out[i]) + first, motion=motion, diagnostics=diag)
 
 
+def _rig_thresholds(db: Database, rig: RigPair | None, d: PairDiagnostics
+                    ) -> NDArray[np.float64]:
+    """Snap thresholds ``(J,)`` m/s^2 on the keys' rig: those of the database clips the pair
+    used, each rig joint taking its source joint's (:meth:`Retargeter.joint_sources`),
+    scaled by the rigs' size ratio."""
+    thr = clip_thresholds(db, [db.clip_index(n) for n in d.clips_used])
+    if rig is not None:
+        thr = np.maximum(thr[rig.from_db.joint_sources()] * rig.from_db.root_scale,
+                         snaps.MIN_THRESHOLD_M_S2)
+    return thr
+
+
 def _snaps_on_rig(
     db: Database, rig: RigPair | None, d: PairDiagnostics, g: NDArray[np.float64],
     before: NDArray[np.float64] | None, fps: float,
@@ -715,11 +730,7 @@ def _snaps_on_rig(
     with the previous pair's frames ``before``, to the one before key b, relative to key a).
     Thresholds: those of the database clips the pair used, each rig joint taking its source
     joint's (:meth:`Retargeter.joint_sources`), scaled by the rigs' size ratio."""
-    used = [db.clip_index(n) for n in d.clips_used]
-    thr = clip_thresholds(db, used)
-    if rig is not None:
-        thr = np.maximum(thr[rig.from_db.joint_sources()] * rig.from_db.root_scale,
-                         snaps.MIN_THRESHOLD_M_S2)
+    thr = _rig_thresholds(db, rig, d)
     s = snaps.stride(fps)
     lead = 0
     if before is not None:

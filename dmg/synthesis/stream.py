@@ -610,21 +610,23 @@ def _finish_pair(
     # Both pairs at a key pass it with the key's own velocity: no step there between them.
     lrot_w, root_w = meet_key_velocities(lrot_w, root_w, _key_step(db, plan, i),
                                          _key_step(db, plan, i + 1))
-    import os
-    _mode = os.environ.get("DMG_DESPIKE", "post")
-    frames = path.frames
-    thr = clip_thresholds(db, np.unique(db.clip_ids[frames[frames >= 0]]).tolist())
-    if _mode in ("pre", "both"):
-        lrot_w, root_w = remove_snaps(plan.out_skel, lrot_w, root_w, thr, [0, n], db.fps)
     lrot_w, root_w = clean_foot_skate(plan.out_skel, db.roles, lrot_w, root_w, con_w, [0, n],
                                       db.fps)
-    if _mode in ("post", "both"):
-        lrot_w, root_w = remove_snaps(plan.out_skel, lrot_w, root_w, thr, [0, n], db.fps)
+    # De-spike last, on what is sent: the database's own glitches the path copied, and the
+    # knees the foot IK straightens at toe-off (run before the IK, the smoothing is undone
+    # by the pins and the IK's own snaps remain; README "Snaps").
+    lrot_w, root_w = remove_snaps(plan.out_skel, lrot_w, root_w,
+                                  clip_thresholds(db, _path_clips(db, path)), [0, n], db.fps)
     lrot_w = rot.normalize(lrot_w)
     # Keys are exact: restore them bit for bit (normalization may touch the last digit).
     lrot_w[0], root_w[0] = ka.lrot, ka.root
     lrot_w[-1], root_w[-1] = kb.lrot, kb.root
     return _Finished(lrot_w, root_w, path, con_w)
+
+
+def _path_clips(db: Database, path: _Path) -> list[int]:
+    """The database clips a path plays (its key frames are ``-1``)."""
+    return [int(x) for x in np.unique(db.clip_ids[path.frames[path.frames >= 0]])]
 
 
 def _pair_snaps(
@@ -667,8 +669,7 @@ def _diagnose(
     m = done.path.lrot.shape[0] - 1
     skel = plan.out_skel
     _, g = rot.fk(done.lrot, skel.local_positions(done.root), skel.parents)
-    frames = done.path.frames
-    used = [int(x) for x in np.unique(db.clip_ids[frames[frames >= 0]])]
+    used = _path_clips(db, done.path)
     snapped = _pair_snaps(db, plan, i, g, used, before)
     conn = res.connection
     foot = list(db.roles.contact_joints)
