@@ -377,8 +377,6 @@ def test_examples_keys_snaps_are_counted_and_few(example_index: Database) -> Non
     assert len(per_pair) < 8 and max(s.diagnostics.snap_ratio for s in segs) < 2.5
 
 
-@pytest.mark.xfail(strict=True, reason="snaps remain: the left knee on both sides of the 2.0 "
-                   "s key and the right foot at 4 s (3 frames; README Snaps)")
 def test_examples_keys_have_no_snaps(example_index: Database) -> None:
     segs = _example(example_index)
     assert not [s.diagnostics.snap_at for s in segs if s.diagnostics.snap_frames]

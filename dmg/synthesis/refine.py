@@ -529,14 +529,24 @@ def remove_snaps(
         key_w = np.ones(F)
     out_l, out_r = lrot, root
     parents = skel.parents
-    for r in range(DESPIKE_ROUNDS):
+    worst = np.inf
+    prev = (lrot, root)
+    for r in range(DESPIKE_ROUNDS + 1):
         grot, gpos = rot.fk(out_l, skel.local_positions(out_r), parents)
         acc = snaps.joint_accelerations(gpos, fps)
-        if not (acc > thr[None]).any():
+        now = float((acc / thr[None]).max()) if acc.size else 0.0
+        if now > worst:
+            # A round made the worst spike worse (a glitch right beside a key, which may not
+            # move, pulled on by both sides): keep the previous round's result.
+            out_l, out_r = prev
+            break
+        worst = now
+        if now <= 1.0 or r == DESPIKE_ROUNDS:
             break
         if r == 0:
             out_l = np.array(lrot, np.float64, copy=True)
             out_r = np.array(root, np.float64, copy=True)
+        prev = (out_l.copy(), out_r.copy())
         rmask, tmask = _despike_chains(parents, skel.root, acc, thr)
         # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
         sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
