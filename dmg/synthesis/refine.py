@@ -463,6 +463,10 @@ def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.flo
     spike of joint ``j`` relative to its lowest ancestor that is under its own limit comes
     from the rotations of the joints between them (that ancestor included); when every
     ancestor is over up to the root joint, the root's translation is smoothed as well.
+    ``j`` and the joints below it are smoothed with them: smoothing all world rotations of
+    a chain alike smooths the positions along it (to first order), so a foot below a
+    snapping knee keeps its path (a planted one stays planted) instead of being swung by a
+    smoothed thigh while the IK's knee still counters the old one.
     Joints above the root joint (Bandai's ``joint_Root`` at the world origin) are never
     smoothed: turning them would swing the whole body about the origin. (Measured against
     ``j``'s limit instead, a standing clip's toe, whose limit is a few m/s^2, would smooth
@@ -470,10 +474,14 @@ def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.flo
     F, J = acc.shape
     rmask = np.zeros((F, J), bool)
     tmask = np.zeros(F, bool)
+    below = np.eye(J, dtype=bool)  # below[j, c]: c is j or one of its descendants
+    for c in range(1, J):
+        below[:, c] |= below[:, int(parents[c])]
     for t, j in zip(*np.nonzero(acc > limit[None]), strict=True):
         if j == root:  # its position is the root translation
             tmask[t] = True
             continue
+        rmask[t] |= below[j]
         p = int(parents[j])
         while p >= 0:
             rmask[t, p] = True
@@ -504,10 +512,11 @@ def remove_snaps(
     thresholds: NDArray[np.floating],
     keys: NDArray[np.int64] | list[int],
     fps: float = 30.0,
-    margin: float = DESPIKE_MARGIN,
+    margin: float | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Smooth the frames where some joint accelerates beyond ``margin`` times its snap
-    threshold; returns new ``(lrot (F, J, 4), root (F, 3))`` (the inputs when nothing snaps).
+    """Smooth the frames where some joint accelerates beyond ``margin`` (default
+    :data:`DESPIKE_MARGIN`) times its snap threshold; returns new ``(lrot (F, J, 4), root
+    (F, 3))`` (the inputs themselves when nothing snaps).
 
     thresholds: ``(J,)`` m/s^2, :func:`dmg.motion.snaps.joint_thresholds` of real motion of
     the labels. keys: frames that must not change (bit for bit). Each round finds the
@@ -519,6 +528,7 @@ def remove_snaps(
     """
     keys = np.asarray(keys, np.int64)
     F = lrot.shape[0]
+    margin = DESPIKE_MARGIN if margin is None else margin
     thr = np.maximum(np.asarray(thresholds, np.float64) * margin, 1e-9)
     s = snaps.stride(fps)
     # Near keys: nothing at a key, less beside it (see DESPIKE_KEY_FRAMES).
