@@ -537,26 +537,21 @@ def remove_snaps(
         key_w = smoothstep(np.clip(dist / float(DESPIKE_KEY_FRAMES * s), 0.0, 1.0))
     else:
         key_w = np.ones(F)
-    out_l, out_r = lrot, root
     parents = skel.parents
-    worst = np.inf
-    prev = (lrot, root)
+    best = np.inf  # the worst spike (acceleration over its limit) of the best result so far
+    out_l, out_r = cand_l, cand_r = lrot, root
     for r in range(DESPIKE_ROUNDS + 1):
-        grot, gpos = rot.fk(out_l, skel.local_positions(out_r), parents)
-        acc = snaps.joint_accelerations(gpos, fps)
-        now = float((acc / thr[None]).max()) if acc.size else 0.0
-        if now > worst:
-            # A round made the worst spike worse (a glitch right beside a key, which may not
-            # move, pulled on by both sides): keep the previous round's result.
-            out_l, out_r = prev
+        cand_g, gpos = rot.fk(cand_l, skel.local_positions(cand_r), parents)
+        cand_acc = snaps.joint_accelerations(gpos, fps)
+        now = float((cand_acc / thr[None]).max()) if cand_acc.size else 0.0
+        # A round that makes the worst spike worse (a glitch right beside a key, which may
+        # not move) is dropped, and the next, wider, window starts again from the best.
+        if now < best:
+            best, out_l, out_r, grot, acc = now, cand_l, cand_r, cand_g, cand_acc
+        if best <= 1.0 or r == DESPIKE_ROUNDS:
             break
-        worst = now
-        if now <= 1.0 or r == DESPIKE_ROUNDS:
-            break
-        if r == 0:
-            out_l = np.array(lrot, np.float64, copy=True)
-            out_r = np.array(root, np.float64, copy=True)
-        prev = (out_l.copy(), out_r.copy())
+        cand_l = np.array(out_l, np.float64, copy=True)
+        cand_r = np.array(out_r, np.float64, copy=True)
         rmask, tmask = _despike_chains(parents, skel.root, acc, thr)
         # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
         sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
@@ -568,7 +563,7 @@ def remove_snaps(
             # is the sum of its ancestors' motions cancelling (the foot IK turns the knee
             # against the hips); smoothing one local rotation alone breaks that and moves
             # the joint more than the glitch did. Each smoothed joint takes its new world
-            # rotation; the joints below it keep their local ones (they follow it).
+            # rotation; the joints below it that are not smoothed keep their local ones.
             js = np.flatnonzero(chain)
             gq = rot.unroll(grot[:, js], axis=0)
             smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
@@ -578,17 +573,17 @@ def remove_snaps(
             for k, j in enumerate(js.tolist()):
                 p = int(parents[j])
                 new_g[:, j] = target[:, k]
-                out_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
+                cand_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
                 moved[j] = True
                 for c in range(j + 1, len(parents)):  # descendants follow their parent
                     pc = int(parents[c])
                     if moved[pc] and not chain[c]:
-                        new_g[:, c] = rot.mul(new_g[:, pc], out_l[:, c])
+                        new_g[:, c] = rot.mul(new_g[:, pc], cand_l[:, c])
                         moved[c] = True
         if tmask.any():
             wt = _bump(tmask, half) * key_w
-            smooth = ndimage.gaussian_filter1d(out_r, sigma=sigma, axis=0, mode="nearest")
-            out_r = out_r + wt[:, None] * (smooth - out_r)
+            smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
+            cand_r = cand_r + wt[:, None] * (smooth - cand_r)
     if out_l is not lrot:
         out_l[keys], out_r[keys] = lrot[keys], root[keys]
     return out_l, out_r
