@@ -563,23 +563,21 @@ def remove_snaps(
             # is the sum of its ancestors' motions cancelling (the foot IK turns the knee
             # against the hips); smoothing one local rotation alone breaks that and moves
             # the joint more than the glitch did. Each smoothed joint takes its new world
-            # rotation; the joints below it that are not smoothed keep their local ones.
+            # rotation, and the children that are not smoothed keep theirs (smoothing the
+            # hips for a hip joint's spike must not swing the chest and arms with them).
             js = np.flatnonzero(chain)
             gq = rot.unroll(grot[:, js], axis=0)
             smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
             target = rot.normalize(gq + wr[:, js, None] * (smooth - gq))
             new_g = grot.copy()
-            moved = np.zeros(len(parents), bool)
-            for k, j in enumerate(js.tolist()):
+            new_g[:, js] = target
+            for j in js.tolist():
                 p = int(parents[j])
-                new_g[:, j] = target[:, k]
-                cand_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
-                moved[j] = True
-                for c in range(j + 1, len(parents)):  # descendants follow their parent
-                    pc = int(parents[c])
-                    if moved[pc] and not chain[c]:
-                        new_g[:, c] = rot.mul(new_g[:, pc], cand_l[:, c])
-                        moved[c] = True
+                cand_l[:, j] = new_g[:, j] if p < 0 else rot.inv_mul(new_g[:, p], new_g[:, j])
+            kids = np.flatnonzero(~chain & (parents >= 0))
+            kids = kids[chain[parents[kids]]]
+            if kids.size:
+                cand_l[:, kids] = rot.inv_mul(new_g[:, parents[kids]], grot[:, kids])
         if tmask.any():
             wt = _bump(tmask, half) * key_w
             smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
