@@ -538,17 +538,20 @@ def remove_snaps(
     else:
         key_w = np.ones(F)
     parents = skel.parents
-    best = np.inf  # the worst spike (acceleration over its limit) of the best result so far
+    # The spikes' total excess: per frame, how far its worst joint is over its limit (in
+    # limits), summed. The best result so far is kept.
+    best = np.inf
     out_l, out_r = cand_l, cand_r = lrot, root
     for r in range(DESPIKE_ROUNDS + 1):
         cand_g, gpos = rot.fk(cand_l, skel.local_positions(cand_r), parents)
         cand_acc = snaps.joint_accelerations(gpos, fps)
-        now = float((cand_acc / thr[None]).max()) if cand_acc.size else 0.0
-        # A round that makes the worst spike worse (a glitch right beside a key, which may
-        # not move) is dropped, and the next, wider, window starts again from the best.
+        excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
+        now = float(excess.sum())
+        # A round that adds to the excess (a glitch right beside a key, which may not move)
+        # is dropped, and the next, wider, window starts again from the best.
         if now < best:
             best, out_l, out_r, grot, acc = now, cand_l, cand_r, cand_g, cand_acc
-        if best <= 1.0 or r == DESPIKE_ROUNDS:
+        if best <= 0.0 or r == DESPIKE_ROUNDS:
             break
         cand_l = np.array(out_l, np.float64, copy=True)
         cand_r = np.array(out_r, np.float64, copy=True)
@@ -563,21 +566,23 @@ def remove_snaps(
             # is the sum of its ancestors' motions cancelling (the foot IK turns the knee
             # against the hips); smoothing one local rotation alone breaks that and moves
             # the joint more than the glitch did. Each smoothed joint takes its new world
-            # rotation, and the children that are not smoothed keep theirs (smoothing the
-            # hips for a hip joint's spike must not swing the chest and arms with them).
+            # rotation; the joints below it that are not smoothed keep their local ones.
             js = np.flatnonzero(chain)
             gq = rot.unroll(grot[:, js], axis=0)
             smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
             target = rot.normalize(gq + wr[:, js, None] * (smooth - gq))
             new_g = grot.copy()
-            new_g[:, js] = target
-            for j in js.tolist():
+            moved = np.zeros(len(parents), bool)
+            for k, j in enumerate(js.tolist()):
                 p = int(parents[j])
-                cand_l[:, j] = new_g[:, j] if p < 0 else rot.inv_mul(new_g[:, p], new_g[:, j])
-            kids = np.flatnonzero(~chain & (parents >= 0))
-            kids = kids[chain[parents[kids]]]
-            if kids.size:
-                cand_l[:, kids] = rot.inv_mul(new_g[:, parents[kids]], grot[:, kids])
+                new_g[:, j] = target[:, k]
+                cand_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
+                moved[j] = True
+                for c in range(j + 1, len(parents)):  # descendants follow their parent
+                    pc = int(parents[c])
+                    if moved[pc] and not chain[c]:
+                        new_g[:, c] = rot.mul(new_g[:, pc], cand_l[:, c])
+                        moved[c] = True
         if tmask.any():
             wt = _bump(tmask, half) * key_w
             smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
