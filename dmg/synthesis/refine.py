@@ -455,22 +455,24 @@ DESPIKE_KEY_FRAMES = 1
 
 def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.float64],
                     limit: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Which rotations cause each spike: ``(rot_mask (F, J), root_mask (F,))`` from the
-    accelerations ``acc (F, J)`` m/s^2 and their limits ``limit (J,)``; ``root`` is the joint
-    that carries the root translation (:attr:`Skeleton.root`).
+    """What to smooth for each spike: ``(rot_mask (F, J), root_mask (F,))``, the world
+    rotations and the frames of the root translation, from the accelerations ``acc (F, J)``
+    m/s^2 and their limits ``limit (J,)``; ``root`` is the joint that carries the root
+    translation (:attr:`Skeleton.root`).
 
     A joint's position is moved by its ancestors' rotations and the root translation. The
-    spike of joint ``j`` relative to its lowest ancestor that is under its own limit comes
-    from the rotations of the joints between them (that ancestor included); when every
-    ancestor is over up to the root joint, the root's translation is smoothed as well.
-    ``j`` and the joints below it are smoothed with them: smoothing all world rotations of
-    a chain alike smooths the positions along it (to first order), so a foot below a
-    snapping knee keeps its path (a planted one stays planted) instead of being swung by a
-    smoothed thigh while the IK's knee still counters the old one.
-    Joints above the root joint (Bandai's ``joint_Root`` at the world origin) are never
-    smoothed: turning them would swing the whole body about the origin. (Measured against
-    ``j``'s limit instead, a standing clip's toe, whose limit is a few m/s^2, would smooth
-    the whole leg and unplant the foot.)"""
+    spike of joint ``j`` comes from the rotations between it and its lowest ancestor ``a``
+    that is under its own limit (the anchor; the root translation as well when every
+    ancestor is over, up to the root joint). The whole subtree of ``a`` is smoothed (``a``
+    included), not only that chain: smoothing all world rotations below a joint alike
+    smooths the positions there alike (to first order), so what they cancel stays
+    cancelled. A foot below a snapping knee keeps its path (a planted one stays planted)
+    instead of being swung by a smoothed thigh while the IK's knee still counters the old
+    one, and a chest and arms that hold steady over jerking hips stay steady. (Measured
+    against ``j``'s limit instead of each ancestor's own, a standing clip's toe, whose limit
+    is a few m/s^2, would smooth the whole leg.) Joints above the root joint (Bandai's
+    ``joint_Root`` at the world origin) are never smoothed: turning them would swing the
+    whole body about the origin."""
     F, J = acc.shape
     rmask = np.zeros((F, J), bool)
     tmask = np.zeros(F, bool)
@@ -478,19 +480,14 @@ def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.flo
     for c in range(1, J):
         below[:, c] |= below[:, int(parents[c])]
     for t, j in zip(*np.nonzero(acc > limit[None]), strict=True):
-        if j == root:  # its position is the root translation
+        a = int(j)
+        while a != root and parents[a] >= 0:
+            a = int(parents[a])
+            if acc[t, a] <= limit[a]:
+                break
+        if a == root and acc[t, a] > limit[a]:
             tmask[t] = True
-            continue
-        rmask[t] |= below[j]
-        p = int(parents[j])
-        while p >= 0:
-            rmask[t, p] = True
-            if acc[t, p] <= limit[p]:
-                break
-            if p == root:
-                tmask[t] = True
-                break
-            p = int(parents[p])
+        rmask[t] |= below[a]
     return rmask, tmask
 
 
