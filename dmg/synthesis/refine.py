@@ -540,7 +540,7 @@ def remove_snaps(
     best = np.inf
     out_l, out_r = cand_l, cand_r = lrot, root
     for r in range(DESPIKE_ROUNDS + 1):
-        cand_g, gpos = rot.fk(cand_l, skel.local_positions(cand_r), parents)
+        cand_g, gpos = rot.fk_compiled(cand_l, skel.local_positions(cand_r), parents)
         cand_acc = snaps.joint_accelerations(gpos, fps)
         excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
         now = float(excess.sum())

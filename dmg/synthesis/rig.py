@@ -34,8 +34,8 @@ from numpy.typing import NDArray
 from dmg.index import Database
 from dmg.index.reference import clip_thresholds
 from dmg.motion import features as feat
+from dmg.motion import resample, retarget, snaps
 from dmg.motion import rotations as rot
-from dmg.motion import snaps
 from dmg.motion.contacts import HEIGHT_OFF, detect_contacts, foot_skate_cm_s
 from dmg.motion.curves import smoothstep
 from dmg.motion.resample import resample_arrays
@@ -49,9 +49,11 @@ from dmg.motion.retarget import (
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
+from dmg.synthesis import rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import clean_foot_skate, fade_frames, remove_snaps, two_bone_ik
+from dmg.synthesis.refine import fade_frames, remove_snaps
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
+from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
 
 log = logging.getLogger(__name__)
@@ -106,6 +108,7 @@ class RigPair:
     rest_stance: Stance
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
     db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
+    legs: Legs | None = None  # the keys' rig cut to its legs
 
     def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
         """``(K, J, 4)``: the keys' rig's alignment for each key pose of ``lrot (K, J, 4)``,
@@ -154,6 +157,7 @@ def rig_pair(
         rest_stance=key_st,
         floor_m=_rest_floor(skeleton, jm.joint_roles()),
         db_legs=legs_of(db.skeleton, db_map.joint_roles()),
+        legs=legs_of(skeleton, jm.joint_roles()),
     )
     if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -220,7 +224,7 @@ def ground_offsets(
     database has: the features keep height, so their nearest frames lie 2-4x farther than
     a floor key's, the trees grow from poor frames and never meet. Each key is judged alone,
     so both pairs at a key see the same key."""
-    _, g = rot.fk(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
+    _, g = rot.fk_compiled(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
     cj = list(db.roles.contact_joints)
     c = np.min(g[:, cj, 1] - floor_m, axis=1)
     ground, clearance = np.zeros(len(c)), c.copy()
@@ -275,7 +279,7 @@ def _placed(
     lrot = np.array(lrot, np.float64)
     root = np.array(root, np.float64)
     if k.placement is not None:
-        _, gpos = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        _, gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         theta, shift = alignment(
             gpos, np.array([k.placement.x_m, 0.0, k.placement.z_m]), k.placement.heading_rad,
             roles,
@@ -333,7 +337,7 @@ def _keys_on_both(
             align[work] = rig.key_alignments(t_lrot[work])
             db_lrot[work], db_root[work] = rig.to_db.transfer(
                 t_lrot[work], t_root[work], source_alignment=align[work])
-    _, g = rot.fk(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
+    _, g = rot.fk_compiled(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     lift = np.zeros(K)
     if rig is not None and work:
         off, clear = ground_offsets(db, options, db_lrot[work], db_root[work],
@@ -376,7 +380,7 @@ def _exact_keys(
     s = smoothstep(np.linspace(0.0, 1.0, n + 1))
     off_a = rot.mul_inv(ka.lrot, lrot[0])
     off_b = rot.mul_inv(kb.lrot, lrot[-1])
-    off = rot.slerp(off_a[None], off_b[None], s[:, None])
+    off = rot.slerp_track(off_a, off_b, s)
     lrot = rot.mul(off, lrot)
     root = root + (1.0 - s)[:, None] * (ka.root - root[0]) + s[:, None] * (kb.root - root[-1])
     lrot[0], root[0] = ka.lrot, ka.root
@@ -425,7 +429,7 @@ def keep_foot_clearance(
     the Bandai one it copies (on Bandai walks transferred onto CMU, p10 of the swing toe's
     height 1 cm against 3) and the feet skim the floor."""
     out = lrot.copy()
-    grot, gpos = fk or rot.fk(lrot, skel.local_positions(root), skel.parents)
+    grot, gpos = fk or rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
     n = lrot.shape[0] - 1
     t = np.arange(n + 1, dtype=np.float64)
     legs = []
@@ -553,7 +557,7 @@ def prepare(
         db_fps=db.fps, skeleton=skel, rig=rig, roles=roles, fps=fps, keys=tuple(rig_keys),
         key_frames=np.round((times - times[0]) * fps).astype(np.int64),
         contact=tuple(roles.contact_joints), leg_m=leg_length(skel.offsets, roles),
-        db_keys=tuple(db_keys), legs=legs_of(skel, roles),
+        db_keys=tuple(db_keys), legs=legs_of(skel, roles) if rig is None else rig.legs,
     )
     return req, db_keys
 
@@ -583,19 +587,19 @@ def pair_on_rig(
         free = list(rig.from_db.unmapped_target_joints)
         if free:
             s = np.linspace(0.0, 1.0, n_db + 1)
-            fill[:, free] = rot.slerp(ka.lrot[free][None], kb.lrot[free][None], s[:, None])
+            fill[:, free] = rot.slerp_track(ka.lrot[free], kb.lrot[free], s)
         # The keys' rig's alignment goes from key a's to key b's (hinges and hand twists
         # measured on each key alone), so each key comes back as it went.
         s = smoothstep(np.linspace(0.0, 1.0, n_db + 1))
         assert ka.align is not None and kb.align is not None
-        align = rot.slerp(ka.align[None], kb.align[None], s[:, None])
+        align = rot.slerp_track(ka.align, kb.align, s)
         lrot, root = rig.from_db.transfer(lrot_db, root_db, fill, align)
         root = _on_ground(root, ka, kb, s, req.db_fps)
         lrot, root = _exact_keys(lrot, root, ka, kb)
         if contacts_db is not None and contacts_db.shape == (n_db + 1, len(req.contact)):
             con = np.asarray(contacts_db, bool)
         else:
-            _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+            _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
             cj = list(req.contact)
             floor = np.minimum(ka.gpos[cj, 1], kb.gpos[cj, 1])
             con = detect_contacts(g, req.db_fps, cj, req.leg_m, floor)
@@ -603,9 +607,8 @@ def pair_on_rig(
         sub_skel, sub_roles = (skel, req.roles) if legs is None else (legs.skeleton,
                                                                        legs.roles)
         cols = slice(None) if legs is None else legs.joints
-        sub, root = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
-                                     [0, n_db], req.db_fps)
-        fk = rot.fk(sub, sub_skel.local_positions(root), sub_skel.parents)
+        sub, root, fk = clean_foot_skate(sub_skel, sub_roles, lrot[:, cols], root, con,
+                                         [0, n_db], req.db_fps)
         want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
         lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
                                             req.db_fps, fk)
@@ -636,7 +639,7 @@ def _foot_clearance(
         db_skel, db_roles = rig.to_db.target, rig.to_db.target_map.joint_roles()
     else:  # the legs alone: their heights are all it needs
         db_skel, db_roles, lrot_db = db_legs.skeleton, db_legs.roles, lrot_db[:, db_legs.joints]
-    _, g_db = rot.fk(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
+    _, g_db = rot.fk_compiled(lrot_db, db_skel.local_positions(root_db), db_skel.parents)
     want = (g_db[:, list(db_roles.contact_joints), 1] - rig.db_floor_m) * rig.from_db.root_scale
     ground = (1.0 - s) * ka.lift_m + s * kb.lift_m
     h = g[:, list(roles.contact_joints), 1] - ground[:, None]
@@ -682,7 +685,7 @@ def synthesize_on_rig(
         # The transfer and the rig's own foot clean-up add spikes of their own (h10g).
         lrot, root = remove_snaps(skel, lrot, root, _rig_thresholds(db, req.rig, seg.diagnostics),
                                   [0, n_out], fps)
-        _, g = rot.fk(lrot, skel.local_positions(root), skel.parents)
+        _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
         # in this run (as the core's diagnostics).
@@ -743,6 +746,16 @@ def _snaps_on_rig(
     return snaps.Snaps(frames=at[keep], joints=found.joints[keep], ratios=found.ratios[keep])
 
 
+def warm() -> None:
+    """Compile (or load from numba's on-disk cache) the rig path's kernels in this process:
+    the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
+    start (in a thread); otherwise the first request on a foreign rig or at another rate pays
+    it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
+    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, retarget._TRANSFER,
+                   resample._CATMULL_ROM):
+        kernel.compiled()
+
+
 __all__ = [
     "RigPair",
     "RigRequest",
@@ -753,4 +766,5 @@ __all__ = [
     "needs_rig",
     "rig_pair",
     "synthesize_on_rig",
+    "warm",
 ]
