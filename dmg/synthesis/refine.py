@@ -444,6 +444,8 @@ DESPIKE_MARGIN = 0.85
 # frames needs a wider one than a single displaced frame). The cost is one FK per round, and
 # a pair without a spike pays only the first detection.
 DESPIKE_ROUNDS = 8
+# Rounds dropped in a row (each made the spikes worse) after which the pass gives up.
+DESPIKE_STALL = 2
 # Gaussian sigma (frames at REFERENCE_FPS-like rates) of the first round; it grows by this
 # much every second round. The window around a spike is 2.5 sigma each side.
 DESPIKE_SIGMA_FRAMES = 1.0
@@ -538,6 +540,7 @@ def remove_snaps(
     # The spikes' total excess: per frame, how far its worst joint is over its limit (in
     # limits), summed. The best result so far is kept.
     best = np.inf
+    dropped = 0
     out_l, out_r = cand_l, cand_r = lrot, root
     for r in range(DESPIKE_ROUNDS + 1):
         cand_g, gpos = rot.fk_compiled(cand_l, skel.local_positions(cand_r), parents)
@@ -545,10 +548,15 @@ def remove_snaps(
         excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
         now = float(excess.sum())
         # A round that adds to the excess (a glitch right beside a key, which may not move)
-        # is dropped, and the next, wider, window starts again from the best.
+        # is dropped, and the next, wider, window starts again from the best; after
+        # DESPIKE_STALL dropped rounds in a row wider windows are not tried (they rarely
+        # help then, and each costs an FK).
         if now < best:
             best, out_l, out_r, grot, acc = now, cand_l, cand_r, cand_g, cand_acc
-        if best <= 0.0 or r == DESPIKE_ROUNDS:
+            dropped = 0
+        elif r:
+            dropped += 1
+        if best <= 0.0 or r == DESPIKE_ROUNDS or dropped >= DESPIKE_STALL:
             break
         cand_l = np.array(out_l, np.float64, copy=True)
         cand_r = np.array(out_r, np.float64, copy=True)
