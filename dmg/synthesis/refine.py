@@ -434,7 +434,7 @@ def clean_foot_skate(
 # that snap by themselves (a planted foot jumping for a frame, a knee flicking straight), and
 # a path copies them; splices and the foot IK add a few of their own. After the path is
 # assembled, frames where a joint's acceleration exceeds a margin under its label's snap
-# threshold are smoothed locally, on the rotations that move that joint and nothing else.
+# threshold are smoothed locally, on the rotations that move that joint (README "Snaps").
 
 # Frames are smoothed until every joint's acceleration is below this fraction of its snap
 # threshold: the pipeline knows only the database's thresholds, while ``dmg eval`` measures
@@ -446,12 +446,11 @@ DESPIKE_MARGIN = 0.85
 DESPIKE_ROUNDS = 8
 # Rounds dropped in a row (each made the spikes worse) after which the pass gives up.
 DESPIKE_STALL = 2
-# Gaussian sigma (frames at REFERENCE_FPS-like rates) of the first round; it grows by this
-# much every second round. The window around a spike is 2.5 sigma each side.
+# Gaussian sigma of the first round, in strides (frames at 30 fps, 4 frames at 120); it grows
+# by this much every second round. The window around a spike is 2.5 sigma + 1 stride each side.
 DESPIKE_SIGMA_FRAMES = 1.0
-# Frames next to a key are smoothed less (a smoothstep over this many frames, 0 at the key):
-# the pairs on either side of a key are finished apart, and each passes the key with the
-# key's own velocity; smoothing right next to it would give each side its own.
+# Weights ramp from 0 at a key to 1 over this many strides (a smoothstep): keys never move,
+# and at 30 fps the frame beside one is smoothed fully (2 gave no fewer snaps).
 DESPIKE_KEY_FRAMES = 1
 
 
@@ -518,12 +517,15 @@ def remove_snaps(
     (F, 3))`` (the inputs themselves when nothing snaps).
 
     thresholds: ``(J,)`` m/s^2, :func:`dmg.motion.snaps.joint_thresholds` of real motion of
-    the labels. keys: frames that must not change (bit for bit). Each round finds the
-    joints over the margin (:func:`dmg.motion.snaps.joint_accelerations`), the rotations
-    that move them (:func:`_despike_chains`), and blends those rotations (unrolled
-    quaternions, per component, renormalized) and, where the root spikes, the root
-    translation towards a Gaussian-smoothed copy, fully at the spike and fading out over
-    a few frames; the windows widen round by round (at most :data:`DESPIKE_ROUNDS`).
+    the labels (per joint of ``skel``, at its own scale). keys: frames that must not change
+    (bit for bit). Each round finds the joints over the margin
+    (:func:`dmg.motion.snaps.joint_accelerations`), what moves them (:func:`_despike_chains`:
+    the world rotations of a subtree, and the root translation where the root spikes), and
+    blends those towards a Gaussian-smoothed copy (world rotations as unrolled quaternions,
+    per component, renormalized), fully at the spike and fading out over a few frames. The
+    windows widen round by round (at most :data:`DESPIKE_ROUNDS`); each round is judged by
+    the total excess over the limits, one that adds to it is dropped, and after
+    :data:`DESPIKE_STALL` dropped rounds in a row the best result so far is returned.
     """
     keys = np.asarray(keys, np.int64)
     F = lrot.shape[0]
