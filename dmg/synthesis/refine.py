@@ -450,7 +450,8 @@ DESPIKE_STALL = 2
 # by this much every second round. The window around a spike is 2.5 sigma + 1 stride each side.
 DESPIKE_SIGMA_FRAMES = 1.0
 # Weights ramp from 0 at a key to 1 over this many strides (a smoothstep): keys never move,
-# and at 30 fps the frame beside one is smoothed fully (2 gave no fewer snaps).
+# and at 30 fps the frame beside one is smoothed fully (2 gave the same held-out snaps on
+# an earlier version of the pass).
 DESPIKE_KEY_FRAMES = 1
 
 
