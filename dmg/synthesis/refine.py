@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import SPEED_OFF, SPEED_ON
 from dmg.motion.curves import smoothstep
 from dmg.motion.roles import JointRoles, leg_length
@@ -426,3 +427,174 @@ def clean_foot_skate(
     # Offsets are zero at keys, but the IK's clamps leave ~1e-7 rad; keys must be bit-exact.
     lrot[keys], root[keys] = key_lrot, key_root
     return lrot, root
+
+
+# --------------------------------------------------------------------------------------------
+# De-spiking: what a mocap clean-up tool does to a glitch. The database's clips have frames
+# that snap by themselves (a planted foot jumping for a frame, a knee flicking straight), and
+# a path copies them; splices and the foot IK add a few of their own. After the path is
+# assembled, frames where a joint's acceleration exceeds a margin under its label's snap
+# threshold are smoothed locally, on the rotations that move that joint (README "Snaps").
+
+# Frames are smoothed until every joint's acceleration is below this fraction of its snap
+# threshold: the pipeline knows only the database's thresholds, while ``dmg eval`` measures
+# against the ground truth's (topped up with the database's), which differ by label and clip.
+DESPIKE_MARGIN = 0.85
+# Rounds of detection and smoothing: each round widens the window (a glitch over several
+# frames needs a wider one than a single displaced frame). The cost is one FK per round, and
+# a pair without a spike pays only the first detection.
+DESPIKE_ROUNDS = 8
+# Rounds dropped in a row (each made the spikes worse) after which the pass gives up.
+DESPIKE_STALL = 2
+# Gaussian sigma of the first round, in strides (frames at 30 fps, 4 frames at 120); it grows
+# by this much every second round. The window around a spike is 2.5 sigma + 1 stride each side.
+DESPIKE_SIGMA_FRAMES = 1.0
+# Weights ramp from 0 at a key to 1 over this many strides (a smoothstep): keys never move,
+# and at 30 fps the frame beside one is smoothed fully (2 gave the same held-out snaps on
+# an earlier version of the pass).
+DESPIKE_KEY_FRAMES = 1
+
+
+def _despike_chains(parents: NDArray[np.integer], root: int, acc: NDArray[np.float64],
+                    limit: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """What to smooth for each spike: ``(rot_mask (F, J), root_mask (F,))``, the world
+    rotations and the frames of the root translation, from the accelerations ``acc (F, J)``
+    m/s^2 and their limits ``limit (J,)``; ``root`` is the joint that carries the root
+    translation (:attr:`Skeleton.root`).
+
+    A joint's position is moved by its ancestors' rotations and the root translation. The
+    spike of joint ``j`` comes from the rotations between it and its lowest ancestor ``a``
+    that is under its own limit (the anchor; the root translation as well when every
+    ancestor is over, up to the root joint). The whole subtree of ``a`` is smoothed (``a``
+    included), not only that chain: smoothing all world rotations below a joint alike
+    smooths the positions there alike (to first order), so what they cancel stays
+    cancelled. A foot below a snapping knee keeps its path (a planted one stays planted)
+    instead of being swung by a smoothed thigh while the IK's knee still counters the old
+    one, and a chest and arms that hold steady over jerking hips stay steady. (Measured
+    against ``j``'s limit instead of each ancestor's own, a standing clip's toe, whose limit
+    is a few m/s^2, would smooth the whole leg.) Joints above the root joint (Bandai's
+    ``joint_Root`` at the world origin) are never smoothed: turning them would swing the
+    whole body about the origin."""
+    F, J = acc.shape
+    rmask = np.zeros((F, J), bool)
+    tmask = np.zeros(F, bool)
+    below = np.eye(J, dtype=bool)  # below[j, c]: c is j or one of its descendants
+    for c in range(1, J):
+        below[:, c] |= below[:, int(parents[c])]
+    for t, j in zip(*np.nonzero(acc > limit[None]), strict=True):
+        a = int(j)
+        while a != root and parents[a] >= 0:
+            a = int(parents[a])
+            if acc[t, a] <= limit[a]:
+                break
+        if a == root and acc[t, a] > limit[a]:
+            tmask[t] = True
+        rmask[t] |= below[a]
+    return rmask, tmask
+
+
+def _bump(mask: NDArray[np.bool_], half: int) -> NDArray[np.float64]:
+    """``mask (F, ...)`` spread over time: 1 at each True frame, falling smoothly to 0
+    ``half + 1`` frames away (the largest of overlapping bumps)."""
+    out = mask.astype(np.float64)
+    for d in range(1, half + 1):
+        w = 1.0 - float(smoothstep(np.array(d / (half + 1.0))))
+        out[d:] = np.maximum(out[d:], w * mask[:-d])
+        out[:-d] = np.maximum(out[:-d], w * mask[d:])
+    return out
+
+
+def remove_snaps(
+    skel: Skeleton,
+    lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+    thresholds: NDArray[np.floating],
+    keys: NDArray[np.int64] | list[int],
+    fps: float = 30.0,
+    margin: float | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Smooth the frames where some joint accelerates beyond ``margin`` (default
+    :data:`DESPIKE_MARGIN`) times its snap threshold; returns new ``(lrot (F, J, 4), root
+    (F, 3))`` (the inputs themselves when nothing snaps).
+
+    thresholds: ``(J,)`` m/s^2, :func:`dmg.motion.snaps.joint_thresholds` of real motion of
+    the labels (per joint of ``skel``, at its own scale). keys: frames that must not change
+    (bit for bit). Each round finds the joints over the margin
+    (:func:`dmg.motion.snaps.joint_accelerations`), what moves them (:func:`_despike_chains`:
+    the world rotations of a subtree, and the root translation where the root spikes), and
+    blends those towards a Gaussian-smoothed copy (world rotations as unrolled quaternions,
+    per component, renormalized), fully at the spike and fading out over a few frames. The
+    windows widen round by round (at most :data:`DESPIKE_ROUNDS`); each round is judged by
+    the total excess over the limits, one that adds to it is dropped, and after
+    :data:`DESPIKE_STALL` dropped rounds in a row the best result so far is returned.
+    """
+    keys = np.asarray(keys, np.int64)
+    F = lrot.shape[0]
+    margin = DESPIKE_MARGIN if margin is None else margin
+    thr = np.maximum(np.asarray(thresholds, np.float64) * margin, 1e-9)
+    s = snaps.stride(fps)
+    # Near keys: nothing at a key, less beside it (see DESPIKE_KEY_FRAMES).
+    if keys.size:
+        dist = np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1)
+        key_w = smoothstep(np.clip(dist / float(DESPIKE_KEY_FRAMES * s), 0.0, 1.0))
+    else:
+        key_w = np.ones(F)
+    parents = skel.parents
+    # The spikes' total excess: per frame, how far its worst joint is over its limit (in
+    # limits), summed. The best result so far is kept.
+    best = np.inf
+    dropped = 0
+    out_l, out_r = cand_l, cand_r = lrot, root
+    for r in range(DESPIKE_ROUNDS + 1):
+        cand_g, gpos = rot.fk_compiled(cand_l, skel.local_positions(cand_r), parents)
+        cand_acc = snaps.joint_accelerations(gpos, fps)
+        excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
+        now = float(excess.sum())
+        # A round that adds to the excess (a glitch right beside a key, which may not move)
+        # is dropped, and the next, wider, window starts again from the best; after
+        # DESPIKE_STALL dropped rounds in a row wider windows are not tried (they rarely
+        # help then, and each costs an FK).
+        if now < best:
+            best, out_l, out_r, grot, acc = now, cand_l, cand_r, cand_g, cand_acc
+            dropped = 0
+        elif r:
+            dropped += 1
+        if best <= 0.0 or r == DESPIKE_ROUNDS or dropped >= DESPIKE_STALL:
+            break
+        cand_l = np.array(out_l, np.float64, copy=True)
+        cand_r = np.array(out_r, np.float64, copy=True)
+        rmask, tmask = _despike_chains(parents, skel.root, acc, thr)
+        # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
+        sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
+        half = int(math.ceil(2.5 * sigma)) + s
+        wr = _bump(rmask, half) * key_w[:, None]
+        chain = wr.max(axis=0) > 0
+        if chain.any():
+            # World rotations are smoothed, not local ones: a planted foot or a steady hand
+            # is the sum of its ancestors' motions cancelling (the foot IK turns the knee
+            # against the hips); smoothing one local rotation alone breaks that and moves
+            # the joint more than the glitch did. Each smoothed joint takes its new world
+            # rotation; the joints below it that are not smoothed keep their local ones.
+            js = np.flatnonzero(chain)
+            gq = rot.unroll(grot[:, js], axis=0)
+            smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
+            target = rot.normalize(gq + wr[:, js, None] * (smooth - gq))
+            new_g = grot.copy()
+            moved = np.zeros(len(parents), bool)
+            for k, j in enumerate(js.tolist()):
+                p = int(parents[j])
+                new_g[:, j] = target[:, k]
+                cand_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
+                moved[j] = True
+                for c in range(j + 1, len(parents)):  # descendants follow their parent
+                    pc = int(parents[c])
+                    if moved[pc] and not chain[c]:
+                        new_g[:, c] = rot.mul(new_g[:, pc], cand_l[:, c])
+                        moved[c] = True
+        if tmask.any():
+            wt = _bump(tmask, half) * key_w
+            smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
+            cand_r = cand_r + wt[:, None] * (smooth - cand_r)
+    if out_l is not lrot:
+        out_l[keys], out_r[keys] = lrot[keys], root[keys]
+    return out_l, out_r
