@@ -26,7 +26,7 @@ import math
 import os
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -50,14 +50,6 @@ def _crc32(a: memoryview, c: int = 0) -> int:
     mv = a.cast("B")
     for i in range(0, len(mv), _CHUNK):
         c = zlib.crc32(mv[i : i + _CHUNK], c)
-    return c
-
-
-def _crc32_parts(parts: Sequence[NDArray[Any]]) -> int:
-    """CRC-32 of arrays written one after another."""
-    c = 0
-    for a in parts:
-        c = _crc32(a.data, c)
     return c
 
 
@@ -153,24 +145,25 @@ def write_index(
     # allow_nan=False: a NaN or Inf in meta would not read back as JSON.
     n_room = len(json.dumps({"arrays": room, "meta": out_meta}, allow_nan=False).encode())
     base = _aligned(len(INDEX_MAGIC) + 8 + n_room + len(HEADER_SUM_TAG) + 4)
-    # A second thread checksums each array while this one writes it, and flushes the store to
-    # disk while the tail is still being computed (zlib and fsync release the GIL): the
-    # save's checksum and fsync are then off its critical path.
+    # A second thread flushes the store to disk while the tail is still being computed
+    # (fsync releases the GIL): the final fsync then has only the tail to write.
     with atomic_write(path, "wb") as f, ThreadPoolExecutor(max_workers=1) as side:
         f.seek(base)
         pos = 0
-        crcs: list[Future[int]] = []
+        crcs: list[int] = []
 
         def put(entry: dict[str, Any], parts: list[NDArray[Any]]) -> None:
             nonlocal pos
             off = _aligned(pos)
             f.write(b"\0" * (off - pos))
-            crcs.append(side.submit(_crc32_parts, parts))
+            crc = 0
             for a in parts:
                 # a.data is memoryview(a); numpy's stubs give ndarray no __buffer__ before
                 # Python 3.12, so memoryview(a) itself does not type-check.
+                crc = _crc32(a.data, crc)
                 f.write(a.data.cast("B"))
             entry["offset"] = off
+            crcs.append(crc)
             pos = off + sum(a.nbytes for a in parts)
 
         for e, (_, parts, _, _) in zip(entries, laid, strict=True):
@@ -185,7 +178,7 @@ def write_index(
             put(e, parts)
             entries.append(e)
         for e, crc in zip(entries, crcs, strict=True):
-            e["crc32"] = crc.result()
+            e["crc32"] = crc
         synced.result()
         header = json.dumps({"arrays": entries, "meta": out_meta}, allow_nan=False).encode()
         # Spaces up to the reserved room: the arrays start where the reader computes.
