@@ -18,7 +18,7 @@ from scipy import ndimage
 
 from dmg.index import Database, build
 from dmg.index.build import fk_positions
-from dmg.index.fileformat import INDEX_VERSION, read_index, write_index
+from dmg.index.fileformat import INDEX_VERSION, _shared_if_strings, read_index, write_index
 from dmg.index.store import STORE_ARRAYS
 from dmg.io import bvh, load_motion, numparse
 from dmg.motion import contacts
@@ -291,3 +291,21 @@ def test_find_sources_resolves_links_and_sorts_like_paths(tmp_path: Path) -> Non
     assert found == want
     assert found.index((tmp_path / "a" / "x.bvh").resolve()) < found.index(
         (tmp_path / "a-b" / "z.bvh").resolve())  # ("a", ...) before ("a-b", ...), as Paths
+
+
+def test_equal_clip_labels_are_one_dict_after_load(tmp_path: Path) -> None:
+    """A header's equal label dicts come back as one shared dict (a 10 M-frame library has a
+    few thousand label sets among 75k clips), with their values intact; other dicts do not."""
+    hook = _shared_if_strings()
+    walk = {"content": "walk", "style": "normal"}
+    a, b = hook(dict(walk)), hook(dict(walk))
+    c = hook({"content": "run", "style": "normal"})
+    assert a is b and a == {"content": "walk", "style": "normal"} and c is not a
+    mixed = {"fps": 30.0, "name": "x"}
+    assert hook(dict(mixed)) is not hook(dict(mixed))  # not all strings: left alone
+    meta = {"version": INDEX_VERSION, "skeleton": {"end_sites": [[0.0, 0.0, 0.0]]},
+            "clip_labels": [{"content": "walk"}, {"content": "walk"}, {"content": "run"}]}
+    write_index(tmp_path / "x.dmgidx", {"a": np.zeros((2, 3), np.float32)}, meta)
+    _, back = read_index(tmp_path / "x.dmgidx", ["a"])
+    labels = back["clip_labels"]
+    assert labels == meta["clip_labels"] and labels[0] is labels[1] and labels[2] is not labels[0]

@@ -191,6 +191,22 @@ def write_index(
         f.write(HEADER_SUM_TAG + zlib.crc32(length + header).to_bytes(4, "little"))
 
 
+def _shared_if_strings() -> Callable[[dict[str, Any]], dict[str, Any]]:
+    """A ``json.loads`` object hook that returns one shared dict for equal dicts of strings
+    (a header's clip labels: 2,030 distinct sets among 75k clips at 10 M frames, where a
+    dict each held 30 MiB in every server worker). Each duplicate is dropped as soon as it is
+    decoded, so its memory is reused by the next one instead of fragmenting the heap (freeing
+    them afterwards gave nothing back). Such dicts are read, never mutated."""
+    seen: dict[tuple[tuple[str, Any], ...], dict[str, Any]] = {}
+
+    def hook(d: dict[str, Any]) -> dict[str, Any]:
+        if len(d) > 16 or not all(isinstance(v, str) for v in d.values()):
+            return d
+        return seen.setdefault(tuple(d.items()), d)
+
+    return hook
+
+
 def read_index(
     path: str | os.PathLike[str],
     required: Sequence[str],
@@ -222,7 +238,7 @@ def read_index(
                     f"{path}: corrupt index header (length {n} but the file is {size} bytes)"
                 )
             raw_header = f.read(n)
-            header = json.loads(raw_header)
+            header = json.loads(raw_header, object_hook=_shared_if_strings())
             stored_sum = f.read(len(HEADER_SUM_TAG) + 4)
     except OSError as e:
         raise DatabaseError(f"{path}: cannot read index: {e.strerror}") from None
