@@ -22,6 +22,7 @@ Segments keep streaming pair by pair.
 from __future__ import annotations
 
 import logging
+import math
 import time
 import weakref
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
@@ -51,7 +52,12 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import fade_frames, remove_snaps
+from dmg.synthesis.refine import (
+    DESPIKE_ROUNDS,
+    DESPIKE_SIGMA_FRAMES,
+    fade_frames,
+    remove_snaps,
+)
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
@@ -683,8 +689,8 @@ def synthesize_on_rig(
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         # The transfer and the rig's own foot clean-up add spikes of their own (h10g).
-        lrot, root = remove_snaps(skel, lrot, root, _rig_thresholds(db, req.rig, seg.diagnostics),
-                                  [0, n_out], fps)
+        lrot, root = _remove_snaps(skel, lrot, root,
+                                   _rig_thresholds(db, req.rig, seg.diagnostics), fps)
         _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
@@ -711,6 +717,47 @@ def synthesize_on_rig(
             name=m.name,
         )
         yield replace(seg, start_frame=int(kf_out[i]) + first, motion=motion, diagnostics=diag)
+
+
+def _extended(x: NDArray[np.float64], pad: int) -> NDArray[np.float64]:
+    """``x (F, ...)`` with ``pad`` frames before and after, continuing each end's last
+    step linearly (unrolled quaternion components too: a step is a few degrees at most)."""
+    j = np.arange(pad, 0, -1, dtype=np.float64).reshape(-1, *([1] * (x.ndim - 1)))
+    head = x[0] + j * (x[0] - x[1])
+    tail = x[-1] + j[::-1] * (x[-1] - x[-2])
+    return np.concatenate([head, x, tail])
+
+
+def _remove_snaps(
+    skel: Skeleton, lrot: NDArray[np.float64], root: NDArray[np.float64],
+    thresholds: NDArray[np.float64], fps: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`refine.remove_snaps` on one pair ``lrot (F, J, 4)``, ``root (F, 3)`` m with its
+    two keys (first and last frame) exact, seen with each end continued at its own velocity.
+
+    Why: alone, the pass smooths a pair as if the motion stopped at its ends (the Gaussian
+    repeats the end frame), so near a key the eased frames slow down towards the key and
+    speed up again after it in the next pair. At 120 fps the snap metric's second
+    difference (stride 4) spans both pairs there and sees that dip as a spike (h15g: 6 of
+    CMU 03_04's 9 snap frames). The continuation needs nothing from the neighbouring pair,
+    so each pair stays independent of the others."""
+    if lrot.shape[0] < 3:
+        return lrot, root
+    s = snaps.stride(fps)
+    # The widest smoothing window of the pass (its last round): sigma s * (1 + rounds // 2)
+    # frames, 2.5 sigma each side.
+    pad = int(math.ceil(2.5 * s * DESPIKE_SIGMA_FRAMES * (1 + DESPIKE_ROUNDS // 2))) + s
+    n = lrot.shape[0] - 1
+    ql = rot.unroll(lrot, axis=0)
+    ext_l = rot.normalize(_extended(ql, pad))
+    ext_r = _extended(root, pad)
+    out_l, out_r = remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
+    if out_l is ext_l:
+        return lrot, root
+    out_l = np.array(out_l[pad : pad + n + 1])
+    out_r = np.array(out_r[pad : pad + n + 1])
+    out_l[0], out_r[0], out_l[-1], out_r[-1] = lrot[0], root[0], lrot[-1], root[-1]
+    return out_l, out_r
 
 
 def _rig_thresholds(db: Database, rig: RigPair | None, d: PairDiagnostics
