@@ -6,6 +6,7 @@ local CLI on an .amc, the cross-rig evaluation, and the errors of bad requests."
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 import subprocess
 import sys
 from dataclasses import replace
@@ -20,6 +21,7 @@ from dmg.index import Database
 from dmg.io import load_motion
 from dmg.motion import features as feat
 from dmg.motion import rotations as rot
+from dmg.motion import snaps
 from dmg.motion.contacts import detect_contacts
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.roles import leg_length
@@ -388,3 +390,44 @@ def test_compiled_leg_ik_is_refines(db: Database, shared_data: Path) -> None:
     straight = [x[:20, :1] for x in ik]
     for a, b in zip(rig_ik.two_bone_ik(*straight), refine.two_bone_ik(*straight), strict=True):
         assert np.abs(a - b).max() < 1e-12
+
+
+def test_rig_despike_does_not_slow_a_pair_at_its_keys(shared_data: Path) -> None:
+    """Two neighbouring pairs of a CMU walk at 120 fps, each with a 1-cm root glitch 3
+    frames from their shared key, de-spiked apart (as the rig path does): joined, no snap is
+    left at the key. The pass alone (its Gaussian repeats a pair's end frame) slows each pair
+    down into the key, which the stride-4 second difference across the key sees as a spike
+    (h15g: CMU 03_04's snaps at keys); the rig's pass continues each end at its velocity."""
+    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc").slice(0, 361)
+    skel = m.skeleton
+    lrot = rot.normalize(np.asarray(m.local_rotations, np.float64))
+    root = np.asarray(m.root_positions, np.float64)
+    thr = snaps.joint_thresholds([(m.global_positions(), m.fps)])
+    k = 240
+
+    Pair = tuple[np.ndarray, np.ndarray]
+
+    def joined(despike: Callable[[np.ndarray, np.ndarray], Pair]) -> Motion:
+        parts = []
+        for a, b, f in ((k - 120, k, k - 3), (k, k + 120, k + 3)):
+            lr, rr = lrot[a : b + 1].copy(), root[a : b + 1].copy()
+            rr[f - a, 0] += 0.01
+            out_l, out_r = despike(lr, rr)
+            # The keys stay exact.
+            assert np.array_equal(out_l[[0, -1]], lr[[0, -1]])
+            assert np.array_equal(out_r[[0, -1]], rr[[0, -1]])
+            parts.append((out_l, out_r))
+        return Motion(skeleton=skel, fps=m.fps,
+                      local_rotations=np.concatenate([parts[0][0], parts[1][0][1:]]),
+                      root_positions=np.concatenate([parts[0][1], parts[1][1][1:]]))
+
+    def alone(lr: np.ndarray, rr: np.ndarray) -> Pair:
+        return refine.remove_snaps(skel, lr, rr, thr, [0, lr.shape[0] - 1], m.fps)
+
+    def on_rig(lr: np.ndarray, rr: np.ndarray) -> Pair:
+        return rigmod._remove_snaps(skel, lr, rr, thr, m.fps)
+
+    # The case is one the pass alone leaves snapping at the key (so the test can fail).
+    assert snaps.find_snaps(joined(alone).global_positions(), m.fps, thr).frames.size > 0
+    found = snaps.find_snaps(joined(on_rig).global_positions(), m.fps, thr)
+    assert found.frames.size == 0, found.frames
