@@ -6,9 +6,9 @@ local CLI on an .amc, the cross-rig evaluation, and the errors of bad requests."
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
