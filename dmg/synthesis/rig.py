@@ -22,7 +22,6 @@ Segments keep streaming pair by pair.
 from __future__ import annotations
 
 import logging
-import math
 import time
 import weakref
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
@@ -52,12 +51,7 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import (
-    DESPIKE_ROUNDS,
-    DESPIKE_SIGMA_FRAMES,
-    fade_frames,
-    remove_snaps,
-)
+from dmg.synthesis.refine import fade_frames, remove_snaps
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
@@ -743,10 +737,12 @@ def _remove_snaps(
     so each pair stays independent of the others."""
     if lrot.shape[0] < 3:
         return lrot, root
-    s = snaps.stride(fps)
-    # The widest smoothing window of the pass (its last round): sigma s * (1 + rounds // 2)
-    # frames, 2.5 sigma each side.
-    pad = int(math.ceil(2.5 * s * DESPIKE_SIGMA_FRAMES * (1 + DESPIKE_ROUNDS // 2))) + s
+    # The second difference at a key spans `s` frames each side: with `s` frames of
+    # continuation the pass measures the frames at and beside each key, and the frame its
+    # Gaussian repeats lies `s` frames past the key instead of on it. (Continuing over the
+    # widest window of the pass, 2.5 sigma of its last round, gave the same snaps on the
+    # cross-rig bench at a higher cost: 2.1 against 1.3 ms per pair, mean.)
+    pad = snaps.stride(fps)
     n = lrot.shape[0] - 1
     ql = rot.unroll(lrot, axis=0)
     ext_l = rot.normalize(_extended(ql, pad))
