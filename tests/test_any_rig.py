@@ -392,24 +392,25 @@ def test_compiled_leg_ik_is_refines(db: Database, shared_data: Path) -> None:
         assert np.abs(a - b).max() < 1e-12
 
 
-def test_rig_despike_does_not_slow_a_pair_at_its_keys(shared_data: Path) -> None:
-    """Two neighbouring pairs of a CMU walk at 120 fps, each with a 1-cm root glitch 3
-    frames from their shared key, de-spiked apart (as the rig path does): joined, no snap is
-    left at the key. The pass alone (its Gaussian repeats a pair's end frame) slows each pair
-    down into the key, which the stride-4 second difference across the key sees as a spike
-    (h15g: CMU 03_04's snaps at keys); the rig's pass continues each end at its velocity."""
-    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc").slice(0, 361)
+@pytest.mark.parametrize("off", [3, 6])
+def test_rig_despike_does_not_slow_a_pair_at_its_keys(shared_data: Path, off: int) -> None:
+    """Two neighbouring 1-s pairs of a CMU walk at 120 fps, each with a 1-cm root glitch
+    ``off`` frames from their shared key, de-spiked apart (as the rig path does): joined, no
+    snap is left. The pass alone leaves some: it cannot measure the frames within a stride of
+    a key, and its Gaussian repeats a pair's end frame, so the eased frames slow down into
+    the key, which the stride-4 second difference across the key sees as a spike (h15g: CMU
+    03_04's snaps at keys). The rig's pass continues each end at its own velocity."""
+    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
     skel = m.skeleton
     lrot = rot.normalize(np.asarray(m.local_rotations, np.float64))
     root = np.asarray(m.root_positions, np.float64)
     thr = snaps.joint_thresholds([(m.global_positions(), m.fps)])
-    k = 240
-
+    k = 150
     Pair = tuple[np.ndarray, np.ndarray]
 
     def joined(despike: Callable[[np.ndarray, np.ndarray], Pair]) -> Motion:
         parts = []
-        for a, b, f in ((k - 120, k, k - 3), (k, k + 120, k + 3)):
+        for a, b, f in ((k - 120, k, k - off), (k, k + 120, k + off)):
             lr, rr = lrot[a : b + 1].copy(), root[a : b + 1].copy()
             rr[f - a, 0] += 0.01
             out_l, out_r = despike(lr, rr)
@@ -427,7 +428,7 @@ def test_rig_despike_does_not_slow_a_pair_at_its_keys(shared_data: Path) -> None
     def on_rig(lr: np.ndarray, rr: np.ndarray) -> Pair:
         return rigmod._remove_snaps(skel, lr, rr, thr, m.fps)
 
-    # The case is one the pass alone leaves snapping at the key (so the test can fail).
+    # The case is one the pass alone leaves snapping (so the test can fail).
     assert snaps.find_snaps(joined(alone).global_positions(), m.fps, thr).frames.size > 0
     found = snaps.find_snaps(joined(on_rig).global_positions(), m.fps, thr)
     assert found.frames.size == 0, found.frames
