@@ -93,7 +93,7 @@ def _pin_offsets(
     toe_only: NDArray[np.bool_],
     keys: NDArray[np.int64],
 ) -> NDArray[np.float64]:
-    """Horizontal offsets ``(F, 3)`` moving the ankle so that the foot stays planted during
+    """Offsets ``(F, 3)`` m moving the ankle so that the foot stays planted during
     each contact run: the ankle's position held while the heel is down, the toe's while only
     the toe is (the ankle keeps its world rotation, so the toe's offset is the ankle's).
 
@@ -102,6 +102,12 @@ def _pin_offsets(
     at a keyframe inside it (so the key is untouched; between two keys the pin moves
     linearly from one to the other), otherwise at the run's middle frame (half of the drift
     goes each way); the others follow from it, forwards and backwards.
+
+    A run that holds a key is pinned in height as well: the key's foot is the real one, while
+    the path's leaving it is not (a splice's local offsets, decaying over frames, do not
+    cancel in world space as they do at the key: a standing clip's toe sank 8 mm within 3
+    frames of its first key, a snap against a standing label's 2 mm kink). Runs between keys
+    keep the path's height (only its horizontal drift is skate).
     """
     off = np.zeros_like(ankle)
     phase = np.where(heel_down, 1, np.where(toe_only, 2, 0))
@@ -111,6 +117,7 @@ def _pin_offsets(
         inside = keys[(keys >= a) & (keys < b)]
         anchor_frame = int(inside[0]) if inside.size else (a + b - 1) // 2
         first = next(i for i, (s, e) in enumerate(subs) if s <= anchor_frame < e)
+        ax = [0, 1, 2] if inside.size else [0, 2]
 
         def pos(s: int) -> NDArray[np.float64]:
             return ankle if phase[s] == 1 else toe
@@ -124,14 +131,40 @@ def _pin_offsets(
             pin = (1.0 - w) * p[k0] + w * p[k1]
         else:
             pin = np.broadcast_to(p[anchor_frame], (e0 - s0, 3))
-        off[s0:e0, [0, 2]] = pin[:, [0, 2]] - p[s0:e0, [0, 2]]
+        off[s0:e0, ax] = pin[:, ax] - p[s0:e0, ax]
         for s, e in subs[first + 1 :]:  # forwards: continue the previous frame's offset
             p = pos(s)
-            off[s:e, [0, 2]] = p[s, [0, 2]] + off[s - 1, [0, 2]] - p[s:e, [0, 2]]
+            off[s:e, ax] = p[s, ax] + off[s - 1, ax] - p[s:e, ax]
         for s, e in reversed(subs[:first]):  # backwards: lead into the next frame's offset
             p = pos(s)
-            off[s:e, [0, 2]] = p[e - 1, [0, 2]] + off[e, [0, 2]] - p[s:e, [0, 2]]
+            off[s:e, ax] = p[e - 1, ax] + off[e, ax] - p[s:e, ax]
     return off
+
+
+def _key_foot_hold(flat: NDArray[np.bool_], keys: NDArray[np.int64], fps: float
+                   ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Where a flat foot (``flat (F,)``: heel and toe both in contact) holds a key's world
+    orientation: ``(weight (F,), key (F,))``, the weight 1 on each run of ``flat`` that holds
+    a key and fading smoothly to 0 over ``RAMP_FRAMES`` after (and before) it, ``key`` the
+    frame whose orientation each frame takes (the run's nearest key). Runs without a key keep
+    the path's foot (as :func:`_pin_offsets` keeps their height)."""
+    F = flat.shape[0]
+    w = np.zeros(F)
+    src = np.zeros(F, np.int64)
+    t = np.arange(F)
+    for a, b in _intervals(flat):
+        inside = keys[(keys >= a) & (keys < b)]
+        if not inside.size:
+            continue
+        lo, hi = max(a - RAMP_FRAMES, 0), min(b + RAMP_FRAMES, F)
+        span = t[lo:hi]
+        dist = np.maximum(np.maximum(a - span, span - (b - 1)), 0)
+        ww = 1.0 - smoothstep(dist / (RAMP_FRAMES + 1.0))
+        near = inside[np.argmin(np.abs(span[:, None] - inside[None]), axis=1)]
+        take = ww > w[lo:hi]
+        w[lo:hi] = np.where(take, ww, w[lo:hi])
+        src[lo:hi] = np.where(take, near, src[lo:hi])
+    return w, src
 
 
 def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
@@ -367,6 +400,7 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
+    holds = []
     # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
@@ -374,6 +408,7 @@ def clean_foot_skate(
         toe_only = _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit) & ~heel_down
         off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
         mask = heel_down | toe_only
+        holds.append(_key_foot_hold(heel_down & contacts[:, ct], keys, fps))
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
@@ -408,7 +443,15 @@ def clean_foot_skate(
     # sees the pose the other leg's leaves.
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles]
+    ankle_g = grot[:, ankles].copy()
+    # A flat foot in a run that holds a key keeps the key's orientation, as its ankle keeps
+    # the key's position (_pin_offsets): the path's own foot turns away from it where a
+    # splice's offsets decay, and the toe swings about the pinned ankle.
+    for leg, (w, src) in enumerate(holds):
+        on = np.flatnonzero(w > 0)
+        if on.size:
+            ankle_g[on, leg] = rot.slerp(ankle_g[on, leg], grot[src[on], ankles[leg]],
+                                         w[on])
     hip_l, knee_l = two_bone_ik(
         grot[:, parents],
         gpos[:, hips],
