@@ -23,6 +23,10 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Skeleton
 
 RAMP_FRAMES = 5
+# A planted foot is kept from sinking below its key's height for this many frames from the
+# key, fading out over as many more (a smoothstep): the frames a splice's decaying offset
+# moves it (blend.SPLICE_FRAMES), and no further (clean_foot_skate).
+KEY_HOLD_FRAMES = 10
 # A pin's offset fades in before its contact run and out after it over at least RAMP_FRAMES
 # and, for a large offset, long enough that the fade adds at most FADE_ACCEL_M_S2 to the
 # foot's acceleration (a smoothstep over T seconds peaks at 6 d / T^2): a 10 cm offset
@@ -103,11 +107,12 @@ def _pin_offsets(
     linearly from one to the other), otherwise at the run's middle frame (half of the drift
     goes each way); the others follow from it, forwards and backwards.
 
-    A run that holds a key is pinned in height as well: the key's foot is the real one, while
-    the path's leaving it is not (a splice's local offsets, decaying over frames, do not
-    cancel in world space as they do at the key: a standing clip's toe sank 8 mm within 3
-    frames of its first key, a snap against a standing label's 2 mm kink). Runs between keys
-    keep the path's height (only its horizontal drift is skate).
+    A run that holds a key has the vertical offset to the key's pin as well (the caller keeps
+    only its lifting part near the key): the key's foot is the real one, while the path's
+    leaving it need not be (a splice's local offsets, decaying over frames, do not cancel in
+    world space as they do at the key: a standing clip's toe sank 8 mm within 3 frames of
+    its first key, a snap against a standing label's 2 mm kink). Runs between keys get no
+    vertical offset (only their horizontal drift is skate).
     """
     off = np.zeros_like(ankle)
     phase = np.where(heel_down, 1, np.where(toe_only, 2, 0))
@@ -139,32 +144,6 @@ def _pin_offsets(
             p = pos(s)
             off[s:e, ax] = p[e - 1, ax] + off[e, ax] - p[s:e, ax]
     return off
-
-
-def _key_foot_hold(flat: NDArray[np.bool_], keys: NDArray[np.int64], fps: float
-                   ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Where a flat foot (``flat (F,)``: heel and toe both in contact) holds a key's world
-    orientation: ``(weight (F,), key (F,))``, the weight 1 on each run of ``flat`` that holds
-    a key and fading smoothly to 0 over ``RAMP_FRAMES`` after (and before) it, ``key`` the
-    frame whose orientation each frame takes (the run's nearest key). Runs without a key keep
-    the path's foot (as :func:`_pin_offsets` keeps their height)."""
-    F = flat.shape[0]
-    w = np.zeros(F)
-    src = np.zeros(F, np.int64)
-    t = np.arange(F)
-    for a, b in _intervals(flat):
-        inside = keys[(keys >= a) & (keys < b)]
-        if not inside.size:
-            continue
-        lo, hi = max(a - RAMP_FRAMES, 0), min(b + RAMP_FRAMES, F)
-        span = t[lo:hi]
-        dist = np.maximum(np.maximum(a - span, span - (b - 1)), 0)
-        ww = 1.0 - smoothstep(dist / (RAMP_FRAMES + 1.0))
-        near = inside[np.argmin(np.abs(span[:, None] - inside[None]), axis=1)]
-        take = ww > w[lo:hi]
-        w[lo:hi] = np.where(take, ww, w[lo:hi])
-        src[lo:hi] = np.where(take, near, src[lo:hi])
-    return w, src
 
 
 def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
@@ -400,15 +379,22 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
-    holds = []
+    # 1 within KEY_HOLD_FRAMES of a key, 0 from twice that on.
+    dist = (np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1) if keys.size
+            else np.full(F, np.inf))
+    near_key = 1.0 - smoothstep(np.clip((dist - KEY_HOLD_FRAMES) / (KEY_HOLD_FRAMES + 1.0),
+                                        0.0, 1.0))
     # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = _trim_runs(contacts[:, ca], _speed(gpos[:, ankle], fps), limit)
         toe_only = _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit) & ~heel_down
         off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        # Height, near keys only: a foot that sinks below its key's is lifted back (it
+        # would go into the floor the key stands on); one that rises from it keeps the
+        # path's motion (a heel lifting).
+        off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
-        holds.append(_key_foot_hold(heel_down & contacts[:, ct], keys, fps))
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
@@ -443,15 +429,7 @@ def clean_foot_skate(
     # sees the pose the other leg's leaves.
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles].copy()
-    # A flat foot in a run that holds a key keeps the key's orientation, as its ankle keeps
-    # the key's position (_pin_offsets): the path's own foot turns away from it where a
-    # splice's offsets decay, and the toe swings about the pinned ankle.
-    for leg, (w, src) in enumerate(holds):
-        on = np.flatnonzero(w > 0)
-        if on.size:
-            ankle_g[on, leg] = rot.slerp(ankle_g[on, leg], grot[src[on], ankles[leg]],
-                                         w[on])
+    ankle_g = grot[:, ankles]
     hip_l, knee_l = two_bone_ik(
         grot[:, parents],
         gpos[:, hips],
