@@ -146,6 +146,35 @@ def _pin_offsets(
     return off
 
 
+def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Where a toe in contact (``down (F,)``) holds its keys' position: ``(weight (F,),
+    target (F, 3) m)``. On each run of ``down`` that holds a key the target is the toe
+    ``toe (F, 3)`` of the run's keys, moving linearly between them (as :func:`_pin_offsets`
+    moves a pin) and the nearest key's outside them; the weight is 1 there and fades to 0
+    over ``RAMP_FRAMES`` past the run's ends. Runs without a key get weight 0."""
+    F = down.shape[0]
+    w = np.zeros(F)
+    tgt = toe.copy()
+    t = np.arange(F)
+    for a, b in _intervals(down):
+        inside = np.sort(keys[(keys >= a) & (keys < b)])
+        if not inside.size:
+            continue
+        lo, hi = max(a - RAMP_FRAMES, 0), min(b + RAMP_FRAMES, F)
+        span = t[lo:hi]
+        dist = np.maximum(np.maximum(a - span, span - (b - 1)), 0)
+        ww = 1.0 - smoothstep(dist / (RAMP_FRAMES + 1.0))
+        i1 = np.clip(np.searchsorted(inside, span), 0, inside.size - 1)
+        i0 = np.clip(np.searchsorted(inside, span, side="right") - 1, 0, inside.size - 1)
+        k0, k1 = inside[i0], inside[i1]
+        u = np.where(k1 > k0, (span - k0) / np.maximum(k1 - k0, 1), 0.0)[:, None]
+        take = ww > w[lo:hi]
+        w[lo:hi] = np.where(take, ww, w[lo:hi])
+        tgt[lo:hi] = np.where(take[:, None], (1.0 - u) * toe[k0] + u * toe[k1], tgt[lo:hi])
+    return w, tgt
+
+
 def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
     """Horizontal speed ``(F,)`` m/s of positions ``p (F, 3)`` m, central differences."""
     v = np.zeros(p.shape[0])
@@ -379,6 +408,7 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
+    toe_pins = []
     # 1 within KEY_HOLD_FRAMES of a key, 0 from twice that on.
     dist = (np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1) if keys.size
             else np.full(F, np.inf))
@@ -395,6 +425,10 @@ def clean_foot_skate(
         # path's motion (a heel lifting).
         off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
+        w, toe_tgt = _key_toe_pins(gpos[:, toe],
+                                   _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit),
+                                   keys)
+        toe_pins.append((w * near_key, toe_tgt))
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
@@ -429,7 +463,18 @@ def clean_foot_skate(
     # sees the pose the other leg's leaves.
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles]
+    ankle_g = grot[:, ankles].copy()
+    # Near a key, a planted toe stays on its key's toe path: the foot turns about its pinned
+    # ankle to aim at it (a splice's decaying offsets turn the path's foot, and with the
+    # ankle held the toe swings about it: a kink of a few mm, a snap on a standing label).
+    for leg, ((w, toe_tgt), tgt) in enumerate(zip(toe_pins, targets, strict=True)):
+        toe = legs[leg][3]
+        on = np.flatnonzero(w > 0)
+        if on.size and int(skel.parents[toe]) == int(ankles[leg]):
+            d_now = rot.rotate(ankle_g[on, leg], skel.offsets[toe])
+            turn = rot.between(d_now, toe_tgt[on] - tgt[on])
+            ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), turn.shape)
+            ankle_g[on, leg] = rot.mul(rot.slerp(ident, turn, w[on]), ankle_g[on, leg])
     hip_l, knee_l = two_bone_ik(
         grot[:, parents],
         gpos[:, hips],
