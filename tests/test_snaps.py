@@ -492,3 +492,39 @@ def test_a_connection_fades_over_both_sides_continuations() -> None:
     assert np.abs(np.diff(soft, 2)).max() < 0.6 * np.abs(np.diff(hard, 2)).max()
     np.testing.assert_array_equal(soft[:15], hard[:15])  # far from the window: unchanged
     np.testing.assert_array_equal(soft[-15:], hard[-15:])
+
+
+def test_a_planted_foot_keeps_its_keys_toe_path_through_a_splice_dip(db: Database, walks) -> None:  # type: ignore[no-untyped-def]
+    # A held standing pose, both feet in contact, keys at 0 and 60. Right after key 0 the
+    # right leg dips and the foot pitches for a few frames (what a splice's decaying local
+    # offsets do where they no longer cancel in world space): the ankle sinks and the toe
+    # swings about it. The clean-up lifts the sunk ankle back and turns the foot so that the
+    # toe stays on the key's toe path, with no snap there; keys stay bit for bit.
+    _, m = walks
+    skel, roles = m.skeleton, db.roles
+    names = list(skel.names)
+    hip, foot, toe = roles.right_upleg, roles.right_foot, roles.right_toe
+    assert skel.parents[toe] == foot and names[toe] == "Toes_R"
+    n = 61
+    f = 10
+    lrot = np.repeat(np.asarray(m.local_rotations[f : f + 1], np.float64), n, axis=0)
+    root = np.repeat(np.asarray(m.root_positions[f : f + 1], np.float64), n, axis=0)
+    t = np.arange(n, dtype=np.float64)
+    dip = np.where(t <= 10, np.sin(np.pi * t / 10.0), 0.0)  # 0 at the key, peak at frame 5
+    x = np.array([1.0, 0.0, 0.0])
+    lrot[:, hip] = rot.mul(rot.from_axis_angle(x, 0.05 * dip), lrot[:, hip])
+    lrot[:, foot] = rot.mul(rot.from_axis_angle(x, -0.15 * dip), lrot[:, foot])
+    _, g_in = rot.fk(lrot, skel.local_positions(root), skel.parents)
+    key_toe, key_ankle = g_in[0, toe], g_in[0, foot]
+    assert np.linalg.norm(g_in[5, toe] - key_toe) > 0.01  # the dip moves the toe by cm
+    out_rot, out_root = clean_foot_skate(skel, roles, lrot, root, np.ones((n, 4), bool),
+                                         [0, 60], m.fps)
+    np.testing.assert_array_equal(out_rot[[0, 60]], lrot[[0, 60]])
+    np.testing.assert_array_equal(out_root[[0, 60]], root[[0, 60]])
+    _, g = rot.fk(out_rot, skel.local_positions(out_root), skel.parents)
+    # The ankle is not below its key's height, and the toe stays within 2 mm of its key's.
+    assert g[:12, foot, 1].min() > key_ankle[1] - 1e-3, g[:12, foot, 1] - key_ankle[1]
+    assert np.linalg.norm(g[:12, toe] - key_toe, axis=-1).max() < 2e-3
+    acc = snaps.joint_accelerations(g, m.fps)
+    acc_in = snaps.joint_accelerations(g_in, m.fps)
+    assert acc[1:12, toe].max() < 0.25 * acc_in[1:12, toe].max(), acc[1:12, toe].round(2)
