@@ -146,13 +146,15 @@ def _pin_offsets(
     return off
 
 
-def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64]
+def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64],
+                  near_key: NDArray[np.float64]
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Where a toe in contact (``down (F,)``) holds its keys' position: ``(weight (F,),
     target (F, 3) m)``. On each run of ``down`` that holds a key the target is the toe
     ``toe (F, 3)`` of the run's keys, moving linearly between them (as :func:`_pin_offsets`
     moves a pin) and the nearest key's outside them; the weight is 1 there and fades to 0
-    over ``RAMP_FRAMES`` past the run's ends. Runs without a key get weight 0."""
+    over ``RAMP_FRAMES`` past the run's ends, times ``near_key (F,)`` (:func:`_near_keys`).
+    Runs without a key get weight 0."""
     F = down.shape[0]
     w = np.zeros(F)
     tgt = toe.copy()
@@ -172,7 +174,39 @@ def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArr
         take = ww > w[lo:hi]
         w[lo:hi] = np.where(take, ww, w[lo:hi])
         tgt[lo:hi] = np.where(take[:, None], (1.0 - u) * toe[k0] + u * toe[k1], tgt[lo:hi])
-    return w, tgt
+    return w * near_key, tgt
+
+
+def _near_keys(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``(F,)`` 1 within :data:`KEY_HOLD_FRAMES` of a key, falling smoothly to 0 at twice
+    that."""
+    if not keys.size:
+        return np.zeros(num_frames)
+    dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
+    return 1.0 - smoothstep(np.clip((dist - KEY_HOLD_FRAMES) / (KEY_HOLD_FRAMES + 1.0),
+                                    0.0, 1.0))
+
+
+def _turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np.int64],
+                      ankle_g: NDArray[np.float64],
+                      pins: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                      targets: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The feet's world rotations ``ankle_g (F, 2, 4)`` turned, by each leg's weight, about
+    their ankle targets ``targets[leg] (F, 3)`` m so the toe points at its pin
+    (:func:`_key_toe_pins`; a toe that is not the ankle's child is left alone). Near a key a
+    planted toe thus stays on its key's toe path: a splice's decaying offsets turn the
+    path's foot, and with the ankle pinned the toe swings about it (a kink of a few mm, a
+    snap against a standing label's thresholds)."""
+    out = np.array(ankle_g, np.float64, copy=True)
+    for leg, ((w, toe_tgt), tgt) in enumerate(zip(pins, targets, strict=True)):
+        toe = int(toes[leg])
+        on = np.flatnonzero(w > 0)
+        if on.size and int(skel.parents[toe]) == int(ankles[leg]):
+            d_now = rot.rotate(out[on, leg], skel.offsets[toe])
+            turn = rot.between(d_now, toe_tgt[on] - tgt[on])
+            ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), turn.shape)
+            out[on, leg] = rot.mul(rot.slerp(ident, turn, w[on]), out[on, leg])
+    return out
 
 
 def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
@@ -409,11 +443,7 @@ def clean_foot_skate(
     )
     targets = []
     toe_pins = []
-    # 1 within KEY_HOLD_FRAMES of a key, 0 from twice that on.
-    dist = (np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1) if keys.size
-            else np.full(F, np.inf))
-    near_key = 1.0 - smoothstep(np.clip((dist - KEY_HOLD_FRAMES) / (KEY_HOLD_FRAMES + 1.0),
-                                        0.0, 1.0))
+    near_key = _near_keys(F, keys)
     # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
@@ -425,10 +455,8 @@ def clean_foot_skate(
         # path's motion (a heel lifting).
         off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
-        w, toe_tgt = _key_toe_pins(gpos[:, toe],
-                                   _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit),
-                                   keys)
-        toe_pins.append((w * near_key, toe_tgt))
+        toe_pins.append(_key_toe_pins(gpos[:, toe], _trim_runs(
+            contacts[:, ct], _speed(gpos[:, toe], fps), limit), keys, near_key))
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
@@ -463,18 +491,8 @@ def clean_foot_skate(
     # sees the pose the other leg's leaves.
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles].copy()
-    # Near a key, a planted toe stays on its key's toe path: the foot turns about its pinned
-    # ankle to aim at it (a splice's decaying offsets turn the path's foot, and with the
-    # ankle held the toe swings about it: a kink of a few mm, a snap on a standing label).
-    for leg, ((w, toe_tgt), tgt) in enumerate(zip(toe_pins, targets, strict=True)):
-        toe = legs[leg][3]
-        on = np.flatnonzero(w > 0)
-        if on.size and int(skel.parents[toe]) == int(ankles[leg]):
-            d_now = rot.rotate(ankle_g[on, leg], skel.offsets[toe])
-            turn = rot.between(d_now, toe_tgt[on] - tgt[on])
-            ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), turn.shape)
-            ankle_g[on, leg] = rot.mul(rot.slerp(ident, turn, w[on]), ankle_g[on, leg])
+    ankle_g = _turn_to_toe_pins(skel, np.array([leg[3] for leg in legs]), ankles,
+                                grot[:, ankles], toe_pins, targets)
     hip_l, knee_l = two_bone_ik(
         grot[:, parents],
         gpos[:, hips],

@@ -237,13 +237,18 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
+    toe_pins = []
+    near_key = refine._near_keys(F, keys)
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = refine._trim_runs(contacts[:, ca], refine._speed(gpos[:, ankle], fps), limit)
         toe_only = refine._trim_runs(contacts[:, ct], refine._speed(gpos[:, toe], fps),
                                      limit) & ~heel_down
         off = refine._pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
+        toe_pins.append(refine._key_toe_pins(gpos[:, toe], refine._trim_runs(
+            contacts[:, ct], refine._speed(gpos[:, toe], fps), limit), keys, near_key))
         off = refine._fade(off, mask, fps)
         if PIN_SMOOTH_S > 0:
             smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
@@ -267,7 +272,8 @@ def clean_foot_skate(
         gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)[1]
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles]
+    ankle_g = refine._turn_to_toe_pins(skel, np.array([leg[3] for leg in legs]), ankles,
+                                       grot[:, ankles], toe_pins, targets)
     hip_l, knee_l = two_bone_ik(grot[:, parents], gpos[:, hips], gpos[:, knees],
                                 gpos[:, ankles], np.stack(targets, axis=1), lrot[:, hips],
                                 lrot[:, knees], key_w[:, None])
