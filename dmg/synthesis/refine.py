@@ -23,10 +23,11 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Skeleton
 
 RAMP_FRAMES = 5
-# A planted foot is kept from sinking below its key's height for this many frames from the
-# key, fading out over as many more (a smoothstep): the frames a splice's decaying offset
-# moves it (blend.SPLICE_FRAMES), and no further (clean_foot_skate).
-KEY_HOLD_FRAMES = 10
+# A planted foot is kept from sinking below its key's height, and its toe on the key's toe
+# path, for this long from the key, fading out over as long again (a smoothstep): the time a
+# splice's decaying offset moves it (blend.SPLICE_FRAMES database frames at 30 fps), and no
+# further (clean_foot_skate).
+KEY_HOLD_S = 10.0 / 30.0
 # A pin's offset fades in before its contact run and out after it over at least RAMP_FRAMES
 # and, for a large offset, long enough that the fade adds at most FADE_ACCEL_M_S2 to the
 # foot's acceleration (a smoothstep over T seconds peaks at 6 d / T^2): a 10 cm offset
@@ -177,14 +178,14 @@ def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArr
     return w * near_key, tgt
 
 
-def _near_keys(num_frames: int, keys: NDArray[np.int64]) -> NDArray[np.float64]:
-    """``(F,)`` 1 within :data:`KEY_HOLD_FRAMES` of a key, falling smoothly to 0 at twice
-    that."""
+def _near_keys(num_frames: int, keys: NDArray[np.int64], fps: float) -> NDArray[np.float64]:
+    """``(F,)`` 1 within :data:`KEY_HOLD_S` of a key, falling smoothly to 0 at twice that
+    (frames at ``fps``)."""
     if not keys.size:
         return np.zeros(num_frames)
+    hold = KEY_HOLD_S * fps
     dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
-    return 1.0 - smoothstep(np.clip((dist - KEY_HOLD_FRAMES) / (KEY_HOLD_FRAMES + 1.0),
-                                    0.0, 1.0))
+    return 1.0 - smoothstep(np.clip((dist - hold) / (hold + 1.0), 0.0, 1.0))
 
 
 def _turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np.int64],
@@ -443,7 +444,7 @@ def clean_foot_skate(
     )
     targets = []
     toe_pins = []
-    near_key = _near_keys(F, keys)
+    near_key = _near_keys(F, keys, fps)
     # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:

@@ -238,7 +238,7 @@ def clean_foot_skate(
     )
     targets = []
     toe_pins = []
-    near_key = refine._near_keys(F, keys)
+    near_key = refine._near_keys(F, keys, fps)
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = refine._trim_runs(contacts[:, ca], refine._speed(gpos[:, ankle], fps), limit)
