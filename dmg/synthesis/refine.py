@@ -23,6 +23,11 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Skeleton
 
 RAMP_FRAMES = 5
+# A planted foot is kept from sinking below its key's height, and its toe on the key's toe
+# path, for this long from the key, fading out over as long again (a smoothstep): the time a
+# splice's decaying offset moves it (blend.SPLICE_FRAMES database frames at 30 fps), and no
+# further (clean_foot_skate).
+KEY_HOLD_S = 10.0 / 30.0
 # A pin's offset fades in before its contact run and out after it over at least RAMP_FRAMES
 # and, for a large offset, long enough that the fade adds at most FADE_ACCEL_M_S2 to the
 # foot's acceleration (a smoothstep over T seconds peaks at 6 d / T^2): a 10 cm offset
@@ -93,7 +98,7 @@ def _pin_offsets(
     toe_only: NDArray[np.bool_],
     keys: NDArray[np.int64],
 ) -> NDArray[np.float64]:
-    """Horizontal offsets ``(F, 3)`` moving the ankle so that the foot stays planted during
+    """Offsets ``(F, 3)`` m moving the ankle so that the foot stays planted during
     each contact run: the ankle's position held while the heel is down, the toe's while only
     the toe is (the ankle keeps its world rotation, so the toe's offset is the ankle's).
 
@@ -102,6 +107,13 @@ def _pin_offsets(
     at a keyframe inside it (so the key is untouched; between two keys the pin moves
     linearly from one to the other), otherwise at the run's middle frame (half of the drift
     goes each way); the others follow from it, forwards and backwards.
+
+    A run that holds a key has the vertical offset to the key's pin as well (the caller keeps
+    only its lifting part near the key): the key's foot is the real one, while the path's
+    leaving it need not be (a splice's local offsets, decaying over frames, do not cancel in
+    world space as they do at the key: a standing clip's toe sank 8 mm within 3 frames of
+    its first key, a snap against a standing label's 2 mm kink). Runs between keys get no
+    vertical offset (only their horizontal drift is skate).
     """
     off = np.zeros_like(ankle)
     phase = np.where(heel_down, 1, np.where(toe_only, 2, 0))
@@ -111,6 +123,7 @@ def _pin_offsets(
         inside = keys[(keys >= a) & (keys < b)]
         anchor_frame = int(inside[0]) if inside.size else (a + b - 1) // 2
         first = next(i for i, (s, e) in enumerate(subs) if s <= anchor_frame < e)
+        ax = [0, 1, 2] if inside.size else [0, 2]
 
         def pos(s: int) -> NDArray[np.float64]:
             return ankle if phase[s] == 1 else toe
@@ -124,14 +137,77 @@ def _pin_offsets(
             pin = (1.0 - w) * p[k0] + w * p[k1]
         else:
             pin = np.broadcast_to(p[anchor_frame], (e0 - s0, 3))
-        off[s0:e0, [0, 2]] = pin[:, [0, 2]] - p[s0:e0, [0, 2]]
+        off[s0:e0, ax] = pin[:, ax] - p[s0:e0, ax]
         for s, e in subs[first + 1 :]:  # forwards: continue the previous frame's offset
             p = pos(s)
-            off[s:e, [0, 2]] = p[s, [0, 2]] + off[s - 1, [0, 2]] - p[s:e, [0, 2]]
+            off[s:e, ax] = p[s, ax] + off[s - 1, ax] - p[s:e, ax]
         for s, e in reversed(subs[:first]):  # backwards: lead into the next frame's offset
             p = pos(s)
-            off[s:e, [0, 2]] = p[e - 1, [0, 2]] + off[e, [0, 2]] - p[s:e, [0, 2]]
+            off[s:e, ax] = p[e - 1, ax] + off[e, ax] - p[s:e, ax]
     return off
+
+
+def _key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64],
+                  near_key: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Where a toe in contact (``down (F,)``) holds its keys' position: ``(weight (F,),
+    target (F, 3) m)``. On each run of ``down`` that holds a key the target is the toe
+    ``toe (F, 3)`` of the run's keys, moving linearly between them (as :func:`_pin_offsets`
+    moves a pin) and the nearest key's outside them; the weight is 1 there and fades to 0
+    over ``RAMP_FRAMES`` past the run's ends, times ``near_key (F,)`` (:func:`_near_keys`).
+    Runs without a key get weight 0."""
+    F = down.shape[0]
+    w = np.zeros(F)
+    tgt = toe.copy()
+    t = np.arange(F)
+    for a, b in _intervals(down):
+        inside = np.sort(keys[(keys >= a) & (keys < b)])
+        if not inside.size:
+            continue
+        lo, hi = max(a - RAMP_FRAMES, 0), min(b + RAMP_FRAMES, F)
+        span = t[lo:hi]
+        dist = np.maximum(np.maximum(a - span, span - (b - 1)), 0)
+        ww = 1.0 - smoothstep(dist / (RAMP_FRAMES + 1.0))
+        i1 = np.clip(np.searchsorted(inside, span), 0, inside.size - 1)
+        i0 = np.clip(np.searchsorted(inside, span, side="right") - 1, 0, inside.size - 1)
+        k0, k1 = inside[i0], inside[i1]
+        u = np.where(k1 > k0, (span - k0) / np.maximum(k1 - k0, 1), 0.0)[:, None]
+        take = ww > w[lo:hi]
+        w[lo:hi] = np.where(take, ww, w[lo:hi])
+        tgt[lo:hi] = np.where(take[:, None], (1.0 - u) * toe[k0] + u * toe[k1], tgt[lo:hi])
+    return w * near_key, tgt
+
+
+def _near_keys(num_frames: int, keys: NDArray[np.int64], fps: float) -> NDArray[np.float64]:
+    """``(F,)`` 1 within :data:`KEY_HOLD_S` of a key, falling smoothly to 0 at twice that
+    (frames at ``fps``)."""
+    if not keys.size:
+        return np.zeros(num_frames)
+    hold = KEY_HOLD_S * fps
+    dist = np.min(np.abs(np.arange(num_frames)[:, None] - keys[None, :]), axis=1)
+    return 1.0 - smoothstep(np.clip((dist - hold) / (hold + 1.0), 0.0, 1.0))
+
+
+def _turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np.int64],
+                      ankle_g: NDArray[np.float64],
+                      pins: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                      targets: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """The feet's world rotations ``ankle_g (F, 2, 4)`` turned, by each leg's weight, about
+    their ankle targets ``targets[leg] (F, 3)`` m so the toe points at its pin
+    (:func:`_key_toe_pins`; a toe that is not the ankle's child is left alone). Near a key a
+    planted toe thus stays on its key's toe path: a splice's decaying offsets turn the
+    path's foot, and with the ankle pinned the toe swings about it (a kink of a few mm, a
+    snap against a standing label's thresholds)."""
+    out = np.array(ankle_g, np.float64, copy=True)
+    for leg, ((w, toe_tgt), tgt) in enumerate(zip(pins, targets, strict=True)):
+        toe = int(toes[leg])
+        on = np.flatnonzero(w > 0)
+        if on.size and int(skel.parents[toe]) == int(ankles[leg]):
+            d_now = rot.rotate(out[on, leg], skel.offsets[toe])
+            turn = rot.between(d_now, toe_tgt[on] - tgt[on])
+            ident = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), turn.shape)
+            out[on, leg] = rot.mul(rot.slerp(ident, turn, w[on]), out[on, leg])
+    return out
 
 
 def _speed(p: NDArray[np.float64], fps: float) -> NDArray[np.float64]:
@@ -367,13 +443,21 @@ def clean_foot_skate(
         (roles.right_upleg, roles.right_knee, roles.right_foot, roles.right_toe, 2, 3),
     )
     targets = []
+    toe_pins = []
+    near_key = _near_keys(F, keys, fps)
     # Pins hold only while the foot is slower than PIN_SPEED (see _trim_runs).
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = _trim_runs(contacts[:, ca], _speed(gpos[:, ankle], fps), limit)
         toe_only = _trim_runs(contacts[:, ct], _speed(gpos[:, toe], fps), limit) & ~heel_down
         off = _pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        # Height, near keys only: a foot that sinks below its key's is lifted back (it
+        # would go into the floor the key stands on); one that rises from it keeps the
+        # path's motion (a heel lifting).
+        off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
+        toe_pins.append(_key_toe_pins(gpos[:, toe], _trim_runs(
+            contacts[:, ct], _speed(gpos[:, toe], fps), limit), keys, near_key))
         # A key inside a contact run is that run's pin, so its offset is zero already and
         # the foot stays planted right up to the key. Only keys outside the runs need the
         # correction ramped out (else a fade reaching them would move them).
@@ -408,7 +492,8 @@ def clean_foot_skate(
     # sees the pose the other leg's leaves.
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = grot[:, ankles]
+    ankle_g = _turn_to_toe_pins(skel, np.array([leg[3] for leg in legs]), ankles,
+                                grot[:, ankles], toe_pins, targets)
     hip_l, knee_l = two_bone_ik(
         grot[:, parents],
         gpos[:, hips],
