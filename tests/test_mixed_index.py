@@ -27,7 +27,7 @@ BANDAI = [f"bandai-namco-1/data/dataset-1_walk_{s}_001.bvh"
 CMU = ["cmu-asfamc/02/02_01.amc", "cmu-asfamc/03/03_01.amc", "cmu-asfamc/03/03_02.amc"]
 HELD_OUT_BANDAI = "bandai-namco-1/data/dataset-1_walk_tired_001.bvh"
 HELD_OUT_CMU = "cmu-asfamc/02/02_02.amc"
-FAST = {"k": 8, "b": 2, "max_iterations": 6, "seed": 1}
+FAST = {"k": 8, "b": 2, "max_iterations": 6, "seed": 1, "budget_ms": 60_000.0}
 
 
 def _dmg(*args: str) -> subprocess.CompletedProcess[str]:

@@ -37,7 +37,9 @@ UE = {
     "UpperLeg_L": "thigh_l", "LowerLeg_L": "calf_l", "Foot_L": "foot_l", "Toes_L": "ball_l",
     "UpperLeg_R": "thigh_r", "LowerLeg_R": "calf_r", "Foot_R": "foot_r", "Toes_R": "ball_r",
 }
-FAST = {"k": 8, "b": 2, "max_iterations": 4, "seed": 5}
+# A budget far over the iterations' cost: the iteration cap ends every search, so the
+# server's result equals this process's even when a first call here loads the kernels.
+FAST = {"k": 8, "b": 2, "max_iterations": 4, "seed": 5, "budget_ms": 60_000.0}
 
 
 def _renamed(m: Motion, names: tuple[str, ...]) -> Motion:
