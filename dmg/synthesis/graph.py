@@ -19,6 +19,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def _extended(cache: NDArray[Any], items: list[Any], tail: tuple[int, ...],
+              dtype: type) -> NDArray[Any]:
+    """``cache`` (rows for the first items of an append-only list) with the rows of the
+    items added since stacked on: ``(len(items), *tail)``."""
+    if cache.shape[0] >= len(items):
+        return cache
+    new: NDArray[Any] = np.asarray(items[cache.shape[0]:], dtype).reshape(-1, *tail)
+    return new if cache.shape[0] == 0 else np.concatenate([cache, new])
+
+
 @dataclass
 class Tree:
     """Struct-of-lists store of one tree (the trees are small: hundreds of nodes).
@@ -99,37 +109,24 @@ class Tree:
         """``(n, 15)`` world points of ``nodes`` (all by default). Nodes are append-only, so
         the whole array is kept and only new nodes are stacked (the search asks every
         iteration: restacking thousands of nodes each time was its largest cost)."""
+        self._points_cache = _extended(self._points_cache, self.points, (15,), np.float64)
         cache = self._points_cache
-        if cache.shape[0] < len(self):
-            new = np.stack(self.points[cache.shape[0]:]).reshape(-1, 15)
-            cache = new if cache.shape[0] == 0 else np.concatenate([cache, new])
-            self._points_cache = cache
         return cache if nodes is None else cache[np.asarray(nodes, np.int64)]
 
     def time_array(self) -> NDArray[np.int64]:
         """``(n,)`` node times (frames from the tree's key), kept like :meth:`points_array`."""
-        cache = self._time_cache
-        if cache.shape[0] < len(self):
-            cache = np.asarray(self.time, np.int64)
-            self._time_cache = cache
-        return cache
+        self._time_cache = _extended(self._time_cache, self.time, (), np.int64)
+        return self._time_cache
 
     def yaw_array(self) -> NDArray[np.float64]:
         """``(n,)`` node yaws (rad), kept like :meth:`points_array`."""
-        cache = self._yaw_cache
-        if cache.shape[0] < len(self):
-            cache = np.asarray(self.yaw, np.float64)
-            self._yaw_cache = cache
-        return cache
+        self._yaw_cache = _extended(self._yaw_cache, self.yaw, (), np.float64)
+        return self._yaw_cache
 
     def root_array(self) -> NDArray[np.float64]:
         """``(n, 2)`` node roots on the ground (x, z) m, kept like :meth:`points_array`."""
-        cache = self._root_cache
-        if cache.shape[0] < len(self):
-            new = np.stack(self.root[cache.shape[0]:]).reshape(-1, 2)
-            cache = new if cache.shape[0] == 0 else np.concatenate([cache, new])
-            self._root_cache = cache
-        return cache
+        self._root_cache = _extended(self._root_cache, self.root, (2,), np.float64)
+        return self._root_cache
 
     def chain(self, node: int) -> list[int]:
         """Nodes from ``node`` back to the key (excluded), nearest first."""
