@@ -412,8 +412,9 @@ def _start_worker(parent_pid: int) -> None:
 
 @contextlib.contextmanager
 def worker_pool(workers: int | None = None) -> Iterator[ProcessPoolExecutor | None]:
-    """The build's worker processes (``workers``, default one per CPU; ``None`` for one),
-    started now, so that they get ready while the caller still looks for the files."""
+    """The build's worker processes (``workers``, default one per CPU), started now, so
+    that they get ready while the caller still looks for the files; ``None`` (no pool)
+    for one worker."""
     n = workers or os.cpu_count() or 1
     if n <= 1:
         yield None
