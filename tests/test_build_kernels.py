@@ -309,3 +309,82 @@ def test_equal_clip_labels_are_one_dict_after_load(tmp_path: Path) -> None:
     _, back = read_index(tmp_path / "x.dmgidx", ["a"])
     labels = back["clip_labels"]
     assert labels == meta["clip_labels"] and labels[0] is labels[1] and labels[2] is not labels[0]
+
+
+@pytest.mark.parametrize("other_thread", [False, True])
+def test_build_arrays_on_small_pages_and_numpy_default_restored(other_thread: bool) -> None:
+    """A build asks for no transparent huge pages (their synchronous compaction stalled a
+    build's fresh arrays; see build.small_pages), in this process and in its workers, forked
+    or from the fork server, and gives numpy its setting back afterwards, even on an error."""
+    switch = build._hugepage_switch()
+    if switch is None:
+        pytest.skip("this numpy has no huge-page switch")
+    state = np.core.multiarray._get_madvise_hugepage
+    before = switch(True)
+    stop = threading.Event()
+    runner = threading.Thread(target=stop.wait, daemon=True)
+    if other_thread:
+        runner.start()
+    try:
+        with build.small_pages():
+            assert state() is False
+            with build.worker_pool(2) as pool:
+                assert pool is not None
+                assert {pool.submit(state).result() for _ in range(4)} == {False}
+        assert state() is True
+        with pytest.raises(KeyError), build.small_pages():
+            raise KeyError("x")
+        assert state() is True
+    finally:
+        stop.set()
+        switch(bool(before))
+
+
+def _numpy_euler(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The reader's Euler and normalize kernels off: numpy's form."""
+    monkeypatch.setattr(bvh._EULER, "_compiled", None)
+    monkeypatch.setattr(bvh._NORMALIZE, "_compiled", None)
+
+
+def test_euler_kernels_give_numpy_rotations(shared_data: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled Euler product and normalize give the float32 bits of numpy's form on
+    real files (the random-angle test below covers other rotation orders)."""
+    files = sorted((shared_data / "bandai-namco-1" / "data").glob("*.bvh"))[::15]
+    assert len(files) >= 8
+    bvh.warm()
+    fast = [bvh.read_bvh(p) for p in files]
+    _numpy_euler(monkeypatch)
+    for p, f in zip(files, fast, strict=True):
+        slow = bvh.read_bvh(p)
+        np.testing.assert_array_equal(f.local_rotations, slow.local_rotations, err_msg=str(p))
+        assert f.local_rotations.dtype == np.float32
+
+
+@pytest.mark.parametrize("order", ["zxy", "xyz", "zyx", "yxz"])
+def test_euler_kernels_on_random_angles(order: str, tmp_path: Path,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same bits on random angles up to the reader's limit, every rotation order, in a
+    generated file: large angles, negative cosines and signed zeros included."""
+    rng = np.random.default_rng(7)
+    F = 300
+    ang = rng.uniform(-360, 360, size=(F, 3, 3))
+    ang[::7] = 0.0
+    ang[3::11, :, 1] = -0.0
+    ch = " ".join(f"{a.upper()}rotation" for a in order)
+    lines = ["HIERARCHY", "ROOT Hips", "{", "OFFSET 0 0 0",
+             f"CHANNELS 6 Xposition Yposition Zposition {ch}",
+             "JOINT Spine", "{", "OFFSET 0 10 0", f"CHANNELS 3 {ch}",
+             "JOINT Head", "{", "OFFSET 0 10 0", f"CHANNELS 3 {ch}",
+             "End Site", "{", "OFFSET 0 5 0", "}", "}", "}", "}",
+             "MOTION", f"Frames: {F}", "Frame Time: 0.033333"]
+    pos = np.c_[np.linspace(0, 100, F), np.full(F, 90.0), np.zeros(F)]
+    rows = np.concatenate([pos, ang.reshape(F, 9)], axis=1)
+    lines += [" ".join(f"{x:.6f}" for x in r) for r in rows]
+    path = tmp_path / "r.bvh"
+    path.write_text("\n".join(lines) + "\n")
+    bvh.warm()
+    fast = bvh.read_bvh(path)
+    _numpy_euler(monkeypatch)
+    slow = bvh.read_bvh(path)
+    np.testing.assert_array_equal(fast.local_rotations, slow.local_rotations)

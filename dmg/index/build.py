@@ -33,7 +33,7 @@ from dmg.index.errors import DatabaseError
 from dmg.index.fileformat import INDEX_VERSION
 from dmg.index.labels import BandaiCfg, clip_labels
 from dmg.index.spill import Spilled, spill, unspill
-from dmg.io import load_motion, numparse
+from dmg.io import bvh, load_motion, numparse
 from dmg.motion import contacts
 from dmg.motion import features as feat
 from dmg.motion.contacts import detect_contacts
@@ -330,9 +330,9 @@ _FK = Kernel(_fk_kernel, lambda t: t.none(
 
 
 def warm() -> None:
-    """Compile (or load) the build's kernels in this process: the MOTION reader, FK and the
-    contacts (see :mod:`dmg.index.warm`)."""
-    numparse.warm()
+    """Compile (or load) the build's kernels in this process: the BVH reader's (MOTION text,
+    Euler angles), FK and the contacts (see :mod:`dmg.index.warm`)."""
+    bvh.warm()
     _FK.compiled()
     contacts.warm()
 
@@ -407,7 +407,44 @@ def _start_worker(parent_pid: int) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     _watch_parent(parent_pid)
+    switch = _hugepage_switch()  # a build's worker: see small_pages()
+    if switch is not None:
+        switch(False)
     warm()
+
+
+def _hugepage_switch() -> Any:
+    """numpy's switch for ``madvise(MADV_HUGEPAGE)`` on its large allocations
+    (``_set_madvise_hugepage``; ``numpy._core`` from numpy 2), or ``None``."""
+    core = getattr(np, "_core", None)
+    multiarray = getattr(core, "multiarray", None) if core is not None else None
+    if multiarray is None:
+        with contextlib.suppress(ImportError, AttributeError):
+            multiarray = np.core.multiarray
+    return getattr(multiarray, "_set_madvise_hugepage", None)
+
+
+@contextlib.contextmanager
+def small_pages() -> Iterator[None]:
+    """A build's own numpy arrays on ordinary 4 KiB pages, numpy's default restored after.
+
+    numpy asks Linux for transparent huge pages on every array of 4 MiB or more. Where the
+    kernel's THP ``defrag`` setting is ``madvise`` (this VM, and many distributions' default)
+    and no free 2 MiB page is at hand, the fault stalls on a synchronous compaction instead of
+    falling back (numpy issue 31590): touching a fresh 100 MB array took 0.18 s, against
+    0.036 s on small pages. A build writes each of its large arrays once and streams them to
+    the file, so it gains nothing from huge pages' fewer TLB misses: off, a dataset-2 build
+    took 2.73-2.87 s against 2.87-3.12 s (four alternated runs each). Forked workers inherit
+    the setting; fork-server workers set it in :func:`_start_worker`."""
+    switch = _hugepage_switch()
+    if switch is None:
+        yield
+        return
+    before = switch(False)
+    try:
+        yield
+    finally:
+        switch(bool(before))
 
 
 @contextlib.contextmanager

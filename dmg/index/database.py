@@ -132,8 +132,9 @@ class Database(ClipStore):
         files that are usable but do not fit together (skeleton, frame rate).
         """
         t0 = time.perf_counter()
-        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
-        db = cls({k: np.concatenate(v) for k, v in parts.items()}, meta)
+        with _build.small_pages():
+            parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+            db = cls({k: np.concatenate(v) for k, v in parts.items()}, meta)
         db.skipped = skipped
         db.meta["build_time_s"] = round(time.perf_counter() - t0, 3)
         return db
@@ -152,10 +153,11 @@ class Database(ClipStore):
         clips' arrays go to the file as parts, never concatenated in memory (half the peak
         memory of build + save, and one copy fewer)."""
         t0 = time.perf_counter()
-        parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
-        meta["build_time_s"] = round(time.perf_counter() - t0, 3)
-        write_parts(output, parts, meta)
-        del parts
+        with _build.small_pages():
+            parts, meta, skipped = _build_parts(paths, progress, workers, role_overrides)
+            meta["build_time_s"] = round(time.perf_counter() - t0, 3)
+            write_parts(output, parts, meta)
+            del parts
         # No CRC pass over what was just written (0.1-0.2 s for dataset 2; the page cache
         # holds it): the structural checks still run.
         db = cls.load(output, verify=False)
@@ -195,6 +197,18 @@ class Database(ClipStore):
         is a file that does not fit (skeleton, root, frame rate); unreadable files are
         skipped with a warning, as in :meth:`build`.
         """
+        with _build.small_pages():
+            return cls._add(index, paths, progress=progress, workers=workers)
+
+    @classmethod
+    def _add(
+        cls,
+        index: str | os.PathLike[str],
+        paths: Iterable[str | os.PathLike[str]],
+        *,
+        progress: bool,
+        workers: int | None,
+    ) -> Database:
         t0 = time.perf_counter()
         old = cls.load(index)
         paths = list(paths)

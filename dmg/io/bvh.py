@@ -32,6 +32,7 @@ from dmg.io.errors import (
     parse_float,
 )
 from dmg.motion import rotations as rot
+from dmg.motion.jit import Kernel
 from dmg.motion.skeleton import Motion, Skeleton, SourceUnits
 
 log = logging.getLogger(__name__)
@@ -391,9 +392,15 @@ def read_bvh(
     orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
     padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1) if plan.padded else data
+    compiled = work == np.float32 and _EULER.ready  # the same bits (tests/test_build_kernels)
     for order, joints, cols in plan.rot_groups:
         angles_deg = padded[:, cols]  # (F, joints, 3); -1 picks the zero column
-        lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
+        if compiled:
+            half = (angles_deg * (np.pi / 360.0)).astype(np.float32)
+            _EULER(np.cos(half), np.sin(half), np.array([_AXIS[a] for a in order.upper()],
+                                                        np.int64), joints, lrot)
+        else:
+            lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
 
     # The motion root: the first joint whose translation changes over the clip.
     spread = col_spread.max(axis=-1)  # (J,) source units
@@ -461,7 +468,7 @@ def read_bvh(
     )
     return Motion(
         skeleton=skel,
-        local_rotations=rot.normalize(lrot).astype(dtype),
+        local_rotations=_normalized(lrot).astype(dtype),
         root_positions=root_pos.astype(dtype),
         fps=_nice_rate(fps),
         name=os.path.splitext(os.path.basename(path))[0],
@@ -518,6 +525,87 @@ def euler_deg_to_quat(
         nv[b2] -= sb * v[b1]
         w, v = nw, nv
     return np.stack([w, *v], axis=-1)
+
+
+def _euler_into(c: Any, s: Any, axes: Any, joints: Any, out: Any) -> None:
+    """``out[:, joints] =`` :func:`euler_deg_to_quat` from the half angles' cosines and
+    sines ``c, s (F, G, 3)`` float32 (numpy's, so their bits) about ``axes (3,)``, into
+    ``out (F, J, 4)`` float32: the same float32 operations in the same order, one pass
+    (the numpy form was about 30 small array operations per file, 12% of a build's
+    per-file time on dataset 2's 130-frame clips). Compiled: :data:`_EULER`."""
+    a0 = axes[0]
+    v = np.zeros(3, np.float32)
+    nv = np.zeros(3, np.float32)
+    for f in range(c.shape[0]):
+        for g in range(c.shape[1]):
+            w = c[f, g, 0]
+            v[0] = 0.0
+            v[1] = 0.0
+            v[2] = 0.0
+            v[a0] = s[f, g, 0]
+            for k in range(1, 3):
+                a = axes[k]
+                cb = c[f, g, k]
+                sb = s[f, g, k]
+                b1 = (a + 1) % 3
+                b2 = (a + 2) % 3
+                nw = w * cb - sb * v[a]
+                for i in range(3):
+                    nv[i] = v[i] * cb
+                nv[a] = nv[a] + w * sb
+                nv[b1] = nv[b1] + sb * v[b2]
+                nv[b2] = nv[b2] - sb * v[b1]
+                w = nw
+                for i in range(3):
+                    v[i] = nv[i]
+            j = joints[g]
+            out[f, j, 0] = w
+            out[f, j, 1] = v[0]
+            out[f, j, 2] = v[1]
+            out[f, j, 3] = v[2]
+
+
+def _normalize_f32(q: Any, out: Any) -> None:
+    """``out =`` :func:`dmg.motion.rotations.normalize` of ``q (F, J, 4)`` float32, in its
+    float32 operations and order (square, sum from the first component, square root, the
+    1e-12 floor, divide). Compiled: :data:`_NORMALIZE`."""
+    eps = np.float32(1e-12)
+    for f in range(q.shape[0]):
+        for j in range(q.shape[1]):
+            n = q[f, j, 0] * q[f, j, 0]
+            n = n + q[f, j, 1] * q[f, j, 1]
+            n = n + q[f, j, 2] * q[f, j, 2]
+            n = n + q[f, j, 3] * q[f, j, 3]
+            n = np.sqrt(n)
+            if not n >= eps:  # np.maximum: NaN stays NaN
+                n = n if n != n else eps
+            for i in range(4):
+                out[f, j, i] = q[f, j, i] / n
+
+
+_EULER = Kernel(_euler_into, lambda t: t.none(t.float32[:, :, :], t.float32[:, :, :],
+                                               t.int64[:], t.intp[:], t.float32[:, :, :]))
+_NORMALIZE = Kernel(_normalize_f32, lambda t: t.none(t.float32[:, :, ::1],
+                                                     t.float32[:, :, ::1]))
+
+
+def _normalized(q: NDArray[Any]) -> NDArray[Any]:
+    """:func:`dmg.motion.rotations.normalize` of ``q (F, J, 4)``, compiled for float32
+    where the reader's kernels are loaded (:func:`warm`)."""
+    if q.dtype == np.float32 and _NORMALIZE.ready and q.ndim == 3:
+        q = np.ascontiguousarray(q)
+        out = np.empty_like(q)
+        _NORMALIZE(q, out)
+        return out
+    return rot.normalize(q)
+
+
+def warm() -> None:
+    """Compile (or load from numba's cache) the reader's kernels in this process: the MOTION
+    text (:mod:`dmg.io.numparse`) and the Euler angles."""
+    numparse.warm()
+    _EULER.compiled()
+    _NORMALIZE.compiled()
 
 
 def _single_child_chain(parents: NDArray[np.int32], j: int) -> list[int]:
