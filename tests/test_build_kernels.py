@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from dmg.index import Database, build
+from dmg.index import Database, build, fileformat
 from dmg.index.build import fk_positions
 from dmg.index.fileformat import INDEX_VERSION, _shared_if_strings, read_index, write_index
 from dmg.index.store import STORE_ARRAYS
@@ -147,9 +147,13 @@ def test_contact_blip_filter_is_scipy_closing_then_opening(frames: int) -> None:
             assert np.array_equal(got, want), x.astype(int).T
 
 
-def test_index_file_with_a_tail_written_after_the_store(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sync_step", [1 << 26, 64])
+def test_index_file_with_a_tail_written_after_the_store(tmp_path: Path, sync_step: int,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """Arrays fetched after the others (the kd-tree, built while the store is written) read
-    back intact, checksums verified, and the reserved header room holds the widest tail."""
+    back intact, checksums verified, and the reserved header room holds the widest tail;
+    also with the writer's background syncs after every few parts (``sync_step`` bytes)."""
+    monkeypatch.setattr(fileformat, "_SYNC_STEP", sync_step)
     meta = {"version": INDEX_VERSION, "skeleton": {"end_sites": [[np.nan, 0.0, 1.0]]}}
     rng = np.random.default_rng(1)
     first = {"a": [rng.normal(size=(5, 3)), rng.normal(size=(7, 3))],

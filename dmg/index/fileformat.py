@@ -6,8 +6,8 @@ File: ``INDEX_MAGIC``, the header length (8 bytes, little-endian), a JSON header
 the raw arrays, each aligned to 64 bytes from the first 64-byte boundary after that.
 
 The index verifies itself: :func:`read_index` checks the header checksum always and each
-array's CRC-32 with ``verify=True`` (the default; zlib's CRC-32 reads about 2 GB/s, 0.12 s
-for the 220 MB dataset-2 index against 0.47 s to load and prepare it), and
+array's CRC-32 with ``verify=True`` (the default; zlib-ng's CRC-32, zlib's values, reads
+about 9 GB/s here against zlib's 2.2: 0.03 s for the 290 MB dataset-2 index), and
 :func:`check_store` checks the structural invariants the store relies on. Raw aligned arrays can be
 memory-mapped: a server restart reads no text and copies nothing until a page is touched.
 ``meta["version"]`` must equal ``INDEX_VERSION``; bump it whenever what the arrays mean
@@ -26,12 +26,13 @@ import math
 import os
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from zlib_ng import zlib_ng  # SIMD CRC-32: zlib's values, 4x its speed here
 
 from dmg.index.errors import DatabaseError
 from dmg.io.atomic import atomic_write
@@ -42,6 +43,7 @@ INDEX_MAGIC = b"DMGIDX01"
 INDEX_VERSION = 3
 HEADER_SUM_TAG = b"DMGSUM01"
 _ALIGN = 64
+_SYNC_STEP = 1 << 26  # written bytes between the writer's background fdatasyncs (64 MiB)
 _CHUNK = 1 << 24  # CRC-32 in 16 MiB steps: one call over a whole memory map holds the GIL
 
 
@@ -49,7 +51,7 @@ def _crc32(a: memoryview, c: int = 0) -> int:
     """CRC-32 of a buffer (an array's ``.data``), in chunks, continuing from ``c``."""
     mv = a.cast("B")
     for i in range(0, len(mv), _CHUNK):
-        c = zlib.crc32(mv[i : i + _CHUNK], c)
+        c = zlib_ng.crc32(mv[i : i + _CHUNK], c)
     return c
 
 
@@ -151,9 +153,11 @@ def write_index(
         f.seek(base)
         pos = 0
         crcs: list[int] = []
+        behind: list[Future[None]] = []
+        unsynced = 0
 
         def put(entry: dict[str, Any], parts: list[NDArray[Any]]) -> None:
-            nonlocal pos
+            nonlocal pos, unsynced
             off = _aligned(pos)
             f.write(b"\0" * (off - pos))
             crc = 0
@@ -162,6 +166,13 @@ def write_index(
                 # Python 3.12, so memoryview(a) itself does not type-check.
                 crc = _crc32(a.data, crc)
                 f.write(a.data.cast("B"))
+                unsynced += a.nbytes
+                if unsynced >= _SYNC_STEP and (not behind or behind[-1].done()):
+                    # The disk starts on what is written while the rest is being written
+                    # (the kernel would wait seconds to start on its own).
+                    f.flush()
+                    behind.append(side.submit(os.fdatasync, f.fileno()))
+                    unsynced = 0
             entry["offset"] = off
             crcs.append(crc)
             pos = off + sum(a.nbytes for a in parts)
