@@ -331,6 +331,27 @@ def test_knn_equals_brute_force(db1, queries, k):
     _assert_matches_brute(db1, queries, k, frames, dists)
 
 
+@pytest.mark.parametrize("min_remaining", [0, 10])
+@pytest.mark.parametrize("eps", [0.2, 1.0])
+def test_knn_approximate_within_eps(db1, queries, min_remaining, eps):
+    """With ``eps``, the i-th neighbour returned is at most ``1 + eps`` times the exact i-th
+    neighbour's distance, ranked, and passes the frame filter; eps 0 is the exact query."""
+    exact_f, exact_d = db1.knn(queries, 48, min_remaining=min_remaining)
+    frames, dists = db1.knn(queries, 48, min_remaining=min_remaining, eps=eps)
+    assert np.all(dists <= exact_d * (1 + eps) + 1e-5)
+    assert np.all(dists >= exact_d - 1e-5)
+    assert np.all(np.diff(dists, axis=1) >= 0)
+    feats = np.asarray(db1.features, np.float64)
+    np.testing.assert_allclose(
+        np.linalg.norm(feats[frames] - queries[:, None].astype(np.float64), axis=-1), dists,
+        rtol=1e-4, atol=1e-5)
+    if min_remaining:
+        after = db1.clip_stops[db1.clip_ids] - 1 - np.arange(db1.num_frames)
+        assert np.all(after[frames] >= min_remaining)
+    f0, d0 = db1.knn(queries, 48, min_remaining=min_remaining, eps=0.0)
+    np.testing.assert_array_equal(f0, exact_f)
+
+
 def test_knn_single_query_and_batch_shapes(db1, queries):
     f1, d1 = db1.knn(queries[0], 16)
     assert f1.shape == d1.shape == (16,)

@@ -99,6 +99,7 @@ class Database(ClipStore):
         labels: Mapping[str, Sequence[str]] | None = None,
         min_remaining: int = 0,
         allowed: NDArray[np.bool_] | None = None,
+        eps: float = 0.0,
     ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
         """The ``k`` database frames nearest to feature(s) ``query [..., 15]``.
 
@@ -108,9 +109,11 @@ class Database(ClipStore):
         with fewer than this many frames after them in their clip (a following segment is
         needed), or with a negative value, fewer than ``-min_remaining`` before them.
         allowed: ``(F,) bool`` extra frame mask (e.g. excluding a held-out clip).
+        eps: 0 for the exact neighbours; above, approximate ones: the i-th returned is within
+        ``1 + eps`` times the true i-th neighbour's distance (``cKDTree.query``'s ``eps``).
         """
         return self._knn.query(
-            query, k, labels=labels, min_remaining=min_remaining, allowed=allowed
+            query, k, labels=labels, min_remaining=min_remaining, allowed=allowed, eps=eps
         )
 
     # ---- build -----------------------------------------------------------------------------

@@ -224,6 +224,7 @@ class FeatureIndex:
         labels: Mapping[str, Sequence[str]] | None = None,
         min_remaining: int = 0,
         allowed: NDArray[np.bool_] | None = None,
+        eps: float = 0.0,
     ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
         """See :meth:`dmg.index.Database.knn`."""
         q = np.asarray(query, dtype=np.float32)
@@ -248,7 +249,7 @@ class FeatureIndex:
             self.store, min_remaining, allowed)
         if ok is None:  # every frame qualifies: one query, no filtering
             fetch = min(n, k)
-            d, i = tree.query(batch, k=fetch)
+            d, i = tree.query(batch, k=fetch, eps=eps)
             d = d.reshape(-1, fetch)
             i = i.reshape(-1, fetch)
             frames = i if ids is None else ids[i]
@@ -257,7 +258,7 @@ class FeatureIndex:
             out_f[:, :fetch] = frames
             out_d[:, :fetch] = d
         else:
-            out_f, out_d = filtered_query(tree, ids, batch, k, ok)
+            out_f, out_d = filtered_query(tree, ids, batch, k, ok, eps)
         shape = q.shape[:-1] + (k,)
         return out_f.reshape(shape), out_d.reshape(shape)
 
@@ -296,16 +297,18 @@ def filtered_query(
     batch: NDArray[np.float64],
     k: int,
     ok: FrameFilter,
+    eps: float = 0.0,
 ) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-    """k nearest frames passing ``ok``: fetch a few more than k, and fetch again (4x
-    deeper) for the rows whose neighbourhood was mostly excluded."""
+    """k nearest frames passing ``ok`` (approximate for ``eps`` > 0, see
+    :meth:`dmg.index.Database.knn`): fetch a few more than k, and fetch again (4x deeper)
+    for the rows whose neighbourhood was mostly excluded."""
     n = tree.n
     out_f = np.full((batch.shape[0], k), -1, dtype=np.int64)
     out_d = np.full((batch.shape[0], k), np.inf, dtype=np.float32)
     todo = np.arange(batch.shape[0])
     fetch = min(n, 2 * k + 8)
     while todo.size:
-        d, i = tree.query(batch[todo], k=fetch)
+        d, i = tree.query(batch[todo], k=fetch, eps=eps)
         d = d.reshape(todo.size, fetch)
         i = i.reshape(todo.size, fetch)
         valid = i < n

@@ -59,6 +59,12 @@ _STOP_LEAVES = 4
 _STOP_ROWS = 4096
 _STOP_NODES = 1024
 
+# A leaf's database neighbours are approximate within 20% of the distance (cKDTree's eps):
+# their 3k nearest were the exact ones for 99.8% of the search's queries on a 10 M-frame index
+# and for all of them on dataset 2's, at 56% and 69% of the exact query's time. Exact
+# queries there cost 4x dataset 2's, most of a 10 M-frame pair's extra latency.
+KNN_EPS = 0.2
+
 # Why a pair's search ended (``SearchResult.stop_reason``).
 STOP_CONNECTED = "connected"  # connected, and the extra iterations after it ran
 STOP_BUDGET = "max_iterations"  # the iteration cap ran out
@@ -860,7 +866,8 @@ def _grow(
     )
     min_rem = params.min_segment if tree.forward else -params.min_segment
     nb_f, nb_d = db.knn(
-        queries, params.k * 3, labels=ctx.labels, min_remaining=min_rem, allowed=ctx.allowed
+        queries, params.k * 3, labels=ctx.labels, min_remaining=min_rem, allowed=ctx.allowed,
+        eps=KNN_EPS,
     )
     leaf_frame = np.array([0 if n == 0 else tree.frame[n] for n in leaves], np.int64)
     leaf_v = np.where(np.asarray(leaves) == 0, ctx.pace, _speeds_at(db, leaf_frame))
