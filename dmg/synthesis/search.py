@@ -99,6 +99,9 @@ class SearchParams:
     heading_s: how far apart two nodes facing different ways count: the distance their
     roots drift apart in this many seconds at the keys' pace, per radian of heading
     difference (so trees meet facing the same way, not crossing at an angle).
+    pursuit_s: a node beside the guide should head back onto it within this many seconds
+    (at the guide's speed): the heading it is measured against turns toward the guide
+    (:meth:`_Guide._pursuit_heading`), so a tree that strayed is steered back, not along.
     guide_weight: metres-equivalent (added to D_node) per metre a node lies off the pair's
     guide (:class:`_Guide`), in choosing the leaves to expand. guide_child_weight: the same
     in choosing a leaf's children, from ``strict_iterations`` on, or earlier for a leaf
@@ -124,6 +127,7 @@ class SearchParams:
     budget_ms: float = 0.0
     time_weight: float = 0.5
     heading_s: float = 0.5
+    pursuit_s: float = 1.0
     guide_weight: float = 1.0
     guide_child_weight: float = 0.5
     guide_slack_m: float = 0.3
@@ -307,9 +311,11 @@ class _Guide:
     target: int
     fps: float
     heading_s: float
+    pursuit_s: float = 1.0
 
     @staticmethod
-    def between(a: KeyPose, b: KeyPose, target: int, db: Database, heading_s: float) -> _Guide:
+    def between(a: KeyPose, b: KeyPose, target: int, db: Database, heading_s: float,
+                pursuit_s: float = 1.0) -> _Guide:
         ya = float(feat.heading_angles(a.gpos, db.roles))
         yb = float(feat.heading_angles(b.gpos, db.roles))
         r = db.skeleton.root
@@ -318,7 +324,8 @@ class _Guide:
         length = float(np.hypot(*(p1 - p0)))
         m0 = length * np.array([np.sin(ya), np.cos(ya)])
         m1 = length * np.array([np.sin(yb), np.cos(yb)])
-        return _Guide(p0, p1, m0, m1, max(int(target), 1), float(db.fps), heading_s)
+        return _Guide(p0, p1, m0, m1, max(int(target), 1), float(db.fps), heading_s,
+                      pursuit_s)
 
     def deviation(
         self,
@@ -339,9 +346,34 @@ class _Guide:
         v = ((6 * s2 - 6 * s) * self.p0 + (3 * s2 - 4 * s + 1) * self.m0
              + (-6 * s2 + 6 * s) * self.p1 + (3 * s2 - 2 * s) * self.m1)
         speed = np.hypot(v[:, 0], v[:, 1]) * self.fps / self.target  # m/s along the guide
-        ref = np.arctan2(v[:, 0], v[:, 1])
+        off = np.asarray(root_xz) - p
+        ref = self._pursuit_heading(v, off, speed, forward)
         turn = 2.0 * np.abs(np.sin(0.5 * (np.asarray(yaw) - ref)))
-        return np.hypot(*(np.asarray(root_xz) - p).T) + self.heading_s * speed * turn
+        return np.hypot(*off.T) + self.heading_s * speed * turn
+
+    def _pursuit_heading(
+        self,
+        v: NDArray[np.float64],
+        off: NDArray[np.float64],
+        speed: NDArray[np.float64],
+        forward: bool,
+    ) -> NDArray[np.float64]:
+        """``(n,)`` the heading (rad) a node should travel: along the guide's tangent ``v``
+        (n, 2) where it is on the guide, else turned to close its sideways offset (the part
+        of ``off`` (n, 2) m across the tangent) within ``pursuit_s`` at the guide's
+        ``speed`` (n,) m/s (pure pursuit). A T_in node (not ``forward``) grows into the
+        past, so it should travel away from the guide: its earlier frames lie on it.
+
+        Measured against the tangent alone, the turn that brings a stray tree back costs as
+        much as the offset it removes, and a tree that drifted a metre aside in its first
+        steps (a walk's sway, a run clip's curve) runs beside the other one to the end."""
+        along = v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-9)[:, None]
+        across = np.stack([along[:, 1], -along[:, 0]], axis=1)
+        lateral = np.sum(off * across, axis=1)  # metres to the side of the guide
+        ahead = np.maximum(speed, 0.5) * self.pursuit_s  # metres to close it in
+        sign = -1.0 if forward else 1.0
+        aim = along * ahead[:, None] + sign * across * lateral[:, None]
+        return np.asarray(np.arctan2(aim[:, 0], aim[:, 1]))
 
     def speed(self, time: NDArray[np.int64], forward: bool) -> NDArray[np.float64]:
         """``(n,)`` the guide's ground speed (m/s) at ``time`` frames from a tree's key."""
@@ -558,7 +590,7 @@ def search_pair(
         allowed=allowed,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=pace,
-        guide=_Guide.between(key_a, key_b, T, db, params.heading_s),
+        guide=_Guide.between(key_a, key_b, T, db, params.heading_s, params.pursuit_s),
         stop_event=stop_event,
     )
     # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
