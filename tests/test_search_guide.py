@@ -34,14 +34,35 @@ def test_guide_between_keys_facing_along_the_chord_is_the_line_at_the_pace() -> 
     # T_in counts time back from key b: 30 frames before it is 3 m along.
     assert g.deviation(np.array([30]), np.array([[0.0, 3.0]]), np.zeros(1), False)[0] == (
         pytest.approx(0.0, abs=1e-12))
-    # A metre beside the line is a metre off; so is being a second late at 1 m/s.
-    assert g.deviation(np.array([60]), np.array([[1.0, 2.0]]), np.zeros(1), True)[0] == (
-        pytest.approx(1.0))
+    # A metre beside the line (heading back onto it) is a metre off; so is being a second
+    # late at 1 m/s.
+    assert g.deviation(np.array([60]), np.array([[1.0, 2.0]]), np.array([-np.pi / 4]),
+                       True)[0] == pytest.approx(1.0)
     assert g.deviation(np.array([60]), np.array([[0.0, 1.0]]), np.zeros(1), True)[0] == (
         pytest.approx(1.0))
     # Heading across the line: heading_s x speed x the unit-circle chord of 90 degrees.
     assert g.deviation(np.array([60]), np.array([[0.0, 2.0]]), np.array([np.pi / 2]), True)[
         0] == pytest.approx(0.5 * 1.0 * np.sqrt(2))
+
+
+def test_a_node_beside_the_guide_is_measured_against_the_heading_back_onto_it() -> None:
+    g = _straight()  # along +Z at 1 m/s; pursuit_s 1: a 1-m offset is closed over 1 m
+    t, beside = np.array([60]), np.array([[1.0, 2.0]])  # a metre to +X of the guide's point
+    back, along = np.array([-np.pi / 4]), np.zeros(1)
+    # T_out should head back onto the guide (45 degrees toward -X): only its offset counts,
+    # and heading straight on costs the turn it is missing.
+    assert g.deviation(t, beside, back, True)[0] == pytest.approx(1.0)
+    assert g.deviation(t, beside, along, True)[0] == pytest.approx(
+        1.0 + 0.5 * 1.0 * 2 * np.sin(np.pi / 8))
+    # T_in grows into the past: its earlier frames lie on the guide, so it travels away from
+    # it (toward +X), and heading back would take it across.
+    assert g.deviation(t, beside, -back, False)[0] == pytest.approx(1.0)
+    assert g.deviation(t, beside, back, False)[0] > g.deviation(t, beside, along, False)[0]
+    # On the guide the reference is its tangent, whatever the pursuit time.
+    on = np.array([[0.0, 2.0]])
+    for p in (0.25, 1.0, 4.0):
+        gp = se._Guide(g.p0, g.p1, g.m0, g.m1, g.target, FPS, 0.5, p)
+        assert gp.deviation(t, on, along, True)[0] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_guide_turns_from_one_keys_facing_to_the_others(db: Database) -> None:
