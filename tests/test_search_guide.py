@@ -58,6 +58,11 @@ def test_a_node_beside_the_guide_is_measured_against_the_heading_back_onto_it() 
     # it (toward +X), and heading back would take it across.
     assert g.deviation(t, beside, -back, False)[0] == pytest.approx(1.0)
     assert g.deviation(t, beside, back, False)[0] > g.deviation(t, beside, along, False)[0]
+    # Within the slack a node has not strayed: the tangent; beyond it, the excess is closed.
+    slack = se._Guide(g.p0, g.p1, g.m0, g.m1, g.target, FPS, 0.5, 1.0, 0.3)
+    assert slack.deviation(t, np.array([[0.25, 2.0]]), along, True)[0] == pytest.approx(0.25)
+    assert slack.deviation(t, beside, np.array([-np.arctan(0.7)]), True)[0] == (
+        pytest.approx(1.0))
     # On the guide the reference is its tangent, whatever the pursuit time.
     on = np.array([[0.0, 2.0]])
     for p in (0.25, 1.0, 4.0):

@@ -100,7 +100,8 @@ class SearchParams:
     roots drift apart in this many seconds at the keys' pace, per radian of heading
     difference (so trees meet facing the same way, not crossing at an angle).
     pursuit_s: a node beside the guide should head back onto it within this many seconds
-    (at the guide's speed): the heading it is measured against turns toward the guide
+    (at the guide's speed), for the part of its offset beyond ``guide_slack_m``: the
+    heading it is measured against turns toward the guide
     (:meth:`_Guide._pursuit_heading`), so a tree that strayed is steered back, not along.
     guide_weight: metres-equivalent (added to D_node) per metre a node lies off the pair's
     guide (:class:`_Guide`), in choosing the leaves to expand. guide_child_weight: the same
@@ -302,6 +303,8 @@ class _Guide:
 
     p0, p1: (2,) key roots (x, z) m; m0, m1: (2,) tangents m; target: gap (frames);
     heading_s: metres of deviation per radian of heading, per m/s of the guide's speed.
+    pursuit_s / slack_m: a node more than ``slack_m`` beside the guide is measured against
+    the heading that closes the excess in ``pursuit_s`` (:meth:`_pursuit_heading`).
     """
 
     p0: NDArray[np.float64]
@@ -312,10 +315,11 @@ class _Guide:
     fps: float
     heading_s: float
     pursuit_s: float = 1.0
+    slack_m: float = 0.0
 
     @staticmethod
     def between(a: KeyPose, b: KeyPose, target: int, db: Database, heading_s: float,
-                pursuit_s: float = 1.0) -> _Guide:
+                pursuit_s: float = 1.0, slack_m: float = 0.0) -> _Guide:
         ya = float(feat.heading_angles(a.gpos, db.roles))
         yb = float(feat.heading_angles(b.gpos, db.roles))
         r = db.skeleton.root
@@ -325,7 +329,7 @@ class _Guide:
         m0 = length * np.array([np.sin(ya), np.cos(ya)])
         m1 = length * np.array([np.sin(yb), np.cos(yb)])
         return _Guide(p0, p1, m0, m1, max(int(target), 1), float(db.fps), heading_s,
-                      pursuit_s)
+                      pursuit_s, slack_m)
 
     def deviation(
         self,
@@ -360,7 +364,8 @@ class _Guide:
     ) -> NDArray[np.float64]:
         """``(n,)`` the heading (rad) a node should travel: along the guide's tangent ``v``
         (n, 2) where it is on the guide, else turned to close its sideways offset (the part
-        of ``off`` (n, 2) m across the tangent) within ``pursuit_s`` at the guide's
+        of ``off`` (n, 2) m across the tangent beyond ``slack_m``) within ``pursuit_s`` at
+        the guide's
         ``speed`` (n,) m/s (pure pursuit). A T_in node (not ``forward``) grows into the
         past, so it should travel away from the guide: its earlier frames lie on it.
 
@@ -370,6 +375,9 @@ class _Guide:
         along = v / np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-9)[:, None]
         across = np.stack([along[:, 1], -along[:, 0]], axis=1)
         lateral = np.sum(off * across, axis=1)  # metres to the side of the guide
+        # Within the slack a node has not strayed (a walk sways, a clip curves a little):
+        # the tangent alone, as nodes on the guide; beyond it, the excess is closed.
+        lateral = np.sign(lateral) * np.maximum(np.abs(lateral) - self.slack_m, 0.0)
         ahead = np.maximum(speed, 0.5) * self.pursuit_s  # metres to close it in
         sign = -1.0 if forward else 1.0
         aim = along * ahead[:, None] + sign * across * lateral[:, None]
@@ -590,7 +598,8 @@ def search_pair(
         allowed=allowed,
         unit=float(np.mean(db.leg_lengths)) / np.sqrt(5),  # feature distance -> mean metres
         pace=pace,
-        guide=_Guide.between(key_a, key_b, T, db, params.heading_s, params.pursuit_s),
+        guide=_Guide.between(key_a, key_b, T, db, params.heading_s, params.pursuit_s,
+                             params.guide_slack_m),
         stop_event=stop_event,
     )
     # Metres per frame of time difference in D_node, over the 5 points (15-d norm): at least
