@@ -49,9 +49,9 @@ from dmg.motion.retarget import (
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
-from dmg.synthesis import rig_ik
+from dmg.synthesis import rig_despike, rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import DESPIKE_MARGIN, KEY_HOLD_S, fade_frames, remove_snaps
+from dmg.synthesis.refine import DESPIKE_MARGIN, KEY_HOLD_S, fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
@@ -865,7 +865,8 @@ def _remove_snaps(
     skel: Skeleton, lrot: NDArray[np.float64], root: NDArray[np.float64],
     thresholds: NDArray[np.float64], fps: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`refine.remove_snaps` on one pair ``lrot (F, J, 4)``, ``root (F, 3)`` m with its
+    """:func:`refine.remove_snaps` (compiled: :func:`rig_despike.remove_snaps`) on one pair
+    ``lrot (F, J, 4)``, ``root (F, 3)`` m with its
     two keys (first and last frame) exact, seen with each end continued at its own velocity.
 
     Why: alone, the pass smooths a pair as if the motion stopped at its ends (the Gaussian
@@ -886,7 +887,7 @@ def _remove_snaps(
     ql = rot.unroll(lrot, axis=0)
     ext_l = rot.normalize(_extended(ql, pad))
     ext_r = _extended(root, pad)
-    out_l, out_r = remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
+    out_l, out_r = rig_despike.remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
     if out_l is ext_l:
         return lrot, root
     out_l = np.array(out_l[pad : pad + n + 1])
@@ -934,7 +935,7 @@ def warm() -> None:
     start (in a thread); otherwise the first request on a foreign rig or at another rate pays
     it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
     for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, retarget._TRANSFER,
-                   resample._CATMULL_ROM):
+                   resample._CATMULL_ROM, *rig_despike.KERNELS):
         kernel.compiled()
 
 
