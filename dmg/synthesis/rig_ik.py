@@ -182,6 +182,88 @@ def _ik_signature(t: Any) -> Any:
 _IK = Kernel(_ik_kernel, _ik_signature)
 
 
+def _turn_kernel(ankle_g: Any, off: Any, w: Any, toe_tgt: Any, tgt: Any, out: Any) -> None:
+    """:func:`dmg.synthesis.refine._turn_to_toe_pins` for one leg: ``out (F, 4)`` (the foot's
+    world rotations ``ankle_g`` on entry) turned by ``slerp(1, between(rotate(q, off),
+    toe_tgt - tgt), w)`` where ``w (F,) > 0``; refine's operations in its order (``rot``'s
+    formulas; the transcendental functions from another library: within 1e-15)."""
+    for f in range(ankle_g.shape[0]):
+        wt = w[f]
+        if not wt > 0.0:
+            continue
+        qw, qx, qy, qz = ankle_g[f, 0], ankle_g[f, 1], ankle_g[f, 2], ankle_g[f, 3]
+        vx, vy, vz = off[0], off[1], off[2]
+        tx = 2.0 * (qy * vz - qz * vy)
+        ty = 2.0 * (qz * vx - qx * vz)
+        tz = 2.0 * (qx * vy - qy * vx)
+        ax = vx + qw * tx + (qy * tz - qz * ty)
+        ay = vy + qw * ty + (qz * tx - qx * tz)
+        az = vz + qw * tz + (qx * ty - qy * tx)
+        bx = toe_tgt[f, 0] - tgt[f, 0]
+        by = toe_tgt[f, 1] - tgt[f, 1]
+        bz = toe_tgt[f, 2] - tgt[f, 2]
+        # rot.between
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        tw = np.sqrt((ax * ax + ay * ay + az * az) * (bx * bx + by * by + bz * bz)) + (
+            ax * bx + ay * by + az * bz)
+        if np.sqrt(tw * tw + cx * cx + cy * cy + cz * cz) < 1e-9:
+            ox, oy, oz = 0.0 * az - ay * 0.0, az * 1.0 - ax * 0.0, ax * 0.0 - ay * 1.0
+            if np.sqrt(ox * ox + oy * oy + oz * oz) < 1e-6:
+                ox, oy, oz = ay * 0.0 - az * 1.0, az * 0.0 - ax * 0.0, ax * 1.0 - ay * 0.0
+            tw, cx, cy, cz = 0.0, ox, oy, oz
+        n = max(np.sqrt(tw * tw + cx * cx + cy * cy + cz * cz), 1e-12)
+        tw, cx, cy, cz = tw / n, cx / n, cy / n, cz / n
+        # rot.slerp(identity, turn, wt)
+        dot = tw
+        if dot < 0.0:
+            tw, cx, cy, cz = -tw, -cx, -cy, -cz
+        dot = abs(dot)
+        theta = np.arccos(min(max(dot, -1.0), 1.0))
+        st = np.sin(theta)
+        if st < 1e-6:
+            wa, wb = 1.0 - wt, wt
+        else:
+            wa, wb = np.sin((1.0 - wt) * theta) / st, np.sin(wt * theta) / st
+        sw, sx, sy, sz = wa * 1.0 + wb * tw, wa * 0.0 + wb * cx, wa * 0.0 + wb * cy, (
+            wa * 0.0 + wb * cz)
+        n = max(np.sqrt(sw * sw + sx * sx + sy * sy + sz * sz), 1e-12)
+        sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
+        out[f, 0] = sw * qw - sx * qx - sy * qy - sz * qz
+        out[f, 1] = sw * qx + sx * qw + sy * qz - sz * qy
+        out[f, 2] = sw * qy - sx * qz + sy * qw + sz * qx
+        out[f, 3] = sw * qz + sx * qy - sy * qx + sz * qw
+
+
+def _turn_signature(t: Any) -> Any:
+    ro = {"readonly": True}
+    a2 = t.Array(t.float64, 2, "C", **ro)
+    return t.none(a2, t.Array(t.float64, 1, "C", **ro), t.Array(t.float64, 1, "C", **ro), a2,
+                  a2, t.Array(t.float64, 2, "C"))
+
+
+_TURN = Kernel(_turn_kernel, _turn_signature)
+
+
+def turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np.int64],
+                     ankle_g: NDArray[np.float64],
+                     pins: list[tuple[NDArray[np.float64], NDArray[np.float64]]],
+                     targets: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """:func:`dmg.synthesis.refine._turn_to_toe_pins` compiled (the same arguments and
+    result, within 1e-15): ``(F, 2, 4)``."""
+    out = np.array(ankle_g, np.float64, copy=True)
+    for leg, ((w, toe_tgt), tgt) in enumerate(zip(pins, targets, strict=True)):
+        toe = int(toes[leg])
+        if (w > 0).any() and int(skel.parents[toe]) == int(ankles[leg]):
+            col = np.ascontiguousarray(out[:, leg])
+            _TURN(np.ascontiguousarray(ankle_g[:, leg], np.float64),
+                  np.ascontiguousarray(skel.offsets[toe], np.float64),
+                  np.ascontiguousarray(w, np.float64),
+                  np.ascontiguousarray(toe_tgt, np.float64),
+                  np.ascontiguousarray(tgt, np.float64), col)
+            out[:, leg] = col
+    return out
+
+
 def two_bone_ik(
     grot_parent: NDArray[np.float64],
     hip: NDArray[np.float64],
@@ -242,13 +324,12 @@ def clean_foot_skate(
     limit = PIN_SPEED * leg_length(skel.offsets, roles)
     for _hip, _knee, ankle, toe, ca, ct in legs:
         heel_down = refine._trim_runs(contacts[:, ca], refine._speed(gpos[:, ankle], fps), limit)
-        toe_only = refine._trim_runs(contacts[:, ct], refine._speed(gpos[:, toe], fps),
-                                     limit) & ~heel_down
+        toe_down = refine._trim_runs(contacts[:, ct], refine._speed(gpos[:, toe], fps), limit)
+        toe_only = toe_down & ~heel_down
         off = refine._pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
         off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
-        toe_pins.append(refine._key_toe_pins(gpos[:, toe], refine._trim_runs(
-            contacts[:, ct], refine._speed(gpos[:, toe], fps), limit), keys, near_key))
+        toe_pins.append(refine._key_toe_pins(gpos[:, toe], toe_down, keys, near_key))
         off = refine._fade(off, mask, fps)
         if PIN_SMOOTH_S > 0:
             smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
@@ -272,7 +353,7 @@ def clean_foot_skate(
         gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)[1]
     hips, knees, ankles = (np.array([leg[k] for leg in legs]) for k in range(3))
     parents = skel.parents[hips]
-    ankle_g = refine._turn_to_toe_pins(skel, np.array([leg[3] for leg in legs]), ankles,
+    ankle_g = turn_to_toe_pins(skel, np.array([leg[3] for leg in legs]), ankles,
                                        grot[:, ankles], toe_pins, targets)
     hip_l, knee_l = two_bone_ik(grot[:, parents], gpos[:, hips], gpos[:, knees],
                                 gpos[:, ankles], np.stack(targets, axis=1), lrot[:, hips],
