@@ -51,7 +51,7 @@ from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import rig_despike, rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import DESPIKE_MARGIN, KEY_HOLD_S, fade_frames
+from dmg.synthesis.refine import fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
@@ -208,12 +208,10 @@ GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing o
 def ground_offsets(
     db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
     root: NDArray[np.float64], floor_m: NDArray[np.float64], clearance_m: tuple[float, float],
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-    """``(ground (K,), clearance (K,), nearest (K,))``: how much higher (m) each key ``lrot
-    (K, J, 4)``, ``root (K, 3)`` (database rig) stands than the database would have the pose,
-    the height (m) its lowest contact joint keeps above the floor once lowered by that, and
-    the database frame nearest to the key as the search sees it (lowered or as it is, the
-    nearer; -1 if none qualifies).
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(ground (K,), clearance (K,))`` m: how much higher each key ``lrot (K, J, 4)``,
+    ``root (K, 3)`` (database rig) stands than the database would have the pose, and the
+    height its lowest contact joint keeps above the floor once lowered by that.
 
     The key's lowest contact joint stands ``c`` above that joint's floor ``floor_m (4,)``;
     lowered by ``c`` onto the floor, its nearest database frame (the request's labels and
@@ -229,13 +227,12 @@ def ground_offsets(
     _, g = rot.fk_compiled(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
     cj = list(db.roles.contact_joints)
     c = np.min(g[:, cj, 1] - floor_m, axis=1)
-    K = len(c)
-    ground, clearance = np.zeros(K), c.copy()
+    ground, clearance = np.zeros(len(c)), c.copy()
     try_at = np.flatnonzero(np.abs(c) > GROUND_MIN_M)
-    # Every key is queried (its nearest frame gives the feet's velocity at the key,
-    # :func:`key_foot_velocities`); those on the floor as they are.
-    lifted = g.copy()
-    lifted[try_at, :, 1] -= c[try_at, None]
+    if try_at.size == 0:
+        return ground, clearance
+    lifted = g[try_at].copy()
+    lifted[..., 1] -= c[try_at, None]
     # As it is, a pose standing beyond every frame's clearance is nowhere near them (and a
     # kd-tree query far from its points is the slow kind: 3 ms against 0.2).
     both = try_at[(c[try_at] >= clearance_m[0]) & (c[try_at] <= clearance_m[1])]
@@ -249,58 +246,15 @@ def ground_offsets(
             allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
     nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
     d = np.asarray(d32, np.float64).reshape(-1)
-    nb = np.asarray(nb, np.int64).reshape(-1)
-    nearest = nb[:K].copy()
-    if try_at.size == 0:
-        return ground, clearance, nearest
-    f = nb[try_at]
+    f = np.asarray(nb).reshape(-1)[: try_at.size]
     d_as_is = np.full(try_at.size, np.inf)
-    at_both = np.searchsorted(try_at, both)
-    d_as_is[at_both] = d[K:]
+    d_as_is[np.searchsorted(try_at, both)] = d[try_at.size :]
     q = np.min(np.asarray(db.global_positions[np.maximum(f, 0)][:, cj, 1], np.float64)
                - floor_m, axis=1)
-    low = (d[try_at] < d_as_is) & (f >= 0)
+    low = (d[: try_at.size] < d_as_is) & (f >= 0)
     ground[try_at] = np.where(low, c[try_at] - q, 0.0)
     clearance[try_at] = np.where(low, q, c[try_at])
-    as_is = np.zeros(try_at.size, bool)
-    as_is[at_both] = True
-    pick = as_is & ~low
-    nearest[try_at[pick]] = nb[K:][np.cumsum(as_is)[pick] - 1]
-    return ground, clearance, nearest
-
-
-def key_foot_velocities(
-    db: Database, lrot: NDArray[np.float64], root: NDArray[np.float64],
-    frames: NDArray[np.int64],
-) -> NDArray[np.float64]:
-    """``(K, 4, 3)`` m/s: the contact joints' velocities (``db.roles.contact_joints``) of
-    database ``frames (K,)`` (central differences within their clip, one-sided at its ends),
-    turned from each frame's heading to that of key ``lrot (K, J, 4)``, ``root (K, 3)``
-    (database rig); NaN where a frame is -1.
-
-    A key is a pose without a velocity, and the two pairs at a key are made apart: each
-    leaves or enters the key with its own path's velocity, and a foot whose paths disagree
-    (one pair's toe still in the push-off, the other's already in the swing: CMU 03_04's
-    toe 0.7 against 4 m/s) snaps there. The key's nearest database frame is the one
-    velocity both pairs can know."""
-    K = len(frames)
-    out = np.full((K, 4, 3), np.nan)
-    ok = np.flatnonzero(frames >= 0)
-    if ok.size == 0:
-        return out
-    f = frames[ok]
-    ci = np.searchsorted(np.asarray(db.clip_starts), f, side="right") - 1
-    lo = np.maximum(f - 1, np.asarray(db.clip_starts)[ci])
-    hi = np.minimum(f + 1, np.asarray(db.clip_stops)[ci] - 1)
-    cj = list(db.roles.contact_joints)
-    span = np.maximum(hi - lo, 1)
-    gp = np.asarray(db.global_positions[np.concatenate([lo, hi, f])], np.float64)
-    n = f.size
-    v = (gp[n : 2 * n, cj] - gp[:n, cj]) * (db.fps / span)[:, None, None]
-    _, g = rot.fk_compiled(lrot[ok], db.skeleton.local_positions(root[ok]), db.skeleton.parents)
-    turn = feat.heading_angles(g, db.roles) - feat.heading_angles(gp[2 * n :], db.roles)
-    out[ok] = rot.rotate(rot.from_yaw(turn)[:, None], v)
-    return out
+    return ground, clearance
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,9 +268,6 @@ class _RigKey:
     gpos: NDArray[np.float64]  # (Jt, 3) m
     align: NDArray[np.float64] | None = None  # (Jt, 4) the keys' rig's alignment at this key
     lift_m: float = 0.0  # the ground's height under the key on its rig, if it was lowered
-    # (4, 3) m/s: the contact joints' velocities at the key on its rig, from its nearest
-    # database frame (:func:`key_foot_velocities`); None: not known (no velocity is matched)
-    foot_v: NDArray[np.float64] | None = None
 
 
 def _placed(
@@ -388,13 +339,9 @@ def _keys_on_both(
                 t_lrot[work], t_root[work], source_alignment=align[work])
     _, g = rot.fk_compiled(t_lrot, skeleton.local_positions(t_root), skeleton.parents)
     lift = np.zeros(K)
-    foot_v: list[NDArray[np.float64] | None] = [None] * K
     if rig is not None and work:
-        off, clear, near = ground_offsets(db, options, db_lrot[work], db_root[work],
-                                          rig.db_floor_m, rig.db_clearance_m)
-        vel = key_foot_velocities(db, db_lrot[work], db_root[work], near)
-        for i, v in zip(work, vel * rig.from_db.root_scale, strict=True):
-            foot_v[i] = None if np.isnan(v).any() else v
+        off, clear = ground_offsets(db, options, db_lrot[work], db_root[work],
+                                    rig.db_floor_m, rig.db_clearance_m)
         db_root[work, 1] -= off
         # The ground under a lowered key on its own rig: as high as both rigs say. On the
         # database rig it is the offset (scaled), which also holds the transfer's height
@@ -416,7 +363,7 @@ def _keys_on_both(
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
                for i, k in enumerate(keyframes)]
     rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i],
-                        float(lift[i]), foot_v[i]) for i in range(K)]
+                        float(lift[i])) for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -527,81 +474,6 @@ def keep_foot_clearance(
     return out
 
 
-def match_foot_velocities(
-    skel: Skeleton, roles: JointRoles, lrot: NDArray[np.float64], root: NDArray[np.float64],
-    v_a: NDArray[np.float64] | None, v_b: NDArray[np.float64] | None,
-    tol_m_s: NDArray[np.float64], fps: float, dt_s: float,
-) -> NDArray[np.float64]:
-    """``lrot (F, J, 4)`` at ``fps`` with each foot moved (two-bone IK on hip and knee, the
-    foot's world rotation kept) so its contact joints (``roles.contact_joints``) leave key a
-    (first frame) and enter key b (last frame) within ``tol_m_s (4,)`` of the keys'
-    velocities ``v_a``, ``v_b (4, 3)`` m/s (None: that key is left alone), measured over
-    ``dt_s`` (the snap metric's step). The change is a velocity offset at the key fading out
-    over :data:`dmg.synthesis.refine.KEY_HOLD_S` (``corr * tau * (1 - smoothstep(|tau| /
-    hold))``): the keys stay where they are, and a pair whose feet already move as the key
-    says is returned unchanged.
-
-    Why: the two pairs at a key are made apart, and each path may leave its key in another
-    phase of the step (CMU 03_04 key 2640: the pair into it brings the right toe at 0.7 m/s,
-    still in the push-off; the pair out of it leaves at 4 m/s, in the swing): a step of
-    velocity at the key, a snap of the toe however each pair is smoothed alone. Both pairs
-    know the key's velocity (:func:`key_foot_velocities`), so each comes within half the
-    allowed step of it. A foot is moved as a whole by its larger correction (ankle or toe)."""
-    if v_a is None and v_b is None:
-        return lrot
-    F = lrot.shape[0]
-    n = F - 1
-    m = max(1, int(round(dt_s * fps)))
-    if n < 2 * m:
-        return lrot
-    grot, gpos = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
-    cj = list(roles.contact_joints)
-    hold = KEY_HOLD_S * fps
-    t = np.arange(F, dtype=np.float64)
-    legs = []
-    for k, (hip, knee, ankle) in enumerate((
-            (roles.left_upleg, roles.left_knee, roles.left_foot),
-            (roles.right_upleg, roles.right_knee, roles.right_foot))):
-        off = np.zeros((F, 3))
-        for end, v_key, step in ((0, v_a, gpos[m] - gpos[0]), (n, v_b, gpos[n] - gpos[n - m])):
-            if v_key is None:
-                continue
-            best = np.zeros(3)
-            for c in (2 * k, 2 * k + 1):
-                e = step[cj[c]] / (m / fps) - v_key[c]
-                size = float(np.linalg.norm(e))
-                if size > tol_m_s[c]:
-                    corr = -e * (1.0 - tol_m_s[c] / size)
-                    if float(np.linalg.norm(corr)) > float(np.linalg.norm(best)):
-                        best = corr
-            if best.any():
-                tau = (t - end) / fps
-                fade = 1.0 - smoothstep(np.clip(np.abs(t - end) / hold, 0.0, 1.0))
-                off += best[None] * (tau * fade)[:, None]
-        if off.any():
-            legs.append((hip, knee, ankle, off))
-    if not legs:
-        return lrot
-    hips, knees, ankles = (np.array([leg[c] for leg in legs]) for c in range(3))
-    off = np.stack([leg[3] for leg in legs], axis=1)
-    f = np.flatnonzero(np.abs(off).sum(axis=(1, 2)) > 0)
-    f = f[(f > 0) & (f < n)]
-    if f.size == 0:
-        return lrot
-    out = lrot.copy()
-    target = gpos[f][:, ankles] + off[f]
-    parents = skel.parents[hips]
-    g_par = grot[f][:, parents]
-    hip_l, knee_l = two_bone_ik(g_par, gpos[f][:, hips], gpos[f][:, knees], gpos[f][:, ankles],
-                                target, lrot[f][:, hips], lrot[f][:, knees])
-    knee_g = rot.mul(rot.mul(g_par, hip_l), knee_l)
-    rows = out[f]
-    rows[:, hips], rows[:, knees] = hip_l, knee_l
-    rows[:, ankles] = rot.inv_mul(knee_g, grot[f][:, ankles])
-    out[f] = rows
-    return out
-
-
 @dataclass(frozen=True)
 class Legs:
     """A rig cut to its legs and the joints above them up to the first joint (``joints``,
@@ -693,7 +565,6 @@ def prepare(
 def pair_on_rig(
     req: RigRequest, i: int, lrot_db: NDArray[np.float64], root_db: NDArray[np.float64],
     contacts_db: NDArray[np.bool_] | None = None,
-    thresholds: NDArray[np.float64] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Pair ``i`` of the database-rig synthesis, ``lrot_db (n + 1, Jdb, 4)`` and ``root_db
     (n + 1, 3)`` m from key a to key b, on the keys' rig at the output rate: transferred
@@ -703,10 +574,7 @@ def pair_on_rig(
     contacts (:attr:`Segment.contacts`); the feet are pinned on the rig where the path has
     them down, whatever their height (CMU 03 walks on raised ground the database's flat
     floor never has: a floor from the keys then misses its steps). None: detected on the
-    rig against the floor of the pair's two keys (each contact joint's lower height).
-    ``thresholds (J,)`` m/s^2: the rig's snap thresholds (:func:`_rig_thresholds`); with them
-    the feet leave and enter the keys near the keys' own velocities
-    (:func:`match_foot_velocities`)."""
+    rig against the floor of the pair's two keys (each contact joint's lower height)."""
     skel, rig = req.skeleton, req.rig
     ka, kb = req.keys[i], req.keys[i + 1]
     n_db = lrot_db.shape[0] - 1
@@ -744,13 +612,6 @@ def pair_on_rig(
         want, floor = _foot_clearance(rig, lrot_db, root_db, con, sub_roles, fk[1], s, ka, kb)
         lrot[:, cols] = keep_foot_clearance(sub_skel, sub_roles, sub, root, want, floor,
                                             req.db_fps, fk)
-        if thresholds is not None:
-            # Each pair within half the step the snap metric allows of the key's velocity:
-            # the two pairs at a key then differ by at most the de-spiking margin.
-            dt = snaps.stride(req.fps) / req.fps
-            tol = 0.5 * DESPIKE_MARGIN * dt * np.asarray(thresholds)[list(req.contact)]
-            lrot[:, cols] = match_foot_velocities(sub_skel, sub_roles, lrot[:, cols], root,
-                                                  ka.foot_v, kb.foot_v, tol, req.db_fps, dt)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
         lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
@@ -819,16 +680,16 @@ def synthesize_on_rig(
             lrot_db = np.concatenate([lrot_a[None], lrot_db])
             root_db = np.concatenate([root_a[None], root_db])
         ka, kb = req.keys[i], req.keys[i + 1]
-        thr = _rig_thresholds(db, req.rig, seg.diagnostics)
-        lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts, thr)
+        lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         # The transfer and the rig's own foot clean-up add spikes of their own (h10g).
+        thr = _rig_thresholds(db, req.rig, seg.diagnostics)
         lrot, root = _remove_snaps(skel, lrot, root, thr, fps)
         _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
         # in this run (as the core's diagnostics).
-        found = _snaps_on_rig(db, req.rig, d, g, prev_g if prev_i == i - 1 else None, fps)
+        found = _snaps_on_rig(thr, g, prev_g if prev_i == i - 1 else None, fps)
         prev_g, prev_i = g, i
         diag = replace(
             d,
@@ -866,8 +727,8 @@ def _remove_snaps(
     thresholds: NDArray[np.float64], fps: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """:func:`refine.remove_snaps` (compiled: :func:`rig_despike.remove_snaps`) on one pair
-    ``lrot (F, J, 4)``, ``root (F, 3)`` m with its
-    two keys (first and last frame) exact, seen with each end continued at its own velocity.
+    ``lrot (F, J, 4)``, ``root (F, 3)`` m with its two keys (first and last frame) exact,
+    seen with each end continued at its own velocity.
 
     Why: alone, the pass smooths a pair as if the motion stopped at its ends (the Gaussian
     repeats the end frame), so near a key the eased frames slow down towards the key and
@@ -909,14 +770,12 @@ def _rig_thresholds(db: Database, rig: RigPair | None, d: PairDiagnostics
 
 
 def _snaps_on_rig(
-    db: Database, rig: RigPair | None, d: PairDiagnostics, g: NDArray[np.float64],
-    before: NDArray[np.float64] | None, fps: float,
+    thr: NDArray[np.float64], g: NDArray[np.float64], before: NDArray[np.float64] | None,
+    fps: float,
 ) -> snaps.Snaps:
     """Snaps of one pair on the keys' rig at the output rate (frames from key a, measured
-    with the previous pair's frames ``before``, to the one before key b, relative to key a).
-    Thresholds: those of the database clips the pair used, each rig joint taking its source
-    joint's (:meth:`Retargeter.joint_sources`), scaled by the rigs' size ratio."""
-    thr = _rig_thresholds(db, rig, d)
+    with the previous pair's frames ``before``, to the one before key b, relative to key a)
+    against the rig's thresholds ``thr (J,)`` m/s^2 (:func:`_rig_thresholds`)."""
     s = snaps.stride(fps)
     lead = 0
     if before is not None:
@@ -934,7 +793,7 @@ def warm() -> None:
     the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
     start (in a thread); otherwise the first request on a foreign rig or at another rate pays
     it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
-    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, retarget._TRANSFER,
+    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, rig_ik._TURN, retarget._TRANSFER,
                    resample._CATMULL_ROM, *rig_despike.KERNELS):
         kernel.compiled()
 
