@@ -519,3 +519,59 @@ def slerp_track(a: ArrayLike, b: ArrayLike, t: ArrayLike) -> NDArray[np.float64]
     out = np.empty((w.size, qa.shape[0], 4))
     _SLERP_TRACK(qa, qb, w, out)
     return out
+
+
+def _unroll_kernel(q: Any, out: Any) -> None:
+    """:func:`unroll` along the first axis of ``q (F, J, 4)`` into ``out``: the same dots
+    (summed in numpy's order for 4 terms) and sign flips, so the same bits."""
+    F, J = q.shape[0], q.shape[1]
+    for j in range(J):
+        sign = 1.0
+        for c in range(4):
+            out[0, j, c] = q[0, j, c]
+        for f in range(1, F):
+            dot = q[f, j, 0] * q[f - 1, j, 0] + q[f, j, 1] * q[f - 1, j, 1]
+            dot = dot + q[f, j, 2] * q[f - 1, j, 2]
+            dot = dot + q[f, j, 3] * q[f - 1, j, 3]
+            if dot < 0.0:
+                sign = -sign
+            for c in range(4):
+                out[f, j, c] = q[f, j, c] * sign
+
+
+def _normalize_kernel(q: Any, eps: float, out: Any) -> None:
+    """:func:`normalize` of ``q (N, 4)`` into ``out``, numpy's operations in its order."""
+    for i in range(q.shape[0]):
+        n = np.sqrt(((q[i, 0] * q[i, 0] + q[i, 1] * q[i, 1]) + q[i, 2] * q[i, 2])
+                    + q[i, 3] * q[i, 3])
+        n = max(n, eps)
+        for c in range(4):
+            out[i, c] = q[i, c] / n
+
+
+_UNROLL = Kernel(_unroll_kernel, lambda t: t.none(t.Array(t.float64, 3, "C", readonly=True),
+                                                  t.Array(t.float64, 3, "C")))
+_NORMALIZE = Kernel(_normalize_kernel, lambda t: t.none(
+    t.Array(t.float64, 2, "C", readonly=True), t.float64, t.Array(t.float64, 2, "C")))
+
+
+def unroll_track(q: ArrayLike) -> NDArray[np.float64]:
+    """:func:`unroll` along the first axis of float64 ``q (F, J, 4)`` (a pose track), the same
+    bits, by a compiled loop (:data:`_UNROLL`): numpy's version costs ~0.1 ms per call on a
+    pair's ~120 frames of ~30 joints, most of it per-call overhead."""
+    a = np.ascontiguousarray(q, np.float64)
+    if a.ndim != 3 or a.shape[-1] != 4:
+        raise ValueError(f"q must have shape (F, J, 4), got {a.shape}")
+    out = np.empty_like(a)
+    _UNROLL(a, out)
+    return out
+
+
+def normalize_compiled(q: ArrayLike, eps: float = 1e-12) -> NDArray[np.float64]:
+    """:func:`normalize` of float64 quaternions ``q [..., 4]``, the same bits, by a compiled
+    loop (:data:`_NORMALIZE`)."""
+    a = np.ascontiguousarray(q, np.float64)
+    _check_last(a, 4, "quaternions")
+    out = np.empty_like(a)
+    _NORMALIZE(a.reshape(-1, 4), float(eps), out.reshape(-1, 4))
+    return out

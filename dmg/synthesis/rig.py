@@ -614,9 +614,9 @@ def pair_on_rig(
                                             req.db_fps, fk)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
-        lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
+        lrot, root = resample_arrays(rot.unroll_track(lrot), root,
                                      np.linspace(0.0, n_db, n_out + 1))
-    lrot = rot.normalize(lrot)
+    lrot = rot.normalize_compiled(lrot)
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
     return lrot, root
@@ -745,8 +745,8 @@ def _remove_snaps(
     # cross-rig bench at a higher cost: 2.1 against 1.3 ms per pair, mean.)
     pad = snaps.stride(fps)
     n = lrot.shape[0] - 1
-    ql = rot.unroll(lrot, axis=0)
-    ext_l = rot.normalize(_extended(ql, pad))
+    ql = rot.unroll_track(lrot)
+    ext_l = rot.normalize_compiled(_extended(ql, pad))
     ext_r = _extended(root, pad)
     out_l, out_r = rig_despike.remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
     if out_l is ext_l:
@@ -793,8 +793,9 @@ def warm() -> None:
     the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
     start (in a thread); otherwise the first request on a foreign rig or at another rate pays
     it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
-    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, rig_ik._TURN, retarget._TRANSFER,
-                   resample._CATMULL_ROM, *rig_despike.KERNELS):
+    for kernel in (rot._FK, rot._SLERP_TRACK, rot._UNROLL, rot._NORMALIZE, rig_ik._IK,
+                   rig_ik._TURN, retarget._TRANSFER, resample._CATMULL_ROM,
+                   *rig_despike.KERNELS):
         kernel.compiled()
 
 

@@ -249,9 +249,9 @@ def remove_snaps(
         chain = wr.max(axis=0) > 0
         if chain.any():
             js = np.flatnonzero(chain)
-            gq = rot.unroll(grot[:, js], axis=0)
+            gq = rot.unroll_track(grot[:, js])
             smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
-            target = np.ascontiguousarray(rot.normalize(gq + wr[:, js, None] * (smooth - gq)))
+            target = rot.normalize_compiled(gq + wr[:, js, None] * (smooth - gq))
             new_g = np.array(grot, np.float64, order="C", copy=True)
             _UPDATE(parents, chain, js.astype(np.int64), target, new_g, cand_l)
         if tmask.any():
