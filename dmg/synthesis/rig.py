@@ -793,9 +793,8 @@ def warm() -> None:
     the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
     start (in a thread); otherwise the first request on a foreign rig or at another rate pays
     it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
-    for kernel in (rot._FK, rot._SLERP_TRACK, rot._UNROLL, rot._NORMALIZE, rig_ik._IK,
-                   rig_ik._TURN, retarget._TRANSFER, resample._CATMULL_ROM,
-                   *rig_despike.KERNELS):
+    for kernel in (rot._FK, rot._SLERP_TRACK, rot._UNROLL, rot._NORMALIZE, *rig_ik.KERNELS,
+                   retarget._TRANSFER, resample._CATMULL_ROM, *rig_despike.KERNELS):
         kernel.compiled()
 
 

@@ -26,9 +26,12 @@ from dmg.motion.skeleton import Skeleton
 from dmg.synthesis import refine
 from dmg.synthesis.refine import (
     DROP_REACH,
+    FADE_ACCEL_M_S2,
+    MAX_FADE_S,
     PIN_SMOOTH_S,
     PIN_SPEED,
     RAMP_FRAMES,
+    RELEASE_S,
     SOFT_REACH_FRACTION,
 )
 
@@ -264,6 +267,312 @@ def turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np
     return out
 
 
+def _pin_offsets_kernel(ankle: Any, toe: Any, heel_down: Any, toe_only: Any, keys: Any,
+                        off: Any) -> None:
+    """:func:`dmg.synthesis.refine._pin_offsets` into ``off (F, 3)`` (zeros on entry), its
+    operations in its order (only sums, products and one division: the same bits)."""
+    def runs(mask: Any) -> Any:
+        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
+        F = mask.shape[0]
+        out = np.empty((F // 2 + 1, 2), np.int64)
+        n = 0
+        f = 0
+        while f < F:
+            if mask[f]:
+                a = f
+                while f < F and mask[f]:
+                    f += 1
+                out[n, 0], out[n, 1] = a, f
+                n += 1
+            else:
+                f += 1
+        return out[:n]
+
+    F = ankle.shape[0]
+    phase = np.zeros(F, np.int64)
+    for f in range(F):
+        phase[f] = 1 if heel_down[f] else (2 if toe_only[f] else 0)
+    found = runs(phase > 0)
+    cuts = np.empty(F + 2, np.int64)
+    for r in range(found.shape[0]):
+        a, b = found[r, 0], found[r, 1]
+        nc = 0
+        cuts[nc] = a
+        nc += 1
+        for f in range(a, b - 1):
+            if phase[f + 1] != phase[f]:
+                cuts[nc] = f + 1
+                nc += 1
+        cuts[nc] = b
+        nc += 1
+        n_in = 0
+        first_key = -1
+        for i in range(keys.shape[0]):
+            if keys[i] >= a and keys[i] < b:
+                if n_in == 0:
+                    first_key = keys[i]
+                n_in += 1
+        anchor = first_key if n_in else (a + b - 1) // 2
+        first = 0
+        for i in range(nc - 1):
+            if cuts[i] <= anchor < cuts[i + 1]:
+                first = i
+                break
+        s0, e0 = cuts[first], cuts[first + 1]
+        p = ankle if phase[s0] == 1 else toe
+        # the keys inside this phase, in the keys' order
+        k0 = -1
+        k1 = -1
+        nks = 0
+        for i in range(keys.shape[0]):
+            k = keys[i]
+            if k >= a and k < b and k >= s0 and k < e0:
+                if nks == 0:
+                    k0 = k
+                k1 = k
+                nks += 1
+        for f in range(s0, e0):
+            for c in range(3):
+                if not n_in and c == 1:
+                    continue
+                if nks >= 2:
+                    w = (f - k0) / max(k1 - k0, 1)
+                    w = min(max(w, 0.0), 1.0)
+                    pin = (1.0 - w) * p[k0, c] + w * p[k1, c]
+                else:
+                    pin = p[anchor, c]
+                off[f, c] = pin - p[f, c]
+        for i in range(first + 1, nc - 1):  # forwards: continue the previous frame's offset
+            s_, e_ = cuts[i], cuts[i + 1]
+            p = ankle if phase[s_] == 1 else toe
+            for c in range(3):
+                if not n_in and c == 1:
+                    continue
+                base = p[s_, c] + off[s_ - 1, c]
+                for f in range(s_, e_):
+                    off[f, c] = base - p[f, c]
+        for i in range(first - 1, -1, -1):  # backwards: lead into the next frame's offset
+            s_, e_ = cuts[i], cuts[i + 1]
+            p = ankle if phase[s_] == 1 else toe
+            for c in range(3):
+                if not n_in and c == 1:
+                    continue
+                base = p[e_ - 1, c] + off[e_, c]
+                for f in range(s_, e_):
+                    off[f, c] = base - p[f, c]
+
+
+def _pin_offsets_signature(t: Any) -> Any:
+    ro = {"readonly": True}
+    a2 = t.Array(t.float64, 2, "C", **ro)
+    b1 = t.Array(t.bool_, 1, "C", **ro)
+    return t.none(a2, a2, b1, b1, t.Array(t.int64, 1, "C", **ro), t.Array(t.float64, 2, "C"))
+
+
+_PIN_OFFSETS = Kernel(_pin_offsets_kernel, _pin_offsets_signature)
+
+
+def pin_offsets(ankle: NDArray[np.float64], toe: NDArray[np.float64],
+                heel_down: NDArray[np.bool_], toe_only: NDArray[np.bool_],
+                keys: NDArray[np.int64]) -> NDArray[np.float64]:
+    """:func:`dmg.synthesis.refine._pin_offsets` compiled (the same arguments, result and
+    bits): ``(F, 3)`` m."""
+    off = np.zeros((ankle.shape[0], 3))
+    _PIN_OFFSETS(np.ascontiguousarray(ankle, np.float64), np.ascontiguousarray(toe, np.float64),
+                 np.ascontiguousarray(heel_down, np.bool_),
+                 np.ascontiguousarray(toe_only, np.bool_),
+                 np.ascontiguousarray(keys, np.int64), off)
+    return off
+
+
+def _key_toe_pins_kernel(toe: Any, down: Any, keys: Any, near_key: Any, ramp: int, w: Any,
+                         tgt: Any) -> None:
+    """:func:`dmg.synthesis.refine._key_toe_pins` into ``w (F,)`` (zeros) and ``tgt (F, 3)``
+    (the toe on entry); ``w`` is then multiplied by ``near_key`` (same bits)."""
+    def runs(mask: Any) -> Any:
+        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
+        F = mask.shape[0]
+        out = np.empty((F // 2 + 1, 2), np.int64)
+        n = 0
+        f = 0
+        while f < F:
+            if mask[f]:
+                a = f
+                while f < F and mask[f]:
+                    f += 1
+                out[n, 0], out[n, 1] = a, f
+                n += 1
+            else:
+                f += 1
+        return out[:n]
+
+    F = toe.shape[0]
+    found = runs(down)
+    for r in range(found.shape[0]):
+        a, b = found[r, 0], found[r, 1]
+        inside = np.sort(keys[(keys >= a) & (keys < b)])
+        n = inside.shape[0]
+        if n == 0:
+            continue
+        lo, hi = max(a - ramp, 0), min(b + ramp, F)
+        for f in range(lo, hi):
+            dist = max(max(a - f, f - (b - 1)), 0)
+            x = min(max(dist / (ramp + 1.0), 0.0), 1.0)
+            ww = 1.0 - x * x * (3.0 - 2.0 * x)
+            # searchsorted left / right
+            i1 = 0
+            while i1 < n and inside[i1] < f:
+                i1 += 1
+            i0 = 0
+            while i0 < n and inside[i0] <= f:
+                i0 += 1
+            i0 -= 1
+            i1 = min(max(i1, 0), n - 1)
+            i0 = min(max(i0, 0), n - 1)
+            k0, k1 = inside[i0], inside[i1]
+            u = (f - k0) / max(k1 - k0, 1) if k1 > k0 else 0.0
+            if ww > w[f]:
+                w[f] = ww
+                for c in range(3):
+                    tgt[f, c] = (1.0 - u) * toe[k0, c] + u * toe[k1, c]
+    for f in range(F):
+        w[f] = w[f] * near_key[f]
+
+
+def _key_toe_pins_signature(t: Any) -> Any:
+    ro = {"readonly": True}
+    return t.none(t.Array(t.float64, 2, "C", **ro), t.Array(t.bool_, 1, "C", **ro),
+                  t.Array(t.int64, 1, "C", **ro), t.Array(t.float64, 1, "C", **ro), t.int64,
+                  t.Array(t.float64, 1, "C"), t.Array(t.float64, 2, "C"))
+
+
+_KEY_TOE_PINS = Kernel(_key_toe_pins_kernel, _key_toe_pins_signature)
+
+
+def key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64],
+                 near_key: NDArray[np.float64]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`dmg.synthesis.refine._key_toe_pins` compiled (the same arguments, results and
+    bits): ``(weight (F,), target (F, 3) m)``."""
+    t = np.ascontiguousarray(toe, np.float64)
+    w = np.zeros(t.shape[0])
+    tgt = t.copy()
+    _KEY_TOE_PINS(t, np.ascontiguousarray(down, np.bool_), np.ascontiguousarray(keys, np.int64),
+                  np.ascontiguousarray(near_key, np.float64), int(RAMP_FRAMES), w, tgt)
+    return w, tgt
+
+
+def _fade_kernel(off: Any, mask: Any, fps: float, ramp: int, accel: float, max_fade_s: float,
+                 tau: float, decay: Any, out: Any) -> None:
+    """:func:`dmg.synthesis.refine._fade` of ``off (F, 3)`` into ``out (F, 3)`` (zeros on
+    entry), its operations in its order; ``decay (F,)``: numpy's ``exp(-(d - 1) / tau)`` at
+    ``d`` frames (so the same bits)."""
+    def runs(mask: Any) -> Any:
+        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
+        F = mask.shape[0]
+        out = np.empty((F // 2 + 1, 2), np.int64)
+        n = 0
+        f = 0
+        while f < F:
+            if mask[f]:
+                a = f
+                while f < F and mask[f]:
+                    f += 1
+                out[n, 0], out[n, 1] = a, f
+                n += 1
+            else:
+                f += 1
+        return out[:n]
+
+    F = off.shape[0]
+    found = runs(mask)
+    if found.shape[0] == 0:
+        for f in range(F):
+            for c in range(3):
+                out[f, c] = off[f, c]
+        return
+    wsum = np.zeros(F)
+    acc = np.zeros((F, 3))
+    for r in range(found.shape[0]):
+        a, b = found[r, 0], found[r, 1]
+        for side in range(2):
+            edge = a if side == 0 else b - 1
+            direction = -1.0 if side == 0 else 1.0
+            o0, o1, o2 = off[edge, 0], off[edge, 1], off[edge, 2]
+            size = np.sqrt((o0 * o0 + o1 * o1) + o2 * o2)
+            tt = np.sqrt(6.0 * abs(size) / accel)  # refine.fade_frames
+            n = int(min(max(np.ceil(tt * fps), ramp), max(ramp, max_fade_s * fps)))
+            for f in range(F):
+                dist = (f - edge) * direction
+                if dist > 0:
+                    x = min(max(dist / (n + 1.0), 0.0), 1.0)
+                    w = 1.0 - x * x * (3.0 - 2.0 * x)
+                else:
+                    w = 0.0
+                wsum[f] += w
+                acc[f, 0] += w * o0
+                acc[f, 1] += w * o1
+                acc[f, 2] += w * o2
+    for f in range(F):
+        if mask[f]:
+            for c in range(3):
+                out[f, c] = off[f, c]
+        else:
+            d = max(wsum[f], 1.0)
+            for c in range(3):
+                out[f, c] = acc[f, c] / d
+    if tau > 0:
+        carry = np.zeros((F, 3))
+        for r in range(found.shape[0]):
+            a, b = found[r, 0], found[r, 1]
+            for side in range(2):
+                edge = a if side == 0 else b - 1
+                direction = -1 if side == 0 else 1
+                inner = edge - direction
+                if not (a <= inner < b):
+                    continue
+                v0 = off[edge, 0] - off[inner, 0]
+                v1 = off[edge, 1] - off[inner, 1]
+                v2 = off[edge, 2] - off[inner, 2]
+                for f in range(F):
+                    dist = float((f - edge) * direction)
+                    w = dist * decay[f - edge if direction > 0 else edge - f] if dist > 0 else 0.0
+                    carry[f, 0] += w * v0
+                    carry[f, 1] += w * v1
+                    carry[f, 2] += w * v2
+        for f in range(F):
+            if not mask[f]:
+                for c in range(3):
+                    out[f, c] += carry[f, c]
+
+
+def _fade_signature(t: Any) -> Any:
+    return t.none(t.Array(t.float64, 2, "C", readonly=True),
+                  t.Array(t.bool_, 1, "C", readonly=True), t.float64, t.int64, t.float64,
+                  t.float64, t.float64, t.Array(t.float64, 1, "C", readonly=True),
+                  t.Array(t.float64, 2, "C"))
+
+
+_FADE = Kernel(_fade_kernel, _fade_signature)
+
+
+def fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDArray[np.float64]:
+    """:func:`dmg.synthesis.refine._fade` compiled (the same arguments, result and bits):
+    ``(F, 3)`` m."""
+    o = np.ascontiguousarray(off, np.float64)
+    out = np.zeros_like(o)
+    tau = RELEASE_S * fps
+    # The release's decay by numpy, as refine computes it (numba's exp is another library's).
+    decay = np.exp(-(np.arange(o.shape[0], dtype=np.float64) - 1.0) / tau) if tau > 0 else (
+        np.zeros(o.shape[0]))
+    _FADE(o, np.ascontiguousarray(mask, np.bool_), float(fps), int(RAMP_FRAMES),
+          float(FADE_ACCEL_M_S2), float(MAX_FADE_S), float(tau), decay, out)
+    return out
+
+
+KERNELS = (_IK, _TURN, _PIN_OFFSETS, _KEY_TOE_PINS, _FADE)
+
+
 def two_bone_ik(
     grot_parent: NDArray[np.float64],
     hip: NDArray[np.float64],
@@ -326,11 +635,11 @@ def clean_foot_skate(
         heel_down = refine._trim_runs(contacts[:, ca], refine._speed(gpos[:, ankle], fps), limit)
         toe_down = refine._trim_runs(contacts[:, ct], refine._speed(gpos[:, toe], fps), limit)
         toe_only = toe_down & ~heel_down
-        off = refine._pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
+        off = pin_offsets(gpos[:, ankle], gpos[:, toe], heel_down, toe_only, keys)
         off[:, 1] = np.maximum(off[:, 1], 0.0) * near_key
         mask = heel_down | toe_only
-        toe_pins.append(refine._key_toe_pins(gpos[:, toe], toe_down, keys, near_key))
-        off = refine._fade(off, mask, fps)
+        toe_pins.append(key_toe_pins(gpos[:, toe], toe_down, keys, near_key))
+        off = fade(off, mask, fps)
         if PIN_SMOOTH_S > 0:
             smooth = ndimage.gaussian_filter1d(off, sigma=PIN_SMOOTH_S * fps, axis=0,
                                                mode="nearest")
