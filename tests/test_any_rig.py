@@ -26,7 +26,15 @@ from dmg.motion.contacts import detect_contacts
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
-from dmg.synthesis import RequestError, SynthesisOptions, concatenate, refine, rig_ik, synthesize
+from dmg.synthesis import (
+    RequestError,
+    SynthesisOptions,
+    concatenate,
+    refine,
+    rig_despike,
+    rig_ik,
+    synthesize,
+)
 from dmg.synthesis import rig as rigmod
 from dmg.synthesis.keys import keyframes_at
 from dmg.synthesis.refine import clean_foot_skate
@@ -432,3 +440,122 @@ def test_rig_despike_does_not_slow_a_pair_at_its_keys(shared_data: Path, off: in
     assert snaps.find_snaps(joined(alone).global_positions(), m.fps, thr).frames.size > 0
     found = snaps.find_snaps(joined(on_rig).global_positions(), m.fps, thr)
     assert found.frames.size == 0, found.frames
+
+
+def _glitched_pairs(shared_data: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """1-s pairs of CMU walks at 120 fps (ends continued as the rig does), some with a root
+    glitch or a kinked knee, for the compiled de-spike's comparison with refine's."""
+    out = []
+    for clip in ("02/02_01", "03/03_01"):
+        m = load_motion(shared_data / "cmu-asfamc" / f"{clip}.amc")
+        lrot = rot.normalize(np.asarray(m.local_rotations, np.float64))
+        root = np.asarray(m.root_positions, np.float64)
+        knee = find_joint_map(m.skeleton).joint_roles().right_knee
+        for a, glitch in ((0, None), (100, "root"), (200, "knee"), (260, "both")):
+            lr, rr = lrot[a : a + 121].copy(), root[a : a + 121].copy()
+            if glitch in ("root", "both"):
+                rr[57:60, 1] += 0.02
+            if glitch in ("knee", "both"):
+                lr[70:72, knee] = rot.mul(rot.from_axis_angle(np.array([1.0, 0.0, 0.0]),
+                                                              np.array(0.3)), lr[70:72, knee])
+            out.append((lr, rr))
+    return out
+
+
+def test_compiled_despike_is_refines(shared_data: Path) -> None:
+    """:func:`dmg.synthesis.rig_despike.remove_snaps` (the rig path's de-spike with its loops
+    compiled) returns refine's :func:`refine.remove_snaps` bit for bit: CMU walk pairs at
+    120 fps, clean and with root and knee glitches that take several rounds (root
+    translation smoothing included), and the input arrays themselves when nothing snaps.
+    A change to refine's pass that is not made there fails here."""
+    m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+    skel = m.skeleton
+    thr = snaps.joint_thresholds([(m.global_positions(), m.fps)])
+    changed = 0
+    for lr, rr in _glitched_pairs(shared_data):
+        keys = [0, lr.shape[0] - 1]
+        want = refine.remove_snaps(skel, lr, rr, thr, keys, m.fps)
+        got = rig_despike.remove_snaps(skel, lr, rr, thr, keys, m.fps)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert (got[0] is lr) == (want[0] is lr)
+        changed += want[0] is not lr
+        g = rot.fk(lr, skel.local_positions(rr), skel.parents)[1]
+        assert np.array_equal(rig_despike.joint_accelerations(g, m.fps),
+                              snaps.joint_accelerations(g, m.fps))
+    assert changed >= 4  # the glitched pairs were smoothed (the comparison is not vacuous)
+
+
+def test_compiled_clean_up_steps_are_refines(db: Database, shared_data: Path) -> None:
+    """The rig path's compiled pin offsets, key toe pins and fades (dmg.synthesis.rig_ik)
+    return refine's bit for bit, and its toe turn within 1e-15: on Bandai walks and runs
+    transferred onto the CMU rig's legs with their contacts, keys at the ends and, to take
+    the branch pinning between two keys of one run, inside the runs too."""
+    cmu = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
+    rig = rigmod.rig_pair(db, cmu.skeleton)
+    legs = rigmod.legs_of(cmu.skeleton, rig.roles)
+    assert legs is not None
+    sk, r = legs.skeleton, legs.roles
+    cj_db = list(db.roles.contact_joints)
+    clips = [i for i, n in enumerate(db.clip_names) if "_walk_" in n or "_run_" in n][:3]
+    pinned = 0
+    for ci in clips:
+        src = db.clip_motion(ci).slice(0, 61)
+        con = detect_contacts(src.global_positions(), src.fps, cj_db)
+        lrot, root = rig.from_db.transfer(src.local_rotations, src.root_positions)
+        g = rot.fk(lrot[:, legs.joints], sk.local_positions(root), sk.parents)[1]
+        for keys in (np.array([0, 60]), np.array([0, 12, 20, 41, 60]), np.array([30, 5])):
+            near = refine._near_keys(61, keys, src.fps)
+            for ankle, toe, ca, ct in ((r.left_foot, r.left_toe, 0, 1),
+                                       (r.right_foot, r.right_toe, 2, 3)):
+                heel, toe_down = con[:, ca], con[:, ct]
+                toe_only = toe_down & ~heel
+                want = refine._pin_offsets(g[:, ankle], g[:, toe], heel, toe_only, keys)
+                assert np.array_equal(rig_ik.pin_offsets(g[:, ankle], g[:, toe], heel,
+                                                         toe_only, keys), want)
+                pinned += int(np.abs(want).max() > 1e-4)
+                w = refine._key_toe_pins(g[:, toe], toe_down, keys, near)
+                assert all(np.array_equal(a, b) for a, b in zip(
+                    rig_ik.key_toe_pins(g[:, toe], toe_down, keys, near), w, strict=True))
+                assert np.array_equal(rig_ik.fade(want, heel | toe_only, src.fps),
+                                      refine._fade(want, heel | toe_only, src.fps))
+                assert np.array_equal(rig_ik.fade(want, np.zeros(61, bool), src.fps), want)
+    assert pinned > 10
+    # Two keys in one phase of a run (the pin moves from one to the other), and a run of
+    # three phases with no key (pinned at its middle frame).
+    heel = np.zeros(61, bool)
+    heel[5:40] = True
+    toe_only = np.zeros(61, bool)
+    toe_only[40:47] = True
+    toe_only[50:58] = True
+    heel[47:50] = True
+    for keys in (np.array([10, 30]), np.array([60, 30, 12]), np.array([0])):
+        want = refine._pin_offsets(g[:, r.left_foot], g[:, r.left_toe], heel, toe_only, keys)
+        assert np.array_equal(rig_ik.pin_offsets(g[:, r.left_foot], g[:, r.left_toe], heel,
+                                                 toe_only, keys), want)
+        assert np.array_equal(rig_ik.fade(want, heel | toe_only, 30.0),
+                              refine._fade(want, heel | toe_only, 30.0))
+    grot, gpos = rot.fk(lrot[:, legs.joints], sk.local_positions(root), sk.parents)
+    toes, ankles = np.array([r.left_toe, r.right_toe]), np.array([r.left_foot, r.right_foot])
+    rng = np.random.default_rng(3)
+    pins = [(np.clip(rng.uniform(-0.5, 1.0, 61), 0.0, 1.0),
+             gpos[:, t] + rng.normal(0.0, 0.02, (61, 3))) for t in toes]
+    targets = [gpos[:, a] for a in ankles]
+    want = refine._turn_to_toe_pins(sk, toes, ankles, grot[:, ankles], pins, targets)
+    got = rig_ik.turn_to_toe_pins(sk, toes, ankles, grot[:, ankles], pins, targets)
+    assert np.abs(got - want).max() < 1e-15 and np.abs(want - grot[:, ankles]).max() > 1e-3
+
+
+def test_compiled_unroll_and_normalize_are_numpys() -> None:
+    """:func:`rot.unroll_track` and :func:`rot.normalize_compiled` give numpy's
+    :func:`rot.unroll` (first axis) and :func:`rot.normalize` bit for bit (zero quaternions
+    included)."""
+    rng = np.random.default_rng(2)
+    for shape in ((130, 31, 4), (2, 1, 4), (1, 5, 4)):
+        q = rng.normal(size=shape)
+        q[0, 0] = 0.0
+        assert np.array_equal(rot.unroll_track(q), rot.unroll(q, axis=0))
+        assert np.array_equal(rot.normalize_compiled(q), rot.normalize(q))
+        n = rot.normalize(q)
+        assert np.array_equal(rot.normalize_compiled(n), rot.normalize(n))
+    with pytest.raises(ValueError):
+        rot.unroll_track(np.zeros((3, 4)))
