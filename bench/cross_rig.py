@@ -190,6 +190,7 @@ def main() -> None:
     # One-off per-process work (the index's lazy arrays and search structures, the rig
     # caches) is paid by a first request, not timed: otherwise the first clip's first pair
     # spends its search budget on it (a server pays it once).
+    rigmod.warm()  # the rig path's compiled kernels (a pair may need only some of them)
     warm = load_motion(Path(args.data) / "cmu-asfamc" / "02" / "02_01.amc")
     list(synthesize(db, keyframes_at(warm, [0, round(args.gap * warm.fps)]),
                     SynthesisOptions(fps=warm.fps), skeleton=warm.skeleton))

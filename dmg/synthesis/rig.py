@@ -790,9 +790,11 @@ def _snaps_on_rig(
 
 def warm() -> None:
     """Compile (or load from numba's on-disk cache) the rig path's kernels in this process:
-    the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
-    start (in a thread); otherwise the first request on a foreign rig or at another rate pays
-    it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
+    the FK, the pose tracks' unroll and normalization, the leg IK and the foot clean-up's
+    steps, the transfer, the Catmull-Rom resampling and the de-spiking. A server can call it
+    at start (in a thread); otherwise the first request on a foreign rig or at another rate
+    pays it: about 10 s of compiling with an empty cache (2 cores), 0.7 s loading a filled
+    one."""
     for kernel in (rot._FK, rot._SLERP_TRACK, rot._UNROLL, rot._NORMALIZE, *rig_ik.KERNELS,
                    retarget._TRANSFER, resample._CATMULL_ROM, *rig_despike.KERNELS):
         kernel.compiled()
