@@ -1,6 +1,9 @@
 """The rig path's leg IK compiled: :func:`dmg.synthesis.refine.two_bone_ik` and
 :func:`dmg.synthesis.refine.clean_foot_skate` with their forward kinematics and two-bone
-solves as compiled loops (numba, on first use: :class:`dmg.motion.jit.Kernel`).
+solves as compiled loops (numba, on first use: :class:`dmg.motion.jit.Kernel`), and the
+clean-up's per-run steps too: its pin offsets, key toe pins and fades (:func:`pin_offsets`,
+:func:`key_toe_pins`, :func:`fade`: the same bits as refine's) and the toe turn
+(:func:`turn_to_toe_pins`, within 1e-15).
 
 A pair on a foreign rig is a few tens of frames of two legs. There the numpy versions
 cost per call, not per frame: one solve is ~60 array operations on ``(31, 2, 4)`` arrays,
