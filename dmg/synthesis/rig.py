@@ -49,9 +49,9 @@ from dmg.motion.retarget import (
 from dmg.motion.rigmap import JointMap, RigMapError, find_joint_map
 from dmg.motion.roles import JointRoles, leg_length
 from dmg.motion.skeleton import Motion, Skeleton
-from dmg.synthesis import rig_ik
+from dmg.synthesis import rig_despike, rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
-from dmg.synthesis.refine import fade_frames, remove_snaps
+from dmg.synthesis.refine import fade_frames
 from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
@@ -614,9 +614,9 @@ def pair_on_rig(
                                             req.db_fps, fk)
     n_out = int(req.key_frames[i + 1] - req.key_frames[i])
     if n_out != n_db:
-        lrot, root = resample_arrays(rot.unroll(lrot, axis=0), root,
+        lrot, root = resample_arrays(rot.unroll_track(lrot), root,
                                      np.linspace(0.0, n_db, n_out + 1))
-    lrot = rot.normalize(lrot)
+    lrot = rot.normalize_compiled(lrot)
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
     return lrot, root
@@ -683,13 +683,13 @@ def synthesize_on_rig(
         lrot, root = pair_on_rig(req, i, lrot_db, root_db, seg.contacts)
         n_out = lrot.shape[0] - 1
         # The transfer and the rig's own foot clean-up add spikes of their own (h10g).
-        lrot, root = _remove_snaps(skel, lrot, root,
-                                   _rig_thresholds(db, req.rig, seg.diagnostics), fps)
+        thr = _rig_thresholds(db, req.rig, seg.diagnostics)
+        lrot, root = _remove_snaps(skel, lrot, root, thr, fps)
         _, g = rot.fk_compiled(lrot, skel.local_positions(root), skel.parents)
         d: PairDiagnostics = seg.diagnostics
         # The snaps at key a are measured with the previous pair's frames when it was computed
         # in this run (as the core's diagnostics).
-        found = _snaps_on_rig(db, req.rig, d, g, prev_g if prev_i == i - 1 else None, fps)
+        found = _snaps_on_rig(thr, g, prev_g if prev_i == i - 1 else None, fps)
         prev_g, prev_i = g, i
         diag = replace(
             d,
@@ -726,8 +726,9 @@ def _remove_snaps(
     skel: Skeleton, lrot: NDArray[np.float64], root: NDArray[np.float64],
     thresholds: NDArray[np.float64], fps: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`refine.remove_snaps` on one pair ``lrot (F, J, 4)``, ``root (F, 3)`` m with its
-    two keys (first and last frame) exact, seen with each end continued at its own velocity.
+    """:func:`refine.remove_snaps` (compiled: :func:`rig_despike.remove_snaps`) on one pair
+    ``lrot (F, J, 4)``, ``root (F, 3)`` m with its two keys (first and last frame) exact,
+    seen with each end continued at its own velocity.
 
     Why: alone, the pass smooths a pair as if the motion stopped at its ends (the Gaussian
     repeats the end frame), so near a key the eased frames slow down towards the key and
@@ -744,10 +745,10 @@ def _remove_snaps(
     # cross-rig bench at a higher cost: 2.1 against 1.3 ms per pair, mean.)
     pad = snaps.stride(fps)
     n = lrot.shape[0] - 1
-    ql = rot.unroll(lrot, axis=0)
-    ext_l = rot.normalize(_extended(ql, pad))
+    ql = rot.unroll_track(lrot)
+    ext_l = rot.normalize_compiled(_extended(ql, pad))
     ext_r = _extended(root, pad)
-    out_l, out_r = remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
+    out_l, out_r = rig_despike.remove_snaps(skel, ext_l, ext_r, thresholds, [pad, pad + n], fps)
     if out_l is ext_l:
         return lrot, root
     out_l = np.array(out_l[pad : pad + n + 1])
@@ -769,14 +770,12 @@ def _rig_thresholds(db: Database, rig: RigPair | None, d: PairDiagnostics
 
 
 def _snaps_on_rig(
-    db: Database, rig: RigPair | None, d: PairDiagnostics, g: NDArray[np.float64],
-    before: NDArray[np.float64] | None, fps: float,
+    thr: NDArray[np.float64], g: NDArray[np.float64], before: NDArray[np.float64] | None,
+    fps: float,
 ) -> snaps.Snaps:
     """Snaps of one pair on the keys' rig at the output rate (frames from key a, measured
-    with the previous pair's frames ``before``, to the one before key b, relative to key a).
-    Thresholds: those of the database clips the pair used, each rig joint taking its source
-    joint's (:meth:`Retargeter.joint_sources`), scaled by the rigs' size ratio."""
-    thr = _rig_thresholds(db, rig, d)
+    with the previous pair's frames ``before``, to the one before key b, relative to key a)
+    against the rig's thresholds ``thr (J,)`` m/s^2 (:func:`_rig_thresholds`)."""
     s = snaps.stride(fps)
     lead = 0
     if before is not None:
@@ -791,11 +790,13 @@ def _snaps_on_rig(
 
 def warm() -> None:
     """Compile (or load from numba's on-disk cache) the rig path's kernels in this process:
-    the FK, the leg IK, the transfer and the Catmull-Rom resampling. A server can call it at
-    start (in a thread); otherwise the first request on a foreign rig or at another rate pays
-    it: about 8 s of compiling with an empty cache (2 cores), 0.6 s loading a filled one."""
-    for kernel in (rot._FK, rot._SLERP_TRACK, rig_ik._IK, retarget._TRANSFER,
-                   resample._CATMULL_ROM):
+    the FK, the pose tracks' unroll and normalization, the leg IK and the foot clean-up's
+    steps, the transfer, the Catmull-Rom resampling and the de-spiking. A server can call it
+    at start (in a thread); otherwise the first request on a foreign rig or at another rate
+    pays it: about 10 s of compiling with an empty cache (2 cores), 0.7 s loading a filled
+    one."""
+    for kernel in (rot._FK, rot._SLERP_TRACK, rot._UNROLL, rot._NORMALIZE, *rig_ik.KERNELS,
+                   retarget._TRANSFER, resample._CATMULL_ROM, *rig_despike.KERNELS):
         kernel.compiled()
 
 
