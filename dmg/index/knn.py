@@ -17,9 +17,11 @@ from dmg.index import labels as lab
 from dmg.index.store import ClipStore, all_finite
 from dmg.motion.features import FEATURE_DIM
 
-# Leaves of 32: below that, 15-d queries spend their time walking nodes rather than
-# scanning points (measured 124 µs at 8 vs 88 µs at 32, k=64, dataset 2).
-LEAF_SIZE = 32
+# Leaves of 64: the search's queries (104 neighbours, eps 0.2) took 0.230 ms at 64 against
+# 0.255 at 32 on dataset 2 and 0.83 against 0.92 ms at 10 M frames, where half the nodes are
+# also 36 MiB less per server worker (scipy copies the node buffer). Below 32, 15-d queries
+# spend their time walking nodes (124 µs at 8 vs 88 µs at 32, k=64, dataset 2).
+LEAF_SIZE = 64
 # Frames sampled to fit the PCA basis (every n-th frame so that about this many remain).
 PCA_SAMPLE = 50000
 
