@@ -245,13 +245,17 @@ def test_jsonl_interrupt_ends_with_a_result_line(small_index: Path, db: Database
     name, _ = _walk_clip(db)
     with subprocess.Popen(
         [sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index), "--keys-from",
-         name, "--every", "0.1", "--iterations", "40", "-o", "/dev/null.bvh", "--progress",
+         name, "--every", "0.1", "--iterations", "200", "-o", "/dev/null.bvh", "--progress",
          "jsonl"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     ) as p:
         assert p.stdout is not None
         first = json.loads(p.stdout.readline())
         assert first["type"] == "header" and first["pair_count"] > 20
-        p.send_signal(signal.SIGINT)  # while the pairs are being synthesized
+        # After the first pair, while the others are being synthesized: 80 more pairs of 200
+        # iterations each take over a second (with 40, a test process descheduled under
+        # load could send the signal only after the run had ended).
+        assert json.loads(p.stdout.readline())["type"] == "pair"
+        p.send_signal(signal.SIGINT)
         rest, err = p.communicate(timeout=120)
     last = _jsonl(rest)[-1]
     assert p.returncode == 130, err
