@@ -10,6 +10,8 @@ Offsets fade in and out around contacts and vanish at keyframes, which stay exac
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -589,6 +591,61 @@ def _bump(mask: NDArray[np.bool_], half: int) -> NDArray[np.float64]:
     return out
 
 
+def _update_rotations(parents: NDArray[np.int64], chain: NDArray[np.bool_],
+                      js: NDArray[np.int64], target: NDArray[np.float64],
+                      grot: NDArray[np.float64], lrot: NDArray[np.float64]) -> None:
+    """One round's world-rotation update, in place on ``lrot (F, J, 4)``: each smoothed joint
+    ``js[k]`` takes the world rotation ``target[:, k]``, its local one from its parent's new
+    world rotation; the joints below it that are not smoothed (``chain (J,)`` False) keep
+    their local rotations and follow their parent. ``grot (F, J, 4)``: the world rotations
+    before the round (not changed)."""
+    new_g = grot.copy()
+    moved = np.zeros(len(parents), bool)
+    for k, j in enumerate(js.tolist()):
+        p = int(parents[j])
+        new_g[:, j] = target[:, k]
+        lrot[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
+        moved[j] = True
+        for c in range(j + 1, len(parents)):  # descendants follow their parent
+            pc = int(parents[c])
+            if moved[pc] and not chain[c]:
+                new_g[:, c] = rot.mul(new_g[:, pc], lrot[:, c])
+                moved[c] = True
+
+
+@dataclass(frozen=True)
+class DespikeSteps:
+    """The per-round steps of :func:`remove_snaps`, so that one rounds loop serves numpy's
+    steps (:data:`NUMPY_STEPS`, the default) and the rig path's compiled ones
+    (:data:`dmg.synthesis.rig_despike.COMPILED_STEPS`, the same bits)."""
+
+    accelerations: Callable[[NDArray[np.float64], float], NDArray[np.float64]]
+    """:func:`dmg.motion.snaps.joint_accelerations`: ``gpos (F, J, 3)`` m, fps -> ``(F, J)``
+    m/s^2."""
+    chains: Callable[[NDArray[np.int64], int, NDArray[np.float64], NDArray[np.float64]],
+                     tuple[NDArray[np.bool_], NDArray[np.bool_]]]
+    """:func:`_despike_chains`."""
+    bump: Callable[[NDArray[np.bool_], int], NDArray[np.float64]]
+    """:func:`_bump`."""
+    unroll: Callable[[NDArray[np.float64]], NDArray[np.float64]]
+    """:func:`dmg.motion.rotations.unroll` along the first axis of ``(F, n, 4)``."""
+    normalize: Callable[[NDArray[np.float64]], NDArray[np.float64]]
+    """:func:`dmg.motion.rotations.normalize`."""
+    update: Callable[[NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64],
+                      NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]], None]
+    """:func:`_update_rotations`."""
+
+
+NUMPY_STEPS = DespikeSteps(
+    accelerations=snaps.joint_accelerations,
+    chains=_despike_chains,
+    bump=_bump,
+    unroll=lambda q: rot.unroll(q, axis=0),
+    normalize=rot.normalize,
+    update=_update_rotations,
+)
+
+
 def remove_snaps(
     skel: Skeleton,
     lrot: NDArray[np.float64],
@@ -597,6 +654,7 @@ def remove_snaps(
     keys: NDArray[np.int64] | list[int],
     fps: float = 30.0,
     margin: float | None = None,
+    steps: DespikeSteps = NUMPY_STEPS,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Smooth the frames where some joint accelerates beyond ``margin`` (default
     :data:`DESPIKE_MARGIN`) times its snap threshold; returns new ``(lrot (F, J, 4), root
@@ -612,6 +670,8 @@ def remove_snaps(
     windows widen round by round (at most :data:`DESPIKE_ROUNDS`); each round is judged by
     the total excess over the limits, one that adds to it is dropped, and after
     :data:`DESPIKE_STALL` dropped rounds in a row the best result so far is returned.
+    ``steps``: how each round's steps are computed (:class:`DespikeSteps`; the results are
+    the same bits with either).
     """
     keys = np.asarray(keys, np.int64)
     F = lrot.shape[0]
@@ -624,7 +684,7 @@ def remove_snaps(
         key_w = smoothstep(np.clip(dist / float(DESPIKE_KEY_FRAMES * s), 0.0, 1.0))
     else:
         key_w = np.ones(F)
-    parents = skel.parents
+    parents = np.ascontiguousarray(skel.parents, np.int64)
     # The spikes' total excess: per frame, how far its worst joint is over its limit (in
     # limits), summed. The best result so far is kept.
     best = np.inf
@@ -632,7 +692,7 @@ def remove_snaps(
     out_l, out_r = cand_l, cand_r = lrot, root
     for r in range(DESPIKE_ROUNDS + 1):
         cand_g, gpos = rot.fk_compiled(cand_l, skel.local_positions(cand_r), parents)
-        cand_acc = snaps.joint_accelerations(gpos, fps)
+        cand_acc = steps.accelerations(gpos, fps)
         excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
         now = float(excess.sum())
         # A round that adds to the excess (a glitch right beside a key, which may not move)
@@ -648,11 +708,11 @@ def remove_snaps(
             break
         cand_l = np.array(out_l, np.float64, copy=True)
         cand_r = np.array(out_r, np.float64, copy=True)
-        rmask, tmask = _despike_chains(parents, skel.root, acc, thr)
+        rmask, tmask = steps.chains(parents, int(skel.root), acc, thr)
         # The second difference at t spans t - s .. t + s: all of them may carry the glitch.
         sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
         half = int(math.ceil(2.5 * sigma)) + s
-        wr = _bump(rmask, half) * key_w[:, None]
+        wr = steps.bump(rmask, half) * key_w[:, None]
         chain = wr.max(axis=0) > 0
         if chain.any():
             # World rotations are smoothed, not local ones: a planted foot or a steady hand
@@ -661,23 +721,12 @@ def remove_snaps(
             # the joint more than the glitch did. Each smoothed joint takes its new world
             # rotation; the joints below it that are not smoothed keep their local ones.
             js = np.flatnonzero(chain)
-            gq = rot.unroll(grot[:, js], axis=0)
+            gq = steps.unroll(grot[:, js])
             smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
-            target = rot.normalize(gq + wr[:, js, None] * (smooth - gq))
-            new_g = grot.copy()
-            moved = np.zeros(len(parents), bool)
-            for k, j in enumerate(js.tolist()):
-                p = int(parents[j])
-                new_g[:, j] = target[:, k]
-                cand_l[:, j] = target[:, k] if p < 0 else rot.inv_mul(new_g[:, p], target[:, k])
-                moved[j] = True
-                for c in range(j + 1, len(parents)):  # descendants follow their parent
-                    pc = int(parents[c])
-                    if moved[pc] and not chain[c]:
-                        new_g[:, c] = rot.mul(new_g[:, pc], cand_l[:, c])
-                        moved[c] = True
+            target = steps.normalize(gq + wr[:, js, None] * (smooth - gq))
+            steps.update(parents, chain, js, target, grot, cand_l)
         if tmask.any():
-            wt = _bump(tmask, half) * key_w
+            wt = steps.bump(tmask, half) * key_w
             smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
             cand_r = cand_r + wt[:, None] * (smooth - cand_r)
     if out_l is not lrot:

@@ -6,34 +6,27 @@ costs per call, not per frame: a round that smooths a subtree updates each of it
 world and local rotations with a few numpy products on ``(F, 4)`` slices (~30 joints, a few
 microseconds each), spreads its masks by one numpy maximum per frame of the window, and
 walks each spike's ancestors in Python; a quarter of the cross-rig pairs need rounds, and
-they were most of the rig path's de-spiking cost. The steps here are refine's in its order,
-with the same products and sums (no fused multiply-add), so the results are the same bits
-(``tests/test_any_rig.py`` compares the two on real pairs, and fails if refine's pass
-changes without this one).
+they were most of the rig path's de-spiking cost. refine's rounds loop runs here with the
+steps compiled (:data:`COMPILED_STEPS`, a :class:`dmg.synthesis.refine.DespikeSteps`): each
+is refine's numpy step in its order, with the same products and sums (no fused
+multiply-add), so the results are the same bits (``tests/test_any_rig.py`` compares the two
+on real pairs, and fails if one of refine's steps changes without its compiled one).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
-import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import ndimage
 
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.curves import smoothstep
 from dmg.motion.jit import Kernel
-from dmg.motion.skeleton import Skeleton
-from dmg.synthesis.refine import (
-    DESPIKE_KEY_FRAMES,
-    DESPIKE_MARGIN,
-    DESPIKE_ROUNDS,
-    DESPIKE_SIGMA_FRAMES,
-    DESPIKE_STALL,
-)
+from dmg.synthesis import refine
 
 log = logging.getLogger(__name__)
 
@@ -138,18 +131,29 @@ _BUMP = Kernel(_bump_kernel, _bump_signature)
 
 
 def _bump(mask: NDArray[np.bool_], half: int) -> NDArray[np.float64]:
-    """:func:`dmg.synthesis.refine._bump` of ``mask (F, C)`` (2-D), the same bits."""
+    """:func:`dmg.synthesis.refine._bump` of ``mask (F, ...)``, the same bits."""
     w = np.array([1.0 - float(smoothstep(np.array(d / (half + 1.0))))
                   for d in range(1, half + 1)], np.float64)
-    m = np.ascontiguousarray(mask, np.bool_)
+    m = np.ascontiguousarray(mask, np.bool_).reshape(mask.shape[0], -1)
     out = m.astype(np.float64)
     _BUMP(m, w, out)
-    return out
+    return out.reshape(mask.shape)
+
+
+def _chains(parents: NDArray[np.int64], root: int, acc: NDArray[np.float64],
+            limit: NDArray[np.float64]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """:func:`dmg.synthesis.refine._despike_chains` (the same arguments and results)."""
+    rmask = np.zeros(acc.shape, bool)
+    tmask = np.zeros(acc.shape[0], bool)
+    _CHAINS(np.ascontiguousarray(parents, np.int64), int(root),
+            np.ascontiguousarray(acc, np.float64), np.ascontiguousarray(limit, np.float64),
+            rmask, tmask)
+    return rmask, tmask
 
 
 def _update_kernel(parents: Any, chain: Any, js: Any, target: Any, grot: Any,
                    cand: Any) -> None:
-    """refine.remove_snaps' world-rotation update: each smoothed joint ``js[k]`` takes the
+    """:func:`dmg.synthesis.refine._update_rotations`: each smoothed joint ``js[k]`` takes the
     world rotation ``target[:, k]``, its local one in ``cand (F, J, 4)`` from its parent's new
     world rotation; the joints below it that are not smoothed (``chain`` False) keep their
     local rotations. ``grot (F, J, 4)`` is updated in place (refine's ``new_g``); a parent
@@ -198,69 +202,31 @@ _UPDATE = Kernel(_update_kernel, _update_signature)
 KERNELS = (_ACC, _CHAINS, _BUMP, _UPDATE)
 
 
-def remove_snaps(
-    skel: Skeleton,
-    lrot: NDArray[np.float64],
-    root: NDArray[np.float64],
-    thresholds: NDArray[np.floating],
-    keys: NDArray[np.int64] | list[int],
-    fps: float = 30.0,
-    margin: float | None = None,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`dmg.synthesis.refine.remove_snaps` (the same arguments, results and bits) with
-    its accelerations, spike chains, masks and world-rotation updates compiled. float64
-    ``lrot (F, J, 4)``, ``root (F, 3)`` m; returns the inputs themselves when nothing
-    snaps."""
-    keys = np.asarray(keys, np.int64)
-    F = lrot.shape[0]
-    margin = DESPIKE_MARGIN if margin is None else margin
-    thr = np.maximum(np.asarray(thresholds, np.float64) * margin, 1e-9)
-    s = snaps.stride(fps)
-    if keys.size:
-        dist = np.min(np.abs(np.arange(F)[:, None] - keys[None, :]), axis=1)
-        key_w = smoothstep(np.clip(dist / float(DESPIKE_KEY_FRAMES * s), 0.0, 1.0))
-    else:
-        key_w = np.ones(F)
-    parents = np.ascontiguousarray(skel.parents, np.int64)
-    J = parents.size
-    best = np.inf
-    dropped = 0
-    out_l, out_r = cand_l, cand_r = lrot, root
-    for r in range(DESPIKE_ROUNDS + 1):
-        cand_g, gpos = rot.fk_compiled(cand_l, skel.local_positions(cand_r), parents)
-        cand_acc = joint_accelerations(gpos, fps)
-        excess = np.maximum(cand_acc / thr[None] - 1.0, 0.0).max(axis=1, initial=0.0)
-        now = float(excess.sum())
-        if now < best:
-            best, out_l, out_r, grot, acc = now, cand_l, cand_r, cand_g, cand_acc
-            dropped = 0
-        elif r:
-            dropped += 1
-        if best <= 0.0 or r == DESPIKE_ROUNDS or dropped >= DESPIKE_STALL:
-            break
-        cand_l = np.array(out_l, np.float64, copy=True)
-        cand_r = np.array(out_r, np.float64, copy=True)
-        rmask = np.zeros((F, J), bool)
-        tmask = np.zeros(F, bool)
-        _CHAINS(parents, int(skel.root), acc, thr, rmask, tmask)
-        sigma = s * DESPIKE_SIGMA_FRAMES * (1 + r // 2)
-        half = int(math.ceil(2.5 * sigma)) + s
-        wr = _bump(rmask, half) * key_w[:, None]
-        chain = wr.max(axis=0) > 0
-        if chain.any():
-            js = np.flatnonzero(chain)
-            gq = rot.unroll_track(grot[:, js])
-            smooth = ndimage.gaussian_filter1d(gq, sigma=sigma, axis=0, mode="nearest")
-            target = rot.normalize_compiled(gq + wr[:, js, None] * (smooth - gq))
-            new_g = np.array(grot, np.float64, order="C", copy=True)
-            _UPDATE(parents, chain, js.astype(np.int64), target, new_g, cand_l)
-        if tmask.any():
-            wt = _bump(tmask[:, None], half)[:, 0] * key_w
-            smooth = ndimage.gaussian_filter1d(cand_r, sigma=sigma, axis=0, mode="nearest")
-            cand_r = cand_r + wt[:, None] * (smooth - cand_r)
-    if out_l is not lrot:
-        out_l[keys], out_r[keys] = lrot[keys], root[keys]
-    return out_l, out_r
+def _update(parents: NDArray[np.int64], chain: NDArray[np.bool_], js: NDArray[np.int64],
+            target: NDArray[np.float64], grot: NDArray[np.float64],
+            lrot: NDArray[np.float64]) -> None:
+    """:func:`dmg.synthesis.refine._update_rotations` (the same arguments; ``lrot`` float64,
+    C-ordered, updated in place)."""
+    new_g = np.array(grot, np.float64, order="C", copy=True)
+    _UPDATE(np.ascontiguousarray(parents, np.int64), np.ascontiguousarray(chain, np.bool_),
+            np.ascontiguousarray(js, np.int64), np.ascontiguousarray(target, np.float64),
+            new_g, lrot)
 
 
-__all__ = ["joint_accelerations", "remove_snaps"]
+# refine's de-spiking steps compiled, for refine's rounds loop (:func:`remove_snaps`).
+COMPILED_STEPS = refine.DespikeSteps(
+    accelerations=joint_accelerations,
+    chains=_chains,
+    bump=_bump,
+    unroll=rot.unroll_track,
+    normalize=rot.normalize_compiled,
+    update=_update,
+)
+
+
+# refine.remove_snaps with COMPILED_STEPS: the same arguments, results and bits (float64
+# ``lrot (F, J, 4)``, ``root (F, 3)`` m; the inputs themselves when nothing snaps).
+remove_snaps = functools.partial(refine.remove_snaps, steps=COMPILED_STEPS)
+
+
+__all__ = ["COMPILED_STEPS", "joint_accelerations", "remove_snaps"]
