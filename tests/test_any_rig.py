@@ -23,6 +23,7 @@ from dmg.motion import features as feat
 from dmg.motion import rotations as rot
 from dmg.motion import snaps
 from dmg.motion.contacts import detect_contacts
+from dmg.motion.jit import Kernel
 from dmg.motion.rigmap import find_joint_map
 from dmg.motion.roles import leg_length
 from dmg.motion.skeleton import Motion
@@ -543,6 +544,23 @@ def test_compiled_clean_up_steps_are_refines(db: Database, shared_data: Path) ->
     want = refine._turn_to_toe_pins(sk, toes, ankles, grot[:, ankles], pins, targets)
     got = rig_ik.turn_to_toe_pins(sk, toes, ankles, grot[:, ankles], pins, targets)
     assert np.abs(got - want).max() < 1e-15 and np.abs(want - grot[:, ankles]).max() > 1e-3
+
+
+def test_kernels_share_the_runs_helper() -> None:
+    """The clean-up kernels' one ``runs`` helper (``rig_ik._runs``, compiled into each by
+    :class:`Kernel`'s ``helpers``) finds refine's runs, in Python and compiled into the fade
+    (masks with runs at both ends, none, and all True); a helper from another module is
+    refused (numba's on-disk cache would not see its changes)."""
+    rng = np.random.default_rng(4)
+    off = rng.normal(0.0, 0.05, (61, 3))
+    for n in (1, 2, 7, 61):
+        for p in (0.0, 0.3, 0.7, 1.0):
+            m = rng.random(n) < p
+            assert [tuple(r) for r in rig_ik._runs(m).tolist()] == refine._intervals(m)
+            assert np.array_equal(rig_ik.fade(off[:n], m, 120.0),
+                                  refine._fade(off[:n], m, 120.0))
+    with pytest.raises(ValueError, match="helpers"):
+        Kernel(test_kernels_share_the_runs_helper, lambda t: None, (rig_ik._runs,))
 
 
 def test_compiled_unroll_and_normalize_are_numpys() -> None:

@@ -270,32 +270,35 @@ def turn_to_toe_pins(skel: Skeleton, toes: NDArray[np.int64], ankles: NDArray[np
     return out
 
 
+def _runs(mask: Any) -> Any:
+    """``(n, 2)`` int64 [start, stop) runs of True in the bool ``mask (F,)``
+    (:func:`dmg.synthesis.refine._intervals`); a helper of the kernels below, compiled into
+    each (:class:`dmg.motion.jit.Kernel`'s ``helpers``)."""
+    F = mask.shape[0]
+    out = np.empty((F // 2 + 1, 2), np.int64)
+    n = 0
+    f = 0
+    while f < F:
+        if mask[f]:
+            a = f
+            while f < F and mask[f]:
+                f += 1
+            out[n, 0], out[n, 1] = a, f
+            n += 1
+        else:
+            f += 1
+    return out[:n]
+
+
 def _pin_offsets_kernel(ankle: Any, toe: Any, heel_down: Any, toe_only: Any, keys: Any,
                         off: Any) -> None:
     """:func:`dmg.synthesis.refine._pin_offsets` into ``off (F, 3)`` (zeros on entry), its
     operations in its order (only sums, products and one division: the same bits)."""
-    def runs(mask: Any) -> Any:
-        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
-        F = mask.shape[0]
-        out = np.empty((F // 2 + 1, 2), np.int64)
-        n = 0
-        f = 0
-        while f < F:
-            if mask[f]:
-                a = f
-                while f < F and mask[f]:
-                    f += 1
-                out[n, 0], out[n, 1] = a, f
-                n += 1
-            else:
-                f += 1
-        return out[:n]
-
     F = ankle.shape[0]
     phase = np.zeros(F, np.int64)
     for f in range(F):
         phase[f] = 1 if heel_down[f] else (2 if toe_only[f] else 0)
-    found = runs(phase > 0)
+    found = _runs(phase > 0)
     cuts = np.empty(F + 2, np.int64)
     for r in range(found.shape[0]):
         a, b = found[r, 0], found[r, 1]
@@ -372,7 +375,7 @@ def _pin_offsets_signature(t: Any) -> Any:
     return t.none(a2, a2, b1, b1, t.Array(t.int64, 1, "C", **ro), t.Array(t.float64, 2, "C"))
 
 
-_PIN_OFFSETS = Kernel(_pin_offsets_kernel, _pin_offsets_signature)
+_PIN_OFFSETS = Kernel(_pin_offsets_kernel, _pin_offsets_signature, (_runs,))
 
 
 def pin_offsets(ankle: NDArray[np.float64], toe: NDArray[np.float64],
@@ -392,25 +395,8 @@ def _key_toe_pins_kernel(toe: Any, down: Any, keys: Any, near_key: Any, ramp: in
                          tgt: Any) -> None:
     """:func:`dmg.synthesis.refine._key_toe_pins` into ``w (F,)`` (zeros) and ``tgt (F, 3)``
     (the toe on entry); ``w`` is then multiplied by ``near_key`` (same bits)."""
-    def runs(mask: Any) -> Any:
-        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
-        F = mask.shape[0]
-        out = np.empty((F // 2 + 1, 2), np.int64)
-        n = 0
-        f = 0
-        while f < F:
-            if mask[f]:
-                a = f
-                while f < F and mask[f]:
-                    f += 1
-                out[n, 0], out[n, 1] = a, f
-                n += 1
-            else:
-                f += 1
-        return out[:n]
-
     F = toe.shape[0]
-    found = runs(down)
+    found = _runs(down)
     for r in range(found.shape[0]):
         a, b = found[r, 0], found[r, 1]
         inside = np.sort(keys[(keys >= a) & (keys < b)])
@@ -449,7 +435,7 @@ def _key_toe_pins_signature(t: Any) -> Any:
                   t.Array(t.float64, 1, "C"), t.Array(t.float64, 2, "C"))
 
 
-_KEY_TOE_PINS = Kernel(_key_toe_pins_kernel, _key_toe_pins_signature)
+_KEY_TOE_PINS = Kernel(_key_toe_pins_kernel, _key_toe_pins_signature, (_runs,))
 
 
 def key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArray[np.int64],
@@ -470,25 +456,8 @@ def _fade_kernel(off: Any, mask: Any, fps: float, ramp: int, accel: float, max_f
     """:func:`dmg.synthesis.refine._fade` of ``off (F, 3)`` into ``out (F, 3)`` (zeros on
     entry), its operations in its order; ``decay (F,)``: numpy's ``exp(-(d - 1) / tau)`` at
     ``d`` frames (so the same bits)."""
-    def runs(mask: Any) -> Any:
-        """``(n, 2)`` int64 [start, stop) runs of True in ``mask (F,)`` (refine._intervals)."""
-        F = mask.shape[0]
-        out = np.empty((F // 2 + 1, 2), np.int64)
-        n = 0
-        f = 0
-        while f < F:
-            if mask[f]:
-                a = f
-                while f < F and mask[f]:
-                    f += 1
-                out[n, 0], out[n, 1] = a, f
-                n += 1
-            else:
-                f += 1
-        return out[:n]
-
     F = off.shape[0]
-    found = runs(mask)
+    found = _runs(mask)
     if found.shape[0] == 0:
         for f in range(F):
             for c in range(3):
@@ -556,7 +525,7 @@ def _fade_signature(t: Any) -> Any:
                   t.Array(t.float64, 2, "C"))
 
 
-_FADE = Kernel(_fade_kernel, _fade_signature)
+_FADE = Kernel(_fade_kernel, _fade_signature, (_runs,))
 
 
 def fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDArray[np.float64]:
