@@ -451,40 +451,49 @@ def key_toe_pins(toe: NDArray[np.float64], down: NDArray[np.bool_], keys: NDArra
     return w, tgt
 
 
+def _run_edges(mask: Any) -> Any:
+    """``(2 n, 2)`` int64 ``[edge, direction]`` of the ``n`` runs of True in the bool ``mask
+    (F,)``, run by run: its first frame (direction -1: outside is before it), then its last
+    (+1); a helper of the fade kernel."""
+    found = _runs(mask)
+    out = np.empty((2 * found.shape[0], 2), np.int64)
+    for r in range(found.shape[0]):
+        out[2 * r, 0], out[2 * r, 1] = found[r, 0], -1
+        out[2 * r + 1, 0], out[2 * r + 1, 1] = found[r, 1] - 1, 1
+    return out
+
+
 def _fade_kernel(off: Any, mask: Any, fps: float, ramp: int, accel: float, max_fade_s: float,
                  tau: float, decay: Any, out: Any) -> None:
     """:func:`dmg.synthesis.refine._fade` of ``off (F, 3)`` into ``out (F, 3)`` (zeros on
     entry), its operations in its order; ``decay (F,)``: numpy's ``exp(-(d - 1) / tau)`` at
     ``d`` frames (so the same bits)."""
     F = off.shape[0]
-    found = _runs(mask)
-    if found.shape[0] == 0:
+    edges = _run_edges(mask)
+    if edges.shape[0] == 0:
         for f in range(F):
             for c in range(3):
                 out[f, c] = off[f, c]
         return
     wsum = np.zeros(F)
     acc = np.zeros((F, 3))
-    for r in range(found.shape[0]):
-        a, b = found[r, 0], found[r, 1]
-        for side in range(2):
-            edge = a if side == 0 else b - 1
-            direction = -1.0 if side == 0 else 1.0
-            o0, o1, o2 = off[edge, 0], off[edge, 1], off[edge, 2]
-            size = np.sqrt((o0 * o0 + o1 * o1) + o2 * o2)
-            tt = np.sqrt(6.0 * abs(size) / accel)  # refine.fade_frames
-            n = int(min(max(np.ceil(tt * fps), ramp), max(ramp, max_fade_s * fps)))
-            for f in range(F):
-                dist = (f - edge) * direction
-                if dist > 0:
-                    x = min(max(dist / (n + 1.0), 0.0), 1.0)
-                    w = 1.0 - x * x * (3.0 - 2.0 * x)
-                else:
-                    w = 0.0
-                wsum[f] += w
-                acc[f, 0] += w * o0
-                acc[f, 1] += w * o1
-                acc[f, 2] += w * o2
+    for e in range(edges.shape[0]):
+        edge, direction = edges[e, 0], edges[e, 1]
+        o0, o1, o2 = off[edge, 0], off[edge, 1], off[edge, 2]
+        size = np.sqrt((o0 * o0 + o1 * o1) + o2 * o2)
+        tt = np.sqrt(6.0 * abs(size) / accel)  # refine.fade_frames
+        n = int(min(max(np.ceil(tt * fps), ramp), max(ramp, max_fade_s * fps)))
+        for f in range(F):
+            dist = (f - edge) * direction
+            if dist > 0:
+                x = min(max(dist / (n + 1.0), 0.0), 1.0)
+                w = 1.0 - x * x * (3.0 - 2.0 * x)
+            else:
+                w = 0.0
+            wsum[f] += w
+            acc[f, 0] += w * o0
+            acc[f, 1] += w * o1
+            acc[f, 2] += w * o2
     for f in range(F):
         if mask[f]:
             for c in range(3):
@@ -495,23 +504,20 @@ def _fade_kernel(off: Any, mask: Any, fps: float, ramp: int, accel: float, max_f
                 out[f, c] = acc[f, c] / d
     if tau > 0:
         carry = np.zeros((F, 3))
-        for r in range(found.shape[0]):
-            a, b = found[r, 0], found[r, 1]
-            for side in range(2):
-                edge = a if side == 0 else b - 1
-                direction = -1 if side == 0 else 1
-                inner = edge - direction
-                if not (a <= inner < b):
-                    continue
-                v0 = off[edge, 0] - off[inner, 0]
-                v1 = off[edge, 1] - off[inner, 1]
-                v2 = off[edge, 2] - off[inner, 2]
-                for f in range(F):
-                    dist = float((f - edge) * direction)
-                    w = dist * decay[f - edge if direction > 0 else edge - f] if dist > 0 else 0.0
-                    carry[f, 0] += w * v0
-                    carry[f, 1] += w * v1
-                    carry[f, 2] += w * v2
+        for e in range(edges.shape[0]):
+            edge, direction = edges[e, 0], edges[e, 1]
+            inner = edge - direction
+            if not (0 <= inner < F and mask[inner]):  # a run of one frame: no velocity
+                continue
+            v0 = off[edge, 0] - off[inner, 0]
+            v1 = off[edge, 1] - off[inner, 1]
+            v2 = off[edge, 2] - off[inner, 2]
+            for f in range(F):
+                dist = float((f - edge) * direction)
+                w = dist * decay[f - edge if direction > 0 else edge - f] if dist > 0 else 0.0
+                carry[f, 0] += w * v0
+                carry[f, 1] += w * v1
+                carry[f, 2] += w * v2
         for f in range(F):
             if not mask[f]:
                 for c in range(3):
@@ -525,7 +531,7 @@ def _fade_signature(t: Any) -> Any:
                   t.Array(t.float64, 2, "C"))
 
 
-_FADE = Kernel(_fade_kernel, _fade_signature, (_runs,))
+_FADE = Kernel(_fade_kernel, _fade_signature, (_runs, _run_edges))
 
 
 def fade(off: NDArray[np.float64], mask: NDArray[np.bool_], fps: float) -> NDArray[np.float64]:
