@@ -464,11 +464,12 @@ def _glitched_pairs(shared_data: Path) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def test_compiled_despike_is_refines(shared_data: Path) -> None:
-    """:func:`dmg.synthesis.rig_despike.remove_snaps` (the rig path's de-spike with its loops
-    compiled) returns refine's :func:`refine.remove_snaps` bit for bit: CMU walk pairs at
-    120 fps, clean and with root and knee glitches that take several rounds (root
-    translation smoothing included), and the input arrays themselves when nothing snaps.
-    A change to refine's pass that is not made there fails here."""
+    """:func:`dmg.synthesis.rig_despike.remove_snaps` (refine's rounds loop with the compiled
+    steps, ``rig_despike.COMPILED_STEPS``) returns refine's :func:`refine.remove_snaps`
+    (numpy's steps) bit for bit: CMU walk pairs at 120 fps, clean and with root and knee
+    glitches that take several rounds (root translation smoothing included), and the input
+    arrays themselves when nothing snaps. A change to one of refine's steps that is not made
+    in its compiled one fails here."""
     m = load_motion(shared_data / "cmu-asfamc" / "02" / "02_01.amc")
     skel = m.skeleton
     thr = snaps.joint_thresholds([(m.global_positions(), m.fps)])
