@@ -243,17 +243,22 @@ def test_jsonl_failure_ends_with_a_result_line(
 
 def test_jsonl_interrupt_ends_with_a_result_line(small_index: Path, db: Database) -> None:  # noqa: F811
     name, _ = _walk_clip(db)
-    with subprocess.Popen(
-        [sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index), "--keys-from",
-         name, "--every", "0.1", "--iterations", "200", "-o", "/dev/null.bvh", "--progress",
-         "jsonl"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    ) as p:
+    # The child gets a terminal's Ctrl-C: a test run launched as a background job (`cmd &`)
+    # ignores SIGINT, which a child inherits, and Python then leaves it ignored.
+    before = signal.signal(signal.SIGINT, signal.SIG_DFL)
+    try:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "dmg.cli", "synth", "--index", str(small_index), "--keys-from",
+             name, "--every", "0.1", "--iterations", "40", "-o", "/dev/null.bvh", "--progress",
+             "jsonl"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+    finally:
+        signal.signal(signal.SIGINT, before)
+    with p:
         assert p.stdout is not None
         first = json.loads(p.stdout.readline())
         assert first["type"] == "header" and first["pair_count"] > 20
-        # After the first pair, while the others are being synthesized: 80 more pairs of 200
-        # iterations each take over a second (with 40, a test process descheduled under
-        # load could send the signal only after the run had ended).
+        # After the first pair, while the other 80 are being synthesized.
         assert json.loads(p.stdout.readline())["type"] == "pair"
         p.send_signal(signal.SIGINT)
         rest, err = p.communicate(timeout=120)
