@@ -91,14 +91,21 @@ def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     for a in range(0, features.shape[0], step):
         np.matmul(np.asarray(features[a : a + step], np.float64) - mean, vecs,
                   out=pts[a : a + step])
-    tree, order = leaf_ordered_tree(pts)
+    # One tree, its arrays taken as stored (what leaf_ordered_tree makes, without building
+    # the second tree object): the nodes address their points only through ``indices``, so
+    # over the points in leaf order with the identity as indices they are the same tree.
+    # The copy of the points that __getstate__ makes receives them in leaf order: no fresh
+    # 120 B/frame array (a build's fresh pages were most of this step's time).
+    state = cKDTree(pts, leafsize=LEAF_SIZE, balanced_tree=False).__getstate__()
+    order = np.asarray(state[7], np.int64)
+    points = np.asarray(state[1], np.float64)
+    np.take(pts, order, axis=0, out=points, mode="clip")  # (mode="raise" buffers)
     del pts
-    state = tree.__getstate__()
     return {
         "kd_order": order,
-        "kd_points": np.ascontiguousarray(state[1], np.float64),
-        "kd_indices": np.asarray(state[7], np.int64),
-        "kd_nodes": np.frombuffer(state[0].tobytes(), np.uint8).copy(),
+        "kd_points": points,
+        "kd_indices": np.arange(order.size, dtype=np.int64),
+        "kd_nodes": np.asarray(state[0]).view(np.uint8),
         "kd_bounds": np.stack([np.asarray(state[5]), np.asarray(state[6])]),  # maxes, mins
         "pca_mean": mean,
         "pca_vecs": vecs,
