@@ -275,7 +275,7 @@ class Database(ClipStore):
         """Open an index file written by :meth:`save` (memory-mapped, read-only, by default).
 
         The file verifies itself: header checksum and structural invariants always, each
-        array's CRC-32 with ``verify`` (default; 0.12 s for the 220 MB dataset-2 index).
+        array's CRC-32 with ``verify`` (default; 0.03 s for the 290 MB dataset-2 index).
         Anything wrong raises :class:`DatabaseError` naming the file and the problem.
         """
         arrays, meta = read_index(path, cls._ARRAYS, mmap=mmap, verify=verify,
