@@ -184,7 +184,8 @@ class _Plan:
     pos_cols: NDArray[np.intp]
     has_pos: NDArray[np.bool_]  # (J,) joints with any position channel
     orders: list[str]  # (J,) rotation order per joint, padded to three axes
-    rot_groups: list[tuple[str, NDArray[np.intp], NDArray[np.intp]]]  # order, joints, cols
+    # Per rotation order: the order, its joints, their columns and the order's axes (3,).
+    rot_groups: list[tuple[str, NDArray[np.intp], NDArray[np.intp], NDArray[np.int64]]]
     rot_col: NDArray[np.bool_]  # (width,) rotation channel
     limit: NDArray[np.float64]  # (width,) largest |value| accepted per column
     padded: bool  # some joint has fewer than three rotation channels (column -1 is zero)
@@ -228,7 +229,8 @@ def _plan_of(channels: list[list[str]]) -> _Plan:
     rot_col = np.array([not c.endswith("position") for chans in channels for c in chans], bool)
     plan = _Plan(
         pos_joints=p[:, 0], pos_axes=p[:, 1], pos_cols=p[:, 2], has_pos=has_pos, orders=orders,
-        rot_groups=[(o, np.array(j, np.intp), np.array(c, np.intp))
+        rot_groups=[(o, np.array(j, np.intp), np.array(c, np.intp),
+                     np.array([_AXIS[a] for a in o.upper()], np.int64))
                     for o, (j, c) in groups.items()],
         rot_col=rot_col, limit=np.where(rot_col, MAX_ANGLE_DEG, 1e7),
         padded=any(-1 in jc for _, cols in groups.values() for jc in cols),
@@ -353,8 +355,9 @@ def read_bvh(
             first_data_line,
             f"{data.shape[1]} values per frame but the CHANNELS declare {width}",
         )
+    plan = _plan_of(channels)
     # Any unit: 1e7 is 10 km in millimetres; angles are bounded tighter below.
-    limit = _plan_of(channels).limit
+    limit = plan.limit
     # One pass for the common case (NaN fails the comparison too); the messages after it.
     if not (np.abs(data) <= limit).all():
         bad = ~np.isfinite(data)
@@ -363,9 +366,8 @@ def read_bvh(
             raise MotionFormatError(
                 path, first_data_line + int(r), f"non-finite value {data[r, c]} in column {c + 1}"
             )
-        rot_col = _plan_of(channels).rot_col
         r, c = np.argwhere(np.abs(data) > limit)[0]
-        what = "angle" if rot_col[c] else "position"
+        what = "angle" if plan.rot_col[c] else "position"
         raise MotionFormatError(
             path, first_data_line + int(r),
             f"{what} {data[r, c]:.6g} in column {c + 1} is out of range (|x| <= {limit[c]:g})",
@@ -374,7 +376,6 @@ def read_bvh(
     # ---- channels -> rotations and translations (loop over joints) -------------------------
     J = len(names)
     parents_arr = np.array(parents, dtype=np.int32)
-    plan = _plan_of(channels)
     # Rotations in float32 when that is what is returned (half the memory traffic; the
     # error, ~1e-7, is float32's own), else float64.
     work = np.float32 if np.dtype(dtype) == np.float32 else np.float64
@@ -393,12 +394,11 @@ def read_bvh(
     # One Euler conversion per rotation order, over all joints that use it at once.
     padded = np.concatenate([data, np.zeros((n_frames, 1))], axis=1) if plan.padded else data
     compiled = work == np.float32 and _EULER.ready  # the same bits (tests/test_build_kernels)
-    for order, joints, cols in plan.rot_groups:
+    for order, joints, cols, axes in plan.rot_groups:
         angles_deg = padded[:, cols]  # (F, joints, 3); -1 picks the zero column
         if compiled:
             half = (angles_deg * (np.pi / 360.0)).astype(np.float32)
-            _EULER(np.cos(half), np.sin(half), np.array([_AXIS[a] for a in order.upper()],
-                                                        np.int64), joints, lrot)
+            _EULER(np.cos(half), np.sin(half), axes, joints, lrot)
         else:
             lrot[:, joints] = euler_deg_to_quat(angles_deg, order, work)
 

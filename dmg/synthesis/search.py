@@ -371,8 +371,7 @@ class _Guide:
         """``(n,)`` the heading (rad) a node should travel: along the guide's tangent ``v``
         (n, 2) where it is on the guide, else turned to close its sideways offset (the part
         of ``off`` (n, 2) m across the tangent beyond ``slack_m``) within ``pursuit_s`` at
-        the guide's
-        ``speed`` (n,) m/s (pure pursuit). A T_in node (not ``forward``) grows into the
+        the guide's ``speed`` (n,) m/s (pure pursuit). A T_in node (not ``forward``) grows into the
         past, so it should travel away from the guide: its earlier frames lie on it.
 
         Measured against the tangent alone, the turn that brings a stray tree back costs as
