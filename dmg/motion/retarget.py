@@ -589,6 +589,17 @@ def _chain_recipe(
     return out
 
 
+def _qmul(aw: float, ax: float, ay: float, az: float,
+          bw: float, bx: float, by: float, bz: float) -> tuple[float, float, float, float]:
+    """The Hamilton product ``a * b`` of two w-first quaternions given as components, in
+    :func:`dmg.motion.rotations.mul`'s operations and order (a helper of
+    :data:`_TRANSFER`, compiled into it)."""
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
 def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any, w: Any,
                      mapped: Any, bridges: Any, parents: Any, c_tgt: Any, fill: Any,
                      out: Any) -> None:
@@ -611,10 +622,7 @@ def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any,
             i = srcs[k]
             bw, bx, by, bz = (c_src[fs, i, 0], -c_src[fs, i, 1], -c_src[fs, i, 2],
                               -c_src[fs, i, 3])
-            d[k, 0] = aw * bw - ax * bx - ay * by - az * bz
-            d[k, 1] = aw * bx + ax * bw + ay * bz - az * by
-            d[k, 2] = aw * by - ax * bz + ay * bw + az * bx
-            d[k, 3] = aw * bz + ax * by - ay * bx + az * bw
+            d[k, 0], d[k, 1], d[k, 2], d[k, 3] = _qmul(aw, ax, ay, az, bw, bx, by, bz)
         for m in range(mapped.shape[0]):
             j = mapped[m]
             a, b = a_idx[m], b_idx[m]
@@ -637,10 +645,7 @@ def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any,
                 n = max(np.sqrt(rw * rw + rx * rx + ry * ry + rz * rz), 1e-12)
                 aw, ax, ay, az = rw / n, rx / n, ry / n, rz / n
             bw, bx, by, bz = c_tgt[ft, j, 0], c_tgt[ft, j, 1], c_tgt[ft, j, 2], c_tgt[ft, j, 3]
-            g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
-            g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
-            g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
-            g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+            g[j, 0], g[j, 1], g[j, 2], g[j, 3] = _qmul(aw, ax, ay, az, bw, bx, by, bz)
         for i in range(bridges.shape[0]):
             j = bridges[i]
             p = parents[j]
@@ -650,10 +655,7 @@ def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any,
             else:
                 aw, ax, ay, az = g[p, 0], g[p, 1], g[p, 2], g[p, 3]
                 bw, bx, by, bz = fill[ff, j, 0], fill[ff, j, 1], fill[ff, j, 2], fill[ff, j, 3]
-                g[j, 0] = aw * bw - ax * bx - ay * by - az * bz
-                g[j, 1] = aw * bx + ax * bw + ay * bz - az * by
-                g[j, 2] = aw * by - ax * bz + ay * bw + az * bx
-                g[j, 3] = aw * bz + ax * by - ay * bx + az * bw
+                g[j, 0], g[j, 1], g[j, 2], g[j, 3] = _qmul(aw, ax, ay, az, bw, bx, by, bz)
         for j in range(J):
             for c in range(4):
                 out[f, j, c] = fill[ff, j, c]
@@ -666,10 +668,8 @@ def _transfer_kernel(grot_s: Any, c_src: Any, srcs: Any, a_idx: Any, b_idx: Any,
             else:
                 aw, ax, ay, az = g[p, 0], -g[p, 1], -g[p, 2], -g[p, 3]
                 bw, bx, by, bz = g[j, 0], g[j, 1], g[j, 2], g[j, 3]
-                out[f, j, 0] = aw * bw - ax * bx - ay * by - az * bz
-                out[f, j, 1] = aw * bx + ax * bw + ay * bz - az * by
-                out[f, j, 2] = aw * by - ax * bz + ay * bw + az * bx
-                out[f, j, 3] = aw * bz + ax * by - ay * bx + az * bw
+                (out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3]) = _qmul(
+                    aw, ax, ay, az, bw, bx, by, bz)
         for j in range(J):
             q0, q1, q2, q3 = out[f, j, 0], out[f, j, 1], out[f, j, 2], out[f, j, 3]
             n = max(np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), 1e-12)
@@ -683,7 +683,7 @@ def _transfer_signature(t: Any) -> Any:
                   f3, f3, t.Array(t.float64, 3, "C"))
 
 
-_TRANSFER = Kernel(_transfer_kernel, _transfer_signature)
+_TRANSFER = Kernel(_transfer_kernel, _transfer_signature, helpers=(_qmul,))
 
 
 class Retargeter:
