@@ -18,7 +18,13 @@ from scipy import ndimage
 
 from dmg.index import Database, build, fileformat
 from dmg.index.build import fk_positions
-from dmg.index.fileformat import INDEX_VERSION, _shared_if_strings, read_index, write_index
+from dmg.index.fileformat import (
+    INDEX_VERSION,
+    _coalesced,
+    _shared_if_strings,
+    read_index,
+    write_index,
+)
 from dmg.index.store import STORE_ARRAYS
 from dmg.io import bvh, load_motion, numparse
 from dmg.motion import contacts
@@ -392,3 +398,20 @@ def test_euler_kernels_on_random_angles(order: str, tmp_path: Path,
     _numpy_euler(monkeypatch)
     slow = bvh.read_bvh(path)
     np.testing.assert_array_equal(fast.local_rotations, slow.local_rotations)
+
+
+def test_store_parts_written_as_runs_of_their_buffers(tmp_path: Path) -> None:
+    # A build hands the save one view per clip of each chunk's buffer: consecutive views of
+    # a buffer are written as one part; any other order, gap or buffer starts a new one. The
+    # file must hold the parts' concatenation either way.
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((40, 3)).astype(np.float32)
+    b = rng.standard_normal((25, 3)).astype(np.float32)
+    parts = [a[0:5], a[5:5], a[5:17], a[17:40], b[0:10], b[12:20], b[10:12], a[0:3], b[20:25]]
+    merged = _coalesced(parts)
+    assert [p.shape[0] for p in merged] == [40, 10, 8, 2, 3, 5]
+    assert all(np.shares_memory(p, a) or np.shares_memory(p, b) for p in merged)  # no copies
+    write_index(tmp_path / "r.dmgidx", {"x": parts}, {"version": INDEX_VERSION, "skeleton": {
+        "end_sites": np.zeros((1, 3)).tolist()}})
+    got, _ = read_index(tmp_path / "r.dmgidx", ["x"])
+    np.testing.assert_array_equal(got["x"], np.concatenate(parts))

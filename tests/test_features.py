@@ -213,6 +213,35 @@ def test_features_shape_and_meaning(bandai1):
         feat.features(np.zeros((22, 2)), roles, leg)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_features_of_clips_are_each_clips_own(bandai1, dtype):
+    # A build computes a chunk's features in one pass: every clip must get the bits that
+    # features() gives it alone, with its own leg length (here scaled skeletons of one rig,
+    # as a dataset's actors are), clips of 1 frame included.
+    clips = [read_bvh(bandai1 / f"{n}.bvh", dtype=dtype) for n in FEATURE_CLIPS]
+    roles = JointRoles.from_skeleton(clips[0].skeleton)
+    gs, legs = [], []
+    for k, m in enumerate(clips):
+        scale = (0.8, 1.0, 1.17, 0.93)[k]
+        g = m.global_positions()[: (1, None, 40, None)[k]] * scale
+        gs.append(g.astype(dtype))
+        legs.append(leg_length(m.skeleton.offsets * scale, roles))
+    got = feat.features_of_clips(np.concatenate(gs), roles, legs, [len(g) for g in gs])
+    assert got.dtype == np.float32 and got.shape == (sum(map(len, gs)), feat.FEATURE_DIM)
+    at = 0
+    for g, leg in zip(gs, legs, strict=True):
+        want = feat.features(g, roles, leg)
+        assert np.array_equal(got[at : at + len(g)].view(np.int32), want.view(np.int32))
+        at += len(g)
+    # And the leg lengths matter: one leg for all gives other features for the others.
+    same = feat.features_of_clips(np.concatenate(gs), roles, [legs[1]] * 4, [len(g) for g in gs])
+    assert not np.array_equal(same[:1], got[:1])
+    with pytest.raises(ValueError, match="4 clips of .* and 3 leg lengths"):
+        feat.features_of_clips(np.concatenate(gs), roles, legs[:3], [len(g) for g in gs])
+    with pytest.raises(ValueError, match=r"\(22, 2\)"):
+        feat.features_of_clips(np.zeros((22, 2)), roles, [1.0], [22])
+
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     clip=st.sampled_from(FEATURE_CLIPS),

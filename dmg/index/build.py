@@ -105,13 +105,15 @@ class Clip:
 
 
 def analyse(
-    c: Clip, role_overrides: dict[str, str] | None, roles: JointRoles | None = None
+    c: Clip, role_overrides: dict[str, str] | None, roles: JointRoles | None = None,
+    features: NDArray[np.float32] | None = None,
 ) -> Clip:
     """Features and contacts of one clip (in the worker, so the parent only concatenates).
-    ``roles``: the clip's joint roles if already found for its topology."""
+    ``roles``: the clip's joint roles if already found for its topology; ``features``: its
+    features if already computed with its neighbours' (:func:`read_clips`)."""
     roles = roles or joint_roles_of(c.skeleton, role_overrides)
     leg = leg_length(c.skeleton.offsets, roles)
-    c.features = feat.features(c.gpos, roles, leg)
+    c.features = feat.features(c.gpos, roles, leg) if features is None else features
     c.contacts = detect_contacts(c.gpos, c.fps, roles.contact_joints, leg_length_m=leg)
     return c
 
@@ -166,11 +168,18 @@ def read_clips(
         for i in idx:
             roles_of[i] = r
     gpos_of: dict[int, NDArray[np.float32]] = {}
+    features_of: dict[int, NDArray[np.float32]] = {}
     for idx in by_topo.values():
         g = fk_positions([motions[i] for i in idx])
-        cuts = np.cumsum([motions[i].num_frames for i in idx])[:-1]
-        for i, gi in zip(idx, np.split(g, cuts), strict=True):
+        lengths = [motions[i].num_frames for i in idx]
+        cuts = np.cumsum(lengths)[:-1]
+        # The chunk's features in one pass over its frames too (the same bits per clip).
+        f = feat.features_of_clips(
+            g, roles_of[idx[0]], [leg_length(motions[i].skeleton.offsets, roles_of[i])
+                                  for i in idx], lengths)
+        for i, gi, fi in zip(idx, np.split(g, cuts), np.split(f, cuts), strict=True):
             gpos_of[i] = gi
+            features_of[i] = fi
     cfg_cache: dict[str, BandaiCfg] = {}
     for i, (p, m) in enumerate(zip(paths, motions, strict=True)):
         if i not in roles_of:
@@ -190,6 +199,7 @@ def read_clips(
                 ),
                 role_overrides,
                 roles_of[i],
+                features_of[i],
             )
         except MemoryError:
             raise

@@ -82,23 +82,35 @@ def _coalesced(parts: list[NDArray[Any]]) -> list[NDArray[Any]]:
     """``parts`` with each run of consecutive slices of one buffer merged into one view of
     it (no copy), empty parts dropped: a build's clips are views of the chunk each worker
     sent, and writing and checksumming 40 views instead of 2,600 keeps the save's Python
-    loop from holding the GIL that the kd-tree's thread needs."""
+    loop from holding the GIL that the kd-tree's thread needs. A run's view is made once,
+    at its end (a view per merged clip cost 0.14 s of dataset 2's save)."""
     out: list[NDArray[Any]] = []
-    owners: list[object] = []
+    first: NDArray[Any] | None = None  # the current run's first part
+    owner: object = None
+    rows = end = 0  # the run's rows so far, and the address where it ends
+
+    def close() -> None:
+        if first is None:
+            return
+        if rows == first.shape[0]:
+            out.append(first)
+            return
+        shape = (rows, *first.shape[1:])
+        # C strides from the shape: a contiguous array's size-1 axes may have any stride.
+        strides = tuple(int(first.itemsize * math.prod(shape[k + 1 :])) for k in range(len(shape)))
+        out.append(np.lib.stride_tricks.as_strided(first, shape, strides, writeable=False))
+
     for a in parts:
         if a.shape[0] == 0:
             continue
-        owner = _owner(a)
-        prev = out[-1] if out else None
-        if (prev is not None and owners[-1] is owner and a.flags.c_contiguous
-                and prev.ctypes.data + prev.nbytes == a.ctypes.data):
-            shape = (prev.shape[0] + a.shape[0], *a.shape[1:])
-            # C strides from the shape: a contiguous array's size-1 axes may have any stride.
-            strides = tuple(int(a.itemsize * math.prod(shape[k + 1 :])) for k in range(len(shape)))
-            out[-1] = np.lib.stride_tricks.as_strided(prev, shape, strides, writeable=False)
-        else:
-            out.append(a)
-            owners.append(owner)
+        at = a.ctypes.data
+        if first is not None and at == end and a.flags.c_contiguous and _owner(a) is owner:
+            rows += a.shape[0]
+            end += a.nbytes
+            continue
+        close()
+        first, owner, rows, end = a, _owner(a), a.shape[0], at + a.nbytes
+    close()
     return out or parts[:1]
 
 

@@ -84,10 +84,14 @@ def tree_arrays(features: NDArray[np.floating]) -> dict[str, NDArray[Any]]:
     Peak memory about two float64 copies of the features (240 B a frame)."""
     mean, vecs = pca_basis(features)
     pts = np.empty((features.shape[0], vecs.shape[1]))
-    # In blocks of 8k frames, into pts: the temporaries (1 MB) are reused from the heap,
+    # In blocks of 1k frames, into pts: the temporaries (128 KB) are reused from the heap,
     # where whole-array ones (40 MB each for dataset 2) were fresh pages, each faulted in
-    # and zeroed (most of the projection's time in a build's new process). Same bits.
-    step = 1 << 13
+    # and zeroed (most of the projection's time in a build's new process). And a block's
+    # 1024 x 15 x 15 multiply-adds stay under OpenBLAS's threshold for threading a product
+    # (65536 x 4), so it runs on this thread alone: with blocks of 8k, OpenBLAS's second
+    # thread spun between blocks on the core that the store's writer needs (a build's save
+    # took 0.47 s against 0.37, the same run). The same bits.
+    step = 1 << 10
     for a in range(0, features.shape[0], step):
         np.matmul(np.asarray(features[a : a + step], np.float64) - mean, vecs,
                   out=pts[a : a + step])

@@ -8,15 +8,21 @@ chunk's 4 MB took a worker 15 ms, 64 KB at a time, each waiting for the parent t
 
 from __future__ import annotations
 
+import contextlib
 import math
 import mmap
 import os
+import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+# madvise(MADV_POPULATE_READ): 22 since Linux 5.14 (Python's mmap module may not name it).
+_POPULATE_READ: int | None = getattr(mmap, "MADV_POPULATE_READ", 22) if (
+    sys.platform.startswith("linux") and hasattr(mmap.mmap, "madvise")) else None
 
 # A spilled set of arrays: the file, and (name, dtype, shape, byte offset) of each.
 Spilled = tuple[str, list[tuple[str, str, tuple[int, ...], int]]]
@@ -54,4 +60,12 @@ def unspill(spilled: Spilled) -> dict[str, NDArray[Any]]:
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
     finally:
         os.unlink(path)
+    if _POPULATE_READ is not None:
+        # Map every page now, in one call, while the receiver waits for the next chunk:
+        # otherwise each 4 KiB page faults on first touch, when the save streams the
+        # arrays to the index file and the kd-tree is being built beside it (dataset 2's
+        # 290 MB: 71k faults, 0.07 s of the save). Read faults of a private mapping share
+        # the cached pages: nothing is copied. Kernels before 5.14 refuse it: skipped.
+        with contextlib.suppress(OSError):
+            mm.madvise(_POPULATE_READ)
     return {name: np.ndarray(shape, dt, buffer=mm, offset=off) for name, dt, shape, off in layout}

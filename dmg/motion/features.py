@@ -12,6 +12,7 @@ along +X, CMU's along their own axes) while "left is left" holds for all of them
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TypeVar
 
 import numpy as np
@@ -62,6 +63,35 @@ def features(
     pts = gpos[..., list(roles.feature_joints), :]
     local = to_root_frame(pts, origin, yaw) / leg_length_m
     return local.reshape((*gpos.shape[:-2], FEATURE_DIM)).astype(np.float32)
+
+
+def features_of_clips(
+    gpos: NDArray[np.floating], roles: JointRoles, leg_lengths_m: Sequence[float],
+    lengths: Sequence[int],
+) -> NDArray[np.float32]:
+    """:func:`features` of consecutive clips at once: ``gpos (F, J, 3)`` metres holds clips
+    of ``lengths`` frames (summing to F), each with its leg length in ``leg_lengths_m``;
+    returns ``(F, 15)`` float32, each clip's rows the bits :func:`features` gives for it
+    alone.
+
+    Only the division by the leg length is done clip by clip (with the same float operand);
+    the heading frames and rotations, elementwise over poses, run once over all of them: a
+    build's per-clip calls cost more than their arithmetic (dataset 2's clips average 130
+    frames, and the ten numpy calls per clip were 10 % of its read workers' time)."""
+    gpos = np.asarray(gpos)
+    if gpos.ndim != 3 or gpos.shape[-1] != 3:
+        raise ValueError(f"global positions must have shape (F, J, 3), got {gpos.shape}")
+    if len(leg_lengths_m) != len(lengths) or sum(lengths) != gpos.shape[0]:
+        raise ValueError(f"{len(lengths)} clips of {sum(lengths)} frames and "
+                         f"{len(leg_lengths_m)} leg lengths for {gpos.shape[0]} frames")
+    origin, yaw = root_frames(gpos, roles)
+    local = to_root_frame(gpos[:, list(roles.feature_joints), :], origin, yaw)
+    out = np.empty((gpos.shape[0], FEATURE_DIM), np.float32)
+    at = 0
+    for n, leg in zip(lengths, leg_lengths_m, strict=True):
+        out[at : at + n] = (local[at : at + n] / leg).reshape(n, FEATURE_DIM)
+        at += n
+    return out
 
 
 def world_feature_points(gpos: NDArray[_Float], roles: JointRoles) -> NDArray[_Float]:
