@@ -14,7 +14,9 @@ asked for (:func:`needs_rig`). Then, per request:
    residual at both keys (the rigs' round trip is not exact where chains differ) is spread
    over the pair so the keys are reproduced exactly, foot skate is cleaned with two-bone IK
    on the keys' own legs, and the pair is resampled to the output rate (slerp/lerp, keys
-   exact). Its diagnostics are recomputed on that rig and at that rate.
+   exact). The upper body's detail over the slerp of the pair's keys is kept as far as
+   the database knows the keys (:func:`detail_weight`). Its diagnostics are recomputed on
+   that rig and at that rate.
 
 Segments keep streaming pair by pair.
 """
@@ -25,7 +27,7 @@ import logging
 import time
 import weakref
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -109,6 +111,8 @@ class RigPair:
     floor_m: NDArray[np.float64]  # (4,) its contact joints above its lowest one at rest, m
     db_legs: Legs | None = None  # the database rig cut to its legs (:func:`legs_of`)
     legs: Legs | None = None  # the keys' rig cut to its legs
+    # (U,) the keys' rig's upper body: its first spine joint and every joint below it
+    upper: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def key_alignments(self, lrot: NDArray[np.floating]) -> NDArray[np.float64]:
         """``(K, J, 4)``: the keys' rig's alignment for each key pose of ``lrot (K, J, 4)``,
@@ -158,6 +162,7 @@ def rig_pair(
         floor_m=_rest_floor(skeleton, jm.joint_roles()),
         db_legs=legs_of(db.skeleton, db_map.joint_roles()),
         legs=legs_of(skeleton, jm.joint_roles()),
+        upper=upper_body(skeleton, jm),
     )
     if len(_CACHE) >= _CACHE_SIZE and key not in _CACHE:
         _CACHE.pop(next(iter(_CACHE)))
@@ -202,6 +207,17 @@ def database_floor(db: Database) -> tuple[NDArray[np.float64], tuple[float, floa
     return floor, (float(clear.min()), float(clear.max()))
 
 
+def _allowed(db: Database, options: SynthesisOptions) -> NDArray[np.bool_] | None:
+    """``(N,)``: the database frames the request may use (None: all), its exclusions out."""
+    if not options.exclude_clips:
+        return None
+    allowed = np.ones(db.num_frames, dtype=bool)
+    for name in options.exclude_clips:
+        ci = db.clip_index(name)
+        allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
+    return allowed
+
+
 GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing on the floor)
 
 
@@ -238,13 +254,7 @@ def ground_offsets(
     both = try_at[(c[try_at] >= clearance_m[0]) & (c[try_at] <= clearance_m[1])]
     leg = leg_length(db.skeleton.offsets, db.roles)
     fe = feat.features(np.concatenate([lifted, g[both]]), db.roles, leg)
-    allowed = None
-    if options.exclude_clips:
-        allowed = np.ones(db.num_frames, dtype=bool)
-        for name in options.exclude_clips:
-            ci = db.clip_index(name)
-            allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
-    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed)
+    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=_allowed(db, options))
     d = np.asarray(d32, np.float64).reshape(-1)
     f = np.asarray(nb).reshape(-1)[: try_at.size]
     d_as_is = np.full(try_at.size, np.inf)
@@ -258,6 +268,81 @@ def ground_offsets(
 
 
 # --------------------------------------------------------------------------------------------
+# How much of the database's detail a pair keeps
+
+# The upper body keeps all of the database path's detail over the slerp of its two keys while
+# both keys lie within DETAIL_FULL_BELOW of their nearest database frames, none once one lies
+# DETAIL_NONE_ABOVE away, and a share in between (feature distance in leg lengths, the keys
+# as the search sees them). Why: a database path is only as near the keys' motion as its
+# frames are to the keys. Far keys (CMU 03's slow walk on raised ground, 02's jumps, punches
+# and swordplay against a Bandai walk/run index) get a path whose arm swing and head turning
+# are the database's own, not the keys' (twice subject 03's): their spectrum is farther from
+# the truth than the slerp's. Calibrated on clips outside the cross-rig bench (CMU 02_04 to
+# 02_10 cross-rig and 35 Bandai dataset-1 locomotion clips, keys every 1 s against the
+# dataset-2 index; the ramp that minimised the mean of both sets' NPSS ratios). Legs and root
+# keep the path whole: the feet stand where the search and the foot clean-up put them.
+DETAIL_FULL_BELOW = 0.19
+DETAIL_NONE_ABOVE = 0.27
+
+
+def upper_body(skel: Skeleton, jm: JointMap) -> NDArray[np.int64]:
+    """``(U,)`` int64: the first spine joint of ``jm`` and every joint below it in ``skel``
+    (spine, neck, head, arms, hands and whatever hangs off them), in index order."""
+    top = jm.spine[0] if jm.spine else jm.head
+    parents = np.asarray(skel.parents)
+    inside = np.zeros(skel.num_joints, bool)
+    inside[top] = True
+    for j in range(skel.num_joints):  # parents may come after children: walk up each joint
+        k = j
+        while k >= 0 and not inside[k]:
+            k = int(parents[k])
+        inside[j] = k >= 0
+    return np.flatnonzero(inside).astype(np.int64)
+
+
+def nearest_frame_distance(
+    db: Database, options: SynthesisOptions, lrot: NDArray[np.float64],
+    root: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """``(K,)``: each pose ``lrot (K, J, 4)``, ``root (K, 3)`` m on the database rig against
+    its nearest database frame the request may use (labels, exclusions): feature distance
+    in leg lengths (:func:`dmg.motion.features.features`, :meth:`Database.knn`)."""
+    _, g = rot.fk_compiled(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
+    fe = feat.features(g, db.roles, leg_length(db.skeleton.offsets, db.roles))
+    nb, d = db.knn(fe, 1, labels=options.labels or None, allowed=_allowed(db, options))
+    # No frame allowed (a label nothing has): nothing to measure by, keep the detail.
+    return np.where(np.asarray(nb).reshape(-1) >= 0, np.asarray(d, np.float64).reshape(-1), 0.0)
+
+
+def detail_weight(nearest_a: float, nearest_b: float) -> float:
+    """The share in [0, 1] of the database path's upper-body detail a pair keeps, from its
+    keys' nearest database frames (feature distances in leg lengths): 1 up to
+    :data:`DETAIL_FULL_BELOW` for the farther key, 0 from :data:`DETAIL_NONE_ABOVE`, linear
+    in between."""
+    d = max(nearest_a, nearest_b)
+    return float(np.clip((DETAIL_NONE_ABOVE - d) / (DETAIL_NONE_ABOVE - DETAIL_FULL_BELOW),
+                         0.0, 1.0))
+
+
+def keep_detail(
+    lrot: NDArray[np.float64], joints: NDArray[np.int64], weight: float
+) -> NDArray[np.float64]:
+    """``lrot (n + 1, J, 4)`` of one pair (first and last frame its keys) with the detail of
+    ``joints`` over the slerp of the keys scaled by ``weight``: each of those local
+    rotations becomes ``slerp * (slerp^-1 * lrot)^weight``, so the keys stay exact (the
+    detail is the identity there), ``weight`` 1 leaves the pair as it is and 0 gives the
+    slerp."""
+    if weight >= 1.0 or joints.size == 0:
+        return lrot
+    n = lrot.shape[0] - 1
+    sub = lrot[:, joints]
+    lin = rot.slerp_track(sub[0], sub[-1], np.linspace(0.0, 1.0, n + 1))
+    out = lrot.copy()
+    out[:, joints] = rot.mul(lin, rot.exp(weight * rot.log(rot.inv_mul(lin, sub))))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # Keys on both rigs
 
 
@@ -268,6 +353,9 @@ class _RigKey:
     gpos: NDArray[np.float64]  # (Jt, 3) m
     align: NDArray[np.float64] | None = None  # (Jt, 4) the keys' rig's alignment at this key
     lift_m: float = 0.0  # the ground's height under the key on its rig, if it was lowered
+    # Its nearest database frame, as the search sees the key (on the database rig, lowered):
+    # feature distance in leg lengths; 0 for a database frame (:func:`detail_weight`).
+    nearest: float = 0.0
 
 
 def _placed(
@@ -359,11 +447,14 @@ def _keys_on_both(
         # Within a foot's contact height of the floor is the floor (a heel lifted, a run's
         # flight: not ground to follow).
         lift[np.abs(lift) < HEIGHT_OFF * leg_length(skeleton.offsets, rig.roles)] = 0.0
+    nearest = np.zeros(K)
+    if rig is not None and work:
+        nearest[work] = nearest_frame_distance(db, options, db_lrot[work], db_root[work])
     db_keys = [replace(k, clip=None, frame=None, placement=None,
                        pose=ExplicitPose(root_position=db_root[i], local_rotations=db_lrot[i]))
                for i, k in enumerate(keyframes)]
     rig_keys = [_RigKey(t_lrot[i], t_root[i], g[i], None if rig is None else align[i],
-                        float(lift[i])) for i in range(K)]
+                        float(lift[i]), float(nearest[i])) for i in range(K)]
     return db_keys, rig_keys
 
 
@@ -619,6 +710,8 @@ def pair_on_rig(
     lrot = rot.normalize_compiled(lrot)
     lrot[0], root[0] = ka.lrot, ka.root
     lrot[-1], root[-1] = kb.lrot, kb.root
+    if rig is not None:
+        lrot = keep_detail(lrot, rig.upper, detail_weight(ka.nearest, kb.nearest))
     return lrot, root
 
 
@@ -803,6 +896,8 @@ def warm() -> None:
 __all__ = [
     "RigPair",
     "RigRequest",
+    "detail_weight",
+    "keep_detail",
     "pair_on_rig",
     "prepare",
     "foreign",
