@@ -578,3 +578,80 @@ def test_compiled_unroll_and_normalize_are_numpys() -> None:
         assert np.array_equal(rot.normalize_compiled(n), rot.normalize(n))
     with pytest.raises(ValueError):
         rot.unroll_track(np.zeros((3, 4)))
+
+
+def test_keep_detail_scales_the_detail_over_the_keys_slerp() -> None:
+    """:func:`rig.keep_detail`: weight 1 leaves the pair, 0 gives the slerp of its keys on
+    those joints, 0.5 half the angle from the slerp; the keys and the other joints exact."""
+    rng = np.random.default_rng(3)
+    n, J = 40, 5
+    lrot = rot.normalize(rng.normal(size=(n + 1, J, 4)))
+    joints = np.array([1, 3], np.int64)
+    lin = rot.slerp_track(lrot[0, joints], lrot[-1, joints], np.linspace(0.0, 1.0, n + 1))
+
+    def angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return 2.0 * np.arccos(np.clip(np.abs(np.sum(a * b, axis=-1)), 0.0, 1.0))
+
+    assert rigmod.keep_detail(lrot, joints, 1.0) is lrot
+    zero = rigmod.keep_detail(lrot, joints, 0.0)
+    assert angle(zero[:, joints], lin).max() < 1e-6
+    half = rigmod.keep_detail(lrot, joints, 0.5)
+    full_off = angle(lrot[:, joints], lin)
+    np.testing.assert_allclose(angle(half[:, joints], lin), 0.5 * full_off, atol=1e-6)
+    for out in (zero, half):
+        assert angle(out[[0, -1]], lrot[[0, -1]]).max() < 1e-6  # the keys
+        np.testing.assert_array_equal(out[:, [0, 2, 4]], lrot[:, [0, 2, 4]])
+
+
+def test_far_keys_keep_less_of_the_databases_detail(db: Database, shared_data: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Keys far from every database frame (CMU 03's slow walk on raised ground against a
+    Bandai walk/run index) get less of the database path's upper-body detail over the slerp
+    of the pair's keys: each pair's detail from the first spine joint up is the path's
+    scaled by :func:`rig.detail_weight` of its keys' nearest-frame distances (as the search
+    sees the keys); legs and root are the path's either way, and the keys exact."""
+    m = load_motion(shared_data / "cmu-asfamc" / "03" / "03_03.amc").slice(0, 1201)
+    keys, frames = _keys_every(m, 1.0)
+    opts = SynthesisOptions(fps=m.fps)
+    req, db_keys = rigmod.prepare(db, keys, opts, m.skeleton)
+    assert req.rig is not None
+    leg = leg_length(db.skeleton.offsets, db.roles)
+    for k, dk in zip(req.keys, db_keys, strict=True):  # the key as the search sees it
+        assert dk.pose is not None
+        lp = db.skeleton.local_positions(np.asarray(dk.pose.root_position))
+        _, g = rot.fk(np.asarray(dk.pose.local_rotations), lp, db.skeleton.parents)
+        _, d = db.knn(feat.features(g, db.roles, leg), 1)
+        assert abs(k.nearest - float(np.ravel(d)[0])) < 1e-5
+    w = np.array([rigmod.detail_weight(a.nearest, b.nearest)
+                  for a, b in zip(req.keys[:-1], req.keys[1:], strict=True)])
+    assert w.min() == 0.0 and w.max() > 0.5  # both kinds of pair against this index
+    upper = req.rig.upper
+    jm = find_joint_map(m.skeleton)
+    assert jm.spine[0] in upper and jm.hand_l in upper and jm.head in upper
+    assert not {jm.pelvis, jm.thigh_l, jm.foot_r} & set(upper.tolist())
+    lower = [j for j in range(m.skeleton.num_joints) if j not in set(upper.tolist())]
+    # The path's detail kept whole (every pair at weight 1), then the rule.
+    monkeypatch.setattr(rigmod, "DETAIL_FULL_BELOW", 1e9)
+    monkeypatch.setattr(rigmod, "DETAIL_NONE_ABOVE", 2e9)
+    whole = concatenate(list(synthesize(db, keys, opts, skeleton=m.skeleton)))
+    monkeypatch.undo()
+    out = _check_result(m, list(synthesize(db, keys, opts, skeleton=m.skeleton)), frames,
+                        m.fps)
+
+    def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        c = np.abs(np.sum(np.asarray(a, np.float64) * np.asarray(b, np.float64), axis=-1))
+        return np.degrees(2.0 * np.arccos(np.clip(c, 0.0, 1.0)))
+
+    lr, lw = np.asarray(out.local_rotations), np.asarray(whole.local_rotations)
+    np.testing.assert_allclose(out.root_positions, whole.root_positions, atol=1e-6)
+    assert angle_deg(lr[:, lower], lw[:, lower]).max() < 0.1
+    for i, (a, b) in enumerate(zip(frames[:-1], frames[1:], strict=True)):
+        lin = rot.slerp_track(lr[a, upper], lr[b, upper], np.linspace(0.0, 1.0, b - a + 1))
+        kept = angle_deg(lr[a : b + 1, upper], lin)
+        path = angle_deg(lw[a : b + 1, upper], lin)
+        # The path's detail is 15-60 degrees here; the de-spiking pass runs after the rule
+        # (and float32 frames): within a degree but for a few frames near a spike.
+        err = np.abs(kept - w[i] * path)
+        assert np.percentile(err, 99) < 1.5 and err.max() < 5.0, (i, w[i], err.max())
+        if w[i] == 0.0:
+            assert path.max() > 5.0  # there was detail to take away
