@@ -21,6 +21,17 @@ protocol of ``dmg eval``):
    the floor), against the index's own held-out keys (``--holdout``, Bandai clips keyed the
    same way).
 
+4. ``--sweep``: how far damping the database path's detail could take NPSS. The output is
+   the slerp/lerp of each pair's two keys (interpolation) plus the detail ``D`` the path
+   adds over it (per joint, local rotations; the identity at the keys); each pair becomes
+   ``slerp * D^alpha`` (:func:`dmg.synthesis.rig.keep_detail`) for alpha in 0, 0.25, ...,
+   1, on all joints (the root's translation lerped alike) or on the upper body only (the
+   rig's first spine joint and below: legs and root as they are, the feet planted), and is
+   scored as the protocol does. Prints the NPSS ratio per clip group (flat, terrain, all)
+   and the oracle: each pair's best alpha chosen with the ground truth (no rule can do
+   better with this ``D``). ``D`` is the output's own, after the rig's
+   :func:`dmg.synthesis.rig.detail_weight`; alpha 0 does not depend on it.
+
 ``--png``: the group split as bars and the keys' nearest-frame distances per clip.
 """
 
@@ -57,6 +68,7 @@ DATA = Path("/work/shared/data")
 CLIPS = ("02/02_01", "02/02_02", "02/02_03", "03/03_01", "03/03_02", "03/03_03", "03/03_04")
 GROUPS = ("legs", "arms", "torso", "unmapped")
 PATH_S = 10.0  # section 2 compares the first this many seconds of each clip
+ALPHAS = (0.0, 0.25, 0.5, 0.75, 1.0)  # section 4's shares of the database path's detail
 
 
 def channel_npss(gt_q: NDArray[np.float64], pred_q: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -126,6 +138,54 @@ def key_distances(db: Database, m: Motion, frames: list[int]) -> NDArray[np.floa
     return np.asarray(d, np.float64).reshape(-1)
 
 
+def detail_sweep(
+    m: Motion, dmg: Motion, keys: NDArray[np.int64], gt_rot: NDArray[np.float64],
+    interp_npss: float,
+) -> dict[tuple[str, float | str], float]:
+    """Section 4 on one clip: ``{(mode, alpha): NPSS}`` for ``mode`` "all" or "upper" and
+    alpha in :data:`ALPHAS` or "oracle" (each pair's best alpha), and ``("interp", 0.0)``;
+    ``gt_rot (B, n, J, 4)``: the ground truth's global rotations in the protocol's
+    windows."""
+    jm = find_joint_map(m.skeleton)
+    lrot = np.asarray(dmg.local_rotations, np.float64)
+    root = np.asarray(dmg.root_positions, np.float64)
+    n = gt_rot.shape[1]
+    out: dict[tuple[str, float | str], float] = {("interp", 0.0): interp_npss}
+    for mode, joints in (("all", np.arange(m.skeleton.num_joints)),
+                         ("upper", rigmod.upper_body(m.skeleton, jm))):
+        per_pair = []  # (alphas, B): each window's share of the clip's NPSS
+        for alpha in ALPHAS:
+            lr, rr = lrot.copy(), root.copy()
+            for a, b in zip(keys[:-1], keys[1:], strict=True):
+                lr[a : b + 1] = rigmod.keep_detail(lrot[a : b + 1], joints, alpha)
+                if mode == "all":
+                    s = np.linspace(0.0, 1.0, b - a + 1)[:, None]
+                    lin = (1.0 - s) * root[a] + s * root[b]
+                    rr[a : b + 1] = lin + alpha * (root[a : b + 1] - lin)
+            win = np.stack([np.arange(k + 1, k + 1 + n) for k in keys[:-1]])
+            g = rot.fk(lr, m.skeleton.local_positions(rr), m.skeleton.parents)[0][win]
+            per_pair.append(channel_npss(gt_rot, g).sum(axis=1))
+            out[(mode, alpha)] = float(per_pair[-1].sum())
+        out[(mode, "oracle")] = float(np.min(per_pair, axis=0).sum())
+    return out
+
+
+def print_sweep(sweeps: dict[str, dict[tuple[str, float | str], float]]) -> None:
+    """Section 4's table: the ratio of the group's mean NPSS to interpolation's."""
+    groups = (("flat", [c for c in sweeps if c.startswith("02/")]),
+              ("terrain", [c for c in sweeps if c.startswith("03/")]), ("all", list(sweeps)))
+    print("\n4. slerp * D^alpha, D the output's detail over each pair's slerp: NPSS ratio "
+          "(group mean / interpolation's); 'oracle' = each pair's best alpha, chosen with "
+          "the ground truth")
+    print(f"{'mode':6s} {'alpha':>6s} " + " ".join(f"{g:>8s}" for g, _ in groups))
+    for mode in ("all", "upper"):
+        for alpha in (*ALPHAS, "oracle"):
+            row = [np.mean([sweeps[c][(mode, alpha)] for c in cs])
+                   / np.mean([sweeps[c][("interp", 0.0)] for c in cs]) for _, cs in groups]
+            label = alpha if isinstance(alpha, str) else f"{alpha:.2f}"
+            print(f"{mode:6s} {label:>6s} " + " ".join(f"{v:8.3f}" for v in row))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--index", default="/tmp/split3/d2_train.dmgidx")
@@ -134,6 +194,8 @@ def main() -> None:
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--gap", type=float, default=1.0)
     ap.add_argument("--png", default=None)
+    ap.add_argument("--sweep", action="store_true",
+                    help="section 4: the detail sweep (alpha 0..1, all joints / upper body)")
     args = ap.parse_args()
     print_machine()
     db = Database.load(args.index)
@@ -141,6 +203,7 @@ def main() -> None:
     dbm = find_joint_map(db.skeleton)
     rows = []
     dists: dict[str, NDArray[np.float64]] = {}
+    sweeps: dict[str, dict[tuple[str, float | str], float]] = {}
     print(f"\n1. NPSS by joint group, dmg / interpolation (keys every {args.gap:g} s)")
     print(f"{'clip':9s} " + " ".join(f"{g:>13s}" for g in (*GROUPS, "total")))
     for c in CLIPS:
@@ -167,6 +230,9 @@ def main() -> None:
         print(f"{c:9s} " + " ".join(f"{d[g]:6.3f}/{i[g]:6.3f}" for g in (*GROUPS, "total"))
               + f"   ({time.perf_counter() - t0:.1f} s)")
         dists[c] = key_distances(db, m, [int(k) for k in keys])
+        if args.sweep:
+            sweeps[c] = detail_sweep(m, ms["dmg"], keys, gt,
+                                     r.metrics["interpolation"]["npss"])
     print(f"\n2. the transfer or the database path (first {PATH_S:g} s of each clip): "
           "ground truth / dmg on the CMU rig / database-rig path")
     for c in CLIPS:
@@ -217,6 +283,8 @@ def main() -> None:
         dists["held-out"] = np.concatenate(own)
         print(f"{'held-out':9s} the index's own held-out keys ({len(own)} clips, "
               f"{dists['held-out'].size} keys): median {np.median(dists['held-out']):.3f}")
+    if args.sweep:
+        print_sweep(sweeps)
     if args.png:
         draw(rows, dists, Path(args.png))
 
