@@ -329,16 +329,16 @@ def keep_detail(
 ) -> NDArray[np.float64]:
     """``lrot (n + 1, J, 4)`` of one pair (first and last frame its keys) with the detail of
     ``joints`` over the slerp of the keys scaled by ``weight``: each of those local
-    rotations becomes ``slerp * (slerp^-1 * lrot)^weight``, so the keys stay exact (the
-    detail is the identity there), ``weight`` 1 leaves the pair as it is and 0 gives the
-    slerp."""
+    rotations becomes ``slerp * (slerp^-1 * lrot)^weight`` (a slerp from the keys' slerp
+    towards the frame), so the keys stay exact (the detail is the identity there),
+    ``weight`` 1 leaves the pair as it is and 0 gives the slerp."""
     if weight >= 1.0 or joints.size == 0:
         return lrot
     n = lrot.shape[0] - 1
     sub = lrot[:, joints]
     lin = rot.slerp_track(sub[0], sub[-1], np.linspace(0.0, 1.0, n + 1))
     out = lrot.copy()
-    out[:, joints] = rot.mul(lin, rot.exp(weight * rot.log(rot.inv_mul(lin, sub))))
+    out[:, joints] = rot.slerp(lin, sub, np.asarray(weight))
     return out
 
 
