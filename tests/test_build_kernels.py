@@ -25,6 +25,7 @@ from dmg.index.fileformat import (
     read_index,
     write_index,
 )
+from dmg.index.spill import spill, unspill
 from dmg.index.store import STORE_ARRAYS
 from dmg.io import bvh, load_motion, numparse
 from dmg.motion import contacts
@@ -415,3 +416,21 @@ def test_store_parts_written_as_runs_of_their_buffers(tmp_path: Path) -> None:
         "end_sites": np.zeros((1, 3)).tolist()}})
     got, _ = read_index(tmp_path / "r.dmgidx", ["x"])
     np.testing.assert_array_equal(got["x"], np.concatenate(parts))
+
+
+def test_spilled_arrays_read_back_whole(tmp_path: Path) -> None:
+    # Entries of odd byte sizes (bools, float32 rows of 3), from several parts, some empty:
+    # each reads back as the parts' concatenation at its aligned offset, and the file is gone.
+    rng = np.random.default_rng(5)
+    arrays = {
+        "a": [rng.standard_normal((n, 3)).astype(np.float32) for n in (7, 0, 5)],
+        "b": [rng.random((n, 4)) < 0.5 for n in (3, 9)],
+        "c": [rng.standard_normal((11,))[::2]],  # not contiguous
+    }
+    spilled = spill(arrays, str(tmp_path))
+    assert all(off % 64 == 0 for _, _, _, off in spilled[1])
+    got = unspill(spilled)
+    for k, parts in arrays.items():
+        np.testing.assert_array_equal(got[k], np.concatenate(parts))
+        assert got[k].dtype == parts[0].dtype
+    assert list(tmp_path.iterdir()) == []

@@ -29,9 +29,12 @@ Spilled = tuple[str, list[tuple[str, str, tuple[int, ...], int]]]
 
 
 def spill(arrays: Mapping[str, Sequence[NDArray[Any]]], folder: str) -> Spilled:
-    """Each entry's parts (arrays alike but for their first axis) concatenated straight into
-    one new file in ``folder``, at 64-byte aligned offsets. Raises OSError when the file
-    cannot be written (the folder gone, read-only or full), leaving no file."""
+    """Each entry's parts (arrays alike but for their first axis) written one after another
+    into one new file in ``folder``, each entry at a 64-byte aligned offset. Raises OSError
+    when the file cannot be written (the folder gone, read-only or full), leaving no file.
+
+    Written with ``write``, not through a shared mapping: the kernel copies each part into
+    the page cache, where a mapping took a fault and a zeroed page for every 4 KiB."""
     layout: list[tuple[str, str, tuple[int, ...], int]] = []
     at = 0
     for name, parts in arrays.items():
@@ -40,16 +43,24 @@ def spill(arrays: Mapping[str, Sequence[NDArray[Any]]], folder: str) -> Spilled:
         at += (math.prod(shape) * parts[0].dtype.itemsize + 63) // 64 * 64
     fd, path = tempfile.mkstemp(dir=folder, suffix=".spill")
     try:
+        for (_, dt, _, off), parts in zip(layout, arrays.values(), strict=True):
+            os.lseek(fd, off, os.SEEK_SET)  # the gap before an entry reads back as zeros
+            for p in parts:
+                if p.size:
+                    _write_all(fd, np.ascontiguousarray(p, dt).data.cast("B"))
         os.ftruncate(fd, max(at, 1))
-        with mmap.mmap(fd, max(at, 1)) as mm:
-            for (_, dt, shape, off), parts in zip(layout, arrays.values(), strict=True):
-                np.concatenate(parts, out=np.ndarray(shape, dt, buffer=mm, offset=off))
     except BaseException:
         os.unlink(path)
         raise
     finally:
         os.close(fd)
     return path, layout
+
+
+def _write_all(fd: int, data: memoryview) -> None:
+    """All of ``data`` to ``fd`` (``os.write`` may write less than it is given)."""
+    while len(data):
+        data = data[os.write(fd, data) :]
 
 
 def unspill(spilled: Spilled) -> dict[str, NDArray[Any]]:
