@@ -8,10 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation as R
 
 from dmg.io import load_motion
-from dmg.io.bvh import read_bvh, write_bvh
+from dmg.io.bvh import _motion_line, read_bvh, write_bvh
 from dmg.io.errors import MotionFormatError
 
 BANDAI1_CLIPS = 174  # shared/data/README.md: dataset 1 without its dance-long clip
@@ -514,3 +516,18 @@ def test_round_trip_every_bandai2_file(bandai2_data, tmp_path):
 def test_round_trip_every_bandai2_file_float32(bandai2_data, tmp_path):
     files = sorted(bandai2_data.glob("*.bvh"))
     _round_trip_all(files, tmp_path, np.float32, BANDAI2_CLIPS)
+
+
+_MOTION_RE = re.compile(rb"^[ \t]*MOTION[ \t]*\r?$", re.MULTILINE)
+_PIECES = [b"MOTION", b" ", b"\t", b"\r", b"\n", b"\r\n", b"x", b"MOTIO", b"N", b"MOTIONS",
+           b"HIERARCHY\nROOT Hips\n"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.sampled_from(_PIECES), max_size=10))
+def test_motion_line_found_as_the_regex_finds_it(pieces: list[bytes]) -> None:
+    # The reader finds the MOTION line with bytes.find: the same line, start and end as
+    # the regex that defines it, wherever "MOTION" also appears in other words or lines.
+    raw = b"".join(pieces)
+    m = _MOTION_RE.search(raw)
+    assert _motion_line(raw) == (None if m is None else (m.start(), m.end()))

@@ -241,6 +241,28 @@ def _plan_of(channels: list[list[str]]) -> _Plan:
     return plan
 
 
+def _motion_line(raw: bytes) -> tuple[int, int] | None:
+    """``(start, end)`` of the first line that reads ``MOTION`` (spaces or tabs around it,
+    a CR before its newline), as ``re.search(rb"^[ \\t]*MOTION[ \\t]*\\r?$", raw,
+    re.MULTILINE)`` spans it, or ``None``: found with ``bytes.find`` (the regex tried every
+    line start of the header, 30 us a file)."""
+    at = raw.find(b"MOTION")
+    while at >= 0:
+        start = at
+        while start > 0 and raw[start - 1] in b" \t":
+            start -= 1
+        if start == 0 or raw[start - 1] == 10:
+            end = at + 6
+            while end < len(raw) and raw[end] in b" \t":
+                end += 1
+            if end < len(raw) and raw[end] == 13:
+                end += 1
+            if end == len(raw) or raw[end] == 10:
+                return start, end
+        at = raw.find(b"MOTION", at + 1)
+    return None
+
+
 def read_bvh(
     path: str | os.PathLike[str],
     *,
@@ -260,13 +282,13 @@ def read_bvh(
             raw = f.read()
     except OSError as e:
         raise MotionFormatError(path, 0, f"cannot read: {e.strerror}") from None
-    m = re.search(rb"^[ \t]*MOTION[ \t]*\r?$", raw, flags=re.MULTILINE)
+    m = _motion_line(raw)
     if m is None:
         raise MotionFormatError(path, 0, "no MOTION section")
     try:
-        header = raw[: m.start()].decode("utf-8")
+        header = raw[: m[0]].decode("utf-8")
     except UnicodeDecodeError:
-        header = raw[: m.start()].decode("latin-1")
+        header = raw[: m[0]].decode("latin-1")
     header_lines = header.count("\n")
 
     # ---- hierarchy -------------------------------------------------------------------------
@@ -283,7 +305,7 @@ def read_bvh(
 
     # ---- motion header ---------------------------------------------------------------------
     # The two lines after MOTION, then the body: a view of it (split() made two copies).
-    eol = [m.end()]
+    eol = [m[1]]
     for _ in range(3):
         nl = raw.find(b"\n", eol[-1] + (len(eol) > 1))
         eol.append(len(raw) if nl < 0 else nl)
@@ -388,7 +410,8 @@ def read_bvh(
     col_spread = np.zeros((J, 3))
     col_spread[plan.pos_joints, plan.pos_axes] = hi - lo
     static_offsets = off.copy()
-    static_offsets[plan.pos_joints, plan.pos_axes] = pos.mean(axis=0)
+    # np.mean's own two steps (its wrapper cost more than the sum of a clip's columns).
+    static_offsets[plan.pos_joints, plan.pos_axes] = np.add.reduce(pos, axis=0) / n_frames
     has_pos = plan.has_pos
     orders = plan.orders
     # One Euler conversion per rotation order, over all joints that use it at once.
@@ -468,8 +491,8 @@ def read_bvh(
     )
     return Motion(
         skeleton=skel,
-        local_rotations=_normalized(lrot).astype(dtype),
-        root_positions=root_pos.astype(dtype),
+        local_rotations=_normalized(lrot).astype(dtype, copy=False),
+        root_positions=root_pos.astype(dtype, copy=False),
         fps=_nice_rate(fps),
         name=os.path.splitext(os.path.basename(path))[0],
         source=path,

@@ -67,7 +67,8 @@ def check_size(path: str, frames: int, joints: int, input_bytes: int, line: int)
 def check_metres(path: str, values: object, line: int, what: str) -> None:
     """Refuse lengths/positions (metres) that are not finite or beyond ``MAX_POSITION_M``."""
     a = np.asarray(values, dtype=np.float64)
-    if a.size and not (np.all(np.isfinite(a)) and float(np.abs(a).max()) <= MAX_POSITION_M):
+    # One pass: the max of |a| is NaN if any value is, and NaN or inf fails the comparison.
+    if a.size and not float(np.abs(a).max()) <= MAX_POSITION_M:
         worst = float(np.nanmax(np.abs(np.where(np.isfinite(a), a, np.inf))))
         raise MotionFormatError(
             path, line, f"{what}: {worst:.6g} m is beyond {MAX_POSITION_M:g} m (10 km)"
