@@ -77,7 +77,7 @@ def features_of_clips(
     Only the division by the leg length is done clip by clip (with the same float operand);
     the heading frames and rotations, elementwise over poses, run once over all of them: a
     build's per-clip calls cost more than their arithmetic (dataset 2's clips average 130
-    frames, and the ten numpy calls per clip were 10 % of its read workers' time)."""
+    frames; one pass per chunk took 6-9 % off its read workers' CPU time)."""
     gpos = np.asarray(gpos)
     if gpos.ndim != 3 or gpos.shape[-1] != 3:
         raise ValueError(f"global positions must have shape (F, J, 3), got {gpos.shape}")
