@@ -138,6 +138,27 @@ def test_one_info_line_per_call_with_its_fields(server, db: Database, caplog) ->
         assert field in line
 
 
+def test_export_usd_logs_and_counts_its_pairs(server, db: Database, caplog) -> None:
+    """ExportUsd streams progress, not pairs, but its pairs are pairs: the call line counts
+    the connected ones and the per-pair latency histogram sees each."""
+    caplog.set_level(logging.INFO, logger="dmg.calls")
+    before = _scrape(server.metrics_port)
+    progress: list = []
+    with DmgClient(f"127.0.0.1:{server.port}") as client:
+        usd = client.export_usd(_keys(db, 4, shift=7), SynthesisOptions(seed=2),
+                                on_progress=progress.append)
+    after = _scrape(server.metrics_port)
+    assert usd and len(progress) == 3
+    (rec,) = [r.call for r in _calls(caplog)]  # type: ignore[attr-defined]
+    assert (rec["method"], rec["status"], rec["keys"], rec["pairs"]) == ("ExportUsd", "OK", 4, 3)
+    assert rec["connected"] == sum(p.connected for p in progress) >= 1
+    assert rec["first_pair_ms"] == -1.0  # time to first pair is a Synthesize figure
+    assert (_value(after, "dmg_pair_seconds_count") - _value(before, "dmg_pair_seconds_count")
+            == 3)
+    assert _value(after, "dmg_first_pair_seconds_count") == _value(
+        before, "dmg_first_pair_seconds_count")
+
+
 def test_json_log_format() -> None:
     rec = CallRecord(method="Synthesize", peer="ipv4:127.0.0.1:1", status="OK", keys=3,
                      pairs=2, connected=2)

@@ -9,6 +9,7 @@ own code (:func:`dmg_server.main.server_security`, and the process for the bind 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import re
@@ -181,6 +182,29 @@ def test_a_token_added_to_the_file_works_without_a_restart(tls_server, pki, toke
         assert _code(lambda: c.describe()) == grpc.StatusCode.PERMISSION_DENIED
 
 
+def test_the_call_log_names_each_callers_token(tls_server, pki, tokens, db, caplog,
+                                              monkeypatch) -> None:
+    """The INFO line per call says whose token made it (README "Tokens"), each call its own
+    caller even when one server thread serves both in turn."""
+    monkeypatch.setattr(auth, "RELOAD_CHECK_S", 0.0)
+    bob = auth.add_token(tokens[0], "bob")
+    caplog.set_level(logging.INFO, logger="dmg.calls")
+    try:
+        target = f"localhost:{tls_server.port}"
+        with DmgClient(target, tls_ca=pki.ca, token=tokens[1], timeout=30) as alice_c, \
+                DmgClient(target, tls_ca=pki.ca, token=bob, timeout=30) as bob_c:
+            for c in (alice_c, bob_c, alice_c, bob_c):
+                c.describe(omit_clips=True)
+            list(bob_c.synthesize(_keys(db), synthesis.SynthesisOptions(max_iterations=2)))
+    finally:
+        auth.revoke_token(tokens[0], "bob")
+    calls = [r.call for r in caplog.records if r.name == "dmg.calls"]  # type: ignore[attr-defined]
+    assert [(c["method"], c["caller"]) for c in calls] == [
+        ("DescribeDatabase", "alice"), ("DescribeDatabase", "bob"),
+        ("DescribeDatabase", "alice"), ("DescribeDatabase", "bob"), ("Synthesize", "bob")]
+    assert "caller=bob" in [r for r in caplog.records if r.name == "dmg.calls"][-1].getMessage()
+
+
 def test_the_handler_sees_the_callers_token_name(tokens) -> None:
     """``auth.caller()`` inside a handler names the token's holder (for per-call logs)."""
     seen: list[str] = []
@@ -234,9 +258,15 @@ def test_cli_status_and_clips_over_tls_with_a_token(tls_server, pki, tokens, tmp
     server = ["--server", f"localhost:{tls_server.port}", "--tls-ca", str(pki.ca)]
     assert dmg_main(["status", *server, "--token-file", str(f)]) == 0
     assert "health:   SERVING" in capsys.readouterr().out
-    # Health is open, but describing the database needs the token: status says so.
+    # Health is open, but describing the database needs the token: status says which.
     assert dmg_main(["status", *server]) == 1
-    assert "UNAUTHENTICATED" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert "health:   SERVING" in out.out and "database: UNAUTHENTICATED" in out.out
+    assert "needs a token" in out.err
+    assert dmg_main(["status", *server, "--json"]) == 1
+    got = json.loads(capsys.readouterr().out)
+    assert (got["health"], got["database_error"]) == ("SERVING", "UNAUTHENTICATED")
+    assert "database" not in got
     monkeypatch.setenv("DMG_TOKEN", tokens[1])
     assert dmg_main(["index", "clips", *server, "--json"]) == 0
     assert '"name"' in capsys.readouterr().out

@@ -147,14 +147,16 @@ def _cmd_status(args: argparse.Namespace) -> int:
             try:
                 info = client.describe(omit_clips=True, timeout=args.timeout)
             except DmgRpcError as e:
-                out["health"], out["message"] = e.code.name, e.details
+                # Health is open to everyone (probes carry no token); the database is not, so
+                # a missing or unknown token shows here, not as the server's health.
+                out["database_error"], out["message"] = e.code.name, e.details
             else:
                 out["database"] = {
                     "clips": info.clip_count, "frames": info.frame_count, "fps": info.fps,
                     "duration_s": round(info.frame_count / info.fps, 1) if info.fps else 0.0,
                     "joints": info.skeleton.num_joints, "labels": info.label_values,
                 }
-    serving = out["health"] == "SERVING"
+    serving = out["health"] == "SERVING" and "database_error" not in out
     if args.json:
         print(json.dumps(out))
         return 0 if serving else 1
@@ -167,6 +169,9 @@ def _cmd_status(args: argparse.Namespace) -> int:
         contents = d["labels"].get("content")
         if contents:
             print(f"content:  {', '.join(contents)}")
+    elif "database_error" in out:
+        print(f"database: {out['database_error']}")
+        print(f"{args.server}: {out['message']}", file=sys.stderr)
     elif out["health"] == "NOT_SERVING":
         print(f"{args.server} is up but not serving yet (loading the database, or shutting "
               f"down); try again when its log says 'ready'", file=sys.stderr)

@@ -15,9 +15,8 @@ optional OpenTelemetry tracing hook.
 
   With ``--log-format json`` (:class:`JsonFormatter`) every log line is one JSON object and a
   call line carries these fields as keys.
-- The caller's name: :attr:`ServerMetrics.identify` maps a call's ``ServicerContext`` to the
-  name of its credential (default: none, logged as ``-``); token authentication sets it to
-  the token's name.
+- The caller's name: the token's name (:func:`dmg_server.auth.caller`, set by the token
+  interceptor for the call), ``-`` without ``--tokens``.
 - :func:`enable_otel` instruments the gRPC server with OpenTelemetry (``--otel``). The
   packages are imported only then, so tracing costs nothing when off.
 
@@ -41,6 +40,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metri
 from prometheus_client.registry import Collector
 
 from dmg.index.fileformat import INDEX_VERSION
+from dmg_server import auth
 
 if TYPE_CHECKING:
     from dmg_server.service import DmgServicer
@@ -122,20 +122,13 @@ class ServerMetrics:
             "dmg_call_seconds", "Duration of a call, by method, s", ["method"],
             buckets=LATENCY_BUCKETS_S, registry=r)
         r.register(_LiveCollector(servicer))
-        # The caller's credential name (token authentication sets this); "" = anonymous.
-        self.identify: Callable[[grpc.ServicerContext], str] = lambda _context: ""
         self._http: Any = None
 
     @contextlib.contextmanager
     def call(self, method: str, context: grpc.ServicerContext) -> Iterator[CallRecord]:
         """Track one RPC (module doc). Works around generator handlers: a stream that the
         client cancels, or a limit ends, closes the generator (GeneratorExit)."""
-        try:
-            caller = self.identify(context)
-        except Exception:  # noqa: BLE001 - a broken hook must not fail calls
-            log.exception("identify hook failed")
-            caller = ""
-        rec = CallRecord(method=method, peer=context.peer(), caller=caller)
+        rec = CallRecord(method=method, peer=context.peer(), caller=auth.caller())
         try:
             yield rec
         except GeneratorExit:

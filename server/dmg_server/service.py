@@ -427,7 +427,8 @@ class DmgServicer:
                 if isinstance(ev, Streamed):
                     if ev.pair_index >= 0:
                         self._computed_pair(ev, rec, cached)
-                        self.metrics.first_pair(rec)
+                        if isinstance(spec, SynthesizeJob):  # ExportUsd streams progress
+                            self.metrics.first_pair(rec)
                     yield from _hand_over(context, call, ev.data)  # serialized by the worker
                     if cached is not None and ev.pair_index >= 0:
                         nxt = cached.next_missing(ev.pair_index)

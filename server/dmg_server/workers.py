@@ -136,10 +136,11 @@ class Ready:
 @dataclass(frozen=True)
 class Streamed:
     """Worker -> parent: one response message of the job, already serialized (so the parent
-    does not spend its GIL re-encoding frames). For a pair of a Synthesize job:
-    ``pair_index``, ``connected``, ``frames`` (frames it adds) and, when the job asked for it,
-    ``cached``: the same message as the pair cache serves it (``cached`` set, compute time 0),
-    and ``compute_s``, the seconds it took.
+    does not spend its GIL re-encoding frames). For a pair (a Synthesize job's pair or an
+    ExportUsd job's progress): ``pair_index``, ``connected``, ``frames`` (frames it adds),
+    ``compute_s``, the seconds it took, and, when a Synthesize job asked for it, ``cached``:
+    the same message as the pair cache serves it (``cached`` set, compute time 0).
+    ``pair_index`` is -1 for the other messages (header, summary, file chunks).
     """
 
     job_id: int
@@ -386,10 +387,11 @@ def _pair_streamed(job: StartJob, seg: Segment, dt_s: float) -> Streamed:
     spec = job.spec
     msg = _pair_proto(spec, seg, dt_s)
     data = msg.SerializeToString()
-    if not isinstance(msg, pb.SynthesizeResponse) or not isinstance(spec, SynthesizeJob):
-        return Streamed(job.job_id, data)
-    # The cached form re-encodes the same message (no second conversion of the frames).
-    cached = mark_cached(msg).SerializeToString() if spec.cache else None
+    cached = None
+    if isinstance(msg, pb.SynthesizeResponse) and isinstance(spec, SynthesizeJob) and spec.cache:
+        # The cached form re-encodes the same message (no second conversion of the frames).
+        cached = mark_cached(msg).SerializeToString()
+    # An ExportUsd progress message is a pair too (connected, latency), never cached.
     return Streamed(job.job_id, data, int(seg.pair_index), bool(seg.connected),
                     int(seg.motion.num_frames), cached, dt_s)
 
