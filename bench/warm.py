@@ -2,6 +2,7 @@
 
     python bench/warm.py                                   # dataset 2 split, 2 + 1 workers
     python bench/warm.py --index /tmp/split3/d2_train.dmgidx --rounds 3 --calls 12
+    python bench/warm.py --export                          # ExportUsd calls instead
 
 Per round it starts two fresh servers in this process, one after the other: one as shipped
 (every worker runs a warm-up synthesis before health says SERVING) and, as the baseline, one
@@ -16,7 +17,8 @@ worker). The keys of a kind are the same in every call; each call has its own se
 bypasses the pair cache, so every call computes about the same work.
 
 For every worker it prints the time to the first pair of its first call against the median of
-its later calls of the same kind (target: first <= 1.5x median), per round and as the median
+its later calls of the same kind (with ``--export``, ExportUsd calls and the time to the end
+of the file) (target: first <= 1.5x median), per round and as the median
 over rounds (the machine is shared and noisy: one round's figure says little), plus the
 ready time (load + start + warm-up) and each worker's warm-up time.
 """
@@ -85,7 +87,10 @@ def one_server(args: argparse.Namespace, db: Database, warm: bool, seed0: int
                 before = {w.slot: w.jobs for w in pool.workers}
                 t = time.perf_counter()
                 first = None
-                for ev in client.synthesize(keys, opts):
+                if args.export:  # the file comes after every pair: the whole call
+                    client.export_usd(keys, opts)
+                    first = time.perf_counter() - t
+                for ev in () if args.export else client.synthesize(keys, opts):
                     if isinstance(ev, PairEvent) and first is None:
                         first = time.perf_counter() - t
                 ran = [w.slot for w in pool.workers if w.jobs != before[w.slot]]
@@ -110,6 +115,9 @@ def main() -> None:
     ap.add_argument("--bulk-keys", type=int, default=6)
     ap.add_argument("--express-keys", type=int, default=3)
     ap.add_argument("--gap", type=float, default=1.0)
+    ap.add_argument("--export", action="store_true",
+                    help="ExportUsd calls (usdc), timed to the end of the file, instead of "
+                         "Synthesize calls timed to their first pair")
     args = ap.parse_args()
     print_machine()
     db = Database.load(args.index)
