@@ -10,13 +10,16 @@ import time
 from pathlib import Path
 
 import grpc
+import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from dmg.index import Database
 from dmg.synthesis import SynthesisOptions, synthesize
 from dmg.synthesis.request import validate
+from dmg_clients.client import DmgClient
+from dmg_server.limits import Limits
 from dmg_server.service import start_server
-from dmg_server.workers import warmup_keys
+from dmg_server.workers import RECYCLE_IDLE_S, warmup_keys
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 
@@ -66,5 +69,36 @@ def test_health_says_serving_only_after_every_worker_warmed_up(small_index: Path
             time.sleep(0.02)
         new = rs.pool.workers[0]
         assert new is not old and new.ready.is_set() and new.warmup_ms > 0
+    finally:
+        rs.stop(grace=0.5)
+
+
+@pytest.mark.slow
+def test_a_new_pod_does_not_recycle_its_workers_after_their_first_calls(
+    small_index: Path, db: Database, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """In a new container numba's cache is empty: each worker compiles the rig kernels while
+    it warms up (about 110 MiB of LLVM heap it keeps). That is the process's, not a job's:
+    with the default --recycle-mb every worker must still serve its first calls, Synthesize
+    and ExportUsd, without being replaced (slow: about 15 s of compiling)."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))  # spawned workers read it
+    rs = start_server(0, host="127.0.0.1", workers=1, limits=Limits(express_workers=0))
+    try:
+        rs.load(small_index)
+        assert rs.pool is not None
+        (w,) = rs.pool.workers
+        first = w.pid
+        assert any((tmp_path / "numba").rglob("*.nbi")), "the warm-up compiled nothing"
+        keys = warmup_keys(db)
+        with DmgClient(f"127.0.0.1:{rs.port}", timeout=60) as c:
+            for i in range(3):
+                c.synthesize_motion(keys, SynthesisOptions(seed=i, bypass_cache=True))
+            c.export_usd(keys, SynthesisOptions(seed=9))
+        time.sleep(RECYCLE_IDLE_S + 1.0)  # an idle worker is looked at after this long
+        with DmgClient(f"127.0.0.1:{rs.port}", timeout=60) as c:
+            c.synthesize_motion(keys, SynthesisOptions(seed=5, bypass_cache=True))
+        stats = rs.pool.stats()
+        assert (stats["recycled"], stats["restarts"]) == (0, 0), stats
+        assert rs.pool.workers[0].pid == first
     finally:
         rs.stop(grace=0.5)

@@ -253,6 +253,15 @@ def _worker_main(
         prepare_search(db)
     except Exception:  # noqa: BLE001 - a worker without warm tables still works
         log.exception("prewarming the search tables failed")
+    if warm:
+        try:
+            # The rig kernels' machine code first: compiling them into an empty numba cache
+            # (a new pod) leaves about 110 MiB of LLVM heap, loading them about 34 MiB; that
+            # is the process's, not a job's, and counted in the base it would recycle every
+            # new worker after its first job.
+            rig.warm()
+        except Exception:  # noqa: BLE001 - the first foreign-rig job compiles them instead
+            log.exception("compiling the rig kernels failed")
     # What a job leaves behind is measured from here, before the warm-up synthesis, as it
     # was before there was one: the heap a first synthesis keeps counts against --recycle-mb.
     base_anon = anon_rss_bytes(os.getpid()) or 0
