@@ -94,7 +94,10 @@ def test_a_non_reader_pauses_its_job_instead_of_buffering(small_index: Path, db:
     # worker, the parent holds at most one message for it, and reading resumes the stream.
     with _server(small_index, idle_timeout_s=60) as rs, _stub(rs, NON_READER) as stub:
         call = stub.Synthesize(_request(db, 41, max_iterations=1))
-        assert _wait(lambda: _stalled(rs), 20)
+        # Stalled on a pair: the header goes out (and may wait, on a loaded machine) before
+        # the call has a job at all.
+        assert _wait(lambda: _stalled(rs) and rs.servicer.admission._calls[0].job is not None,
+                     20)
         job = rs.servicer.admission._calls[0].job
         assert job is not None
         time.sleep(0.5)  # ample time to finish 40 pairs if nothing held the worker back
