@@ -79,8 +79,9 @@ def test_a_new_pod_does_not_recycle_its_workers_after_their_first_calls(
 ) -> None:
     """In a new container numba's cache is empty: each worker compiles the rig kernels while
     it warms up (about 110 MiB of LLVM heap it keeps). That is the process's, not a job's:
-    with the default --recycle-mb every worker must still serve its first calls, Synthesize
-    and ExportUsd, without being replaced (slow: about 15 s of compiling)."""
+    with the default --recycle-mb every worker must still serve its first calls without
+    being replaced (slow: about 15 s of compiling). (An ExportUsd call loads USD's libraries,
+    about 85 MiB: that worker is recycled once idle, to give them back.)"""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))  # spawned workers read it
     rs = start_server(0, host="127.0.0.1", workers=1, limits=Limits(express_workers=0))
     try:
@@ -93,7 +94,6 @@ def test_a_new_pod_does_not_recycle_its_workers_after_their_first_calls(
         with DmgClient(f"127.0.0.1:{rs.port}", timeout=60) as c:
             for i in range(3):
                 c.synthesize_motion(keys, SynthesisOptions(seed=i, bypass_cache=True))
-            c.export_usd(keys, SynthesisOptions(seed=9))
         time.sleep(RECYCLE_IDLE_S + 1.0)  # an idle worker is looked at after this long
         with DmgClient(f"127.0.0.1:{rs.port}", timeout=60) as c:
             c.synthesize_motion(keys, SynthesisOptions(seed=5, bypass_cache=True))

@@ -106,15 +106,15 @@ spec:
             timeoutSeconds: 5
             failureThreshold: 6
           # Sized from measured memory (bench/pod_memory.py, dataset 2, --workers 2 plus the
-          # express worker: total PSS 457 MiB idle, 604 MiB at peak under load). Request: the
+          # express worker: total PSS 712 MiB idle, 718 MiB at peak under load). Request: the
           # peak plus 25 %. Limit: the peak plus one call at --max-call-mb, plus headroom.
           # CPU: one core per regular worker; the HPA scales on it.
           resources:
             requests:
               cpu: "2"
-              memory: 768Mi
+              memory: 896Mi
             limits:
-              memory: 1536Mi
+              memory: 1664Mi
           env:
             - name: DMG_CACHE
               value: /cache

@@ -26,7 +26,6 @@ import ctypes
 import ctypes.util
 import functools
 import gc
-import importlib.util
 import itertools
 import logging
 import multiprocessing as mp
@@ -332,10 +331,11 @@ def warm_up(db: Database) -> float:
     scipy code paths run for the first time, the index pages its search touches (mapped on
     first access) and the wire conversion and protobuf encoding of a pair. So a real
     request (:func:`warmup_keys`, default options) runs through the same code a job does,
-    its messages encoded and discarded, and its motion is written as a UsdSkel file (USD's
-    first stage in a process loads its plugins and schemas: about 200 ms, against 8 ms for
-    the next, which an ExportUsd call would otherwise pay). A failure is logged, never
-    fatal: the worker still serves, only slower on its first job."""
+    its messages encoded and discarded. USD is not loaded: its libraries add about 85 MiB
+    of resident memory (38 MiB PSS) to every worker, for the 200 ms of plugin loading a
+    worker's first ExportUsd call pays (1.29x its later ones); editors stream Synthesize.
+    A failure is logged, never fatal: the worker still serves, only slower on its first
+    job."""
     t0 = time.perf_counter()
     try:
         touch_index_pages(db)
@@ -347,11 +347,8 @@ def warm_up(db: Database) -> float:
         keys = warmup_keys(db)
         job = StartJob(0, SynthesizeJob(keys, SynthesisOptions(), None, cache=True))
         if len(keys) >= 2:
-            segments = list(synthesize(db, keys, job.spec.options))
-            for seg in segments:
+            for seg in synthesize(db, keys, job.spec.options):
                 _pair_streamed(job, seg, 0.0)  # encoded as a job's, then dropped
-            if importlib.util.find_spec("pxr") is not None:
-                export_usd_bytes(concatenate(segments), fmt="usdc")
     except Exception:  # noqa: BLE001 - a cold worker still works
         log.exception("warm-up failed; the first job on this worker will be slower")
         return 0.0
