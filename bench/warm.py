@@ -90,9 +90,10 @@ def one_server(args: argparse.Namespace, db: Database, warm: bool, seed0: int
                 if args.export:  # the file comes after every pair: the whole call
                     client.export_usd(keys, opts)
                     first = time.perf_counter() - t
-                for ev in () if args.export else client.synthesize(keys, opts):
-                    if isinstance(ev, PairEvent) and first is None:
-                        first = time.perf_counter() - t
+                else:
+                    for ev in client.synthesize(keys, opts):
+                        if isinstance(ev, PairEvent) and first is None:
+                            first = time.perf_counter() - t
                 ran = [w.slot for w in pool.workers if w.jobs != before[w.slot]]
                 assert first is not None and len(ran) == 1, (first, ran)
                 ttfp[ran[0]].append(first)

@@ -295,3 +295,15 @@ def check_own_rig_map(skeleton: Skeleton, joint_map: Mapping[str, Any]) -> None:
             "the skeleton has the database's own topology, whose roles are fixed; "
             + "; ".join(f"{r} is {own.get(r)!r} there, not {sent.get(r)!r}" for r in differ),
         )
+
+
+def allowed_frames(db: Database, options: SynthesisOptions) -> NDArray[np.bool_] | None:
+    """``(N,)`` bool: the database frames a request may use, its ``exclude_clips`` out
+    (None: all of them)."""
+    if not options.exclude_clips:
+        return None
+    allowed = np.ones(db.num_frames, dtype=bool)
+    for name in options.exclude_clips:
+        c = db.clip_index(name)
+        allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
+    return allowed

@@ -54,7 +54,13 @@ from dmg.motion.skeleton import Motion, Skeleton
 from dmg.synthesis import rig_despike, rig_ik
 from dmg.synthesis.diagnostics import PairDiagnostics
 from dmg.synthesis.refine import fade_frames
-from dmg.synthesis.request import ExplicitPose, Keyframe, RequestError, SynthesisOptions
+from dmg.synthesis.request import (
+    ExplicitPose,
+    Keyframe,
+    RequestError,
+    SynthesisOptions,
+    allowed_frames,
+)
 from dmg.synthesis.rig_ik import clean_foot_skate, two_bone_ik
 from dmg.synthesis.search import alignment, place
 
@@ -207,17 +213,6 @@ def database_floor(db: Database) -> tuple[NDArray[np.float64], tuple[float, floa
     return floor, (float(clear.min()), float(clear.max()))
 
 
-def _allowed(db: Database, options: SynthesisOptions) -> NDArray[np.bool_] | None:
-    """``(N,)``: the database frames the request may use (None: all), its exclusions out."""
-    if not options.exclude_clips:
-        return None
-    allowed = np.ones(db.num_frames, dtype=bool)
-    for name in options.exclude_clips:
-        ci = db.clip_index(name)
-        allowed[int(db.clip_starts[ci]) : int(db.clip_stops[ci])] = False
-    return allowed
-
-
 GROUND_MIN_M = 0.01  # ground offsets below this are not tried (a key standing on the floor)
 
 
@@ -254,7 +249,7 @@ def ground_offsets(
     both = try_at[(c[try_at] >= clearance_m[0]) & (c[try_at] <= clearance_m[1])]
     leg = leg_length(db.skeleton.offsets, db.roles)
     fe = feat.features(np.concatenate([lifted, g[both]]), db.roles, leg)
-    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=_allowed(db, options))
+    nb, d32 = db.knn(fe, 1, labels=options.labels or None, allowed=allowed_frames(db, options))
     d = np.asarray(d32, np.float64).reshape(-1)
     f = np.asarray(nb).reshape(-1)[: try_at.size]
     d_as_is = np.full(try_at.size, np.inf)
@@ -309,7 +304,7 @@ def nearest_frame_distance(
     in leg lengths (:func:`dmg.motion.features.features`, :meth:`Database.knn`)."""
     _, g = rot.fk_compiled(lrot, db.skeleton.local_positions(root), db.skeleton.parents)
     fe = feat.features(g, db.roles, leg_length(db.skeleton.offsets, db.roles))
-    nb, d = db.knn(fe, 1, labels=options.labels or None, allowed=_allowed(db, options))
+    nb, d = db.knn(fe, 1, labels=options.labels or None, allowed=allowed_frames(db, options))
     # No frame allowed (a label nothing has): nothing to measure by, keep the detail.
     return np.where(np.asarray(nb).reshape(-1) >= 0, np.asarray(d, np.float64).reshape(-1), 0.0)
 

@@ -50,6 +50,7 @@ from dmg.synthesis.refine import clean_foot_skate, remove_snaps
 from dmg.synthesis.request import (
     Keyframe,
     SynthesisOptions,
+    allowed_frames,
     default_budget_ms,
     iteration_cap,
     validate,
@@ -479,12 +480,6 @@ def _resolve(
     """Keys placed in the world, the output timeline and the search settings."""
     p = params or SearchParams()
     p = replace(p, k=options.k, b=options.b, max_iterations=options.max_iterations)
-    allowed = None
-    if options.exclude_clips:
-        allowed = np.ones(db.num_frames, dtype=bool)
-        for name in options.exclude_clips:
-            c = db.clip_index(name)
-            allowed[int(db.clip_starts[c]) : int(db.clip_stops[c])] = False
     keys = _LazyKeys(lambda j: _resolve_key(db, keyframes[j], skeleton), len(keyframes))
     times = np.array([k.time_s for k in keyframes])
     out_skel = keys[0].skeleton
@@ -495,7 +490,7 @@ def _resolve(
         leg_out=leg_length(out_skel.offsets, db.roles),
         params=p,
         labels={k: list(v) for k, v in options.labels.items()} or None,
-        allowed=allowed,
+        allowed=allowed_frames(db, options),
         seed=options.seed,
         budget_ms=options.budget_ms,
     )
